@@ -1,0 +1,2 @@
+"""The autopilot: reference trajectories, virtual control, NFTSMC and SMC
+controllers, control allocation. Pure math; it never imports plant_emulator."""

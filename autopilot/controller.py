@@ -1,0 +1,86 @@
+"""The one controller interface every trajectory-tracking law implements.
+
+A controller is a frozen object holding its gains. Its state is a value passed
+in and out, so the same controller object serves the offline runner, the
+lockstep bridge and real time, and a failsafe recovery just starts again from
+``initial_state()``::
+
+    out = ctrl.step(state, ref, meas, dt)
+    send(out.command); state = out.state; record(out.internals)
+
+No hidden globals, no I/O, no clocks.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple, Protocol
+
+
+class Measured(NamedTuple):
+    """The ship state as the autopilot measures it (SI, rad)."""
+
+    x: float
+    y: float
+    psi: float
+    u: float
+    v: float
+    r: float
+
+
+class Command(NamedTuple):
+    """Generalised command: surge force (N) and yaw moment (N m), saturated."""
+
+    tau_u_N: float
+    tau_r_Nm: float
+
+
+class Internals(NamedTuple):
+    """What is worth recording of one step (both controllers fill every field).
+
+    ``s1, s2``: the surfaces (NFTSMC eqs. 15-16, or the SMC's linear ones);
+    ``branch_u, branch_v``: 0 for the power branch |e|^gamma, 1 for the
+    k1 e + k2 e|e| branch (always 0 for SMC); ``guard``: the yaw law's
+    coefficient F = m22 alpha_u - m11 u was below its floor;
+    ``tau_u_raw_N, tau_r_raw_Nm``: the laws' outputs before saturation.
+    """
+
+    x_e: float
+    y_e: float
+    u_e: float
+    v_e: float
+    alpha_u: float
+    alpha_v: float
+    s1: float
+    s2: float
+    branch_u: int
+    branch_v: int
+    guard: bool
+    F: float
+    tau_u_raw_N: float
+    tau_r_raw_Nm: float
+
+
+class StepResult(NamedTuple):
+    command: Command
+    state: Any
+    internals: Internals
+
+
+class Controller(Protocol):
+    name: str
+
+    def initial_state(self, tau_u_N: float = 0.0) -> Any: ...
+
+    def step(self, state: Any, ref, meas: Measured, dt: float) -> StepResult: ...
+
+
+def make_controller(kind: str, scenario_controller, vessel) -> Controller:
+    """Build the controller named ``kind`` ("nftsmc" or "smc") from config."""
+    from autopilot.nftsmc import Nftsmc
+    from autopilot.smc import Smc
+
+    if kind == "nftsmc":
+        return Nftsmc.from_config(scenario_controller, vessel)
+    if kind == "smc":
+        return Smc.from_config(scenario_controller, vessel)
+    raise ValueError(f"controller: {kind!r} is not one of nftsmc, smc")

@@ -1,0 +1,1 @@
+"""Links between the autopilot and a vessel (MAVLink, CAN)."""

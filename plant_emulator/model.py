@@ -1,0 +1,139 @@
+"""The paper's 3-DOF ship model (eq. 2) and a fixed-step RK4 integrator.
+
+State ``(x, y, psi, u, v, r)``: earth-fixed position (m) and heading (rad),
+body-fixed surge and sway velocity over ground (m/s) and yaw rate (rad/s)::
+
+    x'   = u cos(psi) - v sin(psi)
+    y'   = u sin(psi) + v cos(psi)
+    psi' = r
+    u'   = ( m22 v r - d11 u_r + tau_u + tau_wu ) / m11
+    v'   = (-m11 u r - d22 v_r          + tau_wv ) / m22
+    r'   = ((m11 - m22) u v - d33 r + tau_r + tau_wr ) / m33
+
+``u_r, v_r`` are the velocities relative to an irrotational current (equal to
+``u, v`` when there is none): the current acts through the damping only. The
+math is scalar ``math`` on floats: a plant step is called tens of thousands of
+times a run and numpy's per-call overhead would dominate.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+from shiphil.angles import ssa
+
+
+class ShipState(NamedTuple):
+    """Ship state: earth-fixed pose and body-fixed velocities (SI, rad)."""
+
+    x: float
+    y: float
+    psi: float
+    u: float
+    v: float
+    r: float
+
+
+@dataclass(frozen=True, slots=True)
+class ShipParams:
+    """Inertia (incl. added mass) and linear damping of eq. 2."""
+
+    m11: float
+    m22: float
+    m33: float
+    d11: float
+    d22: float
+    d33: float
+
+    @classmethod
+    def from_config(cls, vessel) -> "ShipParams":
+        return cls(
+            vessel.m11_kg,
+            vessel.m22_kg,
+            vessel.m33_kg_m2,
+            vessel.d11_kg_s,
+            vessel.d22_kg_s,
+            vessel.d33_kg_m2_s,
+        )
+
+
+class Loads(NamedTuple):
+    """Everything acting on the hull over one integration step (held constant).
+
+    ``tau_u`` and ``tau_r`` are the actuator force and moment; the rudder's
+    moment ``rudder_gain * u|u|`` (``rudder_gain = N_delta * delta``) is added
+    inside the derivative because it depends on the surge speed. ``w*`` are the
+    environmental forces in the body frame, ``cx, cy`` the current (earth frame).
+    """
+
+    tau_u: float = 0.0
+    tau_r: float = 0.0
+    rudder_gain: float = 0.0
+    wu: float = 0.0
+    wv: float = 0.0
+    wr: float = 0.0
+    cx: float = 0.0
+    cy: float = 0.0
+
+
+def derivatives(p: ShipParams, s: tuple, ld: Loads) -> tuple:
+    """Time derivative of the state under constant loads (eq. 2)."""
+    _, _, psi, u, v, r = s
+    c, sn = math.cos(psi), math.sin(psi)
+    ur = u - (ld.cx * c + ld.cy * sn)
+    vr = v - (-ld.cx * sn + ld.cy * c)
+    tau_r = ld.tau_r + ld.rudder_gain * u * abs(u)
+    return (
+        u * c - v * sn,
+        u * sn + v * c,
+        r,
+        (p.m22 * v * r - p.d11 * ur + ld.tau_u + ld.wu) / p.m11,
+        (-p.m11 * u * r - p.d22 * vr + ld.wv) / p.m22,
+        ((p.m11 - p.m22) * u * v - p.d33 * r + tau_r + ld.wr) / p.m33,
+    )
+
+
+def rk4_step(p: ShipParams, s: tuple, h: float, loads_at) -> ShipState:
+    """One classical RK4 step of length ``h`` (s); heading wrapped to [-pi, pi).
+
+    ``loads_at(tau)`` returns the :class:`Loads` at ``tau`` in {0, h/2, h}
+    after the step's start: actuator inputs are held over the step, smooth
+    time-varying disturbances are evaluated at the stage times.
+    """
+    l0 = loads_at(0.0)
+    lm = loads_at(0.5 * h)
+    l1 = loads_at(h)
+    x0, y0, q0, u0, v0, r0 = s
+    k1 = derivatives(p, s, l0)
+    hh = 0.5 * h
+    k2 = derivatives(
+        p,
+        (x0 + hh * k1[0], y0 + hh * k1[1], q0 + hh * k1[2], u0 + hh * k1[3], v0 + hh * k1[4], r0 + hh * k1[5]),
+        lm,
+    )
+    k3 = derivatives(
+        p,
+        (x0 + hh * k2[0], y0 + hh * k2[1], q0 + hh * k2[2], u0 + hh * k2[3], v0 + hh * k2[4], r0 + hh * k2[5]),
+        lm,
+    )
+    k4 = derivatives(
+        p,
+        (x0 + h * k3[0], y0 + h * k3[1], q0 + h * k3[2], u0 + h * k3[3], v0 + h * k3[4], r0 + h * k3[5]),
+        l1,
+    )
+    h6 = h / 6.0
+    return ShipState(
+        x0 + h6 * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0]),
+        y0 + h6 * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1]),
+        ssa(q0 + h6 * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])),
+        u0 + h6 * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3]),
+        v0 + h6 * (k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4]),
+        r0 + h6 * (k1[5] + 2.0 * k2[5] + 2.0 * k3[5] + k4[5]),
+    )
+
+
+def kinetic_energy(p: ShipParams, s: tuple) -> float:
+    """0.5 (m11 u^2 + m22 v^2 + m33 r^2), J: non-increasing without inputs."""
+    return 0.5 * (p.m11 * s[3] ** 2 + p.m22 * s[4] ** 2 + p.m33 * s[5] ** 2)

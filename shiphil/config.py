@@ -1,0 +1,374 @@
+"""Configuration: TOML files validated at load into frozen, typed objects.
+
+Every config file (vessel, scenario) is parsed with :mod:`tomllib` and checked
+by pydantic models with ``extra="forbid"``: an unknown key, a missing field or
+a value out of range raises :class:`ConfigError`, whose one-line message names
+the file, the dotted field and the value, e.g.::
+
+    configs/scenarios/x.toml: controller.nftsmc.eps: 0.0: must be > 0
+
+Units are in the field names (``_m``, ``_s``, ``_N``, ``_Nm``, ``_rad``, ...);
+everything inside the program is SI and radians.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+
+class ConfigError(ValueError):
+    """A user mistake in a configuration file or option: one line, no traceback."""
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=False)
+
+
+def _finite(v: float) -> float:
+    if not math.isfinite(v):
+        raise ValueError("must be finite")
+    return v
+
+
+Finite = Annotated[float, AfterValidator(_finite)]
+Positive = Annotated[float, Field(gt=0), AfterValidator(_finite)]
+NonNegative = Annotated[float, Field(ge=0), AfterValidator(_finite)]
+
+
+# ---------------------------------------------------------------- vessel ----
+
+
+class ActuatorLimits(_Model):
+    """Saturation of the generalised forces (both actuator models)."""
+
+    tau_u_min_N: Annotated[float, Field(le=0), AfterValidator(_finite)]
+    tau_u_max_N: Positive
+    tau_r_max_Nm: Positive
+
+
+class PropellerRudder(_Model):
+    """Propeller and rudder actuator model (not in the paper: assumptions)."""
+
+    thrust_time_constant_s: Positive
+    rudder_max_deg: Annotated[float, Field(gt=0, lt=90)]
+    rudder_rate_max_deg_s: Positive
+    n_delta_Ns2_rad: Positive
+    allocation_min_speed_m_s: Positive
+
+    @property
+    def rudder_max_rad(self) -> float:
+        return math.radians(self.rudder_max_deg)
+
+    @property
+    def rudder_rate_max_rad_s(self) -> float:
+        return math.radians(self.rudder_rate_max_deg_s)
+
+
+class VesselConfig(_Model):
+    """The 3-DOF model of the paper's eq. 2 plus the limits of its actuators."""
+
+    name: str
+    source: str = ""
+    m11_kg: Positive
+    m22_kg: Positive
+    m33_kg_m2: Positive
+    d11_kg_s: Positive
+    d22_kg_s: Positive
+    d33_kg_m2_s: Positive
+    length_m: Positive
+    beam_m: Positive
+    limits: ActuatorLimits
+    propeller_rudder: PropellerRudder
+
+
+# -------------------------------------------------------------- scenario ----
+
+
+class InitialState(_Model):
+    x_m: Finite = 0.0
+    y_m: Finite = 0.0
+    psi_rad: Finite = 0.0
+    u_m_s: Finite = 0.0
+    v_m_s: Finite = 0.0
+    r_rad_s: Finite = 0.0
+
+    def as_tuple(self) -> tuple[float, float, float, float, float, float]:
+        return (self.x_m, self.y_m, self.psi_rad, self.u_m_s, self.v_m_s, self.r_rad_s)
+
+
+class PaperDisturbance(_Model):
+    """The paper's sinusoidal disturbance, section 4, with its amplitudes:
+
+    tau_wu = surge_N (sin 0.2t + cos 0.5t), tau_wv = sway_N (sin 0.1t + cos 0.4t),
+    tau_wr = yaw_Nm (sin 0.5t + cos 0.3t).
+    """
+
+    surge_N: NonNegative = 0.0
+    sway_N: NonNegative = 0.0
+    yaw_Nm: NonNegative = 0.0
+
+
+class Current(_Model):
+    """Irrotational (spatially uniform) ocean current in the earth frame."""
+
+    speed_m_s: NonNegative = 0.0
+    direction_rad: Finite = 0.0
+    variation_amplitude_m_s: NonNegative = 0.0
+    variation_period_s: Positive = 600.0
+
+
+class GaussMarkov(_Model):
+    """First-order Gauss-Markov force disturbance, stationary standard deviations."""
+
+    time_constant_s: Positive = 30.0
+    sigma_surge_N: NonNegative = 0.0
+    sigma_sway_N: NonNegative = 0.0
+    sigma_yaw_Nm: NonNegative = 0.0
+
+
+class Environment(_Model):
+    paper_disturbance: PaperDisturbance = PaperDisturbance()
+    current: Current = Current()
+    gauss_markov: GaussMarkov = GaussMarkov()
+
+
+class VirtualControl(_Model):
+    """Eq. 5: alpha = R(psi)^T (p_d' - k e / W), W = sqrt(|e|^2 + C)."""
+
+    k_m_s: Positive = 1.0
+    C_m2: Positive = 5.0
+
+
+class DisturbanceBounds(_Model):
+    """Assumption 2's known bounds tau*_w, used in the switching gains.
+
+    The paper also states tau*_wv = 1e3 N but its gains zeta1..4 use only the
+    surge and yaw bounds; so do ours (docs/controller.md).
+    """
+
+    tau_wu_N: NonNegative = 1e5
+    tau_wr_Nm: NonNegative = 1e3
+
+
+class NftsmcGains(_Model):
+    """NFTSMC surfaces (eqs. 15-16) and reaching law (17-18).
+
+    Defaults are the ones that work at 50 Hz (see configs and docs/controller.md):
+    mu = 5 /s keeps mu*Ts = 0.1 at 50 Hz; the paper's mu = 1000 needs > 500 Hz.
+    ``k1``/``k2`` = "c1" picks Yang and Yang's values that make beta C1 at eps.
+    """
+
+    a: Positive = 1.0
+    b: Positive = 1.0
+    a_v: Positive | None = None
+    b_v: Positive | None = None
+    q: Annotated[int, Field(gt=0)] = 21
+    p: Annotated[int, Field(gt=0)] = 27
+    eps: Positive = 0.9
+    k1: float | Literal["c1"] = "c1"
+    k2: float | Literal["c1"] = "c1"
+    eta1: Positive = 1e-3
+    eta2: Positive = 1e-3
+    eta3: Positive = 1e-3
+    eta4: Positive = 1e-3
+    mu: Positive = 5.0
+
+    @model_validator(mode="after")
+    def _check(self) -> "NftsmcGains":
+        if not 0.0 < self.q / self.p < 1.0:
+            raise _FieldError("q", self.q, f"q/p = {self.q}/{self.p} must be in (0, 1)")
+        if (self.k1 == "c1") != (self.k2 == "c1"):
+            raise _FieldError("k1", self.k1, 'k1 and k2 must both be numbers or both "c1"')
+        for name in ("k1", "k2"):
+            v = getattr(self, name)
+            if v != "c1" and not math.isfinite(v):
+                raise _FieldError(name, v, "must be finite")
+        return self
+
+    @property
+    def gamma(self) -> float:
+        return self.q / self.p
+
+    def k1_k2(self) -> tuple[float, float]:
+        """(k1, k2): explicit values, or the C1-continuous ones of Yang and Yang."""
+        if self.k1 == "c1":
+            g, e = self.gamma, self.eps
+            return (2.0 - g) * e ** (g - 1.0), (g - 1.0) * e ** (g - 2.0)
+        return float(self.k1), float(self.k2)
+
+
+class SmcGains(_Model):
+    """Conventional SMC (section 4): linear surface, sign reaching law.
+
+    ``lam`` plays the role of NFTSMC's ``a`` and is equal to it by default;
+    ``eta_*`` and ``mu`` likewise (same tuning procedure, see docs/controller.md).
+    """
+
+    lam: Positive = 1.0
+    lam_v: Positive | None = None
+    eta_u: Positive = 1e-3
+    eta_r: Positive = 1e-3
+    mu: NonNegative = 5.0
+    surge_integral: bool = True
+
+
+class ControllerConfig(_Model):
+    kind: Literal["nftsmc", "smc"] = "nftsmc"
+    virtual: VirtualControl = VirtualControl()
+    disturbance_bounds: DisturbanceBounds = DisturbanceBounds()
+    yaw_guard_speed_m_s: Positive = 0.5
+    nftsmc: NftsmcGains = NftsmcGains()
+    smc: SmcGains = SmcGains()
+
+
+class MetricsConfig(_Model):
+    convergence_band_m: Positive = 1.0
+
+
+class Scenario(_Model):
+    name: str
+    description: str = ""
+    vessel_file: str
+    vessel: VesselConfig
+    duration_s: Positive
+    control_rate_hz: Positive = 50.0
+    physics_step_s: Positive = 0.01
+    actuators: Literal["ideal", "propeller_rudder"] = "ideal"
+    seed: Annotated[int, Field(ge=0)] = 0
+    initial_state: InitialState = InitialState()
+    trajectory: dict[str, Any]
+    environment: Environment = Environment()
+    controller: ControllerConfig = ControllerConfig()
+    metrics: MetricsConfig = MetricsConfig()
+
+    @field_validator("trajectory")
+    @classmethod
+    def _trajectory(cls, v: dict[str, Any]) -> dict[str, Any]:
+        from autopilot.trajectory import make_trajectory
+
+        params = dict(v)
+        kind = params.pop("kind", None)
+        if kind is None:
+            raise _FieldError("kind", None, "missing")
+        try:
+            make_trajectory(kind, **params)
+        except ValueError as exc:  # message already names trajectory.<field>
+            raise _PrefixedError(str(exc)) from None
+        return v
+
+    @property
+    def control_period_s(self) -> float:
+        return 1.0 / self.control_rate_hz
+
+    def substeps(self) -> int:
+        """Plant steps per control period (the physics step divides the period)."""
+        n = round(self.control_period_s / self.physics_step_s)
+        return max(1, n)
+
+    def make_trajectory(self):
+        from autopilot.trajectory import make_trajectory
+
+        params = dict(self.trajectory)
+        return make_trajectory(params.pop("kind"), **params)
+
+
+# ----------------------------------------------------------------- loading --
+
+
+class _FieldError(ValueError):
+    """Raised inside a validator to name a sub-field and its value."""
+
+    def __init__(self, field: str, value: Any, reason: str) -> None:
+        super().__init__(reason)
+        self.field, self.value, self.reason = field, value, reason
+
+
+class _PrefixedError(ValueError):
+    """A validator message that already reads 'section.field: value ...'."""
+
+
+def _format_validation_error(file: str, exc: ValidationError) -> str:
+    err = exc.errors(include_url=False)[0]
+    loc = ".".join(str(p) for p in err["loc"])
+    ctx = err.get("ctx") or {}
+    inner = ctx.get("error")
+    if isinstance(inner, _FieldError):
+        field = f"{loc}.{inner.field}" if loc else inner.field
+        return f"{file}: {field}: {inner.value!r}: {inner.reason}"
+    if isinstance(inner, _PrefixedError):
+        return f"{file}: {inner}"
+    kind = err["type"]
+    if kind == "missing":
+        return f"{file}: {loc}: missing required field"
+    if kind == "extra_forbidden":
+        return f"{file}: {loc}: unknown field (value {err['input']!r})"
+    msg = err["msg"]
+    if msg.startswith("Value error, "):
+        msg = msg[len("Value error, ") :]
+    return f"{file}: {loc}: {err['input']!r}: {msg}"
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        with path.open("rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: file not found") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a directory, not a TOML file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: invalid TOML: {exc}") from None
+
+
+def _validate(model: type[_Model], data: dict[str, Any], file: str):
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_format_validation_error(file, exc)) from None
+
+
+def load_vessel(path: str | Path) -> VesselConfig:
+    """Load and validate a vessel file (configs/vessels/*.toml)."""
+    path = Path(path)
+    return _validate(VesselConfig, _read_toml(path), str(path))
+
+
+def load_scenario(path: str | Path, **overrides: Any) -> Scenario:
+    """Load and validate a scenario file; its ``vessel`` path is relative to it.
+
+    ``overrides`` replace top-level scenario fields (``duration_s=...``) and are
+    validated like the file's own values.
+    """
+    path = Path(path)
+    data = _read_toml(path)
+    vessel_ref = data.pop("vessel", None)
+    if not isinstance(vessel_ref, str):
+        raise ConfigError(f"{path}: vessel: {vessel_ref!r}: missing or not a file path")
+    vessel_path = (path.parent / vessel_ref).resolve()
+    vessel = load_vessel(vessel_path) if vessel_path.exists() else None
+    if vessel is None:
+        raise ConfigError(f"{path}: vessel: {vessel_ref!r}: file not found")
+    data["vessel"] = vessel
+    data["vessel_file"] = str(vessel_path)
+    data.update({k: v for k, v in overrides.items() if v is not None})
+    scenario = _validate(Scenario, data, str(path))
+    steps = scenario.control_period_s / scenario.physics_step_s
+    if abs(steps - round(steps)) > 1e-9 * max(1.0, steps) or round(steps) < 1:
+        raise ConfigError(
+            f"{path}: physics_step_s: {scenario.physics_step_s!r}: must divide the control "
+            f"period {scenario.control_period_s:g} s into a whole number of steps"
+        )
+    return scenario

@@ -1,0 +1,135 @@
+"""The offline runner: a scenario simulated in one process, deterministically.
+
+The controller is sampled at its fixed rate; between samples the plant is
+integrated with RK4 at the scenario's physics step, the command held (zero-order
+hold), as a digital autopilot drives a real ship. The measurement is the true
+state (no sensors offline). Everything is recorded per control step in a
+:class:`RunHistory` of numpy arrays.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from autopilot.allocation import Allocation
+from autopilot.controller import Measured, make_controller
+from plant_emulator.actuators import ActuatorCommand, make_actuators
+from plant_emulator.environment import EnvironmentModel
+from plant_emulator.model import Loads, ShipParams, ShipState, rk4_step
+from shiphil.metrics import tracking_metrics
+
+# Columns of the history, one row per control step (SI units, rad).
+COLUMNS = (
+    "t", "x", "y", "psi", "u", "v", "r",
+    "x_d", "y_d", "dx_d", "dy_d",
+    "x_e", "y_e", "u_e", "v_e", "alpha_u", "alpha_v", "s1", "s2",
+    "branch_u", "branch_v", "guard", "F",
+    "tau_u_cmd", "tau_r_cmd", "tau_u_raw", "tau_r_raw",
+    "thrust_cmd", "steer_cmd",
+    "tau_u", "tau_r", "saturated",
+    "w_u", "w_v", "w_r",
+)  # fmt: skip
+
+
+@dataclass
+class RunHistory:
+    """One row per control step; ``data[name]`` is a float64 array."""
+
+    scenario: str
+    controller: str
+    mode: str
+    control_rate_hz: float
+    data: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.data[name]
+
+    @property
+    def duration_s(self) -> float:
+        t = self.data["t"]
+        return float(t[-1] - t[0]) + 1.0 / self.control_rate_hz if len(t) else 0.0
+
+    def position_error(self) -> np.ndarray:
+        """True position error norm |p - p_d|, m."""
+        return np.hypot(self.data["x"] - self.data["x_d"], self.data["y"] - self.data["y_d"])
+
+    def metrics(self, band_m: float = 1.0) -> dict[str, Any]:
+        d = self.data
+        return tracking_metrics(
+            d["t"], self.position_error(), d["tau_u"], d["tau_r"], d["saturated"] > 0.5, band_m
+        )
+
+
+def run_offline(scenario, controller: str | None = None, duration_s: float | None = None) -> RunHistory:
+    """Simulate ``scenario`` with the named controller (default: the scenario's)."""
+    kind = controller or scenario.controller.kind
+    ctrl = make_controller(kind, scenario.controller, scenario.vessel)
+    params = ShipParams.from_config(scenario.vessel)
+    env = EnvironmentModel.from_config(scenario.environment)
+    act = make_actuators(scenario.actuators, scenario.vessel)
+    alloc = Allocation.from_vessel(scenario.vessel) if act.kind == "propeller_rudder" else None
+    traj = scenario.make_trajectory()
+    rng = np.random.default_rng(scenario.seed)
+
+    Ts = scenario.control_period_s
+    n_sub = scenario.substeps()
+    h = Ts / n_sub
+    n_steps = int(round((duration_s or scenario.duration_s) / Ts))
+
+    state = ShipState(*scenario.initial_state.as_tuple())
+    cstate = ctrl.initial_state()
+    ast = act.initial()
+    gm = env.gm_initial(rng)
+    rows = []
+    append = rows.append
+    for k in range(n_steps):
+        t = k * Ts
+        ref = traj.sample(t)
+        out = ctrl.step(cstate, ref, Measured(*state), Ts)
+        cstate = out.state
+        cmd = out.command
+        if alloc is None:
+            acmd = ActuatorCommand(cmd.tau_u_N, cmd.tau_r_Nm)
+        else:
+            thrust, delta = alloc.allocate(cmd.tau_u_N, cmd.tau_r_Nm, state.u)
+            acmd = ActuatorCommand(thrust, delta)
+        it = out.internals
+        w0 = env.paper_forces(t)
+        w_rec = (w0[0] + gm[0], w0[1] + gm[1], w0[2] + gm[2])
+        row_head = (
+            t, *state, ref.x, ref.y, ref.dx, ref.dy,
+            it.x_e, it.y_e, it.u_e, it.v_e, it.alpha_u, it.alpha_v, it.s1, it.s2,
+            it.branch_u, it.branch_v, float(it.guard), it.F,
+            cmd.tau_u_N, cmd.tau_r_Nm, it.tau_u_raw_N, it.tau_r_raw_Nm,
+            acmd.thrust_N, acmd.steer,
+        )  # fmt: skip
+        applied = None
+        for j in range(n_sub):
+            tj = t + j * h
+            ast = act.step(ast, acmd, h)
+            if applied is None:
+                applied = (ast.thrust_N, act.yaw_moment(ast, state.u))
+            tu, tr, rg = act.loads(ast)
+            cx0, cy0 = env.current(tj)
+            gmu, gmv, gmr = gm
+
+            def loads_at(dt, tj=tj, tu=tu, tr=tr, rg=rg, gmu=gmu, gmv=gmv, gmr=gmr):
+                wu, wv, wr = env.paper_forces(tj + dt)
+                cx, cy = env.current(tj + dt)
+                return Loads(tu, tr, rg, wu + gmu, wv + gmv, wr + gmr, cx, cy)
+
+            state = rk4_step(params, state, h, loads_at)
+            gm = env.gm_step(gm, h, rng)
+        sat = act.saturated(acmd) or it.tau_u_raw_N != cmd.tau_u_N or it.tau_r_raw_Nm != cmd.tau_r_Nm
+        append(row_head + (applied[0], applied[1], float(sat), *w_rec))
+        if not all(math.isfinite(x) for x in state):
+            raise FloatingPointError(f"plant state became non-finite at t = {t:.2f} s")
+
+    arr = np.array(rows, dtype=np.float64).reshape(-1, len(COLUMNS))
+    hist = RunHistory(scenario.name, kind, "offline", scenario.control_rate_hz)
+    hist.data = {name: arr[:, i].copy() for i, name in enumerate(COLUMNS)}
+    return hist
