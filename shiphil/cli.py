@@ -1,0 +1,133 @@
+"""``shiphil``: the user's entry point.
+
+    shiphil run SCENARIO.toml --mode offline [--controller nftsmc|smc]
+                [--duration S] [--actuators ideal|propeller_rudder] [--summary PATH.json]
+    shiphil paper [--out DIR] [--actuators ...]
+    shiphil demo
+
+A user mistake (bad file, bad field, bad option) prints one line on stderr and
+exits with code 2; nothing runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from shiphil.config import ConfigError
+
+EXIT_USAGE = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, exit 2 (argparse prints usage too)
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+def _project_root() -> Path:
+    return Path(__file__).resolve().parent.parent
+
+
+def _summary(hist, scenario) -> dict:
+    return {
+        "scenario": scenario.name,
+        "controller": hist.controller,
+        "mode": hist.mode,
+        "duration_s": hist.duration_s,
+        "control_rate_hz": hist.control_rate_hz,
+        "actuators": scenario.actuators,
+        "metrics": hist.metrics(scenario.metrics.convergence_band_m),
+    }
+
+
+def _cmd_run(args) -> int:
+    from shiphil.config import load_scenario
+    from shiphil.metrics import format_metrics_table
+    from shiphil.offline import run_offline
+
+    scenario = load_scenario(args.scenario, duration_s=args.duration, actuators=args.actuators)
+    controllers = [args.controller] if args.controller else [scenario.controller.kind]
+    rows, summaries = [], []
+    for kind in controllers:
+        t0 = time.perf_counter()
+        hist = run_offline(scenario, kind)
+        wall = time.perf_counter() - t0
+        summ = _summary(hist, scenario)
+        summ["wall_time_s"] = wall
+        summaries.append(summ)
+        rows.append((kind.upper(), summ["metrics"]))
+    print(f"{scenario.name}: {scenario.description} ({args.mode}, {scenario.control_rate_hz:g} Hz)")
+    print(format_metrics_table(rows))
+    if args.summary:
+        out = Path(args.summary)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(summaries[0] if len(summaries) == 1 else summaries, indent=2) + "\n")
+    return 0
+
+
+def _cmd_paper(args) -> int:
+    from shiphil.paper import make_paper
+
+    out = Path(args.out)
+    results = make_paper(out, actuators=args.actuators)
+    print((out / "results.md").read_text())
+    print(f"figures and tables written to {out}/ ({len(results)} scenarios)")
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    from shiphil.config import load_scenario
+    from shiphil.metrics import format_metrics_table
+    from shiphil.offline import run_offline
+
+    path = _project_root() / "configs" / "scenarios" / "paper_line.toml"
+    scenario = load_scenario(path)
+    rows = []
+    for kind in ("nftsmc", "smc"):
+        hist = run_offline(scenario, kind)
+        rows.append((kind.upper(), hist.metrics(scenario.metrics.convergence_band_m)))
+    print(f"{scenario.name}: {scenario.description} (offline, {scenario.control_rate_hz:g} Hz)")
+    print(format_metrics_table(rows))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="shiphil", description="HIL autopilot bridge for underactuated ships")
+    sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
+
+    r = sub.add_parser("run", help="run a scenario")
+    r.add_argument("scenario", help="scenario TOML file (configs/scenarios/...)")
+    r.add_argument("--mode", choices=["offline"], default="offline")
+    r.add_argument("--controller", choices=["nftsmc", "smc"])
+    r.add_argument("--duration", type=float, metavar="S", help="override duration_s")
+    r.add_argument("--actuators", choices=["ideal", "propeller_rudder"])
+    r.add_argument("--summary", metavar="PATH.json", help="write the summary JSON here")
+    r.set_defaults(func=_cmd_run)
+
+    pp = sub.add_parser("paper", help="reproduce the paper's comparison (figures and table)")
+    pp.add_argument("--out", default="docs/paper", help="output directory")
+    pp.add_argument("--actuators", choices=["ideal", "propeller_rudder"])
+    pp.set_defaults(func=_cmd_paper)
+
+    d = sub.add_parser("demo", help="the straight-line scenario with both controllers")
+    d.set_defaults(func=_cmd_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as exc:
+        print(f"shiphil: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("shiphil: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,355 @@
+"""The paper's comparison figures and tables (Zheng et al. 2025, Figs. 3-12).
+
+:func:`plot_comparison` draws, for one scenario, the five figures the paper
+shows per trajectory (trajectory, position and yaw, position errors, velocity
+errors, control inputs) with every controller on the same axes and the
+reference dashed black.  :func:`make_paper` runs both paper scenarios with
+both controllers offline, draws the figures and writes ``results.md`` and
+``results.json``.
+
+Figures are drawn on :class:`matplotlib.figure.Figure` objects with the Agg
+canvas directly: no pyplot, no global state, no display needed.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from shiphil.config import load_scenario
+from shiphil.metrics import metrics_markdown_table
+from shiphil.offline import RunHistory, run_offline
+
+__all__ = ["plot_comparison", "make_paper", "PROJECT_ROOT", "DEFAULT_SCENARIOS"]
+
+PROJECT_ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_SCENARIOS = ("configs/scenarios/paper_line.toml", "configs/scenarios/paper_curve.toml")
+
+DPI = 110
+FIGSIZE = (9.0, 6.0)
+REF_STYLE = dict(color="black", linestyle="--", linewidth=1.2, label="reference", zorder=5)
+
+# Known controllers: colour, line width, alpha, z-order (NFTSMC on top).
+_STYLES = {
+    "NFTSMC": dict(color="tab:red", linewidth=1.3, alpha=0.95, zorder=4),
+    "SMC": dict(color="tab:blue", linewidth=0.8, alpha=0.75, zorder=3),
+}
+_FALLBACK_COLORS = ("tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:olive")
+
+
+def _styles(labels: Iterable[str]) -> dict[str, dict[str, Any]]:
+    out: dict[str, dict[str, Any]] = {}
+    extra = iter(_FALLBACK_COLORS * 4)
+    for lab in labels:
+        style = _STYLES.get(lab.upper())
+        if style is None:
+            style = dict(color=next(extra), linewidth=1.0, alpha=0.85, zorder=2)
+        out[lab] = dict(style)
+    return out
+
+
+def _draw_order(runs: Mapping[str, RunHistory]) -> list[str]:
+    """Labels in drawing order: SMC (chattering, thin) below, NFTSMC last, on top."""
+    return sorted(runs, key=lambda lab: _styles([lab])[lab]["zorder"])
+
+
+def _new_figure(nrows: int, title: str, *, sharex: bool = True, figsize=FIGSIZE):
+    fig = Figure(figsize=figsize, dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(nrows, 1, sharex=sharex, squeeze=False)[:, 0]
+    fig.suptitle(title, fontsize=12)
+    for ax in axes:
+        ax.grid(True, alpha=0.35)
+    return fig, list(axes)
+
+
+def _save(fig: Figure, out_dir: Path, name: str) -> Path:
+    path = out_dir / name
+    fig.savefig(path, dpi=DPI, format="png")
+    return path
+
+
+def _robust_ylim(arrays: Iterable[np.ndarray], pct: float = 99.5, factor: float = 1.3) -> float:
+    """Half-height of a symmetric y range: ``factor`` times the ``pct``-th percentile of |y|."""
+    allv = np.concatenate([np.abs(np.asarray(a, dtype=float)) for a in arrays])
+    allv = allv[np.isfinite(allv)]
+    if allv.size == 0:
+        return 1.0
+    lim = float(np.percentile(allv, pct)) * factor
+    if lim <= 0.0:
+        lim = float(np.max(allv)) * factor
+    return lim if lim > 0.0 else 1.0
+
+
+def _conv_time(run: RunHistory) -> float | None:
+    return run.metrics().get("convergence_time_s")
+
+
+def _fmt_conv(tc: float | None) -> str:
+    return "never" if tc is None else f"{tc:.1f} s"
+
+
+# ------------------------------------------------------------------ figures --
+
+
+def _plot_trajectory(runs, order, styles, title, out_dir, stem) -> Path:
+    ref = runs[order[-1]]
+    xr, yr = ref["x_d"], ref["y_d"]
+    xs = np.concatenate([xr] + [runs[k]["x"] for k in order])
+    ys = np.concatenate([yr] + [runs[k]["y"] for k in order])
+    span_x = float(np.ptp(xs)) or 1.0
+    span_y = float(np.ptp(ys)) or 1.0
+    # A long straight line is a thin strip at equal aspect: add a zoom on the
+    # approach (the first 1.5x the slowest convergence) at equal aspect too.
+    elongated = max(span_x / span_y, span_y / span_x) > 3.0
+    tcs = [_conv_time(runs[k]) for k in order]
+    t_end = float(ref["t"][-1])
+    t_zoom = min(t_end, 1.5 * max([tc for tc in tcs if tc is not None] or [t_end / 4]) + 5.0)
+
+    if elongated:
+        fig = Figure(figsize=FIGSIZE, dpi=DPI, layout="constrained")
+        FigureCanvasAgg(fig)
+        ax_full, ax_zoom = fig.subplots(2, 1, height_ratios=[1, 1.6])
+        axes = [ax_full, ax_zoom]
+        fig.suptitle(title, fontsize=12)
+    else:
+        fig, axes = _new_figure(1, title, sharex=False)
+        ax_full, ax_zoom = axes[0], None
+
+    for ax, zoom in ((ax_full, False), (ax_zoom, True)):
+        if ax is None:
+            continue
+        ax.grid(True, alpha=0.35)
+        sel = ref["t"] <= t_zoom if zoom else slice(None)
+        ax.plot(xr[sel], yr[sel], **REF_STYLE)
+        ax.plot(xr[0], yr[0], marker="o", mfc="white", mec="black", ms=6, ls="none", zorder=6,
+                label="reference start")
+        for k in order:
+            r = runs[k]
+            s = r["t"] <= t_zoom if zoom else slice(None)
+            st = styles[k]
+            ax.plot(r["x"][s], r["y"][s], color=st["color"], lw=max(st["linewidth"], 1.1),
+                    alpha=st["alpha"], zorder=st["zorder"], label=k)
+            ax.plot(r["x"][0], r["y"][0], marker="s", color=st["color"], ms=6, ls="none",
+                    zorder=7, label=f"{k} start")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.set_aspect("equal", adjustable="datalim")
+    if elongated:
+        ax_full.set_aspect("auto")
+        ax_full.set_title("whole run (axes not to scale)", fontsize=9)
+        ax_zoom.set_title(f"approach, first {t_zoom:.0f} s (equal scale)", fontsize=9)
+        ax_zoom.legend(loc="best", fontsize=8, ncol=2, framealpha=0.85)
+    else:
+        ax_full.legend(loc="best", fontsize=8, ncol=2, framealpha=0.85)
+    return _save(fig, out_dir, f"{stem}_trajectory.png")
+
+
+def _plot_position(runs, order, styles, title, out_dir, stem) -> Path:
+    fig, axes = _new_figure(3, f"{title}: position and heading", figsize=(9.0, 7.0))
+    ref = runs[order[-1]]
+    t = ref["t"]
+    course = np.degrees(np.unwrap(np.arctan2(ref["dy_d"], ref["dx_d"])))
+    ref_sig = (ref["x_d"], ref["y_d"], course)
+    for k in order:
+        r = runs[k]
+        st = styles[k]
+        psi = np.degrees(np.unwrap(r["psi"]))
+        # Same branch as the reference course (heading is defined modulo 360 deg).
+        psi -= 360.0 * round((psi[0] - course[0]) / 360.0)
+        for ax, y in zip(axes, (r["x"], r["y"], psi)):
+            ax.plot(r["t"], y, label=k, **st)
+    labels = ("x (m)", "y (m)", "yaw ψ (deg)")
+    for ax, y, lab in zip(axes, ref_sig, labels):
+        ax.plot(t, y, **dict(REF_STYLE, label="reference course" if "yaw" in lab else "reference"))
+        ax.set_ylabel(lab)
+    axes[-1].set_xlabel("time (s)")
+    axes[0].legend(loc="upper left", fontsize=8, framealpha=0.85)
+    axes[2].legend(loc="best", fontsize=8, framealpha=0.85)
+    # Keep the heading panel on the steady behaviour: an initial spin (curve
+    # scenario starts at r = 0.5 rad/s) would otherwise flatten the rest.
+    allpsi = np.concatenate([course] + [axes[2].lines[i].get_ydata() for i in range(len(order))])
+    lo, hi = float(np.min(allpsi)), float(np.max(allpsi))
+    pad = 0.08 * (hi - lo or 10.0)
+    axes[2].set_ylim(lo - pad, hi + pad)
+    return _save(fig, out_dir, f"{stem}_position.png")
+
+
+def _plot_position_error(runs, order, styles, title, out_dir, stem) -> Path:
+    fig, axes = _new_figure(3, f"{title}: position tracking errors", figsize=(9.0, 7.0))
+    band = None
+    for k in order:
+        r = runs[k]
+        st = styles[k]
+        axes[0].plot(r["t"], r["x_e"], label=k, **st)
+        axes[1].plot(r["t"], r["y_e"], label=k, **st)
+        e = np.maximum(r.position_error(), 1e-4)
+        tc = _conv_time(r)
+        axes[2].semilogy(r["t"], e, label=f"{k} (|e| < 1 m from {_fmt_conv(tc)})", **st)
+        if tc is not None:
+            axes[2].axvline(tc, color=st["color"], lw=0.8, ls=":", alpha=0.9)
+        band = r.metrics()["convergence_band_m"]
+    band = band or 1.0
+    axes[2].axhline(band, color="black", ls="--", lw=1.0, label=f"{band:g} m band")
+    for ax in axes[:2]:
+        ax.axhline(0.0, color="black", ls="--", lw=0.8, alpha=0.7)
+    axes[0].set_ylabel("$x_e = x - x_d$ (m)")
+    axes[1].set_ylabel("$y_e = y - y_d$ (m)")
+    axes[2].set_ylabel("|e| (m, log)")
+    axes[2].set_xlabel("time (s)")
+    axes[0].legend(loc="upper right", fontsize=8, framealpha=0.85)
+    axes[2].legend(loc="upper right", fontsize=8, framealpha=0.85)
+    return _save(fig, out_dir, f"{stem}_position_error.png")
+
+
+def _plot_velocity_error(runs, order, styles, title, out_dir, stem) -> Path:
+    fig, axes = _new_figure(2, f"{title}: velocity tracking errors")
+    for k in order:
+        r = runs[k]
+        st = styles[k]
+        axes[0].plot(r["t"], r["u_e"], label=k, **st)
+        axes[1].plot(r["t"], r["v_e"], label=k, **st)
+    for ax in axes:
+        ax.axhline(0.0, color="black", ls="--", lw=0.8, alpha=0.7)
+    axes[0].set_ylabel("$u_e = u - α_u$ (m/s)")
+    axes[1].set_ylabel("$v_e = v - α_v$ (m/s)")
+    axes[1].set_xlabel("time (s)")
+    axes[0].legend(loc="upper right", fontsize=8, framealpha=0.85)
+    return _save(fig, out_dir, f"{stem}_velocity_error.png")
+
+
+def _plot_controls(runs, order, styles, title, out_dir, stem) -> Path:
+    fig, axes = _new_figure(2, f"{title}: control inputs")
+    cols = (("tau_u", 1e-3, "$τ_u$ (kN)"), ("tau_r", 1e-3, "$τ_r$ (kN m)"))
+    for ax, (col, scale, lab) in zip(axes, cols):
+        sig = []
+        for k in order:
+            r = runs[k]
+            st = dict(styles[k])
+            # thin lines so the chattering shows as a band, not a solid block
+            st["linewidth"] = min(st["linewidth"], 0.7)
+            y = r[col] * scale
+            sig.append(y)
+            ax.plot(r["t"], y, label=k, **st)
+        lim = _robust_ylim(sig)
+        peak = max(float(np.max(np.abs(s))) for s in sig)
+        ax.set_ylabel(lab)
+        if peak > lim:
+            ax.set_ylim(-lim, lim)
+            ax.set_title(
+                f"y range ±1.3 × 99.5th percentile of |{col}|; initial peaks up to "
+                f"{peak:.3g} clipped",
+                fontsize=8,
+            )
+    axes[-1].set_xlabel("time (s)")
+    axes[0].legend(loc="upper right", fontsize=8, framealpha=0.85)
+    return _save(fig, out_dir, f"{stem}_controls.png")
+
+
+def plot_comparison(runs: dict[str, RunHistory], title: str, out_dir: Path, stem: str) -> list[Path]:
+    """Draw the paper's five comparison figures for one scenario.
+
+    ``runs`` maps a controller label ("NFTSMC", "SMC") to its history of the
+    same scenario.  Writes ``{stem}_trajectory.png``, ``{stem}_position.png``,
+    ``{stem}_position_error.png``, ``{stem}_velocity_error.png`` and
+    ``{stem}_controls.png`` into ``out_dir`` (created if needed) and returns
+    their paths in that order.
+    """
+    if not runs:
+        raise ValueError("plot_comparison needs at least one run")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    order = _draw_order(runs)
+    styles = _styles(order)
+    args = (runs, order, styles, title, out_dir, stem)
+    return [
+        _plot_trajectory(*args),
+        _plot_position(*args),
+        _plot_position_error(*args),
+        _plot_velocity_error(*args),
+        _plot_controls(*args),
+    ]
+
+
+# -------------------------------------------------------------------- paper --
+
+
+def _resolve(path: str | Path) -> Path:
+    p = Path(path)
+    if not p.is_absolute() and not p.exists():
+        alt = PROJECT_ROOT / p
+        if alt.exists():
+            return alt
+    return p
+
+
+def _display_path(p: Path) -> str:
+    try:
+        return str(p.resolve().relative_to(PROJECT_ROOT))
+    except ValueError:
+        return str(p)
+
+
+def _label(controller: str) -> str:
+    return controller.upper()
+
+
+def make_paper(
+    out_dir: Path,
+    scenarios: Iterable[str | Path] = DEFAULT_SCENARIOS,
+    controllers: Iterable[str] = ("nftsmc", "smc"),
+    actuators: str | None = None,
+    duration_s: float | None = None,
+) -> dict:
+    """Run every scenario with every controller offline; figures and tables.
+
+    Writes the figures of :func:`plot_comparison` per scenario (stem = the
+    scenario name), ``results.md`` (a metrics table per scenario, the config
+    files, control rate and actuator model used) and ``results.json``
+    (``{scenario: {controller: metrics}}``) into ``out_dir``.  ``actuators``
+    and ``duration_s`` override the scenario files' values when given.
+    Returns the ``results.json`` dict.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    controllers = tuple(controllers)
+    results: dict[str, dict[str, Any]] = {}
+    md: list[str] = ["# NFTSMC vs SMC: the paper's scenarios, offline", ""]
+    for spath in scenarios:
+        path = _resolve(spath)
+        scenario = load_scenario(path, actuators=actuators, duration_s=duration_s)
+        runs: dict[str, RunHistory] = {}
+        for ctrl in controllers:
+            runs[_label(ctrl)] = run_offline(scenario, ctrl)
+        metrics = {ctrl: runs[_label(ctrl)].metrics() for ctrl in controllers}
+        results[scenario.name] = metrics
+        head = scenario.description.split(";")[0].strip()
+        title = f"{scenario.name}: {head}" if head else scenario.name
+        title += f" ({scenario.actuators} actuators)"
+        figs = plot_comparison(runs, title, out_dir, scenario.name)
+
+        md += [
+            f"## {scenario.name}",
+            "",
+            scenario.description,
+            "",
+            f"Config: `{_display_path(path)}` (vessel `{_display_path(Path(scenario.vessel_file))}`); "
+            f"control rate {scenario.control_rate_hz:g} Hz (Ts = {scenario.control_period_s * 1e3:g} ms), "
+            f"physics step {scenario.physics_step_s:g} s, actuators `{scenario.actuators}`, "
+            f"duration {scenario.duration_s:g} s, seed {scenario.seed}.",
+            "",
+            metrics_markdown_table([(_label(c), metrics[c]) for c in controllers]),
+            "",
+            "Figures: " + ", ".join(f"[{p.name}]({p.name})" for p in figs),
+            "",
+        ]
+    (out_dir / "results.md").write_text("\n".join(md), encoding="utf-8")
+    (out_dir / "results.json").write_text(
+        json.dumps(results, indent=2, allow_nan=False) + "\n", encoding="utf-8"
+    )
+    return results

@@ -1,0 +1,73 @@
+"""Closed loop on the paper's scenarios, determinism and the summary JSON."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from shiphil.config import load_scenario
+from shiphil.offline import run_offline
+from tests.conftest import scenario_path
+
+
+@pytest.fixture(scope="module")
+def paper_runs():
+    out = {}
+    for sc in ("paper_line", "paper_curve"):
+        s = load_scenario(scenario_path(sc))
+        for c in ("nftsmc", "smc"):
+            out[sc, c] = run_offline(s, c)
+    return out
+
+
+@pytest.mark.parametrize("sc", ["paper_line", "paper_curve"])
+def test_nftsmc_converges_within_60_s_with_paper_disturbances(paper_runs, sc):
+    m = paper_runs[sc, "nftsmc"].metrics(1.0)
+    assert m["convergence_time_s"] is not None and m["convergence_time_s"] < 60.0
+    assert m["max_error_after_convergence_m"] < 1.0
+    assert m["final_error_m"] < 0.3
+
+
+@pytest.mark.parametrize("sc", ["paper_line", "paper_curve"])
+def test_nftsmc_is_smoother_than_smc(paper_runs, sc):
+    # The paper's smoothness claim in the surge channel, where NFTSMC's sign
+    # acts on tau_u' (dynamic extension) and SMC's on tau_u: measured 30x.
+    n = paper_runs[sc, "nftsmc"].metrics()
+    s = paper_runs[sc, "smc"].metrics()
+    assert n["tv_tau_u_N"] < 0.2 * s["tv_tau_u_N"]
+
+
+def test_offline_run_repeats_bit_for_bit():
+    s = load_scenario(scenario_path("paper_line"), duration_s=20.0)
+    s = s.model_copy(
+        update={"environment": s.environment.model_copy(update={"gauss_markov": s.environment.gauss_markov.model_copy(update={"sigma_surge_N": 5e3, "sigma_yaw_Nm": 1e4})})}
+    )
+    a, b = run_offline(s, "nftsmc"), run_offline(s, "nftsmc")
+    for k in a.data:
+        assert np.array_equal(a[k], b[k]), k
+
+
+def test_propeller_rudder_line_converges():
+    s = load_scenario(scenario_path("paper_line"), actuators="propeller_rudder")
+    m = run_offline(s, "nftsmc").metrics()
+    assert m["convergence_time_s"] is not None and m["convergence_time_s"] < 60.0
+
+
+def test_run_cli_writes_summary(tmp_path):
+    out = tmp_path / "s.json"
+    p = subprocess.run(
+        [sys.executable, "-m", "shiphil.cli", "run", str(scenario_path("paper_line")), "--mode", "offline",
+         "--controller", "smc", "--duration", "40", "--summary", str(out)],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert p.returncode == 0, p.stderr
+    assert "convergence_time_s" in p.stdout
+    summ = json.loads(out.read_text())
+    assert summ["scenario"] == "paper_line" and summ["controller"] == "smc" and summ["mode"] == "offline"
+    assert summ["duration_s"] == pytest.approx(40.0) and summ["control_rate_hz"] == 50.0
+    keys = {"convergence_time_s", "convergence_band_m", "iae_m_s", "ise_m2_s", "itae_m_s2", "rms_error_m",
+            "max_error_after_convergence_m", "final_error_m", "tv_tau_u_N", "tv_tau_r_Nm", "saturation_fraction"}
+    assert keys <= set(summ["metrics"])
+    assert summ["metrics"]["convergence_band_m"] == 1.0
