@@ -68,22 +68,46 @@ def _new_figure(nrows: int, title: str, *, sharex: bool = True, figsize=FIGSIZE)
     return fig, list(axes)
 
 
+def _fig_legend(fig: Figure, axes) -> None:
+    """One legend for the whole figure, below the panels: it never covers data."""
+    handles, labels = [], []
+    for ax in axes:
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            if lab not in labels and not lab.startswith("_"):
+                handles.append(h)
+                labels.append(lab)
+    fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 6),
+               fontsize=9, frameon=False)
+
+
 def _save(fig: Figure, out_dir: Path, name: str) -> Path:
     path = out_dir / name
     fig.savefig(path, dpi=DPI, format="png")
     return path
 
 
-def _robust_ylim(arrays: Iterable[np.ndarray], pct: float = 99.5, factor: float = 1.3) -> float:
-    """Half-height of a symmetric y range: ``factor`` times the ``pct``-th percentile of |y|."""
-    allv = np.concatenate([np.abs(np.asarray(a, dtype=float)) for a in arrays])
+def _robust_range(arrays: Iterable[np.ndarray], symmetric: bool, pct: float = 99.5,
+                  factor: float = 1.3) -> tuple[float, float]:
+    """A y range that ignores short initial spikes.
+
+    Symmetric: +-``factor`` times the ``pct``-th percentile of |y|.  Otherwise
+    the ``100 - pct`` .. ``pct`` percentile range widened by ``factor`` about
+    its middle, and extended to include 0.
+    """
+    allv = np.concatenate([np.asarray(a, dtype=float).ravel() for a in arrays])
     allv = allv[np.isfinite(allv)]
     if allv.size == 0:
-        return 1.0
-    lim = float(np.percentile(allv, pct)) * factor
-    if lim <= 0.0:
-        lim = float(np.max(allv)) * factor
-    return lim if lim > 0.0 else 1.0
+        return -1.0, 1.0
+    if symmetric:
+        lim = float(np.percentile(np.abs(allv), pct)) * factor
+        if lim <= 0.0:
+            lim = float(np.max(np.abs(allv))) * factor or 1.0
+        return -lim, lim
+    lo, hi = (float(v) for v in np.percentile(allv, [100.0 - pct, pct]))
+    mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo) * factor
+    if half <= 0.0:
+        half = abs(mid) * 0.1 or 1.0
+    return min(0.0, mid - half), max(0.0, mid + half)
 
 
 def _conv_time(run: RunHistory) -> float | None:
@@ -104,22 +128,21 @@ def _plot_trajectory(runs, order, styles, title, out_dir, stem) -> Path:
     ys = np.concatenate([yr] + [runs[k]["y"] for k in order])
     span_x = float(np.ptp(xs)) or 1.0
     span_y = float(np.ptp(ys)) or 1.0
-    # A long straight line is a thin strip at equal aspect: add a zoom on the
-    # approach (the first 1.5x the slowest convergence) at equal aspect too.
+    # A long straight line is a thin strip at equal aspect: draw it to
+    # unequal scale and add a zoom on the approach (1.5x the slowest
+    # convergence, + 5 s) at equal scale.
     elongated = max(span_x / span_y, span_y / span_x) > 3.0
     tcs = [_conv_time(runs[k]) for k in order]
     t_end = float(ref["t"][-1])
     t_zoom = min(t_end, 1.5 * max([tc for tc in tcs if tc is not None] or [t_end / 4]) + 5.0)
 
+    fig = Figure(figsize=FIGSIZE, dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    fig.suptitle(title, fontsize=12)
     if elongated:
-        fig = Figure(figsize=FIGSIZE, dpi=DPI, layout="constrained")
-        FigureCanvasAgg(fig)
         ax_full, ax_zoom = fig.subplots(2, 1, height_ratios=[1, 1.6])
-        axes = [ax_full, ax_zoom]
-        fig.suptitle(title, fontsize=12)
     else:
-        fig, axes = _new_figure(1, title, sharex=False)
-        ax_full, ax_zoom = axes[0], None
+        ax_full, ax_zoom = fig.subplots(1, 1), None
 
     for ax, zoom in ((ax_full, False), (ax_zoom, True)):
         if ax is None:
@@ -135,8 +158,8 @@ def _plot_trajectory(runs, order, styles, title, out_dir, stem) -> Path:
             st = styles[k]
             ax.plot(r["x"][s], r["y"][s], color=st["color"], lw=max(st["linewidth"], 1.1),
                     alpha=st["alpha"], zorder=st["zorder"], label=k)
-            ax.plot(r["x"][0], r["y"][0], marker="s", color=st["color"], ms=6, ls="none",
-                    zorder=7, label=f"{k} start")
+            ax.plot(r["x"][0], r["y"][0], marker="s", mfc="none", mec=st["color"], mew=1.5,
+                    ms=7 + 3 * (st["zorder"] < 4), ls="none", zorder=7, label=f"{k} start")
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         ax.set_aspect("equal", adjustable="datalim")
@@ -144,9 +167,7 @@ def _plot_trajectory(runs, order, styles, title, out_dir, stem) -> Path:
         ax_full.set_aspect("auto")
         ax_full.set_title("whole run (axes not to scale)", fontsize=9)
         ax_zoom.set_title(f"approach, first {t_zoom:.0f} s (equal scale)", fontsize=9)
-        ax_zoom.legend(loc="best", fontsize=8, ncol=2, framealpha=0.85)
-    else:
-        ax_full.legend(loc="best", fontsize=8, ncol=2, framealpha=0.85)
+    _fig_legend(fig, [ax_full])
     return _save(fig, out_dir, f"{stem}_trajectory.png")
 
 
@@ -155,7 +176,6 @@ def _plot_position(runs, order, styles, title, out_dir, stem) -> Path:
     ref = runs[order[-1]]
     t = ref["t"]
     course = np.degrees(np.unwrap(np.arctan2(ref["dy_d"], ref["dx_d"])))
-    ref_sig = (ref["x_d"], ref["y_d"], course)
     for k in order:
         r = runs[k]
         st = styles[k]
@@ -164,46 +184,47 @@ def _plot_position(runs, order, styles, title, out_dir, stem) -> Path:
         psi -= 360.0 * round((psi[0] - course[0]) / 360.0)
         for ax, y in zip(axes, (r["x"], r["y"], psi)):
             ax.plot(r["t"], y, label=k, **st)
-    labels = ("x (m)", "y (m)", "yaw ψ (deg)")
-    for ax, y, lab in zip(axes, ref_sig, labels):
-        ax.plot(t, y, **dict(REF_STYLE, label="reference course" if "yaw" in lab else "reference"))
+    axes[0].plot(t, ref["x_d"], **dict(REF_STYLE, label="reference $x_d$, $y_d$"))
+    axes[1].plot(t, ref["y_d"], **dict(REF_STYLE, label="reference $x_d$, $y_d$"))
+    axes[2].plot(t, course, **dict(REF_STYLE, linestyle=":", linewidth=1.6,
+                                   label="reference course atan2($\\dot y_d$, $\\dot x_d$)"))
+    for ax, lab in zip(axes, ("x (m)", "y (m)", "yaw ψ (deg, unwrapped)")):
         ax.set_ylabel(lab)
     axes[-1].set_xlabel("time (s)")
-    axes[0].legend(loc="upper left", fontsize=8, framealpha=0.85)
-    axes[2].legend(loc="best", fontsize=8, framealpha=0.85)
-    # Keep the heading panel on the steady behaviour: an initial spin (curve
-    # scenario starts at r = 0.5 rad/s) would otherwise flatten the rest.
-    allpsi = np.concatenate([course] + [axes[2].lines[i].get_ydata() for i in range(len(order))])
-    lo, hi = float(np.min(allpsi)), float(np.max(allpsi))
-    pad = 0.08 * (hi - lo or 10.0)
-    axes[2].set_ylim(lo - pad, hi + pad)
+    _fig_legend(fig, axes)
     return _save(fig, out_dir, f"{stem}_position.png")
 
 
 def _plot_position_error(runs, order, styles, title, out_dir, stem) -> Path:
     fig, axes = _new_figure(3, f"{title}: position tracking errors", figsize=(9.0, 7.0))
-    band = None
+    band = 1.0
+    conv = []
     for k in order:
         r = runs[k]
         st = styles[k]
         axes[0].plot(r["t"], r["x_e"], label=k, **st)
         axes[1].plot(r["t"], r["y_e"], label=k, **st)
-        e = np.maximum(r.position_error(), 1e-4)
-        tc = _conv_time(r)
-        axes[2].semilogy(r["t"], e, label=f"{k} (|e| < 1 m from {_fmt_conv(tc)})", **st)
+        axes[2].semilogy(r["t"], np.maximum(r.position_error(), 1e-6), label=k, **st)
+        m = r.metrics()
+        band = m["convergence_band_m"]
+        tc = m["convergence_time_s"]
+        conv.append(f"{k} {_fmt_conv(tc)}")
         if tc is not None:
-            axes[2].axvline(tc, color=st["color"], lw=0.8, ls=":", alpha=0.9)
-        band = r.metrics()["convergence_band_m"]
-    band = band or 1.0
+            axes[2].axvline(tc, color=st["color"], lw=0.9, ls=":", alpha=0.9)
     axes[2].axhline(band, color="black", ls="--", lw=1.0, label=f"{band:g} m band")
     for ax in axes[:2]:
         ax.axhline(0.0, color="black", ls="--", lw=0.8, alpha=0.7)
+    lo, hi = axes[2].get_ylim()
+    axes[2].set_ylim(max(lo, 1e-3), hi)
+    axes[2].set_title(
+        f"error norm |e| = |p - $p_d$|; stays below {band:g} m from (dotted): " + ", ".join(conv),
+        fontsize=9,
+    )
     axes[0].set_ylabel("$x_e = x - x_d$ (m)")
     axes[1].set_ylabel("$y_e = y - y_d$ (m)")
-    axes[2].set_ylabel("|e| (m, log)")
+    axes[2].set_ylabel("|e| (m, log scale)")
     axes[2].set_xlabel("time (s)")
-    axes[0].legend(loc="upper right", fontsize=8, framealpha=0.85)
-    axes[2].legend(loc="upper right", fontsize=8, framealpha=0.85)
+    _fig_legend(fig, axes)
     return _save(fig, out_dir, f"{stem}_position_error.png")
 
 
@@ -219,14 +240,35 @@ def _plot_velocity_error(runs, order, styles, title, out_dir, stem) -> Path:
     axes[0].set_ylabel("$u_e = u - α_u$ (m/s)")
     axes[1].set_ylabel("$v_e = v - α_v$ (m/s)")
     axes[1].set_xlabel("time (s)")
-    axes[0].legend(loc="upper right", fontsize=8, framealpha=0.85)
+    _fig_legend(fig, axes)
     return _save(fig, out_dir, f"{stem}_velocity_error.png")
 
 
+def _zoom_window(runs, order, width_s: float = 2.0) -> tuple[float, float, bool]:
+    """A short window in the steady part, to show the command sample by sample.
+
+    Returns (start, end, steady): ``steady`` is False if no run converged.
+    """
+    t = runs[order[-1]]["t"]
+    t0, t1 = float(t[0]), float(t[-1])
+    tcs = [_conv_time(runs[k]) for k in order]
+    steady = all(c is not None for c in tcs)
+    tc = max([c for c in tcs if c is not None] or [0.0])
+    start = t0 + tc + 0.5 * (t1 - t0 - tc) - 0.5 * width_s
+    start = min(max(start, t0), max(t0, t1 - width_s))
+    return start, min(t1, start + width_s), steady
+
+
 def _plot_controls(runs, order, styles, title, out_dir, stem) -> Path:
-    fig, axes = _new_figure(2, f"{title}: control inputs")
-    cols = (("tau_u", 1e-3, "$τ_u$ (kN)"), ("tau_r", 1e-3, "$τ_r$ (kN m)"))
-    for ax, (col, scale, lab) in zip(axes, cols):
+    fig = Figure(figsize=(10.0, 6.0), dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    fig.suptitle(f"{title}: control inputs", fontsize=12)
+    grid = fig.subplots(2, 2, width_ratios=[3, 1], sharex="col")
+    w0, w1, steady = _zoom_window(runs, order)
+    cols = (("tau_u", 1e-3, "$τ_u$ (kN)", False), ("tau_r", 1e-3, "$τ_r$ (kN m)", True))
+    for (ax, axz), (col, scale, lab, sym) in zip(grid, cols):
+        ax.grid(True, alpha=0.35)
+        axz.grid(True, alpha=0.35)
         sig = []
         for k in order:
             r = runs[k]
@@ -236,18 +278,27 @@ def _plot_controls(runs, order, styles, title, out_dir, stem) -> Path:
             y = r[col] * scale
             sig.append(y)
             ax.plot(r["t"], y, label=k, **st)
-        lim = _robust_ylim(sig)
-        peak = max(float(np.max(np.abs(s))) for s in sig)
+            sel = (r["t"] >= w0) & (r["t"] <= w1)
+            # zero-order hold: the command is constant over each control period
+            axz.plot(r["t"][sel], y[sel], drawstyle="steps-post",
+                     **dict(st, linewidth=max(st["linewidth"], 0.9)))
+        lo, hi = _robust_range(sig, symmetric=sym)
+        pmin = min(float(np.min(s)) for s in sig)
+        pmax = max(float(np.max(s)) for s in sig)
         ax.set_ylabel(lab)
-        if peak > lim:
-            ax.set_ylim(-lim, lim)
-            ax.set_title(
-                f"y range ±1.3 × 99.5th percentile of |{col}|; initial peaks up to "
-                f"{peak:.3g} clipped",
-                fontsize=8,
-            )
-    axes[-1].set_xlabel("time (s)")
-    axes[0].legend(loc="upper right", fontsize=8, framealpha=0.85)
+        if pmin < lo or pmax > hi:
+            ax.set_ylim(lo, hi)
+            how = "±1.3 × 99.5th pct of |τ|" if sym else "0.5-99.5th pct range × 1.3"
+            ax.set_title(f"y clipped to {how}; peaks {pmin:.3g} .. {pmax:.3g} not shown",
+                         fontsize=8)
+        else:
+            ax.set_title(f"full range {pmin:.3g} .. {pmax:.3g}", fontsize=8)
+        axz.set_title(f"zoom {w0:.0f}-{w1:.0f} s" + (" (after convergence)" if steady else ""),
+                      fontsize=8)
+        axz.ticklabel_format(axis="y", style="sci", scilimits=(-3, 4))
+    grid[-1][0].set_xlabel("time (s)")
+    grid[-1][1].set_xlabel("time (s)")
+    _fig_legend(fig, [grid[0][0]])
     return _save(fig, out_dir, f"{stem}_controls.png")
 
 
@@ -320,6 +371,7 @@ def make_paper(
     controllers = tuple(controllers)
     results: dict[str, dict[str, Any]] = {}
     md: list[str] = ["# NFTSMC vs SMC: the paper's scenarios, offline", ""]
+    used: list[str] = []
     for spath in scenarios:
         path = _resolve(spath)
         scenario = load_scenario(path, actuators=actuators, duration_s=duration_s)
@@ -333,10 +385,12 @@ def make_paper(
         title += f" ({scenario.actuators} actuators)"
         figs = plot_comparison(runs, title, out_dir, scenario.name)
 
+        used.append(f"`{_display_path(path)}` at {scenario.control_rate_hz:g} Hz")
+        note = f" (actuators set to `{actuators}` for this run)" if actuators is not None else ""
         md += [
             f"## {scenario.name}",
             "",
-            scenario.description,
+            scenario.description + note,
             "",
             f"Config: `{_display_path(path)}` (vessel `{_display_path(Path(scenario.vessel_file))}`); "
             f"control rate {scenario.control_rate_hz:g} Hz (Ts = {scenario.control_period_s * 1e3:g} ms), "
@@ -348,6 +402,14 @@ def make_paper(
             "Figures: " + ", ".join(f"[{p.name}]({p.name})" for p in figs),
             "",
         ]
+    md[2:2] = [
+        "Offline runs (run_offline), controllers "
+        + ", ".join(_label(c) for c in controllers)
+        + "; config files and control rates: "
+        + "; ".join(used)
+        + ".",
+        "",
+    ]
     (out_dir / "results.md").write_text("\n".join(md), encoding="utf-8")
     (out_dir / "results.json").write_text(
         json.dumps(results, indent=2, allow_nan=False) + "\n", encoding="utf-8"

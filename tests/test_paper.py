@@ -1,0 +1,108 @@
+"""Tests for shiphil.paper: the comparison figures and the results files.
+
+Short real runs (a few seconds of simulated time) keep the whole file fast;
+the figures' content is checked by eye, here only that they are real PNGs.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from shiphil.config import load_scenario
+from shiphil.metrics import METRIC_KEYS
+from shiphil.offline import run_offline
+from shiphil.paper import PROJECT_ROOT, _robust_range, make_paper, plot_comparison
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+LINE = PROJECT_ROOT / "configs/scenarios/paper_line.toml"
+SUFFIXES = ("trajectory", "position", "position_error", "velocity_error", "controls")
+
+
+def assert_png(path, min_bytes=5_000):
+    assert path.is_file(), path
+    data = path.read_bytes()
+    assert data[:8] == PNG_MAGIC, f"{path.name} is not a PNG"
+    assert len(data) > min_bytes, f"{path.name} is only {len(data)} bytes"
+
+
+@pytest.fixture(scope="module")
+def short_runs():
+    scenario = load_scenario(LINE, duration_s=5.0)
+    return {"NFTSMC": run_offline(scenario, "nftsmc"), "SMC": run_offline(scenario, "smc")}
+
+
+def test_plot_comparison_writes_five_pngs(short_runs, tmp_path):
+    out = tmp_path / "figs"  # does not exist yet
+    paths = plot_comparison(short_runs, "paper_line (short)", out, "line")
+    assert [p.name for p in paths] == [f"line_{s}.png" for s in SUFFIXES]
+    for p in paths:
+        assert p.parent == out
+        assert_png(p)
+
+
+def test_plot_comparison_single_run_and_unknown_label(short_runs, tmp_path):
+    paths = plot_comparison({"other": short_runs["SMC"]}, "one run", tmp_path, "one")
+    assert len(paths) == 5
+    for p in paths:
+        assert_png(p)
+
+
+def test_plot_comparison_needs_a_run(tmp_path):
+    with pytest.raises(ValueError):
+        plot_comparison({}, "none", tmp_path, "x")
+
+
+def test_robust_range_clips_short_spikes():
+    y = np.concatenate([[1e3] * 5, np.sin(np.linspace(0, 50, 5000))])
+    lo, hi = _robust_range([y], symmetric=True)
+    assert lo == -hi and 1.0 < hi < 2.0
+    lo, hi = _robust_range([y + 10.0], symmetric=False)
+    assert lo == 0.0 and 11.0 < hi < 13.0  # includes 0, spike clipped
+
+
+def test_make_paper_short(tmp_path, monkeypatch):
+    # Relative scenario paths resolve against the project root from any CWD.
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "paper" / "out"
+    res = make_paper(out, duration_s=4.0)
+
+    assert set(res) == {"paper_line", "paper_curve"}
+    for scen in res.values():
+        assert set(scen) == {"nftsmc", "smc"}
+        for m in scen.values():
+            assert list(m) == list(METRIC_KEYS)
+
+    for stem in ("paper_line", "paper_curve"):
+        for s in SUFFIXES:
+            assert_png(out / f"{stem}_{s}.png")
+
+    md = (out / "results.md").read_text(encoding="utf-8")
+    assert "| metric | NFTSMC | SMC |" in md
+    for key in METRIC_KEYS:
+        assert key in md
+    assert "configs/scenarios/paper_line.toml" in md
+    assert "configs/scenarios/paper_curve.toml" in md
+    assert "50 Hz" in md
+    assert md.count("| metric |") == 2
+
+    loaded = json.loads((out / "results.json").read_text(encoding="utf-8"))
+    assert loaded == json.loads(json.dumps(res))
+    for name in ("paper_line", "paper_curve"):
+        assert set(loaded[name]) == {"nftsmc", "smc"}
+        assert loaded[name]["smc"]["final_error_m"] > 0.0
+
+
+def test_make_paper_one_controller_and_actuators(tmp_path):
+    res = make_paper(
+        tmp_path,
+        scenarios=(str(LINE),),
+        controllers=("nftsmc",),
+        actuators="propeller_rudder",
+        duration_s=2.0,
+    )
+    assert list(res) == ["paper_line"] and list(res["paper_line"]) == ["nftsmc"]
+    md = (tmp_path / "results.md").read_text(encoding="utf-8")
+    assert "propeller_rudder" in md and "| metric | NFTSMC |" in md
