@@ -96,7 +96,7 @@ class Nftsmc:
             cc.disturbance_bounds.tau_wr_Nm,
             vessel.m11_kg * cc.yaw_guard_speed_m_s,
             lim.tau_u_min_N, lim.tau_u_max_N, lim.tau_r_max_Nm,
-            g.a if g.a_v is None else g.a_v, g.b if g.b_v is None else g.b_v,
+            g.a_v, g.b_v,
         )  # fmt: skip
 
     def initial_state(self, tau_u_N: float = 0.0) -> NftsmcState:

@@ -70,7 +70,7 @@ class Smc:
             cc.disturbance_bounds.tau_wr_Nm,
             vessel.m11_kg * cc.yaw_guard_speed_m_s,
             lim.tau_u_min_N, lim.tau_u_max_N, lim.tau_r_max_Nm,
-            g.lam if g.lam_v is None else g.lam_v,
+            g.lam_v,
         )  # fmt: skip
 
     def initial_state(self, tau_u_N: float = 0.0) -> SmcState:

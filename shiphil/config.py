@@ -167,14 +167,16 @@ class NftsmcGains(_Model):
     """NFTSMC surfaces (eqs. 15-16) and reaching law (17-18).
 
     Defaults are the ones that work at 50 Hz (see configs and docs/controller.md):
-    mu = 5 /s keeps mu*Ts = 0.1 at 50 Hz; the paper's mu = 1000 needs > 500 Hz.
+    mu = 1 /s keeps mu*Ts = 0.02 at 50 Hz (the paper's mu = 1000 needs > 500 Hz);
+    the sway/yaw surface has its own a_v = b_v = 0.1 (the paper's single a = b = 1
+    puts the heading into a saturated limit cycle on the curve).
     ``k1``/``k2`` = "c1" picks Yang and Yang's values that make beta C1 at eps.
     """
 
     a: Positive = 1.0
     b: Positive = 1.0
-    a_v: Positive | None = None
-    b_v: Positive | None = None
+    a_v: Positive = 0.1
+    b_v: Positive = 0.1
     q: Annotated[int, Field(gt=0)] = 21
     p: Annotated[int, Field(gt=0)] = 27
     eps: Positive = 0.9
@@ -184,7 +186,7 @@ class NftsmcGains(_Model):
     eta2: Positive = 1e-3
     eta3: Positive = 1e-3
     eta4: Positive = 1e-3
-    mu: Positive = 5.0
+    mu: Positive = 1.0
 
     @model_validator(mode="after")
     def _check(self) -> "NftsmcGains":
@@ -218,10 +220,10 @@ class SmcGains(_Model):
     """
 
     lam: Positive = 1.0
-    lam_v: Positive | None = None
+    lam_v: Positive = 0.1
     eta_u: Positive = 1e-3
     eta_r: Positive = 1e-3
-    mu: NonNegative = 5.0
+    mu: NonNegative = 1.0
     surge_integral: bool = True
 
 

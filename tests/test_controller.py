@@ -151,7 +151,7 @@ def test_paper_gain_set_loads_exactly_as_printed():
     assert (g.a, g.b, g.q, g.p, g.eps, g.k1, g.k2, g.mu) == (1.0, 1.0, 21, 27, 0.9, 1.0, 1.0, 1000.0)
     assert (g.eta1, g.eta2, g.eta3, g.eta4) == (1e-3,) * 4
     assert (s.controller.virtual.k_m_s, s.controller.virtual.C_m2) == (1.0, 5.0)
-    assert g.a_v is None and g.b_v is None  # the paper has one a, b for both surfaces
+    assert (g.a_v, g.b_v) == (g.a, g.b)  # the paper has one a, b for both surfaces
     assert g.k1_k2() == (1.0, 1.0)
 
 
