@@ -17,9 +17,8 @@ import numpy as np
 
 from autopilot.allocation import Allocation
 from autopilot.controller import Measured, make_controller
-from plant_emulator.actuators import ActuatorCommand, make_actuators
-from plant_emulator.environment import EnvironmentModel
-from plant_emulator.model import Loads, ShipParams, ShipState, rk4_step
+from plant_emulator.actuators import ActuatorCommand
+from plant_emulator.plant import Plant
 from shiphil.metrics import tracking_metrics
 
 # Columns of the history, one row per control step (SI units, rad).
@@ -68,26 +67,20 @@ def run_offline(scenario, controller: str | None = None, duration_s: float | Non
     """Simulate ``scenario`` with the named controller (default: the scenario's)."""
     kind = controller or scenario.controller.kind
     ctrl = make_controller(kind, scenario.controller, scenario.vessel)
-    params = ShipParams.from_config(scenario.vessel)
-    env = EnvironmentModel.from_config(scenario.environment)
-    act = make_actuators(scenario.actuators, scenario.vessel)
-    alloc = Allocation.from_vessel(scenario.vessel) if act.kind == "propeller_rudder" else None
+    plant = Plant.from_scenario(scenario)
+    alloc = Allocation.from_vessel(scenario.vessel) if plant.actuators.kind == "propeller_rudder" else None
     traj = scenario.make_trajectory()
     rng = np.random.default_rng(scenario.seed)
 
     Ts = scenario.control_period_s
-    n_sub = scenario.substeps()
-    h = Ts / n_sub
     n_steps = int(round((duration_s or scenario.duration_s) / Ts))
-
-    state = ShipState(*scenario.initial_state.as_tuple())
+    pst = plant.initial(rng)
     cstate = ctrl.initial_state()
-    ast = act.initial()
-    gm = env.gm_initial(rng)
     rows = []
     append = rows.append
     for k in range(n_steps):
         t = k * Ts
+        state = pst.ship
         ref = traj.sample(t)
         out = ctrl.step(cstate, ref, Measured(*state), Ts)
         cstate = out.state
@@ -95,38 +88,23 @@ def run_offline(scenario, controller: str | None = None, duration_s: float | Non
         if alloc is None:
             acmd = ActuatorCommand(cmd.tau_u_N, cmd.tau_r_Nm)
         else:
-            thrust, delta = alloc.allocate(cmd.tau_u_N, cmd.tau_r_Nm, state.u)
-            acmd = ActuatorCommand(thrust, delta)
+            acmd = ActuatorCommand(*alloc.allocate(cmd.tau_u_N, cmd.tau_r_Nm, state.u))
+        pst, info = plant.transition(pst, acmd, Ts, rng)
         it = out.internals
-        w0 = env.paper_forces(t)
-        w_rec = (w0[0] + gm[0], w0[1] + gm[1], w0[2] + gm[2])
-        row_head = (
+        sat = (
+            plant.actuators.saturated(acmd)
+            or it.tau_u_raw_N != cmd.tau_u_N
+            or it.tau_r_raw_Nm != cmd.tau_r_Nm
+        )
+        append((
             t, *state, ref.x, ref.y, ref.dx, ref.dy,
             it.x_e, it.y_e, it.u_e, it.v_e, it.alpha_u, it.alpha_v, it.s1, it.s2,
             it.branch_u, it.branch_v, float(it.guard), it.F,
             cmd.tau_u_N, cmd.tau_r_Nm, it.tau_u_raw_N, it.tau_r_raw_Nm,
             acmd.thrust_N, acmd.steer,
-        )  # fmt: skip
-        applied = None
-        for j in range(n_sub):
-            tj = t + j * h
-            ast = act.step(ast, acmd, h)
-            if applied is None:
-                applied = (ast.thrust_N, act.yaw_moment(ast, state.u))
-            tu, tr, rg = act.loads(ast)
-            cx0, cy0 = env.current(tj)
-            gmu, gmv, gmr = gm
-
-            def loads_at(dt, tj=tj, tu=tu, tr=tr, rg=rg, gmu=gmu, gmv=gmv, gmr=gmr):
-                wu, wv, wr = env.paper_forces(tj + dt)
-                cx, cy = env.current(tj + dt)
-                return Loads(tu, tr, rg, wu + gmu, wv + gmv, wr + gmr, cx, cy)
-
-            state = rk4_step(params, state, h, loads_at)
-            gm = env.gm_step(gm, h, rng)
-        sat = act.saturated(acmd) or it.tau_u_raw_N != cmd.tau_u_N or it.tau_r_raw_Nm != cmd.tau_r_Nm
-        append(row_head + (applied[0], applied[1], float(sat), *w_rec))
-        if not all(math.isfinite(x) for x in state):
+            info.tau_u_N, info.tau_r_Nm, float(sat), info.w_u, info.w_v, info.w_r,
+        ))  # fmt: skip
+        if not all(math.isfinite(x) for x in pst.ship):
             raise FloatingPointError(f"plant state became non-finite at t = {t:.2f} s")
 
     arr = np.array(rows, dtype=np.float64).reshape(-1, len(COLUMNS))
