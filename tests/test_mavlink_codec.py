@@ -22,11 +22,9 @@ from pathlib import Path
 
 import pytest
 
-from drivers import mav as mavmod
 from drivers.mav import mavlink2, new_mav, pack, reset_parser
 from drivers.mavlink_codec import (
     HilCommand,
-    ManualControl,
     StateAssembler,
     StateEstimate,
     VesselState,
