@@ -5,8 +5,11 @@ only state (the constant position bias drawn at start) is the explicit
 :class:`SensorState`.
 
 Geodesy: positions are local NED on the tangent plane at an :class:`Origin`,
-converted with pymap3d (``ned2geodetic`` / ``geodetic2ned``, WGS-84). The ship
-is on the surface, so down = 0 and the reported altitude is the origin's.
+converted with :class:`drivers.geodesy.LocalTangentPlane` (scalar WGS-84, a few
+us per call; agrees with pymap3d's ``ned2geodetic`` / ``geodetic2ned`` to
+< 0.1 mm). :class:`SensorModel` builds its plane once. Down = 0 (the ship is on
+the surface); the reported altitude is the ellipsoidal height of that point of
+the tangent plane, i.e. the origin's plus the plane's rise over the ellipsoid.
 
 Noise: white Gaussian per sample on every output, plus a constant per-axis
 bias (north, east) on position, drawn once in :meth:`SensorModel.initial`.
@@ -21,8 +24,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import pymap3d
 
+from drivers.geodesy import LocalTangentPlane
 from drivers.mavlink_codec import VesselState
 from plant_emulator.model import ShipState
 from shiphil.angles import ssa
@@ -37,24 +40,28 @@ class Origin:
     alt_m: float = 0.0
 
 
+def _plane(origin: Origin) -> LocalTangentPlane:
+    return LocalTangentPlane(origin.lat_deg, origin.lon_deg, origin.alt_m)
+
+
 def ned_to_geodetic(
     origin: Origin, north_m: float, east_m: float, down_m: float = 0.0
 ) -> tuple[float, float, float]:
-    """Local NED (m) at ``origin`` -> (lat_deg, lon_deg, alt_m), WGS-84."""
-    lat, lon, alt = pymap3d.ned2geodetic(
-        north_m, east_m, down_m, origin.lat_deg, origin.lon_deg, origin.alt_m
-    )
-    return float(lat), float(lon), float(alt)
+    """Local NED (m) at ``origin`` -> (lat_deg, lon_deg, alt_m), WGS-84.
+
+    Builds a tangent plane per call (~4 us); hot paths keep a LocalTangentPlane.
+    """
+    return _plane(origin).ned_to_geodetic(north_m, east_m, down_m)
 
 
 def geodetic_to_ned(
     origin: Origin, lat_deg: float, lon_deg: float, alt_m: float
 ) -> tuple[float, float, float]:
-    """(lat_deg, lon_deg, alt_m) -> local NED (m) at ``origin``, WGS-84."""
-    n, e, d = pymap3d.geodetic2ned(
-        lat_deg, lon_deg, alt_m, origin.lat_deg, origin.lon_deg, origin.alt_m
-    )
-    return float(n), float(e), float(d)
+    """(lat_deg, lon_deg, alt_m) -> local NED (m) at ``origin``, WGS-84.
+
+    Builds a tangent plane per call (~4 us); hot paths keep a LocalTangentPlane.
+    """
+    return _plane(origin).geodetic_to_ned(lat_deg, lon_deg, alt_m)
 
 
 # GPS_FIX_TYPE values (MAVLink common.xml)
@@ -163,6 +170,7 @@ class SensorModel:
     def __init__(self, profile: SensorProfile, origin: Origin) -> None:
         self.profile = profile
         self.origin = origin
+        self._plane = _plane(origin)  # built once: measure() is the hot path
 
     def initial(self, rng: np.random.Generator) -> SensorState:
         b = self.profile.pos_bias_m
@@ -196,7 +204,7 @@ class SensorModel:
         w = (rng.standard_normal(8) * sig).tolist()
         n = ship.x + sensor_state.bias_n_m + w[0]
         e = ship.y + sensor_state.bias_e_m + w[1]
-        lat, lon, alt = ned_to_geodetic(self.origin, n, e)
+        lat, lon, alt = self._plane.ned_to_geodetic(n, e)
         psi = ssa(ship.psi + w[2])
         if psi >= math.pi:  # float rounding in ssa can land on +pi
             psi -= 2.0 * math.pi

@@ -49,18 +49,34 @@ def _cmd_run(args) -> int:
     from shiphil.offline import run_offline
 
     scenario = load_scenario(args.scenario, duration_s=args.duration, actuators=args.actuators)
+    if args.actuators and args.mode != "offline":
+        raise ConfigError("--actuators: only with --mode offline (the processes read the scenario file)")
     controllers = [args.controller] if args.controller else [scenario.controller.kind]
     rows, summaries = [], []
     for kind in controllers:
         t0 = time.perf_counter()
-        hist = run_offline(scenario, kind)
-        wall = time.perf_counter() - t0
-        summ = _summary(hist, scenario)
-        summ["wall_time_s"] = wall
+        if args.mode == "offline":
+            hist = run_offline(scenario, kind)
+            summ = _summary(hist, scenario)
+        else:
+            from shiphil.bridge import run_bridge, summarise
+
+            run = run_bridge(args.scenario, scenario, args.mode, kind, args.profile, args.sensors, args.duration)
+            summ = summarise(run, scenario, kind, args.mode)
+        summ["wall_time_s"] = time.perf_counter() - t0
         summaries.append(summ)
         rows.append((kind.upper(), summ["metrics"]))
     print(f"{scenario.name}: {scenario.description} ({args.mode}, {scenario.control_rate_hz:g} Hz)")
     print(format_metrics_table(rows))
+    for summ in summaries:
+        if "timing" in summ:
+            tm, ln = summ["timing"], summ["link"]
+            print(
+                f"{summ['controller']}: {tm['realtime_factor']:.0f}x real time, lateness p99 "
+                f"{tm['lateness_ms']['p99']:.3f} ms, compute p99 {tm['compute_us']['p99']:.0f} us, "
+                f"rx {ln['rx_frames']} frames ({ln['bad_frames']} bad), {ln['tx_commands']} commands, "
+                f"{ln['failsafe_events']} failsafe events"
+            )
     if args.summary:
         out = Path(args.summary)
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -100,7 +116,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("run", help="run a scenario")
     r.add_argument("scenario", help="scenario TOML file (configs/scenarios/...)")
-    r.add_argument("--mode", choices=["offline"], default="offline")
+    r.add_argument("--mode", choices=["offline", "lockstep", "realtime"], default="offline")
+    r.add_argument("--profile", choices=["hil", "ardupilot"], help="command profile (bridge modes)")
+    r.add_argument("--sensors", choices=["none", "rtk-ins", "standalone-gnss"], help="sensor profile (bridge modes)")
     r.add_argument("--controller", choices=["nftsmc", "smc"])
     r.add_argument("--duration", type=float, metavar="S", help="override duration_s")
     r.add_argument("--actuators", choices=["ideal", "propeller_rudder"])
@@ -127,6 +145,13 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("shiphil: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # a failed child process or a dead link: one line, exit 1
+        from shiphil.bridge import BridgeError
+
+        if isinstance(exc, BridgeError):
+            print(f"shiphil: error: {exc}", file=sys.stderr)
+            return 1
+        raise
 
 
 if __name__ == "__main__":

@@ -236,6 +236,35 @@ class ControllerConfig(_Model):
     smc: SmcGains = SmcGains()
 
 
+class HilConfig(_Model):
+    """The bridge: what the vessel (emulated or real) and the autopilot agree on.
+
+    The local frame's origin (the paper's O_n) is ``origin`` = "config" (the
+    lat/lon below; the emulator puts the ship's initial x, y relative to it) or
+    "first_fix" (the autopilot takes the first valid fix as its origin).
+    """
+
+    origin: Literal["config", "first_fix"] = "config"
+    # Jimei University, Xiamen (the paper's authors' harbour), WGS-84.
+    origin_lat_deg: Annotated[float, Field(ge=-90, le=90)] = 24.5880
+    origin_lon_deg: Annotated[float, Field(ge=-180, le=180)] = 118.0970
+    origin_alt_m: Finite = 0.0
+    sensors: Literal["none", "rtk-ins", "standalone-gnss"] = "rtk-ins"
+    command_profile: Literal["hil", "ardupilot"] = "hil"
+    vessel_system_id: Annotated[int, Field(ge=1, le=255)] = 1
+    vessel_component_id: Annotated[int, Field(ge=1, le=255)] = 1
+    autopilot_system_id: Annotated[int, Field(ge=1, le=255)] = 245
+    autopilot_component_id: Annotated[int, Field(ge=1, le=255)] = 191
+    gnss_rate_hz: Positive = 10.0
+    ins_rate_hz: Positive = 50.0
+    watchdog_s: Positive = 1.0
+    stale_s: Positive = 0.5
+    position_gate_m: Positive = 20.0
+    connect_timeout_s: Positive = 10.0
+    lockstep_timeout_s: Positive = 5.0
+    speed_factor: Positive = 1.0
+
+
 class MetricsConfig(_Model):
     convergence_band_m: Positive = 1.0
 
@@ -255,6 +284,7 @@ class Scenario(_Model):
     environment: Environment = Environment()
     controller: ControllerConfig = ControllerConfig()
     metrics: MetricsConfig = MetricsConfig()
+    hil: HilConfig = HilConfig()
 
     @field_validator("trajectory")
     @classmethod

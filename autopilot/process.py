@@ -1,0 +1,406 @@
+"""The autopilot process: NFTSMC (or SMC) at a fixed rate against a vessel's
+MAVLink link, emulated or real.
+
+    autopilot --config FILE --connect URL [--mode lockstep|realtime]
+
+Waits for the vessel's HEARTBEAT and a valid fix (with a timeout), takes the
+local origin from config or from the first fix, turns the INS output into the
+controller's state (floats preferred), checks every sample for freshness and
+validity, runs the controller and sends commands in the configured profile.
+
+Failsafe: no fresh sample for ``stale_s`` or an invalid one (fix lost, a
+position jump beyond the gate) sends the neutral command (zero thrust, rudder
+amidships) and raises an alarm; fresh valid samples resume control with the
+controller state re-initialised. Every transition is printed and counted.
+
+Clock modes, one loop body:
+* lockstep: the clock is the vessel's stamps; every state sample is answered
+  with a command naming it (HIL_ACTUATOR_CONTROLS.time_usec).
+* realtime: a fixed-rate loop on absolute deadlines; lateness, compute time and
+  overruns are measured.
+
+This module never imports plant_emulator.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import math
+import signal
+import sys
+import time
+
+import numpy as np
+
+from autopilot.allocation import Allocation
+from autopilot.controller import Measured, make_controller
+from drivers.geodesy import LocalTangentPlane
+from drivers.link import LinkError
+from drivers.mav import mavlink2
+from drivers.mavlink_codec import (
+    HilCommand,
+    StateAssembler,
+    encode_heartbeat,
+    encode_hil_actuator_controls,
+    encode_manual_control,
+    normalise,
+)
+from drivers.mavlink_link import MavLink
+from shiphil.config import ConfigError, load_scenario
+
+EXIT_USAGE = 2
+EXIT_FAILED = 1
+
+A_COLUMNS = (
+    "t", "stamp_us", "x", "y", "psi", "u", "v", "r",
+    "x_d", "y_d", "dx_d", "dy_d",
+    "x_e", "y_e", "u_e", "v_e", "alpha_u", "alpha_v", "s1", "s2",
+    "branch_u", "branch_v", "guard",
+    "tau_u_cmd", "tau_r_cmd", "thrust_n", "steer_n", "saturated", "failsafe",
+    "lateness_ms", "compute_us",
+)  # fmt: skip
+
+
+class _Stop(Exception):
+    pass
+
+
+def _on_signal(signum, frame):
+    raise _Stop()
+
+
+class Autopilot:
+    def __init__(self, scenario, link: MavLink, mode: str, controller: str | None = None) -> None:
+        self.sc = scenario
+        self.hil = scenario.hil
+        self.link = link
+        self.mode = mode
+        self.ctrl = make_controller(controller or scenario.controller.kind, scenario.controller, scenario.vessel)
+        self.traj = scenario.make_trajectory()
+        self.alloc = Allocation.from_vessel(scenario.vessel) if scenario.actuators == "propeller_rudder" else None
+        lim = scenario.vessel.limits
+        self.thrust_lim = (lim.tau_u_min_N, lim.tau_u_max_N)
+        if self.alloc is None:
+            self.steer_lim = (-lim.tau_r_max_Nm, lim.tau_r_max_Nm)
+        else:
+            rm = scenario.vessel.propeller_rudder.rudder_max_rad
+            self.steer_lim = (-rm, rm)
+        self.asm = StateAssembler(source_system=self.hil.vessel_system_id)
+        self.Ts = scenario.control_period_s
+        self.rows: list[tuple] = []
+        self.offset = None  # vessel local frame -> our frame (n, e)
+        self.plane = None
+        self.failsafe = True
+        self.failsafe_events = 0
+        self.recoveries = 0
+        self.alarms: list[str] = []
+        self.cstate = self.ctrl.initial_state()
+        self.last_est = None
+        self.last_est_wall = -math.inf
+        self.jump_rejects = 0
+        self.overruns = 0
+        self.tx_commands = 0
+        self.first_stamp = None
+
+    # ---------------------------------------------------------------- events
+    def _alarm(self, text: str) -> None:
+        self.alarms.append(text)
+        print(f"autopilot: ALARM: {text}", file=sys.stderr, flush=True)
+
+    def _enter_failsafe(self, why: str, t: float) -> None:
+        if not self.failsafe:
+            self.failsafe = True
+            self.failsafe_events += 1
+            self._alarm(f"failsafe at t = {t:.2f} s: {why}; neutral command")
+
+    def _leave_failsafe(self, t: float) -> None:
+        if self.failsafe:
+            self.failsafe = False
+            self.cstate = self.ctrl.initial_state()
+            if self.rows:  # not the initial engagement
+                self.recoveries += 1
+                print(f"autopilot: control resumed at t = {t:.2f} s (controller re-initialised)",
+                      file=sys.stderr, flush=True)
+
+    # ---------------------------------------------------------------- state
+    def _frame(self, est):
+        """Our local frame's (x, y) of an estimate; None until the origin is known."""
+        if self.offset is None:
+            if not est.fix_ok or est.lat_deg is None:
+                return None
+            if self.hil.origin == "config":
+                self.plane = LocalTangentPlane(self.hil.origin_lat_deg, self.hil.origin_lon_deg, self.hil.origin_alt_m)
+                n, e, _ = self.plane.geodetic_to_ned(est.lat_deg, est.lon_deg)
+            else:
+                self.plane = LocalTangentPlane(est.lat_deg, est.lon_deg, self.hil.origin_alt_m)
+                n, e = 0.0, 0.0
+            # the vessel's LOCAL_POSITION_NED origin may not be ours: offset once,
+            # from the first fix (GLOBAL_POSITION_INT, 1e-7 deg ~ 1 cm)
+            off = (n - est.x_m, e - est.y_m)
+            if math.hypot(*off) < 0.05:
+                off = (0.0, 0.0)  # same origin to within the fix's quantisation
+            self.offset = off
+        return est.x_m + self.offset[0], est.y_m + self.offset[1]
+
+    def _valid(self, est, xy, t: float) -> str | None:
+        """Why this sample cannot be used, or None."""
+        if not est.fix_ok:
+            return "fix lost"
+        if self.last_est is not None:
+            prev, pxy = self.last_est
+            dt = (est.time_usec - prev.time_usec) / 1e6
+            if dt <= 0:
+                return "time went backwards"
+            vx = prev.u_m_s * math.cos(prev.psi_rad) - prev.v_m_s * math.sin(prev.psi_rad)
+            vy = prev.u_m_s * math.sin(prev.psi_rad) + prev.v_m_s * math.cos(prev.psi_rad)
+            miss = math.hypot(xy[0] - pxy[0] - vx * dt, xy[1] - pxy[1] - vy * dt)
+            if miss > self.hil.position_gate_m:
+                return f"position jump of {miss:.1f} m (gate {self.hil.position_gate_m:g} m)"
+        return None
+
+    # ---------------------------------------------------------------- commands
+    def _send(self, stamp_us: int, tau_u: float, tau_r: float, u: float) -> tuple[float, float]:
+        if self.alloc is None:
+            thrust, steer = tau_u, tau_r
+        else:
+            thrust, steer = self.alloc.allocate(tau_u, tau_r, u)
+        tn = normalise(thrust, *self.thrust_lim)  # raises on NaN: never sent
+        sn = normalise(steer, *self.steer_lim)
+        mav = self.link.mav
+        if self.hil.command_profile == "hil":
+            frame = encode_hil_actuator_controls(mav, HilCommand(stamp_us, tn, sn))
+        else:
+            frame = encode_manual_control(mav, self.hil.vessel_system_id, tn, sn)
+        self.link.send(frame)
+        self.tx_commands += 1
+        return tn, sn
+
+    def _send_neutral(self, stamp_us: int) -> None:
+        self.link.send(
+            encode_hil_actuator_controls(self.link.mav, HilCommand(stamp_us, 0.0, 0.0))
+            if self.hil.command_profile == "hil"
+            else encode_manual_control(self.link.mav, self.hil.vessel_system_id, 0.0, 0.0)
+        )
+        self.tx_commands += 1
+
+    # ---------------------------------------------------------------- one step
+    def step(self, t: float, est, fresh: bool, lateness_ms: float) -> None:
+        """One control step at mission time ``t`` with the latest estimate."""
+        c0 = time.perf_counter_ns()
+        stamp = est.time_usec if est is not None else 0
+        ref = self.traj.sample(t)
+        if not fresh or est is None:
+            self._enter_failsafe(f"no fresh state for {self.hil.stale_s:g} s", t)
+            self._send_neutral(stamp)
+            self._row(t, stamp, None, ref, None, (0.0, 0.0), (0.0, 0.0), False, lateness_ms, c0)
+            return
+        xy = self._frame(est)
+        why = "no valid fix yet" if xy is None else self._valid(est, xy, t)
+        if why is not None:
+            if "jump" in why:
+                self.jump_rejects += 1
+            self._enter_failsafe(why, t)
+            self._send_neutral(stamp)
+            self._row(t, stamp, None, ref, None, (0.0, 0.0), (0.0, 0.0), False, lateness_ms, c0)
+            if xy is not None and "jump" not in why:
+                self.last_est = (est, xy)
+            return
+        self.last_est = (est, xy)
+        self._leave_failsafe(t)
+        meas = Measured(xy[0], xy[1], est.psi_rad, est.u_m_s, est.v_m_s, est.r_rad_s)
+        out = self.ctrl.step(self.cstate, ref, meas, self.Ts)
+        cmd, it = out.command, out.internals
+        if not (math.isfinite(cmd.tau_u_N) and math.isfinite(cmd.tau_r_Nm)):
+            self._enter_failsafe("controller produced a non-finite command", t)
+            self._send_neutral(stamp)
+            return
+        self.cstate = out.state
+        n = self._send(stamp, cmd.tau_u_N, cmd.tau_r_Nm, est.u_m_s)
+        sat = (
+            it.tau_u_raw_N != cmd.tau_u_N
+            or it.tau_r_raw_Nm != cmd.tau_r_Nm
+            or not (-1.0 < n[0] < 1.0 and -1.0 < n[1] < 1.0)
+        )
+        self._row(t, stamp, meas, ref, it, (cmd.tau_u_N, cmd.tau_r_Nm), n, sat, lateness_ms, c0)
+
+    def _row(self, t, stamp, meas, ref, it, cmd, n, sat, lateness_ms, c0) -> None:
+        nan = math.nan
+        m = meas if meas is not None else (nan,) * 6
+        i = (
+            (it.x_e, it.y_e, it.u_e, it.v_e, it.alpha_u, it.alpha_v, it.s1, it.s2,
+             it.branch_u, it.branch_v, float(it.guard))
+            if it is not None else (nan,) * 11
+        )  # fmt: skip
+        compute_us = (time.perf_counter_ns() - c0) / 1e3
+        self.rows.append(
+            (t, stamp, *m, ref.x, ref.y, ref.dx, ref.dy, *i, *cmd, *n, float(sat),
+             float(self.failsafe), lateness_ms, compute_us)
+        )  # fmt: skip
+
+    # ---------------------------------------------------------------- loops
+    def wait_for_vessel(self) -> None:
+        """HEARTBEAT from the vessel and a first complete, fixed sample."""
+        deadline = time.monotonic() + self.hil.connect_timeout_s
+        seen_hb = False
+        last_hb = 0.0
+        while time.monotonic() < deadline:
+            now = time.monotonic()
+            if now - last_hb >= 1.0:
+                self._heartbeat()
+                last_hb = now
+            for msg in self.link.poll(0.05):
+                if msg.get_type() == "HEARTBEAT" and msg.get_srcSystem() == self.hil.vessel_system_id:
+                    seen_hb = True
+                est = self.asm.feed(msg)
+                if est is not None and seen_hb and est.fix_ok and est.lat_deg is not None:
+                    self.pending = est
+                    return
+        what = "HEARTBEAT" if not seen_hb else "valid fix"
+        raise TimeoutError(
+            f"no {what} from vessel system {self.hil.vessel_system_id} on "
+            f"'{self.link.connection.url()}' within {self.hil.connect_timeout_s:g} s"
+        )
+
+    def _heartbeat(self) -> None:
+        self.link.send(
+            encode_heartbeat(self.link.mav, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID)
+        )
+
+    def run(self, duration_s: float) -> None:
+        self.wait_for_vessel()
+        gc.collect()
+        gc.freeze()
+        if self.mode == "lockstep":
+            self._run_lockstep(duration_s)
+        else:
+            self._run_realtime(duration_s)
+
+    def _run_lockstep(self, duration_s: float) -> None:
+        n_steps = int(round(duration_s / self.Ts))
+        est = self.pending
+        self.first_stamp = est.time_usec
+        last_hb = time.monotonic()
+        k = 0
+        idle_since = time.monotonic()
+        while k < n_steps:
+            if est is not None:
+                t = (est.time_usec - self.first_stamp) / 1e6
+                self.step(t, est, True, 0.0)
+                k += 1
+                est = None
+                idle_since = time.monotonic()
+                if k >= n_steps:
+                    break
+            now = time.monotonic()
+            if now - last_hb >= 1.0:
+                self._heartbeat()
+                last_hb = now
+            for msg in self.link.poll(0.05):
+                e = self.asm.feed(msg)
+                if e is not None:
+                    est = e
+            if est is None and time.monotonic() - idle_since > self.hil.lockstep_timeout_s:
+                raise RuntimeError(
+                    f"lockstep: vessel silent for {self.hil.lockstep_timeout_s:g} s after {k} steps"
+                )
+
+    def _run_realtime(self, duration_s: float) -> None:
+        period = self.Ts / self.hil.speed_factor
+        n_steps = int(round(duration_s / self.Ts))
+        latest = self.pending
+        self.last_est_wall = time.perf_counter()
+        t0 = time.perf_counter()
+        last_hb = t0
+        for k in range(n_steps):
+            deadline = t0 + k * period
+            while True:  # wait for the deadline, taking messages meanwhile
+                now = time.perf_counter()
+                if now >= deadline:
+                    break
+                for msg in self.link.poll(min(deadline - now, 0.005)):
+                    e = self.asm.feed(msg)
+                    if e is not None:
+                        latest = e
+                        self.last_est_wall = time.perf_counter()
+            wake = time.perf_counter()
+            for msg in self.link.poll(0.0):
+                e = self.asm.feed(msg)
+                if e is not None:
+                    latest = e
+                    self.last_est_wall = wake
+            lateness = (wake - deadline) * 1e3
+            if lateness > period * 1e3:
+                self.overruns += 1
+            fresh = (wake - self.last_est_wall) * self.hil.speed_factor <= self.hil.stale_s
+            self.step(k * self.Ts, latest, fresh, lateness)
+            if wake - last_hb >= 1.0:
+                self._heartbeat()
+                last_hb = wake
+
+    def history(self) -> dict[str, np.ndarray]:
+        arr = np.array(self.rows, dtype=np.float64).reshape(-1, len(A_COLUMNS))
+        return {name: arr[:, i].copy() for i, name in enumerate(A_COLUMNS)}
+
+    def counters(self) -> dict[str, int]:
+        return {
+            "failsafe_events": self.failsafe_events,
+            "recoveries": self.recoveries,
+            "tx_commands": self.tx_commands,
+            "overruns": self.overruns,
+            "jump_rejects": self.jump_rejects,
+            "asm_rejected": self.asm.rejected,
+            "asm_stale": self.asm.stale,
+            "asm_ignored": self.asm.ignored,
+            "asm_time_resets": self.asm.time_resets,
+        }
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="autopilot", description="NFTSMC trajectory-tracking autopilot over MAVLink")
+    p.add_argument("--config", required=True, help="scenario or autopilot TOML")
+    p.add_argument("--connect", required=True, help="MAVLink connection string, e.g. udpin:127.0.0.1:14550")
+    p.add_argument("--mode", choices=["lockstep", "realtime"], default="realtime")
+    p.add_argument("--controller", choices=["nftsmc", "smc"])
+    p.add_argument("--profile", choices=["hil", "ardupilot"], help="command profile")
+    p.add_argument("--duration", type=float, metavar="S")
+    p.add_argument("--history", metavar="PATH.npz", help="write the per-step history here")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    signal.signal(signal.SIGTERM, _on_signal)
+    try:
+        sc = load_scenario(args.config, duration_s=args.duration)
+        if args.profile:
+            sc = sc.model_copy(update={"hil": sc.hil.model_copy(update={"command_profile": args.profile})})
+        link = MavLink.open(args.connect, sc.hil.autopilot_system_id, sc.hil.autopilot_component_id)
+    except (ConfigError, LinkError) as exc:
+        print(f"autopilot: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    ap = Autopilot(sc, link, args.mode, args.controller)
+    rc = 0
+    try:
+        ap.run(sc.duration_s)
+    except TimeoutError as exc:
+        print(f"autopilot: error: {exc}", file=sys.stderr)
+        rc = EXIT_USAGE
+    except (_Stop, KeyboardInterrupt):
+        print("autopilot: stopped by signal; neutral command sent", file=sys.stderr)
+    except RuntimeError as exc:
+        print(f"autopilot: {exc}", file=sys.stderr)
+        rc = EXIT_FAILED
+    finally:
+        try:
+            ap._send_neutral(0)
+        except Exception:
+            pass
+        link.close()
+        if args.history:
+            np.savez(args.history, **ap.history(), **ap.counters(), **{f"link_{k}": v for k, v in link.stats().items()})
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

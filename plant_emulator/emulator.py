@@ -1,0 +1,294 @@
+"""The plant emulator process: the ship, its environment, actuators and a
+GNSS-aided INS, speaking MAVLink 2 as a boat does.
+
+    plant-emulator --config SCENARIO.toml --connect URL [--mode lockstep|realtime]
+
+Publishes HEARTBEAT (MAV_TYPE_SURFACE_BOAT) and SYSTEM_TIME at 1 Hz,
+GPS_RAW_INT at the GNSS rate, GLOBAL_POSITION_INT, ATTITUDE,
+LOCAL_POSITION_NED and HIGHRES_IMU at the INS rate. Takes
+HIL_ACTUATOR_CONTROLS (profile "hil": channel 0 thrust, channel 1 rudder or yaw
+moment, each -1..1 of the vessel's limits) or MANUAL_CONTROL (profile
+"ardupilot": z throttle, y steering). A vessel-side watchdog brings thrust to
+zero and the rudder amidships when no valid command came for ``watchdog_s``.
+
+* lockstep: publish the state of step k stamped with simulation time, wait for
+  the command that answers it, then advance one control period. Repeatable.
+* realtime: on the wall clock (times ``speed_factor``), publishing from the
+  start whether or not an autopilot listens, the latest valid command applied.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+import time
+
+import numpy as np
+
+from drivers.link import LinkError
+from drivers.mav import mavlink2
+from drivers.mavlink_codec import (
+    decode_hil_actuator_controls,
+    decode_manual_control,
+    denormalise,
+    encode_gps,
+    encode_heartbeat,
+    encode_state,
+    encode_system_time,
+)
+from drivers.mavlink_link import MavLink
+from plant_emulator.actuators import ActuatorCommand
+from plant_emulator.plant import Plant
+from plant_emulator.sensors import Origin, SensorModel, get_profile
+from shiphil.config import ConfigError, load_scenario
+
+EXIT_USAGE = 2
+EXIT_FAILED = 1
+
+H_COLUMNS = (
+    "stamp_us", "x", "y", "psi", "u", "v", "r", "tau_u", "tau_r",
+    "w_u", "w_v", "w_r", "cmd_thrust", "cmd_steer", "watchdog",
+)  # fmt: skip
+
+
+class _Stop(Exception):
+    pass
+
+
+def _on_signal(signum, frame):
+    raise _Stop()
+
+
+class Emulator:
+    """The vessel side; I/O at the edges of :class:`plant_emulator.plant.Plant`."""
+
+    def __init__(self, scenario, link: MavLink, mode: str) -> None:
+        self.sc = scenario
+        self.hil = scenario.hil
+        self.link = link
+        self.mode = mode
+        self.plant = Plant.from_scenario(scenario)
+        self.rng = np.random.default_rng(scenario.seed)
+        self.sensor_rng = np.random.default_rng([scenario.seed, 1])
+        self.sensors = SensorModel(
+            get_profile(self.hil.sensors),
+            Origin(self.hil.origin_lat_deg, self.hil.origin_lon_deg, self.hil.origin_alt_m),
+        )
+        lim = scenario.vessel.limits
+        self.thrust_lim = (lim.tau_u_min_N, lim.tau_u_max_N)
+        if self.plant.actuators.kind == "ideal":
+            self.steer_lim = (-lim.tau_r_max_Nm, lim.tau_r_max_Nm)
+        else:
+            rm = scenario.vessel.propeller_rudder.rudder_max_rad
+            self.steer_lim = (-rm, rm)
+        self.rows: list[tuple] = []
+        self.watchdog_events = 0
+        self.commands_ok = 0
+        self.commands_bad = 0
+
+    # ---------------------------------------------------------------- commands
+    def _decode(self, msg) -> tuple[int | None, float, float] | None:
+        """(answered stamp or None, thrust, steer) in -1..1, or None if not a valid command."""
+        t = msg.get_type()
+        if self.hil.command_profile == "hil" and t == "HIL_ACTUATOR_CONTROLS":
+            c = decode_hil_actuator_controls(msg)
+            if c is None:
+                self.commands_bad += 1
+                return None
+            return c.time_usec, c.thrust, c.steer
+        if self.hil.command_profile == "ardupilot" and t == "MANUAL_CONTROL":
+            c = decode_manual_control(msg)
+            if c is None or c.target_system != self.hil.vessel_system_id:
+                self.commands_bad += 1
+                return None
+            return None, c.thrust, c.steer
+        return None
+
+    def _actuator_command(self, thrust: float, steer: float) -> ActuatorCommand:
+        return ActuatorCommand(denormalise(thrust, *self.thrust_lim), denormalise(steer, *self.steer_lim))
+
+    # ---------------------------------------------------------------- publishing
+    def _publish(self, pst, t_s: float, step: int, prev_ship) -> None:
+        ship = pst.ship
+        dt = self.sc.control_period_s if self.mode == "lockstep" else 1.0 / self.hil.ins_rate_hz
+        if prev_ship is None:
+            ax = ay = 0.0
+        else:  # body accelerations u' - r v, v' + r u by a backward difference
+            ax = (ship.u - prev_ship.u) / dt - ship.r * ship.v
+            ay = (ship.v - prev_ship.v) / dt + ship.r * ship.u
+        vs = self.sensors.measure(self.sensor_state, ship, (ax, ay), t_s, self.sensor_rng)
+        mav = self.link.mav
+        gnss_every = max(1, round(self.hil.ins_rate_hz / self.hil.gnss_rate_hz))
+        if step % gnss_every == 0:
+            self.link.send(encode_gps(mav, vs))
+        for frame in encode_state(mav, vs):
+            self.link.send(frame)
+
+    def _heartbeat(self, t_s: float) -> None:
+        mav = self.link.mav
+        self.link.send(
+            encode_heartbeat(
+                mav,
+                mavlink2.MAV_TYPE_SURFACE_BOAT,
+                mavlink2.MAV_AUTOPILOT_GENERIC,
+                base_mode=mavlink2.MAV_MODE_FLAG_HIL_ENABLED,
+            )
+        )
+        self.link.send(encode_system_time(mav, int(time.time() * 1e6), int(t_s * 1000)))
+
+    def _record(self, stamp_us, pst, info, cmd_n, watchdog) -> None:
+        s = pst.ship
+        self.rows.append(
+            (stamp_us, *s, info.tau_u_N, info.tau_r_Nm, info.w_u, info.w_v, info.w_r, *cmd_n, float(watchdog))
+        )
+
+    # ---------------------------------------------------------------- loops
+    def run(self, duration_s: float) -> None:
+        self.sensor_state = self.sensors.initial(self.sensor_rng)
+        if self.mode == "lockstep":
+            self._run_lockstep(duration_s)
+        else:
+            self._run_realtime(duration_s)
+
+    def _run_lockstep(self, duration_s: float) -> None:
+        Ts = self.sc.control_period_s
+        n_steps = int(round(duration_s / Ts))
+        pst = self.plant.initial(self.rng)
+        prev = None
+        last_hb = -1.0
+        wall_timeout = self.hil.lockstep_timeout_s
+        for k in range(n_steps):
+            t = k * Ts
+            stamp = int(round(t * 1e6))
+            if t - last_hb >= 1.0:
+                self._heartbeat(t)
+                last_hb = t
+            self._publish(pst, t, k, prev)
+            answer = None
+            limit = self.hil.connect_timeout_s if k == 0 else wall_timeout
+            deadline = time.monotonic() + limit
+            resend = time.monotonic() + 0.2
+            while answer is None:
+                now = time.monotonic()
+                if now > deadline:
+                    raise RuntimeError(f"lockstep: no command answering t = {t:.3f} s within {limit:g} s")
+                if now > resend:  # the autopilot may not have been listening yet
+                    self._heartbeat(t)
+                    self._publish(pst, t, k, prev)
+                    resend = now + 0.2
+                for msg in self.link.poll(min(0.05, max(0.0, deadline - now))):
+                    d = self._decode(msg)
+                    if d is None:
+                        continue
+                    if d[0] is None or d[0] == stamp:
+                        answer = d
+                        self.commands_ok += 1
+                        break
+            cmd_n = (answer[1], answer[2])
+            prev = pst.ship
+            pst2, info = self.plant.transition(pst, self._actuator_command(*cmd_n), Ts, self.rng)
+            self._record(stamp, pst, info, cmd_n, False)
+            pst = pst2
+
+    def _run_realtime(self, duration_s: float) -> None:
+        hil = self.hil
+        dt = 1.0 / hil.ins_rate_hz
+        n_steps = int(round(duration_s / dt))
+        period_wall = dt / hil.speed_factor
+        pst = self.plant.initial(self.rng)
+        prev = None
+        cmd_n = (0.0, 0.0)
+        last_cmd_t = -math.inf
+        watchdog = True  # no command yet: neutral
+        last_hb = -1.0
+        t_next = time.perf_counter()
+        for k in range(n_steps):
+            t = k * dt
+            for msg in self.link.poll(0.0):
+                d = self._decode(msg)
+                if d is not None:
+                    cmd_n = (d[1], d[2])
+                    last_cmd_t = t
+                    self.commands_ok += 1
+            stale = t - last_cmd_t > hil.watchdog_s
+            if stale and not watchdog and last_cmd_t > -math.inf:
+                self.watchdog_events += 1
+                print(f"plant-emulator: watchdog: no valid command for {hil.watchdog_s:g} s at t = {t:.2f} s; "
+                      "thrust zero, rudder amidships", file=sys.stderr, flush=True)
+            if not stale and watchdog and last_cmd_t > -math.inf and k > 0:
+                print(f"plant-emulator: commands resumed at t = {t:.2f} s", file=sys.stderr, flush=True)
+            watchdog = stale
+            applied = (0.0, 0.0) if watchdog else cmd_n
+            if t - last_hb >= 1.0:
+                self._heartbeat(t)
+                last_hb = t
+            self._publish(pst, t, k, prev)
+            prev = pst.ship
+            pst2, info = self.plant.transition(pst, self._actuator_command(*applied), dt, self.rng)
+            self._record(int(round(t * 1e6)), pst, info, applied, watchdog)
+            pst = pst2
+            t_next += period_wall
+            delay = t_next - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+
+    def history(self) -> dict[str, np.ndarray]:
+        arr = np.array(self.rows, dtype=np.float64).reshape(-1, len(H_COLUMNS))
+        return {name: arr[:, i].copy() for i, name in enumerate(H_COLUMNS)}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="plant-emulator", description=__doc__.split("\n\n")[0])
+    p.add_argument("--config", required=True, help="scenario TOML")
+    p.add_argument("--connect", required=True, help="MAVLink connection string, e.g. udpout:127.0.0.1:14550")
+    p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep")
+    p.add_argument("--duration", type=float, metavar="S")
+    p.add_argument("--sensors", choices=["none", "rtk-ins", "standalone-gnss"])
+    p.add_argument("--profile", choices=["hil", "ardupilot"], help="command profile")
+    p.add_argument("--history", metavar="PATH.npz", help="write the ground truth per step here")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    signal.signal(signal.SIGTERM, _on_signal)
+    try:
+        sc = load_scenario(args.config, duration_s=args.duration)
+        upd = {k: v for k, v in (("sensors", args.sensors), ("command_profile", args.profile)) if v}
+        if upd:
+            sc = sc.model_copy(update={"hil": sc.hil.model_copy(update=upd)})
+        if args.mode == "lockstep" and abs(sc.hil.ins_rate_hz - sc.control_rate_hz) > 1e-9:
+            raise ConfigError(
+                f"{args.config}: hil.ins_rate_hz: {sc.hil.ins_rate_hz!r}: must equal control_rate_hz in lockstep"
+            )
+        link = MavLink.open(args.connect, sc.hil.vessel_system_id, sc.hil.vessel_component_id)
+    except (ConfigError, LinkError) as exc:
+        print(f"plant-emulator: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    emu = Emulator(sc, link, args.mode)
+    rc = 0
+    try:
+        emu.run(sc.duration_s)
+    except (_Stop, KeyboardInterrupt):
+        print("plant-emulator: stopped by signal", file=sys.stderr)
+    except RuntimeError as exc:
+        print(f"plant-emulator: {exc}", file=sys.stderr)
+        rc = EXIT_FAILED
+    finally:
+        link.close()
+        if args.history:
+            np.savez(
+                args.history,
+                **emu.history(),
+                watchdog_events=emu.watchdog_events,
+                commands_ok=emu.commands_ok,
+                commands_bad=emu.commands_bad,
+                **{f"link_{k}": v for k, v in link.stats().items()},
+            )
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

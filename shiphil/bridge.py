@@ -1,0 +1,176 @@
+"""``shiphil run --mode lockstep|realtime``: the autopilot and the plant
+emulator as two processes over MAVLink on loopback.
+
+Starts the autopilot (listening on a free UDP port of 127.0.0.1) and the
+emulator (sending to it), waits for both, and merges their per-step histories
+by the state stamp: the truth comes from the emulator, the reference, commands
+and timing from the autopilot. Ctrl-C or SIGTERM stops both (SIGTERM, then
+SIGKILL after a grace period); a child that fails fails the run with its
+message. No orphan: children are killed in every exit path.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from shiphil.metrics import tracking_metrics
+
+
+class BridgeError(RuntimeError):
+    pass
+
+
+def free_udp_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def _terminate(procs, grace_s: float = 5.0) -> None:
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    end = time.monotonic() + grace_s
+    for p in procs:
+        try:
+            p.wait(max(0.0, end - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def run_bridge(
+    scenario_path: str,
+    scenario,
+    mode: str,
+    controller: str,
+    profile: str | None = None,
+    sensors: str | None = None,
+    duration_s: float | None = None,
+    timeout_s: float | None = None,
+    extra_env: dict | None = None,
+) -> dict:
+    """Run both processes; return {"autopilot": npz dict, "emulator": npz dict, "wall_s"}."""
+    port = free_udp_port()
+    duration = duration_s or scenario.duration_s
+    tmp = Path(tempfile.mkdtemp(prefix="shiphil-"))
+    ap_hist, emu_hist = tmp / "autopilot.npz", tmp / "emulator.npz"
+    common = ["--config", str(scenario_path), "--mode", mode, "--duration", repr(duration)]
+    if profile:
+        common += ["--profile", profile]
+    ap_cmd = [sys.executable, "-m", "autopilot.process", *common, "--connect", f"udpin:127.0.0.1:{port}",
+              "--controller", controller, "--history", str(ap_hist)]  # fmt: skip
+    emu_cmd = [sys.executable, "-m", "plant_emulator.emulator", *common, "--connect",
+               f"udpout:127.0.0.1:{port}", "--history", str(emu_hist)]  # fmt: skip
+    if sensors:
+        emu_cmd += ["--sensors", sensors]
+    env = dict(os.environ, PYTHONUNBUFFERED="1", **(extra_env or {}))
+    procs: list[subprocess.Popen] = []
+    limit = timeout_s if timeout_s is not None else (
+        60.0 + (duration * 1.5 if mode == "realtime" else duration)
+    )
+    t0 = time.perf_counter()
+    try:
+        ap = subprocess.Popen(ap_cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env)
+        procs.append(ap)
+        time.sleep(0.05)
+        emu = subprocess.Popen(emu_cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env)
+        procs.append(emu)
+        end = time.monotonic() + limit
+        while any(p.poll() is None for p in procs):
+            if time.monotonic() > end:
+                raise BridgeError(f"run did not finish within {limit:.0f} s")
+            for p in procs:  # a failed child stops the other
+                if p.poll() not in (None, 0):
+                    _terminate(procs)
+            time.sleep(0.02)
+        wall = time.perf_counter() - t0
+    except BaseException:
+        _terminate(procs)
+        raise
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    errs = {name: p.stderr.read() for name, p in zip(("autopilot", "plant-emulator"), procs)}
+    for name, p in zip(("autopilot", "plant-emulator"), procs):
+        if p.returncode != 0:
+            lines = [ln for ln in errs[name].strip().splitlines() if ln.strip()]
+            last = lines[-1] if lines else f"exit code {p.returncode}"
+            raise BridgeError(f"{name} failed (exit {p.returncode}): {last}")
+    out = {"autopilot": dict(np.load(ap_hist)), "emulator": dict(np.load(emu_hist)), "wall_s": wall,
+           "stderr": errs, "duration_s": duration}  # fmt: skip
+    for f in (ap_hist, emu_hist):
+        f.unlink(missing_ok=True)
+    tmp.rmdir()
+    return out
+
+
+def merged(run: dict) -> dict[str, np.ndarray]:
+    """Autopilot rows joined with the emulator's truth at the same state stamp."""
+    a, e = run["autopilot"], run["emulator"]
+    idx = {int(s): i for i, s in enumerate(e["stamp_us"])}
+    rows = [i for i, s in enumerate(a["stamp_us"]) if int(s) in idx]
+    ai = np.array(rows, dtype=int)
+    ei = np.array([idx[int(a["stamp_us"][i])] for i in rows], dtype=int)
+    out = {f"ap_{k}": v[ai] for k, v in a.items() if isinstance(v, np.ndarray) and v.ndim == 1 and len(v) == len(a["t"])}
+    out.update({f"true_{k}": v[ei] for k, v in e.items() if isinstance(v, np.ndarray) and v.ndim == 1 and len(v) == len(e["stamp_us"])})
+    return out
+
+
+def summarise(run: dict, scenario, controller: str, mode: str) -> dict:
+    m = merged(run)
+    a = run["autopilot"]
+    t = m["ap_t"]
+    err = np.hypot(m["true_x"] - m["ap_x_d"], m["true_y"] - m["ap_y_d"])
+    metrics = tracking_metrics(
+        t, err, m["true_tau_u"], m["true_tau_r"], m["ap_saturated"] > 0.5, scenario.metrics.convergence_band_m
+    )
+    late = a["lateness_ms"]
+    comp = a["compute_us"]
+    sim = float(run["duration_s"])
+    return {
+        "scenario": scenario.name,
+        "controller": controller,
+        "mode": mode,
+        "duration_s": sim,
+        "control_rate_hz": scenario.control_rate_hz,
+        "actuators": scenario.actuators,
+        "command_profile": scenario.hil.command_profile,
+        "sensors": scenario.hil.sensors,
+        "metrics": metrics,
+        "timing": {
+            "realtime_factor": sim / run["wall_s"],
+            "lateness_ms": {
+                "p50": float(np.percentile(late, 50)),
+                "p99": float(np.percentile(late, 99)),
+                "max": float(late.max()),
+            },
+            "compute_us": {"p50": float(np.percentile(comp, 50)), "p99": float(np.percentile(comp, 99))},
+            "overruns": int(a["overruns"]),
+        },
+        "link": {
+            "rx_frames": int(a["link_rx_frames"]),
+            "bad_frames": int(a["link_bad_frames"]),
+            "tx_commands": int(a["tx_commands"]),
+            "failsafe_events": int(a["failsafe_events"]),
+            "recoveries": int(a["recoveries"]),
+            "rejected_fields": int(a["asm_rejected"]),
+            "stale_or_duplicate": int(a["asm_stale"]),
+            "vessel_rx_frames": int(run["emulator"]["link_rx_frames"]),
+            "vessel_bad_frames": int(run["emulator"]["link_bad_frames"]),
+            "vessel_watchdog_events": int(run["emulator"]["watchdog_events"]),
+        },
+    }
