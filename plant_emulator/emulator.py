@@ -121,10 +121,12 @@ class Emulator:
         vs = self.sensors.measure(self.sensor_state, ship, (ax, ay), t_s, self.sensor_rng)
         mav = self.link.mav
         gnss_every = max(1, round(self.hil.ins_rate_hz / self.hil.gnss_rate_hz))
+        frames = encode_state(mav, vs)
         if step % gnss_every == 0:
-            self.link.send(encode_gps(mav, vs))
-        for frame in encode_state(mav, vs):
-            self.link.send(frame)
+            frames.insert(0, encode_gps(mav, vs))
+        # one datagram per INS sample: several MAVLink frames in one UDP
+        # packet is ordinary (MAVLink routers do it) and saves syscalls
+        self.link.send(b"".join(frames))
 
     def _heartbeat(self, t_s: float) -> None:
         mav = self.link.mav
@@ -147,12 +149,19 @@ class Emulator:
     # ---------------------------------------------------------------- loops
     def run(self, duration_s: float) -> None:
         self.sensor_state = self.sensors.initial(self.sensor_rng)
-        if self.mode == "lockstep":
-            self._run_lockstep(duration_s)
-        else:
-            self._run_realtime(duration_s)
+        self.loop_start = time.perf_counter()
+        self.loop_wall_s = 0.0
+        try:
+            if self.mode == "lockstep":
+                self._run_lockstep(duration_s)
+            else:
+                self._run_realtime(duration_s)
+        finally:
+            self.loop_wall_s = time.perf_counter() - self.loop_start
 
     def _run_lockstep(self, duration_s: float) -> None:
+        # the first command's arrival starts the clock of the throughput figure
+        self.first_answer_wall = None
         Ts = self.sc.control_period_s
         n_steps = int(round(duration_s / Ts))
         pst = self.plant.initial(self.rng)
@@ -186,6 +195,8 @@ class Emulator:
                         answer = d
                         self.commands_ok += 1
                         break
+            if self.first_answer_wall is None:
+                self.first_answer_wall = time.perf_counter()
             cmd_n = (answer[1], answer[2])
             prev = pst.ship
             pst2, info = self.plant.transition(pst, self._actuator_command(*cmd_n), Ts, self.rng)
@@ -283,6 +294,8 @@ def main(argv: list[str] | None = None) -> int:
                 args.history,
                 **emu.history(),
                 watchdog_events=emu.watchdog_events,
+                loop_wall_s=(time.perf_counter() - (getattr(emu, "first_answer_wall", None) or emu.loop_start))
+                if args.mode == "lockstep" else emu.loop_wall_s,
                 commands_ok=emu.commands_ok,
                 commands_bad=emu.commands_bad,
                 **{f"link_{k}": v for k, v in link.stats().items()},

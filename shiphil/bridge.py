@@ -111,7 +111,9 @@ def run_bridge(
             last = lines[-1] if lines else f"exit code {p.returncode}"
             raise BridgeError(f"{name} failed (exit {p.returncode}): {last}")
     out = {"autopilot": dict(np.load(ap_hist)), "emulator": dict(np.load(emu_hist)), "wall_s": wall,
-           "stderr": errs, "duration_s": duration}  # fmt: skip
+           "stderr": errs, "duration_s": duration,
+           "command_profile": profile or scenario.hil.command_profile,
+           "sensors": sensors or scenario.hil.sensors}  # fmt: skip
     for f in (ap_hist, emu_hist):
         f.unlink(missing_ok=True)
     tmp.rmdir()
@@ -148,11 +150,14 @@ def summarise(run: dict, scenario, controller: str, mode: str) -> dict:
         "duration_s": sim,
         "control_rate_hz": scenario.control_rate_hz,
         "actuators": scenario.actuators,
-        "command_profile": scenario.hil.command_profile,
-        "sensors": scenario.hil.sensors,
+        "command_profile": run["command_profile"],
+        "sensors": run["sensors"],
         "metrics": metrics,
         "timing": {
-            "realtime_factor": sim / run["wall_s"],
+            # simulated time over the wall time of the emulator's loop (from the
+            # first command on); "end_to_end_factor" includes process start-up
+            "realtime_factor": sim / float(run["emulator"]["loop_wall_s"]),
+            "end_to_end_factor": sim / run["wall_s"],
             "lateness_ms": {
                 "p50": float(np.percentile(late, 50)),
                 "p99": float(np.percentile(late, 99)),

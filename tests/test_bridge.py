@@ -1,0 +1,146 @@
+"""The HIL bridge with real processes over real UDP sockets on 127.0.0.1."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from shiphil.bridge import free_udp_port, merged, run_bridge, summarise
+from shiphil.config import load_scenario
+from shiphil.offline import run_offline
+from tests.conftest import SCENARIOS, scenario_path
+
+
+@pytest.mark.parametrize("sc", ["paper_line", "paper_curve"])
+def test_lockstep_reproduces_offline(sc):
+    """With sensor noise off, lockstep over MAVLink = offline, step for step.
+
+    What differs is only the float32 of LOCAL_POSITION_NED/ATTITUDE and
+    HIL_ACTUATOR_CONTROLS: measured 1.3e-6 m on position over 60 s. The bound
+    1e-3 m is 200 times below what a one-step timing slip would cause
+    (10 m/s x 20 ms = 0.2 m), and a frame, sign or unit mistake is metres.
+    tau_r is not compared step by step: its sign term (+-2e4 N m) may flip on
+    a float32 rounding of S2 near zero; its total variation is (0.1%).
+    """
+    p = scenario_path(sc)
+    s = load_scenario(p, duration_s=60.0)
+    off = run_offline(s, "nftsmc")
+    run = run_bridge(p, s, "lockstep", "nftsmc", sensors="none", duration_s=60.0)
+    m = merged(run)
+    assert len(m["ap_t"]) == len(off["t"]) == 3000
+    np.testing.assert_allclose(m["ap_t"], off["t"], atol=1e-9)
+    for k in ("x", "y"):
+        np.testing.assert_allclose(m["true_" + k], off[k], atol=1e-3, rtol=0)
+    np.testing.assert_allclose(m["true_psi"], off["psi"], atol=1e-4, rtol=0)
+    np.testing.assert_allclose(m["true_u"], off["u"], atol=1e-4, rtol=0)
+    mo, mb = off.metrics(), summarise(run, s, "nftsmc", "lockstep")["metrics"]
+    assert mb["convergence_time_s"] == pytest.approx(mo["convergence_time_s"], abs=1e-6)
+    assert mb["iae_m_s"] == pytest.approx(mo["iae_m_s"], rel=1e-5)
+    assert mb["tv_tau_u_N"] == pytest.approx(mo["tv_tau_u_N"], rel=1e-4)
+    assert mb["tv_tau_r_Nm"] == pytest.approx(mo["tv_tau_r_Nm"], rel=1e-3)
+
+
+@pytest.mark.parametrize("profile", ["hil", "ardupilot"])
+@pytest.mark.parametrize("sc", ["paper_line", "paper_curve"])
+def test_both_profiles_close_the_loop_with_rtk_ins_noise(sc, profile):
+    p = scenario_path(sc)
+    s = load_scenario(p)
+    run = run_bridge(p, s, "lockstep", "nftsmc", profile=profile)
+    summ = summarise(run, s, "nftsmc", "lockstep")
+    m = summ["metrics"]
+    assert summ["sensors"] == "rtk-ins" and summ["command_profile"] == profile
+    assert m["convergence_time_s"] is not None and m["convergence_time_s"] < 60.0
+    assert m["max_error_after_convergence_m"] < 1.0
+    assert summ["link"]["failsafe_events"] == 0 and summ["link"]["bad_frames"] == 0
+    assert summ["link"]["vessel_watchdog_events"] == 0
+    assert summ["link"]["tx_commands"] >= int(s.duration_s * s.control_rate_hz)
+
+
+def _cli(*args, timeout=60):
+    return subprocess.run(args, capture_output=True, text=True, timeout=timeout)
+
+
+def _one_line_exit_2(r):
+    assert r.returncode == 2, r.stderr
+    lines = [ln for ln in r.stderr.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in r.stderr
+    return lines[0]
+
+
+@pytest.mark.parametrize("mod", ["autopilot.process", "plant_emulator.emulator"])
+def test_malformed_connection_string(mod):
+    r = _cli(sys.executable, "-m", mod, "--config", str(scenario_path("paper_line")), "--connect", "udpin:nowhere")
+    assert "udpin:nowhere" in _one_line_exit_2(r)
+
+
+def test_port_in_use():
+    import socket
+
+    port = free_udp_port()
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", port))
+    try:
+        r = _cli(sys.executable, "-m", "autopilot.process", "--config", str(scenario_path("paper_line")),
+                 "--connect", f"udpin:127.0.0.1:{port}")
+        assert "already in use" in _one_line_exit_2(r)
+    finally:
+        s.close()
+
+
+def test_no_heartbeat_within_timeout(tmp_path):
+    text = (SCENARIOS / "paper_line.toml").read_text().replace('"../vessels/', f'"{(SCENARIOS.parent / "vessels").as_posix()}/')
+    cfg = tmp_path / "s.toml"
+    cfg.write_text(text + "\n[hil]\nconnect_timeout_s = 1.0\n")
+    t0 = time.monotonic()
+    r = _cli(sys.executable, "-m", "autopilot.process", "--config", str(cfg),
+             "--connect", f"udpin:127.0.0.1:{free_udp_port()}")
+    line = _one_line_exit_2(r)
+    assert "no HEARTBEAT" in line and "1 s" in line
+    assert time.monotonic() - t0 < 15
+
+
+@pytest.mark.parametrize("bad", [["--profile", "px4"], ["--controller", "pid"], ["--mode", "warp"]])
+def test_unknown_profile_controller_or_mode(bad):
+    r = _cli(sys.executable, "-m", "shiphil.cli", "run", str(scenario_path("paper_line")), "--mode", "lockstep", *bad)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "invalid choice" in r.stderr
+
+
+def test_sigterm_stops_both_children_no_orphans():
+    p = subprocess.Popen(
+        [sys.executable, "-m", "shiphil.cli", "run", str(scenario_path("paper_line")), "--mode", "realtime",
+         "--duration", "60"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+    )
+    time.sleep(4.0)
+    p.send_signal(signal.SIGTERM)
+    out, err = p.communicate(timeout=30)
+    assert p.returncode != 0
+    time.sleep(0.5)
+    with pytest.raises(ProcessLookupError):  # nobody left in the run's process group
+        os.killpg(p.pid, 0)
+
+
+def test_dead_child_fails_the_run_with_its_message():
+    # the emulator is killed mid-run: the run fails naming it, and stops the autopilot
+    import threading
+
+    p = subprocess.Popen(
+        [sys.executable, "-m", "shiphil.cli", "run", str(scenario_path("paper_line")), "--mode", "realtime",
+         "--duration", "60"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+    )
+    time.sleep(4.0)
+    kids = subprocess.run(["pgrep", "-g", str(p.pid), "-f", "plant_emulator.emulator"], capture_output=True, text=True)
+    pids = [int(x) for x in kids.stdout.split()]
+    assert pids, "emulator process not found"
+    os.kill(pids[0], signal.SIGKILL)
+    out, err = p.communicate(timeout=30)
+    assert p.returncode == 1
+    assert "plant-emulator failed" in err and "Traceback" not in err
+    time.sleep(0.5)
+    with pytest.raises(ProcessLookupError):
+        os.killpg(p.pid, 0)
