@@ -306,11 +306,21 @@ class Autopilot:
                 )
 
     def _run_realtime(self, duration_s: float) -> None:
+        """Fixed rate on absolute deadlines, phase-locked to the INS stream.
+
+        The deadlines are t0 + k * period. t0 starts 1 ms after the first
+        sample's arrival and is pulled (half the error, at most 2 ms a cycle)
+        towards a lead of 0.5 ms whenever the sample came more than 1 ms before
+        its deadline or after it, so each step uses a sample about 1 ms old even
+        if the vessel's clock drifts against ours. A sample not there at the
+        deadline is waited for 1 ms (counted in the lateness).
+        """
         period = self.Ts / self.hil.speed_factor
         n_steps = int(round(duration_s / self.Ts))
         latest = self.pending
-        self.last_est_wall = time.perf_counter()
-        t0 = time.perf_counter()
+        arrival = self.last_est_wall = time.perf_counter()
+        t0 = arrival + 0.001
+        used = None
         last_hb = t0
         for k in range(n_steps):
             deadline = t0 + k * period
@@ -322,18 +332,28 @@ class Autopilot:
                     e = self.asm.feed(msg)
                     if e is not None:
                         latest = e
-                        self.last_est_wall = time.perf_counter()
+                        arrival = self.last_est_wall = time.perf_counter()
+            if latest is used:  # the sample is a little late: grace of 1 ms
+                grace = deadline + 0.001
+                while latest is used and time.perf_counter() < grace:
+                    for msg in self.link.poll(max(0.0, grace - time.perf_counter())):
+                        e = self.asm.feed(msg)
+                        if e is not None:
+                            latest = e
+                            arrival = self.last_est_wall = time.perf_counter()
             wake = time.perf_counter()
-            for msg in self.link.poll(0.0):
-                e = self.asm.feed(msg)
-                if e is not None:
-                    latest = e
-                    self.last_est_wall = wake
             lateness = (wake - deadline) * 1e3
             if lateness > period * 1e3:
                 self.overruns += 1
             fresh = (wake - self.last_est_wall) * self.hil.speed_factor <= self.hil.stale_s
             self.step(k * self.Ts, latest, fresh, lateness)
+            if latest is not used:  # phase lock: aim at a lead of 0.5 ms
+                lead = deadline - arrival
+                if lead > 0.001 or lead < 0.0:
+                    t0 -= max(-0.002, min(0.002, 0.5 * (lead - 0.0005)))
+            else:
+                t0 += 0.0005
+            used = latest
             if wake - last_hb >= 1.0:
                 self._heartbeat()
                 last_hb = wake

@@ -84,6 +84,7 @@ class Emulator:
             rm = scenario.vessel.propeller_rudder.rudder_max_rad
             self.steer_lim = (-rm, rm)
         self.rows: list[tuple] = []
+        self.latency_ms: list[float] = []  # state sent -> its command received
         self.watchdog_events = 0
         self.commands_ok = 0
         self.commands_bad = 0
@@ -175,6 +176,7 @@ class Emulator:
                 self._heartbeat(t)
                 last_hb = t
             self._publish(pst, t, k, prev)
+            t_pub = time.perf_counter()
             answer = None
             limit = self.hil.connect_timeout_s if k == 0 else wall_timeout
             deadline = time.monotonic() + limit
@@ -195,6 +197,7 @@ class Emulator:
                         answer = d
                         self.commands_ok += 1
                         break
+            self.latency_ms.append((time.perf_counter() - t_pub) * 1e3)
             if self.first_answer_wall is None:
                 self.first_answer_wall = time.perf_counter()
             cmd_n = (answer[1], answer[2])
@@ -213,16 +216,16 @@ class Emulator:
         cmd_n = (0.0, 0.0)
         last_cmd_t = -math.inf
         watchdog = True  # no command yet: neutral
+        published: dict[int, float] = {}  # stamp -> wall time it was sent
+        pending: list = []  # commands received since the last tick
         last_hb = -1.0
         t_next = time.perf_counter()
         for k in range(n_steps):
             t = k * dt
-            for msg in self.link.poll(0.0):
-                d = self._decode(msg)
-                if d is not None:
-                    cmd_n = (d[1], d[2])
-                    last_cmd_t = t
-                    self.commands_ok += 1
+            for d in pending:
+                cmd_n = (d[1], d[2])
+                last_cmd_t = t
+            pending.clear()
             stale = t - last_cmd_t > hil.watchdog_s
             if stale and not watchdog and last_cmd_t > -math.inf:
                 self.watchdog_events += 1
@@ -236,14 +239,27 @@ class Emulator:
                 self._heartbeat(t)
                 last_hb = t
             self._publish(pst, t, k, prev)
+            published[int(round(t * 1e6))] = time.perf_counter()
+            if len(published) > 64:
+                del published[next(iter(published))]
             prev = pst.ship
             pst2, info = self.plant.transition(pst, self._actuator_command(*applied), dt, self.rng)
             self._record(int(round(t * 1e6)), pst, info, applied, watchdog)
             pst = pst2
             t_next += period_wall
-            delay = t_next - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
+            while True:  # until the next tick, take commands as they arrive
+                now = time.perf_counter()
+                if now >= t_next:
+                    break
+                for msg in self.link.poll(t_next - now):
+                    d = self._decode(msg)
+                    if d is None:
+                        continue
+                    self.commands_ok += 1
+                    pending.append(d)
+                    sent = published.pop(d[0], None) if d[0] is not None else None
+                    if sent is not None:
+                        self.latency_ms.append((time.perf_counter() - sent) * 1e3)
 
     def history(self) -> dict[str, np.ndarray]:
         arr = np.array(self.rows, dtype=np.float64).reshape(-1, len(H_COLUMNS))
@@ -293,6 +309,7 @@ def main(argv: list[str] | None = None) -> int:
             np.savez(
                 args.history,
                 **emu.history(),
+                latency_ms=np.array(emu.latency_ms, dtype=np.float64),
                 watchdog_events=emu.watchdog_events,
                 loop_wall_s=(time.perf_counter() - (getattr(emu, "first_answer_wall", None) or emu.loop_start))
                 if args.mode == "lockstep" else emu.loop_wall_s,

@@ -132,6 +132,12 @@ def merged(run: dict) -> dict[str, np.ndarray]:
     return out
 
 
+def _percentiles(x) -> dict | None:
+    if x is None or len(x) == 0:
+        return None
+    return {"p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99)), "max": float(np.max(x))}
+
+
 def summarise(run: dict, scenario, controller: str, mode: str) -> dict:
     m = merged(run)
     a = run["autopilot"]
@@ -165,6 +171,8 @@ def summarise(run: dict, scenario, controller: str, mode: str) -> dict:
             },
             "compute_us": {"p50": float(np.percentile(comp, 50)), "p99": float(np.percentile(comp, 99))},
             "overruns": int(a["overruns"]),
+            # vessel side: a state sample sent -> the command answering it received
+            "sensor_to_command_ms": _percentiles(run["emulator"].get("latency_ms")),
         },
         "link": {
             "rx_frames": int(a["link_rx_frames"]),
