@@ -69,5 +69,29 @@ def main() -> None:
               f"(min {min(walls):.3f} s, {150.0 / statistics.median(walls):.0f}x real time)   target < 1 s")
 
 
+def bridge() -> None:
+    """Issue 3 targets: lockstep >= 50x real time (aim 200x); realtime at 50 Hz
+    for 60 s: lateness p99 < 1 ms, max < 5 ms; sensor-to-command p99 < 2 ms."""
+    from shiphil.bridge import run_bridge, summarise
+
+    path = ROOT / "configs/scenarios/paper_line.toml"
+    sc = load_scenario(path)
+    for sensors in ("none", "rtk-ins"):
+        summ = summarise(run_bridge(str(path), sc, "lockstep", "nftsmc", sensors=sensors), sc, "nftsmc", "lockstep")
+        tm = summ["timing"]
+        print(f"lockstep paper_line 150 s, sensors {sensors}: {tm['realtime_factor']:.1f}x real time "
+              f"(loop), {tm['end_to_end_factor']:.1f}x with process start-up; "
+              f"state-to-command {tm['sensor_to_command_ms']['p50']:.3f} ms p50   target >= 50x")
+    summ = summarise(run_bridge(str(path), sc, "realtime", "nftsmc", duration_s=60.0), sc, "nftsmc", "realtime")
+    tm = summ["timing"]
+    lat, s2c = tm["lateness_ms"], tm["sensor_to_command_ms"]
+    print(f"realtime 60 s at 50 Hz: lateness p50 {lat['p50']:.3f} p99 {lat['p99']:.3f} max {lat['max']:.3f} ms "
+          f"(targets p99 < 1, max < 5); overruns {tm['overruns']}; compute p99 {tm['compute_us']['p99']:.0f} us")
+    print(f"sensor-to-command (vessel side): p50 {s2c['p50']:.3f} p99 {s2c['p99']:.3f} max {s2c['max']:.3f} ms "
+          f"(target p99 < 2)")
+
+
 if __name__ == "__main__":
     main()
+    if "--no-bridge" not in sys.argv:
+        bridge()

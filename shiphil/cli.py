@@ -96,18 +96,28 @@ def _cmd_paper(args) -> int:
 
 
 def _cmd_demo(args) -> int:
+    """The straight line, both controllers, autopilot and emulator as two
+    processes in lockstep over MAVLink on loopback; the comparison printed."""
+    from shiphil.bridge import run_bridge, summarise
     from shiphil.config import load_scenario
     from shiphil.metrics import format_metrics_table
-    from shiphil.offline import run_offline
 
     path = _project_root() / "configs" / "scenarios" / "paper_line.toml"
     scenario = load_scenario(path)
-    rows = []
+    rows, notes = [], []
     for kind in ("nftsmc", "smc"):
-        hist = run_offline(scenario, kind)
-        rows.append((kind.upper(), hist.metrics(scenario.metrics.convergence_band_m)))
-    print(f"{scenario.name}: {scenario.description} (offline, {scenario.control_rate_hz:g} Hz)")
+        summ = summarise(run_bridge(str(path), scenario, "lockstep", kind), scenario, kind, "lockstep")
+        rows.append((kind.upper(), summ["metrics"]))
+        tm, ln = summ["timing"], summ["link"]
+        notes.append(
+            f"{kind}: {tm['realtime_factor']:.0f}x real time over MAVLink/UDP, {ln['rx_frames']} frames in, "
+            f"{ln['tx_commands']} commands out, {ln['failsafe_events']} failsafe events"
+        )
+    print(f"{scenario.name}: {scenario.description}")
+    print(f"lockstep, autopilot and plant-emulator processes, {scenario.control_rate_hz:g} Hz, "
+          f"sensors {scenario.hil.sensors}, command profile {scenario.hil.command_profile}")
     print(format_metrics_table(rows))
+    print("\n".join(notes))
     return 0
 
 
@@ -131,7 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
     pp.add_argument("--actuators", choices=["ideal", "propeller_rudder"])
     pp.set_defaults(func=_cmd_paper)
 
-    d = sub.add_parser("demo", help="the straight-line scenario with both controllers")
+    d = sub.add_parser("demo", help="the straight line, both controllers, lockstep over MAVLink")
     d.set_defaults(func=_cmd_demo)
     return p
 
