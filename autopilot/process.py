@@ -99,6 +99,8 @@ class Autopilot:
         self.last_est = None
         self.last_est_wall = -math.inf
         self.jump_rejects = 0
+        self._jump_track = None  # (last est, its xy, stamp the agreeing run began) after a jump
+        self._last_bad = None
         self.overruns = 0
         self.tx_commands = 0
         self.first_stamp = None
@@ -143,21 +145,39 @@ class Autopilot:
             self.offset = off
         return est.x_m + self.offset[0], est.y_m + self.offset[1]
 
+    @staticmethod
+    def _miss(prev, pxy, est, xy) -> float:
+        """Distance between a sample's position and the one predicted from the
+        previous sample's velocity (m)."""
+        dt = (est.time_usec - prev.time_usec) / 1e6
+        vx = prev.u_m_s * math.cos(prev.psi_rad) - prev.v_m_s * math.sin(prev.psi_rad)
+        vy = prev.u_m_s * math.sin(prev.psi_rad) + prev.v_m_s * math.cos(prev.psi_rad)
+        return math.hypot(xy[0] - pxy[0] - vx * dt, xy[1] - pxy[1] - vy * dt)
+
     def _valid(self, est, xy, t: float) -> str | None:
-        """Why this sample cannot be used, or None."""
+        """Why this (new) sample cannot be used, or None."""
         if not est.fix_ok:
             return "fix lost"
         if self.last_est is not None:
             prev, pxy = self.last_est
-            dt = (est.time_usec - prev.time_usec) / 1e6
-            if dt <= 0:
+            if est.time_usec < prev.time_usec:
                 return "time went backwards"
-            vx = prev.u_m_s * math.cos(prev.psi_rad) - prev.v_m_s * math.sin(prev.psi_rad)
-            vy = prev.u_m_s * math.sin(prev.psi_rad) + prev.v_m_s * math.cos(prev.psi_rad)
-            miss = math.hypot(xy[0] - pxy[0] - vx * dt, xy[1] - pxy[1] - vy * dt)
+            miss = self._miss(prev, pxy, est, xy)
             if miss > self.hil.position_gate_m:
                 return f"position jump of {miss:.1f} m (gate {self.hil.position_gate_m:g} m)"
         return None
+
+    def _reacquired(self, est, xy) -> bool:
+        """After a jump: believe the new position once the samples have agreed
+        with each other for ``hil.jump_confirm_s`` (a GNSS reset that stays,
+        not a burst of bad frames)."""
+        c = self._jump_track
+        if c is not None and self._miss(c[0], c[1], est, xy) <= self.hil.position_gate_m:
+            start = c[2]
+        else:
+            start = est.time_usec
+        self._jump_track = (est, xy, start)
+        return (est.time_usec - start) / 1e6 >= self.hil.jump_confirm_s
 
     # ---------------------------------------------------------------- commands
     def _send(self, stamp_us: int, tau_u: float, tau_r: float, u: float) -> tuple[float, float]:
@@ -195,18 +215,30 @@ class Autopilot:
             self._send_neutral(stamp)
             self._row(t, stamp, None, ref, None, (0.0, 0.0), (0.0, 0.0), False, lateness_ms, c0)
             return
-        xy = self._frame(est)
-        why = "no valid fix yet" if xy is None else self._valid(est, xy, t)
-        if why is not None:
-            if "jump" in why:
-                self.jump_rejects += 1
-            self._enter_failsafe(why, t)
-            self._send_neutral(stamp)
+        if est is self._last_bad:
+            self._send_neutral(stamp)  # the same invalid sample again: stay neutral
             self._row(t, stamp, None, ref, None, (0.0, 0.0), (0.0, 0.0), False, lateness_ms, c0)
-            if xy is not None and "jump" not in why:
-                self.last_est = (est, xy)
             return
-        self.last_est = (est, xy)
+        if self.last_est is not None and est is self.last_est[0]:
+            xy = self.last_est[1]  # no new sample this cycle: hold the last good one
+        else:
+            xy = self._frame(est)
+            why = "no valid fix yet" if xy is None else self._valid(est, xy, t)
+            if why is not None and "jump" in why:
+                self.jump_rejects += 1
+                if self._reacquired(est, xy):
+                    self._alarm(f"position re-acquired after a jump at t = {t:.2f} s")
+                    why = None
+            if why is not None:
+                self._last_bad = est
+                self._enter_failsafe(why, t)
+                self._send_neutral(stamp)
+                self._row(t, stamp, None, ref, None, (0.0, 0.0), (0.0, 0.0), False, lateness_ms, c0)
+                if xy is not None and "jump" not in why:
+                    self.last_est = (est, xy)
+                return
+            self._jump_track = None
+            self.last_est = (est, xy)
         self._leave_failsafe(t)
         meas = Measured(xy[0], xy[1], est.psi_rad, est.u_m_s, est.v_m_s, est.r_rad_s)
         out = self.ctrl.step(self.cstate, ref, meas, self.Ts)

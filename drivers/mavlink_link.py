@@ -23,7 +23,7 @@ import socket
 from typing import Any
 
 from drivers.link import Connection, LinkError, parse_connection
-from drivers.mav import mavutil, new_mav
+from drivers.mav import mavutil, new_mav, reset_parser
 from drivers.mavlink_codec import parse_stream
 
 
@@ -53,6 +53,7 @@ class MavLink:
         self.bad_frames = 0
         self.tx_frames = 0
         self._closed = False
+        self._datagrams = conn.kind in ("udpin", "udpout")
 
     @classmethod
     def open(cls, spec: str, system_id: int, component_id: int) -> "MavLink":
@@ -103,6 +104,8 @@ class MavLink:
             data = self._read()
             if not data:
                 break
+            if self._datagrams:  # a datagram holds whole frames: no carry-over
+                reset_parser(self.mav)
             msgs, n_bad = parse_stream(self.mav, data)
             self.bad_frames += n_bad
             self.rx_frames += len(msgs)

@@ -260,6 +260,7 @@ class HilConfig(_Model):
     watchdog_s: Positive = 1.0
     stale_s: Positive = 0.5
     position_gate_m: Positive = 20.0
+    jump_confirm_s: Positive = 2.0  # a jumped position is believed after agreeing this long
     connect_timeout_s: Positive = 10.0
     lockstep_timeout_s: Positive = 5.0
     speed_factor: Positive = 1.0

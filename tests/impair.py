@@ -72,6 +72,7 @@ class ImpairProxy:
         self._parser = new_mav(1, 1)
         self._packer = new_mav(1, 1)
         self._held: bytes | None = None
+        self._held_t = 0.0
         self.counts = {"to_ap": 0, "to_vessel": 0, "dropped": 0, "mutated": 0, "reordered": 0, "bad": 0}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="impair-proxy", daemon=True)
@@ -121,8 +122,8 @@ class ImpairProxy:
                         if self.t0 is None:
                             self.t0 = time.monotonic()
                         self._from_vessel(data)
-                elif self._held is not None:  # nothing came: do not hold forever
-                    self._to_ap(self._held)
+                elif self._held is not None and time.monotonic() - self._held_t > 0.1:
+                    self._to_ap(self._held)  # nothing came for 100 ms: do not hold forever
                     self._held = None
                 if self.ap_sock in r:
                     try:
@@ -162,7 +163,7 @@ class ImpairProxy:
                 return
         if _in(self.reorder, t):
             if self._held is None:
-                self._held = data
+                self._held, self._held_t = data, time.monotonic()
                 return
             held, self._held = self._held, None
             self._to_ap(data)
@@ -187,6 +188,20 @@ def nan_local_x(msg):
         m.x = math.nan
         return [m]
     return [msg]
+
+
+def nan_local_x_once_at(times_s):
+    """NaN in the first LOCAL_POSITION_NED stamped at or after each of ``times_s`` (vessel clock):
+    exactly one bad sample per time, the rest untouched."""
+    todo = sorted(round(t * 1000) for t in times_s)
+
+    def fn(msg):
+        if msg.get_type() == "LOCAL_POSITION_NED" and todo and msg.time_boot_ms >= todo[0]:
+            todo.pop(0)
+            return nan_local_x(msg)
+        return [msg]
+
+    return fn
 
 
 def lat_out_of_range(msg):
@@ -257,12 +272,15 @@ class Run:
     """Autopilot and emulator (realtime) with an :class:`ImpairProxy` between them.
 
     ``actions``: [(t_s, fn(run))] called ``t_s`` after the emulator started
-    (e.g. SIGSTOP of the autopilot). ``finish`` waits, kills in every path and
+    (e.g. SIGSTOP of the autopilot). The emulator runs ``emulator_extra_s``
+    longer than the autopilot so that the autopilot's last steps still get
+    fresh samples (and the emulator's watchdog does not fire before it ends). ``finish`` waits, kills in every path and
     returns {"autopilot", "emulator": npz dicts, "rc": (ap, emu), "stderr"}.
     """
 
     def __init__(self, scenario: str | Path, duration_s: float, proxy: ImpairProxy | None = None,
-                 actions=(), timeout_s: float | None = None) -> None:  # fmt: skip
+                 actions=(), timeout_s: float | None = None, emulator_extra_s: float = 0.5) -> None:  # fmt: skip
+        self.emulator_extra_s = emulator_extra_s
         self.scenario = str(scenario)
         self.duration = duration_s
         self.ap_port = proxy.ap_addr[1] if proxy is not None else free_udp_port()
@@ -275,13 +293,15 @@ class Run:
         self.ap = self.emu = None
 
     def start(self) -> "Run":
-        common = ["--config", self.scenario, "--mode", "realtime", "--duration", repr(self.duration)]
+        common = ["--config", self.scenario, "--mode", "realtime"]
+        ap_d = ["--duration", repr(self.duration)]
+        emu_d = ["--duration", repr(self.duration + self.emulator_extra_s)]
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         try:
             if not self.proxy.running:
                 self.proxy.start()
             self.ap = subprocess.Popen(
-                [sys.executable, "-m", "autopilot.process", *common, "--connect", f"udpin:{HOST}:{self.ap_port}",
+                [sys.executable, "-m", "autopilot.process", *common, *ap_d, "--connect", f"udpin:{HOST}:{self.ap_port}",
                  "--history", str(self.tmp / "autopilot.npz")],
                 stdout=subprocess.DEVNULL, stderr=open(self.tmp / "autopilot.err", "w"), env=env, cwd=ROOT,
             )  # fmt: skip
@@ -290,7 +310,7 @@ class Run:
             while not _udp_bound(self.ap_port) and time.monotonic() < end and self.ap.poll() is None:
                 time.sleep(0.02)
             self.emu = subprocess.Popen(
-                [sys.executable, "-m", "plant_emulator.emulator", *common, "--connect",
+                [sys.executable, "-m", "plant_emulator.emulator", *common, *emu_d, "--connect",
                  f"udpout:{HOST}:{self.proxy.vessel_port}", "--history", str(self.tmp / "emulator.npz"),
                  "--sensors", "none"],
                 stdout=subprocess.DEVNULL, stderr=open(self.tmp / "emulator.err", "w"), env=env, cwd=ROOT,

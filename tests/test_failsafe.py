@@ -1,0 +1,279 @@
+"""Failsafe and robustness of the two processes against an impaired link.
+
+Both processes run in realtime on 127.0.0.1 with the impairment proxy of
+``tests/impair.py`` between them (vessel -> autopilot traffic impaired). All
+cases are independent, so one module-scoped fixture runs them concurrently
+(~20 s wall for the module) and each test asserts on its own run.
+
+Scenario: ``paper_line`` (13 s), except the "control unaffected" cases
+(duplicates, reordering) which use paper_line with the ship starting on the
+line at the line's speed, so that "final error within 1 m" is meaningful in a
+13 s run (from the paper's start at (40, 20) m the error is still ~10 m).
+
+Windows are on the proxy's clock (from the first vessel datagram ~ the
+emulator's mission time; the autopilot's mission time starts within a few ms of
+it, see ``Run.start``).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import signal
+import threading
+
+import numpy as np
+import pytest
+
+import impair
+from impair import ImpairProxy, Run, free_udp_port
+from shiphil.bridge import merged
+
+from conftest import scenario_path
+
+DURATION_S = 13.0
+TS = 0.02  # control period of paper_line (50 Hz)
+STALE_S = 0.5  # HilConfig.stale_s
+SLACK_S = 0.05  # scheduling slack on a loaded 2-CPU machine (all runs are concurrent)
+DROP = (6.0, 7.5)
+STOP_AT, STOP_FOR = 5.0, 2.0  # SIGSTOP of the autopilot, s after the emulator started
+JUMP = (6.0, 7.0)
+BACK = (6.0, 6.5)
+LAT = (6.0, 7.0)
+NAN_AT = (5.0, 7.0, 9.0)  # one NaN LOCAL_POSITION_NED at each (vessel stamps)
+
+# concurrent runs per batch: the failsafe cases, then the "control unaffected" ones on a
+# less loaded machine (2 CPUs here)
+BATCHES = (("drop", "sigstop", "nan", "lat", "jump", "back"), ("baseline", "dup", "reorder"))
+
+
+
+def _on_line_scenario(tmp_path_factory) -> str:
+    """paper_line with the ship on the line at t = 0, at the line's velocity."""
+    src = scenario_path("paper_line").read_text()
+    vessel = (scenario_path("paper_line").parent / "../vessels/do_monohull.toml").resolve()
+    src = src.replace('vessel = "../vessels/do_monohull.toml"', f'vessel = "{vessel}"')
+    init = (
+        "[initial_state]\nx_m = 0.0\ny_m = 0.0\n"
+        f"psi_rad = {math.atan2(1.0, 10.0)!r}\nu_m_s = {math.hypot(10.0, 1.0)!r}\n"
+        "v_m_s = 0.0\nr_rad_s = 0.0\n\n"
+    )
+    src, n = re.subn(r"\[initial_state\].*?\n\n", init, src, flags=re.S)
+    assert n == 1
+    path = tmp_path_factory.mktemp("scenario") / "paper_line_on_line.toml"
+    path.write_text(src)
+    return str(path)
+
+
+def _proxy(**impairments) -> ImpairProxy:
+    p = ImpairProxy(free_udp_port())
+    for k, v in impairments.items():
+        setattr(p, k, v)
+    return p
+
+
+def _sigstop(run):
+    os.kill(run.ap.pid, signal.SIGSTOP)
+
+
+def _sigcont(run):
+    os.kill(run.ap.pid, signal.SIGCONT)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    line = str(scenario_path("paper_line"))
+    on_line = _on_line_scenario(tmp_path_factory)
+    cases = {
+        "baseline": (on_line, _proxy(), ()),
+        "drop": (line, _proxy(drop=[DROP]), ()),
+        "sigstop": (line, _proxy(), ((STOP_AT, _sigstop), (STOP_AT + STOP_FOR, _sigcont))),
+        "nan": (line, _proxy(mutate=impair.nan_local_x_once_at(NAN_AT)), ()),
+        "lat": (line, _proxy(mutate=impair.lat_out_of_range, mutate_windows=[LAT]), ()),
+        "jump": (line, _proxy(mutate=impair.position_jump(100.0), mutate_windows=[JUMP]), ()),
+        "back": (line, _proxy(mutate=impair.time_backwards(3000), mutate_windows=[BACK]), ()),
+        "dup": (on_line, _proxy(mutate=impair.duplicate), ()),
+        "reorder": (on_line, _proxy(reorder=True), ()),
+    }
+    started: dict[str, Run] = {}
+    out = {}
+    try:
+        for batch in BATCHES:
+            for name in batch:
+                sc, proxy, actions = cases[name]
+                started[name] = Run(sc, DURATION_S, proxy, actions).start()
+            for name in batch:
+                out[name] = started[name].finish()
+    finally:
+        for run in started.values():
+            run.kill()  # idempotent; also stops the proxy
+        for _, proxy, _ in cases.values():
+            proxy.stop()
+    yield out
+    assert not any(t.name == "impair-proxy" and t.is_alive() for t in threading.enumerate())
+
+
+# ---------------------------------------------------------------- helpers
+def _ok(r) -> None:
+    assert r["rc"] == (0, 0), r["stderr"]
+    assert r["proxy_error"] is None
+    a = r["autopilot"]
+    assert len(a["t"]) == round(DURATION_S / TS)
+    # no NaN ever commanded: every row's normalised command is finite
+    assert np.isfinite(a["thrust_n"]).all() and np.isfinite(a["steer_n"]).all()
+    assert (np.abs(a["thrust_n"]) <= 1).all() and (np.abs(a["steer_n"]) <= 1).all()
+
+
+def _count(r, key) -> int:
+    return int(r["autopilot"][key])
+
+
+def _after_ok(a, t_from: float) -> None:
+    """Control from ``t_from`` on: no failsafe at all (a late or missing sample
+    is held until stale_s; it does not fail safe)."""
+    sel = a["t"] >= t_from
+    fs = a["failsafe"][sel] > 0.5
+    assert sel.sum() > 50
+    assert not fs.any(), f"failsafe at t = {a['t'][sel][fs][:5]} after t = {t_from}"
+    ok = ~(a["failsafe"] > 0.5) & sel
+    assert np.isfinite(a["tau_u_cmd"][ok]).all() and np.isfinite(a["tau_r_cmd"][ok]).all()
+    assert (np.abs(a["tau_u_cmd"][ok]) > 0).any()  # the controller acts
+
+
+def _final_error(r) -> float:
+    m = merged(r)
+    return float(np.hypot(m["true_x"] - m["ap_x_d"], m["true_y"] - m["ap_y_d"])[-1])
+
+
+def _drop_failsafe(a):
+    """(t of the first failsafe row in the drop, t of the step that first used the last sample)."""
+    t, fs, st = a["t"], a["failsafe"] > 0.5, a["stamp_us"]
+    i = int(np.flatnonzero(fs & (t >= DROP[0] - 0.5))[0])
+    j = int(np.flatnonzero(st == st[i])[0])
+    return t[i], t[j]
+
+
+# ---------------------------------------------------------------- tests
+def test_baseline_tracks_within_1m(runs):
+    r = runs["baseline"]
+    _ok(r)
+    assert _final_error(r) < 1.0
+    assert int(r["emulator"]["watchdog_events"]) == 0
+
+
+def test_stream_drop_goes_neutral_by_stale_limit_and_recovers(runs):
+    r = runs["drop"]
+    _ok(r)
+    a = r["autopilot"]
+    assert r["proxy"]["dropped"] >= 70  # 1.5 s at 50 Hz
+    assert _count(r, "failsafe_events") >= 1 and _count(r, "recoveries") >= 1
+    t_fs, t_last = _drop_failsafe(a)
+    # neutral within one control period after the staleness limit
+    assert t_fs - t_last <= STALE_S + TS + SLACK_S
+    # neutral command while failsafe: zero thrust/steer sent
+    sel = a["failsafe"] > 0.5
+    assert (a["thrust_n"][sel] == 0).all() and (a["steer_n"][sel] == 0).all()
+    # recovery after the drop; the controller resumes
+    t_rec = a["t"][(a["failsafe"] < 0.5) & (a["t"] > t_fs)][0]
+    assert DROP[1] - DROP[0] - 0.6 < t_rec - t_fs < DROP[1] - DROP[0] + 0.2
+    _after_ok(a, t_rec)
+    assert int(r["emulator"]["watchdog_events"]) == 0  # neutral commands kept coming
+
+
+def test_stream_drop_holds_control_until_stale_limit(runs):
+    """No failsafe before stale_s without a sample: the first one is > 0.5 s - Ts after the last sample."""
+    t_fs, t_last = _drop_failsafe(runs["drop"]["autopilot"])
+    assert t_fs - t_last >= STALE_S - TS - SLACK_S
+
+
+def test_autopilot_stopped_emulator_watchdog(runs):
+    r = runs["sigstop"]
+    _ok(r)
+    e = r["emulator"]
+    assert int(e["watchdog_events"]) >= 1
+    wd = e["watchdog"] > 0.5
+    first_cmd = int(np.flatnonzero(~wd)[0])  # the watchdog is on until the first command
+    w = wd.copy()
+    w[:first_cmd] = False
+    edges = np.diff(np.concatenate(([0], w.astype(int), [0])))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    k = int(np.argmax(ends - starts))
+    stretch_s = (ends[k] - starts[k]) * TS
+    assert abs(stretch_s - (STOP_FOR - 1.0)) < 0.3, stretch_s
+    s = slice(starts[k], ends[k])
+    assert (e["cmd_thrust"][s] == 0).all() and (e["cmd_steer"][s] == 0).all()
+    assert (e["tau_u"][s] == 0).all() and (e["tau_r"][s] == 0).all()
+    # commands resume afterwards: no watchdog to the end, non-zero commands applied
+    assert not wd[ends[k]:].any()
+    assert (np.abs(e["cmd_thrust"][ends[k]:]) > 0).any()
+    assert int(e["commands_ok"]) > 500
+
+
+def test_nan_field_rejected(runs):
+    r = runs["nan"]
+    _ok(r)
+    assert _count(r, "asm_rejected") >= len(NAN_AT)
+    _after_ok(r["autopilot"], NAN_AT[-1] + 0.1)
+
+
+def test_single_nan_frame_needs_no_failsafe(runs):
+    """A single rejected sample among good ones is well inside stale_s: no failsafe should follow."""
+    a = runs["nan"]["autopilot"]
+    near = np.zeros(len(a["t"]), bool)
+    for t in NAN_AT:
+        near |= (a["t"] > t - 0.2) & (a["t"] < t + 0.2)
+    assert not (a["failsafe"][near] > 0.5).any()
+
+
+def test_lat_out_of_range_rejected(runs):
+    r = runs["lat"]
+    _ok(r)
+    assert _count(r, "asm_rejected") > 0
+    # GLOBAL_POSITION_INT and GPS_RAW_INT of 1 s rejected: the last good fix is recent
+    # (global_timeout 2 s), so the code keeps control: no failsafe stretch
+    _after_ok(r["autopilot"], 1.0)
+
+
+def test_position_jump_rejected_then_recovers(runs):
+    r = runs["jump"]
+    _ok(r)
+    a = r["autopilot"]
+    assert _count(r, "jump_rejects") > 0
+    assert _count(r, "failsafe_events") >= 1 and _count(r, "recoveries") >= 1
+    inside = (a["t"] > JUMP[0] + 0.2) & (a["t"] < JUMP[1] - 0.2)
+    assert (a["failsafe"][inside] > 0.5).all()  # the jumped samples are never used
+    _after_ok(a, JUMP[1] + 0.3)
+
+
+def test_time_backwards(runs):
+    r = runs["back"]
+    _ok(r)
+    assert _count(r, "asm_stale") > 0 or _count(r, "asm_time_resets") > 0
+    # 3 s back is > time_reset_ms (2 s): taken as a vessel restart (time_resets); the
+    # autopilot goes neutral briefly ('time went backwards' / 'fix lost' until a GPS_RAW_INT
+    # of the new clock) and resumes after the window
+    assert _count(r, "failsafe_events") >= 1
+    _after_ok(r["autopilot"], BACK[1] + 0.3)
+
+
+def test_duplicated_frames(runs):
+    r = runs["dup"]
+    _ok(r)
+    assert _count(r, "asm_stale") > 500  # every second copy of a sample is stale
+    assert _final_error(r) < 1.0
+    _after_ok(r["autopilot"], 0.2)
+
+
+def test_reordered_frames_no_crash(runs):
+    r = runs["reorder"]
+    _ok(r)
+    assert r["proxy"]["reordered"] > 200
+    assert _count(r, "asm_stale") > 200  # the late one of each swapped pair
+
+
+def test_reordered_frames_control_unaffected(runs):
+    a = runs["reorder"]["autopilot"]
+    assert _count(runs["reorder"], "failsafe_events") <= 2
+    assert (a["failsafe"][a["t"] > 0.2] < 0.5).mean() > 0.98
+    assert _final_error(runs["reorder"]) < 1.0
