@@ -51,6 +51,7 @@ from shiphil.config import ConfigError, load_scenario
 
 EXIT_USAGE = 2
 EXIT_FAILED = 1
+SPIN_S = 0.001  # lockstep: busy-wait this long for the next sample before sleeping
 
 A_COLUMNS = (
     "t", "stamp_us", "x", "y", "psi", "u", "v", "r",
@@ -87,6 +88,11 @@ class Autopilot:
             rm = scenario.vessel.propeller_rudder.rudder_max_rad
             self.steer_lim = (-rm, rm)
         self.asm = StateAssembler(source_system=self.hil.vessel_system_id)
+        # decode only what the autopilot acts on (HIGHRES_IMU, SYSTEM_TIME are skipped)
+        link.wanted = frozenset(
+            getattr(mavlink2, f"MAVLINK_MSG_ID_{n}")
+            for n in ("HEARTBEAT", "GPS_RAW_INT", "GLOBAL_POSITION_INT", "ATTITUDE", "LOCAL_POSITION_NED")
+        )
         self.Ts = scenario.control_period_s
         self.rows: list[tuple] = []
         self.offset = None  # vessel local frame -> our frame (n, e)
@@ -143,6 +149,10 @@ class Autopilot:
             if math.hypot(*off) < 0.05:
                 off = (0.0, 0.0)  # same origin to within the fix's quantisation
             self.offset = off
+            # from here on the position is LOCAL_POSITION_NED's and the fix state
+            # GPS_RAW_INT's: GLOBAL_POSITION_INT need not be decoded any more
+            if self.link.wanted is not None:
+                self.link.wanted = self.link.wanted - {mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT}
         return est.x_m + self.offset[0], est.y_m + self.offset[1]
 
     @staticmethod
@@ -302,7 +312,8 @@ class Autopilot:
     def run(self, duration_s: float) -> None:
         self.wait_for_vessel()
         gc.collect()
-        gc.freeze()
+        gc.freeze()  # start-up objects out of the collector's way (link-notes)
+        gc.set_threshold(50_000, 20, 1000)
         if self.mode == "lockstep":
             self._run_lockstep(duration_s)
         else:
@@ -328,7 +339,7 @@ class Autopilot:
             if now - last_hb >= 1.0:
                 self._heartbeat()
                 last_hb = now
-            for msg in self.link.poll(0.05):
+            for msg in self.link.poll(0.05, spin_s=SPIN_S):
                 e = self.asm.feed(msg)
                 if e is not None:
                     est = e

@@ -20,6 +20,7 @@ from __future__ import annotations
 import errno
 import select
 import socket
+import time
 from typing import Any
 
 from drivers.link import Connection, LinkError, parse_connection
@@ -44,6 +45,32 @@ def _check_port_free(conn: Connection) -> None:
         s.close()
 
 
+def split_v2(data: bytes, wanted: frozenset[int]) -> tuple[bytes, int] | None:
+    """Keep only the MAVLink 2 frames of a datagram whose message id is wanted.
+
+    Walks the frames by their headers (magic 0xFD, payload length, signed
+    flag); returns (kept bytes, frames skipped), or None when it does not split
+    cleanly into v2 frames (then the caller parses it whole, so nothing is lost
+    to a bad header). Kept frames still go through the full CRC check.
+    """
+    out = []
+    skipped = 0
+    i, n = 0, len(data)
+    while i < n:
+        if data[i] != 0xFD or i + 10 > n:
+            return None
+        size = 12 + data[i + 1] + (13 if data[i + 2] & 0x01 else 0)
+        if i + size > n:
+            return None
+        msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+        if msgid in wanted:
+            out.append(data[i : i + size])
+        else:
+            skipped += 1
+        i += size
+    return b"".join(out), skipped
+
+
 class MavLink:
     def __init__(self, conn: Connection, transport: Any, system_id: int, component_id: int) -> None:
         self.connection = conn
@@ -54,6 +81,8 @@ class MavLink:
         self.tx_frames = 0
         self._closed = False
         self._datagrams = conn.kind in ("udpin", "udpout")
+        self.wanted: frozenset[int] | None = None  # decode only these message ids (UDP)
+        self.skipped_frames = 0
 
     @classmethod
     def open(cls, spec: str, system_id: int, component_id: int) -> "MavLink":
@@ -92,13 +121,22 @@ class MavLink:
             return data.encode("latin-1")
         return bytes(data) if data else b""
 
-    def poll(self, timeout_s: float = 0.0) -> list[Any]:
-        """Good messages received within ``timeout_s`` (returns early on data)."""
+    def poll(self, timeout_s: float = 0.0, spin_s: float = 0.0) -> list[Any]:
+        """Good messages received within ``timeout_s`` (returns early on data).
+
+        ``spin_s``: first busy-poll this long before sleeping in ``select``
+        (lockstep: the peer answers within about 0.1 ms, and a sleeping process
+        pays the scheduler's wake-up at every hand-over).
+        """
         fd = self.fileno()
         out: list[Any] = []
         if timeout_s > 0.0 and fd is not None:
-            r, _, _ = select.select([fd], [], [], timeout_s)
-            if not r:
+            ready = False
+            if spin_s > 0.0:
+                end = time.perf_counter() + min(spin_s, timeout_s)
+                while not ready and time.perf_counter() < end:
+                    ready = bool(select.select([fd], [], [], 0.0)[0])
+            if not ready and not select.select([fd], [], [], timeout_s)[0]:
                 return out
         for _ in range(256):  # drain what is queued, bounded
             data = self._read()
@@ -106,6 +144,13 @@ class MavLink:
                 break
             if self._datagrams:  # a datagram holds whole frames: no carry-over
                 reset_parser(self.mav)
+                if self.wanted is not None:
+                    split = split_v2(data, self.wanted)
+                    if split is not None:
+                        data, skipped = split
+                        self.skipped_frames += skipped
+                        if not data:
+                            continue
             msgs, n_bad = parse_stream(self.mav, data)
             self.bad_frames += n_bad
             self.rx_frames += len(msgs)

@@ -20,6 +20,7 @@ zero and the rudder amidships when no valid command came for ``watchdog_s``.
 from __future__ import annotations
 
 import argparse
+import gc
 import math
 import signal
 import sys
@@ -46,6 +47,7 @@ from shiphil.config import ConfigError, load_scenario
 
 EXIT_USAGE = 2
 EXIT_FAILED = 1
+SPIN_S = 0.001  # lockstep: busy-wait this long for the answer before sleeping
 
 H_COLUMNS = (
     "stamp_us", "x", "y", "psi", "u", "v", "r", "tau_u", "tau_r",
@@ -150,6 +152,11 @@ class Emulator:
     # ---------------------------------------------------------------- loops
     def run(self, duration_s: float) -> None:
         self.sensor_state = self.sensors.initial(self.sensor_rng)
+        # the loop allocates only short-lived tuples and the per-step rows:
+        # freeze start-up objects and collect the young generation rarely
+        gc.collect()
+        gc.freeze()
+        gc.set_threshold(50_000, 20, 1000)
         self.loop_start = time.perf_counter()
         self.loop_wall_s = 0.0
         try:
@@ -189,7 +196,7 @@ class Emulator:
                     self._heartbeat(t)
                     self._publish(pst, t, k, prev)
                     resend = now + 0.2
-                for msg in self.link.poll(min(0.05, max(0.0, deadline - now))):
+                for msg in self.link.poll(min(0.05, max(0.0, deadline - now)), spin_s=SPIN_S):
                     d = self._decode(msg)
                     if d is None:
                         continue

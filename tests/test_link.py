@@ -51,3 +51,20 @@ def test_rejected_one_line(spec, word):
 def test_loopback():
     assert parse_connection("udpout:127.0.0.1:14550").is_loopback
     assert not parse_connection("udpin:0.0.0.0:14550").is_loopback
+
+
+def test_split_v2_keeps_wanted_frames_and_refuses_bad_framing():
+    from drivers.mav import mavlink2, new_mav, pack
+    from drivers.mavlink_codec import parse_stream
+    from drivers.mavlink_link import split_v2
+
+    tx = new_mav(1, 1)
+    hb = pack(tx, mavlink2.MAVLink_heartbeat_message(11, 0, 0, 0, 4, 3))
+    att = pack(tx, mavlink2.MAVLink_attitude_message(5, 0.0, 0.0, 0.5, 0.0, 0.0, 0.01))
+    data = hb + att + hb
+    kept, skipped = split_v2(data, frozenset({mavlink2.MAVLINK_MSG_ID_ATTITUDE}))
+    assert skipped == 2 and kept == att
+    msgs, bad = parse_stream(new_mav(2, 2), kept)
+    assert [m.get_type() for m in msgs] == ["ATTITUDE"] and bad == 0
+    assert split_v2(data[:-3], frozenset({0})) is None  # truncated: parse whole instead
+    assert split_v2(b"\x00" + data, frozenset({0})) is None  # not v2 framing
