@@ -35,6 +35,7 @@ import numpy as np
 
 from autopilot.allocation import Allocation
 from autopilot.controller import Measured, make_controller
+from autopilot.estimator import ComplementaryFilter
 from drivers.geodesy import LocalTangentPlane
 from drivers.link import LinkError
 from drivers.mav import mavlink2
@@ -102,6 +103,11 @@ class Autopilot:
         self.recoveries = 0
         self.alarms: list[str] = []
         self.cstate = self.ctrl.initial_state()
+        self.filter = (
+            ComplementaryFilter(self.hil.filter_position_tc_s, self.hil.filter_velocity_tc_s)
+            if self.hil.state_filter == "complementary" else None
+        )
+        self.fstate = None
         self.last_est = None
         self.last_est_wall = -math.inf
         self.jump_rejects = 0
@@ -126,6 +132,7 @@ class Autopilot:
         if self.failsafe:
             self.failsafe = False
             self.cstate = self.ctrl.initial_state()
+            self.fstate = None
             if self.rows:  # not the initial engagement
                 self.recoveries += 1
                 print(f"autopilot: control resumed at t = {t:.2f} s (controller re-initialised)",
@@ -251,6 +258,11 @@ class Autopilot:
             self.last_est = (est, xy)
         self._leave_failsafe(t)
         meas = Measured(xy[0], xy[1], est.psi_rad, est.u_m_s, est.v_m_s, est.r_rad_s)
+        if self.filter is not None:
+            self.fstate = (
+                self.filter.initial(meas) if self.fstate is None else self.filter.step(self.fstate, meas, self.Ts)
+            )
+            meas = Measured(*self.fstate)
         out = self.ctrl.step(self.cstate, ref, meas, self.Ts)
         cmd, it = out.command, out.internals
         if not (math.isfinite(cmd.tau_u_N) and math.isfinite(cmd.tau_r_Nm)):
@@ -426,6 +438,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=["lockstep", "realtime"], default="realtime")
     p.add_argument("--controller", choices=["nftsmc", "smc"])
     p.add_argument("--profile", choices=["hil", "ardupilot"], help="command profile")
+    p.add_argument("--filter", choices=["none", "complementary"], help="state filter (hil.state_filter)")
     p.add_argument("--duration", type=float, metavar="S")
     p.add_argument("--history", metavar="PATH.npz", help="write the per-step history here")
     return p
@@ -436,8 +449,9 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _on_signal)
     try:
         sc = load_scenario(args.config, duration_s=args.duration)
-        if args.profile:
-            sc = sc.model_copy(update={"hil": sc.hil.model_copy(update={"command_profile": args.profile})})
+        upd = {k: v for k, v in (("command_profile", args.profile), ("state_filter", args.filter)) if v}
+        if upd:
+            sc = sc.model_copy(update={"hil": sc.hil.model_copy(update=upd)})
         link = MavLink.open(args.connect, sc.hil.autopilot_system_id, sc.hil.autopilot_component_id)
     except (ConfigError, LinkError) as exc:
         print(f"autopilot: error: {exc}", file=sys.stderr)

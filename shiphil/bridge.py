@@ -60,6 +60,7 @@ def run_bridge(
     duration_s: float | None = None,
     timeout_s: float | None = None,
     extra_env: dict | None = None,
+    state_filter: str | None = None,
 ) -> dict:
     """Run both processes; return {"autopilot": npz dict, "emulator": npz dict, "wall_s"}."""
     port = free_udp_port()
@@ -75,6 +76,8 @@ def run_bridge(
                f"udpout:127.0.0.1:{port}", "--history", str(emu_hist)]  # fmt: skip
     if sensors:
         emu_cmd += ["--sensors", sensors]
+    if state_filter:
+        ap_cmd += ["--filter", state_filter]
     env = dict(os.environ, PYTHONUNBUFFERED="1", **(extra_env or {}))
     procs: list[subprocess.Popen] = []
     limit = timeout_s if timeout_s is not None else (
@@ -113,7 +116,8 @@ def run_bridge(
     out = {"autopilot": dict(np.load(ap_hist)), "emulator": dict(np.load(emu_hist)), "wall_s": wall,
            "stderr": errs, "duration_s": duration,
            "command_profile": profile or scenario.hil.command_profile,
-           "sensors": sensors or scenario.hil.sensors}  # fmt: skip
+           "sensors": sensors or scenario.hil.sensors,
+           "state_filter": state_filter or scenario.hil.state_filter}  # fmt: skip
     for f in (ap_hist, emu_hist):
         f.unlink(missing_ok=True)
     tmp.rmdir()
@@ -158,6 +162,7 @@ def summarise(run: dict, scenario, controller: str, mode: str) -> dict:
         "actuators": scenario.actuators,
         "command_profile": run["command_profile"],
         "sensors": run["sensors"],
+        "state_filter": run["state_filter"],
         "metrics": metrics,
         "timing": {
             # simulated time over the wall time of the emulator's loop (from the

@@ -62,7 +62,8 @@ def _cmd_run(args) -> int:
         else:
             from shiphil.bridge import run_bridge, summarise
 
-            run = run_bridge(args.scenario, scenario, args.mode, kind, args.profile, args.sensors, args.duration)
+            run = run_bridge(args.scenario, scenario, args.mode, kind, args.profile, args.sensors, args.duration,
+                             state_filter=args.filter)
             summ = summarise(run, scenario, kind, args.mode)
         summ["wall_time_s"] = time.perf_counter() - t0
         summaries.append(summ)
@@ -130,6 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--mode", choices=["offline", "lockstep", "realtime"], default="offline")
     r.add_argument("--profile", choices=["hil", "ardupilot"], help="command profile (bridge modes)")
     r.add_argument("--sensors", choices=["none", "rtk-ins", "standalone-gnss"], help="sensor profile (bridge modes)")
+    r.add_argument("--filter", choices=["none", "complementary"], help="autopilot state filter (bridge modes)")
     r.add_argument("--controller", choices=["nftsmc", "smc"])
     r.add_argument("--duration", type=float, metavar="S", help="override duration_s")
     r.add_argument("--actuators", choices=["ideal", "propeller_rudder"])

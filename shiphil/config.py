@@ -261,6 +261,11 @@ class HilConfig(_Model):
     stale_s: Positive = 0.5
     position_gate_m: Positive = 20.0
     jump_confirm_s: Positive = 2.0  # a jumped position is believed after agreeing this long
+    # autopilot state filter (autopilot/estimator.py): "none" feeds the INS
+    # output to the controller as it comes (right for RTK-grade positioning)
+    state_filter: Literal["none", "complementary"] = "none"
+    filter_position_tc_s: Positive = 5.0
+    filter_velocity_tc_s: Positive = 0.3
     connect_timeout_s: Positive = 10.0
     lockstep_timeout_s: Positive = 5.0
     speed_factor: Positive = 1.0

@@ -144,3 +144,20 @@ def test_dead_child_fails_the_run_with_its_message():
     time.sleep(0.5)
     with pytest.raises(ProcessLookupError):
         os.killpg(p.pid, 0)
+
+
+def test_standalone_gnss_needs_the_state_filter():
+    """Standalone GNSS (1.5 m white noise, 1 m bias): unfiltered, the yaw law
+    turns the noise into a saturated yaw moment (measured 43% of the steps);
+    with the complementary filter the error settles at the bias and the
+    moment is saturated 4% of the time."""
+    p = scenario_path("paper_line")
+    s = load_scenario(p)
+    run = run_bridge(p, s, "lockstep", "nftsmc", sensors="standalone-gnss", state_filter="complementary")
+    summ = summarise(run, s, "nftsmc", "lockstep")
+    m = merged(run)
+    err = np.hypot(m["true_x"] - m["ap_x_d"], m["true_y"] - m["ap_y_d"])
+    late = m["ap_t"] > 60.0
+    assert summ["state_filter"] == "complementary"
+    assert summ["metrics"]["saturation_fraction"] < 0.1
+    assert err[late].max() < 1.5  # the bias (about 1 m) plus filtered noise
