@@ -25,7 +25,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/run.py
 
 paper: $(STAMP)
-	$(VENV)/bin/shiphil paper --out docs/paper
+	$(VENV)/bin/shiphil paper --out docs/paper --runs runs/paper
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import gc
 import math
+import os
 import signal
 import sys
 import time
@@ -52,7 +53,7 @@ from shiphil.config import ConfigError, load_scenario
 
 EXIT_USAGE = 2
 EXIT_FAILED = 1
-SPIN_S = 0.001  # lockstep: busy-wait this long for the next sample before sleeping
+SPIN_S = float(os.environ.get("SHIPHIL_SPIN_S", "0.001"))  # lockstep: busy-wait for the next sample before sleeping
 
 A_COLUMNS = (
     "t", "stamp_us", "x", "y", "psi", "u", "v", "r",
@@ -60,7 +61,7 @@ A_COLUMNS = (
     "x_e", "y_e", "u_e", "v_e", "alpha_u", "alpha_v", "s1", "s2",
     "branch_u", "branch_v", "guard",
     "tau_u_cmd", "tau_r_cmd", "thrust_n", "steer_n", "saturated", "failsafe",
-    "lateness_ms", "compute_us",
+    "lateness_ms", "compute_us", "n_rx_frames", "n_bad_frames", "n_tx_commands",
 )  # fmt: skip
 
 
@@ -116,17 +117,34 @@ class Autopilot:
         self.overruns = 0
         self.tx_commands = 0
         self.first_stamp = None
+        self.recorder = None
 
     # ---------------------------------------------------------------- events
-    def _alarm(self, text: str) -> None:
+    def _alarm(self, text: str, t: float | None = None) -> None:
         self.alarms.append(text)
         print(f"autopilot: ALARM: {text}", file=sys.stderr, flush=True)
+        if self.recorder is not None:
+            self.recorder.event(self._sim_time(t), f"ALARM: {text}", "WARN")
+
+    def _sim_time(self, t: float | None) -> float:
+        """The sim_time (vessel stamp, s) of the latest state, for events."""
+        if self.last_est is not None:
+            return self.last_est[0].time_usec / 1e6
+        return 0.0 if t is None else t
+
+    def record_to(self, recorder) -> None:
+        from shiphil import recording as rec
+
+        self.recorder = recorder
+        for ent, text in rec.scenario_texts(self.sc).items():
+            recorder.static_text(ent.replace("/static/", "/static/autopilot_"), text)
+        recorder.attach(self.rows, 1, rec.columns_for(A_COLUMNS, rec.AUTOPILOT_MAP), time_scale=1e-6)
 
     def _enter_failsafe(self, why: str, t: float) -> None:
         if not self.failsafe:
             self.failsafe = True
             self.failsafe_events += 1
-            self._alarm(f"failsafe at t = {t:.2f} s: {why}; neutral command")
+            self._alarm(f"failsafe at t = {t:.2f} s: {why}; neutral command", t)
 
     def _leave_failsafe(self, t: float) -> None:
         if self.failsafe:
@@ -137,6 +155,8 @@ class Autopilot:
                 self.recoveries += 1
                 print(f"autopilot: control resumed at t = {t:.2f} s (controller re-initialised)",
                       file=sys.stderr, flush=True)
+            if self.recorder is not None:
+                self.recorder.event(self._sim_time(t), f"mode: CONTROL ({self.ctrl.name}) at t = {t:.2f} s")
 
     # ---------------------------------------------------------------- state
     def _frame(self, est):
@@ -287,9 +307,10 @@ class Autopilot:
             if it is not None else (nan,) * 11
         )  # fmt: skip
         compute_us = (time.perf_counter_ns() - c0) / 1e3
+        lk = self.link
         self.rows.append(
             (t, stamp, *m, ref.x, ref.y, ref.dx, ref.dy, *i, *cmd, *n, float(sat),
-             float(self.failsafe), lateness_ms, compute_us)
+             float(self.failsafe), lateness_ms, compute_us, lk.rx_frames, lk.bad_frames, self.tx_commands)
         )  # fmt: skip
 
     # ---------------------------------------------------------------- loops
@@ -441,6 +462,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--filter", choices=["none", "complementary"], help="state filter (hil.state_filter)")
     p.add_argument("--duration", type=float, metavar="S")
     p.add_argument("--history", metavar="PATH.npz", help="write the per-step history here")
+    p.add_argument("--rrd", metavar="PATH.rrd", help="record to this Rerun file")
+    p.add_argument("--viewer", metavar="URL", help="stream the recording to a Rerun viewer (gRPC URL)")
+    p.add_argument("--recording-id", help="Rerun recording id (shared with the emulator)")
     return p
 
 
@@ -457,6 +481,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"autopilot: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     ap = Autopilot(sc, link, args.mode, args.controller)
+    recorder = None
+    if args.rrd or args.viewer:
+        from shiphil.recording import Recorder, new_recording_id
+
+        recorder = Recorder(args.recording_id or new_recording_id(), path=args.rrd, connect_url=args.viewer)
+        ap.record_to(recorder)
     rc = 0
     try:
         ap.run(sc.duration_s)
@@ -474,6 +504,8 @@ def main(argv: list[str] | None = None) -> int:
         except Exception:
             pass
         link.close()
+        if recorder is not None:
+            recorder.close()  # every row up to the stop, and the footer
         if args.history:
             np.savez(args.history, **ap.history(), **ap.counters(), **{f"link_{k}": v for k, v in link.stats().items()})
     return rc

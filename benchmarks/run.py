@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import statistics
 import sys
+
+import numpy as np
 import time
 from pathlib import Path
 
@@ -82,13 +84,30 @@ def bridge() -> None:
         print(f"lockstep paper_line 150 s, sensors {sensors}: {tm['realtime_factor']:.1f}x real time "
               f"(loop), {tm['end_to_end_factor']:.1f}x with process start-up; "
               f"state-to-command {tm['sensor_to_command_ms']['p50']:.3f} ms p50   target >= 50x")
-    summ = summarise(run_bridge(str(path), sc, "realtime", "nftsmc", duration_s=60.0), sc, "nftsmc", "realtime")
-    tm = summ["timing"]
-    lat, s2c = tm["lateness_ms"], tm["sensor_to_command_ms"]
-    print(f"realtime 60 s at 50 Hz: lateness p50 {lat['p50']:.3f} p99 {lat['p99']:.3f} max {lat['max']:.3f} ms "
-          f"(targets p99 < 1, max < 5); overruns {tm['overruns']}; compute p99 {tm['compute_us']['p99']:.0f} us")
-    print(f"sensor-to-command (vessel side): p50 {s2c['p50']:.3f} p99 {s2c['p99']:.3f} max {s2c['max']:.3f} ms "
-          f"(target p99 < 2)")
+    import tempfile
+
+    tmp = Path(tempfile.mkdtemp(prefix="shiphil-bench-"))
+    factors = {"off": [], "on": []}
+    for rep in range(3):
+        for mode in ("off", "on"):
+            rrd = tmp / f"ls{rep}.rrd" if mode == "on" else None
+            summ = summarise(run_bridge(str(path), sc, "lockstep", "nftsmc", rrd=rrd), sc, "nftsmc", "lockstep")
+            factors[mode].append(summ["timing"]["realtime_factor"])
+    off, on = np.median(factors["off"]), np.median(factors["on"])
+    print(f"lockstep with Rerun recording: {on:.1f}x vs {off:.1f}x without (median of 3): "
+          f"{100 * (1 - on / off):.1f}% slower   target within 10%")
+    for rec in (False, True):
+        rrd = tmp / "rt.rrd" if rec else None
+        summ = summarise(run_bridge(str(path), sc, "realtime", "nftsmc", duration_s=60.0, rrd=rrd), sc, "nftsmc",
+                         "realtime")
+        tm = summ["timing"]
+        lat, s2c = tm["lateness_ms"], tm["sensor_to_command_ms"]
+        tag = "recording on" if rec else "recording off"
+        print(f"realtime 60 s at 50 Hz, {tag}: lateness p50 {lat['p50']:.3f} p99 {lat['p99']:.3f} max "
+              f"{lat['max']:.3f} ms (targets p99 < 1, max < 5); overruns {tm['overruns']}; "
+              f"compute p99 {tm['compute_us']['p99']:.0f} us")
+        print(f"  sensor-to-command (vessel side): p50 {s2c['p50']:.3f} p99 {s2c['p99']:.3f} max {s2c['max']:.3f} ms "
+              f"(target p99 < 2)")
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ idempotent.
 from __future__ import annotations
 
 import errno
+import os
 import select
 import socket
 import time
@@ -136,6 +137,8 @@ class MavLink:
                 end = time.perf_counter() + min(spin_s, timeout_s)
                 while not ready and time.perf_counter() < end:
                     ready = bool(select.select([fd], [], [], 0.0)[0])
+                    if not ready:
+                        os.sched_yield()  # let background work (the recorder) have the core
             if not ready and not select.select([fd], [], [], timeout_s)[0]:
                 return out
         for _ in range(256):  # drain what is queued, bounded

@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import gc
 import math
+import os
 import signal
 import sys
 import time
@@ -47,11 +48,12 @@ from shiphil.config import ConfigError, load_scenario
 
 EXIT_USAGE = 2
 EXIT_FAILED = 1
-SPIN_S = 0.001  # lockstep: busy-wait this long for the answer before sleeping
+SPIN_S = float(os.environ.get("SHIPHIL_SPIN_S", "0.001"))  # lockstep: busy-wait for the answer before sleeping
 
 H_COLUMNS = (
     "stamp_us", "x", "y", "psi", "u", "v", "r", "tau_u", "tau_r",
     "w_u", "w_v", "w_r", "cmd_thrust", "cmd_steer", "watchdog",
+    "sens_x", "sens_y", "sens_psi", "sens_u", "sens_v", "sens_r",
 )  # fmt: skip
 
 
@@ -86,6 +88,8 @@ class Emulator:
             rm = scenario.vessel.propeller_rudder.rudder_max_rad
             self.steer_lim = (-rm, rm)
         self.rows: list[tuple] = []
+        self._sent = (math.nan,) * 6
+        self.recorder = None
         self.latency_ms: list[float] = []  # state sent -> its command received
         self.watchdog_events = 0
         self.commands_ok = 0
@@ -122,6 +126,7 @@ class Emulator:
             ax = (ship.u - prev_ship.u) / dt - ship.r * ship.v
             ay = (ship.v - prev_ship.v) / dt + ship.r * ship.u
         vs = self.sensors.measure(self.sensor_state, ship, (ax, ay), t_s, self.sensor_rng)
+        self._sent = (vs.x_m, vs.y_m, vs.psi_rad, vs.u_m_s, vs.v_m_s, vs.r_rad_s)
         mav = self.link.mav
         gnss_every = max(1, round(self.hil.ins_rate_hz / self.hil.gnss_rate_hz))
         frames = encode_state(mav, vs)
@@ -146,8 +151,24 @@ class Emulator:
     def _record(self, stamp_us, pst, info, cmd_n, watchdog) -> None:
         s = pst.ship
         self.rows.append(
-            (stamp_us, *s, info.tau_u_N, info.tau_r_Nm, info.w_u, info.w_v, info.w_r, *cmd_n, float(watchdog))
-        )
+            (stamp_us, *s, info.tau_u_N, info.tau_r_Nm, info.w_u, info.w_v, info.w_r, *cmd_n, float(watchdog),
+             *self._sent)
+        )  # fmt: skip
+
+    def _event(self, t: float, text: str, level: str = "INFO") -> None:
+        print(f"plant-emulator: {text} (t = {t:.2f} s)", file=sys.stderr, flush=True)
+        if self.recorder is not None:
+            self.recorder.event(t, f"vessel: {text}", level)
+
+    def record_to(self, recorder) -> None:
+        from shiphil import recording as rec
+
+        self.recorder = recorder
+        for ent, text in rec.scenario_texts(self.sc).items():
+            recorder.static_text(ent, text)
+        traj = self.sc.make_trajectory()
+        recorder.static_map(rec.reference_path(traj, self.sc.duration_s), self.sc.vessel.length_m, self.sc.vessel.beam_m)
+        recorder.attach(self.rows, 0, rec.columns_for(H_COLUMNS, rec.EMULATOR_MAP), pose=(1, 2, 3), time_scale=1e-6)
 
     # ---------------------------------------------------------------- loops
     def run(self, duration_s: float) -> None:
@@ -236,10 +257,10 @@ class Emulator:
             stale = t - last_cmd_t > hil.watchdog_s
             if stale and not watchdog and last_cmd_t > -math.inf:
                 self.watchdog_events += 1
-                print(f"plant-emulator: watchdog: no valid command for {hil.watchdog_s:g} s at t = {t:.2f} s; "
-                      "thrust zero, rudder amidships", file=sys.stderr, flush=True)
+                self._event(t, f"watchdog: no valid command for {hil.watchdog_s:g} s; thrust zero, rudder amidships",
+                            "WARN")
             if not stale and watchdog and last_cmd_t > -math.inf and k > 0:
-                print(f"plant-emulator: commands resumed at t = {t:.2f} s", file=sys.stderr, flush=True)
+                self._event(t, "commands resumed")
             watchdog = stale
             applied = (0.0, 0.0) if watchdog else cmd_n
             if t - last_hb >= 1.0:
@@ -282,6 +303,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sensors", choices=["none", "rtk-ins", "standalone-gnss"])
     p.add_argument("--profile", choices=["hil", "ardupilot"], help="command profile")
     p.add_argument("--history", metavar="PATH.npz", help="write the ground truth per step here")
+    p.add_argument("--rrd", metavar="PATH.rrd", help="record to this Rerun file")
+    p.add_argument("--viewer", metavar="URL", help="stream the recording to a Rerun viewer (gRPC URL)")
+    p.add_argument("--recording-id", help="Rerun recording id (shared with the autopilot)")
     return p
 
 
@@ -302,6 +326,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"plant-emulator: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     emu = Emulator(sc, link, args.mode)
+    recorder = None
+    if args.rrd or args.viewer:
+        from shiphil.recording import Recorder, new_recording_id
+
+        recorder = Recorder(args.recording_id or new_recording_id(), path=args.rrd, connect_url=args.viewer)
+        emu.record_to(recorder)
     rc = 0
     try:
         emu.run(sc.duration_s)
@@ -312,6 +342,8 @@ def main(argv: list[str] | None = None) -> int:
         rc = EXIT_FAILED
     finally:
         link.close()
+        if recorder is not None:
+            recorder.close()  # every row up to the stop, and the footer
         if args.history:
             np.savez(
                 args.history,

@@ -61,8 +61,15 @@ def run_bridge(
     timeout_s: float | None = None,
     extra_env: dict | None = None,
     state_filter: str | None = None,
+    rrd: str | Path | None = None,
+    viewer: str | None = None,
 ) -> dict:
-    """Run both processes; return {"autopilot": npz dict, "emulator": npz dict, "wall_s"}."""
+    """Run both processes; return {"autopilot": npz dict, "emulator": npz dict, "wall_s", ...}.
+
+    With ``rrd``, both record with one recording id to their own .rrd, merged
+    into ``rrd`` when they have stopped, whatever the reason; with ``viewer``,
+    both stream to that Rerun viewer instead.
+    """
     port = free_udp_port()
     duration = duration_s or scenario.duration_s
     tmp = Path(tempfile.mkdtemp(prefix="shiphil-"))
@@ -78,6 +85,19 @@ def run_bridge(
         emu_cmd += ["--sensors", sensors]
     if state_filter:
         ap_cmd += ["--filter", state_filter]
+    parts = []
+    if rrd is not None or viewer is not None:
+        from shiphil.recording import new_recording_id
+
+        rid = new_recording_id()
+        for cmd, name in ((ap_cmd, "autopilot"), (emu_cmd, "emulator")):
+            cmd += ["--recording-id", rid]
+            if viewer is not None:
+                cmd += ["--viewer", viewer]
+            else:
+                part = tmp / f"{name}.rrd"
+                parts.append(part)
+                cmd += ["--rrd", str(part)]
     env = dict(os.environ, PYTHONUNBUFFERED="1", **(extra_env or {}))
     procs: list[subprocess.Popen] = []
     limit = timeout_s if timeout_s is not None else (
@@ -107,6 +127,17 @@ def run_bridge(
             if p.poll() is None:
                 p.kill()
                 p.wait()
+        if parts:  # merged even when the run failed or was stopped: the evidence
+            from shiphil.recording import merge, wait_complete
+
+            # a child killed hard leaves its recorder finishing the part: wait for it
+            wait_complete(parts)
+            present = [pt for pt in parts if pt.exists()]
+            if present:
+                merge(present, rrd)
+            for pt in parts:
+                pt.unlink(missing_ok=True)
+                Path(str(pt) + ".done").unlink(missing_ok=True)
     errs = {name: p.stderr.read() for name, p in zip(("autopilot", "plant-emulator"), procs)}
     for name, p in zip(("autopilot", "plant-emulator"), procs):
         if p.returncode != 0:
@@ -118,6 +149,7 @@ def run_bridge(
            "command_profile": profile or scenario.hil.command_profile,
            "sensors": sensors or scenario.hil.sensors,
            "state_filter": state_filter or scenario.hil.state_filter}  # fmt: skip
+    out["rrd"] = str(rrd) if rrd is not None else None
     for f in (ap_hist, emu_hist):
         f.unlink(missing_ok=True)
     tmp.rmdir()

@@ -44,6 +44,17 @@ def _summary(hist, scenario) -> dict:
     }
 
 
+def _rrd_path(args, scenario, kind: str) -> str | None:
+    """--rrd PATH, or a default under runs/; None when streaming to a viewer
+    or with --no-record."""
+    if args.viewer or args.no_record:
+        return None
+    if args.rrd:
+        return args.rrd
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return str(Path("runs") / f"{scenario.name}-{kind}-{args.mode}-{stamp}.rrd")
+
+
 def _cmd_run(args) -> int:
     from shiphil.config import load_scenario
     from shiphil.metrics import format_metrics_table
@@ -56,15 +67,19 @@ def _cmd_run(args) -> int:
     rows, summaries = [], []
     for kind in controllers:
         t0 = time.perf_counter()
+        rrd = _rrd_path(args, scenario, kind)
         if args.mode == "offline":
-            hist = run_offline(scenario, kind)
+            hist = run_offline(scenario, kind, rrd=rrd, viewer=args.viewer)
             summ = _summary(hist, scenario)
         else:
             from shiphil.bridge import run_bridge, summarise
 
             run = run_bridge(args.scenario, scenario, args.mode, kind, args.profile, args.sensors, args.duration,
-                             state_filter=args.filter)
+                             state_filter=args.filter, rrd=rrd, viewer=args.viewer)
             summ = summarise(run, scenario, kind, args.mode)
+        if rrd is not None:
+            summ["recording"] = str(rrd)
+            print(f"recording: {rrd}")
         summ["wall_time_s"] = time.perf_counter() - t0
         summaries.append(summ)
         rows.append((kind.upper(), summ["metrics"]))
@@ -90,9 +105,33 @@ def _cmd_paper(args) -> int:
     from shiphil.paper import make_paper
 
     out = Path(args.out)
-    results = make_paper(out, actuators=args.actuators)
+    results = make_paper(out, actuators=args.actuators, runs_dir=args.runs)
     print((out / "results.md").read_text())
     print(f"figures and tables written to {out}/ ({len(results)} scenarios)")
+    return 0
+
+
+def _cmd_inspect(args) -> int:
+    from shiphil.inspect import inspect_text, metrics_from_recording
+
+    print(inspect_text(args.rrd, args.band))
+    if args.json:
+        Path(args.json).write_text(json.dumps(metrics_from_recording(args.rrd, args.band), indent=2) + "\n")
+    return 0
+
+
+def _cmd_compare(args) -> int:
+    from shiphil.inspect import compare_text
+
+    print(compare_text(args.rrd, args.band))
+    return 0
+
+
+def _cmd_report(args) -> int:
+    from shiphil.inspect import report
+
+    for p in report(args.rrd, args.out):
+        print(p)
     return 0
 
 
@@ -136,12 +175,32 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--duration", type=float, metavar="S", help="override duration_s")
     r.add_argument("--actuators", choices=["ideal", "propeller_rudder"])
     r.add_argument("--summary", metavar="PATH.json", help="write the summary JSON here")
+    r.add_argument("--rrd", metavar="PATH.rrd", help="Rerun recording (default runs/SCENARIO-CONTROLLER-MODE-TIME.rrd)")
+    r.add_argument("--viewer", metavar="URL", help="stream to a running Rerun viewer (e.g. rerun+http://127.0.0.1:9876/proxy)")
+    r.add_argument("--no-record", action="store_true", help="do not record")
     r.set_defaults(func=_cmd_run)
 
     pp = sub.add_parser("paper", help="reproduce the paper's comparison (figures and table)")
     pp.add_argument("--out", default="docs/paper", help="output directory")
     pp.add_argument("--actuators", choices=["ideal", "propeller_rudder"])
+    pp.add_argument("--runs", default="runs/paper", help="where the recordings of the runs go")
     pp.set_defaults(func=_cmd_paper)
+
+    i = sub.add_parser("inspect", help="a recording's summary: the metrics computed from the .rrd")
+    i.add_argument("rrd", help="RUN.rrd")
+    i.add_argument("--band", type=float, default=1.0, metavar="M", help="convergence band (m)")
+    i.add_argument("--json", metavar="PATH", help="also write the metrics as JSON")
+    i.set_defaults(func=_cmd_inspect)
+
+    c = sub.add_parser("compare", help="runs side by side")
+    c.add_argument("rrd", nargs="+", help="A.rrd B.rrd ...")
+    c.add_argument("--band", type=float, default=1.0, metavar="M")
+    c.set_defaults(func=_cmd_compare)
+
+    rp = sub.add_parser("report", help="paper-style PNG figures from recordings")
+    rp.add_argument("rrd", nargs="+", help="RUN.rrd [MORE.rrd ...]")
+    rp.add_argument("--out", required=True, metavar="DIR")
+    rp.set_defaults(func=_cmd_report)
 
     d = sub.add_parser("demo", help="the straight line, both controllers, lockstep over MAVLink")
     d.set_defaults(func=_cmd_demo)
@@ -161,6 +220,13 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"shiphil: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except ValueError as exc:  # RecordingError and other bad input: one line
+        from shiphil.inspect import RecordingError
+
+        if isinstance(exc, RecordingError):
+            print(f"shiphil: error: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+        raise
     except KeyboardInterrupt:
         print("shiphil: interrupted", file=sys.stderr)
         return 130

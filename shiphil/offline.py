@@ -63,8 +63,19 @@ class RunHistory:
         )
 
 
-def run_offline(scenario, controller: str | None = None, duration_s: float | None = None) -> RunHistory:
-    """Simulate ``scenario`` with the named controller (default: the scenario's)."""
+def run_offline(
+    scenario,
+    controller: str | None = None,
+    duration_s: float | None = None,
+    rrd: str | None = None,
+    recording_id: str | None = None,
+    viewer: str | None = None,
+) -> RunHistory:
+    """Simulate ``scenario`` with the named controller (default: the scenario's).
+
+    With ``rrd`` (a path) or ``viewer`` (a Rerun gRPC URL) the run is recorded
+    with the same entities as the bridge's processes (shiphil.recording).
+    """
     kind = controller or scenario.controller.kind
     ctrl = make_controller(kind, scenario.controller, scenario.vessel)
     plant = Plant.from_scenario(scenario)
@@ -78,6 +89,30 @@ def run_offline(scenario, controller: str | None = None, duration_s: float | Non
     cstate = ctrl.initial_state()
     rows = []
     append = rows.append
+    recorder = None
+    if rrd is not None or viewer is not None:
+        from shiphil import recording as rec
+
+        recorder = rec.Recorder(recording_id or rec.new_recording_id(), path=rrd, connect_url=viewer)
+        for ent, text in rec.scenario_texts(scenario).items():
+            recorder.static_text(ent, text)
+        recorder.static_map(
+            rec.reference_path(traj, n_steps * Ts), scenario.vessel.length_m, scenario.vessel.beam_m
+        )
+        recorder.attach(rows, 0, rec.columns_for(COLUMNS, rec.OFFLINE_MAP), pose=(1, 2, 3))
+        recorder.event(0.0, f"offline run: {scenario.name}, {kind}")
+    try:
+        _loop(plant, ctrl, traj, alloc, rng, Ts, n_steps, pst, cstate, append)
+    finally:
+        if recorder is not None:
+            recorder.close()
+    arr = np.array(rows, dtype=np.float64).reshape(-1, len(COLUMNS))
+    hist = RunHistory(scenario.name, kind, "offline", scenario.control_rate_hz)
+    hist.data = {name: arr[:, i].copy() for i, name in enumerate(COLUMNS)}
+    return hist
+
+
+def _loop(plant, ctrl, traj, alloc, rng, Ts, n_steps, pst, cstate, append) -> None:
     for k in range(n_steps):
         t = k * Ts
         state = pst.ship
@@ -106,8 +141,3 @@ def run_offline(scenario, controller: str | None = None, duration_s: float | Non
         ))  # fmt: skip
         if not all(math.isfinite(x) for x in pst.ship):
             raise FloatingPointError(f"plant state became non-finite at t = {t:.2f} s")
-
-    arr = np.array(rows, dtype=np.float64).reshape(-1, len(COLUMNS))
-    hist = RunHistory(scenario.name, kind, "offline", scenario.control_rate_hz)
-    hist.data = {name: arr[:, i].copy() for i, name in enumerate(COLUMNS)}
-    return hist

@@ -356,8 +356,12 @@ def make_paper(
     controllers: Iterable[str] = ("nftsmc", "smc"),
     actuators: str | None = None,
     duration_s: float | None = None,
+    runs_dir: str | Path | None = None,
 ) -> dict:
     """Run every scenario with every controller offline; figures and tables.
+
+    Runs are recorded to ``runs_dir`` (default ``out_dir/runs``, not committed)
+    and the figures are drawn from the recordings.
 
     Writes the figures of :func:`plot_comparison` per scenario (stem = the
     scenario name), ``results.md`` (a metrics table per scenario, the config
@@ -375,9 +379,17 @@ def make_paper(
     for spath in scenarios:
         path = _resolve(spath)
         scenario = load_scenario(path, actuators=actuators, duration_s=duration_s)
+        # each run is recorded, and the figures and tables are drawn from the
+        # recordings (what `shiphil report` does), so they show what a user
+        # inspecting the .rrd files would see
+        from shiphil.inspect import history_from_recording
+
+        rec_dir = Path(runs_dir) if runs_dir is not None else out_dir / "runs"
         runs: dict[str, RunHistory] = {}
         for ctrl in controllers:
-            runs[_label(ctrl)] = run_offline(scenario, ctrl)
+            rrd = rec_dir / f"{scenario.name}-{ctrl}.rrd"
+            run_offline(scenario, ctrl, rrd=str(rrd))
+            runs[_label(ctrl)] = history_from_recording(rrd)
         metrics = {ctrl: runs[_label(ctrl)].metrics() for ctrl in controllers}
         results[scenario.name] = metrics
         head = scenario.description.split(";")[0].strip()

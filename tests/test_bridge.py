@@ -112,7 +112,7 @@ def test_unknown_profile_controller_or_mode(bad):
 def test_sigterm_stops_both_children_no_orphans():
     p = subprocess.Popen(
         [sys.executable, "-m", "shiphil.cli", "run", str(scenario_path("paper_line")), "--mode", "realtime",
-         "--duration", "60"],
+         "--duration", "60", "--no-record"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
     )
     time.sleep(4.0)
@@ -130,7 +130,7 @@ def test_dead_child_fails_the_run_with_its_message():
 
     p = subprocess.Popen(
         [sys.executable, "-m", "shiphil.cli", "run", str(scenario_path("paper_line")), "--mode", "realtime",
-         "--duration", "60"],
+         "--duration", "60", "--no-record"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
     )
     time.sleep(4.0)

@@ -48,6 +48,8 @@ class StubLink:
         self.mav = new_mav(system_id, component_id)
         self.connection = parse_connection("udpin:127.0.0.1:14550")
         self.sent: list[bytes] = []
+        self.rx_frames = self.bad_frames = 0  # the counters MavLink keeps
+        self.wanted = None
 
     def send(self, frame: bytes) -> None:
         self.sent.append(bytes(frame))

@@ -59,7 +59,7 @@ def test_run_cli_writes_summary(tmp_path):
     out = tmp_path / "s.json"
     p = subprocess.run(
         [sys.executable, "-m", "shiphil.cli", "run", str(scenario_path("paper_line")), "--mode", "offline",
-         "--controller", "smc", "--duration", "40", "--summary", str(out)],
+         "--controller", "smc", "--duration", "40", "--summary", str(out), "--rrd", str(tmp_path / "r.rrd")],
         capture_output=True, text=True, timeout=120,
     )
     assert p.returncode == 0, p.stderr

@@ -1,0 +1,346 @@
+"""Read shiphil runs back from their Rerun recordings (.rrd).
+
+:func:`load_series` gives every scalar entity as (sim_time_s, values);
+:func:`history_from_recording` rebuilds a :class:`~shiphil.offline.RunHistory`
+on the control steps (the samples of ``/reference/x_d``), joining the truth,
+the reference, the controller's internals and the applied forces on
+``sim_time`` exactly, so :func:`metrics_from_recording` gives the run's own
+metrics. :func:`inspect_text`, :func:`compare_text` and :func:`report` are the
+summaries and paper-style figures built on it.
+
+Works for offline recordings and for the merged recordings of bridge runs
+(``shiphil run ... --rrd``): the same entities, the truth from the emulator,
+the reference and commands from the autopilot.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import warnings
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+os.environ.setdefault("RERUN_ANALYTICS", "0")
+
+from shiphil.offline import COLUMNS, RunHistory  # noqa: E402
+
+__all__ = [
+    "RecordingError",
+    "load_series",
+    "load_static_texts",
+    "history_from_recording",
+    "metrics_from_recording",
+    "inspect_text",
+    "compare_text",
+    "report",
+]
+
+SCALAR_COL = "Scalars:scalars"
+TEXT_COL = "TextDocument:text"
+TIME_COL = "sim_time"
+BASE_ENTITY = "/reference/x_d"
+
+# history column -> entity (the truth and the applied forces; the autopilot's
+# view of the state, /estimate/*, is not the vessel's position)
+ENTITY_OF = {
+    "t": "/control/mission_time",
+    **{k: f"/truth/{k}" for k in ("x", "y", "psi", "u", "v", "r")},
+    "x_d": "/reference/x_d", "y_d": "/reference/y_d", "dx_d": "/reference/dx_d", "dy_d": "/reference/dy_d",
+    "x_e": "/errors/x_e", "y_e": "/errors/y_e", "u_e": "/errors/u_e", "v_e": "/errors/v_e",
+    "alpha_u": "/control/virtual/alpha_u", "alpha_v": "/control/virtual/alpha_v",
+    "s1": "/control/surge/s1", "s2": "/control/yaw/s2",
+    "branch_u": "/control/surge/branch", "branch_v": "/control/yaw/branch",
+    "guard": "/control/yaw/guard", "F": "/control/yaw/F",
+    "tau_u_cmd": "/control/command/tau_u", "tau_r_cmd": "/control/command/tau_r",
+    "thrust_cmd": "/actuators/demand/thrust", "steer_cmd": "/actuators/demand/steer",
+    "tau_u": "/actuators/tau_u", "tau_r": "/actuators/tau_r",
+    "saturated": "/control/saturated",
+    "w_u": "/truth/disturbance/w_u", "w_v": "/truth/disturbance/w_v", "w_r": "/truth/disturbance/w_r",
+}  # fmt: skip
+
+
+class RecordingError(ValueError):
+    """A recording that is missing, unreadable, empty or not a shiphil run."""
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+def _chunks(path: str | Path) -> list:
+    p = Path(path)
+    if not p.exists():
+        raise RecordingError(f"{p}: file not found")
+    if not p.is_file():
+        raise RecordingError(f"{p}: not a file")
+    try:
+        import rerun.chunk as rc
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "no footer/manifest" on legacy/unclosed files
+            return list(rc.RrdReader(str(p)).stream().to_chunks())
+    except RecordingError:
+        raise
+    except Exception as e:  # noqa: BLE001 - rerun raises RuntimeError/ValueError/OSError
+        msg = _one_line(e)
+        msg = msg.replace(f"Failed to read RRD file at {p}: ", "")
+        raise RecordingError(f"{p}: not a readable Rerun recording: {msg}") from None
+
+
+def _scalar_values(col) -> np.ndarray:
+    """A list<double> column with one value per row -> float64 (NaN where empty)."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    if isinstance(col, pa.ChunkedArray):
+        col = col.combine_chunks()
+    if not pa.types.is_list(col.type) and not pa.types.is_large_list(col.type) \
+            and not pa.types.is_fixed_size_list(col.type):
+        return np.asarray(col.to_numpy(zero_copy_only=False), dtype=np.float64)
+    lengths = pc.fill_null(pc.list_value_length(col), 0).to_numpy(zero_copy_only=False)
+    if len(col) and np.all(lengths == 1) and col.null_count == 0:
+        return np.asarray(pc.list_flatten(col).to_numpy(zero_copy_only=False), dtype=np.float64)
+    out = np.full(len(col), np.nan)
+    for i, v in enumerate(col.to_pylist()):
+        if v:
+            out[i] = np.nan if v[0] is None else float(v[0])
+    return out
+
+
+def _time_ns(col) -> np.ndarray:
+    import pyarrow as pa
+
+    if isinstance(col, pa.ChunkedArray):
+        col = col.combine_chunks()
+    if pa.types.is_duration(col.type) or pa.types.is_timestamp(col.type):
+        col = col.cast(pa.int64())
+    return np.asarray(col.to_numpy(zero_copy_only=False), dtype=np.int64)
+
+
+def _read(path: str | Path) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], dict[str, str], list[str]]:
+    """(entity -> (sim_time_ns sorted, values), static texts, event texts)."""
+    parts: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
+    texts: dict[str, str] = {}
+    events: list[tuple[int, str]] = []
+    for ch in _chunks(path):
+        ent = str(ch.entity_path)
+        try:
+            b = ch.to_record_batch()
+        except Exception:  # noqa: BLE001 - a chunk we cannot decode is not ours
+            continue
+        names = b.schema.names
+        if ch.is_static:
+            if TEXT_COL in names:
+                vals = [v for v in b.column(TEXT_COL).to_pylist() if v is not None]
+                if vals:
+                    v = vals[-1]
+                    texts[ent] = v[-1] if isinstance(v, list) else str(v)
+            continue
+        if TIME_COL not in names:
+            continue
+        if SCALAR_COL in names:
+            t = _time_ns(b.column(TIME_COL))
+            v = _scalar_values(b.column(SCALAR_COL))
+            parts.setdefault(ent, []).append((t, v))
+        elif "TextLog:text" in names:
+            t = _time_ns(b.column(TIME_COL))
+            for ti, v in zip(t, b.column("TextLog:text").to_pylist()):
+                if v is not None:
+                    events.append((int(ti), v[-1] if isinstance(v, list) else str(v)))
+    series = {}
+    for ent, ps in parts.items():
+        t = np.concatenate([p[0] for p in ps])
+        v = np.concatenate([p[1] for p in ps])
+        order = np.argsort(t, kind="stable")  # duplicates kept, in file order
+        series[ent] = (t[order], v[order])
+    events.sort(key=lambda e: e[0])
+    return series, texts, [e[1] for e in events]
+
+
+def load_series(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Every scalar entity: path -> (sim_time_s sorted, values), float64.
+
+    Chunks are concatenated and sorted by time (stable); a sim_time logged
+    twice for one entity appears twice.
+    """
+    series, _, _ = _read(path)
+    return {e: (t.astype(np.float64) / 1e9, v) for e, (t, v) in series.items()}
+
+
+def load_static_texts(path: str | Path) -> dict[str, str]:
+    """Static TextDocuments: entity path -> text."""
+    return _read(path)[1]
+
+
+def _lookup(base_ns: np.ndarray, series: tuple[np.ndarray, np.ndarray] | None) -> tuple[np.ndarray, np.ndarray]:
+    """Values of ``series`` at exactly the times ``base_ns`` (sorted), NaN where
+    it has none; and the mask of matches. A time repeated in both is paired in
+    order (k-th with k-th); one sample serves every repeat in ``base_ns``."""
+    n = len(base_ns)
+    out = np.full(n, np.nan)
+    if series is None or len(series[0]) == 0:
+        return out, np.zeros(n, bool)
+    t, v = series
+    if len(t) == n and np.array_equal(t, base_ns):
+        return v.astype(np.float64, copy=True), np.ones(n, bool)
+    i = np.searchsorted(t, base_ns, side="left")
+    first = np.searchsorted(base_ns, base_ns, side="left")
+    j = i + (np.arange(n) - first)  # rank within a run of equal times
+    jc = np.minimum(j, len(t) - 1)
+    use_j = (j < len(t)) & (t[jc] == base_ns)
+    k = np.where(use_j, jc, np.minimum(i, len(t) - 1))
+    ok = t[k] == base_ns
+    out[ok] = v[k[ok]]
+    return out, ok
+
+
+def _meta(path: Path, texts: dict[str, str], events: list[str]) -> tuple[str, str, str]:
+    scenario = controller = mode = None
+    for key in ("/static/scenario", "/static/autopilot_scenario"):
+        m = re.match(r"#\s*Scenario\s+(\S+)", texts.get(key, ""))
+        if m:
+            scenario = m.group(1)
+            break
+    for ev in events:
+        m = re.match(r"offline run: (.+), (\S+)\s*$", ev)
+        if m:
+            scenario = scenario or m.group(1)
+            controller, mode = m.group(2), "offline"
+            break
+        m = re.match(r"mode: CONTROL \(([^)]+)\)", ev)
+        if m and controller is None:
+            controller = m.group(1).lower()
+    for key in ("/static/autopilot_controller", "/static/controller"):
+        if controller is not None:
+            break
+        m = re.search(r"```json\s*(.*?)```", texts.get(key, ""), re.S)
+        if m:
+            try:
+                controller = str(json.loads(m.group(1))["kind"])
+            except (ValueError, KeyError, TypeError):
+                pass
+    if mode is None:
+        if "/static/autopilot_scenario" in texts:
+            mode = "bridge"
+        elif "/static/scenario" in texts:
+            mode = "offline"
+    return scenario or path.stem, controller or path.stem, mode or "unknown"
+
+
+def history_from_recording(path: str | Path) -> RunHistory:
+    """Rebuild a :class:`RunHistory` on the control steps of a recording.
+
+    Rows are the samples of ``/reference/x_d`` (one per control step); the
+    other columns are joined on sim_time exactly; rows without truth are
+    dropped; columns the recording lacks are NaN.
+    """
+    p = Path(path)
+    series, texts, events = _read(p)
+    if "/truth/x" not in series or len(series["/truth/x"][0]) == 0:
+        raise RecordingError(f"{p}: no /truth/x samples (not a shiphil run?)")
+    if BASE_ENTITY not in series or len(series[BASE_ENTITY][0]) == 0:
+        raise RecordingError(f"{p}: no {BASE_ENTITY} samples (no control steps recorded)")
+    base = series[BASE_ENTITY][0]
+    data: dict[str, np.ndarray] = {}
+    for name in COLUMNS:
+        ent = ENTITY_OF.get(name)
+        if ent == BASE_ENTITY:
+            data[name] = series[ent][1].astype(np.float64, copy=True)
+        else:
+            data[name], _ = _lookup(base, series.get(ent) if ent else None)
+    keep = np.ones(len(base), bool)
+    for k in ("x", "y"):
+        keep &= _lookup(base, series.get(f"/truth/{k}"))[1]
+    if "/control/mission_time" not in series:
+        data["t"] = base.astype(np.float64) / 1e9
+    keep &= ~np.isnan(data["t"])
+    if not keep.any():
+        raise RecordingError(f"{p}: no control step has a /truth sample at its sim_time")
+    data = {k: v[keep] for k, v in data.items()}
+    scenario, controller, mode = _meta(p, texts, events)
+    dt = np.diff(data["t"])
+    dt = dt[dt > 0]
+    rate = float(1.0 / np.median(dt)) if len(dt) else float("nan")
+    hist = RunHistory(scenario, controller, mode, rate)
+    hist.data = data
+    return hist
+
+
+def metrics_from_recording(path: str | Path, band_m: float = 1.0) -> dict:
+    """The run's tracking metrics, computed from its recording."""
+    h = history_from_recording(path)
+    if len(h["t"]) < 2:
+        raise RecordingError(f"{Path(path)}: fewer than 2 control steps recorded")
+    return h.metrics(band_m)
+
+
+def _summary_lines(label: str, path: Path, h: RunHistory) -> list[str]:
+    return [
+        f"{label} ({path})",
+        f"  scenario   {h.scenario}",
+        f"  controller {h.controller}",
+        f"  mode       {h.mode}",
+        f"  duration   {h.duration_s:.2f} s",
+        f"  control    {len(h['t'])} steps at {h.control_rate_hz:.4g} Hz",
+    ]
+
+
+def inspect_text(path: str | Path, band_m: float = 1.0) -> str:
+    """A summary of one recording: what ran, for how long, and its metrics."""
+    from shiphil.metrics import format_metrics_table
+
+    p = Path(path)
+    h = history_from_recording(p)
+    lines = _summary_lines(p.stem, p, h)
+    return "\n".join(lines) + "\n\n" + format_metrics_table([(p.stem, h.metrics(band_m))])
+
+
+def _labels(paths: Sequence[Path]) -> list[str]:
+    """File stems, made unique (parent dir prefixed) where two are the same."""
+    stems = [p.stem for p in paths]
+    out = []
+    for p, s in zip(paths, stems):
+        if stems.count(s) > 1:
+            s = f"{p.parent.name}/{s}"
+        while s in out:
+            s += "'"
+        out.append(s)
+    return out
+
+
+def compare_text(paths: Iterable[str | Path], band_m: float = 1.0) -> str:
+    """The metrics table with one column per recording (label = file stem)."""
+    from shiphil.metrics import format_metrics_table
+
+    ps = [Path(p) for p in paths]
+    if not ps:
+        raise ValueError("compare_text needs at least one recording")
+    labels = _labels(ps)
+    hists = [history_from_recording(p) for p in ps]
+    lines = []
+    for lab, p, h in zip(labels, ps, hists):
+        lines.append(f"{lab}: {h.scenario}, {h.controller}, {h.mode}, {h.duration_s:.2f} s, {len(h['t'])} steps ({p})")
+    table = format_metrics_table([(lab, h.metrics(band_m)) for lab, h in zip(labels, hists)])
+    return "\n".join(lines) + "\n\n" + table
+
+
+def report(paths: Iterable[str | Path], out_dir: str | Path, title: str | None = None,
+           stem: str | None = None) -> list[Path]:
+    """Paper-style comparison figures (shiphil.paper.plot_comparison) of the
+    recordings, one line per recording (label = file stem); returns the PNGs."""
+    from shiphil.paper import plot_comparison
+
+    ps = [Path(p) for p in paths]
+    if not ps:
+        raise ValueError("report needs at least one recording")
+    runs = {lab: history_from_recording(p) for lab, p in zip(_labels(ps), ps)}
+    scen = sorted({h.scenario for h in runs.values()})
+    if title is None:
+        title = ", ".join(scen)
+    if stem is None:
+        stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", scen[0] if len(scen) == 1 else "compare")
+    return plot_comparison(runs, title, Path(out_dir), stem)

@@ -1,0 +1,437 @@
+"""Rerun recordings of runs: buffered, batched, readable later.
+
+One recording per run: the same ``recording_id`` in every process, one .rrd
+per process (never two processes on one file), merged by ``rerun rrd merge``
+when ``shiphil run`` ends. The control loop never calls ``rr.log`` per
+signal: it appends one row per step to an in-memory buffer (:meth:`Recorder.row`);
+a writer thread drains the buffer every ``flush_s`` with ``send_columns``
+(about 0.1 us per sample instead of 30-40 us per ``rr.log``, link-notes).
+
+Timelines: ``sim_time`` (a duration, s: the vessel's state stamp) and
+``wall_time`` (a timestamp). Entities (scalars unless noted)::
+
+    /truth/{x,y,psi,u,v,r}            ground truth (emulator, offline)
+    /truth/disturbance/{w_u,w_v,w_r}  environmental loads
+    /actuators/{tau_u,tau_r}          force and moment actually applied
+    /actuators/demand/{thrust,steer}  actuator demand received (-1..1 or SI)
+    /actuators/watchdog               1 while the vessel's watchdog holds neutral
+    /sensors/{x,y,psi,u,v,r}          sensor outputs as sent (with their noise)
+    /estimate/{x,y,psi,u,v,r}         the autopilot's state (after its filter)
+    /reference/{x_d,y_d,dx_d,dy_d}    reference and its velocity
+    /errors/{x_e,y_e,u_e,v_e}         position and velocity errors
+    /control/mission_time             the controller's time (s)
+    /control/virtual/{alpha_u,alpha_v}
+    /control/surge/{s1,branch}        surface and switch branch (0 power, 1 k1/k2)
+    /control/yaw/{s2,branch,guard,F}
+    /control/command/{tau_u,tau_r}    the controller's saturated output
+    /control/sent/{thrust,steer}      the command as sent (normalised)
+    /control/saturated, /control/failsafe
+    /timing/{lateness_ms,compute_us}
+    /link/{rx_frames,bad_frames,tx_commands}
+    /log/events                       TextLog: mode changes, failsafe, alarms
+    /map/reference                    LineStrips2D (static): the reference path
+    /map/track                        Points2D per step: the ship's position
+    /map/ship                         Transform3D per step; /map/ship/hull LineStrips2D (static)
+    /static/*                         TextDocument (static): vessel, gains, scenario, versions
+
+Rerun's analytics are off unless the user turns them on (``RERUN_ANALYTICS``).
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+import uuid
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+os.environ.setdefault("RERUN_ANALYTICS", "0")
+
+# rerun is imported only where it is used (the recorder process, readers):
+# the control processes never load it.
+
+APP_ID = "shiphil"
+BATCH_S = 1.0  # the recorder process writes what it received at most this often
+
+
+def new_recording_id() -> str:
+    return str(uuid.uuid4())
+
+
+def hull_outline(length_m: float, beam_m: float) -> np.ndarray:
+    """A ship-shaped outline in the body frame (x forward, y starboard), m."""
+    L, B = length_m, beam_m
+    return np.array(
+        [[0.5 * L, 0.0], [0.3 * L, 0.5 * B], [-0.5 * L, 0.5 * B], [-0.5 * L, -0.5 * B], [0.3 * L, -0.5 * B], [0.5 * L, 0.0]]
+    )
+
+
+def blueprint():
+    """The map beside time series mirroring the paper's figures, and a panel for
+    timing and link health."""
+    import rerun.blueprint as rrb
+
+    def ts(name: str, *paths: str):
+        return rrb.TimeSeriesView(name=name, origin="/", contents=list(paths))
+
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial2DView(name="map", origin="/map"),
+            rrb.Vertical(
+                ts("position vs reference", "/truth/x", "/truth/y", "/reference/x_d", "/reference/y_d"),
+                ts("yaw", "/truth/psi", "/estimate/psi"),
+                ts("position errors", "/errors/x_e", "/errors/y_e"),
+                ts("velocity errors", "/errors/u_e", "/errors/v_e"),
+            ),
+            rrb.Vertical(
+                ts("surge force", "/actuators/tau_u", "/control/command/tau_u"),
+                ts("yaw moment", "/actuators/tau_r", "/control/command/tau_r"),
+                ts("surfaces", "/control/surge/s1", "/control/yaw/s2"),
+                ts("timing and link", "/timing/**", "/link/**", "/control/failsafe", "/actuators/watchdog"),
+                rrb.TextLogView(name="events", origin="/log"),
+            ),
+            column_shares=[2, 3, 3],
+        ),
+        collapse_panels=True,
+    )
+
+
+class Recorder:
+    """A Rerun recording fed from a control loop without disturbing it.
+
+    The loop keeps doing what it already does: append one tuple per step to a
+    list. :meth:`attach` names that list, the index of its sim-time column and
+    which columns go to which entity. A daemon thread takes the rows added
+    since its last pass every ``flush_s``, turns them into one float64 array
+    and hands it over a pipe to a recorder *process* (spawned), which does all
+    of Rerun's work (``send_columns`` per entity, the file sink, the footer):
+    the control process pays one array conversion per flush, never Rerun's
+    per-call cost or its GIL hold (link-notes: a CPU-bound thread in the
+    control process makes every cycle late).
+
+    :meth:`close` sends what is left and waits for the footer. If the control
+    process dies without closing (SIGKILL), the recorder sees the pipe close,
+    writes what it received and its footer: the recording is complete up to
+    the last flush. The recorder ignores SIGINT/SIGTERM for that reason.
+    """
+
+    def __init__(
+        self,
+        recording_id: str,
+        path: str | Path | None = None,
+        connect_url: str | None = None,
+        flush_s: float = 0.5,
+        application_id: str = APP_ID,
+        with_blueprint: bool = True,
+    ) -> None:
+        import multiprocessing as mp
+
+        if path is None and connect_url is None:
+            raise ValueError("Recorder: a path or a connect URL is needed")
+        if path is not None:
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
+        self.path = Path(path) if path is not None else None
+        ctx = mp.get_context("spawn")
+        self._conn, child = ctx.Pipe(duplex=True)
+        self._proc = ctx.Process(
+            target=_recorder_main,
+            args=(child, application_id, recording_id, str(path) if path else None, connect_url, with_blueprint),
+            daemon=False,
+            name="shiphil-recorder",
+        )
+        self._proc.start()
+        child.close()
+        # wait until the recorder has imported rerun and opened its sink, so its
+        # start-up does not run beside the control loop
+        if not self._conn.poll(60.0) or self._conn.recv() != "ready":
+            raise RuntimeError("the Rerun recorder process did not start")
+        self._sources: list[dict] = []
+        self._events: list[tuple[float, str, str]] = []
+        self._ev_done = 0
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._flush_s = flush_s
+        self.samples_written = 0
+        self._closed = False
+        self._thread = threading.Thread(target=self._writer, name="rerun-feeder", daemon=True)
+        self._thread.start()
+
+    def _put(self, msg) -> None:
+        try:
+            self._conn.send(msg)
+        except (BrokenPipeError, OSError):
+            pass  # the recorder is gone; the run goes on
+
+    def attach(
+        self,
+        rows: list,
+        time_index: int,
+        columns: Sequence[tuple[int, str]],
+        pose: tuple[int, int, int] | None = None,
+        skip_nan: bool = True,
+        time_scale: float = 1.0,
+    ) -> None:
+        """Record ``rows`` (a list the loop appends tuples to): ``columns`` are
+        (index in the tuple, entity path); ``pose`` the (x, y, psi) indices for
+        the map. NaN values (no estimate in failsafe) are left out."""
+        with self._lock:
+            i = len(self._sources)
+            self._sources.append({"rows": rows, "done": 0})
+            self._put(("attach", i, time_index, list(columns), pose, skip_nan, time_scale))
+
+    def event(self, sim_time_s: float, text: str, level: str = "INFO") -> None:
+        """A text log entry (mode changes, failsafe, alarms): rare."""
+        self._events.append((sim_time_s, text, level))
+
+    def static_text(self, entity: str, text: str) -> None:
+        self._put(("text", entity, text))
+
+    def static_map(self, reference_xy: np.ndarray, length_m: float, beam_m: float) -> None:
+        self._put(("map", np.asarray(reference_xy, dtype=np.float64), length_m, beam_m))
+
+    def _feed(self) -> None:
+        for i, src in enumerate(self._sources):
+            rows = src["rows"]
+            n = len(rows)  # the loop only appends: rows[:n] are complete
+            if n > src["done"]:
+                arr = np.asarray(rows[src["done"] : n], dtype=np.float64)
+                src["done"] = n
+                self.samples_written += arr.size
+                self._put(("rows", i, arr, time.time()))
+        n = len(self._events)
+        if n > self._ev_done:
+            self._put(("events", self._events[self._ev_done : n]))
+            self._ev_done = n
+
+    def _writer(self) -> None:
+        while not self._stop.wait(self._flush_s):
+            with self._lock:
+                self._feed()
+
+    def close(self, timeout_s: float = 60.0) -> None:
+        """Send what is left, let the recorder write its footer; idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        self._thread.join(timeout=10.0)
+        with self._lock:
+            self._feed()
+        self._put(("close",))
+        self._conn.close()
+        self._proc.join(timeout_s)
+        if self._proc.is_alive():
+            self._proc.kill()
+
+
+def _recorder_main(conn, application_id, recording_id, path, connect_url, with_blueprint) -> None:
+    """The recorder process: receives rows and writes them with send_columns."""
+    import signal as _signal
+
+    _signal.signal(_signal.SIGINT, _signal.SIG_IGN)  # the parent decides when we stop
+    _signal.signal(_signal.SIGTERM, _signal.SIG_IGN)
+    try:
+        os.nice(10)  # background work: the control loops come first
+    except OSError:
+        pass
+    import rerun as rr
+
+    rec = rr.RecordingStream(application_id, recording_id=recording_id)
+    bp = blueprint() if with_blueprint else None
+    if path is not None:
+        rec.save(path, default_blueprint=bp)
+    else:
+        rec.connect_grpc(connect_url, default_blueprint=bp)
+    conn.send("ready")
+    sources: dict[int, dict] = {}
+    pending: dict[int, list] = {}  # rows received, written in batches of BATCH_S
+    last_write = time.monotonic()
+
+    def write_pending() -> None:
+        for i, parts in pending.items():
+            if parts:
+                arr = np.concatenate([a for a, _ in parts])
+                wall = np.concatenate([np.full(len(a), w) for a, w in parts])
+                _send_rows(rec, sources[i], arr, wall)
+                parts.clear()
+
+    try:
+        while True:
+            if time.monotonic() - last_write >= BATCH_S:
+                write_pending()
+                last_write = time.monotonic()
+            if not conn.poll(BATCH_S):
+                continue
+            try:
+                msg = conn.recv()
+            except (EOFError, OSError):
+                break  # the control process is gone: keep what we have
+            kind = msg[0]
+            if kind == "close":
+                break
+            if kind == "text":
+                rec.log(msg[1], rr.TextDocument(msg[2], media_type="text/markdown"), static=True)
+            elif kind == "map":
+                _, ref, L, B = msg
+                rec.log("/map/reference", rr.LineStrips2D([ref], colors=[[120, 120, 120]]), static=True)
+                rec.log("/map/ship/hull", rr.LineStrips2D([hull_outline(L, B)], colors=[[220, 60, 40]]), static=True)
+            elif kind == "attach":
+                _, i, ti, cols, pose, skip_nan, scale = msg
+                sources[i] = {"t": ti, "cols": cols, "pose": pose, "skip_nan": skip_nan, "scale": scale}
+            elif kind == "rows":
+                _, i, arr, wall_now = msg
+                pending.setdefault(i, []).append((arr, wall_now))
+            elif kind == "events":
+                ev = msg[1]
+                rec.send_columns(
+                    "/log/events",
+                    indexes=[rr.TimeColumn("sim_time", duration=[e[0] for e in ev])],
+                    columns=rr.TextLog.columns(text=[e[1] for e in ev], level=[e[2] for e in ev]),
+                )
+    finally:
+        write_pending()
+        rec.flush()
+        rec.disconnect()
+        if path is not None:  # tells whoever merges the parts that this one is complete
+            Path(path + ".done").touch()
+
+
+def wait_complete(parts: Iterable[Path], timeout_s: float = 30.0) -> None:
+    """Wait for each existing part's recorder to have written its footer."""
+    end = time.monotonic() + timeout_s
+    for p in parts:
+        p = Path(p)
+        while p.exists() and not Path(str(p) + ".done").exists() and time.monotonic() < end:
+            time.sleep(0.05)
+
+
+def _send_rows(rec, src: dict, arr: np.ndarray, wall: np.ndarray) -> None:
+    import rerun as rr
+
+    t = arr[:, src["t"]] * src["scale"]
+    for j, path in src["cols"]:
+        col = arr[:, j]
+        ok = ~np.isnan(col) if src["skip_nan"] else np.ones(len(col), bool)
+        if not ok.any():
+            continue
+        idx = [rr.TimeColumn("sim_time", duration=t[ok]), rr.TimeColumn("wall_time", timestamp=wall[ok])]
+        rec.send_columns(path, indexes=idx, columns=rr.Scalars.columns(scalars=col[ok]))
+    if src["pose"] is not None:
+        ix, iy, ip = src["pose"]
+        ok = ~np.isnan(arr[:, ix])
+        if ok.any():
+            x, y, psi, tt = arr[ok, ix], arr[ok, iy], arr[ok, ip], t[ok]
+            idx = [rr.TimeColumn("sim_time", duration=tt)]
+            rec.send_columns("/map/track", indexes=idx, columns=rr.Points2D.columns(positions=np.c_[x, y]))
+            # heading psi turns the body x axis (north) toward y (east): a rotation of
+            # +psi about z, as a quaternion (x, y, z, w)
+            z = np.zeros(len(x))
+            rec.send_columns(
+                "/map/ship",
+                indexes=idx,
+                columns=rr.Transform3D.columns(
+                    translation=np.c_[x, y, z], quaternion=np.c_[z, z, np.sin(psi / 2), np.cos(psi / 2)]
+                ),
+            )
+
+
+def versions() -> str:
+    import importlib.metadata as md
+
+    out = []
+    for pkg in ("shiphil", "rerun-sdk", "pymavlink", "python-can", "numpy", "pydantic"):
+        try:
+            out.append(f"- {pkg} {md.version(pkg)}")
+        except md.PackageNotFoundError:
+            out.append(f"- {pkg} (not installed)")
+    return "\n".join(out)
+
+
+def scenario_texts(scenario) -> dict[str, str]:
+    """Static documents: vessel parameters, controller gains, the scenario."""
+    import json
+
+    def block(obj) -> str:
+        return "```json\n" + json.dumps(obj, indent=2, default=str) + "\n```"
+
+    return {
+        "/static/vessel": f"# Vessel {scenario.vessel.name}\n\n" + block(scenario.vessel.model_dump()),
+        "/static/controller": "# Controller\n\n" + block(scenario.controller.model_dump()),
+        "/static/scenario": f"# Scenario {scenario.name}\n\n{scenario.description}\n\n"
+        + block(scenario.model_dump(exclude={"vessel", "controller"})),
+        "/static/versions": "# Software\n\n" + versions(),
+    }
+
+
+def reference_path(traj, duration_s: float, n: int = 600) -> np.ndarray:
+    ts = np.linspace(0.0, duration_s, n)
+    return np.array([[traj.sample(float(t)).x, traj.sample(float(t)).y] for t in ts])
+
+
+def merge(parts: Iterable[str | Path], out: str | Path) -> None:
+    """Merge per-process .rrd files into one with the rerun CLI shipped in the wheel."""
+    import subprocess
+    import sys
+
+    parts = [str(p) for p in parts]
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, "-m", "rerun", "rrd", "merge", *parts, "-o", str(out)]
+    env = dict(os.environ, RERUN_ANALYTICS="0")
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120)
+    if r.returncode != 0:
+        last = r.stderr.strip().splitlines()[-1] if r.stderr.strip() else f"exit {r.returncode}"
+        raise RuntimeError(f"rerun rrd merge failed: {last}")
+
+
+def columns_for(names: Sequence[str], mapping: dict[str, str | tuple[str, ...]]) -> list[tuple[int, str]]:
+    """(index, entity) pairs for the named columns of a row layout."""
+    out = []
+    for i, n in enumerate(names):
+        ents = mapping.get(n)
+        if ents is None:
+            continue
+        for e in (ents,) if isinstance(ents, str) else ents:
+            out.append((i, e))
+    return out
+
+
+STATE = ("x", "y", "psi", "u", "v", "r")
+# offline: the truth is also what the controller measured
+OFFLINE_MAP = {
+    **{k: (f"/truth/{k}", f"/estimate/{k}") for k in STATE},
+    "t": "/control/mission_time",
+    "x_d": "/reference/x_d", "y_d": "/reference/y_d", "dx_d": "/reference/dx_d", "dy_d": "/reference/dy_d",
+    "x_e": "/errors/x_e", "y_e": "/errors/y_e", "u_e": "/errors/u_e", "v_e": "/errors/v_e",
+    "alpha_u": "/control/virtual/alpha_u", "alpha_v": "/control/virtual/alpha_v",
+    "s1": "/control/surge/s1", "branch_u": "/control/surge/branch",
+    "s2": "/control/yaw/s2", "branch_v": "/control/yaw/branch", "guard": "/control/yaw/guard", "F": "/control/yaw/F",
+    "tau_u_cmd": "/control/command/tau_u", "tau_r_cmd": "/control/command/tau_r",
+    "thrust_cmd": "/actuators/demand/thrust", "steer_cmd": "/actuators/demand/steer",
+    "tau_u": "/actuators/tau_u", "tau_r": "/actuators/tau_r", "saturated": "/control/saturated",
+    "w_u": "/truth/disturbance/w_u", "w_v": "/truth/disturbance/w_v", "w_r": "/truth/disturbance/w_r",
+}  # fmt: skip
+AUTOPILOT_MAP = {
+    **{k: f"/estimate/{k}" for k in STATE},
+    "t": "/control/mission_time",
+    "x_d": "/reference/x_d", "y_d": "/reference/y_d", "dx_d": "/reference/dx_d", "dy_d": "/reference/dy_d",
+    "x_e": "/errors/x_e", "y_e": "/errors/y_e", "u_e": "/errors/u_e", "v_e": "/errors/v_e",
+    "alpha_u": "/control/virtual/alpha_u", "alpha_v": "/control/virtual/alpha_v",
+    "s1": "/control/surge/s1", "branch_u": "/control/surge/branch",
+    "s2": "/control/yaw/s2", "branch_v": "/control/yaw/branch", "guard": "/control/yaw/guard",
+    "tau_u_cmd": "/control/command/tau_u", "tau_r_cmd": "/control/command/tau_r",
+    "thrust_n": "/control/sent/thrust", "steer_n": "/control/sent/steer",
+    "saturated": "/control/saturated", "failsafe": "/control/failsafe",
+    "lateness_ms": "/timing/lateness_ms", "compute_us": "/timing/compute_us",
+    "n_rx_frames": "/link/rx_frames", "n_bad_frames": "/link/bad_frames", "n_tx_commands": "/link/tx_commands",
+}  # fmt: skip
+EMULATOR_MAP = {
+    **{k: f"/truth/{k}" for k in STATE},
+    "tau_u": "/actuators/tau_u", "tau_r": "/actuators/tau_r",
+    "w_u": "/truth/disturbance/w_u", "w_v": "/truth/disturbance/w_v", "w_r": "/truth/disturbance/w_r",
+    "cmd_thrust": "/actuators/demand/thrust", "cmd_steer": "/actuators/demand/steer",
+    "watchdog": "/actuators/watchdog",
+    **{f"sens_{k}": f"/sensors/{k}" for k in STATE},
+}  # fmt: skip

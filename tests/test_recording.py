@@ -1,0 +1,128 @@
+"""Rerun recordings of bridge runs, read back with rerun.chunk.RrdReader."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from shiphil.bridge import run_bridge
+from shiphil.config import load_scenario
+from tests.conftest import scenario_path
+
+ENV = dict(os.environ, RERUN_ANALYTICS="0")
+
+
+def read_scalars(path):
+    import rerun.chunk as rc
+
+    out = {}
+    for ch in rc.RrdReader(str(path)).stream().to_chunks():
+        if ch.is_static:
+            continue
+        b = ch.to_record_batch()
+        if "Scalars:scalars" not in b.schema.names or "sim_time" not in b.schema.names:
+            continue
+        t = b.column("sim_time").cast("int64").to_numpy() / 1e9
+        v = np.array([x[0] for x in b.column("Scalars:scalars").to_pylist()], dtype=np.float64)
+        ts, vs = out.get(ch.entity_path, (np.empty(0), np.empty(0)))
+        out[ch.entity_path] = (np.concatenate([ts, t]), np.concatenate([vs, v]))
+    for k, (t, v) in out.items():
+        o = np.argsort(t, kind="stable")
+        out[k] = (t[o], v[o])
+    return out
+
+
+def verify(path):
+    r = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(path)], capture_output=True,
+                       text=True, env=ENV, timeout=120)
+    assert r.returncode == 0, r.stderr
+
+
+def test_lockstep_recording_has_every_step_of_both_processes(tmp_path):
+    p = scenario_path("paper_line")
+    s = load_scenario(p, duration_s=20.0)
+    out = tmp_path / "run.rrd"
+    run = run_bridge(p, s, "lockstep", "nftsmc", duration_s=20.0, rrd=out)
+    verify(out)
+    rec = read_scalars(out)
+    e, a = run["emulator"], run["autopilot"]
+    n = int(round(20.0 * s.control_rate_hz))
+    # the emulator's truth: every step, in order, no gap, no duplicate, equal values
+    t, x = rec["/truth/x"]
+    assert len(t) == len(e["stamp_us"]) == n
+    np.testing.assert_array_equal(np.round(t * 1e6), e["stamp_us"])
+    assert np.all(np.diff(t) > 0)
+    np.testing.assert_array_equal(x, e["x"])
+    np.testing.assert_array_equal(rec["/actuators/tau_r"][1], e["tau_r"])
+    np.testing.assert_array_equal(rec["/sensors/psi"][1], e["sens_psi"])
+    # the autopilot's side: every control step with its values
+    for ent, col in (("/estimate/y", "y"), ("/control/surge/s1", "s1"), ("/control/command/tau_u", "tau_u_cmd"),
+                     ("/control/sent/steer", "steer_n"), ("/timing/compute_us", "compute_us"),
+                     ("/control/mission_time", "t")):
+        t, v = rec[ent]
+        assert len(t) == len(a["t"]) == n, ent
+        np.testing.assert_array_equal(np.round(t * 1e6), a["stamp_us"])
+        np.testing.assert_array_equal(v, a[col])
+
+
+def test_sigterm_half_way_leaves_a_complete_readable_recording(tmp_path):
+    out = tmp_path / "stopped.rrd"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "shiphil.cli", "run", str(scenario_path("paper_line")), "--mode", "realtime",
+         "--duration", "30", "--rrd", str(out)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, start_new_session=True,
+    )
+    time.sleep(9.0)
+    proc.send_signal(signal.SIGTERM)
+    proc.communicate(timeout=60)
+    assert out.exists()
+    verify(out)
+    rec = read_scalars(out)
+    for ent in ("/truth/x", "/estimate/x", "/control/command/tau_u"):
+        t, v = rec[ent]
+        assert len(t) > 100, ent
+        assert t[-1] > 3.0, ent  # the run got going before the stop
+        d = np.diff(t)
+        np.testing.assert_allclose(d, 0.02, atol=1e-6, err_msg=ent)  # no gap up to the stop
+    # the processes stopped at about the same moment: their last samples are close
+    assert abs(rec["/truth/x"][0][-1] - rec["/estimate/x"][0][-1]) < 1.0
+
+
+def test_inspect_reports_the_summary_metrics_of_a_bridge_run(tmp_path):
+    rrd, summ, ins = tmp_path / "r.rrd", tmp_path / "s.json", tmp_path / "i.json"
+    r = subprocess.run(
+        [sys.executable, "-m", "shiphil.cli", "run", str(scenario_path("paper_line")), "--mode", "lockstep",
+         "--duration", "30", "--rrd", str(rrd), "--summary", str(summ)],
+        capture_output=True, text=True, env=ENV, timeout=180,
+    )
+    assert r.returncode == 0, r.stderr
+    r = subprocess.run([sys.executable, "-m", "shiphil.cli", "inspect", str(rrd), "--json", str(ins)],
+                       capture_output=True, text=True, env=ENV, timeout=120)
+    assert r.returncode == 0, r.stderr
+    import json
+
+    a = json.loads(summ.read_text())["metrics"]
+    b = json.loads(ins.read_text())
+    assert set(a) == set(b)
+    for k in a:
+        if a[k] is None:
+            assert b[k] is None, k
+        else:
+            assert b[k] == pytest.approx(a[k], rel=1e-9, abs=1e-12), k
+
+
+@pytest.mark.parametrize("cmd", [["inspect"], ["compare"], ["report", "--out", "OUT"]])
+def test_missing_or_corrupt_recording_is_one_line_exit_2(tmp_path, cmd):
+    bad = tmp_path / "bad.rrd"
+    bad.write_bytes(os.urandom(100))
+    for path in (tmp_path / "missing.rrd", bad):
+        args = [str(tmp_path / "out") if a == "OUT" else a for a in cmd]
+        r = subprocess.run([sys.executable, "-m", "shiphil.cli", args[0], str(path), *args[1:]],
+                           capture_output=True, text=True, env=ENV, timeout=60)
+        assert r.returncode == 2
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and str(path) in lines[0] and "Traceback" not in r.stderr
