@@ -146,12 +146,13 @@ def _cmd_demo(args) -> int:
     scenario = load_scenario(path)
     rows, notes = [], []
     for kind in ("nftsmc", "smc"):
-        summ = summarise(run_bridge(str(path), scenario, "lockstep", kind), scenario, kind, "lockstep")
+        rrd = Path("runs") / f"demo-{scenario.name}-{kind}.rrd"
+        summ = summarise(run_bridge(str(path), scenario, "lockstep", kind, rrd=rrd), scenario, kind, "lockstep")
         rows.append((kind.upper(), summ["metrics"]))
         tm, ln = summ["timing"], summ["link"]
         notes.append(
             f"{kind}: {tm['realtime_factor']:.0f}x real time over MAVLink/UDP, {ln['rx_frames']} frames in, "
-            f"{ln['tx_commands']} commands out, {ln['failsafe_events']} failsafe events"
+            f"{ln['tx_commands']} commands out, {ln['failsafe_events']} failsafe events; recording {rrd}"
         )
     print(f"{scenario.name}: {scenario.description}")
     print(f"lockstep, autopilot and plant-emulator processes, {scenario.control_rate_hz:g} Hz, "

@@ -126,3 +126,26 @@ def test_missing_or_corrupt_recording_is_one_line_exit_2(tmp_path, cmd):
         assert r.returncode == 2
         lines = r.stderr.strip().splitlines()
         assert len(lines) == 1 and str(path) in lines[0] and "Traceback" not in r.stderr
+
+
+def test_a_child_killed_hard_still_leaves_its_recording(tmp_path):
+    """SIGKILL of the emulator mid-run: its recorder process sees the pipe close
+    and writes what it had and its footer; the merged file verifies."""
+    out = tmp_path / "killed.rrd"
+    p = subprocess.Popen(
+        [sys.executable, "-m", "shiphil.cli", "run", str(scenario_path("paper_line")), "--mode", "realtime",
+         "--duration", "60", "--rrd", str(out)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, start_new_session=True,
+    )
+    time.sleep(8.0)
+    kids = subprocess.run(["pgrep", "-g", str(p.pid), "-f", "plant_emulator.emulator"], capture_output=True, text=True)
+    pids = [int(x) for x in kids.stdout.split()]
+    assert pids
+    os.kill(min(pids), signal.SIGKILL)  # the emulator itself (its recorder has a larger pid)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 1 and "plant-emulator failed" in err
+    verify(out)
+    rec = read_scalars(out)
+    t, _ = rec["/truth/x"]
+    assert t[-1] > 3.0  # the truth up to the last flush before the kill (0.5 s batches)
+    np.testing.assert_allclose(np.diff(t), 0.02, atol=1e-6)
