@@ -298,7 +298,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="plant-emulator", description=__doc__.split("\n\n")[0])
     p.add_argument("--config", required=True, help="scenario TOML")
     p.add_argument("--connect", required=True, help="MAVLink connection string, e.g. udpout:127.0.0.1:14550")
-    p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep")
+    p.add_argument("--mode", choices=["lockstep", "realtime"], default="realtime")
     p.add_argument("--duration", type=float, metavar="S")
     p.add_argument("--sensors", choices=["none", "rtk-ins", "standalone-gnss"])
     p.add_argument("--profile", choices=["hil", "ardupilot"], help="command profile")
