@@ -24,7 +24,6 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-os.environ.setdefault("RERUN_ANALYTICS", "0")
 
 from shiphil.offline import COLUMNS, RunHistory  # noqa: E402
 

@@ -34,7 +34,8 @@ Timelines: ``sim_time`` (a duration, s: the vessel's state stamp) and
     /map/ship                         Transform3D per step; /map/ship/hull LineStrips2D (static)
     /static/*                         TextDocument (static): vessel, gains, scenario, versions
 
-Rerun's analytics are off unless the user turns them on (``RERUN_ANALYTICS``).
+Rerun's usage analytics follow the user's own rerun configuration (``rerun analytics disable``
+turns them off); tests and CI run with XDG directories of their own with analytics disabled.
 """
 
 from __future__ import annotations
@@ -47,8 +48,6 @@ from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
-
-os.environ.setdefault("RERUN_ANALYTICS", "0")
 
 # rerun is imported only where it is used (the recorder process, readers):
 # the control processes never load it.
@@ -379,8 +378,7 @@ def merge(parts: Iterable[str | Path], out: str | Path) -> None:
     parts = [str(p) for p in parts]
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, "-m", "rerun", "rrd", "merge", *parts, "-o", str(out)]
-    env = dict(os.environ, RERUN_ANALYTICS="0")
-    r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120)
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     if r.returncode != 0:
         last = r.stderr.strip().splitlines()[-1] if r.stderr.strip() else f"exit {r.returncode}"
         raise RuntimeError(f"rerun rrd merge failed: {last}")

@@ -1,7 +1,19 @@
+import os
+import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
+
+# Rerun's CLI (rrd merge, verify) keeps its analytics config and data under the
+# XDG directories: give the test session private ones, with analytics disabled,
+# so tests and CI never write into the user's home or send anything.
+_XDG = Path(tempfile.mkdtemp(prefix="shiphil-xdg-"))
+os.environ["XDG_CONFIG_HOME"] = str(_XDG / "config")
+os.environ["XDG_DATA_HOME"] = str(_XDG / "data")
+os.environ["XDG_CACHE_HOME"] = str(_XDG / "cache")
+subprocess.run([sys.executable, "-m", "rerun", "analytics", "disable"], capture_output=True, timeout=60)
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "configs" / "scenarios"

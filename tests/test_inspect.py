@@ -8,7 +8,6 @@ import os
 import numpy as np
 import pytest
 
-os.environ["RERUN_ANALYTICS"] = "0"
 
 from shiphil.config import load_scenario  # noqa: E402
 from shiphil.inspect import (  # noqa: E402

@@ -13,7 +13,7 @@ from shiphil.bridge import run_bridge
 from shiphil.config import load_scenario
 from tests.conftest import scenario_path
 
-ENV = dict(os.environ, RERUN_ANALYTICS="0")
+ENV = dict(os.environ)  # conftest points XDG at a private dir with rerun analytics disabled
 
 
 def read_scalars(path):
