@@ -114,6 +114,7 @@ class Autopilot:
         self.jump_rejects = 0
         self._jump_track = None  # (last est, its xy, stamp the agreeing run began) after a jump
         self._last_bad = None
+        self._prev_stamp = None  # stamp of the previous new sample, valid or not
         self.overruns = 0
         self.tx_commands = 0
         self.first_stamp = None
@@ -199,6 +200,11 @@ class Autopilot:
             prev, pxy = self.last_est
             if est.time_usec < prev.time_usec:
                 return "time went backwards"
+            if self._prev_stamp is not None and (est.time_usec - self._prev_stamp) / 1e6 > self.hil.stale_s:
+                # the vessel's clock jumped (or its stream paused) by more than
+                # stale_s since the previous sample received: dead reckoning from
+                # the last good one says nothing about this one, so no jump test
+                return None
             miss = self._miss(prev, pxy, est, xy)
             if miss > self.hil.position_gate_m:
                 return f"position jump of {miss:.1f} m (gate {self.hil.position_gate_m:g} m)"
@@ -261,6 +267,7 @@ class Autopilot:
         else:
             xy = self._frame(est)
             why = "no valid fix yet" if xy is None else self._valid(est, xy, t)
+            self._prev_stamp = est.time_usec
             if why is not None and "jump" in why:
                 self.jump_rejects += 1
                 if self._reacquired(est, xy):

@@ -1,0 +1,313 @@
+"""A python-can bus between processes on this host, over Unix datagram sockets.
+
+Nothing here touches a network interface.  Each :class:`LocalCanBus` is a
+node: it binds its own ``AF_UNIX``/``SOCK_DGRAM`` socket at
+``<socket_dir>/<channel>/<node id>.sock`` and a send writes the frame to every
+other ``*.sock`` in that directory, so (as on a CAN bus) every frame sent by
+one node reaches every OTHER node on the channel; the sender sees its own
+frames only with ``receive_own_messages=True`` (served from memory, marked
+``is_rx=False``).
+
+Delivery and ordering
+---------------------
+Linux never silently drops a Unix datagram: when a receiver's queue is full
+(``net.unix.max_dgram_qlen`` datagrams, or the sender's ``SO_SNDBUF``) the
+sender is back-pressured.  ``send(msg, timeout=None)`` therefore blocks until
+every live peer has the frame queued; with a finite ``timeout`` the frame is
+still handed to every peer that has room, and :class:`can.CanOperationError`
+is raised if some peer could not take it before the deadline (that peer lost
+the frame).  Frames from one sender arrive in the order they were sent.  A
+socket file with no process behind it (ECONNREFUSED) is a crashed node and is
+removed; one that vanishes mid-send (ENOENT) is skipped.
+
+Wire format (little-endian, fixed :data:`FRAME_SIZE` bytes)
+-----------------------------------------------------------
+``magic b"LC"``, version u8, flags u8 (bit 0 extended id, 1 remote, 2 error,
+3 FD, 4 bitrate switch, 5 error state indicator), timestamp f64 (the
+sender's ``time.time()`` at send: one host, one clock, so this is the bus
+time of the frame), arbitration_id u32, dlc u8, length u8, sender node id u64,
+data (64 bytes, the first ``length`` meaningful).  Frames are carried as they
+were sent (no CAN validity checks: receivers validate); only what cannot be
+represented (more than 64 data bytes, id or dlc outside the field) is refused
+at send with ValueError.  A received datagram that is not a well-formed frame
+is dropped and counted in :attr:`LocalCanBus.malformed_count`.
+
+Construction goes through :func:`open_bus`, which never lets python-can's
+configuration (``CAN_INTERFACE``/``CAN_CHANNEL``/``CAN_CONFIG``, ``~/.canrc``)
+leak into the bus.
+"""
+
+from __future__ import annotations
+
+import collections
+import errno
+import os
+import secrets
+import select
+import socket
+import struct
+import tempfile
+import threading
+import time
+from typing import Any
+
+import can
+import can.interfaces
+
+__all__ = ["FRAME_SIZE", "LocalCanBus", "default_socket_dir", "open_bus", "pack_frame", "unpack_frame"]
+
+_MAGIC = b"LC"
+_VERSION = 1
+_FRAME = struct.Struct("<2sBBdIBBQ64s")
+FRAME_SIZE = _FRAME.size  # 88 bytes
+_MAX_DATA = 64
+_F_EXT, _F_RTR, _F_ERR, _F_FD, _F_BRS, _F_ESI = (1 << i for i in range(6))
+_SUN_PATH_MAX = 107  # sizeof(sockaddr_un.sun_path) - 1 on Linux
+
+
+def default_socket_dir() -> str:
+    """Per-user directory under the temp dir holding one subdirectory per channel."""
+    return os.path.join(tempfile.gettempdir(), f"shiphil-can-local-{os.getuid()}")
+
+
+def pack_frame(msg: can.Message, sender: int = 0, timestamp: float | None = None) -> bytes:
+    """One datagram for ``msg``; ValueError if it cannot be represented."""
+    data = bytes(msg.data or b"")
+    if len(data) > _MAX_DATA:
+        raise ValueError(f"CAN frame data is {len(data)} bytes, at most {_MAX_DATA} can be carried")
+    if not 0 <= msg.arbitration_id <= 0xFFFFFFFF:
+        raise ValueError(f"arbitration_id {msg.arbitration_id:#x} does not fit 32 bits")
+    if not 0 <= msg.dlc <= 0xFF:
+        raise ValueError(f"dlc {msg.dlc} does not fit 8 bits")
+    flags = (
+        (_F_EXT if msg.is_extended_id else 0)
+        | (_F_RTR if msg.is_remote_frame else 0)
+        | (_F_ERR if msg.is_error_frame else 0)
+        | (_F_FD if msg.is_fd else 0)
+        | (_F_BRS if msg.bitrate_switch else 0)
+        | (_F_ESI if msg.error_state_indicator else 0)
+    )
+    ts = time.time() if timestamp is None else timestamp
+    return _FRAME.pack(_MAGIC, _VERSION, flags, ts, msg.arbitration_id, msg.dlc, len(data), sender, data)
+
+
+def unpack_frame(datagram: bytes, channel: Any = None) -> tuple[can.Message, int] | None:
+    """``(message, sender node id)``, or None if ``datagram`` is not a frame of ours."""
+    if len(datagram) != FRAME_SIZE:
+        return None
+    magic, version, flags, ts, arb, dlc, length, sender, data = _FRAME.unpack(datagram)
+    if magic != _MAGIC or version != _VERSION or length > _MAX_DATA or flags >> 6:
+        return None
+    # check=False: deliver the frame as it was sent, the receivers validate.
+    msg = can.Message(
+        timestamp=ts,
+        arbitration_id=arb,
+        is_extended_id=bool(flags & _F_EXT),
+        is_remote_frame=bool(flags & _F_RTR),
+        is_error_frame=bool(flags & _F_ERR),
+        is_fd=bool(flags & _F_FD),
+        bitrate_switch=bool(flags & _F_BRS),
+        error_state_indicator=bool(flags & _F_ESI),
+        dlc=dlc,
+        data=data[:length],
+        channel=channel,
+        is_rx=True,
+        check=False,
+    )
+    return msg, sender
+
+
+def _private_dir(path: str) -> None:
+    """Create ``path`` (mode 0700) or check an existing one is ours and private."""
+    try:
+        os.makedirs(path, mode=0o700, exist_ok=True)
+    except OSError as exc:
+        raise can.CanInitializationError(f"cannot create {path}: {exc}") from exc
+    st = os.stat(path)
+    if st.st_uid != os.getuid() or st.st_mode & 0o077:
+        raise can.CanInitializationError(
+            f"{path} must be a directory owned by uid {os.getuid()} with mode 0700 "
+            "(otherwise other users could put frames on the bus)"
+        )
+
+
+class LocalCanBus(can.BusABC):
+    """A CAN node on a host-local bus named ``channel`` (see the module docstring).
+
+    :param channel: bus name, a single path component (no ``/``).
+    :param socket_dir: directory holding the channel directories; default
+        :func:`default_socket_dir`.  Nodes meet only if they use the same one.
+    :param receive_own_messages: also receive the frames this node sends.
+    :param rcvbuf: optional ``SO_RCVBUF`` for this node's socket, in bytes.
+    Other keyword arguments (``bitrate``, ...) are accepted and ignored, as by
+    python-can's virtual bus.
+    """
+
+    def __init__(
+        self,
+        channel: str,
+        can_filters: can.typechecking.CanFilters | None = None,
+        receive_own_messages: bool = False,
+        socket_dir: str | os.PathLike[str] | None = None,
+        rcvbuf: int | None = None,
+        **kwargs: Any,
+    ) -> None:
+        if not isinstance(channel, str) or not channel or "/" in channel or channel in (".", "..") or "\0" in channel:
+            raise ValueError(f"LocalCanBus channel must be a non-empty name without '/', got {channel!r}")
+        self.channel = channel
+        self.channel_info = f"Unix-socket local CAN channel {channel!r}"
+        self.receive_own_messages = bool(receive_own_messages)
+        self.malformed_count = 0
+        base = os.fspath(socket_dir) if socket_dir is not None else default_socket_dir()
+        _private_dir(base)
+        self.directory = os.path.join(base, channel)
+        _private_dir(self.directory)
+        self.node_id = int.from_bytes(secrets.token_bytes(8), "little")
+        self.path = os.path.join(self.directory, f"{self.node_id:016x}.sock")
+        if len(os.fsencode(self.path)) > _SUN_PATH_MAX:
+            raise can.CanInitializationError(
+                f"socket path {self.path!r} is longer than {_SUN_PATH_MAX} bytes; use a shorter socket_dir"
+            )
+        self._own: collections.deque[can.Message] = collections.deque()
+        self._send_lock = threading.Lock()
+        self._rx = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self._tx = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        try:
+            if rcvbuf:
+                self._rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, int(rcvbuf))
+            self._rx.bind(self.path)
+        except OSError as exc:
+            self._rx.close()
+            self._tx.close()
+            raise can.CanInitializationError(f"cannot bind {self.path}: {exc}") from exc
+        self._poll = select.poll()
+        self._poll.register(self._rx.fileno(), select.POLLIN)
+        super().__init__(channel=channel, can_filters=can_filters, **kwargs)
+
+    # -- peers -------------------------------------------------------------
+
+    def _peers(self) -> list[str]:
+        own = os.path.basename(self.path)
+        try:
+            names = os.listdir(self.directory)
+        except FileNotFoundError:
+            return []
+        return [os.path.join(self.directory, n) for n in names if n.endswith(".sock") and n != own]
+
+    # -- python-can API ----------------------------------------------------
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self._is_shutdown:
+            raise can.CanOperationError("LocalCanBus is shut down")
+        now = time.time()
+        datagram = pack_frame(msg, self.node_id, now)
+        deadline = None if timeout is None else time.monotonic() + max(timeout, 0.0)
+        failed: list[str] = []
+        with self._send_lock:
+            full: list[str] = []
+            for peer in self._peers():  # first pass: every peer with room gets it now
+                if self._send_one(datagram, peer, socket.MSG_DONTWAIT) == "full":
+                    full.append(peer)
+            for peer in full:  # then wait (up to the deadline) for the back-pressured ones
+                left = None if deadline is None else max(deadline - time.monotonic(), 0.0)
+                if left == 0.0:
+                    failed.append(peer)
+                    continue
+                self._tx.settimeout(left)
+                try:
+                    if self._send_one(datagram, peer, 0) == "full":
+                        failed.append(peer)
+                finally:
+                    self._tx.settimeout(None)
+        if self.receive_own_messages:
+            echo = unpack_frame(datagram, self.channel)[0]
+            echo.is_rx = False
+            self._own.append(echo)
+        if failed:
+            raise can.CanOperationError(
+                f"frame {msg.arbitration_id:#x} not delivered within {timeout} s to {len(failed)} "
+                f"node(s) with a full receive queue: {', '.join(os.path.basename(p) for p in failed)}"
+            )
+
+    def _send_one(self, datagram: bytes, peer: str, flags: int) -> str:
+        try:
+            self._tx.sendto(datagram, flags, peer)
+        except (BlockingIOError, TimeoutError):
+            return "full"
+        except ConnectionRefusedError:  # socket file left behind by a dead node
+            try:
+                os.unlink(peer)
+            except OSError:
+                pass
+            return "gone"
+        except FileNotFoundError:  # node shut down between listdir and sendto
+            return "gone"
+        except OSError as exc:
+            raise can.CanOperationError(f"sending to {peer}: {exc}", exc.errno) from exc
+        return "sent"
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        deadline = None if timeout is None else time.monotonic() + max(timeout, 0.0)
+        while True:
+            if self._is_shutdown:  # shut down by another thread while we waited
+                raise can.CanOperationError("LocalCanBus is shut down")
+            if self._own:
+                return self._own.popleft(), False
+            try:
+                datagram = self._rx.recv(FRAME_SIZE + 1, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                datagram = None
+            except OSError as exc:
+                raise can.CanOperationError(f"receiving on {self.path}: {exc}", exc.errno) from exc
+            if datagram is not None:
+                frame = unpack_frame(datagram, self.channel)
+                if frame is not None:
+                    return frame[0], False
+                self.malformed_count += 1
+                continue
+            if deadline is None:
+                wait_ms = 1000  # wake now and then to notice a shutdown from another thread
+            else:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None, False
+                wait_ms = max(1, int(left * 1000 + 0.999))
+            try:
+                self._poll.poll(wait_ms)
+            except OSError:  # socket closed by a concurrent shutdown: reported at the loop top
+                pass
+
+    def fileno(self) -> int:
+        """The receive socket: readable when a peer's frame is queued (own echoes are not signalled)."""
+        return self._rx.fileno()
+
+    def shutdown(self) -> None:
+        if self._is_shutdown:
+            return
+        super().shutdown()
+        try:
+            os.unlink(self.path)
+        except OSError:
+            pass
+        self._rx.close()
+        self._tx.close()
+
+    @staticmethod
+    def _detect_available_configs() -> list[dict[str, Any]]:
+        return []
+
+
+def open_bus(interface: str, channel: str, **options: Any) -> can.BusABC:
+    """Open a bus from exactly these arguments, never from python-can's config.
+
+    ``interface="local"`` builds a :class:`LocalCanBus`; any other python-can
+    interface goes through ``can.Bus(..., ignore_config=True)`` so the
+    ``CAN_INTERFACE``/``CAN_CHANNEL``/``CAN_CONFIG`` environment variables and
+    ``~/.canrc`` have no say.  An unknown interface raises ValueError.
+    """
+    if interface == "local":
+        return LocalCanBus(channel=channel, **options)
+    valid = sorted(set(can.interfaces.VALID_INTERFACES) | {"local"})
+    if interface not in can.interfaces.VALID_INTERFACES:
+        raise ValueError(f"can.interface: {interface!r} is not a python-can interface (one of {', '.join(valid)})")
+    return can.Bus(interface=interface, channel=channel, ignore_config=True, **options)
