@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 from autopilot.controller import Measured
+from shiphil.angles import ssa
 
 
 class FilterState(NamedTuple):
@@ -30,10 +31,6 @@ class FilterState(NamedTuple):
     u: float
     v: float
     r: float
-
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 @dataclass(frozen=True, slots=True)
@@ -50,7 +47,7 @@ class ComplementaryFilter:
         u = st.u + kv * (m.u - st.u)
         v = st.v + kv * (m.v - st.v)
         r = st.r + kv * (m.r - st.r)
-        psi = _wrap(st.psi + r * dt + kv * _wrap(m.psi - st.psi - r * dt))
+        psi = ssa(st.psi + r * dt + kv * ssa(m.psi - st.psi - r * dt))
         c, s = math.cos(psi), math.sin(psi)
         x = st.x + dt * (u * c - v * s)
         y = st.y + dt * (u * s + v * c)
