@@ -16,7 +16,6 @@ the reference and commands from the autopilot.
 from __future__ import annotations
 
 import json
-import os
 import re
 import warnings
 from pathlib import Path
@@ -24,8 +23,8 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-
-from shiphil.offline import COLUMNS, RunHistory  # noqa: E402
+from shiphil.offline import COLUMNS, RunHistory
+from shiphil.recording import OFFLINE_MAP
 
 __all__ = [
     "RecordingError",
@@ -43,23 +42,9 @@ TEXT_COL = "TextDocument:text"
 TIME_COL = "sim_time"
 BASE_ENTITY = "/reference/x_d"
 
-# history column -> entity (the truth and the applied forces; the autopilot's
-# view of the state, /estimate/*, is not the vessel's position)
-ENTITY_OF = {
-    "t": "/control/mission_time",
-    **{k: f"/truth/{k}" for k in ("x", "y", "psi", "u", "v", "r")},
-    "x_d": "/reference/x_d", "y_d": "/reference/y_d", "dx_d": "/reference/dx_d", "dy_d": "/reference/dy_d",
-    "x_e": "/errors/x_e", "y_e": "/errors/y_e", "u_e": "/errors/u_e", "v_e": "/errors/v_e",
-    "alpha_u": "/control/virtual/alpha_u", "alpha_v": "/control/virtual/alpha_v",
-    "s1": "/control/surge/s1", "s2": "/control/yaw/s2",
-    "branch_u": "/control/surge/branch", "branch_v": "/control/yaw/branch",
-    "guard": "/control/yaw/guard", "F": "/control/yaw/F",
-    "tau_u_cmd": "/control/command/tau_u", "tau_r_cmd": "/control/command/tau_r",
-    "thrust_cmd": "/actuators/demand/thrust", "steer_cmd": "/actuators/demand/steer",
-    "tau_u": "/actuators/tau_u", "tau_r": "/actuators/tau_r",
-    "saturated": "/control/saturated",
-    "w_u": "/truth/disturbance/w_u", "w_v": "/truth/disturbance/w_v", "w_r": "/truth/disturbance/w_r",
-}  # fmt: skip
+# history column -> entity: the offline layout, with the truth (not the
+# autopilot's /estimate/*, which is not the vessel's position) for the state
+ENTITY_OF = {k: (v[0] if isinstance(v, tuple) else v) for k, v in OFFLINE_MAP.items()}
 
 
 class RecordingError(ValueError):

@@ -397,22 +397,8 @@ def columns_for(names: Sequence[str], mapping: dict[str, str | tuple[str, ...]])
 
 
 STATE = ("x", "y", "psi", "u", "v", "r")
-# offline: the truth is also what the controller measured
-OFFLINE_MAP = {
-    **{k: (f"/truth/{k}", f"/estimate/{k}") for k in STATE},
-    "t": "/control/mission_time",
-    "x_d": "/reference/x_d", "y_d": "/reference/y_d", "dx_d": "/reference/dx_d", "dy_d": "/reference/dy_d",
-    "x_e": "/errors/x_e", "y_e": "/errors/y_e", "u_e": "/errors/u_e", "v_e": "/errors/v_e",
-    "alpha_u": "/control/virtual/alpha_u", "alpha_v": "/control/virtual/alpha_v",
-    "s1": "/control/surge/s1", "branch_u": "/control/surge/branch",
-    "s2": "/control/yaw/s2", "branch_v": "/control/yaw/branch", "guard": "/control/yaw/guard", "F": "/control/yaw/F",
-    "tau_u_cmd": "/control/command/tau_u", "tau_r_cmd": "/control/command/tau_r",
-    "thrust_cmd": "/actuators/demand/thrust", "steer_cmd": "/actuators/demand/steer",
-    "tau_u": "/actuators/tau_u", "tau_r": "/actuators/tau_r", "saturated": "/control/saturated",
-    "w_u": "/truth/disturbance/w_u", "w_v": "/truth/disturbance/w_v", "w_r": "/truth/disturbance/w_r",
-}  # fmt: skip
-AUTOPILOT_MAP = {
-    **{k: f"/estimate/{k}" for k in STATE},
+# what every controller step records, offline and in the autopilot process
+CONTROL_MAP = {
     "t": "/control/mission_time",
     "x_d": "/reference/x_d", "y_d": "/reference/y_d", "dx_d": "/reference/dx_d", "dy_d": "/reference/dy_d",
     "x_e": "/errors/x_e", "y_e": "/errors/y_e", "u_e": "/errors/u_e", "v_e": "/errors/v_e",
@@ -420,8 +406,23 @@ AUTOPILOT_MAP = {
     "s1": "/control/surge/s1", "branch_u": "/control/surge/branch",
     "s2": "/control/yaw/s2", "branch_v": "/control/yaw/branch", "guard": "/control/yaw/guard",
     "tau_u_cmd": "/control/command/tau_u", "tau_r_cmd": "/control/command/tau_r",
+    "saturated": "/control/saturated",
+}  # fmt: skip
+# offline: the truth is also what the controller measured, and the plant's side
+# is in the same rows
+OFFLINE_MAP = {
+    **{k: (f"/truth/{k}", f"/estimate/{k}") for k in STATE},
+    **CONTROL_MAP,
+    "F": "/control/yaw/F",
+    "thrust_cmd": "/actuators/demand/thrust", "steer_cmd": "/actuators/demand/steer",
+    "tau_u": "/actuators/tau_u", "tau_r": "/actuators/tau_r",
+    "w_u": "/truth/disturbance/w_u", "w_v": "/truth/disturbance/w_v", "w_r": "/truth/disturbance/w_r",
+}  # fmt: skip
+AUTOPILOT_MAP = {
+    **{k: f"/estimate/{k}" for k in STATE},
+    **CONTROL_MAP,
     "thrust_n": "/control/sent/thrust", "steer_n": "/control/sent/steer",
-    "saturated": "/control/saturated", "failsafe": "/control/failsafe",
+    "failsafe": "/control/failsafe",
     "lateness_ms": "/timing/lateness_ms", "compute_us": "/timing/compute_us",
     "n_rx_frames": "/link/rx_frames", "n_bad_frames": "/link/bad_frames", "n_tx_commands": "/link/tx_commands",
 }  # fmt: skip
