@@ -18,19 +18,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
 
 from autopilot.controller import Measured
 from shiphil.angles import ssa
 
-
-class FilterState(NamedTuple):
-    x: float
-    y: float
-    psi: float
-    u: float
-    v: float
-    r: float
+# the filter's state is its estimate of the measured state itself
+FilterState = Measured
 
 
 @dataclass(frozen=True, slots=True)
@@ -39,7 +32,7 @@ class ComplementaryFilter:
     vel_tc_s: float = 0.3
 
     def initial(self, m: Measured) -> FilterState:
-        return FilterState(*m)
+        return m
 
     def step(self, st: FilterState, m: Measured, dt: float) -> FilterState:
         kv = min(1.0, dt / self.vel_tc_s)

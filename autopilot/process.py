@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import gc
 import math
-import os
 import signal
 import sys
 import time
@@ -53,7 +52,7 @@ from shiphil.config import ConfigError, load_scenario
 
 EXIT_USAGE = 2
 EXIT_FAILED = 1
-SPIN_S = float(os.environ.get("SHIPHIL_SPIN_S", "0.001"))  # lockstep: busy-wait for the next sample before sleeping
+SPIN_S = 0.001  # lockstep: busy-wait this long for the next sample before sleeping
 
 A_COLUMNS = (
     "t", "stamp_us", "x", "y", "psi", "u", "v", "r",
@@ -289,7 +288,7 @@ class Autopilot:
             self.fstate = (
                 self.filter.initial(meas) if self.fstate is None else self.filter.step(self.fstate, meas, self.Ts)
             )
-            meas = Measured(*self.fstate)
+            meas = self.fstate
         out = self.ctrl.step(self.cstate, ref, meas, self.Ts)
         cmd, it = out.command, out.internals
         if not (math.isfinite(cmd.tau_u_N) and math.isfinite(cmd.tau_r_Nm)):

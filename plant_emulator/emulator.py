@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import gc
 import math
-import os
 import signal
 import sys
 import time
@@ -48,7 +47,7 @@ from shiphil.config import ConfigError, load_scenario
 
 EXIT_USAGE = 2
 EXIT_FAILED = 1
-SPIN_S = float(os.environ.get("SHIPHIL_SPIN_S", "0.001"))  # lockstep: busy-wait for the answer before sleeping
+SPIN_S = 0.001  # lockstep: busy-wait this long for the answer before sleeping
 
 H_COLUMNS = (
     "stamp_us", "x", "y", "psi", "u", "v", "r", "tau_u", "tau_r",

@@ -153,7 +153,6 @@ class Recorder:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._flush_s = flush_s
-        self.samples_written = 0
         self._closed = False
         self._thread = threading.Thread(target=self._writer, name="rerun-feeder", daemon=True)
         self._thread.start()
@@ -198,7 +197,6 @@ class Recorder:
             if n > src["done"]:
                 arr = np.asarray(rows[src["done"] : n], dtype=np.float64)
                 src["done"] = n
-                self.samples_written += arr.size
                 self._put(("rows", i, arr, time.time()))
         n = len(self._events)
         if n > self._ev_done:
