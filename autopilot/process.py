@@ -48,6 +48,7 @@ from drivers.mavlink_codec import (
     normalise,
 )
 from drivers.mavlink_link import MavLink
+from shiphil import recording
 from shiphil.config import ConfigError, load_scenario
 
 EXIT_USAGE = 2
@@ -468,9 +469,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--filter", choices=["none", "complementary"], help="state filter (hil.state_filter)")
     p.add_argument("--duration", type=float, metavar="S")
     p.add_argument("--history", metavar="PATH.npz", help="write the per-step history here")
-    p.add_argument("--rrd", metavar="PATH.rrd", help="record to this Rerun file")
-    p.add_argument("--viewer", metavar="URL", help="stream the recording to a Rerun viewer (gRPC URL)")
-    p.add_argument("--recording-id", help="Rerun recording id (shared with the emulator)")
+    recording.add_arguments(p, peer="emulator")
     return p
 
 
@@ -487,11 +486,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"autopilot: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     ap = Autopilot(sc, link, args.mode, args.controller)
-    recorder = None
-    if args.rrd or args.viewer:
-        from shiphil.recording import Recorder, new_recording_id
-
-        recorder = Recorder(args.recording_id or new_recording_id(), path=args.rrd, connect_url=args.viewer)
+    recorder = recording.from_arguments(args)
+    if recorder is not None:
         ap.record_to(recorder)
     rc = 0
     try:

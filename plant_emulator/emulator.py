@@ -43,6 +43,7 @@ from drivers.mavlink_link import MavLink
 from plant_emulator.actuators import ActuatorCommand
 from plant_emulator.plant import Plant
 from plant_emulator.sensors import Origin, SensorModel, get_profile
+from shiphil import recording
 from shiphil.config import ConfigError, load_scenario
 
 EXIT_USAGE = 2
@@ -179,17 +180,19 @@ class Emulator:
         gc.set_threshold(50_000, 20, 1000)
         self.loop_start = time.perf_counter()
         self.loop_wall_s = 0.0
+        self.first_answer_wall = None
         try:
             if self.mode == "lockstep":
                 self._run_lockstep(duration_s)
             else:
                 self._run_realtime(duration_s)
         finally:
-            self.loop_wall_s = time.perf_counter() - self.loop_start
+            # lockstep: from the first command on (the autopilot's start-up is not
+            # the bridge's throughput); realtime: the whole loop
+            start = (self.first_answer_wall or self.loop_start) if self.mode == "lockstep" else self.loop_start
+            self.loop_wall_s = time.perf_counter() - start
 
     def _run_lockstep(self, duration_s: float) -> None:
-        # the first command's arrival starts the clock of the throughput figure
-        self.first_answer_wall = None
         Ts = self.sc.control_period_s
         n_steps = int(round(duration_s / Ts))
         pst = self.plant.initial(self.rng)
@@ -302,9 +305,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sensors", choices=["none", "rtk-ins", "standalone-gnss"])
     p.add_argument("--profile", choices=["hil", "ardupilot"], help="command profile")
     p.add_argument("--history", metavar="PATH.npz", help="write the ground truth per step here")
-    p.add_argument("--rrd", metavar="PATH.rrd", help="record to this Rerun file")
-    p.add_argument("--viewer", metavar="URL", help="stream the recording to a Rerun viewer (gRPC URL)")
-    p.add_argument("--recording-id", help="Rerun recording id (shared with the autopilot)")
+    recording.add_arguments(p, peer="autopilot")
     return p
 
 
@@ -325,11 +326,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"plant-emulator: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     emu = Emulator(sc, link, args.mode)
-    recorder = None
-    if args.rrd or args.viewer:
-        from shiphil.recording import Recorder, new_recording_id
-
-        recorder = Recorder(args.recording_id or new_recording_id(), path=args.rrd, connect_url=args.viewer)
+    recorder = recording.from_arguments(args)
+    if recorder is not None:
         emu.record_to(recorder)
     rc = 0
     try:
@@ -349,8 +347,7 @@ def main(argv: list[str] | None = None) -> int:
                 **emu.history(),
                 latency_ms=np.array(emu.latency_ms, dtype=np.float64),
                 watchdog_events=emu.watchdog_events,
-                loop_wall_s=(time.perf_counter() - (getattr(emu, "first_answer_wall", None) or emu.loop_start))
-                if args.mode == "lockstep" else emu.loop_wall_s,
+                loop_wall_s=emu.loop_wall_s,
                 commands_ok=emu.commands_ok,
                 commands_bad=emu.commands_bad,
                 **{f"link_{k}": v for k, v in link.stats().items()},

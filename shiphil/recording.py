@@ -335,6 +335,20 @@ def _send_rows(rec, src: dict, arr: np.ndarray, wall: np.ndarray) -> None:
             )
 
 
+def add_arguments(parser, peer: str) -> None:
+    """The recording options both processes take."""
+    parser.add_argument("--rrd", metavar="PATH.rrd", help="record to this Rerun file")
+    parser.add_argument("--viewer", metavar="URL", help="stream the recording to a Rerun viewer (gRPC URL)")
+    parser.add_argument("--recording-id", help=f"Rerun recording id (shared with the {peer})")
+
+
+def from_arguments(args) -> "Recorder | None":
+    """The recorder the options ask for, started; None when not recording."""
+    if not (args.rrd or args.viewer):
+        return None
+    return Recorder(args.recording_id or new_recording_id(), path=args.rrd, connect_url=args.viewer)
+
+
 def versions() -> str:
     import importlib.metadata as md
 
