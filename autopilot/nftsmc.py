@@ -47,6 +47,27 @@ def _clip(x: float, lo: float, hi: float) -> float:
     return lo if x < lo else hi if x > hi else x
 
 
+def yaw_law(c, vt, u, v, r, du, dv, S, slope, dv_e, eta, mu):
+    """The yaw moment that makes a sway surface S = v_e' + (its v_e terms) obey
+    S' = -zeta sgn S - mu S (NFTSMC eq. 18, and SMC's s2 with slope = lam_v).
+
+    ``slope`` is d/dv_e of the surface's v_e terms. S' = (F / (m22 m33))
+    (N0 + tau_r) + Q2 + slope v_e'; |F| is floored at ``c.F_min`` (sign kept);
+    zeta = eta + |F| tau*_wr / (m22 m33) (the paper's zeta3/4 with |F| for Fbar).
+    Returns (tau_r_raw, tau_r saturated, F, guard active, N0).
+    """
+    m11, m22, m33 = c.m11, c.m22, c.m33
+    F = m22 * vt.alpha_u - m11 * u
+    guard = abs(F) < c.F_min
+    Fg = (c.F_min if F >= 0.0 else -c.F_min) if guard else F
+    N0 = (m11 - m22) * u * v - c.d33 * r
+    df2 = -r * vt.f1 + vt.h2
+    Q2 = -(m11 * du * r + c.d22 * dv) / m22 + r * vt.dalpha_u - df2
+    zeta = eta + abs(Fg) / (m22 * m33) * c.tau_wr_bound
+    tau_r_raw = (m22 * m33 / Fg) * (-zeta * _sgn(S) - mu * S - Q2 - slope * dv_e) - N0
+    return tau_r_raw, _clip(tau_r_raw, -c.tau_r_max, c.tau_r_max), F, guard, N0
+
+
 @dataclass(frozen=True, slots=True)
 class Nftsmc:
     """NFTSMC with the paper's structure; gains and nominal model frozen."""
@@ -118,7 +139,7 @@ class Nftsmc:
 
     def step(self, state: NftsmcState, ref, meas: Measured, dt: float) -> StepResult:
         m11, m22, m33 = self.m11, self.m22, self.m33
-        d11, d22, d33 = self.d11, self.d22, self.d33
+        d11, d22 = self.d11, self.d22
         a, b, mu = self.a, self.b, self.mu
         _, _, psi, u, v, r = meas
         tau_u = state.tau_u_N
@@ -142,16 +163,8 @@ class Nftsmc:
         lin_v = av + bvv * dbv
 
         # ---- yaw: S2' = (F / (m22 m33)) (N0 + tau_r) + Q2 + lin_v dv_e
-        F = m22 * vt.alpha_u - m11 * u
-        guard = abs(F) < self.F_min
-        Fg = (self.F_min if F >= 0.0 else -self.F_min) if guard else F
-        N0 = (m11 - m22) * u * v - d33 * r
-        df2 = -r * vt.f1 + vt.h2
-        Q2 = -(m11 * du * r + d22 * dv) / m22 + r * vt.dalpha_u - df2
-        # the paper's zeta3/4 = eta + Fbar tau*_wr, with |F| (known) for Fbar
-        zeta_v = (self.eta3 if br_v == 0 else self.eta4) + abs(Fg) / (m22 * m33) * self.tau_wr_bound
-        tau_r_raw = (m22 * m33 / Fg) * (-zeta_v * _sgn(S2) - mu * S2 - Q2 - lin_v * dv_e) - N0
-        tau_r = _clip(tau_r_raw, -self.tau_r_max, self.tau_r_max)
+        eta_v = self.eta3 if br_v == 0 else self.eta4
+        tau_r_raw, tau_r, F, guard, N0 = yaw_law(self, vt, u, v, r, du, dv, S2, lin_v, dv_e, eta_v, mu)
 
         # ---- surge: S1' = tau_u'/m11 + r' (m22 v / m11 - alpha_v) + Q1
         dr = (N0 + tau_r) / m33

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 from autopilot.controller import Command, Internals, Measured, StepResult
-from autopilot.nftsmc import _clip, _sgn
+from autopilot.nftsmc import _clip, _sgn, yaw_law
 from autopilot.virtual import virtual_terms
 
 
@@ -77,8 +77,8 @@ class Smc:
         return SmcState()
 
     def step(self, state: SmcState, ref, meas: Measured, dt: float) -> StepResult:
-        m11, m22, m33 = self.m11, self.m22, self.m33
-        d11, d22, d33 = self.d11, self.d22, self.d33
+        m11, m22 = self.m11, self.m22
+        d11, d22 = self.d11, self.d22
         lam, mu = self.lam, self.mu
         _, _, psi, u, v, r = meas
         c, s = math.cos(psi), math.sin(psi)
@@ -102,15 +102,7 @@ class Smc:
         dv_e = dv - vt.dalpha_v
         lam_v = self.lam_v
         s2 = dv_e + lam_v * v_e
-        F = m22 * vt.alpha_u - m11 * u
-        guard = abs(F) < self.F_min
-        Fg = (self.F_min if F >= 0.0 else -self.F_min) if guard else F
-        N0 = (m11 - m22) * u * v - d33 * r
-        df2 = -r * vt.f1 + vt.h2
-        Q2 = -(m11 * du * r + d22 * dv) / m22 + r * vt.dalpha_u - df2
-        k_r = self.eta_r + abs(Fg) / (m22 * m33) * self.tau_wr_bound
-        tau_r_raw = (m22 * m33 / Fg) * (-k_r * _sgn(s2) - mu * s2 - Q2 - lam_v * dv_e) - N0
-        tau_r = _clip(tau_r_raw, -self.tau_r_max, self.tau_r_max)
+        tau_r_raw, tau_r, F, guard, _ = yaw_law(self, vt, u, v, r, du, dv, s2, lam_v, dv_e, self.eta_r, mu)
 
         return StepResult(
             Command(tau_u, tau_r),
