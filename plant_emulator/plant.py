@@ -58,9 +58,6 @@ class Plant:
             ShipState(*scenario.initial_state.as_tuple()),
         )
 
-    def time_s(self, st: PlantState) -> float:
-        return st.steps * self.physics_step_s
-
     def initial(self, rng: np.random.Generator) -> PlantState:
         return PlantState(0, self.initial_ship, self.actuators.initial(), self.env.gm_initial(rng))
 

@@ -311,11 +311,6 @@ class Scenario(_Model):
     def control_period_s(self) -> float:
         return 1.0 / self.control_rate_hz
 
-    def substeps(self) -> int:
-        """Plant steps per control period (the physics step divides the period)."""
-        n = round(self.control_period_s / self.physics_step_s)
-        return max(1, n)
-
     def make_trajectory(self):
         from autopilot.trajectory import make_trajectory
 
