@@ -36,6 +36,7 @@ import numpy as np
 from autopilot.allocation import Allocation
 from autopilot.controller import Measured, make_controller
 from autopilot.estimator import ComplementaryFilter
+from drivers.can_link import CanPort, CanPortError
 from drivers.geodesy import LocalTangentPlane
 from drivers.link import LinkError
 from drivers.mav import mavlink2
@@ -62,7 +63,11 @@ A_COLUMNS = (
     "branch_u", "branch_v", "guard",
     "tau_u_cmd", "tau_r_cmd", "thrust_n", "steer_n", "saturated", "failsafe",
     "lateness_ms", "compute_us", "n_rx_frames", "n_bad_frames", "n_tx_commands",
+    "fb_rudder", "fb_thrust", "fb_rpm", "fb_fault", "n_can_rx", "n_can_bad",
 )  # fmt: skip
+
+
+_NO_CAN = (math.nan, math.nan, math.nan, 0, 0, 0)
 
 
 class _Stop(Exception):
@@ -74,8 +79,10 @@ def _on_signal(signum, frame):
 
 
 class Autopilot:
-    def __init__(self, scenario, link: MavLink, mode: str, controller: str | None = None) -> None:
+    def __init__(self, scenario, link: MavLink, mode: str, controller: str | None = None,
+                 can_out=None) -> None:
         self.sc = scenario
+        self.can_out = can_out  # commands over CAN (autopilot/can_output.py), else MAVLink
         self.hil = scenario.hil
         self.link = link
         self.mode = mode
@@ -139,7 +146,8 @@ class Autopilot:
         self.recorder = recorder
         for ent, text in rec.scenario_texts(self.sc).items():
             recorder.static_text(ent.replace("/static/", "/static/autopilot_"), text)
-        recorder.attach(self.rows, 1, rec.columns_for(A_COLUMNS, rec.AUTOPILOT_MAP), time_scale=1e-6)
+        amap = {**rec.AUTOPILOT_MAP, **(rec.AUTOPILOT_CAN_MAP if self.can_out is not None else {})}
+        recorder.attach(self.rows, 1, rec.columns_for(A_COLUMNS, amap), time_scale=1e-6)
 
     def _enter_failsafe(self, why: str, t: float) -> None:
         if not self.failsafe:
@@ -230,6 +238,10 @@ class Autopilot:
             thrust, steer = self.alloc.allocate(tau_u, tau_r, u)
         tn = normalise(thrust, *self.thrust_lim)  # raises on NaN: never sent
         sn = normalise(steer, *self.steer_lim)
+        if self.can_out is not None:  # thrust N and rudder rad, clipped into the DBC's ranges
+            self.can_out.send(stamp_us, thrust, steer)
+            self.tx_commands += 1
+            return tn, sn
         mav = self.link.mav
         if self.hil.command_profile == "hil":
             frame = encode_hil_actuator_controls(mav, HilCommand(stamp_us, tn, sn))
@@ -240,6 +252,10 @@ class Autopilot:
         return tn, sn
 
     def _send_neutral(self, stamp_us: int) -> None:
+        if self.can_out is not None:
+            self.can_out.send_neutral(stamp_us)
+            self.tx_commands += 1
+            return
         self.link.send(
             encode_hil_actuator_controls(self.link.mav, HilCommand(stamp_us, 0.0, 0.0))
             if self.hil.command_profile == "hil"
@@ -252,6 +268,9 @@ class Autopilot:
         """One control step at mission time ``t`` with the latest estimate."""
         c0 = time.perf_counter_ns()
         stamp = est.time_usec if est is not None else 0
+        if self.can_out is not None:  # the actuator nodes' feedback, faults, silence
+            for text in self.can_out.poll(t):
+                self._alarm(f"CAN: {text} at t = {t:.2f} s", t)
         ref = self.traj.sample(t)
         if not fresh or est is None:
             self._enter_failsafe(f"no fresh state for {self.hil.stale_s:g} s", t)
@@ -315,9 +334,15 @@ class Autopilot:
         )  # fmt: skip
         compute_us = (time.perf_counter_ns() - c0) / 1e3
         lk = self.link
+        co = self.can_out
+        fb = (
+            (co.fb_rudder, co.fb_thrust, co.fb_rpm, co.fb_fault, co.port.rx_frames,
+             sum(co.rejects.values()) + co.unknown_ids)
+            if co is not None else _NO_CAN
+        )  # fmt: skip
         self.rows.append(
             (t, stamp, *m, ref.x, ref.y, ref.dx, ref.dy, *i, *cmd, *n, float(sat),
-             float(self.failsafe), lateness_ms, compute_us, lk.rx_frames, lk.bad_frames, self.tx_commands)
+             float(self.failsafe), lateness_ms, compute_us, lk.rx_frames, lk.bad_frames, self.tx_commands, *fb)
         )  # fmt: skip
 
     # ---------------------------------------------------------------- loops
@@ -446,7 +471,9 @@ class Autopilot:
         return {name: arr[:, i].copy() for i, name in enumerate(A_COLUMNS)}
 
     def counters(self) -> dict[str, int]:
+        can = self.can_out.counts() if self.can_out is not None else {}
         return {
+            **can,
             "failsafe_events": self.failsafe_events,
             "recoveries": self.recoveries,
             "tx_commands": self.tx_commands,
@@ -459,6 +486,23 @@ class Autopilot:
         }
 
 
+def open_can_output(sc, config_path: str, args):
+    """The CAN command output of the scenario's [can] section (ConfigError or
+    CanPortError, one line, on anything wrong)."""
+    from autopilot.can_output import DbcCommandOutput
+    from shiphil.can_setup import check_can, make_codec
+
+    check_can(sc, config_path)
+    cfg = sc.can
+    if cfg.profile != "dbc":
+        raise ConfigError(f"{config_path}: can.profile: {cfg.profile!r}: not supported by this autopilot build")
+    codec = make_codec(sc, config_path)
+    port = CanPort.open(cfg, interface=args.can_interface, channel=args.can_channel, log_path=args.can_log)
+    lim = sc.vessel.limits
+    rm = sc.vessel.propeller_rudder.rudder_max_rad
+    return DbcCommandOutput(cfg, port, codec, (lim.tau_u_min_N, lim.tau_u_max_N), (-rm, rm))
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="autopilot", description="NFTSMC trajectory-tracking autopilot over MAVLink")
     p.add_argument("--config", required=True, help="scenario or autopilot TOML")
@@ -467,6 +511,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", choices=["nftsmc", "smc"])
     p.add_argument("--profile", choices=["hil", "ardupilot"], help="command profile")
     p.add_argument("--filter", choices=["none", "complementary"], help="state filter (hil.state_filter)")
+    p.add_argument("--link", choices=["mavlink", "can"], help="command link (hil.command_link)")
+    p.add_argument("--can-interface", metavar="NAME", help="python-can interface (can.interface), e.g. socketcan")
+    p.add_argument("--can-channel", metavar="NAME", help="CAN channel (can.channel), e.g. can0")
+    p.add_argument("--can-log", metavar="PATH.asc", help="log every CAN frame here (.asc, .blf, .log, .csv)")
     p.add_argument("--duration", type=float, metavar="S")
     p.add_argument("--history", metavar="PATH.npz", help="write the per-step history here")
     recording.add_arguments(p, peer="emulator")
@@ -478,14 +526,21 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _on_signal)
     try:
         sc = load_scenario(args.config, duration_s=args.duration)
-        upd = {k: v for k, v in (("command_profile", args.profile), ("state_filter", args.filter)) if v}
+        upd = {k: v for k, v in (("command_profile", args.profile), ("state_filter", args.filter),
+                                  ("command_link", args.link)) if v}
         if upd:
             sc = sc.model_copy(update={"hil": sc.hil.model_copy(update=upd)})
-        link = MavLink.open(args.connect, sc.hil.autopilot_system_id, sc.hil.autopilot_component_id)
-    except (ConfigError, LinkError) as exc:
+        can_out = open_can_output(sc, args.config, args) if sc.hil.command_link == "can" else None
+        try:
+            link = MavLink.open(args.connect, sc.hil.autopilot_system_id, sc.hil.autopilot_component_id)
+        except LinkError:
+            if can_out is not None:
+                can_out.port.close()
+            raise
+    except (ConfigError, LinkError, CanPortError) as exc:
         print(f"autopilot: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    ap = Autopilot(sc, link, args.mode, args.controller)
+    ap = Autopilot(sc, link, args.mode, args.controller, can_out=can_out)
     recorder = recording.from_arguments(args)
     if recorder is not None:
         ap.record_to(recorder)
@@ -506,6 +561,8 @@ def main(argv: list[str] | None = None) -> int:
         except Exception:
             pass
         link.close()
+        if can_out is not None:
+            can_out.port.close()
         if recorder is not None:
             recorder.close()  # every row up to the stop, and the footer
         if args.history:

@@ -68,6 +68,26 @@ REQUIRED_SIGNALS: Mapping[str, Sequence[str]] = {
     "NODE_FAULT": ("NodeId", "FaultCode", "SourceId", "AliveCounter", "Checksum"),
 }
 
+# role of a message -> roles of the signals it must carry ("stamp" and
+# "checksum" are optional: a mapping may set them to "")
+MESSAGE_ROLES: Mapping[str, Sequence[str]] = {
+    "command": ("thrust_demand", "rudder_demand", "stamp", "mode", "alive_counter", "checksum"),
+    "rudder_status": ("rudder_angle", "fault", "alive_counter", "checksum"),
+    "propulsion_status": ("thrust", "shaft_speed", "fault", "alive_counter", "checksum"),
+    "node_fault": ("node_id", "fault_code", "source_id", "alive_counter", "checksum"),
+}
+OPTIONAL_SIGNAL_ROLES = frozenset({"stamp", "checksum"})
+DEFAULT_MESSAGES: Mapping[str, str] = {
+    "command": "AP_COMMAND", "rudder_status": "RUDDER_STATUS",
+    "propulsion_status": "PROPULSION_STATUS", "node_fault": "NODE_FAULT",
+}  # fmt: skip
+DEFAULT_SIGNALS: Mapping[str, str] = {
+    "thrust_demand": "ThrustDemand", "rudder_demand": "RudderDemand", "stamp": "StampMs",
+    "mode": "Mode", "alive_counter": "AliveCounter", "checksum": "Checksum",
+    "rudder_angle": "RudderAngle", "thrust": "Thrust", "shaft_speed": "ShaftSpeed",
+    "fault": "Fault", "node_id": "NodeId", "fault_code": "FaultCode", "source_id": "SourceId",
+}  # fmt: skip
+
 
 class Mode(enum.IntEnum):
     STANDBY = 0
@@ -151,32 +171,40 @@ def checksum(arbitration_id: int, data: bytes) -> int:
 
 
 def load_database(path: str | Path = DEFAULT_DBC,
-                  required: Mapping[str, Sequence[str]] = REQUIRED_SIGNALS):
+                  required: Mapping[str, Sequence[str]] = REQUIRED_SIGNALS, *,
+                  messages: Mapping[str, str] | None = None, signals: Mapping[str, str] | None = None):
     """Load a DBC and check it carries every required message and signal.
 
     Raises ``ValueError`` with a one-line message naming the file, message and
     signal if anything the codec relies on is missing or laid out wrongly.
     """
     path = Path(path)
+    signal_map = dict(signals or {})
     try:
         db = cantools.database.load_file(str(path), database_format="dbc")
     except (OSError, CantoolsError, ValueError) as exc:
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise ValueError(f"{path}: cannot load DBC: {first}") from None
-    for msg_name, signals in required.items():
+    for msg_name, sig_names in required.items():
         try:
             msg = db.get_message_by_name(msg_name)
         except KeyError:
-            raise ValueError(f"{path}: message {msg_name!r} missing (required by the CAN codec)") from None
+            role = next((r for r, n in (messages or {}).items() if n == msg_name), None)
+            where = f"can.messages.{role}: {msg_name!r}: no such message" if role else \
+                f"message {msg_name!r} missing (required by the CAN codec)"
+            raise ValueError(f"{path}: {where}") from None
         if msg.is_extended_frame or not 0 <= msg.frame_id <= 0x7FF:
             raise ValueError(f"{path}: message {msg_name!r} must have a standard 11-bit id")
-        if msg.length != FRAME_LENGTH:
-            raise ValueError(f"{path}: message {msg_name!r} must be {FRAME_LENGTH} bytes, not {msg.length}")
         names = {s.name for s in msg.signals}
-        for sig in signals:
+        cs_name = signal_map.get("checksum", CHECKSUM_SIGNAL)
+        if cs_name and msg.length != FRAME_LENGTH:
+            raise ValueError(f"{path}: message {msg_name!r} must be {FRAME_LENGTH} bytes, not {msg.length}")
+        for sig in sig_names:
             if sig not in names:
-                raise ValueError(f"{path}: message {msg_name!r} lacks required signal {sig!r}")
-        cs = msg.get_signal_by_name(CHECKSUM_SIGNAL) if CHECKSUM_SIGNAL in names else None
+                role = next((r for r, n in signal_map.items() if n == sig), None)
+                where = f" (can.signals.{role})" if role else ""
+                raise ValueError(f"{path}: message {msg_name!r} lacks required signal {sig!r}{where}")
+        cs = msg.get_signal_by_name(cs_name) if cs_name and cs_name in names else None
         if cs is not None and (cs.start != 56 or cs.length != 8 or cs.byte_order != "little_endian"):
             raise ValueError(f"{path}: message {msg_name!r} signal {CHECKSUM_SIGNAL!r} must be byte 7 (bits 56..63)")
     return db
@@ -193,61 +221,110 @@ def _finite(name: str, value: float) -> float:
 
 
 class CommandCodec:
-    """Encoder/decoder for every frame of ``shiphil.dbc`` (commands and feedback)."""
+    """Encoder/decoder for the command, feedback and fault frames of a DBC.
 
-    def __init__(self, dbc_path: str | Path = DEFAULT_DBC):
+    ``messages`` and ``signals`` map roles (see :data:`MESSAGE_ROLES`) to the
+    DBC's names, so a vessel's own DBC can be used; the defaults are
+    ``shiphil.dbc``'s. A DBC or mapping that lacks what a role needs raises
+    ``ValueError`` naming the file, the mapping field and the value.
+    Signals of a mapped message that no role uses are sent as 0 (clipped into
+    their range) and ignored on receipt.
+    """
+
+    def __init__(self, dbc_path: str | Path = DEFAULT_DBC, messages: Mapping[str, str] | None = None,
+                 signals: Mapping[str, str] | None = None):
         self.path = Path(dbc_path)
-        self.db = load_database(self.path)
-        self._msgs = {name: self.db.get_message_by_name(name) for name in REQUIRED_SIGNALS}
-        self._by_id = {m.frame_id: m for m in self._msgs.values()}
-        self.ids = {name: m.frame_id for name, m in self._msgs.items()}
+        self.messages = {**DEFAULT_MESSAGES, **(messages or {})}
+        self.signals = {**DEFAULT_SIGNALS, **(signals or {})}
+        required = {}
+        for role, sig_roles in MESSAGE_ROLES.items():
+            name = self.messages[role]
+            if not name:
+                raise ValueError(f"{self.path}: can.messages.{role}: {name!r}: a message name is required")
+            sigs = []
+            for sr in sig_roles:
+                sname = self.signals[sr]
+                if not sname and sr not in OPTIONAL_SIGNAL_ROLES:
+                    raise ValueError(f"{self.path}: can.signals.{sr}: {sname!r}: a signal name is required")
+                if sname:
+                    sigs.append(sname)
+            required[name] = tuple(sigs)
+        self.db = load_database(self.path, required, messages=self.messages, signals=self.signals)
+        self._msgs = {role: self.db.get_message_by_name(name) for role, name in self.messages.items()}
+        if len({m.frame_id for m in self._msgs.values()}) != len(self._msgs):
+            raise ValueError(f"{self.path}: can.messages: two roles map to one frame id")
+        self._role_by_id = {m.frame_id: role for role, m in self._msgs.items()}
+        self.ids = {m.name: m.frame_id for m in self._msgs.values()}
+        self.role_ids = {role: m.frame_id for role, m in self._msgs.items()}
+        self.has_stamp = bool(self.signals["stamp"])
+        self.has_checksum = bool(self.signals["checksum"])
+        s = self.signals
+        self._role_of_signal = {role: {s[r]: r for r in MESSAGE_ROLES[role] if s[r]} for role in MESSAGE_ROLES}
+        # signals no role uses: sent as 0 clipped into their range
+        self._fill = {
+            role: {sig.name: _fill_value(sig) for sig in m.signals if sig.name not in self._role_of_signal[role]}
+            for role, m in self._msgs.items()
+        }
 
     # ---------------------------------------------------------------- encode
-    def _encode(self, name: str, values: dict[str, Any]) -> tuple[int, bytes]:
-        msg = self._msgs[name]
+    def _encode(self, role: str, values: dict[str, Any]) -> tuple[int, bytes]:
+        """Encode a message by role; ``values`` keyed by signal role."""
+        msg = self._msgs[role]
+        sig = self.signals
+        named = {**self._fill[role], **{sig[r]: v for r, v in values.items() if sig[r]}}
         try:
-            data = bytes(msg.encode({**values, CHECKSUM_SIGNAL: 0}, strict=True))
-            cs = checksum(msg.frame_id, data)
-            out = bytes(msg.encode({**values, CHECKSUM_SIGNAL: cs}, strict=True))
+            if self.has_checksum:
+                data = bytes(msg.encode({**named, sig["checksum"]: 0}, strict=True))
+                cs = checksum(msg.frame_id, data)
+                # values already range-checked by the strict pass: the second pass only adds the checksum
+                out = bytes(msg.encode({**named, sig["checksum"]: cs}, strict=False))
+            else:
+                data = out = bytes(msg.encode(named, strict=True))
         except (CantoolsError, KeyError, OverflowError) as exc:
-            raise ValueError(f"{name}: cannot encode {values}: {exc}") from None
-        assert len(out) == FRAME_LENGTH and out[:7] == data[:7] and out[7] == cs
+            raise ValueError(f"{msg.name}: cannot encode {values}: {exc}") from None
+        if self.has_checksum:  # bytes 0..6 unchanged by the second encode
+            assert len(out) == FRAME_LENGTH and out[:7] == data[:7] and out[7] == cs
         return msg.frame_id, out
 
     def encode_command(self, thrust_N: float, rudder_rad: float, mode: int | Mode,
                        stamp_ms: int, counter: int) -> tuple[int, bytes]:
-        return self._encode("AP_COMMAND", {
-            "ThrustDemand": _finite("thrust_N", thrust_N),
-            "RudderDemand": _finite("rudder_rad", rudder_rad),
-            "Mode": int(Mode(mode)),
-            "StampMs": int(stamp_ms) & 0xFFFF,
-            "AliveCounter": int(counter) % 16,
+        return self._encode("command", {
+            "thrust_demand": _finite("thrust_N", thrust_N),
+            "rudder_demand": _finite("rudder_rad", rudder_rad),
+            "mode": int(Mode(mode)),
+            "stamp": int(stamp_ms) & 0xFFFF,
+            "alive_counter": int(counter) % 16,
         })
 
     def encode_rudder_status(self, rudder_rad: float, fault: int, counter: int) -> tuple[int, bytes]:
-        return self._encode("RUDDER_STATUS", {
-            "RudderAngle": _finite("rudder_rad", rudder_rad),
-            "Fault": int(fault),
-            "AliveCounter": int(counter) % 16,
+        return self._encode("rudder_status", {
+            "rudder_angle": _finite("rudder_rad", rudder_rad),
+            "fault": int(fault),
+            "alive_counter": int(counter) % 16,
         })
 
     def encode_propulsion_status(self, thrust_N: float, shaft_rpm: float, fault: int,
                                  counter: int) -> tuple[int, bytes]:
-        return self._encode("PROPULSION_STATUS", {
-            "Thrust": _finite("thrust_N", thrust_N),
-            "ShaftSpeed": _finite("shaft_rpm", shaft_rpm),
-            "Fault": int(fault),
-            "AliveCounter": int(counter) % 16,
+        return self._encode("propulsion_status", {
+            "thrust": _finite("thrust_N", thrust_N),
+            "shaft_speed": _finite("shaft_rpm", shaft_rpm),
+            "fault": int(fault),
+            "alive_counter": int(counter) % 16,
         })
 
     def encode_node_fault(self, node_id: int | NodeId, fault_code: int | FaultCode,
                           source_id: int, counter: int) -> tuple[int, bytes]:
-        return self._encode("NODE_FAULT", {
-            "NodeId": int(NodeId(node_id)),
-            "FaultCode": int(FaultCode(fault_code)),
-            "SourceId": int(source_id),
-            "AliveCounter": int(counter) % 16,
+        return self._encode("node_fault", {
+            "node_id": int(NodeId(node_id)),
+            "fault_code": int(FaultCode(fault_code)),
+            "source_id": int(source_id),
+            "alive_counter": int(counter) % 16,
         })
+
+    def limits(self, role: str, signal_role: str) -> tuple[float | None, float | None]:
+        """The DBC's [min, max] of a signal, e.g. ("command", "rudder_demand")."""
+        sig = self._msgs[role].get_signal_by_name(self.signals[signal_role])
+        return sig.minimum, sig.maximum
 
     # ---------------------------------------------------------------- decode
     def decode_message(self, msg: Any) -> Decoded | Reject:
@@ -276,18 +353,19 @@ class CommandCodec:
         if isinstance(arbitration_id, bool) or not isinstance(arbitration_id, int) \
                 or not 0 <= arbitration_id <= 0x7FF:
             return Reject(RejectReason.UNKNOWN_ID, f"invalid standard id {arbitration_id!r}", None)
-        msg = self._by_id.get(arbitration_id)
-        if msg is None:
+        role = self._role_by_id.get(arbitration_id)
+        if role is None:
             return Reject(RejectReason.UNKNOWN_ID, f"id 0x{arbitration_id:03X}", arbitration_id)
+        msg = self._msgs[role]
         data = bytes(data)
         if dlc is not None and dlc != len(data):
             return Reject(RejectReason.DLC_MISMATCH, f"{msg.name}: dlc {dlc}, {len(data)} data bytes",
                           arbitration_id)
-        if len(data) != FRAME_LENGTH:
-            return Reject(RejectReason.WRONG_LENGTH, f"{msg.name}: {len(data)} bytes, {FRAME_LENGTH} required",
+        if len(data) != msg.length:
+            return Reject(RejectReason.WRONG_LENGTH, f"{msg.name}: {len(data)} bytes, {msg.length} required",
                           arbitration_id)
-        expected = checksum(arbitration_id, data)
-        if data[7] != expected:
+        expected = checksum(arbitration_id, data) if self.has_checksum else None
+        if expected is not None and data[7] != expected:
             return Reject(RejectReason.BAD_CHECKSUM, f"{msg.name}: 0x{data[7]:02X}, expected 0x{expected:02X}",
                           arbitration_id)
         try:
@@ -304,15 +382,30 @@ class CommandCodec:
                 return Reject(RejectReason.OUT_OF_RANGE,
                               f"{msg.name}.{sig.name} = {v!r} outside [{sig.minimum}, {sig.maximum}]",
                               arbitration_id)
-        name = msg.name
-        counter = int(values["AliveCounter"])
-        if name == "AP_COMMAND":
-            return Command(float(values["ThrustDemand"]), float(values["RudderDemand"]),
-                           Mode(int(values["Mode"])), int(values["StampMs"]), counter)
-        if name == "RUDDER_STATUS":
-            return RudderStatus(float(values["RudderAngle"]), int(values["Fault"]), counter)
-        if name == "PROPULSION_STATUS":
-            return PropulsionStatus(float(values["Thrust"]), float(values["ShaftSpeed"]),
-                                    int(values["Fault"]), counter)
-        return NodeFault(NodeId(int(values["NodeId"])), FaultCode(int(values["FaultCode"])),
-                         int(values["SourceId"]), counter)
+        v = {r: values[n] for n, r in self._role_of_signal[role].items()}
+        counter = int(v["alive_counter"])
+        if role == "command":
+            mode = int(v["mode"])
+            if mode not in _MODES:
+                return Reject(RejectReason.OUT_OF_RANGE, f"{msg.name}.{self.signals['mode']} = {mode}", arbitration_id)
+            return Command(float(v["thrust_demand"]), float(v["rudder_demand"]), Mode(mode),
+                           int(v["stamp"]) if "stamp" in v else -1, counter)
+        if role == "rudder_status":
+            return RudderStatus(float(v["rudder_angle"]), int(v["fault"]), counter)
+        if role == "propulsion_status":
+            return PropulsionStatus(float(v["thrust"]), float(v["shaft_speed"]), int(v["fault"]), counter)
+        node, code = int(v["node_id"]), int(v["fault_code"])
+        if node not in _NODES or code not in _CODES:
+            return Reject(RejectReason.OUT_OF_RANGE, f"{msg.name}: node {node}, fault code {code}", arbitration_id)
+        return NodeFault(NodeId(node), FaultCode(code), int(v["source_id"]), counter)
+
+
+_MODES = frozenset(int(m) for m in Mode)
+_NODES = frozenset(int(n) for n in NodeId)
+_CODES = frozenset(int(c) for c in FaultCode)
+
+
+def _fill_value(sig) -> float:
+    lo = sig.minimum if sig.minimum is not None else -math.inf
+    hi = sig.maximum if sig.maximum is not None else math.inf
+    return min(max(0.0, lo), hi)

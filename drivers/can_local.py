@@ -54,7 +54,8 @@ from typing import Any
 import can
 import can.interfaces
 
-__all__ = ["FRAME_SIZE", "LocalCanBus", "default_socket_dir", "open_bus", "pack_frame", "unpack_frame"]
+__all__ = ["FRAME_SIZE", "LocalCanBus", "check_interface", "default_socket_dir", "open_bus", "pack_frame",
+           "unpack_frame"]
 
 _MAGIC = b"LC"
 _VERSION = 1
@@ -305,9 +306,16 @@ def open_bus(interface: str, channel: str, **options: Any) -> can.BusABC:
     ``CAN_INTERFACE``/``CAN_CHANNEL``/``CAN_CONFIG`` environment variables and
     ``~/.canrc`` have no say.  An unknown interface raises ValueError.
     """
+    check_interface(interface)
     if interface == "local":
         return LocalCanBus(channel=channel, **options)
-    valid = sorted(set(can.interfaces.VALID_INTERFACES) | {"local"})
-    if interface not in can.interfaces.VALID_INTERFACES:
-        raise ValueError(f"can.interface: {interface!r} is not a python-can interface (one of {', '.join(valid)})")
     return can.Bus(interface=interface, channel=channel, ignore_config=True, **options)
+
+
+def check_interface(interface: str) -> None:
+    """ValueError (one line) unless ``interface`` is "local" or a python-can interface."""
+    if interface == "local":
+        return
+    if interface not in can.interfaces.VALID_INTERFACES:
+        valid = sorted(set(can.interfaces.VALID_INTERFACES) | {"local"})
+        raise ValueError(f"can.interface: {interface!r} is not a python-can interface (one of {', '.join(valid)})")

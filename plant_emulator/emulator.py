@@ -28,12 +28,14 @@ import time
 
 import numpy as np
 
+from drivers.can_link import CanPort, CanPortError
 from drivers.link import LinkError
 from drivers.mav import mavlink2
 from drivers.mavlink_codec import (
     decode_hil_actuator_controls,
     decode_manual_control,
     denormalise,
+    normalise,
     encode_gps,
     encode_heartbeat,
     encode_state,
@@ -54,7 +56,10 @@ H_COLUMNS = (
     "stamp_us", "x", "y", "psi", "u", "v", "r", "tau_u", "tau_r",
     "w_u", "w_v", "w_r", "cmd_thrust", "cmd_steer", "watchdog",
     "sens_x", "sens_y", "sens_psi", "sens_u", "sens_v", "sens_r",
+    "can_thrust_demand", "can_rudder_demand", "can_safe_propulsion", "can_safe_rudder",
+    "can_node_rx", "can_node_faults",
 )  # fmt: skip
+_NO_CAN = (math.nan, math.nan, 0.0, 0.0, 0, 0)
 
 
 class _Stop(Exception):
@@ -68,8 +73,10 @@ def _on_signal(signum, frame):
 class Emulator:
     """The vessel side; I/O at the edges of :class:`plant_emulator.plant.Plant`."""
 
-    def __init__(self, scenario, link: MavLink, mode: str) -> None:
+    def __init__(self, scenario, link: MavLink, mode: str, can=None) -> None:
+        """``can``: (CanPort, DbcNodes) when commands come over CAN."""
         self.sc = scenario
+        self.can_port, self.can_nodes = can if can is not None else (None, None)
         self.hil = scenario.hil
         self.link = link
         self.mode = mode
@@ -134,7 +141,8 @@ class Emulator:
             frames.insert(0, encode_gps(mav, vs))
         # one datagram per INS sample: several MAVLink frames in one UDP
         # packet is ordinary (MAVLink routers do it) and saves syscalls
-        self.link.send(b"".join(frames))
+        self._last_datagram = b"".join(frames)
+        self.link.send(self._last_datagram)
 
     def _heartbeat(self, t_s: float) -> None:
         mav = self.link.mav
@@ -150,10 +158,48 @@ class Emulator:
 
     def _record(self, stamp_us, pst, info, cmd_n, watchdog) -> None:
         s = pst.ship
+        nodes = self.can_nodes
+        if nodes is None:
+            can = _NO_CAN
+        else:
+            sp, sr = nodes.safe()
+            can = (*nodes.demands(), float(sp), float(sr), nodes.rx_frames, sum(nodes.faults_sent.values()))
         self.rows.append(
             (stamp_us, *s, info.tau_u_N, info.tau_r_Nm, info.w_u, info.w_v, info.w_r, *cmd_n, float(watchdog),
-             *self._sent)
+             *self._sent, *can)
         )  # fmt: skip
+
+    # ---------------------------------------------------------------- CAN nodes
+    def _can_take(self, t: float, timeout_s: float = 0.0, limit: int = 1000) -> list:
+        """Feed the queued CAN frames (at most ``limit``) to the nodes; the
+        commands accepted as new."""
+        out = []
+        for msg in self.can_port.receive(timeout_s, limit):
+            c = self.can_nodes.handle(msg, t)
+            if c is not None:
+                out.append(c)
+        self._can_flush(t)
+        return out
+
+    def _can_flush(self, t: float) -> None:
+        nodes = self.can_nodes
+        for fid, data in nodes.outbox:
+            self.can_port.send(fid, data)
+        nodes.outbox.clear()
+        for te, text in nodes.events:
+            self._event(te, f"CAN {text}", "WARN" if "safe state;" not in text and "left" not in text else "INFO")
+        nodes.events.clear()
+
+    def _can_status(self, pst) -> None:
+        a = pst.actuators
+        for fid, data in self.can_nodes.status(a.thrust_N, a.steer):
+            self.can_port.send(fid, data)
+
+    def _can_command(self) -> tuple[tuple[float, float], ActuatorCommand]:
+        """The nodes' demands: (normalised for the record, the actuator command)."""
+        thrust, rudder = self.can_nodes.demands()
+        return (normalise(thrust, *self.thrust_lim), normalise(rudder, *self.steer_lim)), \
+            ActuatorCommand(thrust, rudder)
 
     def _event(self, t: float, text: str, level: str = "INFO") -> None:
         print(f"plant-emulator: {text} (t = {t:.2f} s)", file=sys.stderr, flush=True)
@@ -168,7 +214,8 @@ class Emulator:
             recorder.static_text(ent, text)
         traj = self.sc.make_trajectory()
         recorder.static_map(rec.reference_path(traj, self.sc.duration_s), self.sc.vessel.length_m, self.sc.vessel.beam_m)
-        recorder.attach(self.rows, 0, rec.columns_for(H_COLUMNS, rec.EMULATOR_MAP), pose=(1, 2, 3), time_scale=1e-6)
+        emap = {**rec.EMULATOR_MAP, **(rec.EMULATOR_CAN_MAP if self.can_nodes is not None else {})}
+        recorder.attach(self.rows, 0, rec.columns_for(H_COLUMNS, emap), pose=(1, 2, 3), time_scale=1e-6)
 
     # ---------------------------------------------------------------- loops
     def run(self, duration_s: float) -> None:
@@ -206,6 +253,21 @@ class Emulator:
                 self._heartbeat(t)
                 last_hb = t
             self._publish(pst, t, k, prev)
+            if self.can_nodes is not None:
+                self._can_status(pst)
+                t_pub = time.perf_counter()
+                self._can_answer(t, stamp, k)
+                self.latency_ms.append((time.perf_counter() - t_pub) * 1e3)
+                if self.first_answer_wall is None:
+                    self.first_answer_wall = time.perf_counter()
+                self.can_nodes.tick(t)
+                self._can_flush(t)
+                cmd_n, act = self._can_command()
+                prev = pst.ship
+                pst2, info = self.plant.transition(pst, act, Ts, self.rng)
+                self._record(stamp, pst, info, cmd_n, any(self.can_nodes.safe()))
+                pst = pst2
+                continue
             t_pub = time.perf_counter()
             answer = None
             limit = self.hil.connect_timeout_s if k == 0 else wall_timeout
@@ -217,7 +279,7 @@ class Emulator:
                     raise RuntimeError(f"lockstep: no command answering t = {t:.3f} s within {limit:g} s")
                 if now > resend:  # the autopilot may not have been listening yet
                     self._heartbeat(t)
-                    self._publish(pst, t, k, prev)
+                    self.link.send(self._last_datagram)  # the same bytes: the sensor noise is drawn once
                     resend = now + 0.2
                 for msg in self.link.poll(min(0.05, max(0.0, deadline - now)), spin_s=SPIN_S):
                     d = self._decode(msg)
@@ -236,6 +298,34 @@ class Emulator:
             self._record(stamp, pst, info, cmd_n, False)
             pst = pst2
 
+    def _can_answer(self, t: float, stamp_us: int, k: int) -> None:
+        """Lockstep over CAN: wait for the command answering the state at
+        ``stamp_us`` (its StampMs; without a stamp signal, the first new command)."""
+        want = (stamp_us // 1000) & 0xFFFF
+        stamped = self.can_nodes.codec.has_stamp
+        limit = self.hil.connect_timeout_s if k == 0 else self.hil.lockstep_timeout_s
+        deadline = time.monotonic() + limit
+        resend = time.monotonic() + 0.2
+        fd = self.link.fileno()
+        while True:
+            spin_end = time.perf_counter() + SPIN_S
+            while True:  # busy-wait a moment: the answer usually comes within it
+                # one frame at a time: what follows the answer is the next step's
+                for c in self._can_take(t, limit=1):
+                    if not stamped or c.stamp_ms == want:
+                        return
+                if time.perf_counter() >= spin_end:
+                    break
+            self.link.poll(0.0)  # the autopilot's heartbeats: drained, not needed
+            now = time.monotonic()
+            if now > deadline:
+                raise RuntimeError(f"lockstep: no CAN command answering t = {t:.3f} s within {limit:g} s")
+            if now > resend:  # the autopilot may not have been listening yet
+                self._heartbeat(t)
+                self.link.send(self._last_datagram)  # the same bytes: the sensor noise is drawn once
+                resend = now + 0.2
+            self.can_port.wait([fd] if fd is not None else [], min(0.05, max(0.0, deadline - now)))
+
     def _run_realtime(self, duration_s: float) -> None:
         hil = self.hil
         dt = 1.0 / hil.ins_rate_hz
@@ -250,37 +340,62 @@ class Emulator:
         pending: list = []  # commands received since the last tick
         last_hb = -1.0
         t_next = time.perf_counter()
+        can = self.can_nodes is not None
         for k in range(n_steps):
             t = k * dt
-            for d in pending:
-                cmd_n = (d[1], d[2])
-                last_cmd_t = t
-            pending.clear()
-            stale = t - last_cmd_t > hil.watchdog_s
-            if stale and not watchdog and last_cmd_t > -math.inf:
-                self.watchdog_events += 1
-                self._event(t, f"watchdog: no valid command for {hil.watchdog_s:g} s; thrust zero, rudder amidships",
-                            "WARN")
-            if not stale and watchdog and last_cmd_t > -math.inf and k > 0:
-                self._event(t, "commands resumed")
-            watchdog = stale
-            applied = (0.0, 0.0) if watchdog else cmd_n
+            tick_wall = time.perf_counter()
+            if can:  # the nodes supervise their command stream themselves
+                self.can_nodes.tick(t)
+                self._can_flush(t)
+                applied, act = self._can_command()
+                watchdog = any(self.can_nodes.safe())
+            else:
+                for d in pending:
+                    cmd_n = (d[1], d[2])
+                    last_cmd_t = t
+                pending.clear()
+                stale = t - last_cmd_t > hil.watchdog_s
+                if stale and not watchdog and last_cmd_t > -math.inf:
+                    self.watchdog_events += 1
+                    self._event(t, f"watchdog: no valid command for {hil.watchdog_s:g} s; thrust zero, "
+                                   "rudder amidships", "WARN")
+                if not stale and watchdog and last_cmd_t > -math.inf and k > 0:
+                    self._event(t, "commands resumed")
+                watchdog = stale
+                applied = (0.0, 0.0) if watchdog else cmd_n
+                act = self._actuator_command(*applied)
             if t - last_hb >= 1.0:
                 self._heartbeat(t)
                 last_hb = t
             self._publish(pst, t, k, prev)
-            published[int(round(t * 1e6))] = time.perf_counter()
+            stamp_key = int(round(t * 1e6))
+            if can:  # CAN commands name the state by the low 16 bits of its ms stamp
+                stamp_key = (stamp_key // 1000) & 0xFFFF
+            published[stamp_key] = time.perf_counter()
             if len(published) > 64:
                 del published[next(iter(published))]
+            if can:
+                self._can_status(pst)
             prev = pst.ship
-            pst2, info = self.plant.transition(pst, self._actuator_command(*applied), dt, self.rng)
+            pst2, info = self.plant.transition(pst, act, dt, self.rng)
             self._record(int(round(t * 1e6)), pst, info, applied, watchdog)
             pst = pst2
             t_next += period_wall
+            fd = self.link.fileno()
             while True:  # until the next tick, take commands as they arrive
                 now = time.perf_counter()
                 if now >= t_next:
                     break
+                if can:
+                    self.can_port.wait([fd] if fd is not None else [], t_next - now)
+                    t_frame = t + (time.perf_counter() - tick_wall) * hil.speed_factor
+                    for c in self._can_take(t_frame):
+                        self.commands_ok += 1
+                        sent = published.pop(c.stamp_ms, None) if c.stamp_ms >= 0 else None
+                        if sent is not None:
+                            self.latency_ms.append((time.perf_counter() - sent) * 1e3)
+                    self.link.poll(0.0)  # heartbeats from the autopilot: drained
+                    continue
                 for msg in self.link.poll(t_next - now):
                     d = self._decode(msg)
                     if d is None:
@@ -296,6 +411,21 @@ class Emulator:
         return {name: arr[:, i].copy() for i, name in enumerate(H_COLUMNS)}
 
 
+def open_can_nodes(sc, config_path: str, args):
+    """(CanPort, DbcNodes) of the scenario's [can] section; ConfigError or
+    CanPortError (one line) on anything wrong."""
+    from plant_emulator.can_nodes import DbcNodes
+    from shiphil.can_setup import check_can, make_codec
+
+    check_can(sc, config_path)
+    cfg = sc.can
+    if cfg.profile != "dbc":
+        raise ConfigError(f"{config_path}: can.profile: {cfg.profile!r}: not supported by this emulator build")
+    codec = make_codec(sc, config_path)
+    port = CanPort.open(cfg, interface=args.can_interface, channel=args.can_channel)
+    return port, DbcNodes(cfg, codec, sc.vessel)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="plant-emulator", description=__doc__.split("\n\n")[0])
     p.add_argument("--config", required=True, help="scenario TOML")
@@ -304,6 +434,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, metavar="S")
     p.add_argument("--sensors", choices=["none", "rtk-ins", "standalone-gnss"])
     p.add_argument("--profile", choices=["hil", "ardupilot"], help="command profile")
+    p.add_argument("--link", choices=["mavlink", "can"], help="where commands come from (hil.command_link)")
+    p.add_argument("--can-interface", metavar="NAME", help="python-can interface (can.interface)")
+    p.add_argument("--can-channel", metavar="NAME", help="CAN channel (can.channel)")
     p.add_argument("--history", metavar="PATH.npz", help="write the ground truth per step here")
     recording.add_arguments(p, peer="autopilot")
     return p
@@ -314,18 +447,25 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _on_signal)
     try:
         sc = load_scenario(args.config, duration_s=args.duration)
-        upd = {k: v for k, v in (("sensors", args.sensors), ("command_profile", args.profile)) if v}
+        upd = {k: v for k, v in (("sensors", args.sensors), ("command_profile", args.profile),
+                                  ("command_link", args.link)) if v}
         if upd:
             sc = sc.model_copy(update={"hil": sc.hil.model_copy(update=upd)})
         if args.mode == "lockstep" and abs(sc.hil.ins_rate_hz - sc.control_rate_hz) > 1e-9:
             raise ConfigError(
                 f"{args.config}: hil.ins_rate_hz: {sc.hil.ins_rate_hz!r}: must equal control_rate_hz in lockstep"
             )
-        link = MavLink.open(args.connect, sc.hil.vessel_system_id, sc.hil.vessel_component_id)
-    except (ConfigError, LinkError) as exc:
+        can = open_can_nodes(sc, args.config, args) if sc.hil.command_link == "can" else None
+        try:
+            link = MavLink.open(args.connect, sc.hil.vessel_system_id, sc.hil.vessel_component_id)
+        except LinkError:
+            if can is not None:
+                can[0].close()
+            raise
+    except (ConfigError, LinkError, CanPortError) as exc:
         print(f"plant-emulator: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    emu = Emulator(sc, link, args.mode)
+    emu = Emulator(sc, link, args.mode, can=can)
     recorder = recording.from_arguments(args)
     if recorder is not None:
         emu.record_to(recorder)
@@ -339,6 +479,8 @@ def main(argv: list[str] | None = None) -> int:
         rc = EXIT_FAILED
     finally:
         link.close()
+        if can is not None:
+            can[0].close()
         if recorder is not None:
             recorder.close()  # every row up to the stop, and the footer
         if args.history:
@@ -350,6 +492,8 @@ def main(argv: list[str] | None = None) -> int:
                 loop_wall_s=emu.loop_wall_s,
                 commands_ok=emu.commands_ok,
                 commands_bad=emu.commands_bad,
+                **(can[1].counts() if can is not None else {}),
+                **({f"can_port_{k}": v for k, v in can[0].stats().items()} if can is not None else {}),
                 **{f"link_{k}": v for k, v in link.stats().items()},
             )
     return rc

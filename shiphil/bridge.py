@@ -63,13 +63,25 @@ def run_bridge(
     state_filter: str | None = None,
     rrd: str | Path | None = None,
     viewer: str | None = None,
+    link: str | None = None,
+    can_log: str | Path | None = None,
 ) -> dict:
     """Run both processes; return {"autopilot": npz dict, "emulator": npz dict, "wall_s", ...}.
 
     With ``rrd``, both record with one recording id to their own .rrd, merged
     into ``rrd`` when they have stopped, whatever the reason; with ``viewer``,
     both stream to that Rerun viewer instead.
+
+    ``link="can"`` (or the scenario's ``hil.command_link``) sends the commands
+    over the scenario's CAN bus; on the host-local interface each run gets a
+    channel of its own. Every CAN frame is logged to ``can_log`` (default:
+    beside the recording, ``RUN.asc``).
     """
+    link = link or scenario.hil.command_link
+    if link == "can":  # a mistake in [can] is the user's: exit 2 before anything starts
+        from shiphil.can_setup import check_can
+
+        check_can(scenario, str(scenario_path))
     port = free_udp_port()
     duration = duration_s or scenario.duration_s
     tmp = Path(tempfile.mkdtemp(prefix="shiphil-"))
@@ -85,6 +97,20 @@ def run_bridge(
         emu_cmd += ["--sensors", sensors]
     if state_filter:
         ap_cmd += ["--filter", state_filter]
+    if link == "can":
+        can_args = ["--link", "can"]
+        if scenario.can.interface == "local":  # a bus of this run's own
+            can_args += ["--can-channel", f"run-{os.getpid()}-{port}"]
+        ap_cmd += can_args
+        emu_cmd += can_args
+        if can_log is None and rrd is not None:
+            can_log = Path(rrd).with_suffix(".asc")
+        if can_log is not None:
+            Path(can_log).parent.mkdir(parents=True, exist_ok=True)
+            ap_cmd += ["--can-log", str(can_log)]
+    else:
+        ap_cmd += ["--link", "mavlink"]
+        emu_cmd += ["--link", "mavlink"]
     parts = []
     if rrd is not None or viewer is not None:
         from shiphil.recording import new_recording_id
@@ -148,7 +174,8 @@ def run_bridge(
            "stderr": errs, "duration_s": duration,
            "command_profile": profile or scenario.hil.command_profile,
            "sensors": sensors or scenario.hil.sensors,
-           "state_filter": state_filter or scenario.hil.state_filter}  # fmt: skip
+           "state_filter": state_filter or scenario.hil.state_filter,
+           "command_link": link, "can_log": str(can_log) if link == "can" and can_log is not None else None}  # fmt: skip
     out["rrd"] = str(rrd) if rrd is not None else None
     for f in (ap_hist, emu_hist):
         f.unlink(missing_ok=True)
@@ -195,6 +222,7 @@ def summarise(run: dict, scenario, controller: str, mode: str) -> dict:
         "command_profile": run["command_profile"],
         "sensors": run["sensors"],
         "state_filter": run["state_filter"],
+        "command_link": run.get("command_link", "mavlink"),
         "metrics": metrics,
         "timing": {
             # simulated time over the wall time of the emulator's loop (from the
@@ -223,4 +251,15 @@ def summarise(run: dict, scenario, controller: str, mode: str) -> dict:
             "vessel_bad_frames": int(run["emulator"]["link_bad_frames"]),
             "vessel_watchdog_events": int(run["emulator"]["watchdog_events"]),
         },
+        **({"can": _can_summary(run)} if run.get("command_link") == "can" else {}),
     }
+
+
+def _can_summary(run: dict) -> dict:
+    """CAN counters of both sides: autopilot ("can_*") and vessel nodes ("node_*")."""
+    out: dict = {"log": run.get("can_log")}
+    for side, prefix in (("autopilot", ""), ("emulator", "node_")):
+        for k, v in run[side].items():
+            if k.startswith("can_") and np.ndim(v) == 0:
+                out[prefix + k[4:]] = int(v)
+    return out

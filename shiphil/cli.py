@@ -75,7 +75,7 @@ def _cmd_run(args) -> int:
             from shiphil.bridge import run_bridge, summarise
 
             run = run_bridge(args.scenario, scenario, args.mode, kind, args.profile, args.sensors, args.duration,
-                             state_filter=args.filter, rrd=rrd, viewer=args.viewer)
+                             state_filter=args.filter, rrd=rrd, viewer=args.viewer, link=args.link)
             summ = summarise(run, scenario, kind, args.mode)
         if rrd is not None:
             summ["recording"] = str(rrd)
@@ -172,6 +172,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--profile", choices=["hil", "ardupilot"], help="command profile (bridge modes)")
     r.add_argument("--sensors", choices=["none", "rtk-ins", "standalone-gnss"], help="sensor profile (bridge modes)")
     r.add_argument("--filter", choices=["none", "complementary"], help="autopilot state filter (bridge modes)")
+    r.add_argument("--link", choices=["mavlink", "can"],
+                   help="command link (bridge modes; default hil.command_link): MAVLink, or the [can] bus")
     r.add_argument("--controller", choices=["nftsmc", "smc"])
     r.add_argument("--duration", type=float, metavar="S", help="override duration_s")
     r.add_argument("--actuators", choices=["ideal", "propeller_rudder"])

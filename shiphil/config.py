@@ -67,6 +67,11 @@ class PropellerRudder(_Model):
     rudder_rate_max_deg_s: Positive
     n_delta_Ns2_rad: Positive
     allocation_min_speed_m_s: Positive
+    # Shaft speed reported by the emulated propulsion node (CAN feedback), from
+    # T = K_T rho n^2 D^4 (assumed: a 1.2 m fixed-pitch propeller, K_T = 0.3,
+    # sea water 1025 kg/m^3; 3e5 N is then 1300 rpm).
+    propeller_diameter_m: Positive = 1.2
+    propeller_kt: Positive = 0.3
 
     @property
     def rudder_max_rad(self) -> float:
@@ -251,6 +256,9 @@ class HilConfig(_Model):
     origin_alt_m: Finite = 0.0
     sensors: Literal["none", "rtk-ins", "standalone-gnss"] = "rtk-ins"
     command_profile: Literal["hil", "ardupilot"] = "hil"
+    # where thrust and rudder commands go: MAVLink (command_profile) or the
+    # CAN bus of the [can] section; state always comes over MAVLink
+    command_link: Literal["mavlink", "can"] = "mavlink"
     vessel_system_id: Annotated[int, Field(ge=1, le=255)] = 1
     vessel_component_id: Annotated[int, Field(ge=1, le=255)] = 1
     autopilot_system_id: Annotated[int, Field(ge=1, le=255)] = 245
@@ -269,6 +277,74 @@ class HilConfig(_Model):
     connect_timeout_s: Positive = 10.0
     lockstep_timeout_s: Positive = 5.0
     speed_factor: Positive = 1.0
+
+
+class CanMessages(_Model):
+    """Which DBC message plays which role (a vessel's own DBC may name them otherwise)."""
+
+    command: str = "AP_COMMAND"
+    rudder_status: str = "RUDDER_STATUS"
+    propulsion_status: str = "PROPULSION_STATUS"
+    node_fault: str = "NODE_FAULT"
+
+
+class CanSignals(_Model):
+    """Which DBC signal plays which role. Values are physical (N, rad, rpm)
+    after the DBC's scaling. ``stamp`` and ``checksum`` may be "" for a DBC
+    without them (then lockstep takes the first command after each state
+    sample, and frames carry no checksum)."""
+
+    thrust_demand: str = "ThrustDemand"
+    rudder_demand: str = "RudderDemand"
+    stamp: str = "StampMs"
+    mode: str = "Mode"
+    alive_counter: str = "AliveCounter"
+    checksum: str = "Checksum"
+    rudder_angle: str = "RudderAngle"
+    thrust: str = "Thrust"
+    shaft_speed: str = "ShaftSpeed"
+    fault: str = "Fault"
+    node_id: str = "NodeId"
+    fault_code: str = "FaultCode"
+    source_id: str = "SourceId"
+
+
+class DroneCanConfig(_Model):
+    """Node ids and channels of the DroneCAN profile."""
+
+    autopilot_node_id: Annotated[int, Field(ge=1, le=127)] = 10
+    rudder_node_id: Annotated[int, Field(ge=1, le=127)] = 20
+    esc_node_id: Annotated[int, Field(ge=1, le=127)] = 21
+    esc_index: Annotated[int, Field(ge=0, le=19)] = 0
+    rudder_actuator_id: Annotated[int, Field(ge=0, le=255)] = 0
+
+
+class CanConfig(_Model):
+    """Thrust and rudder commands over CAN (``--link can``); state stays on MAVLink.
+
+    ``interface``/``channel``/``bitrate``/``options`` open the python-can bus
+    exactly as given (python-can's environment variables and ~/.canrc are
+    ignored). "local" is shiphil's host-local bus between processes
+    (drivers/can_local.py). ``dbc`` is relative to the scenario file; empty
+    means configs/can/shiphil.dbc.
+    """
+
+    profile: Literal["dbc", "dronecan"] = "dbc"
+    interface: str = "local"
+    channel: str = "shiphil"
+    bitrate: Annotated[int, Field(gt=0)] = 500_000
+    options: dict[str, Any] = {}
+    dbc: str = ""
+    messages: CanMessages = CanMessages()
+    signals: CanSignals = CanSignals()
+    dronecan: DroneCanConfig = DroneCanConfig()
+    # the actuator nodes' supervision of the command stream
+    command_timeout_s: Positive = 0.25  # silence beyond this: safe state
+    frozen_frames: Annotated[int, Field(ge=2, le=100)] = 3  # this many frames with one alive counter: frozen
+    recover_frames: Annotated[int, Field(ge=1, le=1000)] = 5  # good frames in a row to leave the safe state
+    rudder_safe: Literal["amidships", "hold"] = "amidships"
+    # the autopilot's supervision of the nodes' feedback
+    feedback_timeout_s: Positive = 0.5
 
 
 class MetricsConfig(_Model):
@@ -291,6 +367,7 @@ class Scenario(_Model):
     controller: ControllerConfig = ControllerConfig()
     metrics: MetricsConfig = MetricsConfig()
     hil: HilConfig = HilConfig()
+    can: CanConfig = CanConfig()
 
     @field_validator("trajectory")
     @classmethod
@@ -396,6 +473,9 @@ def load_scenario(path: str | Path, **overrides: Any) -> Scenario:
         raise ConfigError(f"{path}: vessel: {vessel_ref!r}: file not found")
     data["vessel"] = vessel
     data["vessel_file"] = str(vessel_path)
+    can = data.get("can")
+    if isinstance(can, dict) and isinstance(can.get("dbc"), str) and can["dbc"]:
+        can["dbc"] = str((path.parent / can["dbc"]).resolve())
     data.update({k: v for k, v in overrides.items() if v is not None})
     scenario = _validate(Scenario, data, str(path))
     steps = scenario.control_period_s / scenario.physics_step_s

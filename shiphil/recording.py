@@ -438,6 +438,17 @@ AUTOPILOT_MAP = {
     "lateness_ms": "/timing/lateness_ms", "compute_us": "/timing/compute_us",
     "n_rx_frames": "/link/rx_frames", "n_bad_frames": "/link/bad_frames", "n_tx_commands": "/link/tx_commands",
 }  # fmt: skip
+# commands over CAN: the nodes' feedback as the autopilot received it
+AUTOPILOT_CAN_MAP = {
+    "fb_rudder": "/can/feedback/rudder_angle", "fb_thrust": "/can/feedback/thrust",
+    "fb_rpm": "/can/feedback/shaft_rpm", "fb_fault": "/can/feedback/fault_flags",
+    "n_can_rx": "/can/rx_frames", "n_can_bad": "/can/bad_frames",
+}  # fmt: skip
+EMULATOR_CAN_MAP = {
+    "can_thrust_demand": "/can/node/thrust_demand", "can_rudder_demand": "/can/node/rudder_demand",
+    "can_safe_propulsion": "/can/node/propulsion_safe", "can_safe_rudder": "/can/node/rudder_safe",
+    "can_node_rx": "/can/node/rx_frames", "can_node_faults": "/can/node/faults_sent",
+}  # fmt: skip
 EMULATOR_MAP = {
     **{k: f"/truth/{k}" for k in STATE},
     "tau_u": "/actuators/tau_u", "tau_r": "/actuators/tau_r",

@@ -1,0 +1,148 @@
+"""The autopilot's command output over CAN (DBC profile) and its watch on the
+actuator nodes' feedback.
+
+Commands: one AP_COMMAND per control step (thrust in N, rudder angle in rad,
+mode, the state stamp it answers in ms, a rolling alive counter, a checksum),
+values clipped into the vessel's and the DBC's ranges, never NaN (the codec
+refuses non-finite values before anything is sent).
+
+Feedback: RUDDER_STATUS and PROPULSION_STATUS are decoded and kept as the
+latest actual rudder angle, thrust, shaft speed and fault flags; NODE_FAULT
+frames, fault flags appearing, a feedback counter that stops moving and
+feedback silence beyond ``feedback_timeout_s`` raise alarms (returned as
+text for the autopilot to report). Rejected frames and unknown ids are
+counted and ignored.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+
+from drivers.can_codec import (Command, CommandCodec, Mode, NodeFault, PropulsionStatus, Reject,
+                               RudderStatus)
+from drivers.can_link import CanPort
+
+FEEDBACK = ("rudder", "propulsion")
+
+
+def _clip(x: float, lo: float | None, hi: float | None) -> float:
+    if lo is not None and x < lo:
+        return lo
+    if hi is not None and x > hi:
+        return hi
+    return x
+
+
+class DbcCommandOutput:
+    profile = "dbc"
+
+    def __init__(self, can_cfg, port: CanPort, codec: CommandCodec, thrust_lim, rudder_lim) -> None:
+        self.cfg = can_cfg
+        self.port = port
+        self.codec = codec
+        tlo, thi = codec.limits("command", "thrust_demand")
+        rlo, rhi = codec.limits("command", "rudder_demand")
+        self.thrust_lim = (max(thrust_lim[0], tlo if tlo is not None else -math.inf),
+                           min(thrust_lim[1], thi if thi is not None else math.inf))
+        self.rudder_lim = (max(rudder_lim[0], rlo if rlo is not None else -math.inf),
+                           min(rudder_lim[1], rhi if rhi is not None else math.inf))
+        self.counter = 0
+        self.tx_commands = 0
+        self.rx_feedback = 0
+        self.rejects: Counter[str] = Counter()
+        self.unknown_ids = 0
+        self.node_faults: Counter[str] = Counter()
+        self.fb_rudder = math.nan
+        self.fb_thrust = math.nan
+        self.fb_rpm = math.nan
+        self.fb_fault = 0
+        self._last = {k: None for k in FEEDBACK}  # (counter, repeats, time)
+        self._frozen = {k: False for k in FEEDBACK}
+        self._silent = {k: False for k in FEEDBACK}
+        self._last_t = {k: None for k in FEEDBACK}
+        self._flags = {k: 0 for k in FEEDBACK}
+
+    # ---------------------------------------------------------------- commands
+    def send(self, stamp_us: int, thrust_N: float, rudder_rad: float) -> tuple[float, float]:
+        """Send an active command; returns the values sent (after clipping)."""
+        t = _clip(float(thrust_N), *self.thrust_lim)
+        r = _clip(float(rudder_rad), *self.rudder_lim)
+        self._send(stamp_us, t, r, Mode.ACTIVE)
+        return t, r
+
+    def send_neutral(self, stamp_us: int) -> None:
+        self._send(stamp_us, 0.0, 0.0, Mode.NEUTRAL)
+
+    def _send(self, stamp_us: int, thrust_N: float, rudder_rad: float, mode: Mode) -> None:
+        self.counter = (self.counter + 1) % 16
+        fid, data = self.codec.encode_command(thrust_N, rudder_rad, mode, int(stamp_us) // 1000, self.counter)
+        self.port.send(fid, data)
+        self.tx_commands += 1
+
+    # ---------------------------------------------------------------- feedback
+    def poll(self, t: float) -> list[str]:
+        """Take every queued frame; alarms raised (text)."""
+        alarms: list[str] = []
+        for msg in self.port.receive(0.0):
+            res = self.codec.decode_message(msg)
+            if isinstance(res, Reject):
+                if res.reason.name in ("UNKNOWN_ID", "EXTENDED_ID"):
+                    self.unknown_ids += 1
+                else:
+                    self.rejects[res.reason.name.lower()] += 1
+                continue
+            if isinstance(res, NodeFault):
+                name = res.fault_code.name.lower()
+                self.node_faults[name] += 1
+                alarms.append(f"{res.node_id.name.lower()} node fault: {name} (frame 0x{res.source_id:03X})")
+                continue
+            if isinstance(res, Command):  # another commander on the bus
+                self.rejects["foreign_command"] += 1
+                alarms.append("another node is sending AP_COMMAND on the bus")
+                continue
+            node = "rudder" if isinstance(res, RudderStatus) else "propulsion"
+            alarms += self._feedback(node, res, t)
+        for node in FEEDBACK:
+            last = self._last_t[node]
+            if last is not None and t - last > self.cfg.feedback_timeout_s and not self._silent[node]:
+                self._silent[node] = True
+                alarms.append(f"{node} node feedback silent for {self.cfg.feedback_timeout_s:g} s")
+        return alarms
+
+    def _feedback(self, node: str, res: RudderStatus | PropulsionStatus, t: float) -> list[str]:
+        alarms = []
+        self.rx_feedback += 1
+        prev = self._last[node]
+        repeats = prev[1] + 1 if prev is not None and prev[0] == res.counter else 0
+        self._last[node] = (res.counter, repeats)
+        if repeats + 1 >= self.cfg.frozen_frames:
+            if not self._frozen[node]:
+                self._frozen[node] = True
+                alarms.append(f"{node} node feedback alive counter frozen at {res.counter}")
+            return alarms
+        if repeats:
+            return alarms  # a repeat is no news
+        if self._frozen[node]:
+            self._frozen[node] = False
+        self._last_t[node] = t
+        if self._silent[node]:
+            self._silent[node] = False
+            alarms.append(f"{node} node feedback back")
+        if isinstance(res, RudderStatus):
+            self.fb_rudder = res.rudder_rad
+        else:
+            self.fb_thrust, self.fb_rpm = res.thrust_N, res.shaft_rpm
+        if res.fault and not self._flags[node]:
+            alarms.append(f"{node} node reports fault flags 0x{res.fault:02X}")
+        self._flags[node] = res.fault
+        self.fb_fault = self._flags["rudder"] | (self._flags["propulsion"] << 8)
+        return alarms
+
+    def counts(self) -> dict[str, int]:
+        return {"can_tx_commands": self.tx_commands, "can_rx_feedback": self.rx_feedback,
+                "can_unknown_ids": self.unknown_ids, "can_rejected": sum(self.rejects.values()),
+                "can_node_faults": sum(self.node_faults.values()),
+                **{f"can_reject_{k}": v for k, v in self.rejects.items()},
+                **{f"can_node_fault_{k}": v for k, v in self.node_faults.items()},
+                **{f"can_port_{k}": v for k, v in self.port.stats().items()}}

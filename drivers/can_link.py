@@ -1,0 +1,131 @@
+"""A CAN port for a process: a python-can bus opened from config, a standard
+log of every frame, and counters.
+
+    port = CanPort.open(can_cfg, channel=None, log_path="runs/x.asc")
+    port.send(0x100, data)          # never blocks; a frame no peer could take is counted
+    for msg in port.receive(0.0):   # everything queued now (or within the timeout)
+        ...
+    port.close()
+
+The bus comes from :func:`drivers.can_local.open_bus`, so python-can's
+environment variables and ~/.canrc never override the config. The log is
+python-can's own writer for the suffix (``.asc``, ``.blf``, ``.log``,
+``.csv``), fed with every frame sent and received (sent frames marked Tx),
+readable with ``can.LogReader`` and by the usual CAN tools.
+"""
+
+from __future__ import annotations
+
+import select
+import time
+from pathlib import Path
+from typing import Any
+
+import can
+
+from drivers.can_local import open_bus
+
+
+LOG_CHANNEL = 1
+
+
+class CanPortError(Exception):
+    """The bus could not be opened: a one-line message naming interface and channel."""
+
+
+class CanPort:
+    def __init__(self, bus: can.BusABC, description: str, log_path: str | Path | None = None) -> None:
+        self.bus = bus
+        self.description = description
+        self.log = can.Logger(str(log_path)) if log_path else None
+        self.log_path = str(log_path) if log_path else None
+        self.tx_frames = 0
+        self.tx_dropped = 0  # frames some peer could not take (its queue full) or the bus refused
+        self.rx_frames = 0
+        try:
+            self._fd = bus.fileno()
+        except (NotImplementedError, AttributeError, OSError):
+            self._fd = None
+
+    @classmethod
+    def open(cls, can_cfg, *, interface: str | None = None, channel: str | None = None,
+             log_path: str | Path | None = None) -> "CanPort":
+        iface = interface or can_cfg.interface
+        chan = channel or can_cfg.channel
+        opts: dict[str, Any] = dict(can_cfg.options)
+        opts.setdefault("bitrate", can_cfg.bitrate)
+        desc = f"can {iface}:{chan}"
+        try:
+            bus = open_bus(iface, chan, **opts)
+        except ValueError as exc:
+            raise CanPortError(str(exc)) from None
+        except (can.CanError, OSError, ImportError, TypeError) as exc:
+            first = (str(exc).splitlines() or [type(exc).__name__])[0]
+            raise CanPortError(f"can.interface {iface!r}, channel {chan!r}: cannot open: {first}") from None
+        try:
+            return cls(bus, desc, log_path)
+        except (OSError, ValueError) as exc:
+            bus.shutdown()
+            raise CanPortError(f"CAN log {log_path}: {exc}") from None
+
+    def send(self, arbitration_id: int, data: bytes, *, extended: bool = False) -> bool:
+        msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=extended,
+                          timestamp=time.time(), is_rx=False, channel=LOG_CHANNEL)
+        return self.send_message(msg)
+
+    def send_message(self, msg: can.Message) -> bool:
+        """Send without blocking; False (and counted) if the frame was not delivered everywhere."""
+        ok = True
+        try:
+            self.bus.send(msg, timeout=0.0)
+        except can.CanError:
+            ok = False
+            self.tx_dropped += 1
+        self.tx_frames += 1
+        if self.log is not None:
+            msg.is_rx = False
+            msg.channel = LOG_CHANNEL
+            self.log.on_message_received(msg)
+        return ok
+
+    def receive(self, timeout_s: float = 0.0, limit: int = 1000) -> list[can.Message]:
+        """Frames queued now; if none, wait up to ``timeout_s`` for the first."""
+        out: list[can.Message] = []
+        t = timeout_s
+        while len(out) < limit:
+            try:
+                msg = self.bus.recv(t)
+            except can.CanError:
+                break
+            if msg is None:
+                break
+            out.append(msg)
+            t = 0.0
+        self.rx_frames += len(out)
+        if self.log is not None:
+            for m in out:
+                m.channel = LOG_CHANNEL  # one bus per log: channel 1 in .asc/.blf terms
+                self.log.on_message_received(m)
+        return out
+
+    def fileno(self) -> int | None:
+        return self._fd
+
+    def wait(self, other_fds: list[int], timeout_s: float) -> None:
+        """Block until this bus or one of ``other_fds`` is readable, or the timeout."""
+        fds = [f for f in (self._fd, *other_fds) if f is not None]
+        if len(fds) < 1 + len(other_fds):  # a bus without a descriptor: poll it briefly
+            timeout_s = min(timeout_s, 0.001)
+        if timeout_s > 0:
+            select.select(fds, [], [], timeout_s)
+
+    def close(self) -> None:
+        try:
+            self.bus.shutdown()
+        finally:
+            if self.log is not None:
+                self.log.stop()
+                self.log = None
+
+    def stats(self) -> dict[str, int]:
+        return {"tx_frames": self.tx_frames, "tx_dropped": self.tx_dropped, "rx_frames": self.rx_frames}

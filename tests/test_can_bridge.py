@@ -1,0 +1,288 @@
+"""Commands over CAN between real processes (state still over MAVLink on
+127.0.0.1). The CAN bus is shiphil's host-local one (drivers/can_local.py):
+Unix datagram sockets, nothing on a network interface."""
+
+from __future__ import annotations
+
+import os
+import random
+import socket
+import subprocess
+import sys
+import time
+
+import can
+import numpy as np
+import pytest
+
+from drivers.can_codec import CommandCodec, FaultCode, Mode, NodeFault, PropulsionStatus, RudderStatus
+from drivers.can_local import LocalCanBus
+from plant_emulator.can_nodes import FLAG_REJECTED, FLAG_TIMEOUT
+from shiphil.bridge import merged, run_bridge, summarise
+from shiphil.config import load_scenario
+from shiphil.offline import run_offline
+from tests.conftest import scenario_path
+
+CAN_LINE = scenario_path("can_line")
+
+
+def _channel(tag: str) -> str:
+    return f"t-{tag}-{os.getpid()}-{random.randrange(1 << 30)}"
+
+
+@pytest.fixture(scope="module")
+def equivalence_runs():
+    """can_line, 60 s, noise off, lockstep: over CAN twice, over MAVLink once."""
+    s = load_scenario(CAN_LINE, duration_s=60.0)
+    can1 = run_bridge(CAN_LINE, s, "lockstep", "nftsmc", sensors="none", duration_s=60.0, link="can")
+    can2 = run_bridge(CAN_LINE, s, "lockstep", "nftsmc", sensors="none", duration_s=60.0, link="can")
+    mav = run_bridge(CAN_LINE, s, "lockstep", "nftsmc", sensors="none", duration_s=60.0, link="mavlink")
+    return s, can1, can2, mav
+
+
+def test_lockstep_over_can_reproduces_mavlink(equivalence_runs):
+    """Commands over CAN = commands over MAVLink, step for step.
+
+    They differ only in the command's quantisation: AP_COMMAND carries thrust
+    in 10 N and rudder in 1e-4 rad steps, HIL_ACTUATOR_CONTROLS float32 of the
+    normalised values. Measured: 2.2e-3 m of position over 60 s. The bound,
+    2e-2 m, is ten times that and ten times below a one-step timing slip
+    (measured offline on this scenario: 0.196 m with every command applied
+    one step late); a sign, unit or frame mistake is metres.
+    """
+    s, can1, _, mav = equivalence_runs
+    a, b = can1["emulator"], mav["emulator"]
+    assert len(a["stamp_us"]) == len(b["stamp_us"]) == 3000
+    np.testing.assert_array_equal(a["stamp_us"], b["stamp_us"])
+    d = np.hypot(a["x"] - b["x"], a["y"] - b["y"])
+    assert d.max() < 2e-2
+    np.testing.assert_allclose(a["psi"], b["psi"], atol=2e-3, rtol=0)
+    # and both are the offline run (the same controller, plant and allocation)
+    off = run_offline(s, "nftsmc")
+    assert np.hypot(a["x"] - off["x"], a["y"] - off["y"]).max() < 2e-2
+    sa, sb = summarise(can1, s, "nftsmc", "lockstep"), summarise(mav, s, "nftsmc", "lockstep")
+    assert sa["command_link"] == "can" and sb["command_link"] == "mavlink"
+    assert sa["metrics"]["convergence_time_s"] == pytest.approx(sb["metrics"]["convergence_time_s"], abs=0.05)
+    assert sa["metrics"]["iae_m_s"] == pytest.approx(sb["metrics"]["iae_m_s"], rel=1e-3)
+
+
+def test_dbc_profile_closes_the_loop(equivalence_runs):
+    s, can1, _, _ = equivalence_runs
+    summ = summarise(can1, s, "nftsmc", "lockstep")
+    m, c = summ["metrics"], summ["can"]
+    assert m["convergence_time_s"] is not None and m["convergence_time_s"] < 30.0
+    assert m["max_error_after_convergence_m"] < 1.0
+    n = int(60.0 * s.control_rate_hz)
+    # one command per step (and the final neutral one), every one accepted by both nodes
+    assert c["tx_commands"] == n + 1 and c["node_accepted"] >= n
+    assert c["rejected"] == 0 and c["node_faults"] == 0 and c["unknown_ids"] == 0
+    # two feedback frames per step (rudder and propulsion status), all decoded
+    assert c["rx_feedback"] >= 2 * (n - 1)
+    # the feedback is the vessel's actual actuators
+    mm = merged(can1)
+    rud = mm["ap_fb_rudder"][1:]
+    assert np.all(np.isfinite(rud)) and np.max(np.abs(rud)) <= s.vessel.propeller_rudder.rudder_max_rad + 1e-4
+
+
+def test_lockstep_over_can_repeats_bit_for_bit(equivalence_runs):
+    _, can1, can2, _ = equivalence_runs
+    for k in ("x", "y", "psi", "u", "v", "r", "tau_u", "tau_r"):
+        np.testing.assert_array_equal(can1["emulator"][k], can2["emulator"][k])
+
+
+def test_can_run_logs_every_frame_and_records_feedback(tmp_path):
+    from shiphil.inspect import load_series
+
+    s = load_scenario(CAN_LINE, duration_s=4.0)
+    rrd = tmp_path / "can.rrd"
+    run = run_bridge(CAN_LINE, s, "lockstep", "nftsmc", duration_s=4.0, link="can", rrd=rrd)
+    log = tmp_path / "can.asc"
+    assert run["can_log"] == str(log) and log.exists()
+    frames = list(can.LogReader(str(log)))
+    tx = [m for m in frames if m.arbitration_id == 0x100]
+    rx = [m for m in frames if m.arbitration_id in (0x200, 0x201)]
+    n = int(4.0 * s.control_rate_hz)
+    assert len(tx) == n + 1 and len(rx) >= 2 * (n - 1)
+    codec = CommandCodec()
+    cmds = [codec.decode(m.arbitration_id, m.data) for m in tx]
+    assert all(c and c.mode in (Mode.ACTIVE, Mode.NEUTRAL) for c in cmds)
+    assert [c.stamp_ms for c in cmds[:-1]] == [20 * k for k in range(n)]
+    series = load_series(rrd)
+    for ent in ("/can/feedback/rudder_angle", "/can/feedback/thrust", "/can/feedback/shaft_rpm",
+                "/can/node/thrust_demand", "/can/node/rudder_demand"):
+        assert ent in series, ent
+        assert len(series[ent][1]) >= n - 2
+    t, thrust = series["/can/feedback/thrust"]
+    assert np.all(np.isfinite(thrust)) and thrust.max() > 1e4
+
+
+# ------------------------------------------------------------------ faults
+
+
+class _Vessel:
+    """A plant-emulator process in realtime with its commands on a CAN channel;
+    the test is the autopilot's CAN node."""
+
+    def __init__(self, tmp_path, duration_s: float, config: str = CAN_LINE):
+        self.channel = _channel("node")
+        self.sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the vessel's MAVLink goes here
+        self.sink.bind(("127.0.0.1", 0))
+        self.sink.setblocking(False)
+        self.hist = tmp_path / "emu.npz"
+        self.bus = LocalCanBus(self.channel)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "plant_emulator.emulator", "--config", config, "--mode", "realtime",
+             "--duration", str(duration_s), "--sensors", "none", "--link", "can", "--can-channel", self.channel,
+             "--connect", f"udpout:127.0.0.1:{self.sink.getsockname()[1]}", "--history", str(self.hist)],
+            stderr=subprocess.PIPE, text=True)
+        self.codec = CommandCodec()
+        self.counter = 0
+        self.frames: list[tuple[float, object]] = []  # (time received, decoded)
+
+    def pump(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            m = self.bus.recv(0.005)
+            if m is not None:
+                self.frames.append((time.monotonic(), self.codec.decode_message(m)))
+            try:
+                while True:
+                    self.sink.recv(4096)
+            except BlockingIOError:
+                pass
+
+    def wait_started(self) -> None:
+        end = time.monotonic() + 15
+        while not self.frames and time.monotonic() < end:
+            self.pump(0.05)
+        assert self.frames, "the emulator's CAN nodes never spoke"
+
+    def send_raw(self, fid: int, data: bytes) -> None:
+        self.bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+
+    def command(self, thrust=1e5, rudder=0.2, counter=None, seconds=0.0) -> None:
+        """Good commands at 50 Hz for ``seconds`` (or one)."""
+        end = time.monotonic() + seconds
+        while True:
+            if counter is None:
+                self.counter = (self.counter + 1) % 16
+            c = self.counter if counter is None else counter
+            self.send_raw(*self.codec.encode_command(thrust, rudder, Mode.ACTIVE, 0, c))
+            self.pump(0.02)
+            if time.monotonic() >= end:
+                return
+
+    def since(self, t0: float, kind):
+        return [(t, f) for t, f in self.frames if t >= t0 and isinstance(f, kind)]
+
+    def close(self):
+        self.bus.shutdown()
+        self.sink.close()
+        try:
+            self.proc.wait(20)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+        return self.proc.returncode, self.proc.stderr.read()
+
+
+def _out_of_range_command(codec, counter: int) -> bytes:
+    msg = codec.db.get_message_by_name("AP_COMMAND")
+    raw = bytearray(msg.encode({"ThrustDemand": 0, "RudderDemand": 0, "StampMs": 0, "Mode": 1,
+                                "AliveCounter": counter, "Checksum": 0}, strict=True))
+    raw[2:4] = (9000).to_bytes(2, "little", signed=True)  # 0.9 rad: the DBC allows 0.7
+    raw[7] = (sum(raw[:7]) & 0xFF) ^ 0xFF  # a good checksum: only the range is wrong
+    return bytes(raw)
+
+
+def test_every_safety_rule_with_a_real_emulator(tmp_path):
+    """Each rule: good commands, then the fault; both nodes must answer with a
+    NODE_FAULT naming it, flag it in their status, go to the safe state (zero
+    thrust, rudder amidships) and come back after good frames."""
+    v = _Vessel(tmp_path, duration_s=14.0)
+    try:
+        v.wait_started()
+        faults = {
+            "frozen": FaultCode.ALIVE_COUNTER_FROZEN,
+            "checksum": FaultCode.CHECKSUM_BAD,
+            "length": FaultCode.WRONG_LENGTH,
+            "range": FaultCode.SIGNAL_OUT_OF_RANGE,
+            "timeout": FaultCode.COMMAND_TIMEOUT,
+        }
+        seen = {}
+        for name, code in faults.items():
+            v.command(seconds=0.5)  # engaged (recovered from the previous rule)
+            t_good = time.monotonic()
+            st = v.since(t_good - 0.1, PropulsionStatus)
+            assert st and st[-1][1].fault == 0, f"{name}: not engaged before the fault"
+            t0 = time.monotonic()
+            if name == "frozen":
+                for _ in range(3):
+                    v.command(counter=v.counter)
+            elif name == "checksum":
+                fid, data = v.codec.encode_command(1e5, 0.2, Mode.ACTIVE, 0, (v.counter + 1) % 16)
+                v.send_raw(fid, data[:7] + bytes([data[7] ^ 0x5A]))
+            elif name == "length":
+                fid, data = v.codec.encode_command(1e5, 0.2, Mode.ACTIVE, 0, (v.counter + 1) % 16)
+                v.send_raw(fid, data[:6])
+            elif name == "range":
+                v.send_raw(0x100, _out_of_range_command(v.codec, (v.counter + 1) % 16))
+            v.pump(0.6)
+            nf = [(t, f) for t, f in v.since(t0, NodeFault) if f.fault_code == code]
+            assert {f.node_id.name for _, f in nf} == {"RUDDER", "PROPULSION"}, f"{name}: {nf}"
+            assert len(nf) == 2, f"{name}: one fault frame per node, got {len(nf)}"
+            delay = nf[0][0] - t0
+            if name == "timeout":  # 0.25 s of silence, then within a tick or two (50 Hz) + scheduling
+                assert 0.2 <= delay <= 0.25 + 0.15, delay
+            else:
+                assert delay < 0.15, f"{name}: fault frame after {delay:.3f} s"
+            flag = FLAG_TIMEOUT if name == "timeout" else FLAG_REJECTED
+            # the status flags until silence turns any fault into a timeout (0.25 s)
+            t_f = nf[0][0]
+            late = [(t, f) for t, f in v.since(t_f + 0.03, RudderStatus) if t < t_f + 0.2]
+            assert late and all(f.fault & flag for _, f in late), f"{name}: status flags {late}"
+            seen[name] = delay
+        # unknown ids are counted and ignored
+        for i in range(10):
+            v.send_raw(0x555, bytes(8))
+        v.command(seconds=0.5)
+        st = v.since(time.monotonic() - 0.1, RudderStatus)
+        assert st and st[-1][1].fault == 0
+    finally:
+        rc, err = v.close()
+    assert rc == 0, err
+    h = np.load(v.hist)
+    safe = h["can_safe_propulsion"] > 0.5
+    assert safe.any() and (~safe).any()
+    # safe state: the demands the actuators follow are zero thrust, rudder amidships
+    assert np.all(h["can_thrust_demand"][safe] == 0.0) and np.all(h["can_rudder_demand"][safe] == 0.0)
+    assert np.nanmax(h["can_thrust_demand"]) == pytest.approx(1e5, abs=10)
+    assert int(h["can_unknown_ids"]) >= 10
+    for code in ("alive_counter_frozen", "checksum_bad", "wrong_length", "signal_out_of_range", "command_timeout"):
+        assert int(h[f"can_fault_{code}"]) >= 2, code  # rudder and propulsion node
+    assert "checksum_bad" in err and "safe state" in err
+
+
+def test_rudder_hold_by_config(tmp_path):
+    """rudder_safe = "hold": after a fault the rudder keeps its last demand; thrust still goes to zero."""
+    text = open(CAN_LINE).read().replace('rudder_safe = "amidships"', 'rudder_safe = "hold"')
+    text = text.replace('vessel = "../vessels/', f'vessel = "{os.path.abspath("configs/vessels")}/')
+    cfg = tmp_path / "hold.toml"
+    cfg.write_text(text)
+    v = _Vessel(tmp_path, duration_s=5.0, config=str(cfg))
+    try:
+        v.wait_started()
+        v.command(thrust=1e5, rudder=0.3, seconds=0.5)
+        fid, data = v.codec.encode_command(1e5, 0.3, Mode.ACTIVE, 0, (v.counter + 1) % 16)
+        v.send_raw(fid, data[:7] + bytes([data[7] ^ 0xFF]))
+        v.pump(0.5)
+    finally:
+        rc, err = v.close()
+    assert rc == 0, err
+    h = np.load(v.hist)
+    safe = h["can_safe_rudder"] > 0.5
+    after = np.flatnonzero(np.diff(safe.astype(int)) == 1)
+    assert len(after) >= 1
+    i = after[-1] + 1
+    assert h["can_rudder_demand"][i] == pytest.approx(0.3, abs=1e-4)
+    assert h["can_thrust_demand"][i] == 0.0

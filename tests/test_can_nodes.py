@@ -1,0 +1,144 @@
+"""The actuator nodes' supervision of their command stream (plant_emulator/can_nodes.py),
+pure: every safety rule, recovery, and the DBC nodes fed with real frames."""
+
+from __future__ import annotations
+
+import math
+
+import can
+import pytest
+
+from drivers.can_codec import CommandCodec, FaultCode, Mode, NodeFault
+from plant_emulator.can_nodes import (FLAG_REJECTED, FLAG_TIMEOUT, DbcNodes, NodeState, Supervision, flags,
+                                      on_bad, on_command, on_tick, output, shaft_rpm)
+from shiphil.config import CanConfig, load_scenario
+
+SUP = Supervision(timeout_s=0.25, frozen_frames=3, recover_frames=5, hold_when_safe=False)
+HOLD = Supervision(timeout_s=0.25, frozen_frames=3, recover_frames=5, hold_when_safe=True)
+
+
+def run(sup, st, frames):
+    """frames: (value, counter, t) -> final state, faults raised."""
+    faults = []
+    for v, c, t in frames:
+        st, f = on_command(sup, st, v, c, t)
+        if f:
+            faults.append(f)
+    return st, faults
+
+
+def test_first_command_engages_without_fault():
+    st, faults = run(SUP, NodeState(), [(0.3, 1, 0.0)])
+    assert not st.safe and output(SUP, st) == 0.3 and faults == [] and flags(st) == 0
+
+
+def test_silence_before_any_command_is_not_a_fault():
+    st, f = on_tick(SUP, NodeState(), 10.0)
+    assert f is None and st.safe and output(SUP, st) == 0.0
+
+
+def test_timeout_enters_safe_once_and_recovers_after_good_frames():
+    st, _ = run(SUP, NodeState(), [(0.3, 1, 0.0)])
+    st, f = on_tick(SUP, st, 0.25)
+    assert f is None and not st.safe  # exactly at the limit: still fine
+    st, f = on_tick(SUP, st, 0.2501)
+    assert f == FaultCode.COMMAND_TIMEOUT and st.safe and output(SUP, st) == 0.0
+    assert flags(st) == FLAG_TIMEOUT
+    st, f = on_tick(SUP, st, 1.0)
+    assert f is None  # one fault frame per entry, not one per tick
+    st, faults = run(SUP, st, [(0.2, c, 1.0 + 0.02 * c) for c in range(2, 6)])
+    assert st.safe and faults == []  # four good frames: not yet
+    st, _ = run(SUP, st, [(0.2, 6, 1.2)])
+    assert not st.safe and output(SUP, st) == 0.2 and flags(st) == 0
+
+
+def test_repeated_counter_is_not_applied_and_frozen_counter_faults():
+    st, _ = run(SUP, NodeState(), [(0.3, 7, 0.0)])
+    st, faults = run(SUP, st, [(0.5, 7, 0.02)])
+    assert faults == [] and output(SUP, st) == 0.3  # a repeat is no news
+    st, faults = run(SUP, st, [(0.5, 7, 0.04)])
+    assert faults == [FaultCode.ALIVE_COUNTER_FROZEN] and st.safe and output(SUP, st) == 0.0
+    assert flags(st) == FLAG_REJECTED
+    # a skipped counter (lost frames) is tolerated: counts as good
+    st, faults = run(SUP, st, [(0.1, c, 0.1) for c in (9, 11, 12, 14, 15)])
+    assert not st.safe and faults == [] and output(SUP, st) == 0.1
+
+
+@pytest.mark.parametrize("code", [FaultCode.CHECKSUM_BAD, FaultCode.WRONG_LENGTH, FaultCode.SIGNAL_OUT_OF_RANGE])
+def test_bad_frame_enters_safe_and_faults_once_per_reason(code):
+    st, _ = run(SUP, NodeState(), [(0.3, 1, 0.0)])
+    st, f = on_bad(SUP, st, code, 0.02)
+    assert f == code and st.safe and output(SUP, st) == 0.0
+    st, f = on_bad(SUP, st, code, 0.04)
+    assert f is None
+    other = FaultCode.CHECKSUM_BAD if code != FaultCode.CHECKSUM_BAD else FaultCode.WRONG_LENGTH
+    st, f = on_bad(SUP, st, other, 0.06)
+    assert f == other  # a new reason is reported
+
+
+def test_hold_keeps_the_last_accepted_demand():
+    st, _ = run(HOLD, NodeState(), [(0.3, 1, 0.0), (0.4, 2, 0.02)])
+    st, f = on_bad(HOLD, st, FaultCode.CHECKSUM_BAD, 0.04)
+    assert st.safe and output(HOLD, st) == 0.4
+    st, f = on_tick(HOLD, st, 1.0)  # safe already: still holding
+    assert output(HOLD, st) == 0.4
+
+
+def test_shaft_rpm():
+    # T = K_T rho n^2 D^4: 3e5 N with D = 1.2 m, K_T = 0.3 -> 1302 rpm
+    assert shaft_rpm(3e5, 1.2, 0.3) == pytest.approx(60 * math.sqrt(3e5 / (0.3 * 1025 * 1.2**4)), rel=1e-12)
+    assert 1290 < shaft_rpm(3e5, 1.2, 0.3) < 1310
+    assert shaft_rpm(-1e5, 1.2, 0.3) == -shaft_rpm(1e5, 1.2, 0.3)
+
+
+@pytest.fixture()
+def nodes():
+    sc = load_scenario("configs/scenarios/can_line.toml")
+    return DbcNodes(sc.can, CommandCodec(), sc.vessel)
+
+
+def _msg(fid, data, **kw):
+    return can.Message(arbitration_id=fid, data=data, is_extended_id=False, **kw)
+
+
+def test_dbc_nodes_apply_commands_and_report_faults(nodes):
+    codec = nodes.codec
+    c = nodes.handle(_msg(*codec.encode_command(1.2e5, 0.2, Mode.ACTIVE, 20, 1)), 0.02)
+    assert c is not None and c.stamp_ms == 20
+    assert nodes.demands() == pytest.approx((1.2e5, 0.2), abs=1e-9)
+    # neutral mode: zero outputs, not a fault
+    assert nodes.handle(_msg(*codec.encode_command(1.2e5, 0.2, Mode.NEUTRAL, 40, 2)), 0.04) is not None
+    assert nodes.demands() == (0.0, 0.0) and nodes.outbox == []
+    nodes.handle(_msg(*codec.encode_command(1.0e5, 0.1, Mode.ACTIVE, 60, 3)), 0.06)
+    fid, data = codec.encode_command(1.0e5, 0.1, Mode.ACTIVE, 80, 4)
+    bad = bytes(data[:7]) + bytes([data[7] ^ 0x01])
+    assert nodes.handle(_msg(fid, bad), 0.08) is None
+    assert nodes.demands() == (0.0, 0.0) and nodes.safe() == (True, True)
+    faults = [codec.decode(f, d) for f, d in nodes.outbox]
+    assert [(x.node_id.name, x.fault_code, x.source_id) for x in faults] == [
+        ("RUDDER", FaultCode.CHECKSUM_BAD, 0x100), ("PROPULSION", FaultCode.CHECKSUM_BAD, 0x100)]
+    assert all(isinstance(x, NodeFault) for x in faults)
+    st = [codec.decode(f, d) for f, d in nodes.status(5e4, 0.05)]
+    assert st[0].fault == FLAG_REJECTED and st[1].fault == FLAG_REJECTED
+    assert st[1].shaft_rpm == pytest.approx(shaft_rpm(5e4, 1.2, 0.3), abs=0.05)
+    # wrong length (7 bytes), an unknown id, an extended id
+    nodes.outbox.clear()
+    nodes.handle(_msg(fid, data[:7]), 0.1)
+    assert [codec.decode(f, d).fault_code for f, d in nodes.outbox] == [FaultCode.WRONG_LENGTH] * 2
+    n0 = nodes.unknown_ids
+    nodes.handle(_msg(0x123, bytes(8)), 0.1)
+    nodes.handle(can.Message(arbitration_id=0x100, data=data, is_extended_id=True), 0.1)
+    assert nodes.unknown_ids == n0 + 2
+
+
+def test_out_of_range_signal_is_rejected(nodes):
+    codec = nodes.codec
+    nodes.handle(_msg(*codec.encode_command(1e5, 0.1, Mode.ACTIVE, 20, 1)), 0.02)
+    msg = codec.db.get_message_by_name("AP_COMMAND")
+    raw = bytearray(msg.encode({"ThrustDemand": 0, "RudderDemand": 0, "StampMs": 40, "Mode": 1,
+                                "AliveCounter": 2, "Checksum": 0}, strict=True))
+    raw[2:4] = (9000).to_bytes(2, "little", signed=True)  # 0.9 rad: beyond the DBC's 0.7
+    raw[7] = ((sum(raw[:7]) + 0x00) & 0xFF) ^ 0xFF
+    assert nodes.handle(_msg(0x100, bytes(raw)), 0.04) is None
+    assert nodes.safe() == (True, True)
+    assert codec.decode(*nodes.outbox[0]).fault_code == FaultCode.SIGNAL_OUT_OF_RANGE
