@@ -24,6 +24,10 @@ from drivers.can_codec import (Command, CommandCodec, Mode, NodeFault, Propulsio
 from drivers.can_link import CanPort
 
 FEEDBACK = ("rudder", "propulsion")
+# frames taken per control step: 200 at 50 Hz is 10,000 frames/s, more than a
+# saturated 1 Mbit/s bus carries (~8,000 8-byte frames/s); a flood beyond that
+# waits in the queue instead of stretching the control step
+POLL_LIMIT = 200
 
 
 def _clip(x: float, lo: float | None, hi: float | None) -> float:
@@ -84,7 +88,7 @@ class DbcCommandOutput:
     def poll(self, t: float) -> list[str]:
         """Take every queued frame; alarms raised (text)."""
         alarms: list[str] = []
-        for msg in self.port.receive(0.0):
+        for msg in self.port.receive(0.0, POLL_LIMIT):
             res = self.codec.decode_message(msg)
             if isinstance(res, Reject):
                 if res.reason.name in ("UNKNOWN_ID", "EXTENDED_ID"):

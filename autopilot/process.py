@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import gc
 import math
+import select
 import signal
 import sys
 import time
@@ -126,9 +127,19 @@ class Autopilot:
         self.tx_commands = 0
         self.first_stamp = None
         self.recorder = None
+        self._alarm_last: dict[str, float] = {}
+        self.alarms_suppressed = 0
 
     # ---------------------------------------------------------------- events
-    def _alarm(self, text: str, t: float | None = None) -> None:
+    def _alarm(self, text: str, t: float | None = None, key: str | None = None) -> None:
+        """Report an alarm; with ``key``, the same alarm at most once per second
+        (a babbling bus must not flood the log)."""
+        if key is not None:
+            now = time.monotonic()
+            if now - self._alarm_last.get(key, -math.inf) < 1.0:
+                self.alarms_suppressed += 1
+                return
+            self._alarm_last[key] = now
         self.alarms.append(text)
         print(f"autopilot: ALARM: {text}", file=sys.stderr, flush=True)
         if self.recorder is not None:
@@ -263,14 +274,28 @@ class Autopilot:
         )
         self.tx_commands += 1
 
+    def _can_poll(self, t: float) -> None:
+        for text in self.can_out.poll(t):
+            self._alarm(f"CAN: {text} at t = {t:.2f} s", t, key=text)
+
+    def _wait(self, timeout_s: float, t: float) -> list:
+        """MAVLink messages within ``timeout_s``; with commands over CAN, the
+        bus is watched meanwhile too and its frames are taken as they come."""
+        if self.can_out is None:
+            return self.link.poll(timeout_s)
+        fds = [f for f in (self.link.fileno(), self.can_out.port.fileno()) if f is not None]
+        if timeout_s > 0:
+            select.select(fds, [], [], timeout_s)
+        self._can_poll(t)
+        return self.link.poll(0.0)
+
     # ---------------------------------------------------------------- one step
     def step(self, t: float, est, fresh: bool, lateness_ms: float) -> None:
         """One control step at mission time ``t`` with the latest estimate."""
         c0 = time.perf_counter_ns()
         stamp = est.time_usec if est is not None else 0
         if self.can_out is not None:  # the actuator nodes' feedback, faults, silence
-            for text in self.can_out.poll(t):
-                self._alarm(f"CAN: {text} at t = {t:.2f} s", t)
+            self._can_poll(t)
         ref = self.traj.sample(t)
         if not fresh or est is None:
             self._enter_failsafe(f"no fresh state for {self.hil.stale_s:g} s", t)
@@ -436,7 +461,7 @@ class Autopilot:
                 now = time.perf_counter()
                 if now >= deadline:
                     break
-                for msg in self.link.poll(min(deadline - now, 0.005)):
+                for msg in self._wait(min(deadline - now, 0.005), k * self.Ts):
                     e = self.asm.feed(msg)
                     if e is not None:
                         latest = e
@@ -444,7 +469,7 @@ class Autopilot:
             if latest is used:  # the sample is a little late: grace of 1 ms
                 grace = deadline + 0.001
                 while latest is used and time.perf_counter() < grace:
-                    for msg in self.link.poll(max(0.0, grace - time.perf_counter())):
+                    for msg in self._wait(max(0.0, grace - time.perf_counter()), k * self.Ts):
                         e = self.asm.feed(msg)
                         if e is not None:
                             latest = e
@@ -479,6 +504,7 @@ class Autopilot:
             "tx_commands": self.tx_commands,
             "overruns": self.overruns,
             "jump_rejects": self.jump_rejects,
+            "alarms_suppressed": self.alarms_suppressed,
             "asm_rejected": self.asm.rejected,
             "asm_stale": self.asm.stale,
             "asm_ignored": self.asm.ignored,

@@ -12,9 +12,10 @@ by config) when the stream cannot be trusted:
 * no accepted command for ``command_timeout_s``: safe state, NODE_FAULT.
 
 A node leaves the safe state after ``recover_frames`` good frames in a row.
-A fault frame is sent on entering the safe state and whenever the reason
-changes, not for every bad frame (a babbling sender must not make the node
-babble too); the status frames carry the fault flags all along. Frames with
+A fault frame is sent on entering the safe state and when the reason
+changes, at most every ``FAULT_REPEAT_S`` per node while safe, never for every
+bad frame (a babbling sender must not make the node babble too); the status
+frames carry the fault flags all along. Frames with
 an id the node does not consume are counted and ignored.
 
 The supervision is pure (:func:`on_command`, :func:`on_bad`, :func:`on_tick`
@@ -32,6 +33,7 @@ from typing import NamedTuple
 from drivers.can_codec import (Command, CommandCodec, FaultCode, Mode, NodeId, PropulsionStatus,
                                Reject, RejectReason)
 
+FAULT_REPEAT_S = 0.1  # a safe node reports a new reason at most this often
 FLAG_TIMEOUT = 1 << 2  # status Fault bit 2: command timeout
 FLAG_REJECTED = 1 << 3  # status Fault bit 3: command rejected
 
@@ -151,11 +153,17 @@ class DbcNodes:
         self.rejects: Counter[str] = Counter()
         self.unknown_ids = 0
         self.faults_sent: Counter[str] = Counter()
+        self.faults_suppressed = 0
+        self._last_fault_t = {"rudder": -math.inf, "propulsion": -math.inf}
         self.events: list[tuple[float, str]] = []  # (t, text) for the log
 
-    def _fault(self, node: str, code: FaultCode | None, source_id: int, t: float) -> None:
+    def _fault(self, node: str, code: FaultCode | None, source_id: int, t: float, was_safe: bool = False) -> None:
         if code is None:
             return
+        if was_safe and t - self._last_fault_t[node] < FAULT_REPEAT_S:
+            self.faults_suppressed += 1  # a new reason while safe, too soon after the last report
+            return
+        self._last_fault_t[node] = t
         self.counter["fault"] = (self.counter["fault"] + 1) % 16
         self.outbox.append(self.codec.encode_node_fault(self.node_id[node], code, source_id, self.counter["fault"]))
         self.faults_sent[code.name.lower()] += 1
@@ -175,8 +183,9 @@ class DbcNodes:
                 return None
             self.rejects[code.name.lower()] += 1
             for node in self.state:
-                self.state[node], f = on_bad(self.sup[node], self.state[node], code, t)
-                self._fault(node, f, self.command_id, t)
+                before = self.state[node]
+                self.state[node], f = on_bad(self.sup[node], before, code, t)
+                self._fault(node, f, self.command_id, t, before.safe and before.reason is not None)
             return None
         if not isinstance(res, Command):
             self.unknown_ids += 1
@@ -187,7 +196,7 @@ class DbcNodes:
         for node in self.state:
             before = self.state[node]
             self.state[node], f = on_command(self.sup[node], before, values[node], res.counter, t)
-            self._fault(node, f, self.command_id, t)
+            self._fault(node, f, self.command_id, t, before.safe and before.reason is not None)
             news = news and self.state[node].last_ok_s == t and self.state[node].same_count == 1
             if before.safe and not self.state[node].safe and before.reason is not None:
                 self.events.append((t, f"{node} node: commands trusted again; safe state left"))
@@ -199,8 +208,9 @@ class DbcNodes:
 
     def tick(self, t: float) -> None:
         for node in self.state:
-            self.state[node], f = on_tick(self.sup[node], self.state[node], t)
-            self._fault(node, f, 0, t)
+            before = self.state[node]
+            self.state[node], f = on_tick(self.sup[node], before, t)
+            self._fault(node, f, 0, t, before.safe and before.reason is not None)
 
     def demands(self) -> tuple[float, float]:
         """(thrust N, rudder rad) the actuators follow."""
@@ -227,10 +237,8 @@ class DbcNodes:
 
     def counts(self) -> dict[str, int]:
         return {"can_rx_frames": self.rx_frames, "can_accepted": self.accepted,
-                "can_unknown_ids": self.unknown_ids,
+                "can_unknown_ids": self.unknown_ids, "can_faults_suppressed": self.faults_suppressed,
                 **{f"can_reject_{k}": v for k, v in self.rejects.items()},
                 **{f"can_fault_{k}": v for k, v in self.faults_sent.items()}}
 
 
-__all__ = ["DbcNodes", "NodeState", "Supervision", "on_bad", "on_command", "on_tick", "output", "flags",
-           "shaft_rpm", "PropulsionStatus"]

@@ -65,6 +65,7 @@ def run_bridge(
     viewer: str | None = None,
     link: str | None = None,
     can_log: str | Path | None = None,
+    can_channel: str | None = None,
 ) -> dict:
     """Run both processes; return {"autopilot": npz dict, "emulator": npz dict, "wall_s", ...}.
 
@@ -99,7 +100,9 @@ def run_bridge(
         ap_cmd += ["--filter", state_filter]
     if link == "can":
         can_args = ["--link", "can"]
-        if scenario.can.interface == "local":  # a bus of this run's own
+        if can_channel is not None:
+            can_args += ["--can-channel", can_channel]
+        elif scenario.can.interface == "local":  # a bus of this run's own
             can_args += ["--can-channel", f"run-{os.getpid()}-{port}"]
         ap_cmd += can_args
         emu_cmd += can_args
@@ -126,15 +129,18 @@ def run_bridge(
                 cmd += ["--rrd", str(part)]
     env = dict(os.environ, PYTHONUNBUFFERED="1", **(extra_env or {}))
     procs: list[subprocess.Popen] = []
+    err_files = [tempfile.TemporaryFile(), tempfile.TemporaryFile()]
     limit = timeout_s if timeout_s is not None else (
         60.0 + (duration * 1.5 if mode == "realtime" else duration)
     )
     t0 = time.perf_counter()
     try:
-        ap = subprocess.Popen(ap_cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env)
+        # stderr to files, not pipes: a child reporting a flood of alarms must
+        # never block on a full pipe that is only read at the end
+        ap = subprocess.Popen(ap_cmd, stderr=err_files[0], stdout=subprocess.DEVNULL, env=env)
         procs.append(ap)
         time.sleep(0.05)
-        emu = subprocess.Popen(emu_cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env)
+        emu = subprocess.Popen(emu_cmd, stderr=err_files[1], stdout=subprocess.DEVNULL, env=env)
         procs.append(emu)
         end = time.monotonic() + limit
         while any(p.poll() is None for p in procs):
@@ -164,7 +170,11 @@ def run_bridge(
             for pt in parts:
                 pt.unlink(missing_ok=True)
                 Path(str(pt) + ".done").unlink(missing_ok=True)
-    errs = {name: p.stderr.read() for name, p in zip(("autopilot", "plant-emulator"), procs)}
+    errs = {}
+    for name, f in zip(("autopilot", "plant-emulator"), err_files):
+        f.seek(0)
+        errs[name] = f.read().decode("utf-8", "replace")
+        f.close()
     for name, p in zip(("autopilot", "plant-emulator"), procs):
         if p.returncode != 0:
             lines = [ln for ln in errs[name].strip().splitlines() if ln.strip()]

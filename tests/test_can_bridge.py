@@ -286,3 +286,135 @@ def test_rudder_hold_by_config(tmp_path):
     i = after[-1] + 1
     assert h["can_rudder_demand"][i] == pytest.approx(0.3, abs=1e-4)
     assert h["can_thrust_demand"][i] == 0.0
+
+
+# ------------------------------------------------------------------ fuzz
+
+
+def _random_frame(rng: random.Random, known: list[int], codec: CommandCodec) -> can.Message:
+    r = rng.random()
+    ext = rng.random() < 0.1
+    fid = rng.choice(known) if r < 0.6 else (rng.randrange(0x2000_0000) if ext else rng.randrange(0x800))
+    n = 8 if rng.random() < 0.6 else rng.randrange(0, 9)
+    data = bytearray(rng.getrandbits(8) for _ in range(n))
+    if n == 8 and rng.random() < 0.5:  # past the checksum, on to the range checks
+        data[7] = ((sum(data[:7]) + (fid & 0xFF)) & 0xFF) ^ 0xFF
+    return can.Message(arbitration_id=fid, data=bytes(data), is_extended_id=ext,
+                       is_remote_frame=rng.random() < 0.01)
+
+
+def test_fuzz_both_sides_in_process():
+    """100,000 random frames into each side's receive path: nothing raises,
+    nothing non-finite comes out, memory stays flat."""
+    import math
+    import tracemalloc
+
+    from autopilot.can_output import DbcCommandOutput
+    from plant_emulator.can_nodes import DbcNodes
+
+    s = load_scenario(CAN_LINE)
+    codec = CommandCodec()
+    known = list(codec.ids.values())
+    nodes = DbcNodes(s.can, codec, s.vessel)
+
+    class Port:  # the autopilot's port, fed by the test
+        def __init__(self):
+            self.q = []
+            self.rx_frames = 0
+
+        def receive(self, timeout_s=0.0, limit=1000):
+            q, self.q = self.q, []
+            self.rx_frames += len(q)
+            return q
+
+        def send(self, fid, data):
+            pass
+
+        def stats(self):
+            return {}
+
+    port = Port()
+    out = DbcCommandOutput(s.can, port, codec, (-1.5e5, 3e5), (-0.61, 0.61))
+    rng = random.Random(20261213)
+    tracemalloc.start()
+    mem = []
+    for k in range(100_000):
+        t = k * 0.001
+        msg = _random_frame(rng, known, codec)
+        nodes.handle(msg, t)
+        if k % 20 == 0:
+            nodes.tick(t)
+        thrust, rudder = nodes.demands()
+        assert math.isfinite(thrust) and math.isfinite(rudder)
+        nodes.outbox.clear()
+        nodes.events.clear()
+        port.q.append(msg)
+        if k % 10 == 0:
+            out.poll(t)
+            for v in (out.fb_rudder, out.fb_thrust, out.fb_rpm):
+                assert math.isnan(v) or math.isfinite(v)
+        if k in (50_000, 99_999):
+            mem.append(tracemalloc.get_traced_memory()[0])
+    tracemalloc.stop()
+    assert mem[1] - mem[0] < 200_000, mem  # flat: counters only
+    c = nodes.counts()
+    assert c["can_rx_frames"] == 100_000
+    assert c["can_unknown_ids"] > 10_000 and sum(v for k, v in c.items() if k.startswith("can_reject_")) > 10_000
+    assert out.rx_feedback > 100 and out.unknown_ids > 10_000 and sum(out.rejects.values()) > 1000
+
+
+def test_fuzz_into_real_processes(tmp_path):
+    """100,000 random frames onto the bus of a running realtime bridge, at
+    8,000 frames/s (a saturated 1 Mbit/s bus; both processes receive every
+    one): neither crashes, both count them, and the commands sent stay finite
+    and in range."""
+    import threading
+
+    s = load_scenario(CAN_LINE, duration_s=16.0)
+    ch = _channel("fuzz")
+    result = {}
+
+    def bridge():
+        try:
+            result["run"] = run_bridge(CAN_LINE, s, "realtime", "nftsmc", duration_s=16.0, link="can",
+                                       can_channel=ch, can_log=tmp_path / "fuzz.asc")
+        except Exception as exc:  # reported below
+            result["error"] = exc
+
+    th = threading.Thread(target=bridge)
+    th.start()
+    bus = LocalCanBus(ch)
+    try:
+        end = time.monotonic() + 15
+        while len(os.listdir(bus.directory)) < 3 and time.monotonic() < end:
+            time.sleep(0.05)  # both processes on the bus
+        time.sleep(1.0)
+        rng = random.Random(7)
+        codec = CommandCodec()
+        known = [i for i in codec.ids.values()]
+        frames = [_random_frame(rng, known, codec) for _ in range(100_000)]
+        sent = 0
+        t0 = time.monotonic()
+        while sent < len(frames) and time.monotonic() - t0 < 14.0:
+            due = min(len(frames), int((time.monotonic() - t0) * 8000) + 1)
+            while sent < due:
+                bus.send(frames[sent], timeout=0.5)  # delivered to both, or the test fails
+                sent += 1
+            time.sleep(0.002)
+    finally:
+        th.join(60)
+        bus.shutdown()
+    assert "error" not in result, result.get("error")
+    assert sent == 100_000, f"only {sent} frames sent in 14 s"
+    run = result["run"]
+    a, e = run["autopilot"], run["emulator"]
+    assert int(e["can_rx_frames"]) >= 100_000
+    assert int(a["can_port_rx_frames"]) >= 100_000
+    assert int(a["can_unknown_ids"]) + int(a["can_rejected"]) > 10_000
+    assert int(a["failsafe_events"]) == 0  # the state still comes over MAVLink: control goes on
+    assert int(e["can_faults_suppressed"]) > 0  # the nodes did not babble back at the babbler
+    codec = CommandCodec()
+    cmds = [codec.decode(m.arbitration_id, m.data) for m in can.LogReader(str(tmp_path / "fuzz.asc"))
+            if m.arbitration_id == 0x100 and not m.is_rx]
+    assert len(cmds) > 100 and all(cmds)
+    assert all(abs(c.rudder_rad) <= 0.611 and -1.5e5 <= c.thrust_N <= 3e5 for c in cmds)
