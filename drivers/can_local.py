@@ -316,6 +316,9 @@ def check_interface(interface: str) -> None:
     """ValueError (one line) unless ``interface`` is "local" or a python-can interface."""
     if interface == "local":
         return
+    if interface == "udp_multicast":
+        raise ValueError("can.interface: 'udp_multicast' sends every frame to a multicast group on the network; "
+                         "use 'local' between processes on this host, or socketcan/slcan on a real bus")
     if interface not in can.interfaces.VALID_INTERFACES:
-        valid = sorted(set(can.interfaces.VALID_INTERFACES) | {"local"})
+        valid = sorted((set(can.interfaces.VALID_INTERFACES) | {"local"}) - {"udp_multicast"})
         raise ValueError(f"can.interface: {interface!r} is not a python-can interface (one of {', '.join(valid)})")

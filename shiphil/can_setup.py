@@ -29,4 +29,4 @@ def make_codec(sc, config_path: str) -> CommandCodec:
     try:
         return CommandCodec(cfg.dbc or DEFAULT_DBC, cfg.messages.model_dump(), cfg.signals.model_dump())
     except ValueError as exc:
-        raise ConfigError(f"{config_path}: can.dbc: {exc}") from None
+        raise ConfigError(f"{config_path}: {exc}") from None  # exc names the DBC file and the field

@@ -418,3 +418,81 @@ def test_fuzz_into_real_processes(tmp_path):
             if m.arbitration_id == 0x100 and not m.is_rx]
     assert len(cmds) > 100 and all(cmds)
     assert all(abs(c.rudder_rad) <= 0.611 and -1.5e5 <= c.thrust_N <= 3e5 for c in cmds)
+
+
+# ------------------------------------------------------------------ bad input
+
+
+def _scenario_with(tmp_path, old: str, new: str) -> str:
+    text = open(CAN_LINE).read()
+    assert old in text
+    text = text.replace(old, new).replace('vessel = "../vessels/', f'vessel = "{os.path.abspath("configs/vessels")}/')
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    return str(p)
+
+
+def _shiphil(*args) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "shiphil.cli", "run", *args, "--mode", "lockstep",
+                           "--duration", "1", "--no-record"], capture_output=True, text=True, timeout=60)
+
+
+def _one_line_exit_2(r: subprocess.CompletedProcess, *needles: str) -> None:
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    for n in needles:
+        assert n in lines[0], (n, lines[0])
+
+
+def test_unknown_interface_is_exit_2(tmp_path):
+    p = _scenario_with(tmp_path, 'interface = "local"', 'interface = "nosuchbus"')
+    _one_line_exit_2(_shiphil(p), "bad.toml", "can.interface", "nosuchbus")
+
+
+def test_dbc_without_a_required_signal_is_exit_2(tmp_path):
+    dbc = tmp_path / "vessel.dbc"
+    text = CommandCodec().path.read_text()
+    dbc.write_text("\n".join(ln for ln in text.splitlines() if "SG_ RudderDemand" not in ln) + "\n")
+    p = _scenario_with(tmp_path, 'profile = "dbc"', f'profile = "dbc"\ndbc = "{dbc}"')
+    _one_line_exit_2(_shiphil(p), "bad.toml", "vessel.dbc", "AP_COMMAND", "RudderDemand")
+
+
+def test_mapping_to_a_missing_message_is_exit_2(tmp_path):
+    p = _scenario_with(tmp_path, 'rudder_safe = "amidships"',
+                       'rudder_safe = "amidships"\n\n[can.messages]\ncommand = "AUTOPILOT_CMD"')
+    _one_line_exit_2(_shiphil(p), "bad.toml", "can.messages.command", "AUTOPILOT_CMD")
+
+
+def test_mapping_to_a_missing_signal_is_exit_2(tmp_path):
+    p = _scenario_with(tmp_path, 'rudder_safe = "amidships"',
+                       'rudder_safe = "amidships"\n\n[can.signals]\nrudder_demand = "RudderCmd"')
+    _one_line_exit_2(_shiphil(p), "bad.toml", "RudderCmd", "can.signals.rudder_demand")
+
+
+def test_can_with_ideal_actuators_is_exit_2():
+    _one_line_exit_2(_shiphil(scenario_path("paper_line"), "--link", "can"), "paper_line.toml", "actuators")
+
+
+@pytest.mark.parametrize("prog", ["autopilot.process", "plant_emulator.emulator"])
+def test_each_process_refuses_an_unknown_interface(tmp_path, prog):
+    url = "udpin:127.0.0.1:0" if prog == "autopilot.process" else "udpout:127.0.0.1:9"
+    r = subprocess.run([sys.executable, "-m", prog, "--config", CAN_LINE, "--connect", url, "--link", "can",
+                        "--can-interface", "nosuchbus"], capture_output=True, text=True, timeout=60)
+    _one_line_exit_2(r, "nosuchbus")
+
+
+def test_a_vessels_own_dbc_with_a_mapping(tmp_path):
+    """Another naming (a vessel's own DBC) works through [can.messages] and [can.signals]."""
+    text = CommandCodec().path.read_text()
+    for a, b in (("AP_COMMAND", "HELM_CMD"), ("ThrustDemand", "PropThrustReq"), ("RudderDemand", "RudderReq")):
+        text = text.replace(a, b)
+    dbc = tmp_path / "vessel.dbc"
+    dbc.write_text(text)
+    codec = CommandCodec(dbc, {"command": "HELM_CMD"}, {"thrust_demand": "PropThrustReq", "rudder_demand": "RudderReq"})
+    fid, data = codec.encode_command(1.5e5, -0.25, Mode.ACTIVE, 1234, 9)
+    c = codec.decode(fid, data)
+    assert fid == 0x100 and c.thrust_N == pytest.approx(1.5e5, abs=5) and c.rudder_rad == pytest.approx(-0.25, abs=5e-5)
+    assert c.stamp_ms == 1234 and c.counter == 9
+    # and it is byte for byte shiphil.dbc's frame: only the names changed
+    assert CommandCodec().encode_command(1.5e5, -0.25, Mode.ACTIVE, 1234, 9) == (fid, data)

@@ -226,3 +226,9 @@ def test_open_bus_ignores_python_can_config(monkeypatch, sock_dir, tmp_path):
 def test_open_bus_unknown_interface():
     with pytest.raises(ValueError, match=r"can.interface: 'xyz' is not a python-can interface \(one of .*local.*\)"):
         open_bus("xyz", "ch")
+
+
+def test_udp_multicast_is_refused():
+    """python-can's udp_multicast puts frames on the network: never here."""
+    with pytest.raises(ValueError, match="multicast group on the network"):
+        open_bus("udp_multicast", "239.74.163.2")
