@@ -1,5 +1,6 @@
-"""The autopilot's command output over CAN (DBC profile) and its watch on the
-actuator nodes' feedback.
+"""The autopilot's command output over CAN and its watch on the actuator
+nodes' feedback: :class:`DbcCommandOutput` (a DBC, by default
+configs/can/shiphil.dbc) and :class:`DroneCanCommandOutput` (DroneCAN).
 
 Commands: one AP_COMMAND per control step (thrust in N, rudder angle in rad,
 mode, the state stamp it answers in ms, a rolling alive counter, a checksum),
@@ -19,7 +20,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 
-from drivers.can_codec import (Command, CommandCodec, Mode, NodeFault, PropulsionStatus, Reject,
+from drivers.can_codec import (Command, CommandCodec, FaultCode, Mode, NodeFault, PropulsionStatus, Reject,
                                RudderStatus)
 from drivers.can_link import CanPort
 
@@ -150,3 +151,127 @@ class DbcCommandOutput:
                 **{f"can_reject_{k}": v for k, v in self.rejects.items()},
                 **{f"can_node_fault_{k}": v for k, v in self.node_faults.items()},
                 **{f"can_port_{k}": v for k, v in self.port.stats().items()}}
+
+
+class DroneCanCommandOutput:
+    """Commands in the DroneCAN profile: uavcan.equipment.esc.RawCommand for
+    thrust (-8191..8191 of the astern/ahead limits, 0 = stop) and
+    uavcan.equipment.actuator.ArrayCommand for the rudder angle (rad, float16),
+    one of each per step, and this node's NodeStatus at 1 Hz. Feedback:
+    actuator.Status (rudder position) and esc.Status (shaft rpm) from the
+    nodes; a node's NodeStatus with health other than OK is its fault report
+    (its vendor-specific status code names the fault), a node silent beyond
+    ``feedback_timeout_s`` an alarm."""
+
+    profile = "dronecan"
+
+    def __init__(self, can_cfg, port: CanPort, thrust_lim, rudder_lim) -> None:
+        from drivers import dronecan_codec as dc
+
+        self.dc = dc
+        self.cfg = can_cfg
+        d = can_cfg.dronecan
+        self.codec = dc.DroneCanCodec(d.autopilot_node_id, esc_index=d.esc_index,
+                                      rudder_actuator_id=d.rudder_actuator_id)
+        self.port = port
+        self.thrust_lim = thrust_lim
+        self.rudder_lim = rudder_lim
+        self.nodes = {d.rudder_node_id: "rudder", d.esc_node_id: "propulsion"}
+        self.tx_commands = 0
+        self.rx_feedback = 0
+        self.rejects: Counter[str] = Counter()
+        self.unknown_ids = 0
+        self.node_faults: Counter[str] = Counter()
+        self.fb_rudder = math.nan
+        self.fb_thrust = math.nan  # an ESC reports speed, not thrust
+        self.fb_rpm = math.nan
+        self.fb_fault = 0
+        self._health = {k: 0 for k in FEEDBACK}
+        self._last_t = {k: None for k in FEEDBACK}
+        self._silent = {k: False for k in FEEDBACK}
+        self._last_status = -math.inf
+        self._t0 = None
+
+    def send(self, stamp_us: int, thrust_N: float, rudder_rad: float) -> tuple[float, float]:
+        lo, hi = self.thrust_lim
+        t = _clip(float(thrust_N), lo, hi)
+        r = _clip(float(rudder_rad), *self.rudder_lim)
+        n = t / hi if t >= 0 else t / -lo
+        self._send(n, r)
+        return t, r
+
+    def send_neutral(self, stamp_us: int) -> None:
+        self._send(0.0, 0.0)
+
+    def _send(self, thrust_n: float, rudder_rad: float) -> None:
+        msgs = [*self.codec.encode_raw_command(thrust_n), *self.codec.encode_rudder_command(rudder_rad)]
+        for m in msgs:
+            self.port.send_message(m)
+        self.tx_commands += 1
+
+    def poll(self, t: float) -> list[str]:
+        dc = self.dc
+        if self._t0 is None:
+            self._t0 = t
+        if t - self._last_status >= 1.0:  # every DroneCAN node says it is alive at 1 Hz
+            self._last_status = t
+            for m in self.codec.encode_node_status(int(t - self._t0), dc.HEALTH_OK, dc.MODE_OPERATIONAL):
+                self.port.send_message(m)
+        alarms: list[str] = []
+        for msg in self.port.receive(0.0, POLL_LIMIT):
+            res = self.codec.feed(msg, t)
+            if res is None:
+                continue
+            if isinstance(res, dc.Reject):
+                if res.reason in (dc.RejectReason.UNKNOWN_DATA_TYPE, dc.RejectReason.STANDARD_ID,
+                                  dc.RejectReason.NO_ENTRY_FOR_US):
+                    self.unknown_ids += 1
+                else:
+                    self.rejects[res.reason.name.lower()] += 1
+                continue
+            node = self.nodes.get(res.source_node_id)
+            if node is None:
+                if isinstance(res, (dc.RawCommand, dc.RudderCommand)):
+                    self.rejects["foreign_command"] += 1
+                    alarms.append(f"another node ({res.source_node_id}) is sending commands on the bus")
+                else:
+                    self.unknown_ids += 1
+                continue
+            if isinstance(res, dc.NodeStatus):
+                if res.health != dc.HEALTH_OK and self._health[node] == dc.HEALTH_OK:
+                    code = res.vendor_specific_status_code
+                    name = FaultCode(code).name.lower() if code in _CODES else f"code {code}"
+                    self.node_faults[name] += 1
+                    alarms.append(f"{node} node fault: {name} (health {res.health})")
+                self._health[node] = res.health
+                self.fb_fault = (self._health["rudder"] | (self._health["propulsion"] << 8))
+                continue
+            if isinstance(res, dc.ActuatorStatus):
+                self.fb_rudder = res.position_rad
+            elif isinstance(res, dc.EscStatus):
+                self.fb_rpm = float(res.rpm)
+            else:
+                self.rejects["foreign_command"] += 1
+                continue
+            self.rx_feedback += 1
+            self._last_t[node] = t
+            if self._silent[node]:
+                self._silent[node] = False
+                alarms.append(f"{node} node feedback back")
+        for node in FEEDBACK:
+            last = self._last_t[node]
+            if last is not None and t - last > self.cfg.feedback_timeout_s and not self._silent[node]:
+                self._silent[node] = True
+                alarms.append(f"{node} node feedback silent for {self.cfg.feedback_timeout_s:g} s")
+        return alarms
+
+    def counts(self) -> dict[str, int]:
+        return {"can_tx_commands": self.tx_commands, "can_rx_feedback": self.rx_feedback,
+                "can_unknown_ids": self.unknown_ids, "can_rejected": sum(self.rejects.values()),
+                "can_node_faults": sum(self.node_faults.values()),
+                **{f"can_reject_{k}": v for k, v in self.rejects.items()},
+                **{f"can_node_fault_{k}": v for k, v in self.node_faults.items()},
+                **{f"can_port_{k}": v for k, v in self.port.stats().items()}}
+
+
+_CODES = frozenset(int(c) for c in FaultCode)

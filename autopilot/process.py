@@ -515,18 +515,19 @@ class Autopilot:
 def open_can_output(sc, config_path: str, args):
     """The CAN command output of the scenario's [can] section (ConfigError or
     CanPortError, one line, on anything wrong)."""
-    from autopilot.can_output import DbcCommandOutput
+    from autopilot.can_output import DbcCommandOutput, DroneCanCommandOutput
     from shiphil.can_setup import check_can, make_codec
 
     check_can(sc, config_path)
     cfg = sc.can
-    if cfg.profile != "dbc":
-        raise ConfigError(f"{config_path}: can.profile: {cfg.profile!r}: not supported by this autopilot build")
-    codec = make_codec(sc, config_path)
+    codec = make_codec(sc, config_path) if cfg.profile == "dbc" else None
     port = CanPort.open(cfg, interface=args.can_interface, channel=args.can_channel, log_path=args.can_log)
     lim = sc.vessel.limits
     rm = sc.vessel.propeller_rudder.rudder_max_rad
-    return DbcCommandOutput(cfg, port, codec, (lim.tau_u_min_N, lim.tau_u_max_N), (-rm, rm))
+    thrust_lim = (lim.tau_u_min_N, lim.tau_u_max_N)
+    if cfg.profile == "dronecan":
+        return DroneCanCommandOutput(cfg, port, thrust_lim, (-rm, rm))
+    return DbcCommandOutput(cfg, port, codec, thrust_lim, (-rm, rm))
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -20,7 +20,8 @@ an id the node does not consume are counted and ignored.
 
 The supervision is pure (:func:`on_command`, :func:`on_bad`, :func:`on_tick`
 on an immutable :class:`NodeState`); :class:`DbcNodes` is the I/O around it
-for the DBC profile (drivers/can_codec.py).
+for the DBC profile (drivers/can_codec.py), :class:`DroneCanNodes` for the
+DroneCAN profile (drivers/dronecan_codec.py).
 """
 
 from __future__ import annotations
@@ -29,6 +30,8 @@ import math
 from collections import Counter
 from dataclasses import dataclass
 from typing import NamedTuple
+
+import can
 
 from drivers.can_codec import (Command, CommandCodec, FaultCode, Mode, NodeId, PropulsionStatus,
                                Reject, RejectReason)
@@ -139,6 +142,7 @@ class DbcNodes:
 
     def __init__(self, can_cfg, codec: CommandCodec, vessel) -> None:
         self.codec = codec
+        self.has_stamp = codec.has_stamp
         self.sup = {"rudder": Supervision.from_config(can_cfg, "rudder"),
                     "propulsion": Supervision.from_config(can_cfg, "propulsion")}
         self.state = {"rudder": NodeState(), "propulsion": NodeState()}
@@ -242,3 +246,166 @@ class DbcNodes:
                 **{f"can_fault_{k}": v for k, v in self.faults_sent.items()}}
 
 
+
+
+class DroneCanNodes:
+    """The rudder node (actuator.ArrayCommand in, actuator.Status out) and the
+    propulsion node (an ESC: esc.RawCommand in, esc.Status out) of the
+    DroneCAN profile, each with its own node id and NodeStatus at 1 Hz.
+
+    DroneCAN has no alive counter or checksum in the payload (the transfer
+    layer's tail byte, toggle and CRC stand in for them, and a frame failing
+    them is rejected by the codec); the rules that apply are the timeout, a
+    value out of range (a rudder angle beyond the gear's hard-over by more
+    than ``RUDDER_MARGIN_RAD``, a non-finite value) and a malformed transfer.
+    The fault frame is the node's NodeStatus, sent at once with health
+    ERROR and the fault code in ``vendor_specific_status_code``.
+
+    Lockstep: commands carry no stamp, so ``handle`` returns the pair once a
+    thrust and a rudder command have both arrived since the last pair.
+    """
+
+    has_stamp = False
+    RUDDER_MARGIN_RAD = 0.1
+
+    def __init__(self, can_cfg, vessel) -> None:
+        from drivers import dronecan_codec as dc
+
+        self.dc = dc
+        d = can_cfg.dronecan
+        self.rx = dc.DroneCanCodec(d.rudder_node_id, esc_index=d.esc_index, rudder_actuator_id=d.rudder_actuator_id)
+        self.tx = {"rudder": self.rx,
+                   "propulsion": dc.DroneCanCodec(d.esc_node_id, esc_index=d.esc_index,
+                                                  rudder_actuator_id=d.rudder_actuator_id)}
+        self.ids = {"rudder": d.rudder_node_id, "propulsion": d.esc_node_id}
+        self.esc_index, self.actuator_id = d.esc_index, d.rudder_actuator_id
+        self.autopilot_node_id = d.autopilot_node_id
+        self.sup = {"rudder": Supervision.from_config(can_cfg, "rudder"),
+                    "propulsion": Supervision.from_config(can_cfg, "propulsion")}
+        self.state = {"rudder": NodeState(), "propulsion": NodeState()}
+        self.thrust_lim = (vessel.limits.tau_u_min_N, vessel.limits.tau_u_max_N)
+        self.rudder_limit = vessel.propeller_rudder.rudder_max_rad + self.RUDDER_MARGIN_RAD
+        self.diameter_m = vessel.propeller_rudder.propeller_diameter_m
+        self.kt = vessel.propeller_rudder.propeller_kt
+        self.outbox: list[can.Message] = []
+        self.events: list[tuple[float, str]] = []
+        self.rx_frames = 0
+        self.accepted = 0
+        self.unknown_ids = 0
+        self.rejects: Counter[str] = Counter()
+        self.faults_sent: Counter[str] = Counter()
+        self.faults_suppressed = 0
+        self._last_fault_t = {"rudder": -math.inf, "propulsion": -math.inf}
+        self._pair = {"rudder": None, "propulsion": None}
+        self._last_node_status = -math.inf
+        self._t0 = None
+
+    def _node_status(self, node: str, t: float, fault: FaultCode | None = None) -> can.Message:
+        dc = self.dc
+        st = self.state[node]
+        health = dc.HEALTH_ERROR if fault is not None or (st.safe and st.reason is not None) else dc.HEALTH_OK
+        code = int(fault if fault is not None else (st.reason or 0))
+        up = int(max(0.0, t - (self._t0 if self._t0 is not None else t)))
+        return self.tx[node].encode_node_status(up, health, dc.MODE_OPERATIONAL, code)
+
+    def _fault(self, node: str, code: FaultCode | None, t: float, was_safe: bool) -> None:
+        if code is None:
+            return
+        if was_safe and t - self._last_fault_t[node] < FAULT_REPEAT_S:
+            self.faults_suppressed += 1
+            return
+        self._last_fault_t[node] = t
+        self.outbox += self._node_status(node, t, code)
+        self.faults_sent[code.name.lower()] += 1
+        self.events.append((t, f"{node} node: {code.name.lower()}; safe state"))
+
+    def _bad(self, node: str, code: FaultCode, t: float) -> None:
+        self.rejects[code.name.lower()] += 1
+        before = self.state[node]
+        self.state[node], f = on_bad(self.sup[node], before, code, t)
+        self._fault(node, f, t, before.safe and before.reason is not None)
+
+    def handle(self, msg, t: float):
+        if self._t0 is None:
+            self._t0 = t
+        self.rx_frames += 1
+        dc = self.dc
+        res = self.rx.feed(msg, t)
+        if res is None:
+            return None
+        if isinstance(res, dc.Reject):
+            r = res.reason
+            if r in (dc.RejectReason.NO_ENTRY_FOR_US, dc.RejectReason.UNKNOWN_DATA_TYPE,
+                     dc.RejectReason.STANDARD_ID, dc.RejectReason.OWN_NODE_ID, dc.RejectReason.ANONYMOUS):
+                self.unknown_ids += 1  # not ours
+                return None
+            node = self._node_of(msg)
+            if node is None:
+                self.rejects[r.name.lower()] += 1
+                return None
+            code = (FaultCode.SIGNAL_OUT_OF_RANGE if r in (dc.RejectReason.OUT_OF_RANGE, dc.RejectReason.NON_FINITE,
+                                                            dc.RejectReason.DECODE_ERROR)
+                    else FaultCode.WRONG_LENGTH)
+            self._bad(node, code, t)
+            return None
+        if isinstance(res, dc.RawCommand):
+            node, value = "propulsion", res.thrust
+            value = value * (self.thrust_lim[1] if value >= 0 else -self.thrust_lim[0])
+        elif isinstance(res, dc.RudderCommand):
+            node, value = "rudder", res.rudder_rad
+            if abs(value) > self.rudder_limit:
+                self._bad(node, FaultCode.SIGNAL_OUT_OF_RANGE, t)
+                return None
+        else:  # status traffic of other nodes
+            self.unknown_ids += 1
+            return None
+        before = self.state[node]
+        self.state[node], f = on_command(self.sup[node], before, value, None, t)
+        self._fault(node, f, t, before.safe and before.reason is not None)
+        if before.safe and not self.state[node].safe and before.reason is not None:
+            self.events.append((t, f"{node} node: commands trusted again; safe state left"))
+        self._pair[node] = res
+        if self._pair["rudder"] is not None and self._pair["propulsion"] is not None:
+            pair = (self._pair["propulsion"], self._pair["rudder"])
+            self._pair = {"rudder": None, "propulsion": None}
+            self.accepted += 1
+            return pair
+        return None
+
+    def _node_of(self, msg) -> str | None:
+        """Which node a rejected frame was meant for, from its data type id."""
+        try:
+            dtid = (int(msg.arbitration_id) >> 8) & 0xFFFF
+        except (TypeError, ValueError, AttributeError):
+            return None
+        return {self.dc.DTID_RAW_COMMAND: "propulsion", self.dc.DTID_ARRAY_COMMAND: "rudder"}.get(dtid)
+
+    def tick(self, t: float) -> None:
+        if self._t0 is None:
+            self._t0 = t
+        for node in self.state:
+            before = self.state[node]
+            self.state[node], f = on_tick(self.sup[node], before, t)
+            self._fault(node, f, t, before.safe and before.reason is not None)
+        if t - self._last_node_status >= 1.0:
+            self._last_node_status = t
+            for node in self.state:
+                self.outbox += self._node_status(node, t)
+
+    def demands(self) -> tuple[float, float]:
+        return (output(self.sup["propulsion"], self.state["propulsion"]),
+                output(self.sup["rudder"], self.state["rudder"]))
+
+    def safe(self) -> tuple[bool, bool]:
+        return self.state["propulsion"].safe, self.state["rudder"].safe
+
+    def status(self, thrust_N: float, rudder_rad: float) -> list[can.Message]:
+        rpm = shaft_rpm(thrust_N, self.diameter_m, self.kt)
+        return [*self.tx["rudder"].encode_actuator_status(self.actuator_id, rudder_rad),
+                *self.tx["propulsion"].encode_esc_status(self.esc_index, rpm)]
+
+    def counts(self) -> dict[str, int]:
+        return {"can_rx_frames": self.rx_frames, "can_accepted": self.accepted,
+                "can_unknown_ids": self.unknown_ids, "can_faults_suppressed": self.faults_suppressed,
+                **{f"can_reject_{k}": v for k, v in self.rejects.items()},
+                **{f"can_fault_{k}": v for k, v in self.faults_sent.items()}}

@@ -181,10 +181,17 @@ class Emulator:
         self._can_flush(t)
         return out
 
+    def _can_send(self, frame) -> None:
+        """A frame as (id, data) of the DBC profile, or a can.Message (DroneCAN)."""
+        if isinstance(frame, tuple):
+            self.can_port.send(*frame)
+        else:
+            self.can_port.send_message(frame)
+
     def _can_flush(self, t: float) -> None:
         nodes = self.can_nodes
-        for fid, data in nodes.outbox:
-            self.can_port.send(fid, data)
+        for frame in nodes.outbox:
+            self._can_send(frame)
         nodes.outbox.clear()
         for te, text in nodes.events:
             self._event(te, f"CAN {text}", "WARN" if "safe state;" not in text and "left" not in text else "INFO")
@@ -192,8 +199,8 @@ class Emulator:
 
     def _can_status(self, pst) -> None:
         a = pst.actuators
-        for fid, data in self.can_nodes.status(a.thrust_N, a.steer):
-            self.can_port.send(fid, data)
+        for frame in self.can_nodes.status(a.thrust_N, a.steer):
+            self._can_send(frame)
 
     def _can_command(self) -> tuple[tuple[float, float], ActuatorCommand]:
         """The nodes' demands: (normalised for the record, the actuator command)."""
@@ -302,7 +309,7 @@ class Emulator:
         """Lockstep over CAN: wait for the command answering the state at
         ``stamp_us`` (its StampMs; without a stamp signal, the first new command)."""
         want = (stamp_us // 1000) & 0xFFFF
-        stamped = self.can_nodes.codec.has_stamp
+        stamped = self.can_nodes.has_stamp
         limit = self.hil.connect_timeout_s if k == 0 else self.hil.lockstep_timeout_s
         deadline = time.monotonic() + limit
         resend = time.monotonic() + 0.2
@@ -391,7 +398,8 @@ class Emulator:
                     t_frame = t + (time.perf_counter() - tick_wall) * hil.speed_factor
                     for c in self._can_take(t_frame):
                         self.commands_ok += 1
-                        sent = published.pop(c.stamp_ms, None) if c.stamp_ms >= 0 else None
+                        stamp_ms = getattr(c, "stamp_ms", -1)  # DroneCAN commands carry none
+                        sent = published.pop(stamp_ms, None) if stamp_ms >= 0 else None
                         if sent is not None:
                             self.latency_ms.append((time.perf_counter() - sent) * 1e3)
                     self.link.poll(0.0)  # heartbeats from the autopilot: drained
@@ -419,11 +427,14 @@ def open_can_nodes(sc, config_path: str, args):
 
     check_can(sc, config_path)
     cfg = sc.can
-    if cfg.profile != "dbc":
-        raise ConfigError(f"{config_path}: can.profile: {cfg.profile!r}: not supported by this emulator build")
-    codec = make_codec(sc, config_path)
+    if cfg.profile == "dronecan":
+        from plant_emulator.can_nodes import DroneCanNodes
+
+        nodes = DroneCanNodes(cfg, sc.vessel)
+    else:
+        nodes = DbcNodes(cfg, make_codec(sc, config_path), sc.vessel)
     port = CanPort.open(cfg, interface=args.can_interface, channel=args.can_channel)
-    return port, DbcNodes(cfg, codec, sc.vessel)
+    return port, nodes
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,190 @@
+"""The DroneCAN command profile between real processes (state over MAVLink),
+on shiphil's host-local CAN bus."""
+
+from __future__ import annotations
+
+import math
+import random
+import time
+
+import can
+import numpy as np
+import pytest
+
+from drivers import dronecan_codec as dc
+from plant_emulator.can_nodes import DroneCanNodes
+from shiphil.bridge import merged, run_bridge, summarise
+from shiphil.config import load_scenario
+from tests.conftest import scenario_path
+from tests.test_can_bridge import _Vessel
+
+DC_LINE = scenario_path("can_line_dronecan")
+
+
+@pytest.fixture(scope="module")
+def runs():
+    s = load_scenario(DC_LINE, duration_s=40.0)
+    d = run_bridge(DC_LINE, s, "lockstep", "nftsmc", sensors="none", duration_s=40.0)
+    m = run_bridge(DC_LINE, s, "lockstep", "nftsmc", sensors="none", duration_s=40.0, link="mavlink")
+    return s, d, m
+
+
+def test_dronecan_closes_the_loop_and_matches_mavlink(runs):
+    """DroneCAN quantises harder than the DBC: the rudder as float16 (2.4e-4
+    rad steps below 1 rad), thrust in 1/8191 of the limit (37 N ahead).
+    Measured against MAVLink: 3.7e-3 m of position over 40 s. The bound,
+    0.05 m, is four times below a one-step slip (0.196 m, see test_can_bridge)."""
+    s, d, m = runs
+    summ = summarise(d, s, "nftsmc", "lockstep")
+    assert summ["command_link"] == "can"
+    met = summ["metrics"]
+    assert met["convergence_time_s"] is not None and met["convergence_time_s"] < 30.0
+    assert met["max_error_after_convergence_m"] < 1.0
+    a, b = d["emulator"], m["emulator"]
+    assert len(a["x"]) == len(b["x"]) == 2000
+    assert np.hypot(a["x"] - b["x"], a["y"] - b["y"]).max() < 0.05
+    c = summ["can"]
+    n = 2000
+    assert c["tx_commands"] == n + 1 and c["node_accepted"] >= n
+    assert c["rejected"] == 0 and c["node_faults"] == 0
+    # actuator.Status and esc.Status every step from the two nodes
+    assert c["rx_feedback"] >= 2 * (n - 1)
+    mm = merged(d)
+    assert np.all(np.isfinite(mm["ap_fb_rudder"][1:])) and np.all(np.isfinite(mm["ap_fb_rpm"][1:]))
+    assert np.nanmax(mm["ap_fb_rpm"]) > 500  # the ESC's shaft speed under way
+
+
+def _node_statuses(v, t0):
+    return [(t, f) for t, f in v.frames if t >= t0 and isinstance(f, dc.NodeStatus)]
+
+
+class _DcVessel(_Vessel):
+    """The emulator with DroneCAN nodes; the test is the autopilot node (id 10)."""
+
+    def __init__(self, tmp_path, duration_s):
+        super().__init__(tmp_path, duration_s, config=DC_LINE)
+        self.dcc = dc.DroneCanCodec(10)
+
+    def pump(self, seconds):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            m = self.bus.recv(0.005)
+            if m is not None:
+                r = self.dcc.feed(m, time.monotonic())
+                if r:
+                    self.frames.append((time.monotonic(), r))
+            try:
+                while True:
+                    self.sink.recv(4096)
+            except BlockingIOError:
+                pass
+
+    def command(self, thrust=0.3, rudder=0.2, seconds=0.0):
+        end = time.monotonic() + seconds
+        while True:
+            for msg in (*self.dcc.encode_raw_command(thrust), *self.dcc.encode_rudder_command(rudder)):
+                self.bus.send(msg)
+            self.pump(0.02)
+            if time.monotonic() >= end:
+                return
+
+
+def test_dronecan_nodes_timeout_and_range_with_a_real_emulator(tmp_path):
+    v = _DcVessel(tmp_path, duration_s=8.0)
+    try:
+        v.wait_started()
+        v.command(seconds=0.6)
+        ok = [f for _, f in _node_statuses(v, time.monotonic() - 0.6)]
+        assert all(f.health == dc.HEALTH_OK for f in ok)
+        # a rudder angle beyond the gear (35 deg + 0.1 rad): the rudder node faults at once
+        t0 = time.monotonic()
+        for msg in (*v.dcc.encode_raw_command(0.3), *v.dcc.encode_rudder_command(1.2)):
+            v.bus.send(msg)
+        v.pump(0.1)
+        bad = [(t, f) for t, f in _node_statuses(v, t0) if f.health == dc.HEALTH_ERROR]
+        assert [(f.source_node_id, f.vendor_specific_status_code) for _, f in bad] == [(20, 4)]
+        assert bad[0][0] - t0 < 0.1
+        # recovery, then silence: both nodes time out after 0.25 s
+        v.command(seconds=0.5)
+        t1 = time.monotonic()
+        v.pump(0.6)
+        to = [(t, f) for t, f in _node_statuses(v, t1) if f.health == dc.HEALTH_ERROR]
+        assert sorted(f.source_node_id for _, f in to) == [20, 21]
+        assert all(f.vendor_specific_status_code == 5 for _, f in to)
+        assert all(0.2 <= t - t1 <= 0.25 + 0.15 for t, _ in to), [t - t1 for t, _ in to]
+        # the rudder goes amidships at the gear's rate (6 deg/s): actuator.Status shows it
+        pos = [f.position_rad for t, f in v.frames if t > t1 + 0.3 and isinstance(f, dc.ActuatorStatus)]
+        assert pos and pos[-1] < pos[0]
+    finally:
+        rc, err = v.close()
+    assert rc == 0, err
+    h = np.load(v.hist)
+    safe = h["can_safe_rudder"] > 0.5
+    assert safe.any() and np.all(h["can_rudder_demand"][safe] == 0.0)
+    assert int(h["can_fault_signal_out_of_range"]) == 1 and int(h["can_fault_command_timeout"]) == 2
+
+
+def test_dronecan_fuzz_both_sides():
+    """100,000 random and mutated 29-bit frames into the vessel's nodes and the
+    autopilot's receive path: nothing raises, outputs stay finite, memory flat."""
+    import tracemalloc
+
+    from autopilot.can_output import DroneCanCommandOutput
+
+    s = load_scenario(DC_LINE)
+    nodes = DroneCanNodes(s.can, s.vessel)
+
+    class Port:
+        def __init__(self):
+            self.q = []
+
+        def receive(self, timeout_s=0.0, limit=1000):
+            q, self.q = self.q, []
+            return q
+
+        def send_message(self, m):
+            pass
+
+        def stats(self):
+            return {}
+
+    port = Port()
+    out = DroneCanCommandOutput(s.can, port, (-1.5e5, 3e5), (-0.61, 0.61))
+    rng = random.Random(99)
+    src = dc.DroneCanCodec(10)
+    valid = [*src.encode_raw_command(0.5), *src.encode_rudder_command(0.1),
+             *dc.DroneCanCodec(20).encode_actuator_status(0, 0.1), *dc.DroneCanCodec(21).encode_esc_status(0, 900.0),
+             *dc.DroneCanCodec(21).encode_node_status(3, dc.HEALTH_ERROR, dc.MODE_OPERATIONAL, 4)]
+    frames = []
+    for _ in range(100_000):
+        if rng.random() < 0.5:
+            m = rng.choice(valid)
+            data = bytearray(m.data)
+            if data and rng.random() < 0.7:
+                data[rng.randrange(len(data))] ^= 1 << rng.randrange(8)
+            fid = m.arbitration_id ^ (1 << rng.randrange(29) if rng.random() < 0.3 else 0)
+        else:
+            fid = rng.randrange(1 << 29)
+            data = bytearray(rng.getrandbits(8) for _ in range(rng.randrange(0, 9)))
+        frames.append(can.Message(arbitration_id=fid, data=bytes(data), is_extended_id=rng.random() < 0.95))
+    tracemalloc.start()
+    mem = []
+    for k, msg in enumerate(frames):
+        t = k * 0.001
+        nodes.handle(msg, t)
+        if k % 20 == 0:
+            nodes.tick(t)
+        th, ru = nodes.demands()
+        assert math.isfinite(th) and math.isfinite(ru)
+        nodes.outbox.clear()
+        nodes.events.clear()
+        port.q.append(msg)
+        if k % 10 == 0:
+            out.poll(t)
+            assert math.isnan(out.fb_rudder) or math.isfinite(out.fb_rudder)
+        if k in (50_000, 99_999):
+            mem.append(tracemalloc.get_traced_memory()[0])
+    tracemalloc.stop()
+    assert mem[1] - mem[0] < 200_000, mem
+    assert nodes.rx_frames == 100_000 and nodes.unknown_ids > 1000
+    assert out.unknown_ids + sum(out.rejects.values()) > 1000
