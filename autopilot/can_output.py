@@ -80,8 +80,10 @@ class DbcCommandOutput:
         self._send(stamp_us, 0.0, 0.0, Mode.NEUTRAL)
 
     def _send(self, stamp_us: int, thrust_N: float, rudder_rad: float, mode: Mode) -> None:
-        self.counter = (self.counter + 1) % 16
-        fid, data = self.codec.encode_command(thrust_N, rudder_rad, mode, int(stamp_us) // 1000, self.counter)
+        counter = (self.counter + 1) % 16
+        # raises on NaN before anything is sent (and before the counter moves)
+        fid, data = self.codec.encode_command(thrust_N, rudder_rad, mode, int(stamp_us) // 1000, counter)
+        self.counter = counter
         self.port.send(fid, data)
         self.tx_commands += 1
 

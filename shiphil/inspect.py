@@ -273,13 +273,26 @@ def _summary_lines(label: str, path: Path, h: RunHistory) -> list[str]:
     ]
 
 
+def load_events(path: str | Path) -> list[str]:
+    """The /log/events texts (mode changes, failsafe, alarms), in time order."""
+    return _read(path)[2]
+
+
+MAX_ALARMS_SHOWN = 10
+
+
 def inspect_text(path: str | Path, band_m: float = 1.0) -> str:
-    """A summary of one recording: what ran, for how long, and its metrics."""
+    """A summary of one recording: what ran, for how long, its alarms and its metrics."""
     from shiphil.metrics import format_metrics_table
 
     p = Path(path)
     h = history_from_recording(p)
     lines = _summary_lines(p.stem, p, h)
+    alarms = [e for e in load_events(p) if "ALARM" in e or "WARN" in e or "safe state" in e]
+    lines.append(f"  alarms     {len(alarms)}")
+    lines += [f"    {a}" for a in alarms[:MAX_ALARMS_SHOWN]]
+    if len(alarms) > MAX_ALARMS_SHOWN:
+        lines.append(f"    ... and {len(alarms) - MAX_ALARMS_SHOWN} more")
     return "\n".join(lines) + "\n\n" + format_metrics_table([(p.stem, h.metrics(band_m))])
 
 

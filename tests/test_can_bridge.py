@@ -496,3 +496,127 @@ def test_a_vessels_own_dbc_with_a_mapping(tmp_path):
     assert c.stamp_ms == 1234 and c.counter == 9
     # and it is byte for byte shiphil.dbc's frame: only the names changed
     assert CommandCodec().encode_command(1.5e5, -0.25, Mode.ACTIVE, 1234, 9) == (fid, data)
+
+
+# ------------------------------------------------------------------ autopilot side
+
+
+class _FakePort:
+    def __init__(self):
+        self.q, self.sent, self.rx_frames = [], [], 0
+
+    def receive(self, timeout_s=0.0, limit=1000):
+        q, self.q = self.q[:limit], self.q[limit:]
+        self.rx_frames += len(q)
+        return q
+
+    def send(self, fid, data):
+        self.sent.append((fid, data))
+
+    def stats(self):
+        return {}
+
+
+def _output():
+    from autopilot.can_output import DbcCommandOutput
+
+    s = load_scenario(CAN_LINE)
+    port = _FakePort()
+    return DbcCommandOutput(s.can, port, CommandCodec(), (-1.5e5, 3e5), (-0.61, 0.61)), port
+
+
+def test_autopilot_commands_are_clipped_and_never_nan():
+    out, port = _output()
+    assert out.send(20_000, 9e9, -2.0) == (3e5, -0.61)
+    with pytest.raises(ValueError):
+        out.send(40_000, float("nan"), 0.0)
+    assert len(port.sent) == 1  # the NaN command was never sent
+    c = CommandCodec().decode(*port.sent[0])
+    assert c.thrust_N == 3e5 and c.rudder_rad == pytest.approx(-0.61, abs=5e-5) and c.stamp_ms == 20
+    out.send_neutral(60_000)
+    n = CommandCodec().decode(*port.sent[-1])
+    assert n.mode == Mode.NEUTRAL and n.thrust_N == 0.0 and n.counter == (c.counter + 1) % 16
+
+
+def test_autopilot_watches_the_feedback():
+    out, port = _output()
+    codec = CommandCodec()
+
+    def put(fid, data):
+        port.q.append(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+
+    for k in range(5):
+        put(*codec.encode_rudder_status(0.1, 0, k))
+        put(*codec.encode_propulsion_status(1e5, 1000.0, 0, k))
+        assert out.poll(0.02 * k) == []
+    assert out.fb_rudder == pytest.approx(0.1, abs=5e-5) and out.fb_rpm == pytest.approx(1000.0, abs=0.05)
+    # a fault frame, a flagged status, a bad checksum and an unknown id
+    put(*codec.encode_node_fault(2, FaultCode.CHECKSUM_BAD, 0x100, 1))
+    put(*codec.encode_rudder_status(0.1, FLAG_REJECTED, 5))
+    fid, data = codec.encode_propulsion_status(1e5, 1000.0, 0, 5)
+    put(fid, data[:7] + bytes([data[7] ^ 1]))
+    put(0x321, bytes(8))
+    alarms = out.poll(0.12)
+    assert any("rudder node fault: checksum_bad" in a for a in alarms)
+    assert any("rudder node reports fault flags 0x08" in a for a in alarms)
+    assert out.rejects["bad_checksum"] == 1 and out.unknown_ids == 1
+    # the propulsion node's counter freezes; then it falls silent
+    for _ in range(3):
+        put(*codec.encode_propulsion_status(1e5, 1000.0, 0, 9))
+    alarms = out.poll(0.14)
+    assert any("propulsion node feedback alive counter frozen" in a for a in alarms)
+    alarms = out.poll(0.14 + 0.6)
+    assert any("propulsion node feedback silent" in a for a in alarms)
+    assert any("rudder node feedback silent" in a for a in alarms)
+    put(*codec.encode_rudder_status(0.0, 0, 6))
+    assert any("rudder node feedback back" in a for a in out.poll(0.8))
+
+
+def test_autopilot_reports_node_faults_in_a_real_run(tmp_path):
+    """A realtime bridge over CAN; a third node injects a NODE_FAULT, a bad
+    feedback frame and unknown ids: the autopilot alarms, counts, records the
+    alarm, and keeps control."""
+    import threading
+
+    from shiphil.inspect import load_series  # noqa: F401  (the recording must read back)
+
+    s = load_scenario(CAN_LINE, duration_s=6.0)
+    ch = _channel("ap")
+    result = {}
+    rrd = tmp_path / "ap.rrd"
+
+    def bridge():
+        try:
+            result["run"] = run_bridge(CAN_LINE, s, "realtime", "nftsmc", duration_s=6.0, link="can",
+                                       can_channel=ch, rrd=rrd)
+        except Exception as exc:
+            result["error"] = exc
+
+    th = threading.Thread(target=bridge)
+    th.start()
+    bus = LocalCanBus(ch)
+    codec = CommandCodec()
+    try:
+        end = time.monotonic() + 15
+        while len(os.listdir(bus.directory)) < 3 and time.monotonic() < end:
+            time.sleep(0.05)
+        time.sleep(2.0)
+        bus.send(can.Message(arbitration_id=0x210, is_extended_id=False,
+                             data=codec.encode_node_fault(3, FaultCode.WRONG_LENGTH, 0x100, 1)[1]))
+        fid, data = codec.encode_rudder_status(0.1, 0, 1)
+        bus.send(can.Message(arbitration_id=fid, data=data[:7] + bytes([data[7] ^ 0xFF]), is_extended_id=False))
+        for _ in range(5):
+            bus.send(can.Message(arbitration_id=0x7F0, data=bytes(8), is_extended_id=False))
+    finally:
+        th.join(60)
+        bus.shutdown()
+    assert "error" not in result, result.get("error")
+    run = result["run"]
+    a = run["autopilot"]
+    assert int(a["can_node_fault_wrong_length"]) == 1
+    assert int(a["can_reject_bad_checksum"]) == 1 and int(a["can_unknown_ids"]) >= 5
+    assert "ALARM: CAN: propulsion node fault: wrong_length" in run["stderr"]["autopilot"]
+    assert int(a["failsafe_events"]) == 0
+    from shiphil.inspect import inspect_text
+
+    assert "propulsion node fault: wrong_length" in inspect_text(rrd)
