@@ -114,3 +114,8 @@ if __name__ == "__main__":
     main()
     if "--no-bridge" not in sys.argv:
         bridge()
+    import can_bench  # benchmarks/ is on sys.path when this file runs
+
+    can_bench.codecs()
+    if "--no-bridge" not in sys.argv:
+        can_bench.runs()

@@ -13,8 +13,8 @@ by config) when the stream cannot be trusted:
 
 A node leaves the safe state after ``recover_frames`` good frames in a row.
 A fault frame is sent on entering the safe state and when the reason
-changes, at most every ``FAULT_REPEAT_S`` per node while safe, never for every
-bad frame (a babbling sender must not make the node babble too); the status
+changes, at most every ``FAULT_REPEAT_S`` per node while safe (the latest
+reason then goes out when the interval is over), never for every bad frame (a babbling sender must not make the node babble too); the status
 frames carry the fault flags all along. Frames with
 an id the node does not consume are counted and ignored.
 
@@ -159,14 +159,19 @@ class DbcNodes:
         self.faults_sent: Counter[str] = Counter()
         self.faults_suppressed = 0
         self._last_fault_t = {"rudder": -math.inf, "propulsion": -math.inf}
+        self._pending = {"rudder": None, "propulsion": None}
         self.events: list[tuple[float, str]] = []  # (t, text) for the log
 
     def _fault(self, node: str, code: FaultCode | None, source_id: int, t: float, was_safe: bool = False) -> None:
         if code is None:
             return
         if was_safe and t - self._last_fault_t[node] < FAULT_REPEAT_S:
-            self.faults_suppressed += 1  # a new reason while safe, too soon after the last report
+            # a new reason while safe, too soon after the last report: the
+            # latest one goes out when the interval is over (tick)
+            self.faults_suppressed += 1
+            self._pending[node] = (code, source_id)
             return
+        self._pending[node] = None
         self._last_fault_t[node] = t
         self.counter["fault"] = (self.counter["fault"] + 1) % 16
         self.outbox.append(self.codec.encode_node_fault(self.node_id[node], code, source_id, self.counter["fault"]))
@@ -215,6 +220,9 @@ class DbcNodes:
             before = self.state[node]
             self.state[node], f = on_tick(self.sup[node], before, t)
             self._fault(node, f, 0, t, before.safe and before.reason is not None)
+            p = self._pending[node]
+            if p is not None and t - self._last_fault_t[node] >= FAULT_REPEAT_S:
+                self._fault(node, p[0], p[1], t)
 
     def demands(self) -> tuple[float, float]:
         """(thrust N, rudder rad) the actuators follow."""
@@ -296,6 +304,7 @@ class DroneCanNodes:
         self.faults_sent: Counter[str] = Counter()
         self.faults_suppressed = 0
         self._last_fault_t = {"rudder": -math.inf, "propulsion": -math.inf}
+        self._pending = {"rudder": None, "propulsion": None}
         self._pair = {"rudder": None, "propulsion": None}
         self._last_node_status = -math.inf
         self._t0 = None
@@ -313,7 +322,9 @@ class DroneCanNodes:
             return
         if was_safe and t - self._last_fault_t[node] < FAULT_REPEAT_S:
             self.faults_suppressed += 1
+            self._pending[node] = code
             return
+        self._pending[node] = None
         self._last_fault_t[node] = t
         self.outbox += self._node_status(node, t, code)
         self.faults_sent[code.name.lower()] += 1
@@ -387,6 +398,9 @@ class DroneCanNodes:
             before = self.state[node]
             self.state[node], f = on_tick(self.sup[node], before, t)
             self._fault(node, f, t, before.safe and before.reason is not None)
+            p = self._pending[node]
+            if p is not None and t - self._last_fault_t[node] >= FAULT_REPEAT_S:
+                self._fault(node, p, t, False)
         if t - self._last_node_status >= 1.0:
             self._last_node_status = t
             for node in self.state:

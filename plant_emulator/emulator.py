@@ -398,8 +398,10 @@ class Emulator:
                     t_frame = t + (time.perf_counter() - tick_wall) * hil.speed_factor
                     for c in self._can_take(t_frame):
                         self.commands_ok += 1
-                        stamp_ms = getattr(c, "stamp_ms", -1)  # DroneCAN commands carry none
-                        sent = published.pop(stamp_ms, None) if stamp_ms >= 0 else None
+                        stamp_ms = getattr(c, "stamp_ms", -1)
+                        if stamp_ms < 0:  # DroneCAN commands carry no stamp: they answer the latest state
+                            stamp_ms = stamp_key
+                        sent = published.pop(stamp_ms, None)
                         if sent is not None:
                             self.latency_ms.append((time.perf_counter() - sent) * 1e3)
                     self.link.poll(0.0)  # heartbeats from the autopilot: drained

@@ -121,10 +121,20 @@ def test_dbc_nodes_apply_commands_and_report_faults(nodes):
     st = [codec.decode(f, d) for f, d in nodes.status(5e4, 0.05)]
     assert st[0].fault == FLAG_REJECTED and st[1].fault == FLAG_REJECTED
     assert st[1].shaft_rpm == pytest.approx(shaft_rpm(5e4, 1.2, 0.3), abs=0.05)
-    # wrong length (7 bytes), an unknown id, an extended id
+    # a new reason while safe: reported, but not sooner than 0.1 s after the last report
     nodes.outbox.clear()
-    nodes.handle(_msg(fid, data[:7]), 0.1)
+    nodes.handle(_msg(fid, data[:7]), 0.1)  # wrong length (7 bytes)
+    assert nodes.outbox == [] and nodes.faults_suppressed == 2
+    nodes.tick(0.15)
+    assert nodes.outbox == []
+    nodes.tick(0.19)  # the interval is over: the latest reason goes out
     assert [codec.decode(f, d).fault_code for f, d in nodes.outbox] == [FaultCode.WRONG_LENGTH] * 2
+    nodes.outbox.clear()
+    nodes.tick(0.3)
+    assert nodes.outbox == []  # once; the last command (t = 0.06) times out after 0.31
+    nodes.tick(0.32)
+    assert [codec.decode(f, d).fault_code for f, d in nodes.outbox] == [FaultCode.COMMAND_TIMEOUT] * 2
+    # an unknown id, an extended id
     n0 = nodes.unknown_ids
     nodes.handle(_msg(0x123, bytes(8)), 0.1)
     nodes.handle(can.Message(arbitration_id=0x100, data=data, is_extended_id=True), 0.1)
