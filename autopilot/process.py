@@ -157,6 +157,14 @@ class Autopilot:
         self.recorder = recorder
         for ent, text in rec.scenario_texts(self.sc).items():
             recorder.static_text(ent.replace("/static/", "/static/autopilot_"), text)
+        if self.can_out is not None:
+            co = self.can_out
+            recorder.static_text("/static/can", (
+                f"commands over CAN, profile {co.profile}\nbus: {co.port.description}\n"
+                f"frame log: {co.port.log_path or 'none'}\n"
+                f"node command timeout {self.sc.can.command_timeout_s:g} s, frozen counter after "
+                f"{self.sc.can.frozen_frames} frames, rudder safe state: {self.sc.can.rudder_safe}"
+            ))
         amap = {**rec.AUTOPILOT_MAP, **(rec.AUTOPILOT_CAN_MAP if self.can_out is not None else {})}
         recorder.attach(self.rows, 1, rec.columns_for(A_COLUMNS, amap), time_scale=1e-6)
 

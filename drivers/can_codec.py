@@ -1,7 +1,10 @@
 """CAN codec for the shiphil actuator bus: typed values <-> (arbitration id, 8 bytes).
 
 Pure: no buses, no clocks.  The frame layout lives in ``configs/can/shiphil.dbc``
-(loaded with cantools); nothing here packs bits by hand.
+(loaded with cantools); nothing here packs bits by hand.  A vessel's own DBC
+can be used instead: :class:`CommandCodec` maps roles (:data:`MESSAGE_ROLES`:
+command, rudder_status, propulsion_status, node_fault and their signals) to
+the DBC's names; the defaults below are shiphil.dbc's.
 
 Frames (classic CAN, standard 11-bit ids, DLC 8, little-endian signals)
 -----------------------------------------------------------------------
@@ -27,9 +30,10 @@ Checksum (byte 7 of every frame)::
 
     checksum = ((sum(data[0:7]) + (arbitration_id & 0xFF)) % 256) ^ 0xFF
 
-Encoding order: cantools encodes every signal with ``Checksum = 0``; the
-checksum is computed over bytes 0..6 of that result and the message is encoded
-a second time with the computed ``Checksum`` (bytes 0..6 are unchanged).
+Encoding order: cantools encodes every signal with ``Checksum = 0`` (strict:
+every value range-checked); the checksum is computed over bytes 0..6 of that
+result and the message is encoded a second time with the computed
+``Checksum`` (bytes 0..6 are unchanged, checked).
 
 Decoding order (first failure wins, see :class:`RejectReason`): remote/error
 frame, extended id, unknown id, DLC disagreeing with the data length, length

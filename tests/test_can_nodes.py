@@ -4,6 +4,7 @@ pure: every safety rule, recovery, and the DBC nodes fed with real frames."""
 from __future__ import annotations
 
 import math
+import time
 
 import can
 import pytest
@@ -152,3 +153,31 @@ def test_out_of_range_signal_is_rejected(nodes):
     assert nodes.handle(_msg(0x100, bytes(raw)), 0.04) is None
     assert nodes.safe() == (True, True)
     assert codec.decode(*nodes.outbox[0]).fault_code == FaultCode.SIGNAL_OUT_OF_RANGE
+
+
+def test_one_process_over_python_can_virtual_bus():
+    """Both sides in one process: python-can's own virtual bus is enough, and
+    CanPort opens it from config (python-can's env and ~/.canrc ignored)."""
+    from autopilot.can_output import DbcCommandOutput
+    from drivers.can_link import CanPort
+
+    sc = load_scenario("configs/scenarios/can_line.toml")
+    cfg = sc.can.model_copy(update={"interface": "virtual", "channel": "test-one-process"})
+    ap_port, node_port = CanPort.open(cfg), CanPort.open(cfg)
+    try:
+        out = DbcCommandOutput(cfg, ap_port, CommandCodec(), (-1.5e5, 3e5), (-0.61, 0.61))
+        nodes = DbcNodes(cfg, CommandCodec(), sc.vessel)
+        for k in range(10):
+            t = 0.02 * k
+            out.send(k * 20_000, 1e5, 0.1)
+            got = [nodes.handle(m, t) for m in node_port.receive(0.5)]
+            assert [c.stamp_ms for c in got if c is not None] == [20 * k]
+            for fid, data in nodes.status(9e4, 0.05):
+                node_port.send(fid, data)
+            time.sleep(0.001)
+            assert out.poll(t) == []
+        assert nodes.demands() == pytest.approx((1e5, 0.1), abs=1e-4)
+        assert out.fb_rudder == pytest.approx(0.05, abs=5e-5) and out.fb_thrust == pytest.approx(9e4, abs=5)
+    finally:
+        ap_port.close()
+        node_port.close()
