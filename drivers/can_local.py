@@ -176,7 +176,11 @@ class LocalCanBus(can.BusABC):
         try:
             if rcvbuf:
                 self._rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, int(rcvbuf))
-            self._rx.bind(self.path)
+            try:
+                self._rx.bind(self.path)
+            except FileNotFoundError:  # the last node of the channel removed its directory just now
+                _private_dir(self.directory)
+                self._rx.bind(self.path)
         except OSError as exc:
             self._rx.close()
             self._tx.close()
@@ -288,6 +292,10 @@ class LocalCanBus(can.BusABC):
         super().shutdown()
         try:
             os.unlink(self.path)
+        except OSError:
+            pass
+        try:
+            os.rmdir(self.directory)  # the last node leaves no empty channel directory behind
         except OSError:
             pass
         self._rx.close()
