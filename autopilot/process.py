@@ -6,7 +6,8 @@ MAVLink link, emulated or real.
 Waits for the vessel's HEARTBEAT and a valid fix (with a timeout), takes the
 local origin from config or from the first fix, turns the INS output into the
 controller's state (floats preferred), checks every sample for freshness and
-validity, runs the controller and sends commands in the configured profile.
+validity, runs the controller and sends commands in the configured profile,
+over MAVLink or (``--link can``) over CAN (autopilot/can_output.py).
 
 Failsafe: no fresh sample for ``stale_s`` or an invalid one (fix lost, a
 position jump beyond the gate) sends the neutral command (zero thrust, rudder

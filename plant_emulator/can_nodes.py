@@ -160,7 +160,7 @@ class DbcNodes:
         self.faults_suppressed = 0
         self._last_fault_t = {"rudder": -math.inf, "propulsion": -math.inf}
         self._pending = {"rudder": None, "propulsion": None}
-        self.events: list[tuple[float, str]] = []  # (t, text) for the log
+        self.events: list[tuple[float, str, str]] = []  # (t, text, level) for the log
 
     def _fault(self, node: str, code: FaultCode | None, source_id: int, t: float, was_safe: bool = False) -> None:
         if code is None:
@@ -176,7 +176,7 @@ class DbcNodes:
         self.counter["fault"] = (self.counter["fault"] + 1) % 16
         self.outbox.append(self.codec.encode_node_fault(self.node_id[node], code, source_id, self.counter["fault"]))
         self.faults_sent[code.name.lower()] += 1
-        self.events.append((t, f"{node} node: {code.name.lower()} (id 0x{source_id:03X}); safe state"))
+        self.events.append((t, f"{node} node: {code.name.lower()} (id 0x{source_id:03X}); safe state", "WARN"))
 
     def handle(self, msg, t: float) -> Command | None:
         self.rx_frames += 1
@@ -208,7 +208,7 @@ class DbcNodes:
             self._fault(node, f, self.command_id, t, before.safe and before.reason is not None)
             news = news and self.state[node].last_ok_s == t and self.state[node].same_count == 1
             if before.safe and not self.state[node].safe and before.reason is not None:
-                self.events.append((t, f"{node} node: commands trusted again; safe state left"))
+                self.events.append((t, f"{node} node: commands trusted again; safe state left", "INFO"))
         if news:
             self.accepted += 1
             return res
@@ -296,7 +296,7 @@ class DroneCanNodes:
         self.diameter_m = vessel.propeller_rudder.propeller_diameter_m
         self.kt = vessel.propeller_rudder.propeller_kt
         self.outbox: list[can.Message] = []
-        self.events: list[tuple[float, str]] = []
+        self.events: list[tuple[float, str, str]] = []  # (t, text, level) for the log
         self.rx_frames = 0
         self.accepted = 0
         self.unknown_ids = 0
@@ -328,7 +328,7 @@ class DroneCanNodes:
         self._last_fault_t[node] = t
         self.outbox += self._node_status(node, t, code)
         self.faults_sent[code.name.lower()] += 1
-        self.events.append((t, f"{node} node: {code.name.lower()}; safe state"))
+        self.events.append((t, f"{node} node: {code.name.lower()}; safe state", "WARN"))
 
     def _bad(self, node: str, code: FaultCode, t: float) -> None:
         self.rejects[code.name.lower()] += 1
@@ -374,7 +374,7 @@ class DroneCanNodes:
         self.state[node], f = on_command(self.sup[node], before, value, None, t)
         self._fault(node, f, t, before.safe and before.reason is not None)
         if before.safe and not self.state[node].safe and before.reason is not None:
-            self.events.append((t, f"{node} node: commands trusted again; safe state left"))
+            self.events.append((t, f"{node} node: commands trusted again; safe state left", "INFO"))
         self._pair[node] = res
         if self._pair["rudder"] is not None and self._pair["propulsion"] is not None:
             pair = (self._pair["propulsion"], self._pair["rudder"])

@@ -10,6 +10,9 @@ HIL_ACTUATOR_CONTROLS (profile "hil": channel 0 thrust, channel 1 rudder or yaw
 moment, each -1..1 of the vessel's limits) or MANUAL_CONTROL (profile
 "ardupilot": z throttle, y steering). A vessel-side watchdog brings thrust to
 zero and the rudder amidships when no valid command came for ``watchdog_s``.
+With ``--link can`` (hil.command_link) the commands come over CAN instead, to
+the rudder and propulsion nodes of plant_emulator/can_nodes.py (DBC or
+DroneCAN profile), which supervise them and publish their feedback.
 
 * lockstep: publish the state of step k stamped with simulation time, wait for
   the command that answers it, then advance one control period. Repeatable.
@@ -74,7 +77,7 @@ class Emulator:
     """The vessel side; I/O at the edges of :class:`plant_emulator.plant.Plant`."""
 
     def __init__(self, scenario, link: MavLink, mode: str, can=None) -> None:
-        """``can``: (CanPort, DbcNodes) when commands come over CAN."""
+        """``can``: (CanPort, DbcNodes or DroneCanNodes) when commands come over CAN."""
         self.sc = scenario
         self.can_port, self.can_nodes = can if can is not None else (None, None)
         self.hil = scenario.hil
@@ -193,8 +196,8 @@ class Emulator:
         for frame in nodes.outbox:
             self._can_send(frame)
         nodes.outbox.clear()
-        for te, text in nodes.events:
-            self._event(te, f"CAN {text}", "WARN" if "safe state;" not in text and "left" not in text else "INFO")
+        for te, text, level in nodes.events:
+            self._event(te, f"CAN {text}", level)
         nodes.events.clear()
 
     def _can_status(self, pst) -> None:
@@ -422,7 +425,7 @@ class Emulator:
 
 
 def open_can_nodes(sc, config_path: str, args):
-    """(CanPort, DbcNodes) of the scenario's [can] section; ConfigError or
+    """(CanPort, nodes) of the scenario's [can] section; ConfigError or
     CanPortError (one line) on anything wrong."""
     from plant_emulator.can_nodes import DbcNodes
     from shiphil.can_setup import check_can, make_codec
