@@ -39,20 +39,14 @@ def _clip(x: float, lo: float | None, hi: float | None) -> float:
     return x
 
 
-class DbcCommandOutput:
-    profile = "dbc"
+class _CommandOutput:
+    """What both profiles keep: counters, the latest feedback, feedback silence."""
 
-    def __init__(self, can_cfg, port: CanPort, codec: CommandCodec, thrust_lim, rudder_lim) -> None:
+    profile = ""
+
+    def __init__(self, can_cfg, port: CanPort) -> None:
         self.cfg = can_cfg
         self.port = port
-        self.codec = codec
-        tlo, thi = codec.limits("command", "thrust_demand")
-        rlo, rhi = codec.limits("command", "rudder_demand")
-        self.thrust_lim = (max(thrust_lim[0], tlo if tlo is not None else -math.inf),
-                           min(thrust_lim[1], thi if thi is not None else math.inf))
-        self.rudder_lim = (max(rudder_lim[0], rlo if rlo is not None else -math.inf),
-                           min(rudder_lim[1], rhi if rhi is not None else math.inf))
-        self.counter = 0
         self.tx_commands = 0
         self.rx_feedback = 0
         self.rejects: Counter[str] = Counter()
@@ -62,10 +56,49 @@ class DbcCommandOutput:
         self.fb_thrust = math.nan
         self.fb_rpm = math.nan
         self.fb_fault = 0
-        self._last = {k: None for k in FEEDBACK}  # (counter, repeats, time)
-        self._frozen = {k: False for k in FEEDBACK}
+        self._last_t = {k: None for k in FEEDBACK}  # when each node's feedback last came
         self._silent = {k: False for k in FEEDBACK}
-        self._last_t = {k: None for k in FEEDBACK}
+
+    def _heard(self, node: str, t: float) -> list[str]:
+        self._last_t[node] = t
+        if self._silent[node]:
+            self._silent[node] = False
+            return [f"{node} node feedback back"]
+        return []
+
+    def _silence(self, t: float) -> list[str]:
+        alarms = []
+        for node in FEEDBACK:
+            last = self._last_t[node]
+            if last is not None and t - last > self.cfg.feedback_timeout_s and not self._silent[node]:
+                self._silent[node] = True
+                alarms.append(f"{node} node feedback silent for {self.cfg.feedback_timeout_s:g} s")
+        return alarms
+
+    def counts(self) -> dict[str, int]:
+        return {"can_tx_commands": self.tx_commands, "can_rx_feedback": self.rx_feedback,
+                "can_unknown_ids": self.unknown_ids, "can_rejected": sum(self.rejects.values()),
+                "can_node_faults": sum(self.node_faults.values()),
+                **{f"can_reject_{k}": v for k, v in self.rejects.items()},
+                **{f"can_node_fault_{k}": v for k, v in self.node_faults.items()},
+                **{f"can_port_{k}": v for k, v in self.port.stats().items()}}
+
+
+class DbcCommandOutput(_CommandOutput):
+    profile = "dbc"
+
+    def __init__(self, can_cfg, port: CanPort, codec: CommandCodec, thrust_lim, rudder_lim) -> None:
+        super().__init__(can_cfg, port)
+        self.codec = codec
+        tlo, thi = codec.limits("command", "thrust_demand")
+        rlo, rhi = codec.limits("command", "rudder_demand")
+        self.thrust_lim = (max(thrust_lim[0], tlo if tlo is not None else -math.inf),
+                           min(thrust_lim[1], thi if thi is not None else math.inf))
+        self.rudder_lim = (max(rudder_lim[0], rlo if rlo is not None else -math.inf),
+                           min(rudder_lim[1], rhi if rhi is not None else math.inf))
+        self.counter = 0
+        self._last = {k: None for k in FEEDBACK}  # (counter, repeats)
+        self._frozen = {k: False for k in FEEDBACK}
         self._flags = {k: 0 for k in FEEDBACK}
 
     # ---------------------------------------------------------------- commands
@@ -110,12 +143,7 @@ class DbcCommandOutput:
                 continue
             node = "rudder" if isinstance(res, RudderStatus) else "propulsion"
             alarms += self._feedback(node, res, t)
-        for node in FEEDBACK:
-            last = self._last_t[node]
-            if last is not None and t - last > self.cfg.feedback_timeout_s and not self._silent[node]:
-                self._silent[node] = True
-                alarms.append(f"{node} node feedback silent for {self.cfg.feedback_timeout_s:g} s")
-        return alarms
+        return alarms + self._silence(t)
 
     def _feedback(self, node: str, res: RudderStatus | PropulsionStatus, t: float) -> list[str]:
         alarms = []
@@ -130,12 +158,8 @@ class DbcCommandOutput:
             return alarms
         if repeats:
             return alarms  # a repeat is no news
-        if self._frozen[node]:
-            self._frozen[node] = False
-        self._last_t[node] = t
-        if self._silent[node]:
-            self._silent[node] = False
-            alarms.append(f"{node} node feedback back")
+        self._frozen[node] = False
+        alarms += self._heard(node, t)
         if isinstance(res, RudderStatus):
             self.fb_rudder = res.rudder_rad
         else:
@@ -146,16 +170,9 @@ class DbcCommandOutput:
         self.fb_fault = self._flags["rudder"] | (self._flags["propulsion"] << 8)
         return alarms
 
-    def counts(self) -> dict[str, int]:
-        return {"can_tx_commands": self.tx_commands, "can_rx_feedback": self.rx_feedback,
-                "can_unknown_ids": self.unknown_ids, "can_rejected": sum(self.rejects.values()),
-                "can_node_faults": sum(self.node_faults.values()),
-                **{f"can_reject_{k}": v for k, v in self.rejects.items()},
-                **{f"can_node_fault_{k}": v for k, v in self.node_faults.items()},
-                **{f"can_port_{k}": v for k, v in self.port.stats().items()}}
 
 
-class DroneCanCommandOutput:
+class DroneCanCommandOutput(_CommandOutput):
     """Commands in the DroneCAN profile: uavcan.equipment.esc.RawCommand for
     thrust (-8191..8191 of the astern/ahead limits, 0 = stop) and
     uavcan.equipment.actuator.ArrayCommand for the rudder angle (rad, float16),
@@ -170,27 +187,15 @@ class DroneCanCommandOutput:
     def __init__(self, can_cfg, port: CanPort, thrust_lim, rudder_lim) -> None:
         from drivers import dronecan_codec as dc
 
+        super().__init__(can_cfg, port)  # fb_thrust stays NaN: an ESC reports speed, not thrust
         self.dc = dc
-        self.cfg = can_cfg
         d = can_cfg.dronecan
         self.codec = dc.DroneCanCodec(d.autopilot_node_id, esc_index=d.esc_index,
                                       rudder_actuator_id=d.rudder_actuator_id)
-        self.port = port
         self.thrust_lim = thrust_lim
         self.rudder_lim = rudder_lim
         self.nodes = {d.rudder_node_id: "rudder", d.esc_node_id: "propulsion"}
-        self.tx_commands = 0
-        self.rx_feedback = 0
-        self.rejects: Counter[str] = Counter()
-        self.unknown_ids = 0
-        self.node_faults: Counter[str] = Counter()
-        self.fb_rudder = math.nan
-        self.fb_thrust = math.nan  # an ESC reports speed, not thrust
-        self.fb_rpm = math.nan
-        self.fb_fault = 0
         self._health = {k: 0 for k in FEEDBACK}
-        self._last_t = {k: None for k in FEEDBACK}
-        self._silent = {k: False for k in FEEDBACK}
         self._last_status = -math.inf
         self._t0 = None
 
@@ -256,24 +261,9 @@ class DroneCanCommandOutput:
                 self.rejects["foreign_command"] += 1
                 continue
             self.rx_feedback += 1
-            self._last_t[node] = t
-            if self._silent[node]:
-                self._silent[node] = False
-                alarms.append(f"{node} node feedback back")
-        for node in FEEDBACK:
-            last = self._last_t[node]
-            if last is not None and t - last > self.cfg.feedback_timeout_s and not self._silent[node]:
-                self._silent[node] = True
-                alarms.append(f"{node} node feedback silent for {self.cfg.feedback_timeout_s:g} s")
-        return alarms
+            alarms += self._heard(node, t)
+        return alarms + self._silence(t)
 
-    def counts(self) -> dict[str, int]:
-        return {"can_tx_commands": self.tx_commands, "can_rx_feedback": self.rx_feedback,
-                "can_unknown_ids": self.unknown_ids, "can_rejected": sum(self.rejects.values()),
-                "can_node_faults": sum(self.node_faults.values()),
-                **{f"can_reject_{k}": v for k, v in self.rejects.items()},
-                **{f"can_node_fault_{k}": v for k, v in self.node_faults.items()},
-                **{f"can_port_{k}": v for k, v in self.port.stats().items()}}
 
 
 _CODES = frozenset(int(c) for c in FaultCode)
