@@ -2,6 +2,9 @@
 
 Targets (issue 2): NFTSMC step median < 20 us; plant RK4 step median < 20 us;
 the 150 s straight-line offline run at 100 Hz < 1 s.
+
+``--no-bridge``: skip the two-process runs; ``--lockstep [RUNS]``: only the
+lockstep throughput, RUNS runs (default 3) and their median.
 """
 
 from __future__ import annotations
@@ -71,6 +74,23 @@ def main() -> None:
               f"(min {min(walls):.3f} s, {150.0 / statistics.median(walls):.0f}x real time)   target < 1 s")
 
 
+def lockstep(runs: int = 3) -> None:
+    """Only the lockstep throughput (issue 3: >= 50x): ``runs`` runs of
+    paper_line with the scenario's sensors, each value and the median."""
+    from shiphil.bridge import run_bridge, summarise
+
+    path = ROOT / "configs/scenarios/paper_line.toml"
+    sc = load_scenario(path)
+    factors = []
+    for _ in range(runs):
+        summ = summarise(run_bridge(str(path), sc, "lockstep", "nftsmc"), sc, "nftsmc", "lockstep")
+        factors.append(summ["timing"]["realtime_factor"])
+    med = statistics.median(factors)
+    print(f"lockstep paper_line 150 s, sensors {sc.hil.sensors}: median {med:.1f}x real time (loop) over {runs} runs "
+          f"({', '.join(f'{f:.1f}' for f in factors)}); {1e6 * sc.control_period_s / med:.0f} us per step   "
+          f"target >= 50x")
+
+
 def bridge() -> None:
     """Issue 3 targets: lockstep >= 50x real time (aim 200x); realtime at 50 Hz
     for 60 s: lateness p99 < 1 ms, max < 5 ms; sensor-to-command p99 < 2 ms."""
@@ -111,6 +131,11 @@ def bridge() -> None:
 
 
 if __name__ == "__main__":
+    if "--lockstep" in sys.argv:  # --lockstep [RUNS]: only the lockstep throughput
+        i = sys.argv.index("--lockstep")
+        n = sys.argv[i + 1] if len(sys.argv) > i + 1 else ""
+        lockstep(int(n) if n.isdigit() else 3)
+        sys.exit(0)
     main()
     if "--no-bridge" not in sys.argv:
         bridge()
