@@ -18,6 +18,8 @@ mavlink2        the ``pymavlink.dialects.v20.common`` module (enums, message cla
 new_mav()       a socket-less ``MAVLink`` object (``file=None``, robust parsing) to
                 pack and parse bytes
 pack()          serialise one message with a MAVLink object and advance its sequence
+FramePacker     fields of one message type -> the frame ``pack`` would give, without
+                building the message object (the senders' hot path)
 reset_parser()  drop any partially received frame held by a MAVLink object
 mavutil         ``pymavlink.mavutil`` (imported lazily on first access, ~0.25 s, for
                 the processes that open real links), already set to the same dialect
@@ -25,7 +27,9 @@ mavutil         ``pymavlink.mavutil`` (imported lazily on first access, ~0.25 s,
 
 from __future__ import annotations
 
+import operator
 import os
+import struct
 from typing import Any
 
 DIALECT = "common"
@@ -45,6 +49,7 @@ MAVLinkMessage = mavlink2.MAVLink_message
 
 __all__ = [
     "DIALECT",
+    "FramePacker",
     "MAVLink",
     "MAVLinkMessage",
     "mavlink2",
@@ -77,6 +82,74 @@ def pack(mav: MAVLink, msg: MAVLinkMessage) -> bytes:
     mav.total_packets_sent += 1
     mav.total_bytes_sent += len(buf)
     return buf
+
+
+_HEADER_V2 = struct.Struct("<BBBBBBBHB")  # as MAVLink_header.pack
+_CRC16 = struct.Struct("<H")
+_mcrf4xx = getattr(mavlink2, "mcrf4xx", None)  # fastcrc's CRC-16/MCRF4XX when installed
+assert float(mavlink2.WIRE_PROTOCOL_VERSION) == 2.0
+
+
+def _x25(buf: bytes) -> int:
+    return _mcrf4xx(buf, 0xFFFF) if _mcrf4xx is not None else mavlink2.x25crc(buf).crc
+
+
+class FramePacker:
+    """Packs the fields of one message type into a MAVLink 2 frame: the bytes
+    ``pack(mav, cls(*fields))`` gives, from pymavlink's own layout of the type
+    (its ``unpacker``, field order and CRC extra), without building a message
+    object or pymavlink's header and CRC objects (about 8 us a frame saved).
+
+        GPI = FramePacker(mavlink2.MAVLink_global_position_int_message)
+        frame = GPI(mav, time_boot_ms, lat, lon, ...)   # fields as cls() takes them
+
+    Uses and advances ``mav``'s sequence and counters as :func:`pack`; a link
+    that signs goes through :func:`pack` (tests/test_mavlink_codec.py holds the
+    two byte for byte equal over every message type of the dialect).
+    """
+
+    def __init__(self, cls: type) -> None:
+        self.cls = cls
+        self.msgid = cls.id
+        self._struct = cls.unpacker
+        self._extra = bytes((cls.crc_extra,))
+        names = list(cls.fieldnames)
+        types = dict(zip(names, cls.fieldtypes))
+        # the payload's field order; arrays of numbers are packed element by element
+        self._wire = [(names.index(n), ln if ln and types[n] != "char" else 0)
+                      for n, ln in zip(cls.ordered_fieldnames, cls.array_lengths)]  # fmt: skip
+        plain = all(ln == 0 for _, ln in self._wire)
+        idx = [i for i, _ in self._wire]
+        self._order = operator.itemgetter(*idx) if plain and len(idx) > 1 else None
+
+    def _values(self, fields: tuple) -> tuple:
+        if self._order is not None:
+            return self._order(fields)
+        out: list = []
+        for i, ln in self._wire:
+            if ln:
+                out.extend(fields[i][:ln])
+            else:
+                out.append(fields[i])
+        return tuple(out)
+
+    def __call__(self, mav: MAVLink, *fields: Any) -> bytes:
+        if len(fields) != len(self._wire):
+            raise TypeError(f"{self.cls.__name__}: {len(self._wire)} fields, got {len(fields)}")
+        if mav.signing.sign_outgoing:
+            return pack(mav, self.cls(*fields))
+        payload = self._struct.pack(*self._values(fields))
+        # MAVLink 2 drops the payload's trailing zeros, keeping at least one byte
+        payload = payload.rstrip(b"\x00") or payload[:1]
+        mid = self.msgid
+        head = _HEADER_V2.pack(0xFD, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, mid & 0xFFFF,
+                               mid >> 16)  # fmt: skip
+        body = head + payload
+        buf = body + _CRC16.pack(_x25(body[1:] + self._extra))
+        mav.seq = (mav.seq + 1) % 256
+        mav.total_packets_sent += 1
+        mav.total_bytes_sent += len(buf)
+        return buf
 
 
 def reset_parser(mav: MAVLink) -> None:

@@ -40,7 +40,7 @@ import operator
 from dataclasses import dataclass
 from typing import Any, Iterable, Sequence
 
-from drivers.mav import MAVLink, mavlink2, pack, reset_parser
+from drivers.mav import FramePacker, MAVLink, mavlink2, reset_parser
 
 __all__ = [
     "ARMED_MODE",
@@ -82,6 +82,17 @@ _GPS_FIX_MAX = mavlink2.GPS_FIX_TYPE_PPP  # 8: largest defined GPS_FIX_TYPE
 
 #: HIL_ACTUATOR_CONTROLS.mode sent with every command: armed, in HIL.
 ARMED_MODE = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED | mavlink2.MAV_MODE_FLAG_HIL_ENABLED
+
+# the frames we send, packed without building pymavlink message objects
+_PACK_GPI = FramePacker(mavlink2.MAVLink_global_position_int_message)
+_PACK_ATT = FramePacker(mavlink2.MAVLink_attitude_message)
+_PACK_LPN = FramePacker(mavlink2.MAVLink_local_position_ned_message)
+_PACK_IMU = FramePacker(mavlink2.MAVLink_highres_imu_message)
+_PACK_GPS = FramePacker(mavlink2.MAVLink_gps_raw_int_message)
+_PACK_HB = FramePacker(mavlink2.MAVLink_heartbeat_message)
+_PACK_SYSTIME = FramePacker(mavlink2.MAVLink_system_time_message)
+_PACK_HIL_ACT = FramePacker(mavlink2.MAVLink_hil_actuator_controls_message)
+_PACK_MANUAL = FramePacker(mavlink2.MAVLink_manual_control_message)
 
 _IMU_FIELDS = (
     mavlink2.HIGHRES_IMU_UPDATED_XACC
@@ -246,8 +257,9 @@ def encode_state(mav: MAVLink, st: VesselState, boot_time_usec: int = 0) -> list
         raise ValueError(f"NED velocity not representable in int16 cm/s: {vn}, {ve}")
     alt_mm = round(alt * 1000.0)
 
-    msgs = [
-        mav.global_position_int_encode(
+    return [
+        _PACK_GPI(
+            mav,
             tb,
             round(lat * 1e7),
             round(lon * 1e7),
@@ -258,13 +270,11 @@ def encode_state(mav: MAVLink, st: VesselState, boot_time_usec: int = 0) -> list
             0,
             hdg_cdeg(psi),
         ),
-        mav.attitude_encode(tb, 0.0, 0.0, wrap_pi(psi), 0.0, 0.0, r),
-        mav.local_position_ned_encode(tb, x, y, 0.0, vn, ve, 0.0),
-        mav.highres_imu_encode(
-            st.time_usec, ax, ay, 0.0, 0.0, 0.0, r, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, _IMU_FIELDS
-        ),
+        _PACK_ATT(mav, tb, 0.0, 0.0, wrap_pi(psi), 0.0, 0.0, r),
+        _PACK_LPN(mav, tb, x, y, 0.0, vn, ve, 0.0),
+        # id 0: pymavlink's default of HIGHRES_IMU's extension field
+        _PACK_IMU(mav, st.time_usec, ax, ay, 0.0, 0.0, 0.0, r, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, _IMU_FIELDS, 0),
     ]
-    return [pack(mav, m) for m in msgs]
 
 
 def encode_gps(mav: MAVLink, st: VesselState) -> bytes:
@@ -293,7 +303,8 @@ def encode_gps(mav: MAVLink, st: VesselState) -> bytes:
         raise ValueError(f"h_acc_m is negative: {h_acc}")
     h_acc_mm = _uint("h_acc mm", round(h_acc * 1000.0), 32)
     yaw = hdg_cdeg(psi) or 36000
-    msg = mav.gps_raw_int_encode(
+    return _PACK_GPS(
+        mav,
         t,
         fix,
         round(lat * 1e7),
@@ -304,14 +315,13 @@ def encode_gps(mav: MAVLink, st: VesselState) -> bytes:
         vel_cm,
         cog,
         _UINT8_MAX,  # satellites_visible unknown
-        alt_ellipsoid=0,
-        h_acc=h_acc_mm,
-        v_acc=0,
-        vel_acc=0,
-        hdg_acc=0,
-        yaw=yaw,
+        0,  # alt_ellipsoid
+        h_acc_mm,
+        0,  # v_acc
+        0,  # vel_acc
+        0,  # hdg_acc
+        yaw,
     )
-    return pack(mav, msg)
 
 
 def encode_heartbeat(
@@ -323,20 +333,20 @@ def encode_heartbeat(
     system_status: int = mavlink2.MAV_STATE_ACTIVE,
 ) -> bytes:
     """Pack HEARTBEAT (e.g. mav_type=mavlink2.MAV_TYPE_SURFACE_BOAT)."""
-    msg = mav.heartbeat_encode(
+    return _PACK_HB(
+        mav,
         _uint("mav_type", mav_type, 8),
         _uint("autopilot", autopilot, 8),
         _uint("base_mode", base_mode, 8),
         _uint("custom_mode", custom_mode, 32),
         _uint("system_status", system_status, 8),
+        3,  # mavlink_version: what pymavlink's heartbeat_encode sets
     )
-    return pack(mav, msg)
 
 
 def encode_system_time(mav: MAVLink, unix_usec: int, boot_ms: int) -> bytes:
     """Pack SYSTEM_TIME (time_unix_usec, time_boot_ms)."""
-    msg = mav.system_time_encode(_uint("unix_usec", unix_usec, 64), _uint("boot_ms", boot_ms, 32))
-    return pack(mav, msg)
+    return _PACK_SYSTIME(mav, _uint("unix_usec", unix_usec, 64), _uint("boot_ms", boot_ms, 32))
 
 
 # ---------------------------------------------------------------- autopilot side: state assembly
@@ -523,8 +533,7 @@ def encode_hil_actuator_controls(mav: MAVLink, cmd: HilCommand) -> bytes:
     controls[0] = _command_value("thrust", cmd.thrust)
     controls[1] = _command_value("steer", cmd.steer)
     mode = ARMED_MODE if cmd.armed else mavlink2.MAV_MODE_FLAG_HIL_ENABLED
-    msg = mav.hil_actuator_controls_encode(_uint("time_usec", cmd.time_usec, 64), controls, mode, 0)
-    return pack(mav, msg)
+    return _PACK_HIL_ACT(mav, _uint("time_usec", cmd.time_usec, 64), controls, mode, 0)
 
 
 def _is_type(msg: Any, mtype: str) -> bool:
@@ -559,8 +568,8 @@ def encode_manual_control(mav: MAVLink, target_system: int, thrust: float, steer
     """MANUAL_CONTROL, ArduPilot Rover: y = steering, z = throttle (int16 -1000..1000), x = r = 0."""
     z = round(_command_value("thrust", thrust) * MANUAL_SCALE)
     y = round(_command_value("steer", steer) * MANUAL_SCALE)
-    msg = mav.manual_control_encode(_uint("target_system", target_system, 8), 0, y, z, 0, 0)
-    return pack(mav, msg)
+    # x = r = buttons = 0; the extension fields at pymavlink's defaults (0)
+    return _PACK_MANUAL(mav, _uint("target_system", target_system, 8), 0, y, z, 0, 0, *(0,) * 10)
 
 
 def decode_manual_control(msg: Any) -> ManualControl | None:

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 
-from drivers.mav import mavlink2, new_mav, pack, reset_parser
+from drivers.mav import FramePacker, mavlink2, new_mav, pack, reset_parser
 from drivers.mavlink_codec import (
     HilCommand,
     StateAssembler,
@@ -144,6 +144,108 @@ def test_pack_advances_sequence(tx, rx):
     assert stime.get_seq() == (hb.get_seq() + 1) % 256
     assert (hb.get_srcSystem(), hb.get_srcComponent()) == (1, 1)
     assert a[0] == mavlink2.PROTOCOL_MARKER_V2
+
+
+# ---------------------------------------------------------------- FramePacker: byte identity with pymavlink
+_INT_RANGE = {"int8_t": 8, "uint8_t": 8, "int16_t": 16, "uint16_t": 16, "int32_t": 32, "uint32_t": 32,
+              "int64_t": 64, "uint64_t": 64}  # fmt: skip
+
+
+def _random_fields(rng: random.Random, cls, zero: bool = False) -> list:
+    """Values for every field of ``cls`` (in the order its constructor takes them):
+    extremes, NaN/inf, random; all zero with ``zero`` (the payload then trims to one byte)."""
+    types = dict(zip(cls.fieldnames, cls.fieldtypes))
+    lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths))
+
+    def one(t):
+        if zero:
+            return 0.0 if t in ("float", "double") else 0
+        if t in ("float", "double"):
+            return rng.choice((0.0, -0.0, math.nan, math.inf, -math.inf, 3.4e38, rng.uniform(-1e6, 1e6)))
+        bits = _INT_RANGE[t]
+        lo, hi = (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if t[0] == "i" else (0, (1 << bits) - 1)
+        return rng.choice((0, lo, hi, rng.randint(lo, hi)))
+
+    out = []
+    for name in cls.fieldnames:
+        t, n = types[name], lengths[name]
+        if t == "char":
+            out.append(b"" if zero else bytes(rng.randrange(1, 128) for _ in range(rng.randint(0, max(n, 1)))))
+        elif n:
+            out.append([one(t) for _ in range(n)])
+        else:
+            out.append(one(t))
+    return out
+
+
+def test_frame_packer_is_byte_identical_to_pymavlink_for_every_message_type():
+    rng = random.Random(11)
+    ours, theirs = new_mav(7, 9), new_mav(7, 9)
+    for cls in mavlink2.mavlink_map.values():
+        packer = FramePacker(cls)
+        for k in range(40):
+            fields = _random_fields(rng, cls, zero=k == 0)
+            assert packer(ours, *fields) == pack(theirs, cls(*fields)), cls.__name__
+    assert (ours.seq, ours.total_packets_sent, ours.total_bytes_sent) == (
+        theirs.seq, theirs.total_packets_sent, theirs.total_bytes_sent)  # fmt: skip
+
+
+def test_frame_packer_signing_link_goes_through_pymavlink():
+    ours, theirs = new_mav(7, 9), new_mav(7, 9)
+    for m in (ours, theirs):
+        m.signing.secret_key = bytes(range(32))
+        m.signing.sign_outgoing = True
+        m.signing.timestamp = 1234
+    cls = mavlink2.MAVLink_attitude_message
+    fields = [5, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6]
+    assert FramePacker(cls)(ours, *fields) == pack(theirs, cls(*fields))
+
+
+def _reference_frames(mav, st: VesselState) -> list[bytes]:
+    """encode_gps + encode_state the way they were written with pymavlink's *_encode + pack."""
+    tb = st.time_usec // 1000
+    c, s = math.cos(st.psi_rad), math.sin(st.psi_rad)
+    vn, ve = c * st.u_m_s - s * st.v_m_s, s * st.u_m_s + c * st.v_m_s
+    alt_mm = round(st.alt_m * 1000.0)
+    vel_cm = round(math.hypot(vn, ve) * 100.0)
+    gps = mav.gps_raw_int_encode(
+        st.time_usec, st.fix_type, round(st.lat_deg * 1e7), round(st.lon_deg * 1e7), alt_mm, 0xFFFF, 0xFFFF, vel_cm,
+        hdg_cdeg(math.atan2(ve, vn)) if vel_cm > 0 else 0xFFFF, 0xFF, alt_ellipsoid=0,
+        h_acc=round(st.h_acc_m * 1000.0), v_acc=0, vel_acc=0, hdg_acc=0, yaw=hdg_cdeg(st.psi_rad) or 36000,
+    )  # fmt: skip
+    msgs = [
+        gps,
+        mav.global_position_int_encode(tb, round(st.lat_deg * 1e7), round(st.lon_deg * 1e7), alt_mm, alt_mm,
+                                       round(vn * 100.0), round(ve * 100.0), 0, hdg_cdeg(st.psi_rad)),
+        mav.attitude_encode(tb, 0.0, 0.0, wrap_pi(st.psi_rad), 0.0, 0.0, st.r_rad_s),
+        mav.local_position_ned_encode(tb, st.x_m, st.y_m, 0.0, vn, ve, 0.0),
+        mav.highres_imu_encode(st.time_usec, st.ax_m_s2, st.ay_m_s2, 0.0, 0.0, 0.0, st.r_rad_s, 0.0, 0.0, 0.0, 0.0,
+                               0.0, 0.0, 0.0, mavlink2.HIGHRES_IMU_UPDATED_XACC | mavlink2.HIGHRES_IMU_UPDATED_YACC
+                               | mavlink2.HIGHRES_IMU_UPDATED_ZGYRO),
+    ]  # fmt: skip
+    return [pack(mav, m) for m in msgs]
+
+
+def test_encoders_are_byte_identical_to_pymavlink_encoding():
+    """The wire bytes did not change when packing stopped building pymavlink objects."""
+    rng = random.Random(12)
+    ours, ref = new_mav(1, 1), new_mav(1, 1)
+    for _ in range(2000):
+        st = random_state(rng)
+        assert [encode_gps(ours, st), *encode_state(ours, st)] == _reference_frames(ref, st)
+    for _ in range(500):
+        t, th, sr = rng.randrange(1 << 64), rng.uniform(-1, 1), rng.uniform(-1, 1)
+        armed = rng.random() < 0.8
+        mode = mavlink2.MAV_MODE_FLAG_HIL_ENABLED | (mavlink2.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
+        assert encode_hil_actuator_controls(ours, HilCommand(t, th, sr, armed)) == pack(
+            ref, ref.hil_actuator_controls_encode(t, [th, sr] + [0.0] * 14, mode, 0))
+        assert encode_manual_control(ours, 7, th, sr) == pack(
+            ref, ref.manual_control_encode(7, 0, round(sr * 1000), round(th * 1000), 0, 0))
+        kind, ap, base, custom = rng.randrange(256), rng.randrange(256), rng.randrange(256), rng.randrange(1 << 32)
+        assert encode_heartbeat(ours, kind, ap, base, custom) == pack(
+            ref, ref.heartbeat_encode(kind, ap, base, custom, mavlink2.MAV_STATE_ACTIVE))
+        unix, boot = rng.randrange(1 << 64), rng.randrange(1 << 32)
+        assert encode_system_time(ours, unix, boot) == pack(ref, ref.system_time_encode(unix, boot))
 
 
 # ---------------------------------------------------------------- state round trip
