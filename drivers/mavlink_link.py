@@ -26,7 +26,7 @@ from typing import Any
 
 from drivers.link import Connection, LinkError, parse_connection
 from drivers.mav import mavutil, new_mav, reset_parser
-from drivers.mavlink_codec import parse_stream
+from drivers.mavlink_codec import decode_frames, parse_stream
 
 
 def _check_port_free(conn: Connection) -> None:
@@ -54,6 +54,12 @@ def split_v2(data: bytes, wanted: frozenset[int]) -> tuple[bytes, int] | None:
     cleanly into v2 frames (then the caller parses it whole, so nothing is lost
     to a bad header). Kept frames still go through the full CRC check.
     """
+    split = v2_frames(data, wanted)
+    return None if split is None else (b"".join(split[0]), split[1])
+
+
+def v2_frames(data: bytes, wanted: frozenset[int] | None = None) -> tuple[list[bytes], int] | None:
+    """:func:`split_v2` with the kept frames as a list (all of them when ``wanted`` is None)."""
     out = []
     skipped = 0
     i, n = 0, len(data)
@@ -64,12 +70,12 @@ def split_v2(data: bytes, wanted: frozenset[int]) -> tuple[bytes, int] | None:
         if i + size > n:
             return None
         msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
-        if msgid in wanted:
+        if wanted is None or msgid in wanted:
             out.append(data[i : i + size])
         else:
             skipped += 1
         i += size
-    return b"".join(out), skipped
+    return out, skipped
 
 
 class MavLink:
@@ -145,16 +151,17 @@ class MavLink:
             data = self._read()
             if not data:
                 break
+            split = None
             if self._datagrams:  # a datagram holds whole frames: no carry-over
-                reset_parser(self.mav)
-                if self.wanted is not None:
-                    split = split_v2(data, self.wanted)
-                    if split is not None:
-                        data, skipped = split
-                        self.skipped_frames += skipped
-                        if not data:
-                            continue
-            msgs, n_bad = parse_stream(self.mav, data)
+                split = v2_frames(data, self.wanted)
+                if split is None:
+                    reset_parser(self.mav)
+            if split is not None:  # whole frames: each decoded on its own, no stream parser
+                frames, skipped = split
+                self.skipped_frames += skipped
+                msgs, n_bad = decode_frames(self.mav, frames)
+            else:
+                msgs, n_bad = parse_stream(self.mav, data)
             self.bad_frames += n_bad
             self.rx_frames += len(msgs)
             out.extend(msgs)
