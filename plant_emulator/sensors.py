@@ -171,6 +171,19 @@ class SensorModel:
         self.profile = profile
         self.origin = origin
         self._plane = _plane(origin)  # built once: measure() is the hot path
+        p = profile
+        self._sigma = np.array(
+            [
+                p.pos_sigma_m,
+                p.pos_sigma_m,
+                p.heading_sigma_rad,
+                p.vel_sigma_m_s,
+                p.vel_sigma_m_s,
+                p.yaw_rate_sigma_rad_s,
+                p.accel_sigma_m_s2,
+                p.accel_sigma_m_s2,
+            ]
+        )
 
     def initial(self, rng: np.random.Generator) -> SensorState:
         b = self.profile.pos_bias_m
@@ -188,20 +201,8 @@ class SensorModel:
         rng: np.random.Generator,
     ) -> VesselState:
         p = self.profile
-        sig = np.array(
-            [
-                p.pos_sigma_m,
-                p.pos_sigma_m,
-                p.heading_sigma_rad,
-                p.vel_sigma_m_s,
-                p.vel_sigma_m_s,
-                p.yaw_rate_sigma_rad_s,
-                p.accel_sigma_m_s2,
-                p.accel_sigma_m_s2,
-            ]
-        )
         # Always draw (fixed consumption per sample); zero sigma -> zero noise.
-        w = (rng.standard_normal(8) * sig).tolist()
+        w = (rng.standard_normal(8) * self._sigma).tolist()
         n = ship.x + sensor_state.bias_n_m + w[0]
         e = ship.y + sensor_state.bias_e_m + w[1]
         lat, lon, alt = self._plane.ned_to_geodetic(n, e)
