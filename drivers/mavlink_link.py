@@ -90,6 +90,7 @@ class MavLink:
         self._datagrams = conn.kind in ("udpin", "udpout")
         self.wanted: frozenset[int] | None = None  # decode only these message ids (UDP)
         self.skipped_frames = 0
+        self._poller: Any = None  # select.poll on the socket, made at the first poll()
 
     @classmethod
     def open(cls, spec: str, system_id: int, component_id: int) -> "MavLink":
@@ -137,17 +138,23 @@ class MavLink:
         """
         fd = self.fileno()
         out: list[Any] = []
+        poller = self._poller
+        if poller is None and fd is not None:
+            poller = self._poller = select.poll()
+            poller.register(fd, select.POLLIN)
         if timeout_s > 0.0 and fd is not None:
             ready = False
             if spin_s > 0.0:
                 end = time.perf_counter() + min(spin_s, timeout_s)
                 while not ready and time.perf_counter() < end:
-                    ready = bool(select.select([fd], [], [], 0.0)[0])
+                    ready = bool(poller.poll(0))
                     if not ready:
                         os.sched_yield()  # let background work (the recorder) have the core
             if not ready and not select.select([fd], [], [], timeout_s)[0]:
                 return out
-        for _ in range(256):  # drain what is queued, bounded
+        for i in range(256):  # drain what is queued, bounded
+            if i and self._datagrams and poller is not None and not poller.poll(0):
+                break  # nothing more queued: spare the read that fails (an exception in mavutil)
             data = self._read()
             if not data:
                 break

@@ -68,3 +68,35 @@ def test_split_v2_keeps_wanted_frames_and_refuses_bad_framing():
     assert [m.get_type() for m in msgs] == ["ATTITUDE"] and bad == 0
     assert split_v2(data[:-3], frozenset({0})) is None  # truncated: parse whole instead
     assert split_v2(b"\x00" + data, frozenset({0})) is None  # not v2 framing
+
+
+def test_udp_poll_drains_every_queued_datagram_and_answers_back():
+    """Over real loopback sockets: one poll returns the frames of every datagram
+    queued (in order, bad ones counted), an empty socket returns at once or at
+    the timeout, and the listening side answers the address it learnt."""
+    import time
+
+    from drivers.mav import mavlink2, new_mav
+    from drivers.mavlink_codec import encode_heartbeat, encode_system_time
+    from drivers.mavlink_link import MavLink
+    from shiphil.bridge import free_udp_port
+
+    port = free_udp_port()
+    with MavLink.open(f"udpin:127.0.0.1:{port}", 255, 190) as rx, MavLink.open(
+        f"udpout:127.0.0.1:{port}", 1, 1
+    ) as tx:
+        tx_mav = new_mav(1, 1)
+        sent = []
+        for k in range(20):
+            frames = [encode_heartbeat(tx_mav, 11, 0), encode_system_time(tx_mav, k, k)]
+            sent += [f[4] for f in frames]  # sequence numbers
+            tx.send(b"".join(frames) if k != 7 else b"\x00garbage" + b"".join(frames))
+        time.sleep(0.05)
+        msgs = rx.poll(0.5)
+        assert [m.get_seq() for m in msgs] == sent and rx.bad_frames == 1
+        assert rx.poll(0.0) == []
+        t0 = time.perf_counter()
+        assert rx.poll(0.02, spin_s=0.005) == [] and time.perf_counter() - t0 >= 0.015
+        rx.send(encode_heartbeat(rx.mav, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, 8))
+        (hb,) = tx.poll(0.5)
+        assert hb.get_type() == "HEARTBEAT" and hb.get_srcSystem() == 255
