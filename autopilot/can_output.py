@@ -29,6 +29,8 @@ FEEDBACK = ("rudder", "propulsion")
 # saturated 1 Mbit/s bus carries (~8,000 8-byte frames/s); a flood beyond that
 # waits in the queue instead of stretching the control step
 POLL_LIMIT = 200
+TX_FAIL_ALARM = 5  # commands in a row not delivered: alarm
+FINAL_TIMEOUT_S = 0.05  # the neutral commands at shutdown wait this long for the bus each
 
 
 def _clip(x: float, lo: float | None, hi: float | None) -> float:
@@ -58,22 +60,41 @@ class _CommandOutput:
         self.fb_fault = 0
         self._last_t = {k: None for k in FEEDBACK}  # when each node's feedback last came
         self._silent = {k: False for k in FEEDBACK}
+        self._never = {k: False for k in FEEDBACK}
+        self._first_tx_t: float | None = None
+        self._now = 0.0  # mission time of the latest poll
+        self._tx_fail_run = 0
+        self._pending_alarms: list[tuple[str, str]] = []
 
-    def _heard(self, node: str, t: float) -> list[str]:
+    def _heard(self, node: str, t: float) -> list[tuple[str, str]]:
         self._last_t[node] = t
         if self._silent[node]:
             self._silent[node] = False
-            return [f"{node} node feedback back"]
+            return [(f"back {node}", f"{node} node feedback back")]
         return []
 
-    def _silence(self, t: float) -> list[str]:
+    def _silence(self, t: float) -> list[tuple[str, str]]:
         alarms = []
         for node in FEEDBACK:
             last = self._last_t[node]
             if last is not None and t - last > self.cfg.feedback_timeout_s and not self._silent[node]:
                 self._silent[node] = True
-                alarms.append(f"{node} node feedback silent for {self.cfg.feedback_timeout_s:g} s")
+                alarms.append((f"silent {node}", f"{node} node feedback silent for {self.cfg.feedback_timeout_s:g} s"))
+            if last is None and self._first_tx_t is not None and not self._never[node] \
+                    and t - self._first_tx_t > self.cfg.feedback_timeout_s:
+                self._never[node] = True  # wrong channel, bitrate or ids, or the node is off
+                alarms.append((f"never {node}", f"no feedback from the {node} node "
+                               f"{self.cfg.feedback_timeout_s:g} s after the first command ({self.port.description})"))
         return alarms
+
+    def _sent(self, ok: bool) -> None:
+        """Account for a command handed to the bus (``ok``: delivered everywhere)."""
+        if self._first_tx_t is None:
+            self._first_tx_t = self._now
+        self._tx_fail_run = 0 if ok else self._tx_fail_run + 1
+        if self._tx_fail_run == TX_FAIL_ALARM:
+            self._pending_alarms.append(("tx", f"{TX_FAIL_ALARM} commands in a row not delivered on "
+                                               f"{self.port.description} (bus off, or a node's queue full)"))
 
     def counts(self) -> dict[str, int]:
         return {"can_tx_commands": self.tx_commands, "can_rx_feedback": self.rx_feedback,
@@ -109,21 +130,26 @@ class DbcCommandOutput(_CommandOutput):
         self._send(stamp_us, t, r, Mode.ACTIVE)
         return t, r
 
-    def send_neutral(self, stamp_us: int) -> None:
-        self._send(stamp_us, 0.0, 0.0, Mode.NEUTRAL)
+    def send_neutral(self, stamp_us: int, final: bool = False) -> None:
+        """Neutral (zero thrust, rudder amidships); ``final``: the last words at
+        shutdown, sent three times and waited for (up to 50 ms each)."""
+        for _ in range(3 if final else 1):
+            self._send(stamp_us, 0.0, 0.0, Mode.NEUTRAL, FINAL_TIMEOUT_S if final else 0.0)
 
-    def _send(self, stamp_us: int, thrust_N: float, rudder_rad: float, mode: Mode) -> None:
+    def _send(self, stamp_us: int, thrust_N: float, rudder_rad: float, mode: Mode, timeout_s: float = 0.0) -> None:
         counter = (self.counter + 1) % 16
         # raises on NaN before anything is sent (and before the counter moves)
         fid, data = self.codec.encode_command(thrust_N, rudder_rad, mode, int(stamp_us) // 1000, counter)
         self.counter = counter
-        self.port.send(fid, data)
+        self._sent(self.port.send(fid, data, timeout_s=timeout_s))
         self.tx_commands += 1
 
     # ---------------------------------------------------------------- feedback
-    def poll(self, t: float) -> list[str]:
-        """Take every queued frame; alarms raised (text)."""
-        alarms: list[str] = []
+    def poll(self, t: float) -> list[tuple[str, str]]:
+        """Take the queued frames; the alarms raised, as (kind, text): the
+        autopilot reports each kind at most once a second."""
+        self._now = t
+        alarms, self._pending_alarms = self._pending_alarms, []
         for msg in self.port.receive(0.0, POLL_LIMIT):
             res = self.codec.decode_message(msg)
             if isinstance(res, Reject):
@@ -135,17 +161,18 @@ class DbcCommandOutput(_CommandOutput):
             if isinstance(res, NodeFault):
                 name = res.fault_code.name.lower()
                 self.node_faults[name] += 1
-                alarms.append(f"{res.node_id.name.lower()} node fault: {name} (frame 0x{res.source_id:03X})")
+                node = res.node_id.name.lower()
+                alarms.append((f"fault {node} {name}", f"{node} node fault: {name} (frame 0x{res.source_id:03X})"))
                 continue
             if isinstance(res, Command):  # another commander on the bus
                 self.rejects["foreign_command"] += 1
-                alarms.append("another node is sending AP_COMMAND on the bus")
+                alarms.append(("foreign", "another node is sending AP_COMMAND on the bus"))
                 continue
             node = "rudder" if isinstance(res, RudderStatus) else "propulsion"
             alarms += self._feedback(node, res, t)
         return alarms + self._silence(t)
 
-    def _feedback(self, node: str, res: RudderStatus | PropulsionStatus, t: float) -> list[str]:
+    def _feedback(self, node: str, res: RudderStatus | PropulsionStatus, t: float) -> list[tuple[str, str]]:
         alarms = []
         self.rx_feedback += 1
         prev = self._last[node]
@@ -154,7 +181,7 @@ class DbcCommandOutput(_CommandOutput):
         if repeats + 1 >= self.cfg.frozen_frames:
             if not self._frozen[node]:
                 self._frozen[node] = True
-                alarms.append(f"{node} node feedback alive counter frozen at {res.counter}")
+                alarms.append((f"frozen {node}", f"{node} node feedback alive counter frozen at {res.counter}"))
             return alarms
         if repeats:
             return alarms  # a repeat is no news
@@ -165,7 +192,7 @@ class DbcCommandOutput(_CommandOutput):
         else:
             self.fb_thrust, self.fb_rpm = res.thrust_N, res.shaft_rpm
         if res.fault and not self._flags[node]:
-            alarms.append(f"{node} node reports fault flags 0x{res.fault:02X}")
+            alarms.append((f"flags {node}", f"{node} node reports fault flags 0x{res.fault:02X}"))
         self._flags[node] = res.fault
         self.fb_fault = self._flags["rudder"] | (self._flags["propulsion"] << 8)
         return alarms
@@ -207,24 +234,28 @@ class DroneCanCommandOutput(_CommandOutput):
         self._send(n, r)
         return t, r
 
-    def send_neutral(self, stamp_us: int) -> None:
-        self._send(0.0, 0.0)
+    def send_neutral(self, stamp_us: int, final: bool = False) -> None:
+        for _ in range(3 if final else 1):
+            self._send(0.0, 0.0, FINAL_TIMEOUT_S if final else 0.0)
 
-    def _send(self, thrust_n: float, rudder_rad: float) -> None:
+    def _send(self, thrust_n: float, rudder_rad: float, timeout_s: float = 0.0) -> None:
         msgs = [*self.codec.encode_raw_command(thrust_n), *self.codec.encode_rudder_command(rudder_rad)]
+        ok = True
         for m in msgs:
-            self.port.send_message(m)
+            ok = self.port.send_message(m, timeout_s=timeout_s) and ok
+        self._sent(ok)
         self.tx_commands += 1
 
-    def poll(self, t: float) -> list[str]:
+    def poll(self, t: float) -> list[tuple[str, str]]:
         dc = self.dc
+        self._now = t
         if self._t0 is None:
             self._t0 = t
         if t - self._last_status >= 1.0:  # every DroneCAN node says it is alive at 1 Hz
             self._last_status = t
             for m in self.codec.encode_node_status(int(t - self._t0), dc.HEALTH_OK, dc.MODE_OPERATIONAL):
                 self.port.send_message(m)
-        alarms: list[str] = []
+        alarms, self._pending_alarms = self._pending_alarms, []
         for msg in self.port.receive(0.0, POLL_LIMIT):
             res = self.codec.feed(msg, t)
             if res is None:
@@ -240,7 +271,7 @@ class DroneCanCommandOutput(_CommandOutput):
             if node is None:
                 if isinstance(res, (dc.RawCommand, dc.RudderCommand)):
                     self.rejects["foreign_command"] += 1
-                    alarms.append(f"another node ({res.source_node_id}) is sending commands on the bus")
+                    alarms.append(("foreign", f"another node ({res.source_node_id}) is sending commands on the bus"))
                 else:
                     self.unknown_ids += 1
                 continue
@@ -249,7 +280,7 @@ class DroneCanCommandOutput(_CommandOutput):
                     code = res.vendor_specific_status_code
                     name = FaultCode(code).name.lower() if code in _CODES else f"code {code}"
                     self.node_faults[name] += 1
-                    alarms.append(f"{node} node fault: {name} (health {res.health})")
+                    alarms.append((f"fault {node} {name}", f"{node} node fault: {name} (health {res.health})"))
                 self._health[node] = res.health
                 self.fb_fault = (self._health["rudder"] | (self._health["propulsion"] << 8))
                 continue

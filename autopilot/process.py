@@ -284,8 +284,8 @@ class Autopilot:
         self.tx_commands += 1
 
     def _can_poll(self, t: float) -> None:
-        for text in self.can_out.poll(t):
-            self._alarm(f"CAN: {text} at t = {t:.2f} s", t, key=text)
+        for kind, text in self.can_out.poll(t):
+            self._alarm(f"CAN: {text} at t = {t:.2f} s", t, key=kind)
 
     def _wait(self, timeout_s: float, t: float) -> list:
         """MAVLink messages within ``timeout_s``; with commands over CAN, the
@@ -593,7 +593,10 @@ def main(argv: list[str] | None = None) -> int:
         rc = EXIT_FAILED
     finally:
         try:
-            ap._send_neutral(0)
+            if can_out is not None:
+                can_out.send_neutral(0, final=True)  # waited for: the nodes should hear it
+            else:
+                ap._send_neutral(0)
         except Exception:
             pass
         link.close()

@@ -81,6 +81,15 @@ MESSAGE_ROLES: Mapping[str, Sequence[str]] = {
     "node_fault": ("node_id", "fault_code", "source_id", "alive_counter", "checksum"),
 }
 OPTIONAL_SIGNAL_ROLES = frozenset({"stamp", "checksum"})
+# the physical unit each value role must have after the DBC's scaling (a
+# vessel DBC in % or degrees would otherwise be read as N or rad)
+ROLE_UNITS: Mapping[str, tuple[str, frozenset[str]]] = {
+    "thrust_demand": ("N", frozenset({"N"})),
+    "thrust": ("N", frozenset({"N"})),
+    "rudder_demand": ("rad", frozenset({"rad"})),
+    "rudder_angle": ("rad", frozenset({"rad"})),
+    "shaft_speed": ("rpm", frozenset({"rpm", "RPM", "1/min", "min-1"})),
+}
 DEFAULT_MESSAGES: Mapping[str, str] = {
     "command": "AP_COMMAND", "rudder_status": "RUDDER_STATUS",
     "propulsion_status": "PROPULSION_STATUS", "node_fault": "NODE_FAULT",
@@ -255,6 +264,16 @@ class CommandCodec:
             required[name] = tuple(sigs)
         self.db = load_database(self.path, required, messages=self.messages, signals=self.signals)
         self._msgs = {role: self.db.get_message_by_name(name) for role, name in self.messages.items()}
+        for role, sig_roles in MESSAGE_ROLES.items():
+            msg = self._msgs[role]
+            for sr in sig_roles:
+                if sr in ROLE_UNITS:
+                    need, ok = ROLE_UNITS[sr]
+                    unit = msg.get_signal_by_name(self.signals[sr]).unit or ""
+                    if unit not in ok:
+                        raise ValueError(
+                            f"{self.path}: message {msg.name!r} signal {self.signals[sr]!r} (can.signals.{sr}) "
+                            f"is in {unit!r}; it must be in {need} after the DBC's scaling")
         if len({m.frame_id for m in self._msgs.values()}) != len(self._msgs):
             raise ValueError(f"{self.path}: can.messages: two roles map to one frame id")
         self._role_by_id = {m.frame_id: role for role, m in self._msgs.items()}

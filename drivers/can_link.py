@@ -26,7 +26,7 @@ import can
 from drivers.can_local import open_bus
 
 
-LOG_CHANNEL = 1
+LOG_CHANNEL = 0  # one bus per log: python-can's writers show channel 0 as "1" in .asc
 
 
 class CanPortError(Exception):
@@ -68,21 +68,23 @@ class CanPort:
             bus.shutdown()
             raise CanPortError(f"CAN log {log_path}: {exc}") from None
 
-    def send(self, arbitration_id: int, data: bytes, *, extended: bool = False) -> bool:
-        msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=extended,
-                          timestamp=time.time(), is_rx=False, channel=LOG_CHANNEL)
-        return self.send_message(msg)
+    def send(self, arbitration_id: int, data: bytes, *, extended: bool = False, timeout_s: float = 0.0) -> bool:
+        msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=extended, is_rx=False)
+        return self.send_message(msg, timeout_s=timeout_s)
 
-    def send_message(self, msg: can.Message) -> bool:
-        """Send without blocking; False (and counted) if the frame was not delivered everywhere."""
+    def send_message(self, msg: can.Message, timeout_s: float = 0.0) -> bool:
+        """Send (by default without blocking); False, and counted, if the
+        frame was not delivered everywhere (a peer's queue full, bus off, ...)."""
         ok = True
+        if not msg.timestamp:
+            msg.timestamp = time.time()
         try:
-            self.bus.send(msg, timeout=0.0)
+            self.bus.send(msg, timeout=timeout_s)
         except can.CanError:
             ok = False
             self.tx_dropped += 1
         self.tx_frames += 1
-        if self.log is not None:
+        if self.log is not None:  # the channel only on what is logged, never on what is sent
             msg.is_rx = False
             msg.channel = LOG_CHANNEL
             self.log.on_message_received(msg)
@@ -104,7 +106,7 @@ class CanPort:
         self.rx_frames += len(out)
         if self.log is not None:
             for m in out:
-                m.channel = LOG_CHANNEL  # one bus per log: channel 1 in .asc/.blf terms
+                m.channel = LOG_CHANNEL
                 self.log.on_message_received(m)
         return out
 

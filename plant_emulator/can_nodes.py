@@ -6,15 +6,19 @@ by config) when the stream cannot be trusted:
 
 * a frame that fails its checks (bad checksum, wrong length, a signal out of
   range): rejected, safe state, a NODE_FAULT frame;
-* an alive counter that does not move: a frame repeating the previous
-  counter is not news and is not applied; ``frozen_frames`` frames in a row
-  with one counter value is a frozen sender: safe state, NODE_FAULT;
+* an alive counter that does not move on by 1..3 (:func:`counter_verdict`):
+  a repeated, old (replayed, delayed) or out-of-sequence frame is not news
+  and is not applied; ``frozen_frames`` such frames in a row is a frozen
+  sender: safe state, NODE_FAULT;
 * no accepted command for ``command_timeout_s``: safe state, NODE_FAULT.
 
-A node leaves the safe state after ``recover_frames`` good frames in a row.
-A fault frame is sent on entering the safe state and when the reason
-changes, at most every ``FAULT_REPEAT_S`` per node while safe (the latest
-reason then goes out when the interval is over), never for every bad frame (a babbling sender must not make the node babble too); the status
+A node leaves the safe state after ``recover_frames`` good frames in a row,
+each within ``command_timeout_s`` of the one before; after three entries into
+the safe state within 5 s, ten times as many (:func:`latched`).
+A fault frame is sent on entering the safe state and for each new reason
+while in it (each reason once per stay), at most one every ``FAULT_REPEAT_S`` per node (a reason held back
+goes out when the interval is over, if the node is still safe), never one for
+every bad frame (a babbling sender must not make the node babble too); the status
 frames carry the fault flags all along. Frames with
 an id the node does not consume are counted and ignored.
 
@@ -36,7 +40,17 @@ import can
 from drivers.can_codec import (Command, CommandCodec, FaultCode, Mode, NodeId, PropulsionStatus,
                                Reject, RejectReason)
 
-FAULT_REPEAT_S = 0.1  # a safe node reports a new reason at most this often
+FAULT_REPEAT_S = 0.1  # a node sends at most one fault frame this often
+MAX_COUNTER_DELTA = 3  # an alive counter may skip this many - 1 frames (lost on the bus)
+# a rudder demand beyond the steering gear's hard-over by more than this is
+# out of range (the DBC's own range is checked by the codec first)
+RUDDER_MARGIN_RAD = 0.1
+# a node that entered its safe state LATCH_ENTRIES times within LATCH_WINDOW_S
+# needs LATCH_FACTOR times recover_frames good frames to come back: an
+# intermittently bad stream must not keep re-engaging the actuator
+LATCH_ENTRIES = 3
+LATCH_WINDOW_S = 5.0
+LATCH_FACTOR = 10
 FLAG_TIMEOUT = 1 << 2  # status Fault bit 2: command timeout
 FLAG_REJECTED = 1 << 3  # status Fault bit 3: command rejected
 
@@ -56,44 +70,92 @@ class Supervision:
     frozen_frames: int
     recover_frames: int
     hold_when_safe: bool  # rudder "hold" (else amidships / zero)
+    counter_modulus: int = 16  # the alive counter's range (DroneCAN's transfer id: 32)
+    max_delta: int = MAX_COUNTER_DELTA
 
     @classmethod
-    def from_config(cls, can, node: str) -> "Supervision":
+    def from_config(cls, can, node: str, counter_modulus: int = 16) -> "Supervision":
         return cls(can.command_timeout_s, can.frozen_frames, can.recover_frames,
-                   node == "rudder" and can.rudder_safe == "hold")
+                   node == "rudder" and can.rudder_safe == "hold", counter_modulus)
 
 
 class NodeState(NamedTuple):
     safe: bool = True  # no command yet: safe outputs, but no fault
     reason: FaultCode | None = None  # why the node is safe (None: never commanded)
     last_counter: int | None = None
-    same_count: int = 0  # frames in a row carrying last_counter
+    stale_run: int = 0  # frames in a row that were not news (repeated, old or out of sequence)
     good_run: int = 0  # good frames in a row while safe
     last_ok_s: float = -math.inf
     demand: float = 0.0  # last accepted demand
     held: float = 0.0  # what a "hold" node keeps while safe
+    entries: tuple[float, ...] = ()  # recent times the node entered its safe state
+    latch_until: float = -math.inf  # latched (see latched()) until then
+    reported: tuple = ()  # the fault codes reported in this stay in the safe state
 
 
-def _enter_safe(st: NodeState, code: FaultCode) -> tuple[NodeState, FaultCode | None]:
-    send = not st.safe or st.reason != code
+def _enter_safe(st: NodeState, code: FaultCode, t: float) -> tuple[NodeState, FaultCode | None]:
+    # each reason is reported once per stay in the safe state (reasons that
+    # alternate, e.g. a frozen sender that also times out, do not babble)
+    send = not st.safe or code not in st.reported
+    reported = (code,) if not st.safe else (st.reported + (code,) if send else st.reported)
     held = st.demand if not st.safe else st.held
-    return st._replace(safe=True, reason=code, good_run=0, held=held), (code if send else None)
+    entries, until = st.entries, st.latch_until
+    if not st.safe:  # a new entry into the safe state: remembered for the latch
+        entries = tuple(e for e in st.entries if t - e <= LATCH_WINDOW_S)[-(LATCH_ENTRIES - 1):] + (t,)
+        if len(entries) >= LATCH_ENTRIES:
+            until = t + LATCH_WINDOW_S
+    elif t < until:  # more trouble while latched: the latch holds on
+        until = t + LATCH_WINDOW_S
+    return (st._replace(safe=True, reason=code, good_run=0, held=held, entries=entries, latch_until=until,
+                        reported=reported), code if send else None)
+
+
+def latched(st: NodeState, t: float) -> bool:
+    """Entered the safe state ``LATCH_ENTRIES`` times within ``LATCH_WINDOW_S``
+    (and no ``LATCH_WINDOW_S`` without trouble since): an intermittent stream;
+    recovery then needs ``LATCH_FACTOR`` times the good frames."""
+    return t < st.latch_until
+
+
+def counter_verdict(sup: Supervision, last: int | None, counter: int) -> str:
+    """E2E-style check of an alive counter against the last accepted one:
+    "ok" (it moved on by 1..max_delta: frames may have been lost), "repeat"
+    (it did not move), "old" (it went back: a delayed or replayed frame), or
+    "jump" (too far forward: resynchronise on it, but do not apply it)."""
+    if last is None:
+        return "ok"
+    d = (counter - last) % sup.counter_modulus
+    if d == 0:
+        return "repeat"
+    if d <= sup.max_delta:
+        return "ok"
+    return "old" if d > sup.counter_modulus // 2 else "jump"
 
 
 def on_command(sup: Supervision, st: NodeState, value: float, counter: int | None,
                t: float) -> tuple[NodeState, FaultCode | None]:
     """A command frame that passed the codec's checks; ``counter`` None: the
-    profile has no alive counter (DroneCAN)."""
-    if counter is not None and counter == st.last_counter:
-        same = st.same_count + 1
-        st = st._replace(same_count=same)
-        if same >= sup.frozen_frames:
-            return _enter_safe(st, FaultCode.ALIVE_COUNTER_FROZEN)
-        return st, None
-    st = st._replace(last_counter=counter, same_count=1, last_ok_s=t, demand=value)
+    profile has no alive counter.
+
+    A frame that is not news (see :func:`counter_verdict`) is not applied and
+    does not count as a sign of life; ``frozen_frames`` frames in a row
+    without news (the last good one included) is a frozen sender. Recovery from the safe state needs ``recover_frames`` good
+    frames in a row, each within ``timeout_s`` of the one before.
+    """
+    if counter is not None:
+        verdict = counter_verdict(sup, st.last_counter, counter)
+        if verdict != "ok":
+            stale = st.stale_run + 1
+            st = st._replace(stale_run=stale, last_counter=counter if verdict == "jump" else st.last_counter)
+            if stale + 1 >= sup.frozen_frames:  # frozen_frames frames, the last good one included
+                return _enter_safe(st, FaultCode.ALIVE_COUNTER_FROZEN, t)
+            return st, None
+    gap = t - st.last_ok_s
+    st = st._replace(last_counter=counter, stale_run=0, last_ok_s=t, demand=value)
     if st.safe:
-        run = st.good_run + 1
-        if st.reason is None or run >= sup.recover_frames:
+        run = st.good_run + 1 if gap <= sup.timeout_s else 1  # a silence breaks the run
+        need = sup.recover_frames * (LATCH_FACTOR if latched(st, t) else 1)
+        if st.reason is None or run >= need:
             return st._replace(safe=False, reason=None, good_run=0), None
         return st._replace(good_run=run), None
     return st, None
@@ -101,14 +163,14 @@ def on_command(sup: Supervision, st: NodeState, value: float, counter: int | Non
 
 def on_bad(sup: Supervision, st: NodeState, code: FaultCode, t: float) -> tuple[NodeState, FaultCode | None]:
     """A command frame the codec rejected."""
-    return _enter_safe(st, code)
+    return _enter_safe(st, code, t)
 
 
 def on_tick(sup: Supervision, st: NodeState, t: float) -> tuple[NodeState, FaultCode | None]:
     """Time passes: silence beyond the timeout (only once commanded)."""
     if st.last_ok_s > -math.inf and t - st.last_ok_s > sup.timeout_s and st.reason != FaultCode.COMMAND_TIMEOUT:
         if not st.safe or st.reason is not None:
-            return _enter_safe(st, FaultCode.COMMAND_TIMEOUT)
+            return _enter_safe(st, FaultCode.COMMAND_TIMEOUT, t)
     return st, None
 
 
@@ -150,6 +212,7 @@ class DbcNodes:
         self.command_id = codec.role_ids["command"]
         self.diameter_m = vessel.propeller_rudder.propeller_diameter_m
         self.kt = vessel.propeller_rudder.propeller_kt
+        self.rudder_limit = vessel.propeller_rudder.rudder_max_rad + RUDDER_MARGIN_RAD
         self.outbox: list[tuple[int, bytes]] = []
         self.counter = {"rudder": 0, "propulsion": 0, "fault": 0}
         self.rx_frames = 0
@@ -162,10 +225,10 @@ class DbcNodes:
         self._pending = {"rudder": None, "propulsion": None}
         self.events: list[tuple[float, str, str]] = []  # (t, text, level) for the log
 
-    def _fault(self, node: str, code: FaultCode | None, source_id: int, t: float, was_safe: bool = False) -> None:
+    def _fault(self, node: str, code: FaultCode | None, source_id: int, t: float) -> None:
         if code is None:
             return
-        if was_safe and t - self._last_fault_t[node] < FAULT_REPEAT_S:
+        if t - self._last_fault_t[node] < FAULT_REPEAT_S:
             # a new reason while safe, too soon after the last report: the
             # latest one goes out when the interval is over (tick)
             self.faults_suppressed += 1
@@ -194,10 +257,16 @@ class DbcNodes:
             for node in self.state:
                 before = self.state[node]
                 self.state[node], f = on_bad(self.sup[node], before, code, t)
-                self._fault(node, f, self.command_id, t, before.safe and before.reason is not None)
+                self._fault(node, f, self.command_id, t)
             return None
         if not isinstance(res, Command):
             self.unknown_ids += 1
+            return None
+        if abs(res.rudder_rad) > self.rudder_limit:  # within the DBC, beyond this steering gear
+            self.rejects["signal_out_of_range"] += 1
+            for node in self.state:
+                self.state[node], f = on_bad(self.sup[node], self.state[node], FaultCode.SIGNAL_OUT_OF_RANGE, t)
+                self._fault(node, f, self.command_id, t)
             return None
         active = res.mode == Mode.ACTIVE
         values = {"rudder": res.rudder_rad if active else 0.0, "propulsion": res.thrust_N if active else 0.0}
@@ -205,24 +274,26 @@ class DbcNodes:
         for node in self.state:
             before = self.state[node]
             self.state[node], f = on_command(self.sup[node], before, values[node], res.counter, t)
-            self._fault(node, f, self.command_id, t, before.safe and before.reason is not None)
-            news = news and self.state[node].last_ok_s == t and self.state[node].same_count == 1
+            self._fault(node, f, self.command_id, t)
+            news = news and self.state[node].last_ok_s == t and self.state[node].stale_run == 0
             if before.safe and not self.state[node].safe and before.reason is not None:
                 self.events.append((t, f"{node} node: commands trusted again; safe state left", "INFO"))
         if news:
             self.accepted += 1
             return res
-        self.rejects["repeated_counter"] += 1
+        self.rejects["stale_counter"] += 1  # repeated, old or out of sequence: not applied
         return None
 
     def tick(self, t: float) -> None:
         for node in self.state:
             before = self.state[node]
             self.state[node], f = on_tick(self.sup[node], before, t)
-            self._fault(node, f, 0, t, before.safe and before.reason is not None)
+            self._fault(node, f, 0, t)
             p = self._pending[node]
             if p is not None and t - self._last_fault_t[node] >= FAULT_REPEAT_S:
-                self._fault(node, p[0], p[1], t)
+                if self.state[node].safe:  # still safe: the held-back reason goes out now
+                    self._fault(node, p[0], p[1], t)
+                self._pending[node] = None
 
     def demands(self) -> tuple[float, float]:
         """(thrust N, rudder rad) the actuators follow."""
@@ -241,10 +312,12 @@ class DbcNodes:
         rud = min(max(rudder_rad, lo if lo is not None else -math.inf), hi if hi is not None else math.inf)
         tlo, thi = self.codec.limits("propulsion_status", "thrust")
         thr = min(max(thrust_N, tlo if tlo is not None else -math.inf), thi if thi is not None else math.inf)
+        nlo, nhi = self.codec.limits("propulsion_status", "shaft_speed")
+        rpm = shaft_rpm(thr, self.diameter_m, self.kt)
+        rpm = min(max(rpm, nlo if nlo is not None else -math.inf), nhi if nhi is not None else math.inf)
         return [
             self.codec.encode_rudder_status(rud, flags(self.state["rudder"]), c["rudder"]),
-            self.codec.encode_propulsion_status(thr, shaft_rpm(thr, self.diameter_m, self.kt),
-                                                flags(self.state["propulsion"]), c["propulsion"]),
+            self.codec.encode_propulsion_status(thr, rpm, flags(self.state["propulsion"]), c["propulsion"]),
         ]
 
     def counts(self) -> dict[str, int]:
@@ -261,11 +334,14 @@ class DroneCanNodes:
     propulsion node (an ESC: esc.RawCommand in, esc.Status out) of the
     DroneCAN profile, each with its own node id and NodeStatus at 1 Hz.
 
-    DroneCAN has no alive counter or checksum in the payload (the transfer
-    layer's tail byte, toggle and CRC stand in for them, and a frame failing
-    them is rejected by the codec); the rules that apply are the timeout, a
-    value out of range (a rudder angle beyond the gear's hard-over by more
-    than ``RUDDER_MARGIN_RAD``, a non-finite value) and a malformed transfer.
+    DroneCAN has no alive counter or checksum in the payload: the transfer id
+    (5 bits, rolling, per data type and source) is supervised as the alive
+    counter is, and the transfer layer's tail byte, toggle and CRC stand in
+    for the checksum (a frame failing them is rejected by the codec). The
+    other rules are the timeout, a value out of range (a rudder angle beyond
+    the gear's hard-over by more than ``RUDDER_MARGIN_RAD``, a non-finite
+    value) and a malformed transfer. Commands from any node but
+    ``can.dronecan.autopilot_node_id`` are counted and ignored.
     The fault frame is the node's NodeStatus, sent at once with health
     ERROR and the fault code in ``vendor_specific_status_code``.
 
@@ -274,7 +350,6 @@ class DroneCanNodes:
     """
 
     has_stamp = False
-    RUDDER_MARGIN_RAD = 0.1
 
     def __init__(self, can_cfg, vessel) -> None:
         from drivers import dronecan_codec as dc
@@ -288,11 +363,13 @@ class DroneCanNodes:
         self.ids = {"rudder": d.rudder_node_id, "propulsion": d.esc_node_id}
         self.esc_index, self.actuator_id = d.esc_index, d.rudder_actuator_id
         self.autopilot_node_id = d.autopilot_node_id
-        self.sup = {"rudder": Supervision.from_config(can_cfg, "rudder"),
-                    "propulsion": Supervision.from_config(can_cfg, "propulsion")}
+        # a transfer id is a 5-bit rolling counter per data type and source:
+        # supervised as the DBC's alive counter is
+        self.sup = {"rudder": Supervision.from_config(can_cfg, "rudder", counter_modulus=32),
+                    "propulsion": Supervision.from_config(can_cfg, "propulsion", counter_modulus=32)}
         self.state = {"rudder": NodeState(), "propulsion": NodeState()}
         self.thrust_lim = (vessel.limits.tau_u_min_N, vessel.limits.tau_u_max_N)
-        self.rudder_limit = vessel.propeller_rudder.rudder_max_rad + self.RUDDER_MARGIN_RAD
+        self.rudder_limit = vessel.propeller_rudder.rudder_max_rad + RUDDER_MARGIN_RAD
         self.diameter_m = vessel.propeller_rudder.propeller_diameter_m
         self.kt = vessel.propeller_rudder.propeller_kt
         self.outbox: list[can.Message] = []
@@ -317,10 +394,10 @@ class DroneCanNodes:
         up = int(max(0.0, t - (self._t0 if self._t0 is not None else t)))
         return self.tx[node].encode_node_status(up, health, dc.MODE_OPERATIONAL, code)
 
-    def _fault(self, node: str, code: FaultCode | None, t: float, was_safe: bool) -> None:
+    def _fault(self, node: str, code: FaultCode | None, t: float) -> None:
         if code is None:
             return
-        if was_safe and t - self._last_fault_t[node] < FAULT_REPEAT_S:
+        if t - self._last_fault_t[node] < FAULT_REPEAT_S:
             self.faults_suppressed += 1
             self._pending[node] = code
             return
@@ -334,7 +411,7 @@ class DroneCanNodes:
         self.rejects[code.name.lower()] += 1
         before = self.state[node]
         self.state[node], f = on_bad(self.sup[node], before, code, t)
-        self._fault(node, f, t, before.safe and before.reason is not None)
+        self._fault(node, f, t)
 
     def handle(self, msg, t: float):
         if self._t0 is None:
@@ -370,9 +447,16 @@ class DroneCanNodes:
         else:  # status traffic of other nodes
             self.unknown_ids += 1
             return None
+        if res.source_node_id != self.autopilot_node_id:  # only our autopilot commands these nodes
+            self.rejects["foreign_source"] += 1
+            return None
         before = self.state[node]
-        self.state[node], f = on_command(self.sup[node], before, value, None, t)
-        self._fault(node, f, t, before.safe and before.reason is not None)
+        self.state[node], f = on_command(self.sup[node], before, value, res.transfer_id, t)
+        if self.state[node].last_ok_s != t or self.state[node].stale_run:
+            self._fault(node, f, t)
+            self.rejects["stale_transfer_id"] += 1  # repeated, old or out of sequence: not applied
+            return None
+        self._fault(node, f, t)
         if before.safe and not self.state[node].safe and before.reason is not None:
             self.events.append((t, f"{node} node: commands trusted again; safe state left", "INFO"))
         self._pair[node] = res
@@ -397,10 +481,12 @@ class DroneCanNodes:
         for node in self.state:
             before = self.state[node]
             self.state[node], f = on_tick(self.sup[node], before, t)
-            self._fault(node, f, t, before.safe and before.reason is not None)
+            self._fault(node, f, t)
             p = self._pending[node]
             if p is not None and t - self._last_fault_t[node] >= FAULT_REPEAT_S:
-                self._fault(node, p, t, False)
+                if self.state[node].safe:
+                    self._fault(node, p, t)
+                self._pending[node] = None
         if t - self._last_node_status >= 1.0:
             self._last_node_status = t
             for node in self.state:

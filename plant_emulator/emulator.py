@@ -80,6 +80,7 @@ class Emulator:
         """``can``: (CanPort, DbcNodes or DroneCanNodes) when commands come over CAN."""
         self.sc = scenario
         self.can_port, self.can_nodes = can if can is not None else (None, None)
+        self.can_status_errors = 0
         self.hil = scenario.hil
         self.link = link
         self.mode = mode
@@ -202,7 +203,14 @@ class Emulator:
 
     def _can_status(self, pst) -> None:
         a = pst.actuators
-        for frame in self.can_nodes.status(a.thrust_N, a.steer):
+        try:
+            frames = self.can_nodes.status(a.thrust_N, a.steer)
+        except ValueError as exc:  # a value the frame cannot carry: counted, never fatal
+            self.can_status_errors += 1
+            if self.can_status_errors == 1:
+                self._event(pst.steps * self.sc.physics_step_s, f"CAN status frame not sent: {exc}", "WARN")
+            return
+        for frame in frames:
             self._can_send(frame)
 
     def _can_command(self) -> tuple[tuple[float, float], ActuatorCommand]:
@@ -509,6 +517,7 @@ def main(argv: list[str] | None = None) -> int:
                 commands_ok=emu.commands_ok,
                 commands_bad=emu.commands_bad,
                 **(can[1].counts() if can is not None else {}),
+                **({"can_status_errors": emu.can_status_errors} if can is not None else {}),
                 **({f"can_port_{k}": v for k, v in can[0].stats().items()} if can is not None else {}),
                 **{f"link_{k}": v for k, v in link.stats().items()},
             )

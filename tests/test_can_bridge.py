@@ -73,8 +73,8 @@ def test_dbc_profile_closes_the_loop(equivalence_runs):
     assert m["convergence_time_s"] is not None and m["convergence_time_s"] < 30.0
     assert m["max_error_after_convergence_m"] < 1.0
     n = int(60.0 * s.control_rate_hz)
-    # one command per step (and the final neutral one), every one accepted by both nodes
-    assert c["tx_commands"] == n + 1 and c["node_accepted"] >= n
+    # one command per step (and three neutral ones at the end), every one accepted by both nodes
+    assert c["tx_commands"] == n + 3 and c["node_accepted"] >= n
     assert c["rejected"] == 0 and c["node_faults"] == 0 and c["unknown_ids"] == 0
     # two feedback frames per step (rudder and propulsion status), all decoded
     assert c["rx_feedback"] >= 2 * (n - 1)
@@ -102,11 +102,13 @@ def test_can_run_logs_every_frame_and_records_feedback(tmp_path):
     tx = [m for m in frames if m.arbitration_id == 0x100]
     rx = [m for m in frames if m.arbitration_id in (0x200, 0x201)]
     n = int(4.0 * s.control_rate_hz)
-    assert len(tx) == n + 1 and len(rx) >= 2 * (n - 1)
+    assert len(tx) == n + 3 and len(rx) >= 2 * (n - 1)
     codec = CommandCodec()
     cmds = [codec.decode(m.arbitration_id, m.data) for m in tx]
     assert all(c and c.mode in (Mode.ACTIVE, Mode.NEUTRAL) for c in cmds)
-    assert [c.stamp_ms for c in cmds[:-1]] == [20 * k for k in range(n)]
+    assert [c.stamp_ms for c in cmds[:-3]] == [20 * k for k in range(n)]
+    assert all(c.mode == Mode.NEUTRAL and c.thrust_N == 0.0 for c in cmds[-3:])  # the last words
+    assert len({m.timestamp for m in tx}) == len(tx) and all(m.timestamp > 0 for m in tx)
     series = load_series(rrd)
     for ent in ("/can/feedback/rudder_angle", "/can/feedback/thrust", "/can/feedback/shaft_rpm",
                 "/can/node/thrust_demand", "/can/node/rudder_demand"):
@@ -198,8 +200,9 @@ def _out_of_range_command(codec, counter: int) -> bytes:
 def test_every_safety_rule_with_a_real_emulator(tmp_path):
     """Each rule: good commands, then the fault; both nodes must answer with a
     NODE_FAULT naming it, flag it in their status, go to the safe state (zero
-    thrust, rudder amidships) and come back after good frames."""
-    v = _Vessel(tmp_path, duration_s=14.0)
+    thrust, rudder amidships) and come back after good frames (latched, so
+    after 1 s of them, from the third fault within 5 s on)."""
+    v = _Vessel(tmp_path, duration_s=20.0)
     try:
         v.wait_started()
         faults = {
@@ -211,7 +214,9 @@ def test_every_safety_rule_with_a_real_emulator(tmp_path):
         }
         seen = {}
         for name, code in faults.items():
-            v.command(seconds=0.5)  # engaged (recovered from the previous rule)
+            # engaged (recovered from the previous rule): from the third fault
+            # within 5 s on, the node is latched and needs 50 good frames (1 s)
+            v.command(seconds=1.3)
             t_good = time.monotonic()
             st = v.since(t_good - 0.1, PropulsionStatus)
             assert st and st[-1][1].fault == 0, f"{name}: not engaged before the fault"
@@ -245,7 +250,7 @@ def test_every_safety_rule_with_a_real_emulator(tmp_path):
         # unknown ids are counted and ignored
         for i in range(10):
             v.send_raw(0x555, bytes(8))
-        v.command(seconds=0.5)
+        v.command(seconds=1.3)
         st = v.since(time.monotonic() - 0.1, RudderStatus)
         assert st and st[-1][1].fault == 0
     finally:
@@ -327,8 +332,8 @@ def test_fuzz_both_sides_in_process():
             self.rx_frames += len(q)
             return q
 
-        def send(self, fid, data):
-            pass
+        def send(self, fid, data, timeout_s=0.0):
+            return True
 
         def stats(self):
             return {}
@@ -344,6 +349,7 @@ def test_fuzz_both_sides_in_process():
         nodes.handle(msg, t)
         if k % 20 == 0:
             nodes.tick(t)
+            nodes.status(rng.uniform(-4e5, 4e5), rng.uniform(-1.0, 1.0))  # clipped, never raises
         thrust, rudder = nodes.demands()
         assert math.isfinite(thrust) and math.isfinite(rudder)
         nodes.outbox.clear()
@@ -510,8 +516,9 @@ class _FakePort:
         self.rx_frames += len(q)
         return q
 
-    def send(self, fid, data):
+    def send(self, fid, data, timeout_s=0.0):
         self.sent.append((fid, data))
+        return True
 
     def stats(self):
         return {}
@@ -556,20 +563,25 @@ def test_autopilot_watches_the_feedback():
     fid, data = codec.encode_propulsion_status(1e5, 1000.0, 0, 5)
     put(fid, data[:7] + bytes([data[7] ^ 1]))
     put(0x321, bytes(8))
-    alarms = out.poll(0.12)
+    alarms = [text for _, text in out.poll(0.12)]
     assert any("rudder node fault: checksum_bad" in a for a in alarms)
     assert any("rudder node reports fault flags 0x08" in a for a in alarms)
     assert out.rejects["bad_checksum"] == 1 and out.unknown_ids == 1
     # the propulsion node's counter freezes; then it falls silent
     for _ in range(3):
         put(*codec.encode_propulsion_status(1e5, 1000.0, 0, 9))
-    alarms = out.poll(0.14)
+    alarms = [text for _, text in out.poll(0.14)]
     assert any("propulsion node feedback alive counter frozen" in a for a in alarms)
-    alarms = out.poll(0.14 + 0.6)
+    alarms = [text for _, text in out.poll(0.14 + 0.6)]
     assert any("propulsion node feedback silent" in a for a in alarms)
     assert any("rudder node feedback silent" in a for a in alarms)
     put(*codec.encode_rudder_status(0.0, 0, 6))
-    assert any("rudder node feedback back" in a for a in out.poll(0.8))
+    assert any("rudder node feedback back" in a for _, a in out.poll(0.8))
+    # a babbler's fault frames, each naming another frame: one kind of alarm
+    for sid in range(50):
+        put(*codec.encode_node_fault(2, FaultCode.CHECKSUM_BAD, sid, sid))
+    kinds = {kind for kind, _ in out.poll(0.82)}
+    assert kinds == {"fault rudder checksum_bad"}
 
 
 def test_autopilot_reports_node_faults_in_a_real_run(tmp_path):

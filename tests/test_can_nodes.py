@@ -181,3 +181,164 @@ def test_one_process_over_python_can_virtual_bus():
     finally:
         ap_port.close()
         node_port.close()
+
+
+# ---------------------------------------------------------------- review findings
+
+
+def test_old_replayed_and_alternating_counters_are_not_applied():
+    st, _ = run(SUP, NodeState(), [(0.1, 5, 0.0), (0.2, 6, 0.02)])
+    st, faults = run(SUP, st, [(0.9, 5, 0.04)])  # a delayed or replayed frame
+    assert output(SUP, st) == 0.2 and faults == []
+    # a stuck two-mailbox sender alternating 5 and 6 never moves on: frozen
+    st, _ = run(SUP, NodeState(), [(0.1, 5, 0.0), (0.2, 6, 0.02)])
+    st, faults = run(SUP, st, [(0.1, 5, 0.04), (0.2, 6, 0.06)])
+    assert faults == [FaultCode.ALIVE_COUNTER_FROZEN] and st.safe
+    # a jump beyond 3 (4 frames lost): not applied, but resynchronised on
+    st, _ = run(SUP, NodeState(), [(0.1, 5, 0.0)])
+    st, faults = run(SUP, st, [(0.7, 10, 0.02)])
+    assert output(SUP, st) == 0.1 and not st.safe
+    st, faults = run(SUP, st, [(0.8, 11, 0.04)])
+    assert output(SUP, st) == 0.8 and faults == []
+    # wrap: 15 -> 0 -> 2 is fine
+    st, faults = run(SUP, NodeState(), [(0.1, 15, 0.0), (0.2, 0, 0.02), (0.3, 2, 0.04)])
+    assert output(SUP, st) == 0.3 and faults == []
+
+
+def test_recovery_needs_good_frames_without_a_silence_between():
+    st, _ = run(SUP, NodeState(), [(0.3, 1, 0.0)])
+    st, f = on_tick(SUP, st, 0.3)
+    assert f == FaultCode.COMMAND_TIMEOUT
+    # a 1 Hz sender never brings a timed-out node back
+    st, faults = run(SUP, st, [(0.3, c, 1.0 * c) for c in range(2, 12)])
+    assert st.safe and output(SUP, st) == 0.0
+    # four good frames, a long silence, one more: still safe
+    st, _ = run(SUP, st, [(0.3, c, 20 + 0.02 * c) for c in range(12, 16)])
+    st, _ = run(SUP, st, [(0.3, 0, 40.0)])
+    assert st.safe
+    st, _ = run(SUP, st, [(0.3, c, 40 + 0.02 * c) for c in range(1, 5)])
+    assert not st.safe  # five in a row at 50 Hz
+
+
+def test_an_intermittent_stream_latches_the_safe_state(nodes):
+    """Five good frames, one bad, repeated: after three entries into the safe
+    state within 5 s the node needs 50 good frames, so it stays safe; fault
+    frames stay few."""
+    codec = nodes.codec
+    sent, engaged = 0, []
+    c = 0
+    for k in range(600):  # 12 s at 50 Hz
+        t = 0.02 * k
+        c = (c + 1) % 16
+        fid, data = codec.encode_command(1e5, 0.1, Mode.ACTIVE, 20 * k, c)
+        if k % 6 == 5:
+            data = data[:7] + bytes([data[7] ^ 0x10])
+        nodes.handle(_msg(fid, data), t)
+        nodes.tick(t)
+        sent += len(nodes.outbox)
+        nodes.outbox.clear()
+        engaged.append(not nodes.safe()[0])
+    assert sent == 2 * 3  # three entries per node, then latched (same reason: no new frame)
+    assert not any(engaged[20:])  # from the third fault (t = 0.34 s) on, never engaged again
+    # a clean stream of 50 frames brings it back
+    for j in range(50):
+        c = (c + 1) % 16
+        nodes.handle(_msg(*codec.encode_command(1e5, 0.1, Mode.ACTIVE, 0, c)), 12.0 + 0.02 * j)
+    assert nodes.safe() == (False, False)
+
+
+def test_held_back_fault_is_dropped_when_the_node_recovers(nodes):
+    codec = nodes.codec
+    for c in range(1, 4):
+        nodes.handle(_msg(*codec.encode_command(1e5, 0.1, Mode.ACTIVE, 20 * c, c)), 0.02 * c)
+    fid, data = codec.encode_command(1e5, 0.1, Mode.ACTIVE, 80, 4)
+    nodes.handle(_msg(fid, data[:7] + bytes([data[7] ^ 1])), 0.08)  # checksum: fault sent
+    nodes.handle(_msg(fid, data[:6]), 0.09)  # wrong length: held back
+    for c in range(4, 9):
+        nodes.handle(_msg(*codec.encode_command(1e5, 0.1, Mode.ACTIVE, 20 * c, c)), 0.1 + 0.002 * c)
+    assert nodes.safe() == (False, False)
+    nodes.outbox.clear()
+    nodes.tick(0.3)
+    assert nodes.outbox == []  # recovered: the held-back reason is not sent
+
+
+def test_rudder_beyond_the_gear_is_out_of_range():
+    """A 25 deg steering gear: 0.6 rad is inside the DBC's 0.7 but beyond 25 deg + 0.1 rad."""
+    sc = load_scenario("configs/scenarios/can_line.toml")
+    pr = sc.vessel.propeller_rudder.model_copy(update={"rudder_max_deg": 25.0})
+    nodes = DbcNodes(sc.can, CommandCodec(), sc.vessel.model_copy(update={"propeller_rudder": pr}))
+    codec = nodes.codec
+    nodes.handle(_msg(*codec.encode_command(1e5, 0.1, Mode.ACTIVE, 20, 1)), 0.02)
+    nodes.handle(_msg(*codec.encode_command(1e5, 0.6, Mode.ACTIVE, 40, 2)), 0.04)
+    assert nodes.safe() == (True, True)
+    assert codec.decode(*nodes.outbox[0]).fault_code == FaultCode.SIGNAL_OUT_OF_RANGE
+
+
+def test_shaft_speed_beyond_the_dbc_is_clipped_not_fatal():
+    sc = load_scenario("configs/scenarios/can_line.toml")
+    pr = sc.vessel.propeller_rudder.model_copy(update={"propeller_diameter_m": 0.4})
+    vessel = sc.vessel.model_copy(update={"propeller_rudder": pr})
+    n = DbcNodes(sc.can, CommandCodec(), vessel)
+    assert shaft_rpm(3e5, 0.4, 0.3) > 3000
+    fid, data = n.status(3e5, 0.0)[1]
+    assert CommandCodec().decode(fid, data).shaft_rpm == pytest.approx(3000.0, abs=0.1)
+
+
+def test_a_dbc_in_other_units_is_refused(tmp_path):
+    text = CommandCodec().path.read_text().replace('(10,0) [-150000|300000] "N"', '(1,0) [-100|100] "%"')
+    dbc = tmp_path / "percent.dbc"
+    dbc.write_text(text)
+    with pytest.raises(ValueError) as ei:
+        CommandCodec(dbc)
+    msg = str(ei.value)
+    assert "ThrustDemand" in msg and "'%'" in msg and "can.signals.thrust_demand" in msg and "\n" not in msg
+
+
+def test_dronecan_nodes_ignore_repeats_and_other_sources():
+    from drivers import dronecan_codec as dc
+    from plant_emulator.can_nodes import DroneCanNodes
+
+    sc = load_scenario("configs/scenarios/can_line_dronecan.toml")
+    n = DroneCanNodes(sc.can, sc.vessel)
+    ap = dc.DroneCanCodec(10)
+    frame = ap.encode_raw_command(0.5)[0]
+    n.handle(frame, 0.0)
+    assert n.demands()[0] == pytest.approx(1.5e5, rel=1e-3)
+    for k in range(1, 500):  # the same transfer again and again: no sign of life
+        n.handle(frame, 0.02 * k)
+        n.tick(0.02 * k)
+    assert n.safe()[0] and n.demands()[0] == 0.0
+    assert n.faults_sent["alive_counter_frozen"] == 1
+    other = dc.DroneCanCodec(99).encode_raw_command(1.0)[0]
+    before = n.rejects["foreign_source"]
+    n.handle(other, 11.0)
+    assert n.rejects["foreign_source"] == before + 1 and n.demands()[0] == 0.0
+
+
+def test_autopilot_alarms_when_the_bus_is_dead():
+    from autopilot.can_output import TX_FAIL_ALARM, DbcCommandOutput
+
+    sc = load_scenario("configs/scenarios/can_line.toml")
+
+    class DeadPort:
+        description = "can local:nowhere"
+        rx_frames = 0
+
+        def receive(self, timeout_s=0.0, limit=1000):
+            return []
+
+        def send(self, fid, data, timeout_s=0.0):
+            return False  # bus off
+
+        def stats(self):
+            return {}
+
+    out = DbcCommandOutput(sc.can, DeadPort(), CommandCodec(), (-1.5e5, 3e5), (-0.61, 0.61))
+    kinds = []
+    for k in range(50):
+        t = 0.02 * k
+        kinds += [kind for kind, _ in out.poll(t)]
+        out.send(20_000 * k, 1e5, 0.1)
+    assert "tx" in kinds and kinds.count("tx") == 1
+    assert "never rudder" in kinds and "never propulsion" in kinds
+    assert TX_FAIL_ALARM <= 10

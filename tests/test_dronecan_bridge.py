@@ -45,7 +45,7 @@ def test_dronecan_closes_the_loop_and_matches_mavlink(runs):
     assert np.hypot(a["x"] - b["x"], a["y"] - b["y"]).max() < 0.05
     c = summ["can"]
     n = 2000
-    assert c["tx_commands"] == n + 1 and c["node_accepted"] >= n
+    assert c["tx_commands"] == n + 3 and c["node_accepted"] >= n  # and three neutral pairs at the end
     assert c["rejected"] == 0 and c["node_faults"] == 0
     # actuator.Status and esc.Status every step from the two nodes
     assert c["rx_feedback"] >= 2 * (n - 1)
@@ -89,8 +89,10 @@ class _DcVessel(_Vessel):
                 return
 
 
-def test_dronecan_nodes_timeout_and_range_with_a_real_emulator(tmp_path):
-    v = _DcVessel(tmp_path, duration_s=8.0)
+def test_dronecan_nodes_safety_rules_with_a_real_emulator(tmp_path):
+    """Range, a frozen transfer id, a malformed transfer and the timeout, each
+    answered by the right node's NodeStatus (health ERROR, the fault code)."""
+    v = _DcVessel(tmp_path, duration_s=10.0)
     try:
         v.wait_started()
         v.command(seconds=0.6)
@@ -104,14 +106,37 @@ def test_dronecan_nodes_timeout_and_range_with_a_real_emulator(tmp_path):
         bad = [(t, f) for t, f in _node_statuses(v, t0) if f.health == dc.HEALTH_ERROR]
         assert [(f.source_node_id, f.vendor_specific_status_code) for _, f in bad] == [(20, 4)]
         assert bad[0][0] - t0 < 0.1
+        # a frozen sender: the same transfer (same transfer id) again and again
+        v.command(seconds=0.5)
+        t2 = time.monotonic()
+        frame = v.dcc.encode_raw_command(0.3)[0]
+        for _ in range(4):
+            v.bus.send(frame)
+            v.pump(0.02)
+        v.pump(0.05)
+        fr = [f for _, f in _node_statuses(v, t2) if f.health == dc.HEALTH_ERROR]
+        assert [(f.source_node_id, f.vendor_specific_status_code) for f in fr][:1] == [(21, 1)], fr
+        # a malformed transfer (toggle set on a single frame): wrong length / transfer error
+        v.command(seconds=0.5)
+        t3 = time.monotonic()
+        m = v.dcc.encode_rudder_command(0.1)[0]
+        v.bus.send(can.Message(arbitration_id=m.arbitration_id, data=m.data[:-1] + bytes([m.data[-1] ^ 0x20]),
+                               is_extended_id=True))
+        v.pump(0.1)
+        fr = [f for _, f in _node_statuses(v, t3) if f.health == dc.HEALTH_ERROR]
+        # the fault report, then (1 Hz) the node's ongoing status saying the same
+        assert {(f.source_node_id, f.vendor_specific_status_code) for f in fr} == {(20, 3)}, fr
         # recovery, then silence: both nodes time out after 0.25 s
         v.command(seconds=0.5)
         t1 = time.monotonic()
         v.pump(0.6)
         to = [(t, f) for t, f in _node_statuses(v, t1) if f.health == dc.HEALTH_ERROR]
-        assert sorted(f.source_node_id for _, f in to) == [20, 21]
+        first = {}
+        for t, f in to:  # each node's fault report (later ones: its 1 Hz status, still ERROR)
+            first.setdefault(f.source_node_id, (t, f))
+        assert sorted(first) == [20, 21]
         assert all(f.vendor_specific_status_code == 5 for _, f in to)
-        assert all(0.2 <= t - t1 <= 0.25 + 0.15 for t, _ in to), [t - t1 for t, _ in to]
+        assert all(0.2 <= t - t1 <= 0.25 + 0.15 for t, _ in first.values()), [t - t1 for t, _ in first.values()]
         # the rudder goes amidships at the gear's rate (6 deg/s): actuator.Status shows it
         pos = [f.position_rad for t, f in v.frames if t > t1 + 0.3 and isinstance(f, dc.ActuatorStatus)]
         assert pos and pos[-1] < pos[0]
@@ -122,6 +147,7 @@ def test_dronecan_nodes_timeout_and_range_with_a_real_emulator(tmp_path):
     safe = h["can_safe_rudder"] > 0.5
     assert safe.any() and np.all(h["can_rudder_demand"][safe] == 0.0)
     assert int(h["can_fault_signal_out_of_range"]) == 1 and int(h["can_fault_command_timeout"]) == 2
+    assert int(h["can_fault_alive_counter_frozen"]) == 1 and int(h["can_fault_wrong_length"]) == 1
 
 
 def test_dronecan_fuzz_both_sides():
@@ -142,8 +168,8 @@ def test_dronecan_fuzz_both_sides():
             q, self.q = self.q, []
             return q
 
-        def send_message(self, m):
-            pass
+        def send_message(self, m, timeout_s=0.0):
+            return True
 
         def stats(self):
             return {}
