@@ -51,7 +51,7 @@ from drivers.mavlink_codec import (
     normalise,
 )
 from drivers.mavlink_link import MavLink
-from shiphil import recording
+from shiphil import can_setup, recording
 from shiphil.config import ConfigError, load_scenario
 
 EXIT_USAGE = 2
@@ -525,11 +525,9 @@ def open_can_output(sc, config_path: str, args):
     """The CAN command output of the scenario's [can] section (ConfigError or
     CanPortError, one line, on anything wrong)."""
     from autopilot.can_output import DbcCommandOutput, DroneCanCommandOutput
-    from shiphil.can_setup import check_can, make_codec
 
-    check_can(sc, config_path)
+    codec = can_setup.check_can(sc, config_path)  # the DBC codec, None for DroneCAN
     cfg = sc.can
-    codec = make_codec(sc, config_path) if cfg.profile == "dbc" else None
     port = CanPort.open(cfg, interface=args.can_interface, channel=args.can_channel, log_path=args.can_log)
     lim = sc.vessel.limits
     rm = sc.vessel.propeller_rudder.rudder_max_rad
@@ -547,10 +545,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", choices=["nftsmc", "smc"])
     p.add_argument("--profile", choices=["hil", "ardupilot"], help="command profile")
     p.add_argument("--filter", choices=["none", "complementary"], help="state filter (hil.state_filter)")
-    p.add_argument("--link", choices=["mavlink", "can"], help="command link (hil.command_link)")
-    p.add_argument("--can-interface", metavar="NAME", help="python-can interface (can.interface), e.g. socketcan")
-    p.add_argument("--can-channel", metavar="NAME", help="CAN channel (can.channel), e.g. can0")
-    p.add_argument("--can-log", metavar="PATH.asc", help="log every CAN frame here (.asc, .blf, .log, .csv)")
+    can_setup.add_arguments(p, log=True)
     p.add_argument("--duration", type=float, metavar="S")
     p.add_argument("--history", metavar="PATH.npz", help="write the per-step history here")
     recording.add_arguments(p, peer="emulator")

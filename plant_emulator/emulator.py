@@ -48,7 +48,7 @@ from drivers.mavlink_link import MavLink
 from plant_emulator.actuators import ActuatorCommand
 from plant_emulator.plant import Plant
 from plant_emulator.sensors import Origin, SensorModel, get_profile
-from shiphil import recording
+from shiphil import can_setup, recording
 from shiphil.config import ConfigError, load_scenario
 
 EXIT_USAGE = 2
@@ -263,7 +263,6 @@ class Emulator:
         pst = self.plant.initial(self.rng)
         prev = None
         last_hb = -1.0
-        wall_timeout = self.hil.lockstep_timeout_s
         for k in range(n_steps):
             t = k * Ts
             stamp = int(round(t * 1e6))
@@ -271,78 +270,76 @@ class Emulator:
                 self._heartbeat(t)
                 last_hb = t
             self._publish(pst, t, k, prev)
-            if self.can_nodes is not None:
+            t_pub = time.perf_counter()
+            if self.can_nodes is None:
+                answer = self._await_answer(t, k, lambda timeout: self._mav_answer(stamp, timeout), "command")
+                cmd_n = (answer[1], answer[2])
+                act, watchdog = self._actuator_command(*cmd_n), False
+            else:
                 self._can_status(pst)
-                t_pub = time.perf_counter()
-                self._can_answer(t, stamp, k)
-                self.latency_ms.append((time.perf_counter() - t_pub) * 1e3)
-                if self.first_answer_wall is None:
-                    self.first_answer_wall = time.perf_counter()
+                t_pub = time.perf_counter()  # the state and the feedback are out
+                want = (stamp // 1000) & 0xFFFF
+                self._await_answer(t, k, lambda timeout: self._can_answered(t, want, timeout), "CAN command")
                 self.can_nodes.tick(t)
                 self._can_flush(t)
                 cmd_n, act = self._can_command()
-                prev = pst.ship
-                pst2, info = self.plant.transition(pst, act, Ts, self.rng)
-                self._record(stamp, pst, info, cmd_n, any(self.can_nodes.safe()))
-                pst = pst2
-                continue
-            t_pub = time.perf_counter()
-            answer = None
-            limit = self.hil.connect_timeout_s if k == 0 else wall_timeout
-            deadline = time.monotonic() + limit
-            resend = time.monotonic() + 0.2
-            while answer is None:
-                now = time.monotonic()
-                if now > deadline:
-                    raise RuntimeError(f"lockstep: no command answering t = {t:.3f} s within {limit:g} s")
-                if now > resend:  # the autopilot may not have been listening yet
-                    self._heartbeat(t)
-                    self.link.send(self._last_datagram)  # the same bytes: the sensor noise is drawn once
-                    resend = now + 0.2
-                for msg in self.link.poll(min(0.05, max(0.0, deadline - now)), spin_s=SPIN_S):
-                    d = self._decode(msg)
-                    if d is None:
-                        continue
-                    if d[0] is None or d[0] == stamp:
-                        answer = d
-                        self.commands_ok += 1
-                        break
+                watchdog = any(self.can_nodes.safe())
             self.latency_ms.append((time.perf_counter() - t_pub) * 1e3)
             if self.first_answer_wall is None:
                 self.first_answer_wall = time.perf_counter()
-            cmd_n = (answer[1], answer[2])
             prev = pst.ship
-            pst2, info = self.plant.transition(pst, self._actuator_command(*cmd_n), Ts, self.rng)
-            self._record(stamp, pst, info, cmd_n, False)
+            pst2, info = self.plant.transition(pst, act, Ts, self.rng)
+            self._record(stamp, pst, info, cmd_n, watchdog)
             pst = pst2
 
-    def _can_answer(self, t: float, stamp_us: int, k: int) -> None:
-        """Lockstep over CAN: wait for the command answering the state at
-        ``stamp_us`` (its StampMs; without a stamp signal, the first new command)."""
-        want = (stamp_us // 1000) & 0xFFFF
-        stamped = self.can_nodes.has_stamp
+    def _await_answer(self, t: float, k: int, try_answer, what: str):
+        """Lockstep: call ``try_answer(timeout)`` until it returns the answer to
+        the state of step ``k``, re-sending that state (the same bytes: the
+        sensor noise is drawn once) every 0.2 s in case the autopilot was not
+        listening yet; RuntimeError after the connect (first step) or lockstep
+        timeout."""
         limit = self.hil.connect_timeout_s if k == 0 else self.hil.lockstep_timeout_s
-        deadline = time.monotonic() + limit
-        resend = time.monotonic() + 0.2
-        fd = self.link.fileno()
+        now = time.monotonic()
+        deadline, resend = now + limit, now + 0.2
         while True:
-            spin_end = time.perf_counter() + SPIN_S
-            while True:  # busy-wait a moment: the answer usually comes within it
-                # one frame at a time: what follows the answer is the next step's
-                for c in self._can_take(t, limit=1):
-                    if not stamped or c.stamp_ms == want:
-                        return
-                if time.perf_counter() >= spin_end:
-                    break
-            self.link.poll(0.0)  # the autopilot's heartbeats: drained, not needed
+            answer = try_answer(min(0.05, max(0.0, deadline - now)))
+            if answer is not None:
+                return answer
             now = time.monotonic()
             if now > deadline:
-                raise RuntimeError(f"lockstep: no CAN command answering t = {t:.3f} s within {limit:g} s")
-            if now > resend:  # the autopilot may not have been listening yet
+                raise RuntimeError(f"lockstep: no {what} answering t = {t:.3f} s within {limit:g} s")
+            if now > resend:
                 self._heartbeat(t)
-                self.link.send(self._last_datagram)  # the same bytes: the sensor noise is drawn once
+                self.link.send(self._last_datagram)
                 resend = now + 0.2
-            self.can_port.wait([fd] if fd is not None else [], min(0.05, max(0.0, deadline - now)))
+
+    def _mav_answer(self, stamp_us: int, timeout_s: float):
+        """The MAVLink command answering ``stamp_us`` (or, without a stamp in
+        the profile, the first valid one), waiting up to ``timeout_s``."""
+        for msg in self.link.poll(timeout_s, spin_s=SPIN_S):
+            d = self._decode(msg)
+            if d is not None and (d[0] is None or d[0] == stamp_us):
+                self.commands_ok += 1
+                return d
+        return None
+
+    def _can_answered(self, t: float, want_ms: int, timeout_s: float) -> bool | None:
+        """True once the nodes accepted the CAN command whose StampMs is
+        ``want_ms`` (without a stamp signal, the first new command); busy-waits
+        SPIN_S, then sleeps up to ``timeout_s`` on the bus and the MAVLink socket."""
+        stamped = self.can_nodes.has_stamp
+        spin_end = time.perf_counter() + SPIN_S
+        while True:
+            # one frame at a time: what follows the answer is the next step's
+            for c in self._can_take(t, limit=1):
+                if not stamped or c.stamp_ms == want_ms:
+                    return True
+            if time.perf_counter() >= spin_end:
+                break
+        self.link.poll(0.0)  # the autopilot's heartbeats: drained, not needed
+        fd = self.link.fileno()
+        self.can_port.wait([fd] if fd is not None else [], timeout_s)
+        return None
 
     def _run_realtime(self, duration_s: float) -> None:
         hil = self.hil
@@ -435,17 +432,14 @@ class Emulator:
 def open_can_nodes(sc, config_path: str, args):
     """(CanPort, nodes) of the scenario's [can] section; ConfigError or
     CanPortError (one line) on anything wrong."""
-    from plant_emulator.can_nodes import DbcNodes
-    from shiphil.can_setup import check_can, make_codec
+    from plant_emulator.can_nodes import DbcNodes, DroneCanNodes
 
-    check_can(sc, config_path)
+    codec = can_setup.check_can(sc, config_path)  # the DBC codec, None for DroneCAN
     cfg = sc.can
     if cfg.profile == "dronecan":
-        from plant_emulator.can_nodes import DroneCanNodes
-
         nodes = DroneCanNodes(cfg, sc.vessel)
     else:
-        nodes = DbcNodes(cfg, make_codec(sc, config_path), sc.vessel)
+        nodes = DbcNodes(cfg, codec, sc.vessel)
     port = CanPort.open(cfg, interface=args.can_interface, channel=args.can_channel)
     return port, nodes
 
@@ -458,9 +452,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, metavar="S")
     p.add_argument("--sensors", choices=["none", "rtk-ins", "standalone-gnss"])
     p.add_argument("--profile", choices=["hil", "ardupilot"], help="command profile")
-    p.add_argument("--link", choices=["mavlink", "can"], help="where commands come from (hil.command_link)")
-    p.add_argument("--can-interface", metavar="NAME", help="python-can interface (can.interface)")
-    p.add_argument("--can-channel", metavar="NAME", help="CAN channel (can.channel)")
+    can_setup.add_arguments(p)
     p.add_argument("--history", metavar="PATH.npz", help="write the ground truth per step here")
     recording.add_arguments(p, peer="autopilot")
     return p

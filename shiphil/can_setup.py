@@ -4,13 +4,28 @@ the emulator and ``shiphil run`` (which checks before starting anything)."""
 
 from __future__ import annotations
 
-from drivers.can_codec import DEFAULT_DBC, CommandCodec
-from drivers.can_local import check_interface
+from typing import TYPE_CHECKING
+
 from shiphil.config import ConfigError
 
+if TYPE_CHECKING:  # cantools and python-can load only when CAN is used
+    from drivers.can_codec import CommandCodec
 
-def check_can(sc, config_path: str) -> None:
-    """Everything about the [can] section that can be known without a bus."""
+
+def add_arguments(p, log: bool = False) -> None:
+    """The processes' CAN options (``log``: the autopilot's frame log)."""
+    p.add_argument("--link", choices=["mavlink", "can"], help="command link (hil.command_link)")
+    p.add_argument("--can-interface", metavar="NAME", help="python-can interface (can.interface), e.g. socketcan")
+    p.add_argument("--can-channel", metavar="NAME", help="CAN channel (can.channel), e.g. can0")
+    if log:
+        p.add_argument("--can-log", metavar="PATH.asc", help="log every CAN frame here (.asc, .blf, .log, .csv)")
+
+
+def check_can(sc, config_path: str) -> CommandCodec | None:
+    """Everything about the [can] section that can be known without a bus;
+    the DBC profile's codec (None for DroneCAN)."""
+    from drivers.can_local import check_interface
+
     if sc.actuators != "propeller_rudder":
         raise ConfigError(
             f"{config_path}: actuators: {sc.actuators!r}: commands over CAN drive a propeller and a rudder "
@@ -20,11 +35,12 @@ def check_can(sc, config_path: str) -> None:
         check_interface(sc.can.interface)
     except ValueError as exc:
         raise ConfigError(f"{config_path}: {exc}") from None
-    if sc.can.profile == "dbc":
-        make_codec(sc, config_path)
+    return make_codec(sc, config_path) if sc.can.profile == "dbc" else None
 
 
 def make_codec(sc, config_path: str) -> CommandCodec:
+    from drivers.can_codec import DEFAULT_DBC, CommandCodec
+
     cfg = sc.can
     try:
         return CommandCodec(cfg.dbc or DEFAULT_DBC, cfg.messages.model_dump(), cfg.signals.model_dump())
