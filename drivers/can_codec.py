@@ -59,6 +59,8 @@ from typing import Any, Mapping, Sequence, Union
 import cantools
 from cantools.database.errors import Error as CantoolsError
 
+from drivers.checks import finite
+
 DEFAULT_DBC = Path(__file__).resolve().parent.parent / "configs" / "can" / "shiphil.dbc"
 
 FRAME_LENGTH = 8
@@ -135,7 +137,10 @@ class RejectReason(enum.Enum):
 
 @dataclass(frozen=True)
 class Reject:
-    reason: RejectReason
+    """A frame not decoded (shared by the DBC and DroneCAN codecs, each with
+    its own reason enum)."""
+
+    reason: enum.Enum
     detail: str
     arbitration_id: int | None = None
 
@@ -223,16 +228,6 @@ def load_database(path: str | Path = DEFAULT_DBC,
     return db
 
 
-def _finite(name: str, value: float) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {value!r}") from None
-    if not math.isfinite(v):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    return v
-
-
 class CommandCodec:
     """Encoder/decoder for the command, feedback and fault frames of a DBC.
 
@@ -312,8 +307,8 @@ class CommandCodec:
     def encode_command(self, thrust_N: float, rudder_rad: float, mode: int | Mode,
                        stamp_ms: int, counter: int) -> tuple[int, bytes]:
         return self._encode("command", {
-            "thrust_demand": _finite("thrust_N", thrust_N),
-            "rudder_demand": _finite("rudder_rad", rudder_rad),
+            "thrust_demand": finite("thrust_N", thrust_N),
+            "rudder_demand": finite("rudder_rad", rudder_rad),
             "mode": int(Mode(mode)),
             "stamp": int(stamp_ms) & 0xFFFF,
             "alive_counter": int(counter) % 16,
@@ -321,7 +316,7 @@ class CommandCodec:
 
     def encode_rudder_status(self, rudder_rad: float, fault: int, counter: int) -> tuple[int, bytes]:
         return self._encode("rudder_status", {
-            "rudder_angle": _finite("rudder_rad", rudder_rad),
+            "rudder_angle": finite("rudder_rad", rudder_rad),
             "fault": int(fault),
             "alive_counter": int(counter) % 16,
         })
@@ -329,8 +324,8 @@ class CommandCodec:
     def encode_propulsion_status(self, thrust_N: float, shaft_rpm: float, fault: int,
                                  counter: int) -> tuple[int, bytes]:
         return self._encode("propulsion_status", {
-            "thrust": _finite("thrust_N", thrust_N),
-            "shaft_speed": _finite("shaft_rpm", shaft_rpm),
+            "thrust": finite("thrust_N", thrust_N),
+            "shaft_speed": finite("shaft_rpm", shaft_rpm),
             "fault": int(fault),
             "alive_counter": int(counter) % 16,
         })

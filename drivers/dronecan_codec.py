@@ -122,6 +122,9 @@ import can
 import dronecan
 from dronecan import transport as _tp
 
+from drivers.can_codec import Reject  # the same Reject as the DBC codec's
+from drivers.checks import finite
+
 # ----------------------------------------------------------------- wire facts
 _U = dronecan.uavcan
 DT_RAW_COMMAND = _U.equipment.esc.RawCommand
@@ -238,16 +241,6 @@ class RejectReason(enum.Enum):
 
 
 @dataclass(frozen=True)
-class Reject:
-    reason: RejectReason
-    detail: str
-    arbitration_id: int | None = None
-
-    def __bool__(self) -> bool:  # so `if result:` means "decoded"
-        return False
-
-
-@dataclass(frozen=True)
 class RawCommand:
     source_node_id: int
     thrust: float               # our esc_index entry / 8191, clipped to [-1, 1]
@@ -301,18 +294,6 @@ Decoded = Union[RawCommand, RudderCommand, ActuatorStatus, EscStatus, NodeStatus
 
 
 # -------------------------------------------------------------------- helpers
-def _finite(name: str, value: float, limit: float | None = None) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {value!r}") from None
-    if not math.isfinite(v):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    if limit is not None and abs(v) > limit:
-        raise ValueError(f"{name} = {v!r} outside [-{limit}, {limit}]")
-    return v
-
-
 def _int(name: str, value: Any, lo: int, hi: int) -> int:
     if isinstance(value, bool):
         raise ValueError(f"{name} must be an integer, got {value!r}")
@@ -345,7 +326,7 @@ class DroneCanCodec:
         self.node_id = _int("node_id", node_id, 1, 127)
         self.esc_index = _int("esc_index", esc_index, 0, RAW_COMMAND_MAX_ENTRIES - 1)
         self.rudder_actuator_id = _int("rudder_actuator_id", rudder_actuator_id, 0, 255)
-        self.transfer_timeout_s = _finite("transfer_timeout_s", transfer_timeout_s)
+        self.transfer_timeout_s = finite("transfer_timeout_s", transfer_timeout_s)
         if self.transfer_timeout_s <= 0:
             raise ValueError("transfer_timeout_s must be > 0")
         self.max_partial_transfers = _int("max_partial_transfers", max_partial_transfers, 1, 4096)
@@ -377,7 +358,7 @@ class DroneCanCodec:
 
     def encode_raw_command(self, thrust: float) -> list[can.Message]:
         """ESC RawCommand with ``esc_index + 1`` entries; ours = round(thrust * 8191)."""
-        t = max(-1.0, min(1.0, _finite("thrust", thrust)))
+        t = max(-1.0, min(1.0, finite("thrust", thrust)))
         value = max(-RAW_COMMAND_MAX, min(RAW_COMMAND_MAX, int(round(t * RAW_COMMAND_MAX))))
         cmd = [0] * (self.esc_index + 1)
         cmd[self.esc_index] = value
@@ -385,7 +366,7 @@ class DroneCanCodec:
 
     def encode_rudder_command(self, rudder_rad: float) -> list[can.Message]:
         """Actuator ArrayCommand: one POSITION command for ``rudder_actuator_id``."""
-        r = _finite("rudder_rad", rudder_rad, RUDDER_LIMIT_RAD)
+        r = finite("rudder_rad", rudder_rad, RUDDER_LIMIT_RAD)
         cmd = DT_ACTUATOR_COMMAND(actuator_id=self.rudder_actuator_id,
                                   command_type=COMMAND_TYPE_POSITION, command_value=r)
         return self._frames(DT_ARRAY_COMMAND(commands=[cmd]), PRIORITY_COMMAND)
@@ -393,9 +374,9 @@ class DroneCanCodec:
     def encode_actuator_status(self, actuator_id: int, position_rad: float, force: float = 0.0,
                                speed: float = 0.0, power_rating_pct: int = 0) -> list[can.Message]:
         aid = _int("actuator_id", actuator_id, 0, 255)
-        pos = _finite("position_rad", position_rad, RUDDER_LIMIT_RAD)
-        f = _finite("force", force, FLOAT16_MAX)
-        s = _finite("speed", speed, FLOAT16_MAX)
+        pos = finite("position_rad", position_rad, RUDDER_LIMIT_RAD)
+        f = finite("force", force, FLOAT16_MAX)
+        s = finite("speed", speed, FLOAT16_MAX)
         pct = _int("power_rating_pct", power_rating_pct, 0, POWER_RATING_PCT_UNKNOWN)
         if 100 < pct < POWER_RATING_PCT_UNKNOWN:
             raise ValueError(f"power_rating_pct = {pct}: 0..100 or {POWER_RATING_PCT_UNKNOWN} (unknown)")
@@ -406,13 +387,13 @@ class DroneCanCodec:
                           temperature_K: float = 0.0, power_rating_pct: int = 0,
                           error_count: int = 0) -> list[can.Message]:
         idx = _int("esc_index", esc_index, 0, 31)
-        r = _finite("rpm", rpm)
+        r = finite("rpm", rpm)
         r_int = int(round(r))
         if not RPM_MIN <= r_int <= RPM_MAX:
             raise ValueError(f"rpm = {r!r} outside int18 [{RPM_MIN}, {RPM_MAX}]")
-        v = _finite("voltage", voltage, FLOAT16_MAX)
-        c = _finite("current", current, FLOAT16_MAX)
-        temp = _finite("temperature_K", temperature_K, FLOAT16_MAX)
+        v = finite("voltage", voltage, FLOAT16_MAX)
+        c = finite("current", current, FLOAT16_MAX)
+        temp = finite("temperature_K", temperature_K, FLOAT16_MAX)
         if temp < 0:
             raise ValueError(f"temperature_K = {temp!r} is below 0 K")
         pct = _int("power_rating_pct", power_rating_pct, 0, 127)

@@ -40,6 +40,7 @@ import operator
 from dataclasses import dataclass
 from typing import Any, Iterable, Sequence
 
+from drivers.checks import finite
 from drivers.mav import FramePacker, MAVLink, mavlink2, reset_parser
 
 __all__ = [
@@ -179,13 +180,6 @@ def hdg_cdeg(psi_rad: float) -> int:
     return int(round(math.degrees(psi_rad) * 100.0)) % 36000
 
 
-def _finite(name: str, value: float) -> float:
-    v = float(value)
-    if not math.isfinite(v):
-        raise ValueError(f"{name} is not finite: {value!r}")
-    return v
-
-
 def _uint(name: str, value: int, bits: int) -> int:
     try:
         v = operator.index(value)
@@ -197,7 +191,7 @@ def _uint(name: str, value: int, bits: int) -> int:
 
 
 def _bounded(name: str, value: float, limit: float) -> float:
-    v = _finite(name, value)
+    v = finite(name, value)
     if abs(v) > limit:
         raise ValueError(f"{name} out of range (|.| <= {limit}): {v}")
     return v
@@ -246,12 +240,12 @@ def encode_state(mav: MAVLink, st: VesselState, boot_time_usec: int = 0) -> list
     alt = _bounded("alt_m", st.alt_m, _INT32_LIM / 1000.0)
     x = _bounded("x_m", st.x_m, MAX_LOCAL_M)
     y = _bounded("y_m", st.y_m, MAX_LOCAL_M)
-    psi = _finite("psi_rad", st.psi_rad)
-    u = _finite("u_m_s", st.u_m_s)
-    v = _finite("v_m_s", st.v_m_s)
-    r = _finite("r_rad_s", st.r_rad_s)
-    ax = _finite("ax_m_s2", st.ax_m_s2)
-    ay = _finite("ay_m_s2", st.ay_m_s2)
+    psi = finite("psi_rad", st.psi_rad)
+    u = finite("u_m_s", st.u_m_s)
+    v = finite("v_m_s", st.v_m_s)
+    r = finite("r_rad_s", st.r_rad_s)
+    ax = finite("ax_m_s2", st.ax_m_s2)
+    ay = finite("ay_m_s2", st.ay_m_s2)
     vn, ve = _body_to_ned(u, v, psi)
     vn_cm, ve_cm = round(vn * 100.0), round(ve * 100.0)
     if abs(vn_cm) > _INT16_LIM or abs(ve_cm) > _INT16_LIM:
@@ -293,13 +287,13 @@ def encode_gps(mav: MAVLink, st: VesselState) -> bytes:
     lat = _bounded("lat_deg", st.lat_deg, 90.0)
     lon = _bounded("lon_deg", st.lon_deg, 180.0)
     alt = _bounded("alt_m", st.alt_m, _INT32_LIM / 1000.0)
-    psi = _finite("psi_rad", st.psi_rad)
-    vn, ve = _body_to_ned(_finite("u_m_s", st.u_m_s), _finite("v_m_s", st.v_m_s), psi)
+    psi = finite("psi_rad", st.psi_rad)
+    vn, ve = _body_to_ned(finite("u_m_s", st.u_m_s), finite("v_m_s", st.v_m_s), psi)
     vel_cm = round(math.hypot(vn, ve) * 100.0)
     if vel_cm >= _UINT16_MAX:
         raise ValueError(f"ground speed not representable in uint16 cm/s: {vel_cm}")
     cog = hdg_cdeg(math.atan2(ve, vn)) if vel_cm > 0 else _UINT16_MAX
-    h_acc = _finite("h_acc_m", st.h_acc_m)
+    h_acc = finite("h_acc_m", st.h_acc_m)
     if h_acc < 0.0:
         raise ValueError(f"h_acc_m is negative: {h_acc}")
     h_acc_mm = _uint("h_acc mm", round(h_acc * 1000.0), 32)
@@ -519,7 +513,7 @@ class StateAssembler:
 
 # ---------------------------------------------------------------- autopilot -> vessel: commands
 def _command_value(name: str, value: float) -> float:
-    v = _finite(name, value)
+    v = finite(name, value)
     if abs(v) > 1.0:
         raise ValueError(f"{name} outside [-1, 1]: {v} (normalise() it first)")
     return v
@@ -649,12 +643,17 @@ def parse_stream(mav: MAVLink, data: bytes) -> tuple[list[Any], int]:
         chunk = b""
         if m is None:
             break
-        mtype = m.get_type()
-        if mtype == "BAD_DATA" or mtype.startswith("UNKNOWN"):
-            n_bad += 1
-        else:
+        if _usable(m):
             msgs.append(m)
+        else:
+            n_bad += 1
     return msgs, n_bad
+
+
+def _usable(m) -> bool:
+    """Not BAD_DATA, and not UNKNOWN_<id> (those come back before the CRC check)."""
+    mtype = m.get_type()
+    return mtype != "BAD_DATA" and not mtype.startswith("UNKNOWN")
 
 
 def decode_frames(mav: MAVLink, frames: Iterable[bytes]) -> tuple[list[Any], int]:
@@ -677,9 +676,8 @@ def decode_frames(mav: MAVLink, frames: Iterable[bytes]) -> tuple[list[Any], int
         except Exception:  # MAVError: bad CRC, length, signature, payload
             n_bad += 1
             continue
-        mtype = m.get_type()
-        if mtype == "BAD_DATA" or mtype.startswith("UNKNOWN"):
-            n_bad += 1
-        else:
+        if _usable(m):
             msgs.append(m)
+        else:
+            n_bad += 1
     return msgs, n_bad

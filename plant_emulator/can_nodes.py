@@ -187,6 +187,14 @@ def flags(st: NodeState) -> int:
     return FLAG_TIMEOUT if st.reason == FaultCode.COMMAND_TIMEOUT else FLAG_REJECTED
 
 
+def _range(lo: float | None, hi: float | None) -> tuple[float, float]:
+    return (-math.inf if lo is None else lo, math.inf if hi is None else hi)
+
+
+def _clip(x: float, lo: float, hi: float) -> float:
+    return lo if x < lo else hi if x > hi else x
+
+
 def shaft_rpm(thrust_N: float, diameter_m: float, kt: float, rho: float = 1025.0) -> float:
     """Shaft speed of a propeller giving ``thrust_N``: T = K_T rho n^2 D^4 (sign kept)."""
     n = math.sqrt(abs(thrust_N) / (kt * rho * diameter_m**4))
@@ -213,6 +221,12 @@ class DbcNodes:
         self.diameter_m = vessel.propeller_rudder.propeller_diameter_m
         self.kt = vessel.propeller_rudder.propeller_kt
         self.rudder_limit = vessel.propeller_rudder.rudder_max_rad + RUDDER_MARGIN_RAD
+        # the status frames' value ranges, looked up once (status() runs every step)
+        self._status_limits = {
+            sig: _range(*codec.limits(msg, sig))
+            for msg, sig in (("rudder_status", "rudder_angle"), ("propulsion_status", "thrust"),
+                             ("propulsion_status", "shaft_speed"))
+        }
         self.outbox: list[tuple[int, bytes]] = []
         self.counter = {"rudder": 0, "propulsion": 0, "fault": 0}
         self.rx_frames = 0
@@ -308,13 +322,10 @@ class DbcNodes:
         c = self.counter
         c["rudder"] = (c["rudder"] + 1) % 16
         c["propulsion"] = (c["propulsion"] + 1) % 16
-        lo, hi = self.codec.limits("rudder_status", "rudder_angle")
-        rud = min(max(rudder_rad, lo if lo is not None else -math.inf), hi if hi is not None else math.inf)
-        tlo, thi = self.codec.limits("propulsion_status", "thrust")
-        thr = min(max(thrust_N, tlo if tlo is not None else -math.inf), thi if thi is not None else math.inf)
-        nlo, nhi = self.codec.limits("propulsion_status", "shaft_speed")
-        rpm = shaft_rpm(thr, self.diameter_m, self.kt)
-        rpm = min(max(rpm, nlo if nlo is not None else -math.inf), nhi if nhi is not None else math.inf)
+        lim = self._status_limits
+        rud = _clip(rudder_rad, *lim["rudder_angle"])
+        thr = _clip(thrust_N, *lim["thrust"])
+        rpm = _clip(shaft_rpm(thr, self.diameter_m, self.kt), *lim["shaft_speed"])
         return [
             self.codec.encode_rudder_status(rud, flags(self.state["rudder"]), c["rudder"]),
             self.codec.encode_propulsion_status(thr, rpm, flags(self.state["propulsion"]), c["propulsion"]),
