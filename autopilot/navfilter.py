@@ -1,0 +1,1106 @@
+"""A model-based navigation filter: an extended Kalman filter on the 3-DOF model (pure).
+
+The filter predicts with the paper's nominal model (eq. 2) driven by the
+surge force and yaw moment the caller applied, fuses whatever measurements a
+sample carries (GNSS position, heading, INS body velocity, yaw rate, body
+accelerations, GNSS earth-frame velocity), estimates lumped body-frame
+disturbance forces as random walks, gates every measurement group on its
+normalised innovation squared and raises alarms on jumps, frozen sensors and
+re-acquisitions. Derivation, noise model and measured numbers:
+``docs/navfilter.md``.
+
+State (9), in the filter's internal units::
+
+    xs = (x, y, psi, u, v, r, a_u, a_v, a_r)
+    x, y    GNSS-frame position, m (earth NED: x north, y east)
+    psi     heading, rad, wrapped to [-pi, pi)
+    u, v    body velocity over ground, m/s;   r  yaw rate, rad/s
+    a_u = d_u / m11 (m/s^2),  a_v = d_v / m22 (m/s^2),  a_r = d_r / m33 (rad/s^2)
+
+The disturbance forces d_u (N), d_v (N), d_r (N m) are carried as the
+accelerations they cause: the covariance then spans about 10 decades instead
+of 20. Everything that leaves the filter is in SI with the forces in N, N m.
+
+Model (continuous time, inputs tau_u in N and tau_r in N m)::
+
+    x'   = u cos psi - v sin psi
+    y'   = u sin psi + v cos psi
+    psi' = r
+    u'   = ( m22 v r - d11 u + tau_u) / m11 + a_u
+    v'   = (-m11 u r - d22 v        ) / m22 + a_v
+    r'   = ((m11 - m22) u v - d33 r + tau_r) / m33 + a_r
+    a_u' = w_du / m11,  a_v' = w_dv / m22,  a_r' = w_dr / m33      (random walks)
+
+with white acceleration noise of densities ``q_u, q_v, q_r`` added to u', v',
+r' and a small position wander ``q_pos`` on x', y'.
+
+The API is pure (values in, values out; no I/O, no clocks, no globals)::
+
+    ekf = NavEkf.from_vessel(vessel, NavNoise.from_profile(profile), dt_s=0.02)
+    st = ekf.initial(NavMeasurement(x, y, psi, u, v, r))
+    st, out = ekf.step(st, NavMeasurement(...), tau_u_N, tau_r_Nm)
+
+``step`` returns a new :class:`NavState` and never mutates the one passed in
+(its covariance array is read-only). The autopilot must not import
+``plant_emulator``: the noise comes from any object with the sensor-profile
+attribute names, or from plain numbers.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from statistics import NormalDist
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from autopilot.controller import Measured
+from shiphil.angles import ssa
+
+# ---------------------------------------------------------------------------- groups
+#: Measurement groups, in the order they are processed and reported.
+GROUPS = ("position", "heading", "velocity", "yaw_rate", "accel", "gnss_velocity")
+_POS, _HDG, _VEL, _YAW, _ACC, _GVEL = range(6)
+_FIELDS = (("x", "y"), ("psi",), ("u", "v"), ("r",), ("ax", "ay"), ("vn", "ve"))
+_DIM = (2, 1, 2, 1, 2, 2)
+_UNIT = ("m", "deg", "m/s", "deg/s", "m/s^2", "m/s")
+_SHOW = (1.0, 180.0 / math.pi, 1.0, 180.0 / math.pi, 1.0, 1.0)  # to the unit shown in alarms
+# Direct-state groups and the state indices they measure (accel and GNSS velocity are
+# nonlinear in the state: their Jacobian rows are built each step).
+_DIRECT = {_POS: (0, 1), _HDG: (2,), _VEL: (3, 4), _YAW: (5,)}
+
+#: Floors applied to zero (or tiny) sensor sigmas, e.g. the "none" profile, so that
+#: R stays positive definite: 1 mm, 0.1 mrad (0.006 deg), 1 mm/s, 1e-5 rad/s, 1 mm/s^2.
+SIGMA_FLOORS = {
+    "pos_sigma_m": 1e-3,
+    "heading_sigma_rad": 1e-4,
+    "vel_sigma_m_s": 1e-3,
+    "yaw_rate_sigma_rad_s": 1e-5,
+    "accel_sigma_m_s2": 1e-3,
+}
+
+
+def _finite_ge(name: str, val: Any, lo: float = 0.0, strict: bool = False) -> float:
+    """``val`` as a float, or ValueError naming ``filter.<name>``."""
+    try:
+        f = float(val)
+    except (TypeError, ValueError):
+        raise ValueError(f"filter.{name}: {val!r}: must be a number") from None
+    ok = math.isfinite(f) and (f > lo if strict else f >= lo)
+    if not ok:
+        raise ValueError(f"filter.{name}: {val!r}: must be {'>' if strict else '>='} {lo:g}")
+    return f
+
+
+# ---------------------------------------------------------------------------- noise
+@dataclass(frozen=True, slots=True)
+class NavNoise:
+    """One-sigma noise of the navigation sensors, SI units (all >= 0).
+
+    The field names are those of ``plant_emulator.sensors.SensorProfile``, so
+    :meth:`from_profile` takes a profile (or any object with these attributes)
+    without importing the emulator.
+
+    Attributes
+    ----------
+    pos_sigma_m : float
+        White position noise per axis (north, east), m.
+    pos_bias_m : float
+        Standard deviation of the constant per-axis position bias, m. It is
+        unobservable without another position reference: it is not removed,
+        only reported in the position standard deviation.
+    vel_sigma_m_s : float
+        White noise on the body velocities u and v (and on GNSS vn, ve unless
+        ``NavTuning.gnss_vel_sigma_m_s`` says otherwise), m/s.
+    heading_sigma_rad : float
+        White heading noise, rad.
+    yaw_rate_sigma_rad_s : float
+        White yaw-rate noise, rad/s.
+    accel_sigma_m_s2 : float
+        White noise on the body accelerations ax, ay, m/s^2.
+    """
+
+    pos_sigma_m: float
+    pos_bias_m: float
+    vel_sigma_m_s: float
+    heading_sigma_rad: float
+    yaw_rate_sigma_rad_s: float
+    accel_sigma_m_s2: float
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            object.__setattr__(self, f.name, _finite_ge(f.name, getattr(self, f.name)))
+
+    @classmethod
+    def from_profile(cls, profile: Any) -> "NavNoise":
+        """Read the six sigma attributes of ``profile`` (duck-typed).
+
+        Parameters
+        ----------
+        profile : object
+            Anything with ``pos_sigma_m, pos_bias_m, vel_sigma_m_s,
+            heading_sigma_rad, yaw_rate_sigma_rad_s, accel_sigma_m_s2``
+            attributes, e.g. a ``SensorProfile``.
+        """
+        vals = {}
+        for f in fields(cls):
+            if not hasattr(profile, f.name):
+                raise ValueError(f"filter.{f.name}: missing from {type(profile).__name__}")
+            vals[f.name] = getattr(profile, f.name)
+        return cls(**vals)
+
+
+# ---------------------------------------------------------------------------- tuning
+@dataclass(frozen=True, slots=True)
+class NavTuning:
+    """Process noise, initial uncertainty and outlier logic (defaults for the Do monohull).
+
+    Densities are two-sided spectral densities of continuous white noise:
+    over a step ``dt`` a density ``q`` adds the variance ``q dt``.
+
+    Attributes
+    ----------
+    q_pos_m2_s : float
+        Position wander (slowly varying GNSS error, unmodelled kinematics), m^2/s. >= 0.
+    q_u_m2_s3, q_v_m2_s3 : float
+        White acceleration noise on u' and v' (model mismatch, waves), m^2/s^3. > 0.
+    q_r_rad2_s3 : float
+        White angular acceleration noise on r', rad^2/s^3. > 0.
+    q_du_N2_s, q_dv_N2_s : float
+        Random-walk densities of the surge and sway disturbance forces, N^2/s. >= 0.
+    q_dr_N2m2_s : float
+        Random-walk density of the yaw disturbance moment, N^2 m^2/s. >= 0.
+    d_u0_sigma_N, d_v0_sigma_N, d_r0_sigma_Nm : float
+        Initial standard deviations of d_u (N), d_v (N), d_r (N m); their
+        initial value is 0. >= 0.
+    vel0_sigma_m_s, yaw_rate0_sigma_rad_s : float
+        Initial standard deviation of u, v (m/s) and r (rad/s) when the first
+        sample does not carry them (they then start at 0). > 0.
+    gnss_vel_sigma_m_s : float or None
+        Noise of GNSS vn, ve (m/s); None: the noise's ``vel_sigma_m_s``.
+    gate_probability : float
+        Probability mass of the chi-square gate on each group's NIS, in (0, 1).
+        0.9999 gives 15.1 (1 dof) and 18.4 (2 dof).
+    reacquire_s : float
+        A group rejected for this long without an accepted sample in between
+        resets its part of the state to the measurement (a GNSS reset). > 0.
+    reacquire_sigma_factor : float
+        The reset state's standard deviation in units of the sensor sigma. >= 1.
+    frozen_s : float
+        A group is frozen when its value stayed bit-identical for this long. > 0.
+    frozen_sigmas : float
+        ... while the filter's own prediction of it moved by more than this many
+        sensor sigmas. > 0.
+    alarm_interval_s : float
+        At most one rejection alarm per group per this much filter time. > 0.
+    alarm_consecutive : int
+        A rejection raises an alarm when the group was rejected this many
+        samples in a row (>= 1), ...
+    alarm_probability : float
+        ... or at once when its NIS exceeds the chi-square quantile of this
+        probability (default 1 - 1e-9: 37 for 1 dof, 41 for 2 dof), in
+        [gate_probability, 1). A single sample beyond the gate is then not
+        an alarm: at 50 Hz and five groups a 99.99 % gate rejects a genuine
+        sample about every 40 s.
+    current_tc_s : float
+        Time constant of the first-order low-pass on the reported equivalent
+        current (earth frame), s. > 0.
+    drift_window_s : float
+        Time constant of the exponentially weighted mean of the whitened
+        position innovations (the drift monitor: a slow GNSS drag-off, or an
+        INS velocity bias, biases them), s. > 0. The alarm fires when the mean
+        is beyond the ``alarm_probability`` chi-square quantile (2 dof) of its
+        own distribution under white innovations.
+    """
+
+    q_pos_m2_s: float = 1e-4
+    q_u_m2_s3: float = 1e-3
+    q_v_m2_s3: float = 1e-3
+    q_r_rad2_s3: float = 1e-7
+    q_du_N2_s: float = 1e8
+    q_dv_N2_s: float = 1e8
+    q_dr_N2m2_s: float = 1e11
+    d_u0_sigma_N: float = 1e5
+    d_v0_sigma_N: float = 1.5e5
+    d_r0_sigma_Nm: float = 1e6
+    vel0_sigma_m_s: float = 5.0
+    yaw_rate0_sigma_rad_s: float = 0.1
+    gnss_vel_sigma_m_s: float | None = None
+    gate_probability: float = 0.9999
+    reacquire_s: float = 2.0
+    reacquire_sigma_factor: float = 2.0
+    frozen_s: float = 0.5
+    frozen_sigmas: float = 3.0
+    alarm_interval_s: float = 1.0
+    alarm_consecutive: int = 2
+    alarm_probability: float = 1.0 - 1e-9
+    current_tc_s: float = 5.0
+    drift_window_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        strict = {"q_u_m2_s3", "q_v_m2_s3", "q_r_rad2_s3", "vel0_sigma_m_s", "yaw_rate0_sigma_rad_s",
+                  "gnss_vel_sigma_m_s", "reacquire_s", "frozen_s", "frozen_sigmas", "alarm_interval_s", "current_tc_s",
+                  "drift_window_s"}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name == "gnss_vel_sigma_m_s" and v is None:
+                continue
+            if f.name in ("gate_probability", "alarm_probability"):
+                lo = 0.0 if f.name == "gate_probability" else self.gate_probability
+                p = _finite_ge(f.name, v, lo, strict=f.name == "gate_probability")
+                if not p < 1.0:
+                    raise ValueError(f"filter.{f.name}: {v!r}: must be < 1")
+                object.__setattr__(self, f.name, p)
+                continue
+            if f.name == "alarm_consecutive":
+                if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                    raise ValueError(f"filter.alarm_consecutive: {v!r}: must be an integer >= 1")
+                continue
+            if f.name == "reacquire_sigma_factor":
+                object.__setattr__(self, f.name, _finite_ge(f.name, v, 1.0))
+                continue
+            object.__setattr__(self, f.name, _finite_ge(f.name, v, 0.0, strict=f.name in strict))
+
+
+def chi2_gate(probability: float, dof: int) -> float:
+    """The chi-square quantile for 1 or 2 degrees of freedom (closed forms).
+
+    ``dof = 1``: ``Phi^-1((1 + p) / 2)^2``; ``dof = 2``: ``-2 ln(1 - p)``.
+    """
+    if dof == 1:
+        return NormalDist().inv_cdf(0.5 * (1.0 + probability)) ** 2
+    if dof == 2:
+        return -2.0 * math.log1p(-probability)
+    raise ValueError(f"chi2_gate: dof {dof} not supported (1 or 2)")
+
+
+# ---------------------------------------------------------------------------- values
+class NavMeasurement(NamedTuple):
+    """One sample; any field may be None (not measured this step).
+
+    A group (position x, y; heading psi; velocity u, v; yaw rate r; accel
+    ax, ay; GNSS velocity vn, ve) is used when all its fields are given; one
+    field of a pair without the other is a ValueError. Non-finite values are
+    ignored with an alarm.
+
+    Attributes
+    ----------
+    x, y : float or None
+        GNSS position, local NED north and east, m.
+    psi : float or None
+        Heading, rad (any wrap).
+    u, v : float or None
+        INS body velocity over ground, m/s.
+    r : float or None
+        Yaw rate, rad/s.
+    ax, ay : float or None
+        Body accelerations ``u' - r v`` and ``v' + r u`` (specific force minus
+        gravity, as an IMU gives it in the horizontal plane), m/s^2.
+    vn, ve : float or None
+        GNSS velocity over ground, north and east, m/s.
+    """
+
+    x: float | None = None
+    y: float | None = None
+    psi: float | None = None
+    u: float | None = None
+    v: float | None = None
+    r: float | None = None
+    ax: float | None = None
+    ay: float | None = None
+    vn: float | None = None
+    ve: float | None = None
+
+
+class GroupMonitor(NamedTuple):
+    """Outlier bookkeeping of one measurement group (part of :class:`NavState`).
+
+    Replaced only when something happens to the group (a repeated value, a
+    rejection, a freeze), so a normal step allocates none.
+
+    Attributes
+    ----------
+    repeats : int
+        Consecutive samples equal to the previous one.
+    motion : tuple of float
+        The filter's own predicted change of the group over those samples, SI.
+    frozen : bool
+        Frozen: not fused until the value changes.
+    streak_s : float
+        Filter time of the first rejection of the current run (nan: none), s.
+    streak_n : int
+        Rejections in the current run.
+    alarm_s : float
+        Filter time of the last rejection alarm, s.
+    rejections, reacquisitions, freezes : int
+        Counters since initial().
+    """
+
+    repeats: int = 0
+    motion: tuple = (0.0, 0.0)
+    frozen: bool = False
+    streak_s: float = math.nan
+    streak_n: int = 0
+    alarm_s: float = -math.inf
+    rejections: int = 0
+    reacquisitions: int = 0
+    freezes: int = 0
+
+
+_FRESH = GroupMonitor()
+
+
+class NavState(NamedTuple):
+    """The filter's state value. Never mutated by :meth:`NavEkf.step`.
+
+    Attributes
+    ----------
+    xs : tuple of 9 float
+        Mean in internal units (module docstring).
+    P : numpy.ndarray, shape (9, 9), read-only
+        Covariance in internal units; :meth:`NavEkf.covariance_si` gives it in SI.
+    k : int
+        Steps since initial(); the filter time is ``k dt``.
+    lasts : tuple
+        Per group, its last finite value (tuple of float) or None.
+    monitors : tuple of GroupMonitor
+        One per group of :data:`GROUPS`.
+    current_lp : tuple of 2 float
+        Low-passed equivalent current, north and east, m/s.
+    drift : tuple of 3 float
+        The drift monitor: the weighted mean of the whitened position
+        innovations (2, dimensionless) and the time of its last alarm (s).
+    """
+
+    xs: tuple
+    P: np.ndarray
+    k: int
+    lasts: tuple
+    monitors: tuple
+    current_lp: tuple
+    drift: tuple
+
+    def counters(self) -> dict[str, dict[str, int]]:
+        """Rejections, re-acquisitions and freezes per group since initial()."""
+        return {g: {"rejections": m.rejections, "reacquisitions": m.reacquisitions, "freezes": m.freezes}
+                for g, m in zip(GROUPS, self.monitors)}
+
+
+class Disturbance(NamedTuple):
+    """Lumped body-frame disturbances: surge and sway force (N), yaw moment (N m)."""
+
+    d_u_N: float
+    d_v_N: float
+    d_r_Nm: float
+
+
+class EarthCurrent(NamedTuple):
+    """Equivalent current over ground in the earth frame, m/s."""
+
+    north_m_s: float
+    east_m_s: float
+
+
+class NavStd(NamedTuple):
+    """Standard deviations (sqrt diag P) in SI; x_m, y_m include the GNSS bias."""
+
+    x_m: float
+    y_m: float
+    psi_rad: float
+    u_m_s: float
+    v_m_s: float
+    r_rad_s: float
+    d_u_N: float
+    d_v_N: float
+    d_r_Nm: float
+
+
+class GroupValues(NamedTuple):
+    """One value per measurement group (nan or None where the group was absent)."""
+
+    position: Any
+    heading: Any
+    velocity: Any
+    yaw_rate: Any
+    accel: Any
+    gnss_velocity: Any
+
+
+class NavOutput(NamedTuple):
+    """What one step reports.
+
+    Attributes
+    ----------
+    estimate : Measured
+        x, y (m), psi (rad), u, v (m/s), r (rad/s): the controller's input.
+    disturbance : Disturbance
+        d_u (N), d_v (N), d_r (N m).
+    current : EarthCurrent
+        The equivalent current ``R(psi) (d_u / d11, d_v / d22)`` (m/s, earth
+        frame), low-passed with ``NavTuning.current_tc_s``: the current when it
+        dominates the disturbance.
+    current_instant : EarthCurrent
+        The same without the low-pass (noisier: d11 is small, so 1 kN of d_u
+        is 0.05 m/s).
+    std : NavStd
+        One-sigma uncertainties.
+    nis : GroupValues of float
+        Normalised innovation squared per group (nan: absent or non-finite).
+    innovation : GroupValues of tuple or None
+        Innovation ``z - h(x^-)`` per group, SI, heading wrapped (None: absent).
+    rejected : tuple of str
+        Groups present but not fused: failed the gate (possibly re-acquired).
+    frozen : tuple of str
+        Groups present but not fused: frozen sensor.
+    alarms : tuple of str
+        Human-readable alarms raised this step.
+    t_s : float
+        Filter time after this step, s.
+    """
+
+    estimate: Measured
+    disturbance: Disturbance
+    current: EarthCurrent
+    current_instant: EarthCurrent
+    std: NavStd
+    nis: GroupValues
+    innovation: GroupValues
+    rejected: tuple
+    frozen: tuple
+    alarms: tuple
+    t_s: float
+
+
+_NONFINITE = ("non-finite",)
+_SYM_EVERY = 8  # P is symmetrised every this many steps (tests: asymmetry < 1e-12 relative)
+
+
+def _one(a: Any) -> Any:
+    if a is None:
+        return None
+    a = float(a)
+    return (a,) if a - a == 0.0 else _NONFINITE  # a - a is nan for inf and nan
+
+
+def _pair(a: Any, b: Any, na: str, nb: str) -> Any:
+    if a is None:
+        if b is None:
+            return None
+        raise ValueError(f"meas.{na}: None while meas.{nb} is given")
+    if b is None:
+        raise ValueError(f"meas.{nb}: None while meas.{na} is given")
+    a, b = float(a), float(b)
+    return (a, b) if a - a == 0.0 and b - b == 0.0 else _NONFINITE
+
+
+def _split(meas: NavMeasurement) -> list:
+    """Per group: a tuple of floats, None (absent) or _NONFINITE."""
+    x, y, q, u, v, r, ax, ay, vn, ve = meas
+    return [_pair(x, y, "x", "y"), _one(q), _pair(u, v, "u", "v"), _one(r), _pair(ax, ay, "ax", "ay"),
+            _pair(vn, ve, "vn", "ve")]
+
+
+try:  # the gufunc behind numpy.linalg.solve, without its ~5 us of Python checks
+    from numpy.linalg import _umath_linalg
+
+    def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return _umath_linalg.solve(a, b, signature="dd->d")
+
+    _solve(np.eye(2), np.ones((2, 3)))
+except Exception:  # pragma: no cover - another numpy layout: the public function
+    _solve = np.linalg.solve
+
+
+# ---------------------------------------------------------------------------- filter
+@dataclass(frozen=True)
+class NavEkf:
+    """Extended Kalman filter on the nominal 3-DOF model (see module docstring).
+
+    Parameters
+    ----------
+    m11_kg, m22_kg : float
+        Surge and sway inertia including added mass, kg.
+    m33_kg_m2 : float
+        Yaw inertia including added inertia, kg m^2.
+    d11_kg_s, d22_kg_s : float
+        Linear surge and sway damping, kg/s.
+    d33_kg_m2_s : float
+        Linear yaw damping, kg m^2/s.
+    noise : NavNoise
+        Sensor noise (zero sigmas are floored at :data:`SIGMA_FLOORS`).
+    dt_s : float
+        Filter period, s. The explicit discretisation needs
+        ``dt_s < min(m11/d11, m22/d22, m33/d33)`` (1.21 s for the Do monohull);
+        tested from 10 to 100 Hz.
+    tuning : NavTuning
+        Process noise, initial uncertainty, gates.
+
+    Notes
+    -----
+    The object holds constants only (and a cache of measurement layouts keyed
+    by which groups are present); every step allocates its own arrays, so one
+    filter object can serve several independent states.
+    """
+
+    m11_kg: float
+    m22_kg: float
+    m33_kg_m2: float
+    d11_kg_s: float
+    d22_kg_s: float
+    d33_kg_m2_s: float
+    noise: NavNoise
+    dt_s: float
+    tuning: NavTuning = field(default_factory=NavTuning)
+
+    def __post_init__(self) -> None:
+        for name in ("m11_kg", "m22_kg", "m33_kg_m2", "d11_kg_s", "d22_kg_s", "d33_kg_m2_s", "dt_s"):
+            object.__setattr__(self, name, _finite_ge(name, getattr(self, name), 0.0, strict=True))
+        if not isinstance(self.noise, NavNoise):
+            raise ValueError(f"filter.noise: {type(self.noise).__name__}: must be a NavNoise")
+        if not isinstance(self.tuning, NavTuning):
+            raise ValueError(f"filter.tuning: {type(self.tuning).__name__}: must be a NavTuning")
+        tcs = {"m11_kg/d11_kg_s": self.m11_kg / self.d11_kg_s, "m22_kg/d22_kg_s": self.m22_kg / self.d22_kg_s,
+               "m33_kg_m2/d33_kg_m2_s": self.m33_kg_m2 / self.d33_kg_m2_s}
+        name, tc = min(tcs.items(), key=lambda kv: kv[1])
+        if not self.dt_s < tc:
+            raise ValueError(
+                f"filter.dt_s: {self.dt_s!r}: must be < {tc:.3g} s ({name}) for a stable discretisation"
+            )
+        self._precompute()
+
+    # -- construction ------------------------------------------------------
+    @classmethod
+    def from_vessel(cls, vessel: Any, noise: NavNoise, dt_s: float, **tuning: Any) -> "NavEkf":
+        """Build from a vessel-like object and keyword tuning.
+
+        Parameters
+        ----------
+        vessel : object
+            With ``m11_kg, m22_kg, m33_kg_m2, d11_kg_s, d22_kg_s, d33_kg_m2_s``
+            (the vessel config) or ``m11 ... d33`` (``ShipParams``).
+        noise : NavNoise
+            Sensor noise, e.g. ``NavNoise.from_profile(profile)``.
+        dt_s : float
+            Filter period, s.
+        **tuning
+            Fields of :class:`NavTuning`; an unknown name is a ValueError.
+        """
+        names = ("m11_kg", "m22_kg", "m33_kg_m2", "d11_kg_s", "d22_kg_s", "d33_kg_m2_s")
+        vals = []
+        for n in names:
+            short = n.split("_")[0]
+            if hasattr(vessel, n):
+                vals.append(getattr(vessel, n))
+            elif hasattr(vessel, short):
+                vals.append(getattr(vessel, short))
+            else:
+                raise ValueError(f"filter.{n}: missing from {type(vessel).__name__}")
+        return cls(*vals, noise=noise, dt_s=dt_s, tuning=make_tuning(**tuning))
+
+    def _precompute(self) -> None:
+        s = object.__setattr__
+        m11, m22, m33 = self.m11_kg, self.m22_kg, self.m33_kg_m2
+        d11, d22, d33 = self.d11_kg_s, self.d22_kg_s, self.d33_kg_m2_s
+        tn, nz = self.tuning, self.noise
+        dt = self.dt_s
+        # model coefficients: u' = c0 v r - c1 u + c2 tau_u + a_u; v' = -c3 u r - c4 v + a_v;
+        # r' = c5 u v - c6 r + c7 tau_r + a_r
+        s(self, "_c", (m22 / m11, d11 / m11, 1.0 / m11, m11 / m22, d22 / m22, (m11 - m22) / m33, d33 / m33,
+                       1.0 / m33))
+        # ax = u' - r v = k0 v r - c1 u + c2 tau_u + a_u;  ay = v' + r u = k1 u r - c4 v + a_v
+        s(self, "_ax_c", ((m22 - m11) / m11, (m22 - m11) / m22))
+        # measurement sigmas, floored
+        fl = SIGMA_FLOORS
+        sp = max(nz.pos_sigma_m, fl["pos_sigma_m"])
+        sh = max(nz.heading_sigma_rad, fl["heading_sigma_rad"])
+        sv = max(nz.vel_sigma_m_s, fl["vel_sigma_m_s"])
+        sr = max(nz.yaw_rate_sigma_rad_s, fl["yaw_rate_sigma_rad_s"])
+        sa = max(nz.accel_sigma_m_s2, fl["accel_sigma_m_s2"])
+        sg = max(tn.gnss_vel_sigma_m_s if tn.gnss_vel_sigma_m_s is not None else nz.vel_sigma_m_s,
+                 fl["vel_sigma_m_s"])
+        sig = ((sp, sp), (sh,), (sv, sv), (sr,), (sa, sa), (sg, sg))
+        s(self, "_sigma", sig)
+        s(self, "_R", tuple(tuple(v * v for v in g) for g in sig))
+        s(self, "_bias_var", nz.pos_bias_m ** 2)
+        s(self, "_gate", tuple(chi2_gate(tn.gate_probability, d) for d in _DIM))
+        s(self, "_alarm_gate", tuple(chi2_gate(tn.alarm_probability, d) for d in _DIM))
+        s(self, "_n_frozen", max(2, math.ceil(tn.frozen_s / dt - 1e-9) + 1))
+        s(self, "_cur_k", (m11 / d11, m22 / d22))
+        s(self, "_cur_alpha", -math.expm1(-dt / tn.current_tc_s))
+        beta = -math.expm1(-dt / tn.drift_window_s)
+        s(self, "_drift", (beta, (2.0 - beta) / beta, math.sqrt(self._gate[_POS])))
+        # process noise: continuous diagonal Qc, trapezoidal discretisation
+        # P- = F (P + Qc dt/2) F^T + Qc dt/2
+        qc = np.array([tn.q_pos_m2_s, tn.q_pos_m2_s, 0.0, tn.q_u_m2_s3, tn.q_v_m2_s3, tn.q_r_rad2_s3,
+                       tn.q_du_N2_s / m11 ** 2, tn.q_dv_N2_s / m22 ** 2, tn.q_dr_N2m2_s / m33 ** 2])
+        qh = np.diag(0.5 * dt * qc)
+        qh.flags.writeable = False
+        s(self, "_Qh", qh)
+        # F = I + A dt: the constant part, and the flat indices of the state-dependent entries
+        c = self._c
+        f0 = np.eye(9)
+        f0[2, 5] = dt
+        f0[3, 3] = 1.0 - c[1] * dt
+        f0[3, 6] = dt
+        f0[4, 4] = 1.0 - c[4] * dt
+        f0[4, 7] = dt
+        f0[5, 5] = 1.0 - c[6] * dt
+        f0[5, 8] = dt
+        f0.flags.writeable = False
+        s(self, "_F0", f0)
+        idx = [(0, 2), (0, 3), (0, 4), (1, 2), (1, 3), (1, 4), (3, 4), (3, 5), (4, 3), (4, 5), (5, 3), (5, 4)]
+        s(self, "_F_idx", np.array([9 * i + j for i, j in idx]))
+        s(self, "_Fc", (c[0] * dt, c[3] * dt, c[5] * dt))
+        # initial disturbance variances (internal units)
+        s(self, "_d0_var", ((tn.d_u0_sigma_N / m11) ** 2, (tn.d_v0_sigma_N / m22) ** 2,
+                            (tn.d_r0_sigma_Nm / m33) ** 2))
+        s(self, "_layout", {})  # cache: present groups -> measurement layout
+
+    # -- model --------------------------------------------------------------
+    def _deriv(self, q, u, v, r, au, av, ar, tu, tr):
+        """(x', y', psi', u', v', r') of the nominal model plus the disturbance states."""
+        c0, c1, c2, c3, c4, c5, c6, c7 = self._c
+        c, sn = math.cos(q), math.sin(q)
+        return (u * c - v * sn, u * sn + v * c, r, c0 * v * r - c1 * u + c2 * tu + au,
+                -c3 * u * r - c4 * v + av, c5 * u * v - c6 * r + c7 * tr + ar)
+
+    def _predict_mean(self, xs, tu, tr):
+        """Explicit midpoint (RK2) step of the mean over dt, inputs held."""
+        x, y, q, u, v, r, au, av, ar = xs
+        h = self.dt_s
+        hh = 0.5 * h
+        k1 = self._deriv(q, u, v, r, au, av, ar, tu, tr)
+        k2 = self._deriv(q + hh * k1[2], u + hh * k1[3], v + hh * k1[4], r + hh * k1[5], au, av, ar, tu, tr)
+        return (x + h * k2[0], y + h * k2[1], ssa(q + h * k2[2]), u + h * k2[3], v + h * k2[4],
+                r + h * k2[5], au, av, ar)
+
+    def _h(self, g: int, xs, tu: float) -> tuple:
+        """Predicted measurement of group ``g`` (SI) at the internal state ``xs``."""
+        if g < _ACC:
+            return tuple(xs[i] for i in _DIRECT[g])
+        _, _, q, u, v, r, au, av, _ = xs
+        if g == _ACC:
+            k0, k1 = self._ax_c
+            c = self._c
+            return (k0 * v * r - c[1] * u + c[2] * tu + au, k1 * u * r - c[4] * v + av)
+        c, sn = math.cos(q), math.sin(q)
+        return (u * c - v * sn, u * sn + v * c)
+
+    def _dense_rows(self, g: int, xs) -> tuple:
+        """Jacobian rows of a nonlinear group: per row, ((column, value), ...)."""
+        _, _, q, u, v, r, _, _, _ = xs
+        if g == _ACC:
+            k0, k1 = self._ax_c
+            c1, c4 = self._c[1], self._c[4]
+            return (((3, -c1), (4, k0 * r), (5, k0 * v), (6, 1.0)),
+                    ((3, k1 * r), (4, -c4), (5, k1 * u), (7, 1.0)))
+        c, sn = math.cos(q), math.sin(q)
+        return (((2, -u * sn - v * c), (3, c), (4, -sn)), ((2, u * c - v * sn), (3, sn), (4, c)))
+
+    def _make_layout(self, key: tuple):
+        """For a set of present groups: rows per group, R, and how to form H P."""
+        rows = {}
+        n = 0
+        for g in key:
+            rows[g] = tuple(range(n, n + _DIM[g]))
+            n += _DIM[g]
+        Rdiag = np.diag([v for g in key for v in self._R[g]])
+        Rdiag.flags.writeable = False
+        if key[-1] < _ACC:  # selection only: H P = P[cols], H P H^T = P[cols][:, cols]
+            cols = [i for g in key for i in _DIRECT[g]]
+            sel = slice(0, n) if cols == list(range(n)) else np.array(cols)
+            lay = (rows, Rdiag, sel, None)
+        else:
+            H = np.zeros((n, 9))
+            for g in key:
+                if g < _ACC:
+                    for j, col in enumerate(_DIRECT[g]):
+                        H[rows[g][j], col] = 1.0
+            H.flags.writeable = False
+            lay = (rows, Rdiag, None, H)
+        self._layout[key] = lay
+        return lay
+
+    # -- initial -------------------------------------------------------------
+    def initial(self, meas: NavMeasurement) -> NavState:
+        """The state from a first sample; it needs position and heading.
+
+        Velocities and yaw rate start at the sample's values (variance R) or at
+        0 with ``vel0_sigma_m_s`` / ``yaw_rate0_sigma_rad_s``; the disturbances
+        at 0 with ``d_*0_sigma``. The position state is the GNSS-frame position
+        (truth plus the unobservable bias) with variance R.
+
+        Raises
+        ------
+        ValueError
+            Position or heading absent or non-finite.
+        """
+        vals = _split(meas)
+        for g in (_POS, _HDG):
+            if vals[g] is None or vals[g] is _NONFINITE:
+                raise ValueError(f"initial: meas.{'/'.join(_FIELDS[g])}: {vals[g]!r}: the first "
+                                 "measurement needs a finite position and heading")
+        tn = self.tuning
+        (x, y), (q,) = vals[_POS], vals[_HDG]
+        var = [self._R[_POS][0], self._R[_POS][1], self._R[_HDG][0]]
+        if isinstance(vals[_VEL], tuple) and vals[_VEL] is not _NONFINITE:
+            u, v = vals[_VEL]
+            var += list(self._R[_VEL])
+        elif isinstance(vals[_GVEL], tuple) and vals[_GVEL] is not _NONFINITE:
+            c, sn = math.cos(q), math.sin(q)
+            vn, ve = vals[_GVEL]
+            u, v = c * vn + sn * ve, -sn * vn + c * ve
+            var += list(self._R[_GVEL])
+        else:
+            u = v = 0.0
+            var += [tn.vel0_sigma_m_s ** 2] * 2
+        if isinstance(vals[_YAW], tuple) and vals[_YAW] is not _NONFINITE:
+            (r,) = vals[_YAW]
+            var.append(self._R[_YAW][0])
+        else:
+            r = 0.0
+            var.append(tn.yaw_rate0_sigma_rad_s ** 2)
+        var += list(self._d0_var)
+        P = np.diag(var)
+        P.flags.writeable = False
+        lasts = tuple(z if z is not _NONFINITE else None for z in vals)
+        return NavState((x, y, ssa(q), u, v, r, 0.0, 0.0, 0.0), P, 0, lasts, (_FRESH,) * 6, (0.0, 0.0),
+                        (0.0, 0.0, -math.inf))
+
+    # -- step ----------------------------------------------------------------
+    def step(self, st: NavState, meas: NavMeasurement, tau_u_N: float, tau_r_Nm: float
+             ) -> tuple[NavState, NavOutput]:
+        """Predict over dt with the inputs applied during the last period, then fuse ``meas``.
+
+        Parameters
+        ----------
+        st : NavState
+            The previous state (not modified).
+        meas : NavMeasurement
+            This sample; None fields are not measured.
+        tau_u_N : float
+            Surge force applied over the last period, N.
+        tau_r_Nm : float
+            Yaw moment applied over the last period, N m.
+
+        Returns
+        -------
+        NavState
+            The new state.
+        NavOutput
+            Estimate, disturbances, current, sigmas, NIS, innovations, alarms.
+
+        Raises
+        ------
+        ValueError
+            A non-finite input, or one field of a pair given without the other.
+        """
+        tu = float(tau_u_N)
+        tr = float(tau_r_Nm)
+        if not (tu - tu == 0.0 and tr - tr == 0.0):
+            raise ValueError(f"step: tau_u_N {tau_u_N!r}, tau_r_Nm {tau_r_Nm!r}: must be finite")
+        dt = self.dt_s
+        tn = self.tuning
+        x0 = st.xs
+        # ---- predict: mean by RK2, covariance with F = I + A dt (A at the start of the step)
+        xp = self._predict_mean(x0, tu, tr)
+        _, _, q, u, v, r, _, _, _ = x0
+        c, sn = math.cos(q), math.sin(q)
+        cvr, cur, cuv = self._Fc
+        F = self._F0.copy()
+        F.flat[self._F_idx] = (
+            (-u * sn - v * c) * dt, c * dt, -sn * dt,
+            (u * c - v * sn) * dt, sn * dt, c * dt,
+            cvr * r, cvr * v, -cur * r, -cur * u, cuv * v, cuv * u,
+        )
+        Qh = self._Qh
+        P = F @ (st.P + Qh) @ F.T + Qh
+        k = st.k + 1
+        t = k * dt
+
+        # ---- which groups are present; repeated values (frozen sensor)
+        vals = _split(meas)
+        alarms: list[str] = []
+        mons = st.monitors
+        mons_w = None  # copy on write
+        lasts = list(st.lasts)
+        present: list[int] = []
+        for g in range(6):
+            z = vals[g]
+            if z is None:
+                continue
+            m = mons[g]
+            if z is _NONFINITE:
+                if t - m.alarm_s >= tn.alarm_interval_s - 1e-9:
+                    alarms.append(f"{GROUPS[g]}: non-finite sample ignored")
+                    if mons_w is None:
+                        mons_w = list(mons)
+                    mons_w[g] = m._replace(alarm_s=t)
+                continue
+            if z == lasts[g]:
+                if mons_w is None:
+                    mons_w = list(mons)
+                mons_w[g] = self._repeat(g, m, x0, xp, tu, alarms)
+            else:
+                lasts[g] = z
+                if m.repeats:
+                    if m.frozen:
+                        alarms.append(f"{GROUPS[g]} changed again after being frozen: fused again")
+                    if mons_w is None:
+                        mons_w = list(mons)
+                    mons_w[g] = m._replace(repeats=0, motion=(0.0,) * len(z), frozen=False)
+            present.append(g)
+        if mons_w is not None:
+            mons = mons_w
+
+        nis = [math.nan] * 6
+        innov: list[Any] = [None] * 6
+        rejected: list[str] = []
+        frozen_out: list[str] = []
+        xs = xp
+        drift = st.drift
+        if present:
+            # ---- innovations and their covariance S = H P H^T + R for everything present
+            key = tuple(present)
+            lay = self._layout.get(key)
+            if lay is None:
+                lay = self._make_layout(key)
+            rows, Rdiag, sel, H0 = lay
+            if H0 is None:
+                HP = P[sel]
+                S = HP[:, sel] + Rdiag
+            else:
+                H = H0.copy()
+                for g in present:
+                    if g >= _ACC:
+                        rg = rows[g]
+                        for j, entries in enumerate(self._dense_rows(g, xp)):
+                            for col, val in entries:
+                                H[rg[j], col] = val
+                HP = H @ P
+                S = HP @ H.T + Rdiag
+            Sl = S.tolist()
+            y: list[float] = []
+            for g in present:
+                z = vals[g]
+                if g == _HDG:
+                    e = (ssa(z[0] - xp[2]),)
+                elif g < _ACC:
+                    i0 = _DIRECT[g][0]
+                    e = (z[0] - xp[i0],) if g == _YAW else (z[0] - xp[i0], z[1] - xp[i0 + 1])
+                else:
+                    hz = self._h(g, xp, tu)
+                    e = (z[0] - hz[0], z[1] - hz[1])
+                y += e
+                innov[g] = e
+                rr = rows[g]
+                if len(rr) == 1:
+                    nis[g] = e[0] * e[0] / Sl[rr[0]][rr[0]]
+                else:
+                    i0, i1 = rr
+                    a, b, d_ = Sl[i0][i0], Sl[i0][i1], Sl[i1][i1]
+                    nis[g] = (d_ * e[0] * e[0] - 2.0 * b * e[0] * e[1] + a * e[1] * e[1]) / (a * d_ - b * b)
+            # ---- drift monitor: weighted mean of the whitened position innovation
+            drift = st.drift
+            if innov[_POS] is not None:
+                drift = self._drift_step(drift, innov[_POS], Sl, rows[_POS], t, alarms)
+            # ---- gate
+            use: list[int] = []
+            reacq: list[int] = []
+            for g in present:
+                m = mons[g]
+                if m.frozen:
+                    frozen_out.append(GROUPS[g])
+                elif nis[g] > self._gate[g]:
+                    rejected.append(GROUPS[g])
+                    m = self._reject(g, m, nis[g], innov[g], t, alarms)
+                    if t - m.streak_s >= tn.reacquire_s - 1e-9:
+                        reacq.append(g)
+                    if mons is st.monitors:
+                        mons = list(mons)
+                    mons[g] = m
+                else:
+                    if m.streak_n:
+                        if mons is st.monitors:
+                            mons = list(mons)
+                        mons[g] = m._replace(streak_s=math.nan, streak_n=0)
+                    use.append(g)
+            # ---- update: joint over the accepted groups, K^T = S^-1 H P
+            if use:
+                if len(use) == len(present):
+                    Su, HPu, yu = S, HP, y
+                else:
+                    ix = [i for g in use for i in rows[g]]
+                    Su = S[np.ix_(ix, ix)]
+                    HPu = HP[ix]
+                    yu = [y[i] for i in ix]
+                KT = _solve(Su, HPu)
+                dx = (np.array(yu) @ KT).tolist()
+                P = P - HPu.T @ KT
+                if not k % _SYM_EVERY:  # round-off asymmetry, removed every few steps (1.5 us)
+                    P = P + P.T
+                    P *= 0.5
+                xs = (xs[0] + dx[0], xs[1] + dx[1], ssa(xs[2] + dx[2]), xs[3] + dx[3], xs[4] + dx[4],
+                      xs[5] + dx[5], xs[6] + dx[6], xs[7] + dx[7], xs[8] + dx[8])
+            # ---- re-acquire the groups rejected for too long
+            if reacq:
+                xs, P = self._reacquire(xs, P, reacq, vals, tu)
+                for g in reacq:
+                    m = mons[g]
+                    jump = math.sqrt(sum(a * a for a in innov[g])) * _SHOW[g]
+                    alarms.append(
+                        f"{GROUPS[g]} re-acquired: rejected for {t - m.streak_s + dt:.2f} s "
+                        f"({m.streak_n} samples, jump of {jump:.3g} {_UNIT[g]}): state reset to the measurement"
+                    )
+                    mons[g] = m._replace(streak_s=math.nan, streak_n=0, reacquisitions=m.reacquisitions + 1)
+        if not (math.isfinite(xs[0] + xs[1] + xs[2] + xs[3] + xs[4] + xs[5] + xs[6] + xs[7] + xs[8])):
+            raise FloatingPointError(f"navfilter: the state became non-finite at t = {t:.2f} s")
+        P.flags.writeable = False
+        # ---- equivalent current, low-passed in the earth frame
+        q = xs[2]
+        c, sn = math.cos(q), math.sin(q)
+        cu = xs[6] * self._cur_k[0]
+        cv = xs[7] * self._cur_k[1]
+        cn, ce = cu * c - cv * sn, cu * sn + cv * c
+        a = self._cur_alpha
+        ln, le = st.current_lp
+        lp = (ln + a * (cn - ln), le + a * (ce - le))
+        new = NavState(xs, P, k, tuple(lasts), tuple(mons), lp, drift)
+        return new, self._output(new, cn, ce, nis, innov, rejected, frozen_out, alarms, t)
+
+    def _drift_step(self, drift, e, Sl, rr, t, alarms):
+        """One step of the drift monitor on the position innovation ``e`` (S rows ``rr``).
+
+        The innovation is whitened with the Cholesky factor of its 2x2 S,
+        clipped to the gate radius (a single outlier is the gate's business)
+        and averaged with weight beta = 1 - exp(-dt / drift_window_s). Under
+        white innovations each component of the mean has variance
+        beta / (2 - beta); D = |mean|^2 (2 - beta) / beta is then chi-square
+        with 2 dof.
+        """
+        beta, scale, clip = self._drift
+        i0, i1 = rr
+        l11 = math.sqrt(Sl[i0][i0])
+        l21 = Sl[i1][i0] / l11
+        l22 = math.sqrt(Sl[i1][i1] - l21 * l21)
+        w0 = e[0] / l11
+        w1 = (e[1] - l21 * w0) / l22
+        n = math.hypot(w0, w1)
+        if n > clip:
+            w0, w1 = w0 * clip / n, w1 * clip / n
+        m0, m1, alarm_s = drift
+        m0 += beta * (w0 - m0)
+        m1 += beta * (w1 - m1)
+        D = (m0 * m0 + m1 * m1) * scale
+        if D > self._alarm_gate[_POS] and t - alarm_s >= self.tuning.drift_window_s - 1e-9:
+            # the mean position innovation in metres: L m
+            bn, be = l11 * m0, l21 * m0 + l22 * m1
+            alarms.append(
+                f"position innovations biased: mean ({bn:.3g}, {be:.3g}) m over ~{self.tuning.drift_window_s:g} s "
+                f"(drift statistic {D:.3g} > {self._alarm_gate[_POS]:.3g}): a GNSS drag-off (spoofing) or an "
+                "INS velocity bias"
+            )
+            alarm_s = t
+        return (m0, m1, alarm_s)
+
+    def _repeat(self, g: int, m: GroupMonitor, x0, xp, tu, alarms) -> GroupMonitor:
+        """Bookkeeping of a sample equal to the group's previous one (frozen check)."""
+        d = [a - b for a, b in zip(self._h(g, xp, tu), self._h(g, x0, tu))]
+        if g == _HDG:
+            d[0] = ssa(d[0])
+        mot = tuple(a + b for a, b in zip(m.motion, d))
+        reps = m.repeats + 1
+        frozen, freezes = m.frozen, m.freezes
+        if not frozen and reps + 1 >= self._n_frozen:
+            moved = math.sqrt(sum((a / s_) ** 2 for a, s_ in zip(mot, self._sigma[g])))
+            if moved > self.tuning.frozen_sigmas:
+                frozen = True
+                freezes += 1
+                alarms.append(
+                    f"{GROUPS[g]} frozen for {reps * self.dt_s:.2f} s (same value for {reps + 1} samples while "
+                    f"the prediction moved {moved:.1f} sigma): not fused until it changes"
+                )
+        return m._replace(repeats=reps, motion=mot, frozen=frozen, freezes=freezes)
+
+    def _reject(self, g: int, m: GroupMonitor, nis_g: float, e, t: float, alarms) -> GroupMonitor:
+        """Bookkeeping of a sample that failed the gate; the alarm if due."""
+        tn = self.tuning
+        streak = t if m.streak_n == 0 else m.streak_s
+        n = m.streak_n + 1
+        alarm_s = m.alarm_s
+        due = n >= tn.alarm_consecutive or nis_g > self._alarm_gate[g]
+        if due and t - alarm_s >= tn.alarm_interval_s - 1e-9:
+            jump = math.sqrt(sum(a * a for a in e)) * _SHOW[g]
+            alarms.append(
+                f"{GROUPS[g]} innovation outlier (jump of {jump:.3g} {_UNIT[g]}, NIS {nis_g:.3g} > gate "
+                f"{self._gate[g]:.3g}, {n} in a row): not fused"
+            )
+            alarm_s = t
+        return m._replace(streak_s=streak, streak_n=n, alarm_s=alarm_s, rejections=m.rejections + 1)
+
+    def _reacquire(self, xs, P, groups, vals, tu):
+        """Reset the states a group measures to its value, with inflated, decorrelated variance."""
+        xl = list(xs)
+        P = P.copy()
+        f2 = self.tuning.reacquire_sigma_factor ** 2
+        for g in groups:
+            z = vals[g]
+            if g < _ACC:
+                idx = _DIRECT[g]
+                newv = list(z)
+            elif g == _ACC:  # a_u, a_v that make h(x) = z, the kinematic part unchanged
+                hz = self._h(_ACC, xs, tu)
+                idx = (6, 7)
+                newv = [xl[6] + z[0] - hz[0], xl[7] + z[1] - hz[1]]
+            else:
+                c, sn = math.cos(xl[2]), math.sin(xl[2])
+                idx = (3, 4)
+                newv = [c * z[0] + sn * z[1], -sn * z[0] + c * z[1]]
+            for j, i in enumerate(idx):
+                xl[i] = newv[j]
+                P[i, :] = 0.0
+                P[:, i] = 0.0
+                P[i, i] = f2 * self._R[g][j]
+        xl[2] = ssa(xl[2])
+        return tuple(xl), P
+
+    def _output(self, st: NavState, cn, ce, nis, innov, rejected, frozen, alarms, t) -> NavOutput:
+        x, y, q, u, v, r, au, av, ar = st.xs
+        m11, m22, m33 = self.m11_kg, self.m22_kg, self.m33_kg_m2
+        dg = st.P.diagonal().tolist()
+        bv = self._bias_var
+        sq = math.sqrt
+        return NavOutput(
+            Measured(x, y, q, u, v, r),
+            Disturbance(au * m11, av * m22, ar * m33),
+            EarthCurrent(*st.current_lp),
+            EarthCurrent(cn, ce),
+            NavStd(sq(dg[0] + bv), sq(dg[1] + bv), sq(dg[2]), sq(dg[3]), sq(dg[4]), sq(dg[5]),
+                   sq(dg[6]) * m11, sq(dg[7]) * m22, sq(dg[8]) * m33),
+            GroupValues(*nis),
+            GroupValues(*innov),
+            tuple(rejected),
+            tuple(frozen),
+            tuple(alarms),
+            t,
+        )
+
+    # -- views ---------------------------------------------------------------
+    def covariance_si(self, st: NavState) -> np.ndarray:
+        """The 9x9 covariance in SI (forces in N, N m), the GNSS bias variance
+        added to the position block (x, y), as a new array."""
+        s = np.array([1.0, 1.0, 1.0, 1.0, 1.0, 1.0, self.m11_kg, self.m22_kg, self.m33_kg_m2])
+        P = st.P * np.outer(s, s)
+        P[0, 0] += self._bias_var
+        P[1, 1] += self._bias_var
+        return P
+
+
+def make_tuning(**kwargs: Any) -> NavTuning:
+    """:class:`NavTuning` from keywords; an unknown name is a ValueError naming it."""
+    known = {f.name for f in fields(NavTuning)}
+    for k in kwargs:
+        if k not in known:
+            raise ValueError(f"filter.{k}: unknown field (known: {', '.join(sorted(known))})")
+    return NavTuning(**kwargs)
