@@ -215,8 +215,8 @@ class NavTuning:
     """
 
     q_pos_m2_s: float = 1e-4
-    q_u_m2_s3: float = 1e-3
-    q_v_m2_s3: float = 1e-3
+    q_u_m2_s3: float = 1e-4
+    q_v_m2_s3: float = 1e-4
     q_r_rad2_s3: float = 1e-7
     q_du_N2_s: float = 1e8
     q_dv_N2_s: float = 1e8
@@ -330,7 +330,10 @@ class GroupMonitor(NamedTuple):
     streak_s : float
         Filter time of the first rejection of the current run (nan: none), s.
     streak_n : int
-        Rejections in the current run.
+        Rejections in the current run (a run restarts after a gap of more than
+        ``reacquire_s`` without samples, or when the group freezes).
+    reject_s : float
+        Filter time of the last rejection, s.
     alarm_s : float
         Filter time of the last rejection alarm, s.
     rejections, reacquisitions, freezes : int
@@ -342,6 +345,7 @@ class GroupMonitor(NamedTuple):
     frozen: bool = False
     streak_s: float = math.nan
     streak_n: int = 0
+    reject_s: float = -math.inf
     alarm_s: float = -math.inf
     rejections: int = 0
     reacquisitions: int = 0
@@ -901,10 +905,6 @@ class NavEkf:
                     i0, i1 = rr
                     a, b, d_ = Sl[i0][i0], Sl[i0][i1], Sl[i1][i1]
                     nis[g] = (d_ * e[0] * e[0] - 2.0 * b * e[0] * e[1] + a * e[1] * e[1]) / (a * d_ - b * b)
-            # ---- drift monitor: weighted mean of the whitened position innovation
-            drift = st.drift
-            if innov[_POS] is not None:
-                drift = self._drift_step(drift, innov[_POS], Sl, rows[_POS], t, alarms)
             # ---- gate
             use: list[int] = []
             reacq: list[int] = []
@@ -926,6 +926,9 @@ class NavEkf:
                             mons = list(mons)
                         mons[g] = m._replace(streak_s=math.nan, streak_n=0)
                     use.append(g)
+            # ---- drift monitor: weighted mean of the whitened, accepted position innovations
+            if use and use[0] == _POS:
+                drift = self._drift_step(drift, innov[_POS], Sl, rows[_POS], t, alarms)
             # ---- update: joint over the accepted groups, K^T = S^-1 H P
             if use:
                 if len(use) == len(present):
@@ -954,6 +957,8 @@ class NavEkf:
                         f"({m.streak_n} samples, jump of {jump:.3g} {_UNIT[g]}): state reset to the measurement"
                     )
                     mons[g] = m._replace(streak_s=math.nan, streak_n=0, reacquisitions=m.reacquisitions + 1)
+                    if g == _POS:
+                        drift = (0.0, 0.0, drift[2])
         if not (math.isfinite(xs[0] + xs[1] + xs[2] + xs[3] + xs[4] + xs[5] + xs[6] + xs[7] + xs[8])):
             raise FloatingPointError(f"navfilter: the state became non-finite at t = {t:.2f} s")
         P.flags.writeable = False
@@ -1021,13 +1026,18 @@ class NavEkf:
                     f"{GROUPS[g]} frozen for {reps * self.dt_s:.2f} s (same value for {reps + 1} samples while "
                     f"the prediction moved {moved:.1f} sigma): not fused until it changes"
                 )
+        if frozen and not m.frozen:  # rejections before the freeze do not count towards a re-acquire
+            return m._replace(repeats=reps, motion=mot, frozen=True, freezes=freezes, streak_s=math.nan,
+                              streak_n=0)
         return m._replace(repeats=reps, motion=mot, frozen=frozen, freezes=freezes)
 
     def _reject(self, g: int, m: GroupMonitor, nis_g: float, e, t: float, alarms) -> GroupMonitor:
         """Bookkeeping of a sample that failed the gate; the alarm if due."""
         tn = self.tuning
-        streak = t if m.streak_n == 0 else m.streak_s
-        n = m.streak_n + 1
+        if m.streak_n == 0 or t - m.reject_s > tn.reacquire_s + 1e-9:  # a new run (or after a gap)
+            streak, n = t, 1
+        else:
+            streak, n = m.streak_s, m.streak_n + 1
         alarm_s = m.alarm_s
         due = n >= tn.alarm_consecutive or nis_g > self._alarm_gate[g]
         if due and t - alarm_s >= tn.alarm_interval_s - 1e-9:
@@ -1037,7 +1047,7 @@ class NavEkf:
                 f"{self._gate[g]:.3g}, {n} in a row): not fused"
             )
             alarm_s = t
-        return m._replace(streak_s=streak, streak_n=n, alarm_s=alarm_s, rejections=m.rejections + 1)
+        return m._replace(streak_s=streak, streak_n=n, reject_s=t, alarm_s=alarm_s, rejections=m.rejections + 1)
 
     def _reacquire(self, xs, P, groups, vals, tu):
         """Reset the states a group measures to its value, with inflated, decorrelated variance."""

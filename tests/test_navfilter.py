@@ -1,0 +1,647 @@
+"""The navigation EKF (autopilot/navfilter.py) against the real plant, open loop.
+
+The plant (plant_emulator: RK4 at 0.01 s, damping on velocities relative to the
+current) is driven by a scripted surge force and yaw moment; the sensors are
+plant_emulator.sensors.SensorModel with the named profile (white noise on
+every output, a constant position bias drawn per seed, every sample at the
+INS rate); body accelerations are the emulator's backward difference
+u' - r v, v' + r u. Fixed seeds; each tolerance is stated where it is used.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import pytest
+
+from autopilot import navfilter as nf
+from autopilot.controller import Measured
+from autopilot.navfilter import (
+    GROUPS,
+    NavEkf,
+    NavMeasurement,
+    NavNoise,
+    NavTuning,
+    chi2_gate,
+)
+from plant_emulator.actuators import ActuatorCommand, IdealActuators
+from plant_emulator.environment import EnvironmentModel, GaussMarkovState
+from plant_emulator.model import Loads, ShipParams, ShipState, rk4_step
+from plant_emulator.plant import Plant
+from plant_emulator.sensors import Origin, SensorModel, get_profile
+from shiphil.angles import ssa
+from shiphil.config import load_vessel
+from tests.conftest import ROOT
+
+VESSEL = load_vessel(ROOT / "configs" / "vessels" / "do_monohull.toml")
+PARAMS = ShipParams.from_config(VESSEL)
+ORIGIN = Origin(45.0, 10.0, 0.0)
+
+
+def thrust_default(t: float) -> float:
+    return 2.0e5 + 5e4 * math.sin(0.05 * t)
+
+
+def moment_default(t: float) -> float:
+    return 4e5 * math.sin(0.03 * t)
+
+
+class SineSurge:
+    """An environment with a pure surge force ``amp sin(w t)`` (N), or a
+    current switched on at ``t_on`` (m/s, flowing toward ``direction_rad``)."""
+
+    has_gauss_markov = False
+
+    def __init__(self, amp_N=0.0, w_rad_s=0.2, t_on=math.inf, speed_m_s=0.0, direction_rad=0.0):
+        self.amp, self.w, self.t_on, self.speed, self.dir = amp_N, w_rad_s, t_on, speed_m_s, direction_rad
+
+    def paper_forces(self, t):
+        return (self.amp * math.sin(self.w * t), 0.0, 0.0)
+
+    def current(self, t):
+        if t < self.t_on:
+            return 0.0, 0.0
+        return self.speed * math.cos(self.dir), self.speed * math.sin(self.dir)
+
+    def gm_initial(self, rng):
+        return GaussMarkovState()
+
+    def gm_step(self, st, dt, rng):
+        return st
+
+
+@dataclass
+class Run:
+    t: np.ndarray  # (n,)
+    truth: np.ndarray  # (n, 6) x y psi u v r
+    raw: np.ndarray  # (n, 6) the sensor's values
+    est: np.ndarray  # (n, 6)
+    d_true: np.ndarray  # (n, 3) d_u, d_v (incl. the current's d11 u_c, d22 v_c), d_r
+    d_est: np.ndarray  # (n, 3)
+    cur_true: np.ndarray  # (n, 2) earth frame
+    cur_est: np.ndarray  # (n, 2) low-passed
+    outs: list
+    states: list
+    bias: np.ndarray  # (2,) the drawn GNSS bias
+    ekf: NavEkf
+
+
+def simulate(
+    profile: str = "standalone-gnss",
+    T: float = 90.0,
+    seed: int = 0,
+    rate_hz: float = 50.0,
+    env=None,
+    thrust: Callable = thrust_default,
+    moment: Callable = moment_default,
+    accel: bool = True,
+    meas_fn: Callable | None = None,
+    psi0: float = 0.3,
+    u0: float = 8.0,
+    physics_step_s: float = 0.01,
+    keep_states: bool = False,
+    **tuning,
+) -> Run:
+    """Open-loop run: row k is the sample at t_k and the filter's output after fusing it."""
+    env = env if env is not None else EnvironmentModel()
+    dt = 1.0 / rate_hz
+    h = min(physics_step_s, dt)
+    plant = Plant(PARAMS, env, IdealActuators(-1.5e5, 3e5, 2e6), h, ShipState(0.0, 0.0, psi0, u0, 0.0, 0.0))
+    prof = get_profile(profile)
+    sens = SensorModel(prof, ORIGIN)
+    rng = np.random.default_rng(seed)
+    srng = np.random.default_rng(seed + 1000)
+    ekf = NavEkf.from_vessel(VESSEL, NavNoise.from_profile(prof), dt, **tuning)
+    pst = plant.initial(rng)
+    sst = sens.initial(srng)
+    n = int(round(T / dt)) + 1
+    tru, raw, est, d_t, d_e, c_t, c_e = [], [], [], [], [], [], []
+    outs, states = [], []
+    prev = None
+    st = None
+    tau = (0.0, 0.0)
+    d11, d22 = PARAMS.d11, PARAMS.d22
+    for k in range(n):
+        t = k * dt
+        ship = pst.ship
+        if prev is None:
+            ax = ay = 0.0
+        else:
+            ax = (ship.u - prev.u) / dt - ship.r * ship.v
+            ay = (ship.v - prev.v) / dt + ship.r * ship.u
+        vs = sens.measure(sst, ship, (ax, ay), t, srng)
+        have_acc = accel and prev is not None
+        z = NavMeasurement(vs.x_m, vs.y_m, vs.psi_rad, vs.u_m_s, vs.v_m_s, vs.r_rad_s,
+                           vs.ax_m_s2 if have_acc else None, vs.ay_m_s2 if have_acc else None)
+        if meas_fn is not None:
+            z = meas_fn(k, t, z, ship)
+        if st is None:
+            st = ekf.initial(z)
+            est.append(st.xs[:6])
+            d_e.append((0.0, 0.0, 0.0))
+            c_e.append((0.0, 0.0))
+            outs.append(None)
+        else:
+            st, out = ekf.step(st, z, *tau)
+            est.append(out.estimate)
+            d_e.append(out.disturbance)
+            c_e.append(out.current)
+            outs.append(out)
+        if keep_states:
+            states.append(st)
+        tru.append(ship)
+        raw.append((vs.x_m, vs.y_m, vs.psi_rad, vs.u_m_s, vs.v_m_s, vs.r_rad_s))
+        wu, wv, wr = env.paper_forces(t)
+        cx, cy = env.current(t)
+        c, s = math.cos(ship.psi), math.sin(ship.psi)
+        d_t.append((wu + d11 * (cx * c + cy * s), wv + d22 * (-cx * s + cy * c), wr))
+        c_t.append((cx, cy))
+        tau = (min(max(thrust(t), -1.5e5), 3e5), min(max(moment(t), -2e6), 2e6))
+        prev = ship
+        pst, _ = plant.transition(pst, ActuatorCommand(*tau), dt, rng)
+    A = np.array
+    t_a = np.arange(n) * dt
+    return Run(t_a, A(tru), A(raw), A(est), A(d_t), A(d_e), A(c_t), A(c_e), outs, states,
+               A([sst.bias_n_m, sst.bias_e_m]), ekf)
+
+
+def rms(a) -> float:
+    return float(np.sqrt(np.mean(np.square(a))))
+
+
+def errors(run: Run, which: np.ndarray, t0: float = 30.0) -> np.ndarray:
+    e = (which - run.truth)[run.t >= t0]
+    e[:, 2] = (e[:, 2] + math.pi) % (2 * math.pi) - math.pi
+    return e
+
+
+# ------------------------------------------------------------------ (1) standalone GNSS
+@pytest.fixture(scope="module")
+def standalone():
+    return simulate("standalone-gnss", T=90.0, seed=3)
+
+
+def test_standalone_position_within_bias_and_noise_averaged(standalone):
+    run = standalone
+    e_f, e_m = errors(run, run.est), errors(run, run.raw)
+    bias = float(np.hypot(*run.bias))
+    pos_f = np.hypot(e_f[:, 0], e_f[:, 1])
+    # the bias is unobservable: the estimate carries it; tolerance 0.25 m over its norm
+    assert rms(pos_f) <= bias + 0.25, (rms(pos_f), bias)
+    # about the bias: the white part (1.5 m per axis, 2.1 m RMS norm) at least 5x down
+    about_f = np.hypot(e_f[:, 0] - run.bias[0], e_f[:, 1] - run.bias[1])
+    about_m = np.hypot(e_m[:, 0] - run.bias[0], e_m[:, 1] - run.bias[1])
+    assert rms(about_f) * 5.0 <= rms(about_m), (rms(about_f), rms(about_m))
+    # heading, velocities and yaw rate: smaller than raw (measured ratios 0.12-0.3)
+    for i, name in ((2, "psi"), (3, "u"), (4, "v"), (5, "r")):
+        assert rms(e_f[:, i]) < 0.5 * rms(e_m[:, i]), name
+    # the reported position sigma is honest about the bias: >= its std (1 m)
+    assert run.outs[-1].std.x_m >= 1.0 and run.outs[-1].std.y_m >= 1.0
+    assert all(not o.alarms for o in run.outs[1:]), "no alarm on clean data"
+
+
+# ------------------------------------------------------------------ (2) RTK-INS: no cost
+def test_rtk_ins_no_worse_than_raw_and_no_lag():
+    run = simulate("rtk-ins", T=60.0, seed=1, moment=lambda t: 6e5 * math.sin(0.1 * t),
+                   thrust=lambda t: 2e5 + 1e5 * math.sin(0.2 * t))
+    e_f, e_m = errors(run, run.est, 10.0), errors(run, run.raw, 10.0)
+    for i in range(6):
+        assert rms(e_f[:, i]) <= rms(e_m[:, i]), i
+        # no mean error: within a tenth of the raw noise
+        assert abs(np.mean(e_f[:, i])) <= 0.1 * rms(e_m[:, i]) + abs(np.mean(e_m[:, i])), i
+    # no lag: shifting the estimate against the truth by one or more samples never fits better
+    late = run.t >= 10.0
+    for i in (2, 3, 5):  # psi, u, r move visibly under this excitation
+        est, tru = run.est[late, i], run.truth[late, i]
+        fit = {s: rms(est[10 + s: len(est) - 10 + s] - tru[10: len(tru) - 10]) for s in range(-5, 6)}
+        assert min(fit, key=fit.get) == 0, (i, fit)
+
+
+# ------------------------------------------------------------------ (3) current, disturbance
+def test_constant_current_recovered_as_equivalent_current():
+    # 0.5 m/s toward 2.0 rad (from about 295 deg), the ship turning: current only
+    env = EnvironmentModel(current_speed_m_s=0.5, current_direction_rad=2.0)
+    run = simulate("standalone-gnss", T=75.0, seed=2, env=env, moment=lambda t: 5e5 * math.sin(0.05 * t))
+    late = run.t >= 60.0
+    err = np.hypot(*(run.cur_est[late] - run.cur_true[late]).T)
+    assert err.max() <= 0.1, err.max()  # low-passed (current_tc_s = 5 s)
+
+
+def test_current_step_settles_within_20_s():
+    env = SineSurge(t_on=30.0, speed_m_s=0.5, direction_rad=-1.0)
+    run = simulate("standalone-gnss", T=70.0, seed=4, env=env)
+    after = run.t >= 50.0  # 20 s after the step
+    err = np.hypot(*(run.cur_est[after] - run.cur_true[after]).T)
+    assert err.max() <= 0.1, err.max()
+
+
+@pytest.mark.parametrize("accel", [True, False])
+def test_sinusoidal_surge_disturbance_tracked(accel):
+    # 1e5 N, period 31 s: d_u error RMS below 2e4 N (measured: 2.4e3 with accelerations, 1.0e4 without)
+    run = simulate("standalone-gnss", T=60.0, seed=5, env=SineSurge(1e5, 0.2), accel=accel)
+    late = run.t >= 30.0
+    err = run.d_est[late, 0] - run.d_true[late, 0]
+    assert rms(err) < 2e4, rms(err)
+    assert rms(err) < 0.3 * rms(run.d_true[late, 0])
+
+
+def test_paper_hard_disturbance_tracked_with_accelerations():
+    # 1e5 (sin 0.2t + cos 0.5t) N, 1e2 (...) N, 1e6 (...) N m (the harder variant)
+    env = EnvironmentModel(surge_N=1e5, sway_N=1e2, yaw_Nm=1e6)
+    run = simulate("standalone-gnss", T=60.0, seed=6, env=env)
+    late = run.t >= 20.0
+    assert rms(run.d_est[late, 0] - run.d_true[late, 0]) < 2e4
+    # yaw: observed through r alone (no angular acceleration): half the truth's RMS
+    assert rms(run.d_est[late, 2] - run.d_true[late, 2]) < 0.5 * rms(run.d_true[late, 2])
+    e_f, e_m = errors(run, run.est, 20.0), errors(run, run.raw, 20.0)
+    for i in range(2, 6):
+        assert rms(e_f[:, i]) < 0.5 * rms(e_m[:, i]), i
+
+
+# ------------------------------------------------------------------ (4) NIS / NEES
+def _chi2_interval(dof_total: int, p: float = 0.95) -> tuple[float, float]:
+    """Two-sided interval of chi-square(dof_total) by the Wilson-Hilferty approximation."""
+    from statistics import NormalDist
+
+    zq = NormalDist().inv_cdf(0.5 + p / 2)
+    k = dof_total
+
+    def q(zz):
+        return k * (1 - 2 / (9 * k) + zz * math.sqrt(2 / (9 * k))) ** 3
+
+    return q(-zq), q(zq)
+
+
+@pytest.mark.parametrize("profile", ["standalone-gnss", "rtk-ins"])
+def test_nis_and_nees_consistent_over_monte_carlo(profile):
+    """Bar-Shalom's averaged NIS: over N = 20 seeds, at each time step, the
+    mean NIS of a group of dimension m lies in the 95 % interval of
+    chi2(N m) / N (m = 2: [1.22, 2.97]; m = 1: [0.48, 1.71]). Required: at
+    least 85 % of the steps inside (95 % expected if consistent), and the
+    grand mean within 20 % of m. The NEES of psi, u, v, r against the truth
+    (4 dof, upper bound 5.35): at most 5 % of the steps above it, and a grand
+    mean in [2, 4.4]."""
+    N, T, t0 = 20, 8.0, 2.0
+    # the truth's disturbances drawn from (about) the filter's own model: Gauss-Markov forces
+    # whose increments match the random-walk densities, 2 sigma^2 / T = q
+    tn = NavTuning()
+    tc = 20.0
+    env = EnvironmentModel(gm_time_constant_s=tc, gm_sigma=tuple(
+        math.sqrt(q * tc / 2) for q in (tn.q_du_N2_s, tn.q_dv_N2_s, tn.q_dr_N2m2_s)))
+    nis = {g: [] for g in ("position", "heading", "velocity", "yaw_rate", "accel")}
+    nees = []
+    for seed in range(N):
+        run = simulate(profile, T=T, seed=100 + seed, physics_step_s=0.02, keep_states=True, env=env)
+        keep = run.t >= t0
+        for g in nis:
+            nis[g].append([getattr(o.nis, g) for o, kk in zip(run.outs, keep) if kk])
+        ne = []
+        for st, tr, kk in zip(run.states, run.truth, keep):
+            if not kk:
+                continue
+            e = np.array(st.xs[2:6]) - tr[2:6]
+            e[0] = ssa(e[0])
+            Pk = np.asarray(st.P)[2:6, 2:6]
+            ne.append(float(e @ np.linalg.solve(Pk, e)))
+        nees.append(ne)
+    for g, rows in nis.items():
+        m = 1 if g in ("heading", "yaw_rate") else 2
+        avg = np.mean(np.array(rows), axis=0)
+        lo, hi = _chi2_interval(N * m)
+        inside = np.mean((avg >= lo / N) & (avg <= hi / N))
+        assert inside >= 0.85, (g, inside, float(np.mean(avg)))
+        assert abs(np.mean(avg) - m) <= 0.2 * m, (g, float(np.mean(avg)))
+    # NEES: not overconfident (the filter is conservative in calm water: its disturbance
+    # random walks allow forces that are not there; measured mean about 3 of 4)
+    avg = np.mean(np.array(nees), axis=0)
+    lo, hi = _chi2_interval(N * 4)
+    assert np.mean(avg <= hi / N) >= 0.95, float(np.mean(avg))
+    assert 0.5 * 4 <= np.mean(avg) <= 4.0 * 1.1, float(np.mean(avg))
+
+
+# ------------------------------------------------------------------ (5) outliers
+def test_position_jump_rejected_then_reacquired_when_it_persists():
+    def jumpy(k, t, z, ship):
+        if 20.0 <= t < 21.0 or t >= 40.0:  # a 1 s glitch, then a jump that stays (a GNSS reset)
+            return z._replace(x=z.x + 30.0)
+        return z
+
+    run = simulate("standalone-gnss", T=50.0, seed=7, meas_fn=jumpy)
+    glitch = (run.t >= 20.0) & (run.t < 21.0)
+    assert all("position" in o.rejected for o, g in zip(run.outs, glitch) if g)
+    alarms = [(t, a) for t, o in zip(run.t, run.outs) if o is not None for a in o.alarms]
+    assert any(20.0 <= t < 20.05 and "position innovation outlier" in a for t, a in alarms)
+    # not fused: the estimate stays within 1 m of where it was (truth + bias)
+    err = np.hypot(*(run.est[glitch, :2] - run.truth[glitch, :2] - run.bias).T)
+    assert err.max() < 1.0
+    # at most one rejection alarm per second per group
+    t_pos = [t for t, a in alarms if a.startswith("position innovation")]
+    assert all(b - a >= 1.0 - 1e-9 for a, b in zip(t_pos, t_pos[1:]))
+    # the persisting jump: re-acquired after reacquire_s = 2 s, with an alarm saying so
+    re = [t for t, a in alarms if "re-acquired" in a]
+    assert len(re) == 1 and 41.9 <= re[0] <= 42.1, re
+    after = run.t >= 43.0
+    err = np.hypot(*(run.est[after, :2] - run.truth[after, :2] - run.bias - (30.0, 0.0)).T)
+    assert err.max() < 2.0
+
+
+def test_jump_counters_and_state_counters():
+    def jumpy(k, t, z, ship):
+        return z._replace(x=z.x + 30.0) if 5.0 <= t < 5.5 else z
+
+    run = simulate("standalone-gnss", T=8.0, seed=8, meas_fn=jumpy, keep_states=True)
+    cnt = run.states[-1].counters()["position"]
+    assert cnt == {"rejections": 25, "reacquisitions": 0, "freezes": 0}
+
+
+@pytest.mark.parametrize("profile", ["standalone-gnss", "rtk-ins"])
+def test_five_sigma_step_offset_is_alarmed(profile):
+    sig = get_profile(profile).pos_sigma_m
+
+    def offset(k, t, z, ship):
+        return z._replace(y=z.y + 5.0 * sig) if t >= 15.0 else z
+
+    run = simulate(profile, T=20.0, seed=9, meas_fn=offset)
+    first = next(t for t, o in zip(run.t, run.outs) if o is not None and o.alarms)
+    assert 15.0 <= first <= 15.5, first
+
+
+def test_slow_drag_off_is_alarmed_by_the_drift_monitor():
+    # 0.1 m/s drag-off of standalone GNSS (no single sample is an outlier)
+    def drag(k, t, z, ship):
+        return z._replace(x=z.x + 0.1 * (t - 20.0)) if t >= 20.0 else z
+
+    run = simulate("standalone-gnss", T=45.0, seed=10, meas_fn=drag)
+    al = [(t, a) for t, o in zip(run.t, run.outs) if o is not None for a in o.alarms]
+    assert al and al[0][0] >= 20.0 and "biased" in al[0][1] and al[0][0] <= 40.0, al[:2]
+
+
+@pytest.mark.parametrize("profile", ["standalone-gnss", "rtk-ins"])
+def test_frozen_heading_detected_within_one_second(profile):
+    held = {}
+
+    def freeze(k, t, z, ship):
+        if 20.0 <= t < 30.0:
+            held.setdefault("psi", z.psi)
+            return z._replace(psi=held["psi"])
+        return z
+
+    # turning at about 0.05 rad/s (4e5 N m against d33 = 8e6)
+    run = simulate(profile, T=35.0, seed=11, meas_fn=freeze, moment=lambda t: 4e5)
+    frozen_at = [t for t, o in zip(run.t, run.outs) if o is not None for a in o.alarms if "heading frozen" in a]
+    assert len(frozen_at) == 1 and 20.0 < frozen_at[0] <= 21.0, frozen_at
+    during = (run.t > frozen_at[0]) & (run.t < 30.0)
+    assert all("heading" in o.frozen for o, d in zip(run.outs, during) if d)
+    # the estimate coasts on the yaw rate: within 5 heading sigmas of the truth throughout
+    e = np.abs([ssa(a) for a in run.est[during, 2] - run.truth[during, 2]])
+    assert e.max() < 5 * max(get_profile(profile).heading_sigma_rad, 1e-3)
+    resumed = [t for t, o in zip(run.t, run.outs) if o is not None for a in o.alarms if "fused again" in a]
+    assert resumed and abs(resumed[0] - 30.0) < 0.05
+    assert not any("re-acquired" in a for o in run.outs if o is not None for a in o.alarms)
+
+
+def test_non_finite_sample_is_ignored_with_an_alarm():
+    def nan_at(k, t, z, ship):
+        return z._replace(u=math.nan, v=0.0) if k == 100 else z
+
+    run = simulate("standalone-gnss", T=3.0, seed=12, meas_fn=nan_at)
+    o = run.outs[100]
+    assert any("velocity: non-finite" in a for a in o.alarms)
+    assert math.isnan(o.nis.velocity) and all(math.isfinite(x) for x in o.estimate)
+
+
+# ------------------------------------------------------------------ (6) heading wrap
+@pytest.mark.parametrize("profile", ["standalone-gnss", "rtk-ins"])
+def test_heading_wrap_through_south_gives_no_spike(profile):
+    # psi from 2.6 rad turning at ~0.05 rad/s: through +-pi near t = 11 s
+    run = simulate(profile, T=30.0, seed=13, psi0=2.6, moment=lambda t: 4e5)
+    assert (np.diff(np.unwrap(run.truth[:, 2])) > 0).all() and np.ptp(np.unwrap(run.truth[:, 2])) > math.pi - 2.6
+    e = np.abs([ssa(a) for a in run.est[50:, 2] - run.truth[50:, 2]])
+    sig = get_profile(profile).heading_sigma_rad
+    assert e.max() < 5 * sig, e.max()
+    assert (np.abs(run.est[:, 2]) <= math.pi).all()
+    r_err = np.abs(run.est[50:, 5] - run.truth[50:, 5])
+    assert r_err.max() < 5 * get_profile(profile).yaw_rate_sigma_rad_s
+    assert max(o.nis.heading for o in run.outs[1:]) < chi2_gate(0.9999, 1)
+    assert not any(o.alarms for o in run.outs[1:])
+
+
+# ------------------------------------------------------------------ (7) P stays SPD
+def test_covariance_symmetric_positive_definite_over_ten_minutes():
+    """10 min at 50 Hz (30 000 steps) with every group but GNSS velocity, a
+    turning ship and the harder disturbance. The truth by the plant's own RK4
+    (rk4_step, one step per sample), the sensor noise pre-drawn with the
+    standalone-GNSS sigmas (SensorModel's geodesy would triple the cost).
+    Checked every 50 steps: the correlation matrix symmetric to 1e-12, its
+    smallest eigenvalue > 0, and the sigmas bounded."""
+    prof = get_profile("standalone-gnss")
+    dt, n = 0.02, 30_000
+    ekf = NavEkf.from_vessel(VESSEL, NavNoise.from_profile(prof), dt)
+    env = EnvironmentModel(surge_N=1e5, sway_N=1e2, yaw_Nm=1e6)
+    rng = np.random.default_rng(14)
+    sig = np.array([prof.pos_sigma_m] * 2 + [prof.heading_sigma_rad, prof.vel_sigma_m_s, prof.vel_sigma_m_s,
+                                             prof.yaw_rate_sigma_rad_s] + [prof.accel_sigma_m_s2] * 2)
+    noise = (rng.standard_normal((n, 8)) * sig).tolist()
+    ship = ShipState(0.0, 0.0, 0.3, 8.0, 0.0, 0.0)
+    st = ekf.initial(NavMeasurement(*ship))
+    worst_asym, worst_eig, std_60 = 0.0, math.inf, None
+    tau = (2e5, 0.0)
+    for k in range(1, n + 1):
+        t0 = (k - 1) * dt
+        w0 = env.paper_forces(t0)
+        prev = ship
+
+        def loads(h, t0=t0, w0=w0):
+            wu, wv, wr = env.paper_forces(t0 + h) if h else w0
+            return Loads(tau[0], tau[1], 0.0, wu, wv, wr, 0.0, 0.0)
+
+        ship = rk4_step(PARAMS, ship, dt, loads)
+        w = noise[k - 1]
+        ax = (ship.u - prev.u) / dt - ship.r * ship.v + w[6]
+        ay = (ship.v - prev.v) / dt + ship.r * ship.u + w[7]
+        z = NavMeasurement(ship.x + w[0], ship.y + w[1], ssa(ship.psi + w[2]), ship.u + w[3], ship.v + w[4],
+                           ship.r + w[5], ax, ay)
+        st, out = ekf.step(st, z, *tau)
+        assert not out.alarms, (k, out.alarms)
+        tau = (2e5 + 5e4 * math.sin(0.05 * k * dt), 8e5 * math.sin(0.02 * k * dt))
+        if k % 50 == 0:
+            P = np.asarray(st.P)
+            d = np.sqrt(np.diag(P))
+            C = P / np.outer(d, d)  # the correlation matrix: scale-free
+            worst_asym = max(worst_asym, float(np.abs(C - C.T).max()))
+            worst_eig = min(worst_eig, float(np.linalg.eigvalsh(0.5 * (C + C.T)).min()))
+        if k == 3000:
+            std_60 = np.array(out.std)
+    assert worst_asym < 1e-12, worst_asym
+    assert worst_eig > 0.0, worst_eig
+    # bounded: the sigmas at 10 min equal those at 1 min within 20 %
+    assert np.all(np.abs(np.array(out.std) / std_60 - 1.0) < 0.2), np.array(out.std) / std_60
+    assert abs(ssa(st.xs[2] - ship.psi)) < 0.01 and math.hypot(st.xs[0] - ship.x, st.xs[1] - ship.y) < 1.0
+
+
+# ------------------------------------------------------------------ (8) bad tuning
+NOISE = NavNoise.from_profile(get_profile("standalone-gnss"))
+
+
+@pytest.mark.parametrize(
+    "field,value",
+    [
+        ("q_u_m2_s3", 0.0), ("q_v_m2_s3", -1.0), ("q_r_rad2_s3", math.nan), ("q_pos_m2_s", -1e-3),
+        ("q_du_N2_s", math.inf), ("q_dv_N2_s", -1.0), ("q_dr_N2m2_s", "a lot"), ("d_u0_sigma_N", -1.0),
+        ("vel0_sigma_m_s", 0.0), ("gate_probability", 1.0), ("gate_probability", 0.0),
+        ("alarm_probability", 0.5), ("alarm_consecutive", 0), ("reacquire_s", 0.0),
+        ("reacquire_sigma_factor", 0.5), ("frozen_s", -0.5), ("frozen_sigmas", 0.0),
+        ("alarm_interval_s", math.nan), ("current_tc_s", 0.0), ("drift_window_s", -1.0),
+        ("gnss_vel_sigma_m_s", 0.0), ("no_such_gain", 1.0),
+    ],
+)
+def test_bad_tuning_names_the_field(field, value):
+    with pytest.raises(ValueError, match=rf"^filter\.{field}: "):
+        NavEkf.from_vessel(VESSEL, NOISE, 0.02, **{field: value})
+
+
+@pytest.mark.parametrize("field", ["pos_sigma_m", "pos_bias_m", "vel_sigma_m_s", "heading_sigma_rad",
+                                   "yaw_rate_sigma_rad_s", "accel_sigma_m_s2"])
+@pytest.mark.parametrize("value", [-1.0, math.nan, math.inf])
+def test_bad_noise_names_the_field(field, value):
+    vals = {f: 0.1 for f in ("pos_sigma_m", "pos_bias_m", "vel_sigma_m_s", "heading_sigma_rad",
+                             "yaw_rate_sigma_rad_s", "accel_sigma_m_s2")}
+    vals[field] = value
+    with pytest.raises(ValueError, match=rf"^filter\.{field}: "):
+        NavNoise(**vals)
+
+
+def test_bad_model_and_rate_name_the_field():
+    with pytest.raises(ValueError, match=r"^filter\.dt_s: 2\.0: must be < 1\.21 s \(m22_kg/d22_kg_s\)"):
+        NavEkf.from_vessel(VESSEL, NOISE, 2.0)
+    with pytest.raises(ValueError, match=r"^filter\.dt_s: "):
+        NavEkf.from_vessel(VESSEL, NOISE, 0.0)
+    with pytest.raises(ValueError, match=r"^filter\.d22_kg_s: "):
+        NavEkf(1.2e5, 1.779e5, 6.36e7, 2.15e4, -1.0, 8.02e6, NOISE, 0.02)
+    with pytest.raises(ValueError, match=r"^filter\.m11_kg: missing"):
+        NavEkf.from_vessel(object(), NOISE, 0.02)
+    with pytest.raises(ValueError, match=r"^filter\.pos_bias_m: missing"):
+        NavNoise.from_profile(type("P", (), {"pos_sigma_m": 1.0})())
+
+
+def test_zero_sigmas_of_the_none_profile_work():
+    run = simulate("none", T=30.0, seed=15)
+    e = errors(run, run.est, 5.0)
+    assert np.abs(e[:, :2]).max() < 0.02 and np.abs(e[:, 2:]).max() < 1e-3
+    assert not any(o.alarms for o in run.outs[1:])
+
+
+# ------------------------------------------------------------------ (9) missing groups, rates
+def test_position_at_10_hz_rest_at_50_hz():
+    def gnss_10hz(k, t, z, ship):
+        return z if k % 5 == 0 else z._replace(x=None, y=None)
+
+    run = simulate("standalone-gnss", T=60.0, seed=16, meas_fn=gnss_10hz)
+    e_f, e_m = errors(run, run.est, 20.0), errors(run, run.raw, 20.0)
+    about_f = np.hypot(e_f[:, 0] - run.bias[0], e_f[:, 1] - run.bias[1])
+    about_m = np.hypot(e_m[:, 0] - run.bias[0], e_m[:, 1] - run.bias[1])
+    assert rms(about_f) * 5.0 <= rms(about_m)
+    assert all(math.isnan(o.nis.position) for o, k in zip(run.outs[1:], range(1, 10**9)) if k % 5)
+    for i in range(2, 6):
+        assert rms(e_f[:, i]) < 0.5 * rms(e_m[:, i])
+
+
+def test_gnss_outage_dead_reckons():
+    def outage(k, t, z, ship):
+        return z._replace(x=None, y=None) if 30.0 <= t < 40.0 else z
+
+    run = simulate("standalone-gnss", T=41.0, seed=17, meas_fn=outage)
+    during = (run.t >= 30.0) & (run.t < 40.0)
+    err = np.hypot(*(run.est[during, :2] - run.truth[during, :2] - run.bias).T)
+    assert err.max() < 1.5, err.max()  # INS velocity (0.1 m/s) integrated for 10 s
+    std = [o.std.x_m for o, d in zip(run.outs, during) if d]
+    assert std[-1] > std[0]  # the uncertainty grows while coasting
+    assert not any(o.alarms for o in run.outs[1:])
+
+
+@pytest.mark.parametrize("rate_hz", [10.0, 100.0])
+def test_other_rates(rate_hz):
+    run = simulate("standalone-gnss", T=60.0, seed=18, rate_hz=rate_hz)
+    e_f, e_m = errors(run, run.est, 20.0), errors(run, run.raw, 20.0)
+    about_f = np.hypot(e_f[:, 0] - run.bias[0], e_f[:, 1] - run.bias[1])
+    about_m = np.hypot(e_m[:, 0] - run.bias[0], e_m[:, 1] - run.bias[1])
+    assert rms(about_f) * 5.0 <= rms(about_m)
+    for i in range(2, 6):
+        assert rms(e_f[:, i]) < 0.7 * rms(e_m[:, i]), i
+    assert not any(o.alarms for o in run.outs[1:])
+
+
+def test_partial_pair_and_bad_first_sample():
+    ekf = NavEkf.from_vessel(VESSEL, NOISE, 0.02)
+    st = ekf.initial(NavMeasurement(0.0, 0.0, 0.1, 5.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match=r"^meas\.ay: None while meas\.ax is given"):
+        ekf.step(st, NavMeasurement(0.0, 0.0, 0.1, 5.0, 0.0, 0.0, ax=0.1), 0.0, 0.0)
+    with pytest.raises(ValueError, match=r"^initial: "):
+        ekf.initial(NavMeasurement(psi=0.1))
+    with pytest.raises(ValueError, match=r"^step: tau_u_N"):
+        ekf.step(st, NavMeasurement(), math.nan, 0.0)
+    # nothing measured: a pure prediction, the uncertainty grows
+    st2, out = ekf.step(st, NavMeasurement(), 0.0, 0.0)
+    assert out.std.x_m > math.sqrt(st.P[0, 0] + 1.0) - 1e-12 and not out.rejected
+
+
+def test_gnss_velocity_alone_gives_body_velocity():
+    def vn_ve(k, t, z, ship):
+        c, s = math.cos(ship.psi), math.sin(ship.psi)
+        return z._replace(u=None, v=None, vn=ship.u * c - ship.v * s, ve=ship.u * s + ship.v * c)
+
+    run = simulate("rtk-ins", T=20.0, seed=19, meas_fn=vn_ve)
+    e = errors(run, run.est, 5.0)
+    assert rms(e[:, 3]) < 0.01 and rms(e[:, 4]) < 0.01
+
+
+# ------------------------------------------------------------------ (10) purity
+def test_state_passed_in_is_not_mutated():
+    ekf = NavEkf.from_vessel(VESSEL, NOISE, 0.02)
+    st = ekf.initial(NavMeasurement(1.0, 2.0, 0.3, 5.0, 0.1, 0.01))
+    z = NavMeasurement(1.1, 2.1, 0.31, 5.1, 0.1, 0.01, 0.01, 0.0)
+    for _ in range(3):
+        st, _ = ekf.step(st, z._replace(x=z.x + 50.0 * _), 2e5, 1e5)  # includes a rejected sample
+    before = copy.deepcopy(st)
+    P_before = np.array(st.P)
+    new, out = ekf.step(st, z, 2e5, 1e5)
+    assert st.xs == before.xs and st.k == before.k and st.monitors == before.monitors
+    assert st.lasts == before.lasts and st.current_lp == before.current_lp and st.drift == before.drift
+    assert np.array_equal(np.asarray(st.P), P_before)
+    assert new.P is not st.P and not new.P.flags.writeable
+    with pytest.raises(ValueError):
+        st.P[0, 0] = 1.0
+    # the same state stepped twice gives the same answer (no hidden state in the filter)
+    again, out2 = ekf.step(st, z, 2e5, 1e5)
+    assert again.xs == new.xs and out2 == out
+
+
+def test_public_solver_gives_the_same_answer(monkeypatch):
+    z = NavMeasurement(1.1, 2.1, 0.31, 5.1, 0.1, 0.01, 0.01, 0.0)
+    ekf = NavEkf.from_vessel(VESSEL, NOISE, 0.02)
+    st0 = ekf.initial(z)
+    a, _ = ekf.step(st0, z, 2e5, 1e5)
+    monkeypatch.setattr(nf, "_solve", np.linalg.solve)
+    b, _ = ekf.step(st0, z, 2e5, 1e5)
+    np.testing.assert_allclose(a.xs, b.xs, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(a.P, b.P, rtol=1e-10, atol=1e-18)
+
+
+def test_api_output_fields_and_units():
+    ekf = NavEkf.from_vessel(PARAMS, NOISE, 0.02)  # ShipParams spelling works too
+    st = ekf.initial(NavMeasurement(1.0, 2.0, 0.3, 5.0, 0.1, 0.01))
+    st, out = ekf.step(st, NavMeasurement(1.1, 2.1, 0.3, 5.0, 0.1, 0.01), 2e5, 1e5)
+    assert isinstance(out.estimate, Measured)
+    assert out.disturbance._fields == ("d_u_N", "d_v_N", "d_r_Nm")
+    assert out.current._fields == ("north_m_s", "east_m_s")
+    assert out.nis._fields == GROUPS and out.innovation._fields == GROUPS
+    assert out.innovation.accel is None and math.isnan(out.nis.accel)
+    assert out.std._fields[:6] == ("x_m", "y_m", "psi_rad", "u_m_s", "v_m_s", "r_rad_s")
+    assert abs(out.t_s - 0.02) < 1e-15
+    P = ekf.covariance_si(st)
+    assert P[6, 6] == pytest.approx(out.std.d_u_N ** 2) and P[0, 0] == pytest.approx(out.std.x_m ** 2)
+    assert isinstance(ekf.tuning, NavTuning)
