@@ -5,8 +5,9 @@ surge force and yaw moment the caller applied, fuses whatever measurements a
 sample carries (GNSS position, heading, INS body velocity, yaw rate, body
 accelerations, GNSS earth-frame velocity), estimates lumped body-frame
 disturbance forces as random walks, gates every measurement group on its
-normalised innovation squared and raises alarms on jumps, frozen sensors and
-re-acquisitions. Derivation, noise model and measured numbers:
+normalised innovation squared and raises alarms on jumps, frozen sensors,
+re-acquisitions and biased position innovations (a slow drag-off).
+Derivation, noise model, what is and is not detectable, and measured numbers:
 ``docs/navfilter.md``.
 
 State (9), in the filter's internal units::
@@ -372,9 +373,10 @@ class NavState(NamedTuple):
         One per group of :data:`GROUPS`.
     current_lp : tuple of 2 float
         Low-passed equivalent current, north and east, m/s.
-    drift : tuple of 3 float
+    drift : tuple of 5 float
         The drift monitor: the weighted mean of the whitened position
-        innovations (2, dimensionless) and the time of its last alarm (s).
+        innovations (2, dimensionless), its variance under white innovations,
+        the time of its last alarm and of the last position sample it took (s).
     """
 
     xs: tuple
@@ -499,7 +501,12 @@ def _pair(a: Any, b: Any, na: str, nb: str) -> Any:
 
 
 def _split(meas: NavMeasurement) -> list:
-    """Per group: a tuple of floats, None (absent) or _NONFINITE."""
+    """Per group: a tuple of floats, None (absent) or _NONFINITE.
+
+    A 6-tuple (e.g. :class:`Measured`) is read as x, y, psi, u, v, r.
+    """
+    if len(meas) != 10:
+        meas = NavMeasurement(*meas)
     x, y, q, u, v, r, ax, ay, vn, ve = meas
     return [_pair(x, y, "x", "y"), _one(q), _pair(u, v, "u", "v"), _one(r), _pair(ax, ay, "ax", "ay"),
             _pair(vn, ve, "vn", "ve")]
@@ -632,8 +639,8 @@ class NavEkf:
         s(self, "_n_frozen", max(2, math.ceil(tn.frozen_s / dt - 1e-9) + 1))
         s(self, "_cur_k", (m11 / d11, m22 / d22))
         s(self, "_cur_alpha", -math.expm1(-dt / tn.current_tc_s))
-        beta = -math.expm1(-dt / tn.drift_window_s)
-        s(self, "_drift", (beta, (2.0 - beta) / beta, math.sqrt(self._gate[_POS])))
+        s(self, "_drift_beta", -math.expm1(-dt / tn.drift_window_s))
+        s(self, "_drift_clip", math.sqrt(self._gate[_POS]))
         # process noise: continuous diagonal Qc, trapezoidal discretisation
         # P- = F (P + Qc dt/2) F^T + Qc dt/2
         qc = np.array([tn.q_pos_m2_s, tn.q_pos_m2_s, 0.0, tn.q_u_m2_s3, tn.q_v_m2_s3, tn.q_r_rad2_s3,
@@ -713,7 +720,8 @@ class NavEkf:
         Rdiag.flags.writeable = False
         if key[-1] < _ACC:  # selection only: H P = P[cols], H P H^T = P[cols][:, cols]
             cols = [i for g in key for i in _DIRECT[g]]
-            sel = slice(0, n) if cols == list(range(n)) else np.array(cols)
+            c0 = cols[0]
+            sel = slice(c0, c0 + n) if cols == list(range(c0, c0 + n)) else np.array(cols)  # a view if it can
             lay = (rows, Rdiag, sel, None)
         else:
             H = np.zeros((n, 9))
@@ -770,7 +778,7 @@ class NavEkf:
         P.flags.writeable = False
         lasts = tuple(z if z is not _NONFINITE else None for z in vals)
         return NavState((x, y, ssa(q), u, v, r, 0.0, 0.0, 0.0), P, 0, lasts, (_FRESH,) * 6, (0.0, 0.0),
-                        (0.0, 0.0, -math.inf))
+                        (0.0, 0.0, 0.0, -math.inf, 0.0))
 
     # -- step ----------------------------------------------------------------
     def step(self, st: NavState, meas: NavMeasurement, tau_u_N: float, tau_r_Nm: float
@@ -958,7 +966,7 @@ class NavEkf:
                     )
                     mons[g] = m._replace(streak_s=math.nan, streak_n=0, reacquisitions=m.reacquisitions + 1)
                     if g == _POS:
-                        drift = (0.0, 0.0, drift[2])
+                        drift = (0.0, 0.0, 0.0, drift[3], t)
         if not (math.isfinite(xs[0] + xs[1] + xs[2] + xs[3] + xs[4] + xs[5] + xs[6] + xs[7] + xs[8])):
             raise FloatingPointError(f"navfilter: the state became non-finite at t = {t:.2f} s")
         P.flags.writeable = False
@@ -977,14 +985,22 @@ class NavEkf:
     def _drift_step(self, drift, e, Sl, rr, t, alarms):
         """One step of the drift monitor on the position innovation ``e`` (S rows ``rr``).
 
-        The innovation is whitened with the Cholesky factor of its 2x2 S,
+        The innovation is whitened with the Cholesky factor L of its 2x2 S,
         clipped to the gate radius (a single outlier is the gate's business)
-        and averaged with weight beta = 1 - exp(-dt / drift_window_s). Under
-        white innovations each component of the mean has variance
-        beta / (2 - beta); D = |mean|^2 (2 - beta) / beta is then chi-square
-        with 2 dof.
+        and averaged with weight beta = 1 - exp(-dt / drift_window_s), dt the
+        time since the previous accepted position sample::
+
+            m <- (1 - beta) m + beta w,    V <- (1 - beta)^2 V + beta^2
+
+        Under white unit innovations each component of m has variance V (exact
+        for any sequence of beta), so D = |m|^2 / V is chi-square with 2 dof.
         """
-        beta, scale, clip = self._drift
+        beta = self._drift_beta
+        m0, m1, V, alarm_s, last_s = drift
+        gap = t - last_s
+        if abs(gap - self.dt_s) > 1e-9:  # GNSS slower than the filter, or a gap: weight by time
+            tw = self.tuning.drift_window_s
+            beta = -math.expm1(-min(gap, tw) / tw)
         i0, i1 = rr
         l11 = math.sqrt(Sl[i0][i0])
         l21 = Sl[i1][i0] / l11
@@ -992,22 +1008,22 @@ class NavEkf:
         w0 = e[0] / l11
         w1 = (e[1] - l21 * w0) / l22
         n = math.hypot(w0, w1)
+        clip = self._drift_clip
         if n > clip:
             w0, w1 = w0 * clip / n, w1 * clip / n
-        m0, m1, alarm_s = drift
         m0 += beta * (w0 - m0)
         m1 += beta * (w1 - m1)
-        D = (m0 * m0 + m1 * m1) * scale
+        V = (1.0 - beta) ** 2 * V + beta * beta
+        D = (m0 * m0 + m1 * m1) / V
         if D > self._alarm_gate[_POS] and t - alarm_s >= self.tuning.drift_window_s - 1e-9:
-            # the mean position innovation in metres: L m
-            bn, be = l11 * m0, l21 * m0 + l22 * m1
+            bn, be = l11 * m0, l21 * m0 + l22 * m1  # the mean innovation in metres: L m
             alarms.append(
                 f"position innovations biased: mean ({bn:.3g}, {be:.3g}) m over ~{self.tuning.drift_window_s:g} s "
                 f"(drift statistic {D:.3g} > {self._alarm_gate[_POS]:.3g}): a GNSS drag-off (spoofing) or an "
                 "INS velocity bias"
             )
             alarm_s = t
-        return (m0, m1, alarm_s)
+        return (m0, m1, V, alarm_s, t)
 
     def _repeat(self, g: int, m: GroupMonitor, x0, xp, tu, alarms) -> GroupMonitor:
         """Bookkeeping of a sample equal to the group's previous one (frozen check)."""

@@ -206,7 +206,9 @@ def test_standalone_position_within_bias_and_noise_averaged(standalone):
 
 # ------------------------------------------------------------------ (2) RTK-INS: no cost
 def test_rtk_ins_no_worse_than_raw_and_no_lag():
-    run = simulate("rtk-ins", T=60.0, seed=1, moment=lambda t: 6e5 * math.sin(0.1 * t),
+    # unknown to the filter: the harder paper disturbance and a 0.5 m/s current
+    env = EnvironmentModel(surge_N=1e5, sway_N=1e2, yaw_Nm=1e6, current_speed_m_s=0.5, current_direction_rad=1.0)
+    run = simulate("rtk-ins", T=60.0, seed=1, env=env, moment=lambda t: 6e5 * math.sin(0.1 * t),
                    thrust=lambda t: 2e5 + 1e5 * math.sin(0.2 * t))
     e_f, e_m = errors(run, run.est, 10.0), errors(run, run.raw, 10.0)
     for i in range(6):
@@ -370,9 +372,12 @@ def test_five_sigma_step_offset_is_alarmed(profile):
     assert 15.0 <= first <= 15.5, first
 
 
-def test_slow_drag_off_is_alarmed_by_the_drift_monitor():
-    # 0.1 m/s drag-off of standalone GNSS (no single sample is an outlier)
+@pytest.mark.parametrize("gnss_every", [1, 5])
+def test_slow_drag_off_is_alarmed_by_the_drift_monitor(gnss_every):
+    # 0.1 m/s drag-off of standalone GNSS (no single sample is an outlier), GNSS at 50 or 10 Hz
     def drag(k, t, z, ship):
+        if k % gnss_every:
+            return z._replace(x=None, y=None)
         return z._replace(x=z.x + 0.1 * (t - 20.0)) if t >= 20.0 else z
 
     run = simulate("standalone-gnss", T=45.0, seed=10, meas_fn=drag)
