@@ -669,22 +669,49 @@ class NavEkf:
         s(self, "_layout", {})  # cache: present groups -> measurement layout
 
     # -- model --------------------------------------------------------------
-    def _deriv(self, q, u, v, r, au, av, ar, tu, tr):
-        """(x', y', psi', u', v', r') of the nominal model plus the disturbance states."""
-        c0, c1, c2, c3, c4, c5, c6, c7 = self._c
-        c, sn = math.cos(q), math.sin(q)
-        return (u * c - v * sn, u * sn + v * c, r, c0 * v * r - c1 * u + c2 * tu + au,
-                -c3 * u * r - c4 * v + av, c5 * u * v - c6 * r + c7 * tr + ar)
-
     def _predict_mean(self, xs, tu, tr):
-        """Explicit midpoint (RK2) step of the mean over dt, inputs held."""
+        """Explicit midpoint (RK2) step of the mean over dt, inputs held.
+
+        The midpoint derivative is written out (this is the hot path):
+        k1 = f(x0), x_m = x0 + dt/2 k1, x1 = x0 + dt f(x_m).
+        """
         x, y, q, u, v, r, au, av, ar = xs
+        c0, c1, c2, c3, c4, c5, c6, c7 = self._c
         h = self.dt_s
         hh = 0.5 * h
-        k1 = self._deriv(q, u, v, r, au, av, ar, tu, tr)
-        k2 = self._deriv(q + hh * k1[2], u + hh * k1[3], v + hh * k1[4], r + hh * k1[5], au, av, ar, tu, tr)
-        return (x + h * k2[0], y + h * k2[1], ssa(q + h * k2[2]), u + h * k2[3], v + h * k2[4],
-                r + h * k2[5], au, av, ar)
+        bu = c2 * tu + au
+        br = c7 * tr + ar
+        # k1 (only what the midpoint needs: the velocities and heading)
+        um = u + hh * (c0 * v * r - c1 * u + bu)
+        vm = v + hh * (-c3 * u * r - c4 * v + av)
+        rm = r + hh * (c5 * u * v - c6 * r + br)
+        qm = q + hh * r
+        cm, sm = math.cos(qm), math.sin(qm)
+        return (x + h * (um * cm - vm * sm), y + h * (um * sm + vm * cm), ssa(q + h * rm),
+                u + h * (c0 * vm * rm - c1 * um + bu), v + h * (-c3 * um * rm - c4 * vm + av),
+                r + h * (c5 * um * vm - c6 * rm + br), au, av, ar)
+
+    def _transition(self, xs) -> np.ndarray:
+        """F = I + A dt, A = df/dx at ``xs`` (the start of the step)::
+
+            A[x, psi] = -u sin psi - v cos psi   A[x, u] = cos psi   A[x, v] = -sin psi
+            A[y, psi] =  u cos psi - v sin psi   A[y, u] = sin psi   A[y, v] =  cos psi
+            A[psi, r] = 1
+            A[u, u] = -d11/m11   A[u, v] = m22 r/m11   A[u, r] = m22 v/m11   A[u, a_u] = 1
+            A[v, u] = -m11 r/m22   A[v, v] = -d22/m22   A[v, r] = -m11 u/m22   A[v, a_v] = 1
+            A[r, u] = (m11-m22) v/m33   A[r, v] = (m11-m22) u/m33   A[r, r] = -d33/m33   A[r, a_r] = 1
+        """
+        _, _, q, u, v, r, _, _, _ = xs
+        dt = self.dt_s
+        c, sn = math.cos(q) * dt, math.sin(q) * dt
+        cvr, cur, cuv = self._Fc
+        F = self._F0.copy()
+        F.flat[self._F_idx] = (
+            -u * sn - v * c, c, -sn,
+            u * c - v * sn, sn, c,
+            cvr * r, cvr * v, -cur * r, -cur * u, cuv * v, cuv * u,
+        )
+        return F
 
     def _h(self, g: int, xs, tu: float) -> tuple:
         """Predicted measurement of group ``g`` (SI) at the internal state ``xs``."""
@@ -817,15 +844,7 @@ class NavEkf:
         x0 = st.xs
         # ---- predict: mean by RK2, covariance with F = I + A dt (A at the start of the step)
         xp = self._predict_mean(x0, tu, tr)
-        _, _, q, u, v, r, _, _, _ = x0
-        c, sn = math.cos(q), math.sin(q)
-        cvr, cur, cuv = self._Fc
-        F = self._F0.copy()
-        F.flat[self._F_idx] = (
-            (-u * sn - v * c) * dt, c * dt, -sn * dt,
-            (u * c - v * sn) * dt, sn * dt, c * dt,
-            cvr * r, cvr * v, -cur * r, -cur * u, cuv * v, cuv * u,
-        )
+        F = self._transition(x0)
         Qh = self._Qh
         P = F @ (st.P + Qh) @ F.T + Qh
         k = st.k + 1

@@ -650,3 +650,58 @@ def test_api_output_fields_and_units():
     P = ekf.covariance_si(st)
     assert P[6, 6] == pytest.approx(out.std.d_u_N ** 2) and P[0, 0] == pytest.approx(out.std.x_m ** 2)
     assert isinstance(ekf.tuning, NavTuning)
+
+
+# ------------------------------------------------------------------ the model and its Jacobian
+def _f_reference(xs, tau_u, tau_r):
+    """The filter's continuous model written independently: (x', ..., r', 0, 0, 0), a's in m/s^2."""
+    x, y, q, u, v, r, au, av, ar = xs
+    m11, m22, m33, d11, d22, d33 = PARAMS.m11, PARAMS.m22, PARAMS.m33, PARAMS.d11, PARAMS.d22, PARAMS.d33
+    return np.array([
+        u * math.cos(q) - v * math.sin(q),
+        u * math.sin(q) + v * math.cos(q),
+        r,
+        (m22 * v * r - d11 * u + tau_u) / m11 + au,
+        (-m11 * u * r - d22 * v) / m22 + av,
+        ((m11 - m22) * u * v - d33 * r + tau_r) / m33 + ar,
+        0.0, 0.0, 0.0,
+    ])
+
+
+STATES_9 = [
+    (10.0, -5.0, 0.3, 8.0, 0.2, 0.03, 0.1, -0.02, 1e-3),
+    (0.0, 0.0, -3.0, 2.0, -0.5, -0.1, -0.2, 0.05, -5e-3),
+    (-50.0, 20.0, 3.1, 10.0, 0.0, 0.08, 0.0, 0.0, 0.0),
+]
+
+
+@pytest.mark.parametrize("xs", STATES_9)
+def test_jacobian_is_the_derivative_of_the_model(xs):
+    ekf = NavEkf.from_vessel(VESSEL, NOISE, 0.02)
+    A = (ekf._transition(xs) - np.eye(9)) / 0.02
+    A_num = np.zeros((9, 9))
+    for j in range(9):
+        h = 1e-6 * max(1.0, abs(xs[j]))
+        xp, xm = list(xs), list(xs)
+        xp[j] += h
+        xm[j] -= h
+        A_num[:, j] = (_f_reference(xp, 2e5, 1e5) - _f_reference(xm, 2e5, 1e5)) / (2 * h)
+    np.testing.assert_allclose(A, A_num, rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.parametrize("xs", STATES_9)
+@pytest.mark.parametrize("dt", [0.01, 0.02, 0.1])
+def test_mean_prediction_agrees_with_the_plant_rk4(xs, dt):
+    """One RK2 step of the filter against one RK4 step of the plant with the
+    disturbance states applied as constant loads: local error O(dt^3)."""
+    ekf = NavEkf.from_vessel(VESSEL, NOISE, dt)
+    tau_u, tau_r = 2e5, 1e5
+    got = np.array(ekf._predict_mean(xs, tau_u, tau_r)[:6])
+    x, y, q, u, v, r, au, av, ar = xs
+    loads = Loads(tau_u, tau_r, 0.0, au * PARAMS.m11, av * PARAMS.m22, ar * PARAMS.m33, 0.0, 0.0)
+    ref = np.array(rk4_step(PARAMS, ShipState(x, y, q, u, v, r), dt, lambda _: loads))
+    d = got - ref
+    d[2] = ssa(d[2])
+    # tolerance: 1 mm, 1e-5 rad, 1e-4 m/s, 1e-5 rad/s at dt = 0.1 s, scaled by (dt / 0.1)^3
+    tol = np.array([1e-3, 1e-3, 1e-5, 1e-4, 1e-4, 1e-5]) * (dt / 0.1) ** 3
+    assert np.all(np.abs(d) <= tol), d / tol
