@@ -17,7 +17,7 @@ Asserts nothing (the tests in tests/test_navfilter.py do).
    sensor profiles of plant_emulator/sensors.py (position error to the
    truth, saturation).
 
-``--quick``: the step time only.
+``--quick``: the step time only (the other sections of the JSON are kept).
 """
 
 from __future__ import annotations
@@ -78,6 +78,7 @@ def step_time(label: str, zs: list[NavMeasurement], repeats: int = 7) -> dict:
     ekf = NavEkf.from_vessel(VESSEL, NavNoise.from_profile(get_profile("standalone-gnss")), 0.02)
     per_call: list[float] = []
     medians: list[float] = []
+    cpu: list[float] = []
     tau_u = 8.0 * VESSEL.d11_kg_s
     for _ in range(repeats):
         st = ekf.initial(zs[0])
@@ -90,15 +91,23 @@ def step_time(label: str, zs: list[NavMeasurement], repeats: int = 7) -> dict:
         times = [t / 1e3 for t in times[200:]]  # after the start-up transient
         per_call += times
         medians.append(statistics.median(times))
+        # the thread's CPU time per call over a batch: what preemption by other jobs does not inflate
+        st = ekf.initial(zs[0])
+        c0 = time.thread_time_ns()
+        for z in zs[1:]:
+            st, _ = ekf.step(st, z, tau_u, 0.0)
+        cpu.append((time.thread_time_ns() - c0) / (len(zs) - 1) / 1e3)
     per_call.sort()
     res = {
         "median_us": statistics.median(per_call),
         "p99_us": per_call[int(0.99 * (len(per_call) - 1))],
         "best_repeat_median_us": min(medians),
+        "cpu_time_per_call_us": statistics.median(cpu),
         "calls": len(per_call),
     }
     print(f"step {label}: median {res['median_us']:.1f} us, p99 {res['p99_us']:.1f} us, best repeat median "
-          f"{res['best_repeat_median_us']:.1f} us ({res['calls']} calls)   target median <= 30 us")
+          f"{res['best_repeat_median_us']:.1f} us, CPU time {res['cpu_time_per_call_us']:.1f} us per call "
+          f"({res['calls']} calls)   target median <= 30 us")
     return res
 
 
@@ -288,7 +297,10 @@ def bench_closed_loop() -> dict:
 
 def main() -> None:
     print(f"python {sys.version.split()[0]}, numpy {np.__version__}")
-    res = {"step_time": bench_step()}
+    res = {}
+    if "--quick" in sys.argv and RESULTS.exists():  # keep the other sections of the last full run
+        res = json.loads(RESULTS.read_text())
+    res["step_time"] = bench_step()
     if "--quick" not in sys.argv:
         res["open_loop"] = open_loop()
         res["nis"] = nis_monte_carlo()

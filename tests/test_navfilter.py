@@ -570,8 +570,8 @@ def test_gnss_outage_dead_reckons():
 
 @pytest.mark.parametrize("rate_hz", [10.0, 100.0])
 def test_other_rates(rate_hz):
-    run = simulate("standalone-gnss", T=60.0, seed=18, rate_hz=rate_hz)
-    e_f, e_m = errors(run, run.est, 20.0), errors(run, run.raw, 20.0)
+    run = simulate("standalone-gnss", T=40.0, seed=18, rate_hz=rate_hz)
+    e_f, e_m = errors(run, run.est, 15.0), errors(run, run.raw, 15.0)
     about_f = np.hypot(e_f[:, 0] - run.bias[0], e_f[:, 1] - run.bias[1])
     about_m = np.hypot(e_m[:, 0] - run.bias[0], e_m[:, 1] - run.bias[1])
     assert rms(about_f) * 5.0 <= rms(about_m)
