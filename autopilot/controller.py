@@ -15,6 +15,8 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple, Protocol
 
+from autopilot.observer import ZERO_LOADS, Loads
+
 
 class Measured(NamedTuple):
     """The ship state as the autopilot measures it (SI, rad)."""
@@ -60,6 +62,31 @@ class Internals(NamedTuple):
     tau_r_raw_Nm: float
 
 
+class StepContext(NamedTuple):
+    """What the autopilot knows this step beyond the measured state.
+
+    ``loads``, ``load_rates``: the lumped disturbance estimate and its rate of
+    change (autopilot/observer.py), zero for the paper's structure. ``tau_u_applied_N``: the surge force acting now
+    (the actuator estimate of a lagging propeller); None means the controller's
+    own last command (ideal actuators). ``thrust_tc_s``: the propeller's time
+    constant (0 for ideal). ``tau_r_min_Nm, tau_r_max_Nm``: the yaw moment the
+    steering can give by the end of this step (rudder angle, rate and speed);
+    None means the vessel's static limit. ``yaw_rate_cap_rad_s``: the yaw
+    rate the steering can hold at this speed, with a margin (None: no cap).
+    """
+
+    loads: Loads = ZERO_LOADS
+    load_rates: Loads = ZERO_LOADS
+    tau_u_applied_N: float | None = None
+    thrust_tc_s: float = 0.0
+    tau_r_min_Nm: float | None = None
+    tau_r_max_Nm: float | None = None
+    yaw_rate_cap_rad_s: float | None = None
+
+
+NO_CONTEXT = StepContext()
+
+
 class StepResult(NamedTuple):
     command: Command
     state: Any
@@ -71,16 +98,16 @@ class Controller(Protocol):
 
     def initial_state(self, tau_u_N: float = 0.0) -> Any: ...
 
-    def step(self, state: Any, ref, meas: Measured, dt: float) -> StepResult: ...
+    def step(self, state: Any, ref, meas: Measured, dt: float, ctx: StepContext = NO_CONTEXT) -> StepResult: ...
 
 
-def make_controller(kind: str, scenario_controller, vessel) -> Controller:
+def make_controller(kind: str, scenario_controller, vessel, actuators: str = "ideal") -> Controller:
     """Build the controller named ``kind`` ("nftsmc" or "smc") from config."""
     from autopilot.nftsmc import Nftsmc
     from autopilot.smc import Smc
 
     if kind == "nftsmc":
-        return Nftsmc.from_config(scenario_controller, vessel)
+        return Nftsmc.from_config(scenario_controller, vessel, actuators)
     if kind == "smc":
-        return Smc.from_config(scenario_controller, vessel)
+        return Smc.from_config(scenario_controller, vessel, actuators)
     raise ValueError(f"controller: {kind!r} is not one of nftsmc, smc")

@@ -29,7 +29,7 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
-from autopilot.controller import Command, Internals, Measured, StepResult
+from autopilot.controller import NO_CONTEXT, Command, Internals, Measured, StepContext, StepResult
 from autopilot.virtual import virtual_terms
 
 
@@ -39,33 +39,113 @@ class NftsmcState(NamedTuple):
     tau_u_N: float = 0.0
 
 
+def switching_bounds(cc) -> tuple[float, float]:
+    """The disturbance bounds the switching gains cover (N, N m): the whole
+    disturbance (Assumption 2) for the paper's structure, the observer's
+    residual d - d_hat for the robust variant."""
+    if cc.variant == "robust":
+        return cc.observer.residual_surge_N, cc.observer.residual_yaw_Nm
+    return cc.disturbance_bounds.tau_wu_N, cc.disturbance_bounds.tau_wr_Nm
+
+
+def yaw_mu(cc, g, actuators: str, vessel) -> float:
+    """The yaw surface's reaching rate (1/s). The paper's structure: mu. The
+    robust variant: mu_v, at most the steering gear's full-swing rate
+    rate_max / delta_max with a rudder (0.17 /s for 6 deg/s and 35 deg), so
+    the law never asks for a rudder swing faster than the gear makes it."""
+    if cc.variant != "robust":
+        return g.mu
+    if actuators == "propeller_rudder":
+        pr = vessel.propeller_rudder
+        return min(g.mu_v, pr.rudder_rate_max_deg_s / pr.rudder_max_deg)
+    return g.mu_v
+
+
+def yaw_boundary(cc) -> float:
+    """The sway surface's boundary layer (m/s^2): sat(S/phi) for sgn(S) in the
+    yaw law, robust variant only (0: the sign itself)."""
+    return cc.yaw_boundary_layer_m_s2 if cc.variant == "robust" else 0.0
+
+
+def far_gains(cc) -> tuple[float, float]:
+    """The virtual control's far-field closing term (robust variant only)."""
+    if cc.variant == "robust":
+        return cc.virtual.k_far_m_s, cc.virtual.C_far_m2
+    return 0.0, 1.0
+
+
 def _sgn(x: float) -> float:
     return 1.0 if x > 0.0 else -1.0 if x < 0.0 else 0.0
+
+
+def _sat(x: float) -> float:
+    return -1.0 if x < -1.0 else 1.0 if x > 1.0 else x
 
 
 def _clip(x: float, lo: float, hi: float) -> float:
     return lo if x < lo else hi if x > hi else x
 
 
-def yaw_law(c, vt, u, v, r, du, dv, S, slope, dv_e, eta, mu):
+def yaw_law(c, vt, u, v, r, du, dv, S, slope, dv_e, eta, mu, d_r=0.0, lo=None, hi=None, dd_v=0.0, r_cap=None):
     """The yaw moment that makes a sway surface S = v_e' + (its v_e terms) obey
     S' = -zeta sgn S - mu S (NFTSMC eq. 18, and SMC's s2 with slope = lam_v).
 
     ``slope`` is d/dv_e of the surface's v_e terms. S' = (F / (m22 m33))
     (N0 + tau_r) + Q2 + slope v_e'; |F| is floored at ``c.F_min`` (sign kept);
     zeta = eta + |F| tau*_wr / (m22 m33) (the paper's zeta3/4 with |F| for Fbar).
+    ``d_r`` is the yaw load estimate (N m, in N0), ``dd_v`` the sway load's
+    rate (N/s, in v''); ``lo, hi`` the moment the steering can give this step
+    (default: the vessel's +-tau_r_max).
+
+    ``r_cap`` (rad/s): the surface is linear in r, S = (F/m22)(r - r*), so
+    S = 0 asks for the yaw rate r*. A steering that can hold at most r_cap
+    must not be asked for more: the reaching terms then act on
+    S_eff = (F/m22)(r - clip(r*, +-r_cap)), so the ship turns at the rate it
+    can hold instead of winding the surface up (None: no cap).
     Returns (tau_r_raw, tau_r saturated, F, guard active, N0).
     """
     m11, m22, m33 = c.m11, c.m22, c.m33
     F = m22 * vt.alpha_u - m11 * u
     guard = abs(F) < c.F_min
     Fg = (c.F_min if F >= 0.0 else -c.F_min) if guard else F
-    N0 = (m11 - m22) * u * v - c.d33 * r
+    N0 = (m11 - m22) * u * v - c.d33 * r + d_r
     df2 = -r * vt.f1 + vt.h2
-    Q2 = -(m11 * du * r + c.d22 * dv) / m22 + r * vt.dalpha_u - df2
+    Q2 = -(m11 * du * r + c.d22 * dv - dd_v) / m22 + r * vt.dalpha_u - df2
     zeta = eta + abs(Fg) / (m22 * m33) * c.tau_wr_bound
-    tau_r_raw = (m22 * m33 / Fg) * (-zeta * _sgn(S) - mu * S - Q2 - slope * dv_e) - N0
-    return tau_r_raw, _clip(tau_r_raw, -c.tau_r_max, c.tau_r_max), F, guard, N0
+    if r_cap is not None:
+        r_star = r - m22 * S / Fg
+        if r_star > r_cap or r_star < -r_cap:
+            S = (Fg / m22) * (r - (r_cap if r_star > 0.0 else -r_cap))
+    sw = _sgn(S) if c.phi_v <= 0.0 else _sat(S / c.phi_v)
+    tau_r_raw = (m22 * m33 / Fg) * (-zeta * sw - mu * S - Q2 - slope * dv_e) - N0
+    lo = -c.tau_r_max if lo is None else max(lo, -c.tau_r_max)
+    hi = c.tau_r_max if hi is None else min(hi, c.tau_r_max)
+    return tau_r_raw, _clip(tau_r_raw, lo, hi), F, guard, N0
+
+
+def surge_force(c, state_tau_u: float, dtau: float, dt: float, ctx) -> tuple[float, float, float]:
+    """The surge command that makes the applied force follow ``dtau`` (N/s)
+    over one step, and the force expected at the end of it.
+
+    Ideal actuators (``ctx.tau_u_applied_N`` None): the force is the
+    controller's own state, integrated (the dynamic extension). A propeller
+    with a first-order lag T: the applied force tau_a reaches
+    tau_a + dt dtau at the end of the step when the demand is
+    c = (target - tau_a e) / (1 - e), e = exp(-dt / T), the exact inverse of
+    the lag over a zero-order hold; the demand is clipped to the limits.
+    Returns (raw demand, clipped demand, expected applied force).
+    """
+    lo, hi = c.tau_u_min, c.tau_u_max
+    if ctx.tau_u_applied_N is None or ctx.thrust_tc_s <= 0.0:
+        raw = state_tau_u + dt * dtau
+        cmd = _clip(raw, lo, hi)
+        return raw, cmd, cmd
+    ta = ctx.tau_u_applied_N
+    e = math.exp(-dt / ctx.thrust_tc_s)
+    target = _clip(ta + dt * dtau, lo, hi)
+    raw = (target - ta * e) / (1.0 - e)
+    cmd = _clip(raw, lo, hi)
+    return raw, cmd, cmd + (ta - cmd) * e
 
 
 @dataclass(frozen=True, slots=True)
@@ -91,6 +171,8 @@ class Nftsmc:
     mu: float
     k: float
     C: float
+    k_far: float
+    C_far: float
     tau_wu_bound: float
     tau_wr_bound: float
     F_min: float
@@ -99,11 +181,13 @@ class Nftsmc:
     tau_r_max: float
     a_v: float
     b_v: float
+    phi_v: float
+    mu_v: float
 
     name = "nftsmc"
 
     @classmethod
-    def from_config(cls, cc, vessel) -> "Nftsmc":
+    def from_config(cls, cc, vessel, actuators: str = "ideal") -> "Nftsmc":
         g = cc.nftsmc
         k1, k2 = g.k1_k2()
         lim = vessel.limits
@@ -112,12 +196,11 @@ class Nftsmc:
             vessel.d11_kg_s, vessel.d22_kg_s, vessel.d33_kg_m2_s,
             g.a, g.b, g.gamma, g.eps, k1, k2,
             g.eta1, g.eta2, g.eta3, g.eta4, g.mu,
-            cc.virtual.k_m_s, cc.virtual.C_m2,
-            cc.disturbance_bounds.tau_wu_N,
-            cc.disturbance_bounds.tau_wr_Nm,
+            cc.virtual.k_m_s, cc.virtual.C_m2, *far_gains(cc),
+            *switching_bounds(cc),
             vessel.m11_kg * cc.yaw_guard_speed_m_s,
             lim.tau_u_min_N, lim.tau_u_max_N, lim.tau_r_max_Nm,
-            g.a_v, g.b_v,
+            g.a_v, g.b_v, yaw_boundary(cc), yaw_mu(cc, g, actuators, vessel),
         )  # fmt: skip
 
     def initial_state(self, tau_u_N: float = 0.0) -> NftsmcState:
@@ -137,18 +220,19 @@ class Nftsmc:
             return self.gamma * self.eps ** (self.gamma - 1.0)
         return abs(self.k1) + 2.0 * abs(self.k2) * self.eps
 
-    def step(self, state: NftsmcState, ref, meas: Measured, dt: float) -> StepResult:
+    def step(self, state: NftsmcState, ref, meas: Measured, dt: float, ctx: StepContext = NO_CONTEXT) -> StepResult:
         m11, m22, m33 = self.m11, self.m22, self.m33
         d11, d22 = self.d11, self.d22
         a, b, mu = self.a, self.b, self.mu
         _, _, psi, u, v, r = meas
-        tau_u = state.tau_u_N
+        d_u, d_v, d_r = ctx.loads
+        tau_u = state.tau_u_N if ctx.tau_u_applied_N is None else ctx.tau_u_applied_N
         c, s = math.cos(psi), math.sin(psi)
 
-        # nominal accelerations with the controller's own surge force
-        du = (m22 * v * r - d11 * u + tau_u) / m11
-        dv = (-m11 * u * r - d22 * v) / m22
-        vt = virtual_terms(ref, meas.x, meas.y, c, s, u, v, r, du, dv, self.k, self.C)
+        # accelerations from the model with the force acting now and the load estimate
+        du = (m22 * v * r - d11 * u + tau_u + d_u) / m11
+        dv = (-m11 * u * r - d22 * v + d_v) / m22
+        vt = virtual_terms(ref, meas.x, meas.y, c, s, u, v, r, du, dv, self.k, self.C, self.k_far, self.C_far)
 
         u_e = u - vt.alpha_u
         v_e = v - vt.alpha_v
@@ -164,7 +248,10 @@ class Nftsmc:
 
         # ---- yaw: S2' = (F / (m22 m33)) (N0 + tau_r) + Q2 + lin_v dv_e
         eta_v = self.eta3 if br_v == 0 else self.eta4
-        tau_r_raw, tau_r, F, guard, N0 = yaw_law(self, vt, u, v, r, du, dv, S2, lin_v, dv_e, eta_v, mu)
+        tau_r_raw, tau_r, F, guard, N0 = yaw_law(
+            self, vt, u, v, r, du, dv, S2, lin_v, dv_e, eta_v, self.mu_v, d_r, ctx.tau_r_min_Nm, ctx.tau_r_max_Nm,
+            0.0, ctx.yaw_rate_cap_rad_s,
+        )
 
         # ---- surge: S1' = tau_u'/m11 + r' (m22 v / m11 - alpha_v) + Q1
         dr = (N0 + tau_r) / m33
@@ -173,13 +260,12 @@ class Nftsmc:
         zeta_u = (self.eta1 if br_u == 0 else self.eta2) + abs(
             a + b * self.beta_slope_bound(br_u) - d11 / m11
         ) / m11 * self.tau_wu_bound
-        dtau_u = m11 * (-zeta_u * _sgn(S1) - mu * S1 - dr * (m22 * v / m11 - vt.alpha_v) - Q1)
-        tau_u_raw = tau_u + dt * dtau_u
-        tau_u_new = _clip(tau_u_raw, self.tau_u_min, self.tau_u_max)
+        dtau_u = m11 * (-zeta_u * _sgn(S1) - mu * S1 - dr * (m22 * v / m11 - vt.alpha_v) - Q1) - ctx.load_rates.d_u_N
+        tau_u_raw, tau_u_cmd, tau_u_next = surge_force(self, tau_u, dtau_u, dt, ctx)
 
         return StepResult(
-            Command(tau_u_new, tau_r),
-            NftsmcState(tau_u_new),
+            Command(tau_u_cmd, tau_r),
+            NftsmcState(tau_u_next),
             Internals(
                 vt.ex, vt.ey, u_e, v_e, vt.alpha_u, vt.alpha_v, S1, S2,
                 br_u, br_v, guard, F, tau_u_raw, tau_r_raw,

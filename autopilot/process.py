@@ -35,9 +35,8 @@ import time
 
 import numpy as np
 
-from autopilot.allocation import Allocation
-from autopilot.controller import Measured, make_controller
-from autopilot.estimator import ComplementaryFilter
+from autopilot.controller import Measured
+from autopilot.core import AutopilotCore
 from drivers.can_link import CanPort, CanPortError
 from drivers.geodesy import LocalTangentPlane
 from drivers.link import LinkError
@@ -66,10 +65,12 @@ A_COLUMNS = (
     "tau_u_cmd", "tau_r_cmd", "thrust_n", "steer_n", "saturated", "failsafe",
     "lateness_ms", "compute_us", "n_rx_frames", "n_bad_frames", "n_tx_commands",
     "fb_rudder", "fb_thrust", "fb_rpm", "fb_fault", "n_can_rx", "n_can_bad",
+    "mode", "d_u", "d_v", "d_r",
 )  # fmt: skip
 
 
 _NO_CAN = (math.nan, math.nan, math.nan, 0, 0, 0)
+_NO_CORE = (math.nan, math.nan, math.nan, math.nan)
 
 
 class _Stop(Exception):
@@ -88,12 +89,12 @@ class Autopilot:
         self.hil = scenario.hil
         self.link = link
         self.mode = mode
-        self.ctrl = make_controller(controller or scenario.controller.kind, scenario.controller, scenario.vessel)
-        self.traj = scenario.make_trajectory()
-        self.alloc = Allocation.from_vessel(scenario.vessel) if scenario.actuators == "propeller_rudder" else None
+        self.core = AutopilotCore.from_scenario(scenario, controller)
+        self.ctrl = self.core.ctrl
+        self.traj = self.core.traj
         lim = scenario.vessel.limits
         self.thrust_lim = (lim.tau_u_min_N, lim.tau_u_max_N)
-        if self.alloc is None:
+        if self.core.alloc is None:
             self.steer_lim = (-lim.tau_r_max_Nm, lim.tau_r_max_Nm)
         else:
             rm = scenario.vessel.propeller_rudder.rudder_max_rad
@@ -112,12 +113,7 @@ class Autopilot:
         self.failsafe_events = 0
         self.recoveries = 0
         self.alarms: list[str] = []
-        self.cstate = self.ctrl.initial_state()
-        self.filter = (
-            ComplementaryFilter(self.hil.filter_position_tc_s, self.hil.filter_velocity_tc_s)
-            if self.hil.state_filter == "complementary" else None
-        )
-        self.fstate = None
+        self.cstate = self.core.initial()
         self.last_est = None
         self.last_est_wall = -math.inf
         self.jump_rejects = 0
@@ -178,8 +174,7 @@ class Autopilot:
     def _leave_failsafe(self, t: float) -> None:
         if self.failsafe:
             self.failsafe = False
-            self.cstate = self.ctrl.initial_state()
-            self.fstate = None
+            self.cstate = self.core.initial()
             if self.rows:  # not the initial engagement
                 self.recoveries += 1
                 print(f"autopilot: control resumed at t = {t:.2f} s (controller re-initialised)",
@@ -251,11 +246,8 @@ class Autopilot:
         return (est.time_usec - start) / 1e6 >= self.hil.jump_confirm_s
 
     # ---------------------------------------------------------------- commands
-    def _send(self, stamp_us: int, tau_u: float, tau_r: float, u: float) -> tuple[float, float]:
-        if self.alloc is None:
-            thrust, steer = tau_u, tau_r
-        else:
-            thrust, steer = self.alloc.allocate(tau_u, tau_r, u)
+    def _send(self, stamp_us: int, thrust: float, steer: float) -> tuple[float, float]:
+        """Thrust (N) and steer (rad, or N m with ideal actuators) to the vessel."""
         tn = normalise(thrust, *self.thrust_lim)  # raises on NaN: never sent
         sn = normalise(steer, *self.steer_lim)
         if self.can_out is not None:  # thrust N and rudder rad, clipped into the DBC's ranges
@@ -338,27 +330,19 @@ class Autopilot:
             self.last_est = (est, xy)
         self._leave_failsafe(t)
         meas = Measured(xy[0], xy[1], est.psi_rad, est.u_m_s, est.v_m_s, est.r_rad_s)
-        if self.filter is not None:
-            self.fstate = (
-                self.filter.initial(meas) if self.fstate is None else self.filter.step(self.fstate, meas, self.Ts)
-            )
-            meas = self.fstate
-        out = self.ctrl.step(self.cstate, ref, meas, self.Ts)
-        cmd, it = out.command, out.internals
-        if not (math.isfinite(cmd.tau_u_N) and math.isfinite(cmd.tau_r_Nm)):
+        cs, out = self.core.step(self.cstate, meas, t)
+        if not (math.isfinite(out.thrust_N) and math.isfinite(out.steer)):
             self._enter_failsafe("controller produced a non-finite command", t)
             self._send_neutral(stamp)
             return
-        self.cstate = out.state
-        n = self._send(stamp, cmd.tau_u_N, cmd.tau_r_Nm, est.u_m_s)
-        sat = (
-            it.tau_u_raw_N != cmd.tau_u_N
-            or it.tau_r_raw_Nm != cmd.tau_r_Nm
-            or not (-1.0 < n[0] < 1.0 and -1.0 < n[1] < 1.0)
-        )
-        self._row(t, stamp, meas, ref, it, (cmd.tau_u_N, cmd.tau_r_Nm), n, sat, lateness_ms, c0)
+        self.cstate = cs
+        for text in out.alarms:
+            self._alarm(f"{text} at t = {t:.2f} s", t)
+        n = self._send(stamp, out.thrust_N, out.steer)
+        self._row(t, stamp, out.est, out.ref, out.internals, (out.tau_u_N, out.tau_r_Nm), n, out.saturated,
+                  lateness_ms, c0, (float(out.mode), *out.loads))
 
-    def _row(self, t, stamp, meas, ref, it, cmd, n, sat, lateness_ms, c0) -> None:
+    def _row(self, t, stamp, meas, ref, it, cmd, n, sat, lateness_ms, c0, core=_NO_CORE) -> None:
         nan = math.nan
         m = meas if meas is not None else (nan,) * 6
         i = (
@@ -376,7 +360,8 @@ class Autopilot:
         )  # fmt: skip
         self.rows.append(
             (t, stamp, *m, ref.x, ref.y, ref.dx, ref.dy, *i, *cmd, *n, float(sat),
-             float(self.failsafe), lateness_ms, compute_us, lk.rx_frames, lk.bad_frames, self.tx_commands, *fb)
+             float(self.failsafe), lateness_ms, compute_us, lk.rx_frames, lk.bad_frames, self.tx_commands, *fb,
+             *core)
         )  # fmt: skip
 
     # ---------------------------------------------------------------- loops
@@ -544,7 +529,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=["lockstep", "realtime"], default="realtime")
     p.add_argument("--controller", choices=["nftsmc", "smc"])
     p.add_argument("--profile", choices=["hil", "ardupilot"], help="command profile")
-    p.add_argument("--filter", choices=["none", "complementary"], help="state filter (hil.state_filter)")
+    p.add_argument("--filter", choices=["auto", "none", "complementary", "ekf"], help="state filter (hil.state_filter)")
+    p.add_argument("--sensors", choices=["none", "rtk-ins", "standalone-gnss"],
+                   help="the vessel's sensor profile (hil.sensors): the navigation filter's noise")
     can_setup.add_arguments(p, log=True)
     p.add_argument("--duration", type=float, metavar="S")
     p.add_argument("--history", metavar="PATH.npz", help="write the per-step history here")
@@ -558,7 +545,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         sc = load_scenario(args.config, duration_s=args.duration)
         upd = {k: v for k, v in (("command_profile", args.profile), ("state_filter", args.filter),
-                                  ("command_link", args.link)) if v}
+                                  ("command_link", args.link), ("sensors", args.sensors)) if v}
         if upd:
             sc = sc.model_copy(update={"hil": sc.hil.model_copy(update=upd)})
         can_out = open_can_output(sc, args.config, args) if sc.hil.command_link == "can" else None

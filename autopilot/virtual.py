@@ -18,17 +18,6 @@ import math
 from typing import NamedTuple
 
 
-class Nominal(NamedTuple):
-    """Nominal model coefficients the controllers use (eq. 2, no disturbance)."""
-
-    m11: float
-    m22: float
-    m33: float
-    d11: float
-    d22: float
-    d33: float
-
-
 class VirtualTerms(NamedTuple):
     """Virtual control and what the surfaces need of it.
 
@@ -49,7 +38,7 @@ class VirtualTerms(NamedTuple):
     h2: float
 
 
-def virtual_terms(ref, x, y, c, s, u, v, r, du, dv, k, C) -> VirtualTerms:
+def virtual_terms(ref, x, y, c, s, u, v, r, du, dv, k, C, k_far=0.0, C_far=1.0) -> VirtualTerms:
     """Evaluate eq. 5, eq. 10 and the second derivative terms.
 
     Parameters
@@ -64,6 +53,10 @@ def virtual_terms(ref, x, y, c, s, u, v, r, du, dv, k, C) -> VirtualTerms:
         Body-frame accelerations u', v' (m/s^2), from the nominal model.
     k, C : float
         Virtual-control gain (m/s) and constant (m^2).
+    k_far, C_far : float
+        A second closing term ``- k_far e / sqrt(|e|^2 + C_far)`` (m/s, m^2)
+        for large errors (0: the paper's law). With C_far >> C it adds little
+        near the path and up to k_far of closing speed far from it.
     """
     ex = x - ref.x
     ey = y - ref.y
@@ -78,29 +71,27 @@ def virtual_terms(ref, x, y, c, s, u, v, r, du, dv, k, C) -> VirtualTerms:
     edy = pdy - ref.dy
     eddx = pddx - ref.ddx
     eddy = pddy - ref.ddy
-
-    W2 = ex * ex + ey * ey + C
-    W = math.sqrt(W2)
-    iW = 1.0 / W
-    iW3 = iW / W2
-    iW5 = iW3 / W2
     m = ex * edx + ey * edy  # e . e'
     n = edx * edx + edy * edy + ex * eddx + ey * eddy  # e'.e' + e.e''
+    ee = ex * ex + ey * ey
 
-    # phi = e/W and its derivatives
-    phx = ex * iW
-    phy = ey * iW
-    dphx = edx * iW - ex * m * iW3
-    dphy = edy * iW - ey * m * iW3
-    ddphx = eddx * iW - (2.0 * edx * m + ex * n) * iW3 + 3.0 * ex * m * m * iW5
-    ddphy = eddy * iW - (2.0 * edy * m + ey * n) * iW3 + 3.0 * ey * m * m * iW5
+    # k phi = k e/W and its derivatives (W' = m / W, m' = n)
+    phx, phy, dphx, dphy, ddphx, ddphy = _phi(k, ee + C, ex, ey, edx, edy, eddx, eddy, m, n)
+    if k_far != 0.0:
+        p2 = _phi(k_far, ee + C_far, ex, ey, edx, edy, eddx, eddy, m, n)
+        phx += p2[0]
+        phy += p2[1]
+        dphx += p2[2]
+        dphy += p2[3]
+        ddphx += p2[4]
+        ddphy += p2[5]
 
-    gx = ref.dx - k * phx
-    gy = ref.dy - k * phy
-    dgx = ref.ddx - k * dphx
-    dgy = ref.ddy - k * dphy
-    ddgx = ref.dddx - k * ddphx
-    ddgy = ref.dddy - k * ddphy
+    gx = ref.dx - phx
+    gy = ref.dy - phy
+    dgx = ref.ddx - dphx
+    dgy = ref.ddy - dphy
+    ddgx = ref.dddx - ddphx
+    ddgy = ref.dddy - ddphy
 
     alpha_u = c * gx + s * gy
     alpha_v = -s * gx + c * gy
@@ -110,4 +101,20 @@ def virtual_terms(ref, x, y, c, s, u, v, r, du, dv, k, C) -> VirtualTerms:
     h2 = -s * ddgx + c * ddgy
     return VirtualTerms(
         ex, ey, alpha_u, alpha_v, r * alpha_v + f1, -r * alpha_u + f2, f1, f2, h1, h2
+    )
+
+
+def _phi(k, W2, ex, ey, edx, edy, eddx, eddy, m, n):
+    """k phi = k e / W with W^2 = ``W2``, and its first two time derivatives."""
+    W = math.sqrt(W2)
+    iW = k / W
+    iW3 = iW / W2
+    iW5 = iW3 / W2
+    return (
+        ex * iW,
+        ey * iW,
+        edx * iW - ex * m * iW3,
+        edy * iW - ey * m * iW3,
+        eddx * iW - (2.0 * edx * m + ex * n) * iW3 + 3.0 * ex * m * m * iW5,
+        eddy * iW - (2.0 * edy * m + ey * n) * iW3 + 3.0 * ey * m * m * iW5,
     )

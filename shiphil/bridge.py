@@ -94,8 +94,9 @@ def run_bridge(
               "--controller", controller, "--history", str(ap_hist)]  # fmt: skip
     emu_cmd = [sys.executable, "-m", "plant_emulator.emulator", *common, "--connect",
                f"udpout:127.0.0.1:{port}", "--history", str(emu_hist)]  # fmt: skip
-    if sensors:
+    if sensors:  # the emulator draws the noise, the autopilot's filter knows the profile
         emu_cmd += ["--sensors", sensors]
+        ap_cmd += ["--sensors", sensors]
     if state_filter:
         ap_cmd += ["--filter", state_filter]
     if link == "can":

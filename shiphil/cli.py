@@ -64,13 +64,22 @@ def _cmd_run(args) -> int:
     if args.actuators and args.mode != "offline":
         raise ConfigError("--actuators: only with --mode offline (the processes read the scenario file)")
     controllers = [args.controller] if args.controller else [scenario.controller.kind]
+    from autopilot.feasibility import check_reference
+
+    finding = check_reference(scenario.make_trajectory(), scenario.duration_s, scenario.vessel, scenario.actuators)
+    if finding is not None:  # a warning, not an error: the user may want to see it fail
+        print(f"shiphil: warning: {scenario.name}: {finding.message(scenario.actuators)}", file=sys.stderr)
     rows, summaries = [], []
     for kind in controllers:
         t0 = time.perf_counter()
         rrd = _rrd_path(args, scenario, kind)
         if args.mode == "offline":
-            hist = run_offline(scenario, kind, rrd=rrd, viewer=args.viewer)
+            hist = run_offline(scenario, kind, rrd=rrd, viewer=args.viewer, sensors=args.sensors,
+                               state_filter=args.filter)
             summ = _summary(hist, scenario)
+            summ["sensors"] = hist.sensors
+            for t, text in hist.events:
+                print(f"alarm at t = {t:.1f} s: {text}", file=sys.stderr)
         else:
             from shiphil.bridge import run_bridge, summarise
 
@@ -170,8 +179,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("scenario", help="scenario TOML file (configs/scenarios/...)")
     r.add_argument("--mode", choices=["offline", "lockstep", "realtime"], default="offline")
     r.add_argument("--profile", choices=["hil", "ardupilot"], help="command profile (bridge modes)")
-    r.add_argument("--sensors", choices=["none", "rtk-ins", "standalone-gnss"], help="sensor profile (bridge modes)")
-    r.add_argument("--filter", choices=["none", "complementary"], help="autopilot state filter (bridge modes)")
+    r.add_argument("--sensors", choices=["none", "rtk-ins", "standalone-gnss"],
+                   help="sensor profile (default: hil.sensors in the bridge modes, none offline)")
+    r.add_argument("--filter", choices=["auto", "none", "complementary", "ekf"],
+                   help="autopilot state filter (default hil.state_filter; auto: the EKF unless --sensors none)")
     r.add_argument("--link", choices=["mavlink", "can"],
                    help="command link (bridge modes; default hil.command_link): MAVLink, or the [can] bus")
     r.add_argument("--controller", choices=["nftsmc", "smc"])

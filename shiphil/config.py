@@ -151,10 +151,18 @@ class Environment(_Model):
 
 
 class VirtualControl(_Model):
-    """Eq. 5: alpha = R(psi)^T (p_d' - k e / W), W = sqrt(|e|^2 + C)."""
+    """Eq. 5: alpha = R(psi)^T (p_d' - k e / W), W = sqrt(|e|^2 + C).
+
+    The robust variant adds ``- k_far e / sqrt(|e|^2 + C_far)``: up to
+    ``k_far`` more closing speed far from the path (the paper's k alone closes
+    at most at k = 1 m/s, minutes for a ship that starts hundreds of metres
+    behind), little near it.
+    """
 
     k_m_s: Positive = 1.0
     C_m2: Positive = 5.0
+    k_far_m_s: NonNegative = 2.0
+    C_far_m2: Positive = 400.0
 
 
 class DisturbanceBounds(_Model):
@@ -192,6 +200,9 @@ class NftsmcGains(_Model):
     eta3: Positive = 1e-3
     eta4: Positive = 1e-3
     mu: Positive = 1.0
+    # robust variant: the sway/yaw surface's own reaching rate (a steering
+    # gear's rate limit cannot follow mu = 1: docs/controller.md)
+    mu_v: Positive = 0.5
 
     @model_validator(mode="after")
     def _check(self) -> "NftsmcGains":
@@ -229,16 +240,81 @@ class SmcGains(_Model):
     eta_u: Positive = 1e-3
     eta_r: Positive = 1e-3
     mu: NonNegative = 1.0
+    mu_v: NonNegative = 0.5  # robust variant: the yaw surface's own rate (as NFTSMC's)
     surge_integral: bool = True
 
 
+class ObserverConfig(_Model):
+    """The disturbance observer (autopilot/observer.py): gains L per channel.
+
+    The discrete observer's pole is 1 - L Ts: L Ts must stay below 1 at the
+    control rate (2 is its stability limit; checked with the scenario).
+    ``residual_*`` bound the estimation error d - d_hat: with the observer on,
+    the switching gains cover this instead of the whole disturbance
+    (``disturbance_bounds``), the same procedure for NFTSMC and SMC.
+    """
+
+    bandwidth_u_rad_s: Positive = 5.0
+    bandwidth_v_rad_s: Positive = 1.0
+    bandwidth_r_rad_s: Positive = 1.0
+    rate_time_constant_s: Positive = 0.2  # low-pass on the loads' rate of change
+    residual_surge_N: NonNegative = 1e4
+    residual_yaw_Nm: NonNegative = 1e3
+
+
+class TurnFirstConfig(_Model):
+    """Turn first (autopilot/guidance.py): a bow more than ``enter_rad`` off
+    the virtual control's velocity turns toward it before tracking resumes
+    within ``exit_rad``."""
+
+    enter_rad: Annotated[float, Field(gt=0, le=math.pi)] = 1.05
+    exit_rad: Annotated[float, Field(gt=0, le=math.pi)] = 0.4
+    yaw_rate_rad_s: Positive = 0.3
+    speed_min_m_s: Positive = 3.0
+    speed_max_m_s: Positive = 10.0
+    gain_r_per_s: Positive = 0.5
+    gain_u_per_s: Positive = 0.3
+
+    @model_validator(mode="after")
+    def _check(self) -> "TurnFirstConfig":
+        if self.exit_rad >= self.enter_rad:
+            raise _FieldError("exit_rad", self.exit_rad, f"must be below enter_rad ({self.enter_rad:g})")
+        if self.speed_min_m_s > self.speed_max_m_s:
+            raise _FieldError("speed_min_m_s", self.speed_min_m_s, f"must not exceed speed_max_m_s ({self.speed_max_m_s:g})")
+        return self
+
+
+class MonitorConfig(_Model):
+    """Tracking alarms: an error outside the band that grows by more than
+    ``growth_m`` over ``growth_window_s`` raises an alarm (once, re-armed when
+    it stops growing)."""
+
+    growth_window_s: Positive = 8.0
+    growth_m: Positive = 2.0
+
+
 class ControllerConfig(_Model):
+    """``variant``: "robust" (the default: disturbance observer, actuator-aware
+    surge and yaw laws, turn first) or "paper" (the paper's structure as
+    printed, with our documented departures: docs/controller.md); the
+    ``observer`` and ``turn_first`` sections apply to "robust" only."""
+
     kind: Literal["nftsmc", "smc"] = "nftsmc"
+    variant: Literal["robust", "paper"] = "robust"
     virtual: VirtualControl = VirtualControl()
     disturbance_bounds: DisturbanceBounds = DisturbanceBounds()
     yaw_guard_speed_m_s: Positive = 0.5
+    # robust variant: sat(S2/phi) for sgn(S2) in the yaw law of both controllers
+    # (a rudder cannot follow a sign that flips every step); 0 = the sign
+    yaw_boundary_layer_m_s2: NonNegative = 0.01
+    # robust variant with a rudder: the rudder demand through a first-order
+    # filter of this time constant (s; 0 = none)
+    rudder_filter_s: NonNegative = 0.0
     nftsmc: NftsmcGains = NftsmcGains()
     smc: SmcGains = SmcGains()
+    observer: ObserverConfig = ObserverConfig()
+    turn_first: TurnFirstConfig = TurnFirstConfig()
+    monitor: MonitorConfig = MonitorConfig()
 
 
 class HilConfig(_Model):
@@ -269,9 +345,13 @@ class HilConfig(_Model):
     stale_s: Positive = 0.5
     position_gate_m: Positive = 20.0
     jump_confirm_s: Positive = 2.0  # a jumped position is believed after agreeing this long
-    # autopilot state filter (autopilot/estimator.py): "none" feeds the INS
-    # output to the controller as it comes (right for RTK-grade positioning)
-    state_filter: Literal["none", "complementary"] = "none"
+    # autopilot state filter: "ekf" (autopilot/navfilter.py, the model-based
+    # Kalman filter, noise from the `sensors` profile), "complementary"
+    # (autopilot/estimator.py), "none" (the INS output as it comes), or "auto":
+    # the EKF unless `sensors` is "none" (noise-free state needs no filter)
+    state_filter: Literal["auto", "none", "complementary", "ekf"] = "auto"
+    # the EKF's tuning, by autopilot.navfilter.NavTuning field name
+    navfilter: dict[str, float] = {}
     filter_position_tc_s: Positive = 5.0
     filter_velocity_tc_s: Positive = 0.3
     connect_timeout_s: Positive = 10.0
@@ -478,6 +558,26 @@ def load_scenario(path: str | Path, **overrides: Any) -> Scenario:
         can["dbc"] = str((path.parent / can["dbc"]).resolve())
     data.update({k: v for k, v in overrides.items() if v is not None})
     scenario = _validate(Scenario, data, str(path))
+    Ts = scenario.control_period_s
+    obs = scenario.controller.observer
+    for ch in ("u", "v", "r"):
+        L = getattr(obs, f"bandwidth_{ch}_rad_s")
+        if L * Ts >= 1.0:
+            raise ConfigError(
+                f"{path}: controller.observer.bandwidth_{ch}_rad_s: {L!r}: L Ts = {L * Ts:.3g} at "
+                f"{scenario.control_rate_hz:g} Hz; the discrete observer needs L Ts < 1 (unstable at 2)"
+            )
+    if scenario.hil.navfilter or scenario.hil.state_filter == "ekf":
+        from autopilot.navfilter import NavEkf, NavNoise
+        from shiphil.sensor_profiles import get_profile
+
+        try:
+            NavEkf.from_vessel(scenario.vessel, NavNoise.from_profile(get_profile(scenario.hil.sensors)), Ts,
+                               **scenario.hil.navfilter)
+        except (ValueError, TypeError) as exc:
+            msg = str(exc)
+            msg = "hil.navfilter." + msg[len("filter."):] if msg.startswith("filter.") else f"hil.navfilter: {msg}"
+            raise ConfigError(f"{path}: {msg}") from None
     steps = scenario.control_period_s / scenario.physics_step_s
     if abs(steps - round(steps)) > 1e-9 * max(1.0, steps) or round(steps) < 1:
         raise ConfigError(

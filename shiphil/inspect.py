@@ -190,7 +190,7 @@ def _meta(path: Path, texts: dict[str, str], events: list[str]) -> tuple[str, st
             scenario = m.group(1)
             break
     for ev in events:
-        m = re.match(r"offline run: (.+), (\S+)\s*$", ev)
+        m = re.match(r"offline run: (.+), ([^\s;,]+)(;.*)?\s*$", ev)
         if m:
             scenario = scenario or m.group(1)
             controller, mode = m.group(2), "offline"

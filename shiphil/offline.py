@@ -15,10 +15,11 @@ from typing import Any
 
 import numpy as np
 
-from autopilot.allocation import Allocation
-from autopilot.controller import Measured, make_controller
+from autopilot.controller import Measured
+from autopilot.core import AutopilotCore
 from plant_emulator.actuators import ActuatorCommand
 from plant_emulator.plant import Plant
+from plant_emulator.sensors import Origin, SensorModel, get_profile
 from shiphil.metrics import tracking_metrics
 
 # Columns of the history, one row per control step (SI units, rad).
@@ -31,18 +32,23 @@ COLUMNS = (
     "thrust_cmd", "steer_cmd",
     "tau_u", "tau_r", "saturated",
     "w_u", "w_v", "w_r",
+    "est_x", "est_y", "est_psi", "est_u", "est_v", "est_r",
+    "mode", "d_u", "d_v", "d_r", "nav_current_n", "nav_current_e", "nav_nis_pos",
 )  # fmt: skip
 
 
 @dataclass
 class RunHistory:
-    """One row per control step; ``data[name]`` is a float64 array."""
+    """One row per control step; ``data[name]`` is a float64 array.
+    ``events``: (t, text) of every alarm the autopilot core raised."""
 
     scenario: str
     controller: str
     mode: str
     control_rate_hz: float
     data: dict[str, np.ndarray] = field(default_factory=dict)
+    events: list = field(default_factory=list)
+    sensors: str = "none"
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self.data[name]
@@ -70,25 +76,32 @@ def run_offline(
     rrd: str | None = None,
     recording_id: str | None = None,
     viewer: str | None = None,
+    sensors: str | None = None,
+    state_filter: str | None = None,
 ) -> RunHistory:
     """Simulate ``scenario`` with the named controller (default: the scenario's).
 
+    ``sensors`` (a profile name, default "none": the true state) puts the
+    vessel's sensor model between the plant and the autopilot, with the
+    emulator's seeding, so an offline run with sensors is the lockstep run
+    without the wire; ``state_filter`` overrides ``hil.state_filter``.
     With ``rrd`` (a path) or ``viewer`` (a Rerun gRPC URL) the run is recorded
     with the same entities as the bridge's processes (shiphil.recording).
     """
-    kind = controller or scenario.controller.kind
-    ctrl = make_controller(kind, scenario.controller, scenario.vessel)
+    sensors = sensors or "none"
+    core = AutopilotCore.from_scenario(scenario, controller, state_filter, sensors)
+    kind = core.name
     plant = Plant.from_scenario(scenario)
-    alloc = Allocation.from_vessel(scenario.vessel) if plant.actuators.kind == "propeller_rudder" else None
-    traj = scenario.make_trajectory()
     rng = np.random.default_rng(scenario.seed)
+    sm = None
+    if sensors != "none":
+        hil = scenario.hil
+        sm = SensorModel(get_profile(sensors), Origin(hil.origin_lat_deg, hil.origin_lon_deg, hil.origin_alt_m))
 
     Ts = scenario.control_period_s
     n_steps = int(round((duration_s or scenario.duration_s) / Ts))
-    pst = plant.initial(rng)
-    cstate = ctrl.initial_state()
     rows = []
-    append = rows.append
+    events: list = []
     recorder = None
     if rrd is not None or viewer is not None:
         from shiphil import recording as rec
@@ -97,47 +110,61 @@ def run_offline(
         for ent, text in rec.scenario_texts(scenario).items():
             recorder.static_text(ent, text)
         recorder.static_map(
-            rec.reference_path(traj, n_steps * Ts), scenario.vessel.length_m, scenario.vessel.beam_m
+            rec.reference_path(core.traj, n_steps * Ts), scenario.vessel.length_m, scenario.vessel.beam_m
         )
         recorder.attach(rows, 0, rec.columns_for(COLUMNS, rec.OFFLINE_MAP), pose=(1, 2, 3))
-        recorder.event(0.0, f"offline run: {scenario.name}, {kind}")
+        recorder.event(0.0, f"offline run: {scenario.name}, {kind}; sensors {sensors}")
     try:
-        _loop(plant, ctrl, traj, alloc, rng, Ts, n_steps, pst, cstate, append)
+        _loop(plant, core, sm, rng, scenario.seed, Ts, n_steps, rows.append, events, recorder)
     finally:
         if recorder is not None:
             recorder.close()
     arr = np.array(rows, dtype=np.float64).reshape(-1, len(COLUMNS))
-    hist = RunHistory(scenario.name, kind, "offline", scenario.control_rate_hz)
+    hist = RunHistory(scenario.name, kind, "offline", scenario.control_rate_hz, events=events, sensors=sensors)
     hist.data = {name: arr[:, i].copy() for i, name in enumerate(COLUMNS)}
     return hist
 
 
-def _loop(plant, ctrl, traj, alloc, rng, Ts, n_steps, pst, cstate, append) -> None:
+def _loop(plant, core, sm, rng, seed, Ts, n_steps, append, events, recorder) -> None:
+    pst = plant.initial(rng)
+    cs = core.initial()
+    if sm is not None:  # the emulator's sensor seeding: lockstep draws the same noise
+        srng = np.random.default_rng([seed, 1])
+        sst = sm.initial(srng)
+    prev = None
     for k in range(n_steps):
         t = k * Ts
         state = pst.ship
-        ref = traj.sample(t)
-        out = ctrl.step(cstate, ref, Measured(*state), Ts)
-        cstate = out.state
-        cmd = out.command
-        if alloc is None:
-            acmd = ActuatorCommand(cmd.tau_u_N, cmd.tau_r_Nm)
+        if sm is None:
+            meas = Measured(*state)
         else:
-            acmd = ActuatorCommand(*alloc.allocate(cmd.tau_u_N, cmd.tau_r_Nm, state.u))
+            if prev is None:
+                ax = ay = 0.0
+            else:  # body accelerations u' - r v, v' + r u, as the emulator gives them
+                ax = (state.u - prev.u) / Ts - state.r * state.v
+                ay = (state.v - prev.v) / Ts + state.r * state.u
+            vs = sm.measure(sst, state, (ax, ay), t, srng)
+            meas = Measured(vs.x_m, vs.y_m, vs.psi_rad, vs.u_m_s, vs.v_m_s, vs.r_rad_s)
+        prev = state
+        cs, out = core.step(cs, meas, t)
+        acmd = ActuatorCommand(out.thrust_N, out.steer)
         pst, info = plant.transition(pst, acmd, Ts, rng)
         it = out.internals
-        sat = (
-            plant.actuators.saturated(acmd)
-            or it.tau_u_raw_N != cmd.tau_u_N
-            or it.tau_r_raw_Nm != cmd.tau_r_Nm
-        )
+        est, ref = out.est, out.ref
         append((
             t, *state, ref.x, ref.y, ref.dx, ref.dy,
             it.x_e, it.y_e, it.u_e, it.v_e, it.alpha_u, it.alpha_v, it.s1, it.s2,
             it.branch_u, it.branch_v, float(it.guard), it.F,
-            cmd.tau_u_N, cmd.tau_r_Nm, it.tau_u_raw_N, it.tau_r_raw_Nm,
+            out.tau_u_N, out.tau_r_Nm, it.tau_u_raw_N, it.tau_r_raw_Nm,
             acmd.thrust_N, acmd.steer,
-            info.tau_u_N, info.tau_r_Nm, float(sat), info.w_u, info.w_v, info.w_r,
+            info.tau_u_N, info.tau_r_Nm, float(out.saturated), info.w_u, info.w_v, info.w_r,
+            *est,
+            float(out.mode), *out.loads, *out.nav,
         ))  # fmt: skip
+        for text in out.alarms:
+            events.append((t, text))
+            if recorder is not None:
+                recorder.event(t, f"ALARM: {text}", "WARN")
         if not all(math.isfinite(x) for x in pst.ship):
             raise FloatingPointError(f"plant state became non-finite at t = {t:.2f} s")
+

@@ -26,6 +26,8 @@ Timelines: ``sim_time`` (a duration, s: the vessel's state stamp) and
     /control/command/{tau_u,tau_r}    the controller's saturated output
     /control/sent/{thrust,steer}      the command as sent (normalised)
     /control/saturated, /control/failsafe
+    /control/mode                     0 track, 1 turn first (autopilot/guidance.py)
+    /control/observer/{d_u,d_v,d_r}   the disturbance observer's lumped loads
     /timing/{lateness_ms,compute_us}
     /link/{rx_frames,bad_frames,tx_commands}
     /log/events                       TextLog: mode changes, failsafe, alarms
@@ -419,11 +421,14 @@ CONTROL_MAP = {
     "s2": "/control/yaw/s2", "branch_v": "/control/yaw/branch", "guard": "/control/yaw/guard",
     "tau_u_cmd": "/control/command/tau_u", "tau_r_cmd": "/control/command/tau_r",
     "saturated": "/control/saturated",
+    "mode": "/control/mode",
+    "d_u": "/control/observer/d_u", "d_v": "/control/observer/d_v", "d_r": "/control/observer/d_r",
 }  # fmt: skip
 # offline: the truth is also what the controller measured, and the plant's side
 # is in the same rows
 OFFLINE_MAP = {
-    **{k: (f"/truth/{k}", f"/estimate/{k}") for k in STATE},
+    **{k: f"/truth/{k}" for k in STATE},
+    **{f"est_{k}": f"/estimate/{k}" for k in STATE},
     **CONTROL_MAP,
     "F": "/control/yaw/F",
     "thrust_cmd": "/actuators/demand/thrust", "steer_cmd": "/actuators/demand/steer",

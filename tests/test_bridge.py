@@ -25,6 +25,9 @@ def test_lockstep_reproduces_offline(sc):
     (10 m/s x 20 ms = 0.2 m), and a frame, sign or unit mistake is metres.
     tau_r is not compared step by step: its sign term (+-2e4 N m) may flip on
     a float32 rounding of S2 near zero; its total variation is (0.1%).
+    The surge speed is held to 1e-3 m/s: the disturbance observer differences
+    the velocity (gain m11 / Ts), so the float32 rounding of the velocity
+    (1e-6 m/s at 10 m/s) moves it by up to 2.3e-4 m/s (measured; position 6e-5 m).
     """
     p = scenario_path(sc)
     s = load_scenario(p, duration_s=60.0)
@@ -36,7 +39,7 @@ def test_lockstep_reproduces_offline(sc):
     for k in ("x", "y"):
         np.testing.assert_allclose(m["true_" + k], off[k], atol=1e-3, rtol=0)
     np.testing.assert_allclose(m["true_psi"], off["psi"], atol=1e-4, rtol=0)
-    np.testing.assert_allclose(m["true_u"], off["u"], atol=1e-4, rtol=0)
+    np.testing.assert_allclose(m["true_u"], off["u"], atol=1e-3, rtol=0)
     mo, mb = off.metrics(), summarise(run, s, "nftsmc", "lockstep")["metrics"]
     assert mb["convergence_time_s"] == pytest.approx(mo["convergence_time_s"], abs=1e-6)
     assert mb["iae_m_s"] == pytest.approx(mo["iae_m_s"], rel=1e-5)
@@ -147,17 +150,25 @@ def test_dead_child_fails_the_run_with_its_message():
 
 
 def test_standalone_gnss_needs_the_state_filter():
-    """Standalone GNSS (1.5 m white noise, 1 m bias): unfiltered, the yaw law
-    turns the noise into a saturated yaw moment (measured 43% of the steps);
-    with the complementary filter the error settles at the bias and the
-    moment is saturated 4% of the time."""
+    """Standalone GNSS (1.5 m white noise, a constant bias drawn with 1 m per
+    axis): with the navigation EKF (the default "auto" for noisy sensors) the
+    error settles at the bias, which no filter can see, plus a few cm of
+    filtered noise, and the yaw moment is rarely saturated (unfiltered: 43%)."""
+    from plant_emulator.sensors import Origin, SensorModel, get_profile
+
     p = scenario_path("paper_line")
     s = load_scenario(p)
-    run = run_bridge(p, s, "lockstep", "nftsmc", sensors="standalone-gnss", state_filter="complementary")
+    run = run_bridge(p, s, "lockstep", "nftsmc", sensors="standalone-gnss")
     summ = summarise(run, s, "nftsmc", "lockstep")
     m = merged(run)
     err = np.hypot(m["true_x"] - m["ap_x_d"], m["true_y"] - m["ap_y_d"])
     late = m["ap_t"] > 60.0
-    assert summ["state_filter"] == "complementary"
-    assert summ["metrics"]["saturation_fraction"] < 0.1
-    assert err[late].max() < 1.5  # the bias (about 1 m) plus filtered noise
+    # the emulator's bias, drawn as it draws it
+    sm = SensorModel(get_profile("standalone-gnss"), Origin(s.hil.origin_lat_deg, s.hil.origin_lon_deg))
+    bias = sm.initial(np.random.default_rng([s.seed, 1]))
+    b = float(np.hypot(bias.bias_n_m, bias.bias_e_m))
+    assert summ["state_filter"] == "auto"
+    assert summ["metrics"]["saturation_fraction"] <= 0.05
+    rms = float(np.sqrt(np.mean(err[late] ** 2)))
+    assert rms <= b + 0.15, (rms, b)  # the bias plus the filtered noise (measured about 0.08 m)
+    assert err[late].max() <= b + 0.5

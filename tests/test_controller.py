@@ -18,7 +18,7 @@ def upd(m, **kw):
     return m.model_copy(update=kw)
 
 
-def nominal_scenario(rate: float, duration: float = 30.0):
+def nominal_scenario(rate: float, duration: float = 30.0, variant: str = "paper"):
     """paper_line on the nominal model: no disturbance, no saturation, zero
     disturbance bounds (so zeta = eta), started off the track and moving."""
     s = load_scenario(
@@ -26,7 +26,12 @@ def nominal_scenario(rate: float, duration: float = 30.0):
     )
     lim = upd(s.vessel.limits, tau_u_max_N=1e12, tau_u_min_N=-1e12, tau_r_max_Nm=1e12)
     pd = upd(s.environment.paper_disturbance, surge_N=0.0, sway_N=0.0, yaw_Nm=0.0)
-    cc = upd(s.controller, disturbance_bounds=upd(s.controller.disturbance_bounds, tau_wu_N=0.0, tau_wr_Nm=0.0))
+    cc = upd(
+        s.controller,
+        variant=variant,
+        disturbance_bounds=upd(s.controller.disturbance_bounds, tau_wu_N=0.0, tau_wr_Nm=0.0),
+        observer=upd(s.controller.observer, residual_surge_N=0.0, residual_yaw_Nm=0.0),
+    )
     init = upd(s.initial_state, x_m=5.0, y_m=3.0, psi_rad=0.1, u_m_s=8.0)
     return upd(
         s,
@@ -37,16 +42,21 @@ def nominal_scenario(rate: float, duration: float = 30.0):
     )
 
 
-def reaching_residual(hist, name: str, mu: float, zeta: float, Ts: float) -> tuple[float, float]:
+def reaching_residual(hist, name: str, mu: float, zeta: float, Ts: float, phi: float = 0.0) -> tuple[float, float]:
     S = hist[name]
-    res = S[1:] - S[:-1] - Ts * (-zeta * np.sign(S[:-1]) - mu * S[:-1])
+    sw = np.sign(S[:-1]) if phi == 0.0 else np.clip(S[:-1] / phi, -1.0, 1.0)
+    res = S[1:] - S[:-1] - Ts * (-zeta * sw - mu * S[:-1])
     return float(np.abs(res[1:]).max()), float(np.abs(np.diff(S)).max())
 
 
+@pytest.mark.parametrize("variant", ["paper", "robust"])
 @pytest.mark.parametrize("controller", ["nftsmc", "smc"])
 @pytest.mark.parametrize("surface", ["s1", "s2"])
-def test_surfaces_obey_the_reaching_law_step_by_step(controller, surface):
+def test_surfaces_obey_the_reaching_law_step_by_step(controller, surface, variant):
     """S_k+1 - S_k = Ts (-zeta sgn S_k - mu S_k) + O(Ts^2).
+
+    The robust variant's yaw law reaches with sat(S2/phi) and its own mu_v,
+    and its surfaces hold the observer's load estimate (about zero here).
 
     With the command held over the step (zero-order hold), the discrete map
     differs from the continuous reaching law by Ts^2/2 S'' only, so the
@@ -58,16 +68,19 @@ def test_surfaces_obey_the_reaching_law_step_by_step(controller, surface):
     """
     out = {}
     for rate in (50.0, 100.0):
-        s = nominal_scenario(rate)
+        s = nominal_scenario(rate, variant=variant)
         h = run_offline(s, controller)
         assert h["guard"].max() == 0.0 and h["saturated"].max() == 0.0
+        assert h["mode"].max() == 0.0  # tracking all along, never turning first
+        g = s.controller.nftsmc if controller == "nftsmc" else s.controller.smc
         if controller == "nftsmc":
-            mu, zeta = s.controller.nftsmc.mu, s.controller.nftsmc.eta1
-            assert s.controller.nftsmc.eta1 == s.controller.nftsmc.eta2
+            zeta = g.eta1
+            assert g.eta1 == g.eta2
         else:
-            mu = s.controller.smc.mu
-            zeta = s.controller.smc.eta_u if surface == "s1" else s.controller.smc.eta_r
-        out[rate] = reaching_residual(h, surface, mu, zeta, 1.0 / rate)
+            zeta = g.eta_u if surface == "s1" else g.eta_r
+        mu = g.mu_v if (variant == "robust" and surface == "s2") else g.mu
+        phi = s.controller.yaw_boundary_layer_m_s2 if (variant == "robust" and surface == "s2") else 0.0
+        out[rate] = reaching_residual(h, surface, mu, zeta, 1.0 / rate, phi)
     (r50, d50), (r100, _) = out[50.0], out[100.0]
     assert r50 < 0.08 * d50
     assert 3.3 < r50 / r100 < 4.7

@@ -46,7 +46,12 @@ def test_offline_run_repeats_bit_for_bit():
     )
     a, b = run_offline(s, "nftsmc"), run_offline(s, "nftsmc")
     for k in a.data:
-        assert np.array_equal(a[k], b[k]), k
+        assert np.array_equal(a[k], b[k], equal_nan=True), k  # NaN: a column this run does not fill
+    # with the sensor model and the navigation EKF too
+    a, b = (run_offline(s, "nftsmc", sensors="standalone-gnss") for _ in range(2))
+    assert np.isfinite(a["nav_nis_pos"][1:]).all()
+    for k in a.data:
+        assert np.array_equal(a[k], b[k], equal_nan=True), k
 
 
 def test_propeller_rudder_line_converges():

@@ -1,0 +1,228 @@
+"""The autopilot's pure core: one control step from a measured state to
+actuator demands, the same in the offline runner, lockstep and real time.
+
+    core = AutopilotCore.from_scenario(scenario, "nftsmc")
+    cs = core.initial()
+    cs, out = core.step(cs, meas, t)      # meas: the state as measured (SI, rad)
+    send(out.thrust_N, out.steer)
+
+One step (``variant = "robust"``, the default):
+
+1. the navigation filter, if any, turns the measurement into the estimate;
+2. the disturbance observer updates its load estimate from the velocity
+   change over the last step and the force and moment applied over it;
+3. the supervisor picks track or turn (autopilot/guidance.py);
+4. the controller (NFTSMC or SMC, the same context for both) or the turn
+   mode gives the surge force and yaw moment, the yaw moment within what the
+   steering can give this step;
+5. the allocation gives thrust and rudder angle; the actuator estimate
+   advances; the observer stores what was applied;
+6. the monitor watches the tracking error.
+
+``variant = "paper"`` skips 2, 3 and the actuator awareness of 4: the paper's
+structure with our documented departures (docs/controller.md).
+
+No I/O, no clocks: state in, state out.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+from autopilot.allocation import ActuatorBelief, ActuatorEstimate, Allocation
+from autopilot.controller import Internals, Measured, StepContext, make_controller
+from autopilot.estimator import ComplementaryFilter
+from autopilot.navfilter import NavEkf, NavMeasurement, NavNoise
+from autopilot.guidance import TRACK, TURN, TurnFirst
+from autopilot.monitor import ErrorGrowthMonitor, MonitorState
+from autopilot.observer import ZERO_LOADS, DisturbanceObserver, Loads, ObserverState
+
+
+def resolve_filter(kind: str, sensors: str) -> str:
+    """The state filter a configuration means: "auto" is the EKF unless the
+    vessel's sensors are noise-free ("none")."""
+    if kind == "auto":
+        return "none" if sensors == "none" else "ekf"
+    return kind
+
+
+class CoreState(NamedTuple):
+    ctrl: Any
+    obs: ObserverState
+    act: ActuatorBelief
+    mode: int
+    filt: Any
+    mon: MonitorState
+    applied: tuple[float, float] = (0.0, 0.0)  # surge force and yaw moment over the last step
+
+
+NO_NAV = (math.nan, math.nan, math.nan)
+
+
+class CoreStep(NamedTuple):
+    """What one step produced (SI units, rad)."""
+
+    thrust_N: float  # propeller demand (N)
+    steer: float  # rudder angle demand (rad) or yaw moment demand (N m, ideal)
+    tau_u_N: float  # the law's surge force and yaw moment, saturated
+    tau_r_Nm: float
+    est: Measured  # the state the laws used
+    ref: Any  # the reference sample (autopilot.trajectory.RefSample)
+    internals: Internals
+    loads: Loads  # the observer's estimate
+    mode: int  # TRACK or TURN
+    saturated: bool
+    alarms: tuple[str, ...]
+    nav: tuple[float, float, float] = NO_NAV  # the EKF's equivalent current (N, E m/s), position NIS
+
+
+@dataclass(frozen=True)
+class AutopilotCore:
+    ctrl: Any
+    traj: Any
+    Ts: float
+    actuators: ActuatorEstimate
+    alloc: Allocation | None
+    observer: DisturbanceObserver | None
+    turn: TurnFirst | None
+    monitor: ErrorGrowthMonitor
+    filter: Any
+    d33: float
+    rate_cap: float = 0.8
+    rudder_filter_s: float = 0.0
+
+    @classmethod
+    def from_scenario(cls, sc, controller: str | None = None, state_filter: str | None = None,
+                      sensors: str | None = None) -> "AutopilotCore":
+        """``sensors``: the vessel's sensor profile (default ``hil.sensors``);
+        the EKF takes its noise from it, and ``state_filter = "auto"`` is the
+        EKF unless it is "none"."""
+        cc, vessel = sc.controller, sc.vessel
+        robust = cc.variant == "robust"
+        sensors = sensors or sc.hil.sensors
+        kind = resolve_filter(state_filter or sc.hil.state_filter, sensors)
+        if kind == "complementary":
+            filt = ComplementaryFilter(sc.hil.filter_position_tc_s, sc.hil.filter_velocity_tc_s)
+        elif kind == "ekf":
+            from shiphil.sensor_profiles import get_profile
+
+            filt = NavEkf.from_vessel(vessel, NavNoise.from_profile(get_profile(sensors)), sc.control_period_s,
+                                      **sc.hil.navfilter)
+        else:
+            filt = None
+        return cls(
+            make_controller(controller or cc.kind, cc, vessel, sc.actuators),
+            sc.make_trajectory(),
+            sc.control_period_s,
+            ActuatorEstimate.from_vessel(sc.actuators, vessel),
+            Allocation.from_vessel(vessel) if sc.actuators == "propeller_rudder" else None,
+            DisturbanceObserver.from_config(cc.observer, vessel) if robust else None,
+            TurnFirst.from_config(cc, vessel) if robust else None,
+            ErrorGrowthMonitor(cc.monitor.growth_window_s, cc.monitor.growth_m, sc.metrics.convergence_band_m),
+            filt,
+            vessel.d33_kg_m2_s,
+            rudder_filter_s=cc.rudder_filter_s,
+        )
+
+    @property
+    def name(self) -> str:
+        return self.ctrl.name
+
+    def initial(self, thrust_N: float = 0.0) -> CoreState:
+        obs = self.observer.initial() if self.observer is not None else ObserverState()
+        return CoreState(
+            self.ctrl.initial_state(thrust_N), obs, ActuatorBelief(thrust_N, 0.0), TRACK, None,
+            self.monitor.initial(),
+        )  # fmt: skip
+
+    def step(self, cs: CoreState, meas: Measured, t: float) -> tuple[CoreState, CoreStep]:
+        Ts = self.Ts
+        ref = self.traj.sample(t)
+        alarms: list[str] = []
+        nav = NO_NAV
+        if self.filter is None:
+            est, filt = meas, None
+        elif isinstance(self.filter, NavEkf):
+            z = NavMeasurement(*meas)
+            if cs.filt is None:
+                filt = self.filter.initial(z)
+                est = meas
+            else:
+                filt, nout = self.filter.step(cs.filt, z, *cs.applied)
+                est = nout.estimate
+                alarms.extend(f"navigation filter: {a}" for a in nout.alarms)
+                nav = (nout.current[0], nout.current[1], nout.nis[0])
+        else:
+            filt = self.filter.initial(meas) if cs.filt is None else self.filter.step(cs.filt, meas, Ts)
+            est = filt
+        u = est.u
+        act = self.actuators
+        if self.observer is not None:
+            loads, rates = self.observer.update(cs.obs, est.u, est.v, est.r, Ts)
+            lo, hi = act.yaw_range(cs.act, u, Ts)
+            ctx = StepContext(
+                loads,
+                rates,
+                cs.act.thrust_N if act.lagged else None,
+                act.thrust_tc_s,
+                lo,
+                hi,
+                self.rate_cap * act.yaw_rate_hold(u, self.d33),
+            )
+        else:
+            loads, ctx = ZERO_LOADS, StepContext()
+
+        mode = TRACK
+        if self.turn is not None:
+            mode, _ = self.turn.mode(cs.mode, ref, est)
+        if mode == TURN:
+            lo, hi = ctx.tau_r_min_Nm, ctx.tau_r_max_Nm
+            to = self.turn.step(ref, est, loads, lo, hi, act.yaw_rate_hold(u, self.d33), act.moment_max(u), act.swing_s)
+            tau_u_cmd = min(max(to.tau_u_N, act.thrust_min_N), act.thrust_max_N)
+            tau_r = to.tau_r_Nm
+            # tracking resumes from the force acting at hand-over
+            ctrl_state = self.ctrl.initial_state(cs.act.thrust_N)
+            internals = Internals(est.x - ref.x, est.y - ref.y, math.nan, math.nan, math.nan, math.nan,
+                              math.nan, math.nan, 0, 0, False, math.nan, to.tau_u_N, to.tau_r_Nm)
+        else:
+            if cs.mode == TURN:
+                ctrl_state = self.ctrl.initial_state(cs.act.thrust_N)
+            else:
+                ctrl_state = cs.ctrl
+            out = self.ctrl.step(ctrl_state, ref, est, Ts, ctx)
+            ctrl_state = out.state
+            tau_u_cmd, tau_r = out.command
+            internals = out.internals
+
+        if self.alloc is None:
+            thrust, steer = tau_u_cmd, tau_r
+            lo_s, hi_s = -act.tau_r_max_Nm, act.tau_r_max_Nm
+        else:
+            lo_s, hi_s = act.rudder_range(cs.act, Ts) if self.observer is not None else (
+                -act.rudder_max_rad, act.rudder_max_rad)
+            thrust, steer = self.alloc.allocate(tau_u_cmd, tau_r, u)
+            if self.observer is not None and self.rudder_filter_s > 0.0:
+                # the rudder demand smoothed, as marine autopilots do: the yaw law's
+                # equivalent control carries the gyro's noise at a gain of ~1e8 N m
+                # per rad/s, more than a 6 deg/s gear can follow step to step
+                steer = cs.act.steer + (steer - cs.act.steer) * min(1.0, Ts / self.rudder_filter_s)
+            steer = min(max(steer, lo_s), hi_s)
+        # saturated: a demand at its limit (thrust, or the steering's angle, moment or rate)
+        saturated = not (act.thrust_min_N < thrust < act.thrust_max_N and lo_s < steer < hi_s)
+        belief = act.advance(cs.act, thrust, steer, Ts)
+        applied = act.applied(cs.act, belief, u)
+        if self.observer is not None:
+            obs = self.observer.store(loads, rates, est.u, est.v, est.r, *applied)
+        else:
+            obs = cs.obs
+        e = math.hypot(est.x - ref.x, est.y - ref.y)
+        mon, alarm = self.monitor.step(cs.mon, t, e)
+        if alarm:
+            alarms.append(alarm)
+        return (
+            CoreState(ctrl_state, obs, belief, mode, filt, mon, applied),
+            CoreStep(thrust, steer, tau_u_cmd, tau_r, est, ref, internals, loads, mode, saturated,
+                     tuple(alarms), nav),
+        )  # fmt: skip
