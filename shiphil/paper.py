@@ -350,6 +350,16 @@ def _label(controller: str) -> str:
     return controller.upper()
 
 
+VARIANTS = {
+    "paper": "the paper's structure as printed, with our documented departures",
+    "robust": "the default HIL controller: disturbance observer, actuator-aware laws, turn first",
+}
+
+
+def _with_variant(scenario, variant: str):
+    return scenario.model_copy(update={"controller": scenario.controller.model_copy(update={"variant": variant})})
+
+
 def make_paper(
     out_dir: Path,
     scenarios: Iterable[str | Path] = DEFAULT_SCENARIOS,
@@ -357,66 +367,82 @@ def make_paper(
     actuators: str | None = None,
     duration_s: float | None = None,
     runs_dir: str | Path | None = None,
+    variants: Iterable[str] = ("paper", "robust"),
 ) -> dict:
     """Run every scenario with every controller offline; figures and tables.
+
+    Every scenario runs in each controller variant (``controller.variant``):
+    "paper" reproduces the paper as printed (with our documented departures,
+    docs/controller.md), "robust" is the default HIL controller. Both
+    controllers of a variant share everything but their laws.
 
     Runs are recorded to ``runs_dir`` (default ``out_dir/runs``, not committed)
     and the figures are drawn from the recordings.
 
-    Writes the figures of :func:`plot_comparison` per scenario (stem = the
-    scenario name), ``results.md`` (a metrics table per scenario, the config
+    Writes the figures of :func:`plot_comparison` per scenario and variant
+    (stem = the scenario name for "paper", ``NAME_robust`` for "robust"),
+    ``results.md`` (a metrics table per scenario and variant, the config
     files, control rate and actuator model used) and ``results.json``
-    (``{scenario: {controller: metrics}}``) into ``out_dir``.  ``actuators``
-    and ``duration_s`` override the scenario files' values when given.
-    Returns the ``results.json`` dict.
+    (``{scenario: {variant: {controller: metrics}}}``) into ``out_dir``.
+    ``actuators`` and ``duration_s`` override the scenario files' values when
+    given. Returns the ``results.json`` dict.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     controllers = tuple(controllers)
+    variants = tuple(variants)
     results: dict[str, dict[str, Any]] = {}
     md: list[str] = ["# NFTSMC vs SMC: the paper's scenarios, offline", ""]
     used: list[str] = []
+    from shiphil.inspect import history_from_recording
+
+    rec_dir = Path(runs_dir) if runs_dir is not None else out_dir / "runs"
     for spath in scenarios:
         path = _resolve(spath)
-        scenario = load_scenario(path, actuators=actuators, duration_s=duration_s)
-        # each run is recorded, and the figures and tables are drawn from the
-        # recordings (what `shiphil report` does), so they show what a user
-        # inspecting the .rrd files would see
-        from shiphil.inspect import history_from_recording
-
-        rec_dir = Path(runs_dir) if runs_dir is not None else out_dir / "runs"
-        runs: dict[str, RunHistory] = {}
-        for ctrl in controllers:
-            rrd = rec_dir / f"{scenario.name}-{ctrl}.rrd"
-            run_offline(scenario, ctrl, rrd=str(rrd))
-            runs[_label(ctrl)] = history_from_recording(rrd)
-        metrics = {ctrl: runs[_label(ctrl)].metrics() for ctrl in controllers}
-        results[scenario.name] = metrics
-        head = scenario.description.split(";")[0].strip()
-        title = f"{scenario.name}: {head}" if head else scenario.name
-        title += f" ({scenario.actuators} actuators)"
-        figs = plot_comparison(runs, title, out_dir, scenario.name)
-
-        used.append(f"`{_display_path(path)}` at {scenario.control_rate_hz:g} Hz")
+        base = load_scenario(path, actuators=actuators, duration_s=duration_s)
+        results[base.name] = {}
+        used.append(f"`{_display_path(path)}` at {base.control_rate_hz:g} Hz")
         note = f" (actuators set to `{actuators}` for this run)" if actuators is not None else ""
         md += [
-            f"## {scenario.name}",
+            f"## {base.name}",
             "",
-            scenario.description + note,
+            base.description + note,
             "",
-            f"Config: `{_display_path(path)}` (vessel `{_display_path(Path(scenario.vessel_file))}`); "
-            f"control rate {scenario.control_rate_hz:g} Hz (Ts = {scenario.control_period_s * 1e3:g} ms), "
-            f"physics step {scenario.physics_step_s:g} s, actuators `{scenario.actuators}`, "
-            f"duration {scenario.duration_s:g} s, seed {scenario.seed}.",
-            "",
-            metrics_markdown_table([(_label(c), metrics[c]) for c in controllers]),
-            "",
-            "Figures: " + ", ".join(f"[{p.name}]({p.name})" for p in figs),
+            f"Config: `{_display_path(path)}` (vessel `{_display_path(Path(base.vessel_file))}`); "
+            f"control rate {base.control_rate_hz:g} Hz (Ts = {base.control_period_s * 1e3:g} ms), "
+            f"physics step {base.physics_step_s:g} s, actuators `{base.actuators}`, "
+            f"duration {base.duration_s:g} s, seed {base.seed}.",
             "",
         ]
+        for variant in variants:
+            scenario = _with_variant(base, variant)
+            # each run is recorded, and the figures and tables are drawn from the
+            # recordings (what `shiphil report` does), so they show what a user
+            # inspecting the .rrd files would see
+            runs: dict[str, RunHistory] = {}
+            suffix = "" if variant == "paper" else f"_{variant}"
+            for ctrl in controllers:
+                rrd = rec_dir / f"{scenario.name}{suffix}-{ctrl}.rrd"
+                run_offline(scenario, ctrl, rrd=str(rrd))
+                runs[_label(ctrl)] = history_from_recording(rrd)
+            metrics = {ctrl: runs[_label(ctrl)].metrics() for ctrl in controllers}
+            results[base.name][variant] = metrics
+            head = scenario.description.split(";")[0].strip()
+            title = f"{scenario.name}: {head}" if head else scenario.name
+            title += f" ({scenario.actuators} actuators, {variant} variant)"
+            figs = plot_comparison(runs, title, out_dir, scenario.name + suffix)
+            md += [
+                f"### {variant} variant: {VARIANTS.get(variant, variant)}",
+                "",
+                metrics_markdown_table([(_label(c), metrics[c]) for c in controllers]),
+                "",
+                "Figures: " + ", ".join(f"[{p.name}]({p.name})" for p in figs),
+                "",
+            ]
     md[2:2] = [
         "Offline runs (run_offline), controllers "
         + ", ".join(_label(c) for c in controllers)
+        + ", variants " + ", ".join(variants)
         + "; config files and control rates: "
         + "; ".join(used)
         + ".",

@@ -71,11 +71,13 @@ def test_make_paper_short(tmp_path, monkeypatch):
 
     assert set(res) == {"paper_line", "paper_curve"}
     for scen in res.values():
-        assert set(scen) == {"nftsmc", "smc"}
-        for m in scen.values():
-            assert list(m) == list(METRIC_KEYS)
+        assert set(scen) == {"paper", "robust"}
+        for var in scen.values():
+            assert set(var) == {"nftsmc", "smc"}
+            for m in var.values():
+                assert list(m) == list(METRIC_KEYS)
 
-    for stem in ("paper_line", "paper_curve"):
+    for stem in ("paper_line", "paper_curve", "paper_line_robust", "paper_curve_robust"):
         for s in SUFFIXES:
             assert_png(out / f"{stem}_{s}.png")
 
@@ -86,13 +88,17 @@ def test_make_paper_short(tmp_path, monkeypatch):
     assert "configs/scenarios/paper_line.toml" in md
     assert "configs/scenarios/paper_curve.toml" in md
     assert "50 Hz" in md
-    assert md.count("| metric |") == 2
+    assert md.count("| metric |") == 4
+    assert "paper variant" in md and "robust variant" in md
 
     loaded = json.loads((out / "results.json").read_text(encoding="utf-8"))
     assert loaded == json.loads(json.dumps(res))
     for name in ("paper_line", "paper_curve"):
-        assert set(loaded[name]) == {"nftsmc", "smc"}
-        assert loaded[name]["smc"]["final_error_m"] > 0.0
+        for var in ("paper", "robust"):
+            assert set(loaded[name][var]) == {"nftsmc", "smc"}
+            assert loaded[name][var]["smc"]["final_error_m"] > 0.0
+        # the two variants are different controllers
+        assert loaded[name]["paper"]["nftsmc"] != loaded[name]["robust"]["nftsmc"]
 
 
 def test_make_paper_one_controller_and_actuators(tmp_path):
@@ -103,6 +109,6 @@ def test_make_paper_one_controller_and_actuators(tmp_path):
         actuators="propeller_rudder",
         duration_s=2.0,
     )
-    assert list(res) == ["paper_line"] and list(res["paper_line"]) == ["nftsmc"]
+    assert list(res) == ["paper_line"] and list(res["paper_line"]["paper"]) == ["nftsmc"]
     md = (tmp_path / "results.md").read_text(encoding="utf-8")
     assert "propeller_rudder" in md and "| metric | NFTSMC |" in md
