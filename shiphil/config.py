@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import tomllib
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, Mapping
 
 from pydantic import (
     AfterValidator,
@@ -462,26 +462,102 @@ def load_scenario(path: str | Path, **overrides: Any) -> Scenario:
     ``overrides`` replace top-level scenario fields (``duration_s=...``) and are
     validated like the file's own values.
     """
+    return load_scenario_dotted(path, {}, **overrides)
+
+
+# ------------------------------------------------- dotted-path overrides ----
+
+
+class OverrideError(ConfigError):
+    """A scenario that does not validate (with or without dotted overrides).
+
+    The message is the usual one line (file, field, value). ``field`` is the
+    dotted location at fault as a campaign names it (``environment.current.
+    speed_m_s``, ``vessel.limits.tau_u_max_N``, ``trajectory.radius_m``), or
+    None when no field is to blame; ``reason`` is what follows the field in
+    the message (``-0.5: Input should be greater than or equal to 0``).
+    """
+
+    def __init__(self, message: str, field: str | None, reason: str) -> None:
+        super().__init__(message)
+        self.field, self.reason = field, reason
+
+
+def set_dotted(data: dict[str, Any], dotted: str, value: Any, file: str = "") -> None:
+    """``data["a"]["b"]["c"] = value`` for ``dotted = "a.b.c"``, creating the
+    tables on the way (a deep copy of ``value`` is stored)."""
+    import copy
+
+    keys = dotted.split(".")
+    if any(not k for k in keys):
+        raise OverrideError(f"{file}: {dotted}: empty key in a dotted path", dotted, "empty key in a dotted path")
+    node = data
+    for i, key in enumerate(keys[:-1]):
+        nxt = node.setdefault(key, {})
+        if not isinstance(nxt, dict):
+            at = ".".join(keys[: i + 1])
+            reason = f"{nxt!r}: is a value, not a table (cannot set {dotted})"
+            raise OverrideError(f"{file}: {at}: {reason}", at, reason)
+        node = nxt
+    node[keys[-1]] = copy.deepcopy(value)
+
+
+def _validate_at(model: type[_Model], data: dict[str, Any], file: str, prefix: str = ""):
+    """:func:`_validate`, raising :class:`OverrideError` with the field at fault."""
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        msg = _format_validation_error(file, exc)
+        err = exc.errors(include_url=False)[0]
+        field = ".".join(str(p) for p in err["loc"])
+        inner = (err.get("ctx") or {}).get("error")
+        if isinstance(inner, _FieldError):
+            field = f"{field}.{inner.field}" if field else inner.field
+        elif isinstance(inner, _PrefixedError):  # "trajectory.radius_m: ..."
+            field = str(inner).split(":", 1)[0]
+        rest = msg[len(file) + 2 :]
+        reason = rest[len(field) + 2 :] if rest.startswith(field + ": ") else rest
+        raise OverrideError(msg, prefix + field if field else None, reason) from None
+
+
+def load_scenario_dotted(path: str | Path, dotted: Mapping[str, Any], **overrides: Any) -> Scenario:
+    """:func:`load_scenario` with nested overrides applied to the file's data
+    before validation: ``{"environment.current.speed_m_s": 0.5,
+    "trajectory.radius_m": 150.0, "vessel.limits.tau_u_max_N": 6e5}``.
+
+    Keys are dotted paths into the scenario; ``vessel.*`` goes into the vessel
+    file's data (``vessel`` itself replaces the vessel file, relative to the
+    scenario). A value that is a table replaces the table at its path whole.
+    Errors are :class:`OverrideError` (a :class:`ConfigError`) naming the field.
+    """
     path = Path(path)
     data = _read_toml(path)
+    vessel_dotted = {}
+    for key, value in dotted.items():
+        if key.startswith("vessel."):
+            vessel_dotted[key[len("vessel.") :]] = value
+        else:
+            set_dotted(data, key, value, str(path))
     vessel_ref = data.pop("vessel", None)
     if not isinstance(vessel_ref, str):
-        raise ConfigError(f"{path}: vessel: {vessel_ref!r}: missing or not a file path")
+        raise OverrideError(f"{path}: vessel: {vessel_ref!r}: missing or not a file path", "vessel",
+                            f"{vessel_ref!r}: missing or not a file path")
     vessel_path = (path.parent / vessel_ref).resolve()
-    vessel = load_vessel(vessel_path) if vessel_path.exists() else None
-    if vessel is None:
-        raise ConfigError(f"{path}: vessel: {vessel_ref!r}: file not found")
-    data["vessel"] = vessel
+    if not vessel_path.exists():
+        raise OverrideError(f"{path}: vessel: {vessel_ref!r}: file not found", "vessel", f"{vessel_ref!r}: file not found")
+    vessel_data = _read_toml(vessel_path)
+    for key, value in vessel_dotted.items():
+        set_dotted(vessel_data, key, value, str(vessel_path))
+    data["vessel"] = _validate_at(VesselConfig, vessel_data, str(vessel_path), prefix="vessel.")
     data["vessel_file"] = str(vessel_path)
     can = data.get("can")
     if isinstance(can, dict) and isinstance(can.get("dbc"), str) and can["dbc"]:
         can["dbc"] = str((path.parent / can["dbc"]).resolve())
     data.update({k: v for k, v in overrides.items() if v is not None})
-    scenario = _validate(Scenario, data, str(path))
+    scenario = _validate_at(Scenario, data, str(path))
     steps = scenario.control_period_s / scenario.physics_step_s
     if abs(steps - round(steps)) > 1e-9 * max(1.0, steps) or round(steps) < 1:
-        raise ConfigError(
-            f"{path}: physics_step_s: {scenario.physics_step_s!r}: must divide the control "
-            f"period {scenario.control_period_s:g} s into a whole number of steps"
-        )
+        reason = (f"{scenario.physics_step_s!r}: must divide the control period "
+                  f"{scenario.control_period_s:g} s into a whole number of steps")
+        raise OverrideError(f"{path}: physics_step_s: {reason}", "physics_step_s", reason)
     return scenario
