@@ -4,6 +4,9 @@
                 [--duration S] [--actuators ideal|propeller_rudder] [--summary PATH.json]
     shiphil paper [--out DIR] [--actuators ...]
     shiphil demo
+    shiphil campaign FILE.toml [--out DIR] [--workers N] [--address ADDR] [--resume]
+                     [--record failures|all|none]
+    shiphil campaign-report DIR
 
 A user mistake (bad file, bad field, bad option) prints one line on stderr and
 exits with code 2; nothing runs.
@@ -13,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import time
@@ -162,6 +166,49 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _cmd_campaign(args) -> int:
+    """Every case of a campaign file on Ray; the table, summary and report in DIR."""
+    from shiphil.campaign import default_out, run_campaign
+    from shiphil.campaign_spec import load_campaign
+
+    spec = load_campaign(args.file)
+    out = Path(args.out) if args.out else default_out(spec)
+    planned = len(spec.cases) * len(spec.controllers)
+    where = f"Ray at {args.address}" if args.address else f"local Ray, {args.workers or os.cpu_count()} workers"
+    print(f"campaign {spec.name}: {len(spec.cases)} cases x {len(spec.controllers)} controllers = {planned} runs "
+          f"({spec.data.mode}); {where}; results in {out}", file=sys.stderr)
+    outcome = run_campaign(spec, out, workers=args.workers, address=args.address, resume=args.resume,
+                           record=args.record)
+    s = outcome.summary
+    rates = ", ".join(f"{c} {100 * r:.1f}%" if r is not None else f"{c} -" for c, r in s["success_rate"].items())
+    print(f"{s['name']}: {s['cases']}/{s['planned']} runs, ok {s['ok']}, failed {s['failed']}, errors {s['errors']}; "
+          f"success rate {rates}; {s['ran_this_time']} run in {s['wall_s']:.1f} s")
+    if outcome.interrupted:
+        print(f"shiphil: interrupted: {s['cases']} of {s['planned']} runs kept in {out}; continue with: "
+              f"shiphil campaign {args.file} --out {out} --resume", file=sys.stderr)
+        return 130
+    print(f"table: {out / 'results.parquet'} (and .csv); report: {out / 'report.md'}")
+    return 0
+
+
+def _cmd_campaign_report(args) -> int:
+    from shiphil.campaign_report import write_report
+
+    for p in write_report(args.dir):
+        print(p)
+    return 0
+
+
+def _workers(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: not a whole number") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"{n}: must be >= 1")
+    return n
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="shiphil", description="HIL autopilot bridge for underactuated ships")
     sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
@@ -207,6 +254,21 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demo", help="the straight line, both controllers, lockstep over MAVLink")
     d.set_defaults(func=_cmd_demo)
+
+    cp = sub.add_parser("campaign", help="many runs on Ray (local or a cluster): one table and figures")
+    cp.add_argument("file", help="campaign TOML file (configs/campaigns/...)")
+    cp.add_argument("--out", metavar="DIR", help="output directory (default runs/campaigns/NAME-TIME/)")
+    cp.add_argument("--workers", type=_workers, metavar="N", help="parallel cases (default: the machine's cores)")
+    cp.add_argument("--address", metavar="ADDR",
+                    help="join a running Ray cluster (auto, ray://host:10001); default: start Ray locally")
+    cp.add_argument("--resume", action="store_true", help="skip the runs already in DIR's results")
+    cp.add_argument("--record", choices=["failures", "all", "none"], default="failures",
+                    help="Rerun recordings kept in DIR/recordings/ (default: the runs that are not ok)")
+    cp.set_defaults(func=_cmd_campaign)
+
+    cr = sub.add_parser("campaign-report", help="redraw a campaign's figures and report.md")
+    cr.add_argument("dir", metavar="DIR", help="the campaign's output directory")
+    cr.set_defaults(func=_cmd_campaign_report)
     return p
 
 
