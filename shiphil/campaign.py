@@ -119,16 +119,17 @@ def run_case(task: CaseTask) -> dict:
 
     Returns ``{"row": {status, error, wall_s, metrics.*, ...}, "rrd": bytes or
     None}``, or ``{"interrupted": True}`` when stopped by Ctrl-C (that row is
-    not finished). With ``record="failures"`` an offline case that is not ok
-    is run again with a recording (runs are deterministic; the recorder's
-    start-up is paid only for the cases kept); lockstep cases are recorded as
-    they run (4% slower) and the recording kept only when not ok.
+    not finished). With ``record="failures"`` a case that is not ok is run
+    again with a recording: runs are deterministic (lockstep too, sensor
+    noise seeded), and starting the recorder processes costs about 0.7 s
+    offline and 3 s a lockstep case, paid so only for the cases kept. A case
+    that ran into its time limit is not run again.
     """
     for k, v in WORKER_ENV.items():
         os.environ.setdefault(k, v)
     tmp = Path(tempfile.mkdtemp(prefix=f"shiphil-case-{task.case_id}-"))
     rrd_path = tmp / "run.rrd"
-    record_now = task.record == "all" or (task.record == "failures" and task.mode == "lockstep")
+    record_now = task.record == "all"
     t0 = time.perf_counter()
     try:
         try:
@@ -143,9 +144,12 @@ def run_case(task: CaseTask) -> dict:
             metrics, extra, status, message = {}, {}, "error", _one_line(exc)
         wall = time.perf_counter() - t0
         keep = task.record == "all" or (task.record == "failures" and status != "ok")
-        if keep and task.mode == "offline" and not record_now:
+        if keep and not record_now and wall < 0.9 * task.timeout_s:
             try:  # the same run again, recorded: the evidence of what went wrong
-                _offline(task, str(rrd_path))
+                if task.mode == "offline":
+                    _offline(task, str(rrd_path))
+                else:
+                    _lockstep(task, str(rrd_path), tmp / "again")
             except KeyboardInterrupt:
                 return {"interrupted": True}
             except Exception:
@@ -360,7 +364,8 @@ def ray_init(workers: int | None = None, address: str | None = None) -> tuple[An
         except Exception as exc:  # a wrong address is the user's mistake
             raise CampaignError(f"--address {address}: cannot join the Ray cluster: {_one_line(exc)}") from None
         return ray, True
-    ray.init(num_cpus=workers or os.cpu_count() or 1, include_dashboard=False, _node_ip_address="127.0.0.1",
+    ray.init(address="local", num_cpus=workers or os.cpu_count() or 1, include_dashboard=False,
+             _node_ip_address="127.0.0.1",
              object_store_memory=256 * 1024 * 1024, **common)
     ip = ray.util.get_node_ip_address()
     if ip != "127.0.0.1":  # ray was imported before the switch was set
@@ -507,7 +512,7 @@ def run_campaign(
             if address is not None and workers is None:
                 n_workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
             timing["ray_start_s"] = time.perf_counter() - t_ray
-            t_run = time.perf_counter()
+            t_run = progress.t0 = time.perf_counter()  # the rate is of the runs, not of Ray's start
             _drive(ray, todo, n_workers, accept)
             timing["run_s"] = time.perf_counter() - t_run
     except KeyboardInterrupt:

@@ -158,7 +158,8 @@ def _ecdf_figure(d: _Data, out: Path, metric: str, title: str, xlabel: str, log:
             continue
         missing = n - len(finite)
         y = np.arange(1, len(finite) + 1) / n
-        note = f", {missing} of {n} without a value" if missing else ""
+        why = "never converged" if metric == "convergence_time_s" else "without a value (errors)"
+        note = f", {missing} of {n} {why}" if missing else ""
         if len(finite):
             ax.step(np.concatenate([[finite[0]], finite]), np.concatenate([[0.0], y]), where="post",
                     color=_color(c, d.controllers), linewidth=1.6, label=f"{c.upper()} (n = {n}{note})")
