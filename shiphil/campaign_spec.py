@@ -316,14 +316,19 @@ def _check_file(data: CampaignFile, file: str) -> dict[str, tuple[str, str]]:
         if key in ("vessel_file",):
             raise CampaignError(f"{file}: {label}: set by the loader, not an override (override vessel or vessel.*)")
         for other, (olabel, okind) in keys.items():
-            if other == key and okind == kind == "case":
-                continue  # the same key in several explicit cases
+            if okind == kind == "case":
+                continue  # explicit cases are apart (one table's own keys are checked below)
             if other == key or other.startswith(key + ".") or key.startswith(other + "."):
                 raise CampaignError(f"{file}: {label}: overlaps {olabel}: a path is set in one place only")
         keys.setdefault(key, (label, kind))
 
     for j, table in enumerate(data.case):
-        for key in flatten(table):
+        flat = list(flatten(table))
+        for key in flat:
+            for other in flat:
+                if other.startswith(key + "."):
+                    raise CampaignError(f'{file}: case[{j}]."{other}": overlaps case[{j}]."{key}": '
+                                        "a path is set in one place only")
             add(key, f'case[{j}]."{key}"', "case")
     for key, values in data.grid.items():
         if not values:
