@@ -4,7 +4,9 @@ Targets (issue 2): NFTSMC step median < 20 us; plant RK4 step median < 20 us;
 the 150 s straight-line offline run at 100 Hz < 1 s.
 
 ``--no-bridge``: skip the two-process runs; ``--lockstep [RUNS]``: only the
-lockstep throughput, RUNS runs (default 3) and their median.
+lockstep throughput, RUNS runs (default 3) and their median; ``--campaign``:
+only the campaign throughput (campaign_bench.py: 400 offline runs serial vs
+Ray, a 20-run lockstep campaign), which `make bench` also runs at the end.
 """
 
 from __future__ import annotations
@@ -131,6 +133,11 @@ def bridge() -> None:
 
 
 if __name__ == "__main__":
+    import campaign_bench  # benchmarks/ is on sys.path when this file runs
+
+    if "--campaign" in sys.argv:  # only the campaign throughput
+        campaign_bench.main()
+        sys.exit(0)
     if "--lockstep" in sys.argv:  # --lockstep [RUNS]: only the lockstep throughput
         i = sys.argv.index("--lockstep")
         n = sys.argv[i + 1] if len(sys.argv) > i + 1 else ""
@@ -144,3 +151,4 @@ if __name__ == "__main__":
     can_bench.codecs()
     if "--no-bridge" not in sys.argv:
         can_bench.runs()
+        campaign_bench.main()

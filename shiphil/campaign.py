@@ -345,13 +345,17 @@ def ray_init(workers: int | None = None, address: str | None = None) -> tuple[An
     """Ray, started here (local, bound to 127.0.0.1) or joined (``address``).
 
     Returns (ray, started_here). An already initialised Ray is used as it is.
-    Locally, Ray would advertise the machine's address to other nodes; with
+    Local workers run at the driver's priority (``RAY_worker_niceness=0``;
+    set it to 15, Ray's default, to have them yield). Locally, Ray would advertise the machine's address to other nodes; with
     ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`` (read when ray is imported) it
     takes 127.0.0.1 as its node address and every server binds there only.
     """
     os.environ["RAY_USAGE_STATS_ENABLED"] = "0"  # never report usage anywhere
     if address is None:
         os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+        # Ray nices its workers to 15: on a shared machine they would then get
+        # a fraction of the core a plain process gets; a campaign is the work
+        os.environ.setdefault("RAY_worker_niceness", "0")
     import ray
 
     if ray.is_initialized():
@@ -413,7 +417,7 @@ def _campaign_meta(spec: CampaignSpec) -> dict:
 def prepare_out(spec: CampaignSpec, out: Path, resume: bool) -> list[dict]:
     """Make ``out`` ready; returns the rows already there (``resume``)."""
     meta_path = out / "campaign.json"
-    has_results = (out / "results.parquet").exists()
+    has_results = bool(read_rows(out)) if (out / "results.parquet").exists() else False
     if has_results and not resume:
         raise CampaignError(f"{out}: already holds results: --resume to continue it, or another --out")
     if resume and meta_path.exists():
@@ -471,7 +475,7 @@ def run_campaign(
             for c, sc in zip(spec.cases, spec.scenarios) for k in spec.controllers if (c.case_id, k) not in rows]
     planned = len(spec.cases) * len(spec.controllers)
     rec_dir = out / "recordings"
-    progress = Progress(planned, len(rows), spec.name, stream, tty)
+    progress: Progress | None = None  # made when the runs start: its rate is of the runs, not of Ray's start
     ran = 0
     last_flush = time.perf_counter()
     interrupted = False
@@ -499,6 +503,7 @@ def run_campaign(
     try:
         table.write(out, rows.values())  # a valid (maybe empty) table from the start
         if serial:
+            progress = Progress(planned, len(rows), spec.name, stream, tty)
             t_run = time.perf_counter()
             for task in todo:
                 result = run_case(task)
@@ -512,13 +517,15 @@ def run_campaign(
             if address is not None and workers is None:
                 n_workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
             timing["ray_start_s"] = time.perf_counter() - t_ray
-            t_run = progress.t0 = time.perf_counter()  # the rate is of the runs, not of Ray's start
+            progress = Progress(planned, len(rows), spec.name, stream, tty)
+            t_run = time.perf_counter()
             _drive(ray, todo, n_workers, accept)
             timing["run_s"] = time.perf_counter() - t_run
     except KeyboardInterrupt:
         interrupted = True
     finally:
-        progress.close()
+        if progress is not None:
+            progress.close()
         if started:
             t_stop = time.perf_counter()
             ray.shutdown()
