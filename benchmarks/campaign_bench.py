@@ -81,48 +81,73 @@ def machine_reference(n: int = 16) -> dict:
     return out
 
 
+def _cpu_s(procs) -> float:
+    total = 0.0
+    for p in procs:
+        try:
+            t = p.cpu_times()
+            total += t.user + t.system
+        except Exception:  # gone meanwhile
+            pass
+    return total
+
+
 def offline(tmp: Path, workers: int = 2) -> dict:
-    from shiphil.campaign import read_rows, run_campaign
+    """Serial loop, then Ray; wall times, and CPU seconds on both sides (what
+    Ray costs whatever else runs on the machine: its processes' CPU against
+    the serial loop's)."""
+    import psutil
+
+    from shiphil.campaign import ray_init, read_rows, run_campaign
     from shiphil.campaign_spec import load_campaign
 
     spec = load_campaign(_campaign(tmp / "offline.toml", "bench-offline", "offline", 200))
     runs = len(spec.cases) * len(spec.controllers)
     quiet = open(os.devnull, "w")
-    t0 = time.perf_counter()
+    me = psutil.Process()
+    c0 = _cpu_s([me])
     ser = run_campaign(spec, tmp / "serial", serial=True, record="none", report=False, stream=quiet, tty=False)
-    serial_wall = time.perf_counter() - t0
-    import resource
-
+    serial_cpu = _cpu_s([me]) - c0
+    serial_s = ser.summary["run_s"]
     t0 = time.perf_counter()
-    cpu0 = resource.getrusage(resource.RUSAGE_SELF)
+    ray, _ = ray_init(workers)
+    start_s = time.perf_counter() - t0
+    tree = [me, *me.children(recursive=True)]
+    c0 = _cpu_s(tree)
     par = run_campaign(spec, tmp / "ray", workers=workers, record="none", report=False, stream=quiet, tty=False)
-    cpu1 = resource.getrusage(resource.RUSAGE_SELF)
-    ray_wall = time.perf_counter() - t0
+    tree += [p for p in me.children(recursive=True) if p not in tree]
+    ray_cpu = _cpu_s(tree) - c0
+    t1 = time.perf_counter()
+    ray.shutdown()
+    stop_s = time.perf_counter() - t1
+    ray_s = par.summary["run_s"]
     same = _strip(read_rows(ser.out)) == _strip(read_rows(par.out))
     s = par.summary
     out = {
         "runs": runs,
         "scenario": "paper_line, 150 s at 50 Hz",
         "workers": workers,
-        "serial_s": round(ser.summary["run_s"], 2),
-        "serial_runs_per_s": round(runs / ser.summary["run_s"], 3),
-        "ray_run_s": s["run_s"],
-        "ray_start_s": s["ray_start_s"],
-        "ray_stop_s": s["ray_stop_s"],
-        "ray_runs_per_s": round(runs / s["run_s"], 3),
-        "ray_runs_per_s_end_to_end": round(runs / ray_wall, 3),
-        "ratio": round(ser.summary["run_s"] / s["run_s"], 3),
-        "ratio_end_to_end": round(serial_wall / ray_wall, 3),
+        "serial_s": round(serial_s, 2),
+        "serial_runs_per_s": round(runs / serial_s, 3),
+        "serial_cpu_s": round(serial_cpu, 2),
+        "ray_run_s": round(ray_s, 2),
+        "ray_start_s": round(start_s, 2),
+        "ray_stop_s": round(stop_s, 2),
+        "ray_runs_per_s": round(runs / ray_s, 3),
+        "ray_cpu_s": round(ray_cpu, 2),
+        "ratio": round(serial_s / ray_s, 3),
+        "ratio_end_to_end": round(serial_s / (ray_s + start_s + stop_s), 3),
+        "ray_cpu_overhead": round(ray_cpu / serial_cpu - 1.0, 4),
         "tables_equal": same,
-        "driver_cpu_s": round(cpu1.ru_utime + cpu1.ru_stime - cpu0.ru_utime - cpu0.ru_stime, 2),
         "loadavg_1min_after": round(os.getloadavg()[0], 2),
         "ok": s["ok"], "failed": s["failed"], "errors": s["errors"],
     }
     print(f"campaign offline, {runs} runs of paper_line 150 s at 50 Hz: serial {out['serial_runs_per_s']:.2f} runs/s "
-          f"({out['serial_s']:.1f} s); Ray, {workers} workers: {out['ray_runs_per_s']:.2f} runs/s ({s['run_s']:.1f} s, "
-          f"+{s['ray_start_s']:.1f} s to start Ray, {s['ray_stop_s']:.1f} s to stop it): ratio {out['ratio']:.2f}x "
-          f"({out['ratio_end_to_end']:.2f}x with Ray's start and stop)   target >= 1.8x; tables equal: {same}; "
-          f"the driver used {out['driver_cpu_s']:.1f} s of CPU meanwhile")
+          f"({serial_s:.1f} s); Ray, {workers} workers: {out['ray_runs_per_s']:.2f} runs/s ({ray_s:.1f} s, "
+          f"+{start_s:.1f} s to start Ray, {stop_s:.1f} s to stop it): ratio {out['ratio']:.2f}x "
+          f"({out['ratio_end_to_end']:.2f}x with Ray's start and stop)   target >= 1.8x; tables equal: {same}")
+    print(f"  CPU: serial {serial_cpu:.1f} s, Ray (driver, raylet, GCS, workers) {ray_cpu:.1f} s: Ray costs "
+          f"{100 * out['ray_cpu_overhead']:.1f}% more CPU for the same runs   target < 10%")
     return out
 
 

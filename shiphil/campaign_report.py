@@ -75,8 +75,9 @@ def _slug(path: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", path)
 
 
-def _short(value: Any, width: int = 40) -> str:
-    """A cell for tables and tick labels: JSON tables by their kind and first values."""
+def _short(value: Any, width: int = 40, keys: Sequence[str] | None = None) -> str:
+    """A cell for tables and tick labels: a JSON table (a whole trajectory) by
+    its kind and its values (only ``keys``, the ones that differ, if given)."""
     if value is None:
         return "-"
     if isinstance(value, float):
@@ -85,12 +86,34 @@ def _short(value: Any, width: int = 40) -> str:
     if text.startswith("{"):
         try:
             d = json.loads(text)
-            if isinstance(d, dict):
-                items = [f"{k}={v}" for k, v in d.items() if not isinstance(v, (list, dict))]
-                text = (f"{d['kind']} " if "kind" in d else "") + ", ".join(i for i in items if not i.startswith("kind="))
         except ValueError:
-            pass
+            d = None
+        if isinstance(d, dict):
+            items = [f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in d.items()
+                     if k != "kind" and not isinstance(v, (list, dict)) and (keys is None or k in keys)]
+            text = " ".join([str(d.get("kind", "")), ", ".join(items)]).strip()
     return text if len(text) <= width else text[: width - 1] + "…"
+
+
+def _varying_keys(values: Sequence[Any]) -> list[str] | None:
+    """For JSON tables: the keys whose value differs between the tables that have them."""
+    dicts = []
+    for v in values:
+        try:
+            d = json.loads(v) if isinstance(v, str) and v.startswith("{") else None
+        except ValueError:
+            d = None
+        if not isinstance(d, dict):
+            return None
+        dicts.append(d)
+    keys = {k for d in dicts for k in d}
+    return [k for k in keys if len({json.dumps(d[k]) for d in dicts if k in d}) > 1]
+
+
+def _tick(text: str, width: int = 18) -> str:
+    import textwrap
+
+    return "\n".join(textwrap.wrap(text, width)[:4])
 
 
 class _Data:
@@ -231,8 +254,8 @@ def _sweep_figure(d: _Data, out: Path, key: str) -> Path | None:
             ax.bar(xs, rates, width=width, color=_color(c, d.controllers), label=c.upper())
             for xi, rt, n in zip(xs, rates, ns):
                 ax.text(xi, rt + 0.01, f"{100 * rt:.0f}%\nn={n}", ha="center", va="bottom", fontsize=7)
-        ax.set_xticks(np.arange(len(cats)), [_short(c, 28) for c in cats], rotation=20 if len(cats) > 3 else 0,
-                      ha="right" if len(cats) > 3 else "center", fontsize=8)
+        vary = _varying_keys(cats)
+        ax.set_xticks(np.arange(len(cats)), [_tick(_short(c, 72, vary)) for c in cats], fontsize=8)
         ax.set_ylim(0, 1.15)
         ax.set_xlabel(label_of(key))
         ax.set_ylabel("success rate (ok / cases)")
@@ -315,7 +338,7 @@ def write_report(directory: str | Path) -> list[Path]:
     heat = _heatmap_figure(d, figdir)
     if heat is not None:
         figs.append(heat)
-    for key in d.sources:
+    for key in d.sources:  # one value only: _sweep_figure draws nothing
         p = _sweep_figure(d, figdir, key)
         if p is not None:
             figs.append(p)
@@ -355,14 +378,19 @@ def write_report(directory: str | Path) -> list[Path]:
         )
     never = sum(1 for r in d.rows if r["status"] in ("ok", "failed") and r.get("metrics.convergence_time_s") is None)
     lines += ["", f"The median convergence time is over the runs that converged ({never} runs never did).", ""]
-    if d.sources:
-        lines += ["Overrides: " + ", ".join(f"`{k}` ({v})" for k, v in d.sources.items()) + ".", ""]
+    fixed = {k for k in d.sources if len({json.dumps(r.get(k)) for r in d.rows}) <= 1}
+    varying = [k for k in d.sources if k not in fixed]
+    if varying:
+        lines += ["Overrides: " + ", ".join(f"`{k}` ({d.sources[k]})" for k in varying) + ".", ""]
+    if fixed and d.rows:
+        lines += ["The same in every case: " + ", ".join(f"`{k}` = {_short(d.rows[0].get(k), 60)}" for k in sorted(fixed))
+                  + ".", ""]
     lines += ["## Figures", ""]
     for p in figs:
         lines += [f"![{p.stem}](figures/{p.name})", ""]
     lines += ["## Worst cases", "", "Errors first, then by final position error; recordings (if kept) in "
               "`recordings/CASE-CONTROLLER.rrd`.", ""]
-    keys = list(d.sources)
+    keys = varying
     head = ["case", "controller", "status", "final error (m)", "convergence (s)", *keys, "message"]
     lines += ["| " + " | ".join(head) + " |", "| " + " | ".join("---" for _ in head) + " |"]
     for r in _worst(d):
