@@ -581,7 +581,9 @@ def _drive(ray, todo: Sequence[CaseTask], workers: int, accept: Callable[[CaseTa
                     result = {"error": _one_line(exc)}
                 if "row" not in result:
                     if f.cancelled is not None:
-                        result = _error_result(f"timed out after {f.task.timeout_s:g} s", now - f.started)
+                        result = _error_result(f"timed out after {now - f.started:.0f} s (limit "
+                                               f"{f.task.timeout_s:g} s)" if f.task.mode == "lockstep" else
+                                               f"timed out after {f.task.timeout_s:g} s", now - f.started)
                     elif result.get("interrupted"):  # Ctrl-C reached the worker first
                         raise KeyboardInterrupt
                     else:
@@ -589,7 +591,10 @@ def _drive(ray, todo: Sequence[CaseTask], workers: int, accept: Callable[[CaseTa
                 accept(f.task, result)
             for ref in pending[:workers]:
                 f = info[ref]
-                if f.started is not None and f.cancelled is None and now - f.started > f.task.timeout_s:
+                # lockstep: run_bridge keeps the same limit itself and stops its processes
+                # with a message of its own; this is the backstop
+                limit = f.task.timeout_s + (30.0 if f.task.mode == "lockstep" else 0.0)
+                if f.started is not None and f.cancelled is None and now - f.started > limit:
                     # lockstep: an interrupt lets run_bridge stop its two processes;
                     # offline: the worker is killed (a pure-Python loop may not see one)
                     ray.cancel(ref, force=f.task.mode == "offline")
