@@ -25,7 +25,6 @@ is a row with status "error"; the campaign never dies of one case.
 from __future__ import annotations
 
 import json
-import math
 import os
 import shutil
 import sys
@@ -37,7 +36,6 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from shiphil.campaign_spec import (
-    COUNTED,
     Bound,
     CampaignError,
     CampaignSpec,

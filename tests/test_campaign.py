@@ -15,7 +15,6 @@ import pytest
 from shiphil import cli
 from shiphil.campaign import METRIC_COLUMNS, RTF_COLUMN, read_rows, run_campaign
 from shiphil.campaign_spec import STATUSES, load_campaign, tally
-from shiphil.config import load_scenario_dotted
 from shiphil.offline import run_offline
 from tests.conftest import SCENARIOS
 
