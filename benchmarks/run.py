@@ -53,6 +53,7 @@ def main() -> None:
         print(f"{kind} step: median {med:.2f} us (p90 of batches {p90:.2f} us)   target < 20 us")
     med, _ = per_call_us(lambda: traj.sample(30.0))
     print(f"trajectory sample (line): median {med:.2f} us")
+    robust_steps(sc, ref, meas)
 
     p = ShipParams.from_config(sc.vessel)
     env = EnvironmentModel.from_config(sc.environment)
@@ -74,6 +75,62 @@ def main() -> None:
             walls.append(time.perf_counter() - t0)
         print(f"offline paper_line 150 s at 100 Hz, {kind}: median {statistics.median(walls):.3f} s "
               f"(min {min(walls):.3f} s, {150.0 / statistics.median(walls):.0f}x real time)   target < 1 s")
+
+
+def robust_steps(sc, ref, meas) -> None:
+    """Issue 10: the controller step with the disturbance observer <= 20 us,
+    the navigation filter step <= 30 us; and the whole autopilot core step."""
+    from autopilot.controller import StepContext
+    from autopilot.core import AutopilotCore
+    from autopilot.navfilter import NavMeasurement
+    from autopilot.observer import DisturbanceObserver
+
+    obs = DisturbanceObserver.from_config(sc.controller.observer, sc.vessel)
+    ost = obs.store(*obs.update(obs.initial(), 9.8, 0.05, 0.001, 0.02), 9.79, 0.05, 0.001, 2e5, 1e4)
+    for kind in ("nftsmc", "smc"):
+        c = make_controller(kind, sc.controller, sc.vessel)
+        st = c.initial_state(2e5)
+
+        def step():
+            loads, rates = obs.update(ost, meas.u, meas.v, meas.r, 0.02)
+            out = c.step(st, ref, meas, 0.02, StepContext(loads, rates, None, 0.0, -2e6, 2e6, 0.2))
+            obs.store(loads, rates, meas.u, meas.v, meas.r, out.command.tau_u_N, out.command.tau_r_Nm)
+
+        med, p90 = per_call_us(step)
+        print(f"{kind} step with the disturbance observer (robust): median {med:.2f} us (p90 {p90:.2f} us)"
+              f"   target <= 20 us")
+    # the core and the filter stepped along a real run's measurements (repeating
+    # one sample would look like a frozen sensor to the filter)
+    from shiphil.offline import run_offline
+
+    h = run_offline(sc.model_copy(update={"duration_s": 60.0}), "nftsmc", sensors="rtk-ins")
+    ms = [Measured(*(float(h[f"est_{k}"][i]) for k in ("x", "y", "psi", "u", "v", "r"))) for i in range(len(h["t"]))]
+    ts = [float(t) for t in h["t"]]
+    for sensors in ("none", "rtk-ins"):
+        for act in ("ideal", "propeller_rudder"):
+            s2 = sc.model_copy(update={"actuators": act})
+            core = AutopilotCore.from_scenario(s2, "nftsmc", sensors=sensors)
+            per = []
+            for _ in range(3):
+                cs = core.initial()
+                t0 = time.perf_counter_ns()
+                for m, t in zip(ms, ts):
+                    cs, _ = core.step(cs, m, t)
+                per.append((time.perf_counter_ns() - t0) / len(ms) / 1e3)
+            print(f"autopilot core step (filter, observer, supervisor, nftsmc, allocation), sensors {sensors}, "
+                  f"{act}: median {statistics.median(per):.2f} us")
+    core = AutopilotCore.from_scenario(sc, "nftsmc", sensors="rtk-ins")
+    ekf = core.filter
+    zs = [NavMeasurement(*m) for m in ms]
+    per = []
+    for _ in range(5):
+        est = ekf.initial(zs[0])
+        t0 = time.perf_counter_ns()
+        for z in zs[1:]:
+            est, _ = ekf.step(est, z, 2e5, 1e4)
+        per.append((time.perf_counter_ns() - t0) / (len(zs) - 1) / 1e3)
+    print(f"navigation EKF step (position, heading, velocity, yaw rate): median {statistics.median(per):.2f} us"
+          f"   target <= 30 us")
 
 
 def lockstep(runs: int = 3) -> None:

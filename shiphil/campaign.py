@@ -98,8 +98,18 @@ def _offline(task: CaseTask, rrd: str | None):
     from shiphil.offline import run_offline
 
     sc = task.scenario
-    hist = run_offline(sc, task.controller, rrd=rrd)
+    # the vessel's sensors as configured (hil.sensors): an offline case is the
+    # lockstep case without the wire; "none" gives the paper's perfect state
+    hist = run_offline(sc, task.controller, rrd=rrd, sensors=sc.hil.sensors)
     return hist.metrics(sc.metrics.convergence_band_m), {}
+
+
+def infeasibility(sc) -> str | None:
+    """Why the ship cannot follow this case's reference at all, or None."""
+    from autopilot.feasibility import check_reference
+
+    f = check_reference(sc.make_trajectory(), sc.duration_s, sc.vessel, sc.actuators)
+    return None if f is None else f.message(sc.actuators)
 
 
 def _lockstep(task: CaseTask, rrd: str | None, workdir: Path):
@@ -129,6 +139,12 @@ def run_case(task: CaseTask) -> dict:
     rrd_path = tmp / "run.rrd"
     record_now = task.record == "all"
     t0 = time.perf_counter()
+    why = infeasibility(task.scenario)
+    if why is not None:  # reported, not run: counted neither as a success nor as a failure
+        shutil.rmtree(tmp, ignore_errors=True)
+        row = {"status": "infeasible", "error": why, "wall_s": time.perf_counter() - t0}
+        row.update({f"metrics.{k}": None for k in METRIC_KEYS})
+        return {"row": row, "rrd": None}
     try:
         try:
             if task.mode == "offline":
@@ -201,6 +217,8 @@ class Table:
         for key in self.spec.override_keys:
             if key == "seed":  # the seed column is the seed the case ran with
                 continue
+            if key in METRIC_COLUMNS:  # metrics.convergence_band_m: the metric reports the band used
+                continue
             self.override_kinds[key] = _column_kind([c.overrides.get(key) for c in self.spec.cases])
 
     @property
@@ -232,6 +250,8 @@ class Table:
         out["wall_s"] = result_row["wall_s"]
         for c in METRIC_COLUMNS:
             out[c] = result_row.get(c)
+            if out[c] is None and c in case.overrides:  # a run that did not run still has its band
+                out[c] = float(case.overrides[c])
         if self.spec.data.mode == "lockstep":
             out[RTF_COLUMN] = result_row.get(RTF_COLUMN)
         return out
@@ -274,6 +294,7 @@ def summarise_rows(spec_name: str, controllers: Sequence[str], rows: Sequence[di
         "ok": counts["ok"],
         "failed": counts["failed"],
         "errors": counts["error"],
+        "infeasible": counts["infeasible"],
         "success_rate": rates,
         "wall_s": wall_s,
         "throughput_cases_per_s": ran / wall_s if wall_s > 0 else None,
@@ -302,7 +323,7 @@ class Progress:
         self.stream = stream or sys.stderr
         self.tty = self.stream.isatty() if tty is None else tty
         self.total, self.done, self.name = total, done, name
-        self.counts = {"ok": 0, "failed": 0, "error": 0}
+        self.counts = {"ok": 0, "failed": 0, "error": 0, "infeasible": 0}
         self.t0 = time.perf_counter()
         self.start_done = done
         self.next_pct = (int(100 * done / total) // 10 + 1) * 10 if total else 100
@@ -318,7 +339,8 @@ class Progress:
         self.counts[status] = self.counts.get(status, 0) + 1
         c = self.counts
         if self.bar is not None:
-            self.bar.set_postfix_str(f"ok {c['ok']} failed {c['failed']} errors {c['error']}", refresh=False)
+            inf = f" infeasible {c['infeasible']}" if c.get("infeasible") else ""
+            self.bar.set_postfix_str(f"ok {c['ok']} failed {c['failed']} errors {c['error']}{inf}", refresh=False)
             self.bar.update(1)
             return
         pct = 100 * self.done / self.total if self.total else 100
@@ -326,8 +348,9 @@ class Progress:
             el = time.perf_counter() - self.t0
             rate = (self.done - self.start_done) / el if el > 0 else 0.0
             eta = (self.total - self.done) / rate if rate > 0 else float("nan")
+            inf = f" infeasible {c['infeasible']}" if c.get("infeasible") else ""
             print(f"{self.name}: {self.done}/{self.total} ({pct:.0f}%), ok {c['ok']} failed {c['failed']} "
-                  f"errors {c['error']}, {rate:.2f} cases/s, ETA {eta:.0f} s", file=self.stream, flush=True)
+                  f"errors {c['error']}{inf}, {rate:.2f} cases/s, ETA {eta:.0f} s", file=self.stream, flush=True)
             while self.next_pct <= pct + 1e-9:
                 self.next_pct += 10
 

@@ -323,6 +323,54 @@ def _md_cell(text: str) -> str:
     return text.replace("|", "\\|").replace("\n", " ")
 
 
+def _by_group(d: _Data, varying: Sequence[str], max_values: int = 8) -> list[str]:
+    """A success table per override that takes a few values (actuators,
+    sensors, a grid axis): ok / counted runs per value and controller."""
+    out: list[str] = []
+    for key in varying:
+        vals = sorted({json.dumps(r.get(key), sort_keys=True) for r in d.rows})
+        if not 1 < len(vals) <= max_values:
+            continue
+        out += [f"## Success by `{key}`", "", "| " + " | ".join([key, *(c.upper() for c in d.controllers)]) + " |",
+                "| --- | " + " | ".join("---:" for _ in d.controllers) + " |"]
+        for v in vals:
+            cells = [_short(json.loads(v), 60)]
+            for c in d.controllers:
+                st = [r["status"] for r in d.of(c) if json.dumps(r.get(key), sort_keys=True) == v]
+                counted = [x for x in st if x in COUNTED]
+                ok = sum(1 for x in counted if x == "ok")
+                inf = sum(1 for x in st if x == "infeasible")
+                rate = f"{100 * ok / len(counted):.1f}%" if counted else "-"
+                cells.append(f"{rate} ({ok}/{len(counted)}" + (f", {inf} infeasible)" if inf else ")"))
+            out.append("| " + " | ".join(_md_cell(str(c)) for c in cells) + " |")
+        out.append("")
+    return out
+
+
+def _failures(d: _Data, keys: Sequence[str]) -> list[str]:
+    """Every run that failed or erred, with its cause; every infeasible case."""
+    bad = [r for r in d.rows if r["status"] in ("failed", "error")]
+    out = ["", f"## Every failure ({len(bad)})", ""]
+    if bad:
+        head = ["case", "controller", "status", *keys, "cause"]
+        out += ["| " + " | ".join(head) + " |", "| " + " | ".join("---" for _ in head) + " |"]
+        for r in sorted(bad, key=lambda r: (r["case_id"], r["controller"])):
+            cells = [r["case_id"], r["controller"].upper(), r["status"], *(_short(r.get(k), 60) for k in keys),
+                     r["error"] or ""]
+            out.append("| " + " | ".join(_md_cell(str(c)) for c in cells) + " |")
+    inf = {}
+    for r in d.rows:
+        if r["status"] == "infeasible":
+            inf.setdefault(r["case_id"], r)
+    if inf:
+        out += ["", f"## Infeasible cases ({len(inf)})", "", "| case | " + " | ".join(keys) + " | why |",
+                "| --- | " + " | ".join("---" for _ in keys) + " | --- |"]
+        for cid, r in sorted(inf.items()):
+            cells = [cid, *(_short(r.get(k), 60) for k in keys), r["error"] or ""]
+            out.append("| " + " | ".join(_md_cell(str(c)) for c in cells) + " |")
+    return out
+
+
 def write_report(directory: str | Path) -> list[Path]:
     """Draw the figures and write report.md; returns the paths written."""
     d = _Data(Path(directory))
@@ -353,7 +401,9 @@ def write_report(directory: str | Path) -> list[Path]:
         f"{len(d.rows)} of {planned} runs ({m.get('cases')} cases x {len(m['controllers'])} controllers), "
         f"mode {m['mode']}, base scenario `{m['scenario']}`, seed {m.get('seed')}"
         + ("" if len(d.rows) == planned else " (**incomplete**: `shiphil campaign FILE --out DIR --resume`)"),
-        f"ok {counts['ok']}, failed {counts['failed']}, errors {counts['error']}.",
+        f"ok {counts['ok']}, failed {counts['failed']}, errors {counts['error']}"
+        + (f", infeasible {counts['infeasible']} (the feasibility check rejected them before the run; "
+           "counted neither as successes nor as failures)" if counts.get("infeasible") else "") + ".",
         "",
     ]
     if d.success:
@@ -385,6 +435,7 @@ def write_report(directory: str | Path) -> list[Path]:
     if fixed and d.rows:
         lines += ["The same in every case: " + ", ".join(f"`{k}` = {_short(d.rows[0].get(k), 60)}" for k in sorted(fixed))
                   + ".", ""]
+    lines += _by_group(d, varying)
     lines += ["## Figures", ""]
     for p in figs:
         lines += [f"![{p.stem}](figures/{p.name})", ""]
@@ -397,6 +448,7 @@ def write_report(directory: str | Path) -> list[Path]:
         cells = [r["case_id"], r["controller"].upper(), r["status"], _fmt(r.get("metrics.final_error_m")),
                  _fmt(r.get("metrics.convergence_time_s")), *(_short(r.get(k), 60) for k in keys), r["error"] or ""]
         lines.append("| " + " | ".join(_md_cell(str(c)) for c in cells) + " |")
+    lines += _failures(d, keys)
     report = d.dir / "report.md"
     report.write_text("\n".join(lines) + "\n")
     return [report, *figs]

@@ -38,9 +38,11 @@ scenario seed (sensor noise, Gauss-Markov forces) is the first word of
 itself. Both controllers of a case share its seed and its ``case_id``.
 
 Statuses: "ok" (every success bound holds), "failed" (one does not), "error"
-(the case raised, timed out or gave a non-finite metric). The success rate of
-a controller is ok / (ok + failed + error): a status outside
-:data:`COUNTED` (e.g. a future "infeasible") counts neither way.
+(the case raised, timed out or gave a non-finite metric), "infeasible" (the
+feasibility check, autopilot/feasibility.py, found before the run that the
+ship cannot follow the reference with its actuators; not run). The success
+rate of a controller is ok / (ok + failed + error): "infeasible" counts
+neither way.
 """
 
 from __future__ import annotations
@@ -67,7 +69,7 @@ from shiphil.config import (
 )
 from shiphil.metrics import METRIC_KEYS
 
-STATUSES = ("ok", "failed", "error")
+STATUSES = ("ok", "failed", "error", "infeasible")
 COUNTED = ("ok", "failed", "error")  # the statuses a success rate is taken over
 
 

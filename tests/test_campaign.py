@@ -35,7 +35,7 @@ samples = 5
 "initial_state.psi_rad" = [-0.5, 0.5]
 
 [success]
-convergence_time_s = {{ max = 30.0 }}
+convergence_time_s = {{ max = 20.0 }}
 
 [[case]]
 description = "nominal"
@@ -84,11 +84,11 @@ def test_rows_columns_and_statuses(small):
     assert cols[11:] == list(METRIC_COLUMNS) and RTF_COLUMN not in cols
     counts = tally([r["status"] for r in rows])
     nominal = [r for r in rows if r["description"] == "nominal"]
-    # the nominal cases run; the bound of 30 s splits them (some converge later or never)
+    # the nominal cases run; the bound of 20 s splits them (some converge later or never)
     assert {r["status"] for r in nominal} == {"ok", "failed"}
     for r in nominal:
         conv = r["metrics.convergence_time_s"]
-        assert (r["status"] == "ok") == (conv is not None and conv <= 30.0), r
+        assert (r["status"] == "ok") == (conv is not None and conv <= 20.0), r
         if r["status"] == "ok":
             assert r["error"] == ""
         else:
@@ -110,12 +110,14 @@ def test_rows_columns_and_statuses(small):
 
 
 def test_a_case_is_what_a_single_run_gives(small):
-    """The table's metrics are those of shiphil's offline runner for the case's scenario."""
+    """The table's metrics are those of shiphil's offline runner for the case's
+    scenario, with the vessel's sensors as the scenario configures them."""
     spec = small["spec"]
     rows = {(r["case_id"], r["controller"]): r for r in read_rows(small["a"].out)}
     case, sc = spec.cases[3], spec.scenarios[3]
     assert sc.initial_state.x_m == case.overrides["initial_state.x_m"] and sc.seed == case.seed
-    m = run_offline(sc, "smc").metrics(sc.metrics.convergence_band_m)
+    assert sc.hil.sensors == "rtk-ins"
+    m = run_offline(sc, "smc", sensors=sc.hil.sensors).metrics(sc.metrics.convergence_band_m)
     got = rows[(case.case_id, "smc")]
     assert all(got[f"metrics.{k}"] == m[k] for k in m)
 
@@ -215,7 +217,7 @@ def test_existing_results_need_resume_and_the_same_campaign(small, tmp_path):
     with pytest.raises(CampaignError, match="already holds results: --resume"):
         run_campaign(small["spec"], small["a"].out, report=False, tty=False)
     other = tmp_path / "other.toml"
-    other.write_text(SMALL.replace("max = 30.0", "max = 31.0"))
+    other.write_text(SMALL.replace("max = 20.0", "max = 21.0"))
     with pytest.raises(CampaignError, match="was made by a different campaign"):
         run_campaign(load_campaign(other), small["a"].out, resume=True, report=False, tty=False)
 
@@ -299,3 +301,34 @@ def test_statuses_are_plain_strings(small):
     t = pq.read_table(small["a"].out / "results.parquet")
     assert str(t.schema.field("status").type) == "string"
     assert set(t.column("status").to_pylist()) <= set(STATUSES)
+
+
+def test_infeasible_cases_are_reported_not_run_and_not_counted(tmp_path, ray_local):
+    """paper_curve's 11 m radius at 1 m/s is beyond a rudder: the feasibility
+    check rejects it before the run; with ideal actuators it runs."""
+    curve = (SCENARIOS / "paper_curve.toml").as_posix()
+    f = tmp_path / "inf.toml"
+    f.write_text(f'''name = "inf"
+scenario = "{curve}"
+duration_s = 30.0
+controllers = ["nftsmc"]
+seed = 1
+
+[grid]
+"actuators" = ["ideal", "propeller_rudder"]
+"hil.sensors" = ["none"]
+
+[success]
+final_error_m = {{ max = 1e6 }}
+''')
+    res = run_campaign(load_campaign(f), tmp_path / "out", workers=2, record="none", report=True, tty=False)
+    rows = {r["actuators"]: r for r in read_rows(res.out)}
+    assert rows["ideal"]["status"] == "ok"
+    inf = rows["propeller_rudder"]
+    assert inf["status"] == "infeasible" and inf["wall_s"] < 1.0
+    assert "radius" in inf["error"] and "propeller_rudder" in inf["error"]
+    assert all(inf[c] is None for c in METRIC_COLUMNS)
+    s = json.loads((res.out / "summary.json").read_text())
+    assert s["infeasible"] == 1 and s["success_rate"] == {"nftsmc": 1.0}
+    report = (res.out / "report.md").read_text()
+    assert "Infeasible cases (1)" in report and "Success by `actuators`" in report
