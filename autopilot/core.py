@@ -119,7 +119,7 @@ class AutopilotCore:
             ActuatorEstimate.from_vessel(sc.actuators, vessel),
             Allocation.from_vessel(vessel) if sc.actuators == "propeller_rudder" else None,
             DisturbanceObserver.from_config(cc.observer, vessel) if robust else None,
-            TurnFirst.from_config(cc, vessel) if robust else None,
+            TurnFirst.from_config(cc, vessel, sc.actuators) if robust else None,
             ErrorGrowthMonitor(cc.monitor.growth_window_s, cc.monitor.growth_m, sc.metrics.convergence_band_m),
             filt,
             vessel.d33_kg_m2_s,
@@ -160,7 +160,8 @@ class AutopilotCore:
         u = est.u
         act = self.actuators
         if self.observer is not None:
-            loads, rates = self.observer.update(cs.obs, est.u, est.v, est.r, Ts)
+            ost = self.observer.update(cs.obs, est.psi, est.u, est.v, est.r, Ts)
+            loads, rates = ost.loads, ost.rates
             lo, hi = act.yaw_range(cs.act, u, Ts)
             ctx = StepContext(
                 loads,
@@ -214,7 +215,7 @@ class AutopilotCore:
         belief = act.advance(cs.act, thrust, steer, Ts)
         applied = act.applied(cs.act, belief, u)
         if self.observer is not None:
-            obs = self.observer.store(loads, rates, est.u, est.v, est.r, *applied)
+            obs = self.observer.store(ost, est.u, est.v, est.r, *applied)
         else:
             obs = cs.obs
         e = math.hypot(est.x - ref.x, est.y - ref.y)

@@ -61,6 +61,18 @@ def yaw_mu(cc, g, actuators: str, vessel) -> float:
     return g.mu_v
 
 
+def virtual_C(cc, actuators: str, vessel) -> float:
+    """The virtual control's C (m^2). The robust variant keeps the guidance's
+    gain near the path, k / sqrt(C), at most the yaw reaching rate: an outer
+    loop faster than the inner one it drives oscillates, and with a rudder
+    the inner one is slow (mu_v 0.17 /s: C = 34 m^2 instead of 5)."""
+    C = cc.virtual.C_m2
+    if cc.variant != "robust":
+        return C
+    mu_v = yaw_mu(cc, cc.nftsmc, actuators, vessel)
+    return max(C, (cc.virtual.k_m_s / mu_v) ** 2)
+
+
 def yaw_boundary(cc) -> float:
     """The sway surface's boundary layer (m/s^2): sat(S/phi) for sgn(S) in the
     yaw law, robust variant only (0: the sign itself)."""
@@ -99,9 +111,10 @@ def yaw_law(c, vt, u, v, r, du, dv, S, slope, dv_e, eta, mu, d_r=0.0, lo=None, h
 
     ``r_cap`` (rad/s): the surface is linear in r, S = (F/m22)(r - r*), so
     S = 0 asks for the yaw rate r*. A steering that can hold at most r_cap
-    must not be asked for more: the reaching terms then act on
-    S_eff = (F/m22)(r - clip(r*, +-r_cap)), so the ship turns at the rate it
-    can hold instead of winding the surface up (None: no cap).
+    must not be asked for more: beyond it the law becomes a yaw-rate servo
+    to +-r_cap (m33 r' = -m33 mu (r - r_c)), blended in over half a cap, so
+    the ship turns at the rate it can hold instead of holding S constant
+    against a saturated rudder (None: no cap).
     Returns (tau_r_raw, tau_r saturated, F, guard active, N0).
     """
     m11, m22, m33 = c.m11, c.m22, c.m33
@@ -112,12 +125,18 @@ def yaw_law(c, vt, u, v, r, du, dv, S, slope, dv_e, eta, mu, d_r=0.0, lo=None, h
     df2 = -r * vt.f1 + vt.h2
     Q2 = -(m11 * du * r + c.d22 * dv - dd_v) / m22 + r * vt.dalpha_u - df2
     zeta = eta + abs(Fg) / (m22 * m33) * c.tau_wr_bound
-    if r_cap is not None:
-        r_star = r - m22 * S / Fg
-        if r_star > r_cap or r_star < -r_cap:
-            S = (Fg / m22) * (r - (r_cap if r_star > 0.0 else -r_cap))
     sw = _sgn(S) if c.phi_v <= 0.0 else _sat(S / c.phi_v)
     tau_r_raw = (m22 * m33 / Fg) * (-zeta * sw - mu * S - Q2 - slope * dv_e) - N0
+    if r_cap is not None and r_cap > 0.0:
+        r_star = r - m22 * S / Fg
+        over = abs(r_star) - r_cap
+        if over > 0.0:
+            # beyond what the steering holds: a yaw-rate servo to the cap,
+            # m33 r' = -m33 mu (r - r_c), blended in over half a cap
+            r_c = r_cap if r_star > 0.0 else -r_cap
+            tau_rate = -m33 * mu * (r - r_c) - N0
+            w = min(1.0, over / (0.5 * r_cap))
+            tau_r_raw = (1.0 - w) * tau_r_raw + w * tau_rate
     lo = -c.tau_r_max if lo is None else max(lo, -c.tau_r_max)
     hi = c.tau_r_max if hi is None else min(hi, c.tau_r_max)
     return tau_r_raw, _clip(tau_r_raw, lo, hi), F, guard, N0
@@ -196,7 +215,7 @@ class Nftsmc:
             vessel.d11_kg_s, vessel.d22_kg_s, vessel.d33_kg_m2_s,
             g.a, g.b, g.gamma, g.eps, k1, k2,
             g.eta1, g.eta2, g.eta3, g.eta4, g.mu,
-            cc.virtual.k_m_s, cc.virtual.C_m2, *far_gains(cc),
+            cc.virtual.k_m_s, virtual_C(cc, actuators, vessel), *far_gains(cc),
             *switching_bounds(cc),
             vessel.m11_kg * cc.yaw_guard_speed_m_s,
             lim.tau_u_min_N, lim.tau_u_max_N, lim.tau_r_max_Nm,
@@ -250,7 +269,7 @@ class Nftsmc:
         eta_v = self.eta3 if br_v == 0 else self.eta4
         tau_r_raw, tau_r, F, guard, N0 = yaw_law(
             self, vt, u, v, r, du, dv, S2, lin_v, dv_e, eta_v, self.mu_v, d_r, ctx.tau_r_min_Nm, ctx.tau_r_max_Nm,
-            0.0, ctx.yaw_rate_cap_rad_s,
+            ctx.load_rates.d_v_N, ctx.yaw_rate_cap_rad_s,
         )
 
         # ---- surge: S1' = tau_u'/m11 + r' (m22 v / m11 - alpha_v) + Q1

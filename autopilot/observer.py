@@ -55,15 +55,19 @@ ZERO_LOADS = Loads()
 class ObserverState(NamedTuple):
     """The estimate and what the next update needs of this step.
 
-    ``rates``: the loads' rate of change (N/s, N/s, N m/s), the observer's
-    increments low-passed with ``rate_tc_s``. ``prev`` is
-    (u, v, r, f_u + tau_u, f_v, f_r + tau_r) at the last update, None before
-    the first one.
+    ``rates``: the loads' rate of change (N/s, N/s, N m/s): in surge and yaw
+    the observer's increments low-passed with ``rate_tc_s``; in sway the rate
+    at which an earth-fixed current turns in the body frame of a turning
+    ship, -d22 r u_c (see :meth:`DisturbanceObserver.update`).
+    ``current``: the earth-frame current (north, east, m/s) that explains the
+    sway load. ``prev`` is (u, v, r, f_u + tau_u, f_v, f_r + tau_r) at the
+    last update, None before the first one.
     """
 
     loads: Loads = ZERO_LOADS
     rates: Loads = ZERO_LOADS
     prev: tuple | None = None
+    current: tuple[float, float] = (0.0, 0.0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -80,6 +84,7 @@ class DisturbanceObserver:
     L_v: float
     L_r: float
     rate_tc_s: float = 0.2
+    L_c: float = 0.2
 
     @classmethod
     def from_config(cls, obs, vessel) -> "DisturbanceObserver":
@@ -87,6 +92,7 @@ class DisturbanceObserver:
             vessel.m11_kg, vessel.m22_kg, vessel.m33_kg_m2,
             vessel.d11_kg_s, vessel.d22_kg_s, vessel.d33_kg_m2_s,
             obs.bandwidth_u_rad_s, obs.bandwidth_v_rad_s, obs.bandwidth_r_rad_s, obs.rate_time_constant_s,
+            obs.current_gain_per_s,
         )  # fmt: skip
 
     def initial(self) -> ObserverState:
@@ -102,25 +108,43 @@ class DisturbanceObserver:
             (self.m11 - self.m22) * u * v - self.d33 * r + tau_r,
         )  # fmt: skip
 
-    def update(self, st: ObserverState, u: float, v: float, r: float, dt: float) -> tuple[Loads, Loads]:
-        """The load estimate and its rate after the velocities ``u, v, r`` of this step."""
+    def update(self, st: ObserverState, psi: float, u: float, v: float, r: float, dt: float) -> ObserverState:
+        """The state with the load estimate, its rate and the current after
+        the heading and velocities of this step (``prev`` unchanged).
+
+        The sway load of an earth-fixed current (V_n, V_e) is d22 v_c with
+        v_c = -V_n sin psi + V_e cos psi; as the ship turns, the body-frame
+        current turns with it, v_c' = -r u_c, u_c = V_n cos psi + V_e sin psi.
+        A gradient observer (gain L_c) fits (V_n, V_e) to d_v / d22 over the
+        headings the ship has had; only the cross component is seen on a
+        straight course, which is all a straight course needs (r = 0). The
+        sway load's rate -d22 r u_c is then smooth and exact for a current,
+        where differencing the estimate would put the velocity noise into
+        the yaw law at a gain of 2e7.
+        """
         p = st.prev
         if p is None:
-            return st.loads, st.rates
+            return st
         lu, lv, lr = self.L_u * dt, self.L_v * dt, self.L_r * dt
         d0u, d0v, d0r = st.loads
         du = d0u + lu * (self.m11 * (u - p[0]) / dt - p[3] - d0u)
-        dv = d0v + lv * (self.m22 * (v - p[1]) / dt - p[4] - d0v)
+        # sway: the load predicted to turn with the current over the step (its
+        # rate from the last step), then corrected: no lag for a current
+        dv = d0v + dt * st.rates.d_v_N + lv * (self.m22 * (v - p[1]) / dt - p[4] - d0v)
         dr = d0r + lr * (self.m33 * (r - p[2]) / dt - p[5] - d0r)
-        if not (math.isfinite(du) and math.isfinite(dv) and math.isfinite(dr)):
-            return st.loads, st.rates  # a non-finite velocity must not poison the estimate
+        if not (math.isfinite(du) and math.isfinite(dv) and math.isfinite(dr) and math.isfinite(psi)):
+            return st  # a non-finite input must not poison the estimate
+        c, s = math.cos(psi), math.sin(psi)
+        vn, ve = st.current
+        innov = dv / self.d22 - (-vn * s + ve * c)
+        g = self.L_c * dt
+        vn, ve = vn - g * s * innov, ve + g * c * innov
+        u_c = vn * c + ve * s
         a = min(1.0, dt / self.rate_tc_s)
-        ru, rv, rr = st.rates
-        rates = Loads(
-            ru + a * ((du - d0u) / dt - ru), rv + a * ((dv - d0v) / dt - rv), rr + a * ((dr - d0r) / dt - rr)
-        )
-        return Loads(du, dv, dr), rates
+        ru, _, rr = st.rates
+        rates = Loads(ru + a * ((du - d0u) / dt - ru), -self.d22 * r * u_c, rr + a * ((dr - d0r) / dt - rr))
+        return ObserverState(Loads(du, dv, dr), rates, p, (vn, ve))
 
-    def store(self, loads: Loads, rates: Loads, u: float, v: float, r: float, tau_u: float, tau_r: float) -> ObserverState:
+    def store(self, st: ObserverState, u: float, v: float, r: float, tau_u: float, tau_r: float) -> ObserverState:
         """The state after this step, with the force and moment applied over it."""
-        return ObserverState(loads, rates, self.model_terms(u, v, r, tau_u, tau_r))
+        return st._replace(prev=self.model_terms(u, v, r, tau_u, tau_r))

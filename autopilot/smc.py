@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 from autopilot.controller import NO_CONTEXT, Command, Internals, Measured, StepContext, StepResult
-from autopilot.nftsmc import _clip, _sgn, far_gains, switching_bounds, yaw_boundary, yaw_law, yaw_mu
+from autopilot.nftsmc import _clip, _sgn, far_gains, switching_bounds, virtual_C, yaw_boundary, yaw_law, yaw_mu
 from autopilot.virtual import virtual_terms
 
 
@@ -69,7 +69,7 @@ class Smc:
             vessel.m11_kg, vessel.m22_kg, vessel.m33_kg_m2,
             vessel.d11_kg_s, vessel.d22_kg_s, vessel.d33_kg_m2_s,
             g.lam, g.eta_u, g.eta_r, g.mu, g.surge_integral,
-            cc.virtual.k_m_s, cc.virtual.C_m2, *far_gains(cc),
+            cc.virtual.k_m_s, virtual_C(cc, actuators, vessel), *far_gains(cc),
             *switching_bounds(cc),
             vessel.m11_kg * cc.yaw_guard_speed_m_s,
             lim.tau_u_min_N, lim.tau_u_max_N, lim.tau_r_max_Nm,
@@ -111,7 +111,7 @@ class Smc:
         s2 = dv_e + lam_v * v_e
         tau_r_raw, tau_r, F, guard, _ = yaw_law(
             self, vt, u, v, r, du, dv, s2, lam_v, dv_e, self.eta_r, self.mu_v, d_r, ctx.tau_r_min_Nm, ctx.tau_r_max_Nm,
-            0.0, ctx.yaw_rate_cap_rad_s,
+            ctx.load_rates.d_v_N, ctx.yaw_rate_cap_rad_s,
         )
 
         return StepResult(

@@ -86,15 +86,15 @@ def robust_steps(sc, ref, meas) -> None:
     from autopilot.observer import DisturbanceObserver
 
     obs = DisturbanceObserver.from_config(sc.controller.observer, sc.vessel)
-    ost = obs.store(*obs.update(obs.initial(), 9.8, 0.05, 0.001, 0.02), 9.79, 0.05, 0.001, 2e5, 1e4)
+    ost = obs.store(obs.update(obs.initial(), 0.1, 9.8, 0.05, 0.001, 0.02), 9.79, 0.05, 0.001, 2e5, 1e4)
     for kind in ("nftsmc", "smc"):
         c = make_controller(kind, sc.controller, sc.vessel)
         st = c.initial_state(2e5)
 
         def step():
-            loads, rates = obs.update(ost, meas.u, meas.v, meas.r, 0.02)
-            out = c.step(st, ref, meas, 0.02, StepContext(loads, rates, None, 0.0, -2e6, 2e6, 0.2))
-            obs.store(loads, rates, meas.u, meas.v, meas.r, out.command.tau_u_N, out.command.tau_r_Nm)
+            o = obs.update(ost, meas.psi, meas.u, meas.v, meas.r, 0.02)
+            out = c.step(st, ref, meas, 0.02, StepContext(o.loads, o.rates, None, 0.0, -2e6, 2e6, 0.2))
+            obs.store(o, meas.u, meas.v, meas.r, out.command.tau_u_N, out.command.tau_r_Nm)
 
         med, p90 = per_call_us(step)
         print(f"{kind} step with the disturbance observer (robust): median {med:.2f} us (p90 {p90:.2f} us)"

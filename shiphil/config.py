@@ -257,7 +257,8 @@ class ObserverConfig(_Model):
     bandwidth_u_rad_s: Positive = 5.0
     bandwidth_v_rad_s: Positive = 1.0
     bandwidth_r_rad_s: Positive = 1.0
-    rate_time_constant_s: Positive = 0.2  # low-pass on the loads' rate of change
+    rate_time_constant_s: Positive = 0.2  # low-pass on the surge and yaw loads' rate of change
+    current_gain_per_s: Positive = 0.2  # the earth-frame current fitted to the sway load
     residual_surge_N: NonNegative = 1e4
     residual_yaw_Nm: NonNegative = 1e3
 
@@ -612,6 +613,14 @@ def _check_cross_fields(scenario: Scenario, path: Path) -> None:
             reason = (f"{L!r}: L Ts = {L * Ts:.3g} at {scenario.control_rate_hz:g} Hz; "
                       f"the discrete observer needs L Ts < 1 (unstable at 2)")
             raise OverrideError(f"{path}: {field}: {reason}", field, reason)
+    if scenario.actuators == "propeller_rudder":
+        from autopilot.feasibility import rudder_turning_problem
+
+        why = rudder_turning_problem(scenario.vessel)
+        if why is not None:
+            field = "vessel.propeller_rudder.n_delta_Ns2_rad"
+            raise OverrideError(f"{path}: {field}: {scenario.vessel.propeller_rudder.n_delta_Ns2_rad!r}: {why}",
+                                field, why)
     if scenario.hil.navfilter or scenario.hil.state_filter == "ekf":
         from autopilot.navfilter import NavEkf, NavNoise
         from shiphil.sensor_profiles import get_profile
