@@ -1,39 +1,45 @@
 """A model-based navigation filter: an extended Kalman filter on the 3-DOF model (pure).
 
 The filter predicts with the paper's nominal model (eq. 2) driven by the
-surge force and yaw moment the caller applied, fuses whatever measurements a
-sample carries (GNSS position, heading, INS body velocity, yaw rate, body
-accelerations, GNSS earth-frame velocity), estimates lumped body-frame
-disturbance forces as random walks, gates every measurement group on its
-normalised innovation squared and raises alarms on jumps, frozen sensors,
-re-acquisitions and biased position innovations (a slow drag-off).
-Derivation, noise model, what is and is not detectable, and measured numbers:
-``docs/navfilter.md``.
+surge force and yaw moment the caller applied, with the damping acting on the
+velocity relative to an estimated earth-frame current (as the plant does it),
+fuses whatever measurements a sample carries (GNSS position, heading, INS body
+velocity, yaw rate, body accelerations, GNSS earth-frame velocity), estimates
+lumped surge and yaw loads and the current as random walks, gates every
+measurement group on its normalised innovation squared and raises alarms on
+jumps, frozen sensors, re-acquisitions and biased position innovations (a
+slow drag-off). Derivation, noise model, observability, what is and is not
+detectable, and measured numbers: ``docs/navfilter.md``.
 
-State (9), in the filter's internal units::
+State (10), in the filter's internal units::
 
-    xs = (x, y, psi, u, v, r, a_u, a_v, a_r)
-    x, y    GNSS-frame position, m (earth NED: x north, y east)
-    psi     heading, rad, wrapped to [-pi, pi)
-    u, v    body velocity over ground, m/s;   r  yaw rate, rad/s
-    a_u = d_u / m11 (m/s^2),  a_v = d_v / m22 (m/s^2),  a_r = d_r / m33 (rad/s^2)
+    xs = (x, y, psi, u, v, r, a_u, a_r, c_n, c_e)
+    x, y      GNSS-frame position, m (earth NED: x north, y east)
+    psi       heading, rad, wrapped to [-pi, pi)
+    u, v      body velocity over ground, m/s;   r  yaw rate, rad/s
+    a_u = d_u / m11 (m/s^2),   a_r = d_r / m33 (rad/s^2)   lumped body loads
+    c_n, c_e  current over ground, earth frame (north, east), m/s
 
-The disturbance forces d_u (N), d_v (N), d_r (N m) are carried as the
-accelerations they cause: the covariance then spans about 10 decades instead
-of 20. Everything that leaves the filter is in SI with the forces in N, N m.
+The lumped loads d_u (N) and d_r (N m) are carried as the accelerations they
+cause: the covariance then spans about 10 decades instead of 20. Everything
+that leaves the filter is in SI with the forces in N, N m.
 
 Model (continuous time, inputs tau_u in N and tau_r in N m)::
 
+    u_c  =  c_n cos psi + c_e sin psi          (the current in the body frame)
+    v_c  = -c_n sin psi + c_e cos psi
     x'   = u cos psi - v sin psi
     y'   = u sin psi + v cos psi
     psi' = r
-    u'   = ( m22 v r - d11 u + tau_u) / m11 + a_u
-    v'   = (-m11 u r - d22 v        ) / m22 + a_v
+    u'   = ( m22 v r - d11 (u - u_c) + tau_u) / m11 + a_u
+    v'   = (-m11 u r - d22 (v - v_c)        ) / m22
     r'   = ((m11 - m22) u v - d33 r + tau_r) / m33 + a_r
-    a_u' = w_du / m11,  a_v' = w_dv / m22,  a_r' = w_dr / m33      (random walks)
+    a_u' = w_du / m11,  a_r' = w_dr / m33,  c_n' = w_c,  c_e' = w_c      (random walks)
 
 with white acceleration noise of densities ``q_u, q_v, q_r`` added to u', v',
-r' and a small position wander ``q_pos`` on x', y'.
+r' and a small position wander ``q_pos`` on x', y'. The damping acts on the
+velocity through the water, the Coriolis terms on the velocity over ground,
+exactly as ``plant_emulator/model.py`` (``derivatives``).
 
 The API is pure (values in, values out; no I/O, no clocks, no globals)::
 
@@ -70,6 +76,12 @@ _SHOW = (1.0, 180.0 / math.pi, 1.0, 180.0 / math.pi, 1.0, 1.0)  # to the unit sh
 # Direct-state groups and the state indices they measure (accel and GNSS velocity are
 # nonlinear in the state: their Jacobian rows are built each step).
 _DIRECT = {_POS: (0, 1), _HDG: (2,), _VEL: (3, 4), _YAW: (5,)}
+#: State size and the indices of the lumped loads and the current.
+_N = 10
+_AU, _AR, _CN, _CE = 6, 7, 8, 9
+#: The adaptation's initial value: scales (surge, current, yaw) 1, innovation means
+#: (INS u, v, yaw rate, ax, ay) 0.
+_ADAPT0 = (1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 #: Floors applied to zero (or tiny) sensor sigmas, e.g. the "none" profile, so that
 #: R stays positive definite: 1 mm, 0.1 mrad (0.006 deg), 1 mm/s, 1e-5 rad/s, 1 mm/s^2.
@@ -168,12 +180,18 @@ class NavTuning:
         White acceleration noise on u' and v' (model mismatch, waves), m^2/s^3. > 0.
     q_r_rad2_s3 : float
         White angular acceleration noise on r', rad^2/s^3. > 0.
-    q_du_N2_s, q_dv_N2_s : float
-        Random-walk densities of the surge and sway disturbance forces, N^2/s. >= 0.
+    q_du_N2_s : float
+        Random-walk density of the lumped surge load d_u, N^2/s. >= 0.
     q_dr_N2m2_s : float
-        Random-walk density of the yaw disturbance moment, N^2 m^2/s. >= 0.
-    d_u0_sigma_N, d_v0_sigma_N, d_r0_sigma_Nm : float
-        Initial standard deviations of d_u (N), d_v (N), d_r (N m); their
+        Random-walk density of the lumped yaw load d_r, N^2 m^2/s. >= 0.
+    q_current_m2_s3 : float
+        Random-walk density of each earth-frame current component c_n, c_e,
+        m^2/s^3 (a current that changes by sqrt(q t) m/s over t seconds). >= 0.
+    d_u0_sigma_N, d_r0_sigma_Nm : float
+        Initial standard deviations of d_u (N) and d_r (N m); their initial
+        value is 0. >= 0.
+    current0_sigma_m_s : float
+        Initial standard deviation of each current component (m/s); its
         initial value is 0. >= 0.
     vel0_sigma_m_s, yaw_rate0_sigma_rad_s : float
         Initial standard deviation of u, v (m/s) and r (rad/s) when the first
@@ -204,27 +222,44 @@ class NavTuning:
         [gate_probability, 1). A single sample beyond the gate is then not
         an alarm: at 50 Hz and five groups a 99.99 % gate rejects a genuine
         sample about every 40 s.
-    current_tc_s : float
-        Time constant of the first-order low-pass on the reported equivalent
-        current (earth frame), s. > 0.
     drift_window_s : float
         Time constant of the exponentially weighted mean of the whitened
         position innovations (the drift monitor: a slow GNSS drag-off, or an
         INS velocity bias, biases them), s. > 0. The alarm fires when the mean
         is beyond the ``alarm_probability`` chi-square quantile (2 dof) of its
         own distribution under white innovations.
+    q_du_max_N2_s, q_current_max_m2_s3, q_dr_max_N2m2_s : float
+        The largest densities the adaptation may raise q_du_N2_s,
+        q_current_m2_s3 and q_dr_N2m2_s to (>= the base value; equal: no
+        adaptation of that channel). The base densities are those of calm
+        water; a load the model does not predict (a yaw moment of 1e6 N m, a
+        current step) shows as a biased innovation, and the channel's factor
+        rises: surge (q_u_m2_s3 and q_du_N2_s) from the INS u innovation,
+        current (q_v_m2_s3 and q_current_m2_s3) from v, yaw (q_r_rad2_s3 and
+        q_dr_N2m2_s) from the yaw rate (docs/navfilter.md).
+    adapt_window_s : float
+        Time constant of the exponentially weighted mean of each channel's
+        whitened innovation, s. > 0.
+    adapt_probability : float
+        The factor rises while that mean is beyond the two-sided quantile of
+        this probability of its distribution under white innovations
+        (0.999: 3.3 sigma), in (0, 1).
+    adapt_rise_s : float
+        ... by a factor 10 per this much time, s. > 0.
+    adapt_decay_s : float
+        Otherwise it falls back towards 1 by a factor 10 per this much time, s. > 0.
     """
 
     q_pos_m2_s: float = 1e-4
-    q_u_m2_s3: float = 1e-4
-    q_v_m2_s3: float = 1e-4
-    q_r_rad2_s3: float = 1e-7
-    q_du_N2_s: float = 1e8
-    q_dv_N2_s: float = 1e8
-    q_dr_N2m2_s: float = 1e11
+    q_u_m2_s3: float = 1e-6
+    q_v_m2_s3: float = 1e-8
+    q_r_rad2_s3: float = 1e-12
+    q_du_N2_s: float = 1e7
+    q_dr_N2m2_s: float = 1e5
+    q_current_m2_s3: float = 1e-6
     d_u0_sigma_N: float = 1e5
-    d_v0_sigma_N: float = 1.5e5
     d_r0_sigma_Nm: float = 1e6
+    current0_sigma_m_s: float = 0.7
     vel0_sigma_m_s: float = 5.0
     yaw_rate0_sigma_rad_s: float = 0.1
     gnss_vel_sigma_m_s: float | None = None
@@ -236,20 +271,26 @@ class NavTuning:
     alarm_interval_s: float = 1.0
     alarm_consecutive: int = 2
     alarm_probability: float = 1.0 - 1e-9
-    current_tc_s: float = 5.0
     drift_window_s: float = 10.0
+    q_du_max_N2_s: float = 1e10
+    q_current_max_m2_s3: float = 1e-2
+    q_dr_max_N2m2_s: float = 1e11
+    adapt_window_s: float = 0.5
+    adapt_probability: float = 0.9999
+    adapt_rise_s: float = 0.2
+    adapt_decay_s: float = 10.0
 
     def __post_init__(self) -> None:
         strict = {"q_u_m2_s3", "q_v_m2_s3", "q_r_rad2_s3", "vel0_sigma_m_s", "yaw_rate0_sigma_rad_s",
-                  "gnss_vel_sigma_m_s", "reacquire_s", "frozen_s", "frozen_sigmas", "alarm_interval_s", "current_tc_s",
-                  "drift_window_s"}
+                  "gnss_vel_sigma_m_s", "reacquire_s", "frozen_s", "frozen_sigmas", "alarm_interval_s",
+                  "drift_window_s", "adapt_window_s", "adapt_rise_s", "adapt_decay_s"}
         for f in fields(self):
             v = getattr(self, f.name)
             if f.name == "gnss_vel_sigma_m_s" and v is None:
                 continue
-            if f.name in ("gate_probability", "alarm_probability"):
-                lo = 0.0 if f.name == "gate_probability" else self.gate_probability
-                p = _finite_ge(f.name, v, lo, strict=f.name == "gate_probability")
+            if f.name in ("gate_probability", "alarm_probability", "adapt_probability"):
+                lo = self.gate_probability if f.name == "alarm_probability" else 0.0
+                p = _finite_ge(f.name, v, lo, strict=f.name != "alarm_probability")
                 if not p < 1.0:
                     raise ValueError(f"filter.{f.name}: {v!r}: must be < 1")
                 object.__setattr__(self, f.name, p)
@@ -257,6 +298,10 @@ class NavTuning:
             if f.name == "alarm_consecutive":
                 if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                     raise ValueError(f"filter.alarm_consecutive: {v!r}: must be an integer >= 1")
+                continue
+            if f.name.endswith("_max_N2_s") or f.name.endswith("_max_m2_s3") or f.name.endswith("_max_N2m2_s"):
+                base = getattr(self, f.name.replace("_max", ""))
+                object.__setattr__(self, f.name, _finite_ge(f.name, v, base))
                 continue
             if f.name == "reacquire_sigma_factor":
                 object.__setattr__(self, f.name, _finite_ge(f.name, v, 1.0))
@@ -361,9 +406,9 @@ class NavState(NamedTuple):
 
     Attributes
     ----------
-    xs : tuple of 9 float
+    xs : tuple of 10 float
         Mean in internal units (module docstring).
-    P : numpy.ndarray, shape (9, 9), read-only
+    P : numpy.ndarray, shape (10, 10), read-only
         Covariance in internal units; :meth:`NavEkf.covariance_si` gives it in SI.
     k : int
         Steps since initial(); the filter time is ``k dt``.
@@ -371,12 +416,14 @@ class NavState(NamedTuple):
         Per group, its last finite value (tuple of float) or None.
     monitors : tuple of GroupMonitor
         One per group of :data:`GROUPS`.
-    current_lp : tuple of 2 float
-        Low-passed equivalent current, north and east, m/s.
     drift : tuple of 5 float
         The drift monitor: the weighted mean of the whitened position
         innovations (2, dimensionless), its variance under white innovations,
         the time of its last alarm and of the last position sample it took (s).
+    adapt : tuple of 8 float
+        The load-noise adaptation: the factors on the surge-load, current and
+        yaw-load densities used by the next prediction, and the weighted means
+        of the whitened INS u, v, yaw-rate, ax and ay innovations.
     """
 
     xs: tuple
@@ -384,8 +431,8 @@ class NavState(NamedTuple):
     k: int
     lasts: tuple
     monitors: tuple
-    current_lp: tuple
     drift: tuple
+    adapt: tuple = _ADAPT0
 
     def counters(self) -> dict[str, dict[str, int]]:
         """Rejections, re-acquisitions and freezes per group since initial()."""
@@ -394,22 +441,40 @@ class NavState(NamedTuple):
 
 
 class Disturbance(NamedTuple):
-    """Lumped body-frame disturbances: surge and sway force (N), yaw moment (N m)."""
+    """The whole body-frame load beyond the nominal model on ground velocities:
+    surge and sway force (N), yaw moment (N m). With the current (u_c, v_c) in
+    the body frame::
+
+        d_u = m11 a_u + d11 u_c,   d_v = d22 v_c,   d_r = m33 a_r
+
+    the quantity the controller's disturbance observer estimates
+    (``autopilot/observer.py``)."""
 
     d_u_N: float
     d_v_N: float
     d_r_Nm: float
 
 
+class LumpedLoad(NamedTuple):
+    """The lumped load states alone (the current's part excluded): surge force
+    d_u (N) and yaw moment d_r (N m)."""
+
+    d_u_N: float
+    d_r_Nm: float
+
+
 class EarthCurrent(NamedTuple):
-    """Equivalent current over ground in the earth frame, m/s."""
+    """Current over ground in the earth frame (north, east), m/s: flowing toward
+    atan2(east, north)."""
 
     north_m_s: float
     east_m_s: float
 
 
 class NavStd(NamedTuple):
-    """Standard deviations (sqrt diag P) in SI; x_m, y_m include the GNSS bias."""
+    """Standard deviations of the state (sqrt diag P) in SI: pose, velocities,
+    the lumped loads d_u (N), d_r (N m) and the current (m/s); x_m, y_m include
+    the GNSS bias."""
 
     x_m: float
     y_m: float
@@ -418,8 +483,18 @@ class NavStd(NamedTuple):
     v_m_s: float
     r_rad_s: float
     d_u_N: float
-    d_v_N: float
     d_r_Nm: float
+    c_n_m_s: float
+    c_e_m_s: float
+
+
+class NoiseScale(NamedTuple):
+    """The adaptation's factors (>= 1) on the random-walk densities of the
+    surge load, the current and the yaw load (up to ``NavTuning.q_*_max``)."""
+
+    d_u: float
+    current: float
+    d_r: float
 
 
 class GroupValues(NamedTuple):
@@ -441,16 +516,17 @@ class NavOutput(NamedTuple):
     estimate : Measured
         x, y (m), psi (rad), u, v (m/s), r (rad/s): the controller's input.
     disturbance : Disturbance
-        d_u (N), d_v (N), d_r (N m).
+        The whole body-frame load: lumped loads plus the current through the
+        damping, d_u (N), d_v (N), d_r (N m).
+    lumped : LumpedLoad
+        The lumped load states d_u (N), d_r (N m) alone.
     current : EarthCurrent
-        The equivalent current ``R(psi) (d_u / d11, d_v / d22)`` (m/s, earth
-        frame), low-passed with ``NavTuning.current_tc_s``: the current when it
-        dominates the disturbance.
-    current_instant : EarthCurrent
-        The same without the low-pass (noisier: d11 is small, so 1 kN of d_u
-        is 0.05 m/s).
+        The current state (m/s, earth frame). Its along-track component is
+        separated from d_u only when the heading changes (docs/navfilter.md).
     std : NavStd
         One-sigma uncertainties.
+    noise_scale : NoiseScale
+        The factors on the load and current densities the next prediction uses.
     nis : GroupValues of float
         Normalised innovation squared per group (nan: absent or non-finite).
     innovation : GroupValues of tuple or None
@@ -467,9 +543,10 @@ class NavOutput(NamedTuple):
 
     estimate: Measured
     disturbance: Disturbance
+    lumped: LumpedLoad
     current: EarthCurrent
-    current_instant: EarthCurrent
     std: NavStd
+    noise_scale: NoiseScale
     nis: GroupValues
     innovation: GroupValues
     rejected: tuple
@@ -480,6 +557,20 @@ class NavOutput(NamedTuple):
 
 _NONFINITE = ("non-finite",)
 _SYM_EVERY = 8  # P is symmetrised every this many steps (tests: asymmetry < 1e-12 relative)
+
+
+def _scale(lam: float, ratio: float, up: float, down: float, top: float) -> float:
+    """The adaptation's factor after one step: ``ratio`` is m^2 / (V z_on).
+
+    ratio > 1: lam exp(up sqrt(ratio)) (a tenfold rise per adapt_rise_s at the
+    threshold, faster for a gross bias), at most ``top``; otherwise lam down,
+    at least 1.
+    """
+    if ratio > 1.0:
+        return min(lam * math.exp(up * math.sqrt(ratio)), top)
+    if lam > 1.0:
+        return max(lam * down, 1.0)
+    return lam
 
 
 def _one(a: Any) -> Any:
@@ -508,6 +599,13 @@ def _split(meas: NavMeasurement) -> list:
     if len(meas) != 10:
         meas = NavMeasurement(*meas)
     x, y, q, u, v, r, ax, ay, vn, ve = meas
+    if ax is None and ay is None and vn is None and ve is None and not (
+            x is None or y is None or q is None or u is None or v is None or r is None):
+        # the six basic measurements (the hot path): one finiteness test for all
+        x, y, q, u, v, r = float(x), float(y), float(q), float(u), float(v), float(r)
+        tot = x + y + q + u + v + r
+        if tot - tot == 0.0:
+            return [(x, y), (q,), (u, v), (r,), None, None]
     return [_pair(x, y, "x", "y"), _one(q), _pair(u, v, "u", "v"), _one(r), _pair(ax, ay, "ax", "ay"),
             _pair(vn, ve, "vn", "ve")]
 
@@ -615,11 +713,11 @@ class NavEkf:
         d11, d22, d33 = self.d11_kg_s, self.d22_kg_s, self.d33_kg_m2_s
         tn, nz = self.tuning, self.noise
         dt = self.dt_s
-        # model coefficients: u' = c0 v r - c1 u + c2 tau_u + a_u; v' = -c3 u r - c4 v + a_v;
+        # model coefficients: u' = c0 v r - c1 (u - u_c) + c2 tau_u + a_u; v' = -c3 u r - c4 (v - v_c);
         # r' = c5 u v - c6 r + c7 tau_r + a_r
         s(self, "_c", (m22 / m11, d11 / m11, 1.0 / m11, m11 / m22, d22 / m22, (m11 - m22) / m33, d33 / m33,
                        1.0 / m33))
-        # ax = u' - r v = k0 v r - c1 u + c2 tau_u + a_u;  ay = v' + r u = k1 u r - c4 v + a_v
+        # ax = u' - r v = k0 v r - c1 (u - u_c) + c2 tau_u + a_u;  ay = v' + r u = k1 u r - c4 (v - v_c)
         s(self, "_ax_c", ((m22 - m11) / m11, (m22 - m11) / m22))
         # measurement sigmas, floored
         fl = SIGMA_FLOORS
@@ -637,79 +735,106 @@ class NavEkf:
         s(self, "_gate", tuple(chi2_gate(tn.gate_probability, d) for d in _DIM))
         s(self, "_alarm_gate", tuple(chi2_gate(tn.alarm_probability, d) for d in _DIM))
         s(self, "_n_frozen", max(2, math.ceil(tn.frozen_s / dt - 1e-9) + 1))
-        s(self, "_cur_k", (m11 / d11, m22 / d22))
-        s(self, "_cur_alpha", -math.expm1(-dt / tn.current_tc_s))
         s(self, "_drift_beta", -math.expm1(-dt / tn.drift_window_s))
         s(self, "_drift_clip", math.sqrt(self._gate[_POS]))
         # process noise: continuous diagonal Qc, trapezoidal discretisation
         # P- = F (P + Qc dt/2) F^T + Qc dt/2
         qc = np.array([tn.q_pos_m2_s, tn.q_pos_m2_s, 0.0, tn.q_u_m2_s3, tn.q_v_m2_s3, tn.q_r_rad2_s3,
-                       tn.q_du_N2_s / m11 ** 2, tn.q_dv_N2_s / m22 ** 2, tn.q_dr_N2m2_s / m33 ** 2])
+                       tn.q_du_N2_s / m11 ** 2, tn.q_dr_N2m2_s / m33 ** 2, tn.q_current_m2_s3, tn.q_current_m2_s3])
         qh = np.diag(0.5 * dt * qc)
         qh.flags.writeable = False
         s(self, "_Qh", qh)
         # F = I + A dt: the constant part, and the flat indices of the state-dependent entries
         c = self._c
-        f0 = np.eye(9)
+        f0 = np.eye(_N)
         f0[2, 5] = dt
         f0[3, 3] = 1.0 - c[1] * dt
-        f0[3, 6] = dt
+        f0[3, _AU] = dt
         f0[4, 4] = 1.0 - c[4] * dt
-        f0[4, 7] = dt
         f0[5, 5] = 1.0 - c[6] * dt
-        f0[5, 8] = dt
+        f0[5, _AR] = dt
         f0.flags.writeable = False
         s(self, "_F0", f0)
-        idx = [(0, 2), (0, 3), (0, 4), (1, 2), (1, 3), (1, 4), (3, 4), (3, 5), (4, 3), (4, 5), (5, 3), (5, 4)]
-        s(self, "_F_idx", np.array([9 * i + j for i, j in idx]))
-        s(self, "_Fc", (c[0] * dt, c[3] * dt, c[5] * dt))
-        # initial disturbance variances (internal units)
-        s(self, "_d0_var", ((tn.d_u0_sigma_N / m11) ** 2, (tn.d_v0_sigma_N / m22) ** 2,
-                            (tn.d_r0_sigma_Nm / m33) ** 2))
+        idx = [(0, 2), (0, 3), (0, 4), (1, 2), (1, 3), (1, 4),
+               (3, 2), (3, 4), (3, 5), (3, _CN), (3, _CE),
+               (4, 2), (4, 3), (4, 5), (4, _CN), (4, _CE),
+               (5, 3), (5, 4)]
+        s(self, "_F_idx", np.array([_N * i + j for i, j in idx]))
+        s(self, "_Fc", (c[0] * dt, c[3] * dt, c[5] * dt, c[1] * dt, c[4] * dt))
+        # initial load and current variances (internal units)
+        s(self, "_d0_var", ((tn.d_u0_sigma_N / m11) ** 2, (tn.d_r0_sigma_Nm / m33) ** 2,
+                            tn.current0_sigma_m_s ** 2, tn.current0_sigma_m_s ** 2))
+        s(self, "_qh_scaled", (qh[3, 3], qh[4, 4], qh[5, 5], qh[_AU, _AU], qh[_AR, _AR], qh[_CN, _CN]))
+        # load-noise adaptation: EWMA weight, its stationary variance under white unit
+        # innovations, the threshold on mean^2 / variance, the per-step factors
+        ab = -math.expm1(-dt / tn.adapt_window_s)
+        tops = tuple(hi / lo if lo > 0.0 else 1.0 for lo, hi in (
+            (tn.q_du_N2_s, tn.q_du_max_N2_s), (tn.q_current_m2_s3, tn.q_current_max_m2_s3),
+            (tn.q_dr_N2m2_s, tn.q_dr_max_N2m2_s)))
+        s(self, "_adapt_on", max(tops) > 1.0)
+        s(self, "_adapt_c", (ab, ab / (2.0 - ab) * chi2_gate(tn.adapt_probability, 1),
+                             math.log(10.0) * dt / tn.adapt_rise_s, 10.0 ** (-dt / tn.adapt_decay_s), tops,
+                             math.sqrt(self._gate[_YAW])))
         s(self, "_layout", {})  # cache: present groups -> measurement layout
 
     # -- model --------------------------------------------------------------
-    def _predict_mean(self, xs, tu, tr):
+    def _predict_mean(self, xs, tu, tr, c=None, sn=None):
         """Explicit midpoint (RK2) step of the mean over dt, inputs held.
 
         The midpoint derivative is written out (this is the hot path):
-        k1 = f(x0), x_m = x0 + dt/2 k1, x1 = x0 + dt f(x_m).
+        k1 = f(x0), x_m = x0 + dt/2 k1, x1 = x0 + dt f(x_m). The current is
+        rotated into the body frame at the start and at the midpoint heading.
+        ``c, sn``: cos and sin of the heading in ``xs``, if the caller has them.
         """
-        x, y, q, u, v, r, au, av, ar = xs
+        x, y, q, u, v, r, au, ar, cn, ce = xs
         c0, c1, c2, c3, c4, c5, c6, c7 = self._c
         h = self.dt_s
         hh = 0.5 * h
         bu = c2 * tu + au
         br = c7 * tr + ar
+        if c is None:
+            c, sn = math.cos(q), math.sin(q)
         # k1 (only what the midpoint needs: the velocities and heading)
-        um = u + hh * (c0 * v * r - c1 * u + bu)
-        vm = v + hh * (-c3 * u * r - c4 * v + av)
+        um = u + hh * (c0 * v * r - c1 * (u - cn * c - ce * sn) + bu)
+        vm = v + hh * (-c3 * u * r - c4 * (v + cn * sn - ce * c))
         rm = r + hh * (c5 * u * v - c6 * r + br)
         qm = q + hh * r
         cm, sm = math.cos(qm), math.sin(qm)
         return (x + h * (um * cm - vm * sm), y + h * (um * sm + vm * cm), ssa(q + h * rm),
-                u + h * (c0 * vm * rm - c1 * um + bu), v + h * (-c3 * um * rm - c4 * vm + av),
-                r + h * (c5 * um * vm - c6 * rm + br), au, av, ar)
+                u + h * (c0 * vm * rm - c1 * (um - cn * cm - ce * sm) + bu),
+                v + h * (-c3 * um * rm - c4 * (vm + cn * sm - ce * cm)),
+                r + h * (c5 * um * vm - c6 * rm + br), au, ar, cn, ce)
 
-    def _transition(self, xs) -> np.ndarray:
-        """F = I + A dt, A = df/dx at ``xs`` (the start of the step)::
+    def _transition(self, xs, c1=None, s1=None) -> np.ndarray:
+        """F = I + A dt, A = df/dx at ``xs`` (the start of the step); with the
+        body-frame current u_c = c_n cos psi + c_e sin psi, v_c = -c_n sin psi + c_e cos psi::
 
             A[x, psi] = -u sin psi - v cos psi   A[x, u] = cos psi   A[x, v] = -sin psi
             A[y, psi] =  u cos psi - v sin psi   A[y, u] = sin psi   A[y, v] =  cos psi
             A[psi, r] = 1
-            A[u, u] = -d11/m11   A[u, v] = m22 r/m11   A[u, r] = m22 v/m11   A[u, a_u] = 1
-            A[v, u] = -m11 r/m22   A[v, v] = -d22/m22   A[v, r] = -m11 u/m22   A[v, a_v] = 1
+            A[u, psi] = d11 v_c/m11   A[u, u] = -d11/m11   A[u, v] = m22 r/m11   A[u, r] = m22 v/m11
+            A[u, a_u] = 1             A[u, c_n] = d11 cos psi/m11   A[u, c_e] = d11 sin psi/m11
+            A[v, psi] = -d22 u_c/m22  A[v, u] = -m11 r/m22   A[v, v] = -d22/m22   A[v, r] = -m11 u/m22
+            A[v, c_n] = -d22 sin psi/m22   A[v, c_e] = d22 cos psi/m22
             A[r, u] = (m11-m22) v/m33   A[r, v] = (m11-m22) u/m33   A[r, r] = -d33/m33   A[r, a_r] = 1
+
+        (d u_c / d psi = v_c and d v_c / d psi = -u_c.) Every other entry is 0.
+        ``c1, s1``: cos and sin of the heading in ``xs``, if the caller has them.
         """
-        _, _, q, u, v, r, _, _, _ = xs
+        _, _, q, u, v, r, _, _, cn, ce = xs
         dt = self.dt_s
-        c, sn = math.cos(q) * dt, math.sin(q) * dt
-        cvr, cur, cuv = self._Fc
+        if c1 is None:
+            c1, s1 = math.cos(q), math.sin(q)
+        uc, vc = cn * c1 + ce * s1, ce * c1 - cn * s1
+        c, sn = c1 * dt, s1 * dt
+        cvr, cur, cuv, k1, k4 = self._Fc
         F = self._F0.copy()
         F.flat[self._F_idx] = (
             -u * sn - v * c, c, -sn,
             u * c - v * sn, sn, c,
-            cvr * r, cvr * v, -cur * r, -cur * u, cuv * v, cuv * u,
+            k1 * vc, cvr * r, cvr * v, k1 * c1, k1 * s1,
+            -k4 * uc, -cur * r, -cur * u, -k4 * s1, k4 * c1,
+            cuv * v, cuv * u,
         )
         return F
 
@@ -717,23 +842,25 @@ class NavEkf:
         """Predicted measurement of group ``g`` (SI) at the internal state ``xs``."""
         if g < _ACC:
             return tuple(xs[i] for i in _DIRECT[g])
-        _, _, q, u, v, r, au, av, _ = xs
+        _, _, q, u, v, r, au, _, cn, ce = xs
+        c, sn = math.cos(q), math.sin(q)
         if g == _ACC:
             k0, k1 = self._ax_c
-            c = self._c
-            return (k0 * v * r - c[1] * u + c[2] * tu + au, k1 * u * r - c[4] * v + av)
-        c, sn = math.cos(q), math.sin(q)
+            cc = self._c
+            return (k0 * v * r - cc[1] * (u - cn * c - ce * sn) + cc[2] * tu + au,
+                    k1 * u * r - cc[4] * (v + cn * sn - ce * c))
         return (u * c - v * sn, u * sn + v * c)
 
     def _dense_rows(self, g: int, xs) -> tuple:
         """Jacobian rows of a nonlinear group: per row, ((column, value), ...)."""
-        _, _, q, u, v, r, _, _, _ = xs
+        _, _, q, u, v, r, _, _, cn, ce = xs
+        c, sn = math.cos(q), math.sin(q)
         if g == _ACC:
             k0, k1 = self._ax_c
             c1, c4 = self._c[1], self._c[4]
-            return (((3, -c1), (4, k0 * r), (5, k0 * v), (6, 1.0)),
-                    ((3, k1 * r), (4, -c4), (5, k1 * u), (7, 1.0)))
-        c, sn = math.cos(q), math.sin(q)
+            uc, vc = cn * c + ce * sn, ce * c - cn * sn
+            return (((2, c1 * vc), (3, -c1), (4, k0 * r), (5, k0 * v), (_AU, 1.0), (_CN, c1 * c), (_CE, c1 * sn)),
+                    ((2, -c4 * uc), (3, k1 * r), (4, -c4), (5, k1 * u), (_CN, -c4 * sn), (_CE, c4 * c)))
         return (((2, -u * sn - v * c), (3, c), (4, -sn)), ((2, u * c - v * sn), (3, sn), (4, c)))
 
     def _make_layout(self, key: tuple):
@@ -751,7 +878,7 @@ class NavEkf:
             sel = slice(c0, c0 + n) if cols == list(range(c0, c0 + n)) else np.array(cols)  # a view if it can
             lay = (rows, Rdiag, sel, None)
         else:
-            H = np.zeros((n, 9))
+            H = np.zeros((n, _N))
             for g in key:
                 if g < _ACC:
                     for j, col in enumerate(_DIRECT[g]):
@@ -766,8 +893,9 @@ class NavEkf:
         """The state from a first sample; it needs position and heading.
 
         Velocities and yaw rate start at the sample's values (variance R) or at
-        0 with ``vel0_sigma_m_s`` / ``yaw_rate0_sigma_rad_s``; the disturbances
-        at 0 with ``d_*0_sigma``. The position state is the GNSS-frame position
+        0 with ``vel0_sigma_m_s`` / ``yaw_rate0_sigma_rad_s``; the lumped loads
+        at 0 with ``d_u0_sigma_N``, ``d_r0_sigma_Nm``, the current at 0 with
+        ``current0_sigma_m_s`` per component. The position state is the GNSS-frame position
         (truth plus the unobservable bias) with variance R.
 
         Raises
@@ -804,8 +932,8 @@ class NavEkf:
         P = np.diag(var)
         P.flags.writeable = False
         lasts = tuple(z if z is not _NONFINITE else None for z in vals)
-        return NavState((x, y, ssa(q), u, v, r, 0.0, 0.0, 0.0), P, 0, lasts, (_FRESH,) * 6, (0.0, 0.0),
-                        (0.0, 0.0, 0.0, -math.inf, 0.0))
+        return NavState((x, y, ssa(q), u, v, r, 0.0, 0.0, 0.0, 0.0), P, 0, lasts, (_FRESH,) * 6,
+                        (0.0, 0.0, 0.0, -math.inf, 0.0), _ADAPT0)
 
     # -- step ----------------------------------------------------------------
     def step(self, st: NavState, meas: NavMeasurement, tau_u_N: float, tau_r_Nm: float
@@ -828,7 +956,7 @@ class NavEkf:
         NavState
             The new state.
         NavOutput
-            Estimate, disturbances, current, sigmas, NIS, innovations, alarms.
+            Estimate, loads, current, sigmas, NIS, innovations, alarms.
 
         Raises
         ------
@@ -843,9 +971,22 @@ class NavEkf:
         tn = self.tuning
         x0 = st.xs
         # ---- predict: mean by RK2, covariance with F = I + A dt (A at the start of the step)
-        xp = self._predict_mean(x0, tu, tr)
-        F = self._transition(x0)
-        Qh = self._Qh
+        c0, s0 = math.cos(x0[2]), math.sin(x0[2])
+        xp = self._predict_mean(x0, tu, tr, c0, s0)
+        F = self._transition(x0, c0, s0)
+        adapt = st.adapt
+        lam_u, lam_c, lam_r = adapt[0], adapt[1], adapt[2]
+        if lam_u == 1.0 and lam_c == 1.0 and lam_r == 1.0:
+            Qh = self._Qh
+        else:  # the channels' white and random-walk densities scaled by the innovation-driven factors
+            Qh = self._Qh.copy()
+            q = self._qh_scaled
+            Qh[3, 3] = q[0] * lam_u
+            Qh[4, 4] = q[1] * lam_c
+            Qh[5, 5] = q[2] * lam_r
+            Qh[_AU, _AU] = q[3] * lam_u
+            Qh[_AR, _AR] = q[4] * lam_r
+            Qh[_CN, _CN] = Qh[_CE, _CE] = q[5] * lam_c
         P = F @ (st.P + Qh) @ F.T + Qh
         k = st.k + 1
         t = k * dt
@@ -932,6 +1073,9 @@ class NavEkf:
                     i0, i1 = rr
                     a, b, d_ = Sl[i0][i0], Sl[i0][i1], Sl[i1][i1]
                     nis[g] = (d_ * e[0] * e[0] - 2.0 * b * e[0] * e[1] + a * e[1] * e[1]) / (a * d_ - b * b)
+            # ---- the load-noise scales, from the innovations before gating
+            if self._adapt_on:
+                adapt = self._adapt_step(adapt, innov, Sl, rows, mons)
             # ---- gate
             use: list[int] = []
             reacq: list[int] = []
@@ -972,7 +1116,7 @@ class NavEkf:
                     P = P + P.T
                     P *= 0.5
                 xs = (xs[0] + dx[0], xs[1] + dx[1], ssa(xs[2] + dx[2]), xs[3] + dx[3], xs[4] + dx[4],
-                      xs[5] + dx[5], xs[6] + dx[6], xs[7] + dx[7], xs[8] + dx[8])
+                      xs[5] + dx[5], xs[6] + dx[6], xs[7] + dx[7], xs[8] + dx[8], xs[9] + dx[9])
             # ---- re-acquire the groups rejected for too long
             if reacq:
                 xs, P = self._reacquire(xs, P, reacq, vals, tu)
@@ -986,20 +1130,63 @@ class NavEkf:
                     mons[g] = m._replace(streak_s=math.nan, streak_n=0, reacquisitions=m.reacquisitions + 1)
                     if g == _POS:
                         drift = (0.0, 0.0, 0.0, drift[3], t)
-        if not (math.isfinite(xs[0] + xs[1] + xs[2] + xs[3] + xs[4] + xs[5] + xs[6] + xs[7] + xs[8])):
+        if not math.isfinite(xs[0] + xs[1] + xs[2] + xs[3] + xs[4] + xs[5] + xs[6] + xs[7] + xs[8] + xs[9]):
             raise FloatingPointError(f"navfilter: the state became non-finite at t = {t:.2f} s")
         P.flags.writeable = False
-        # ---- equivalent current, low-passed in the earth frame
-        q = xs[2]
-        c, sn = math.cos(q), math.sin(q)
-        cu = xs[6] * self._cur_k[0]
-        cv = xs[7] * self._cur_k[1]
-        cn, ce = cu * c - cv * sn, cu * sn + cv * c
-        a = self._cur_alpha
-        ln, le = st.current_lp
-        lp = (ln + a * (cn - ln), le + a * (ce - le))
-        new = NavState(xs, P, k, tuple(lasts), tuple(mons), lp, drift)
-        return new, self._output(new, cn, ce, nis, innov, rejected, frozen_out, alarms, t)
+        new = NavState(xs, P, k, tuple(lasts), tuple(mons), drift, adapt)
+        return new, self._output(new, nis, innov, rejected, frozen_out, alarms, t)
+
+    def _adapt_step(self, adapt, innov, Sl, rows, mons):
+        """One step of the load-noise adaptation (Bar-Shalom's adjustable process
+        noise, per channel).
+
+        Each detector's innovation is whitened with its own predicted variance,
+        eps = e / sqrt(S_ii), clipped to the 1-dof gate radius and averaged,
+        m <- m + beta (eps - m), beta = 1 - exp(-dt / adapt_window_s). Under
+        white unit innovations m has the variance V = beta / (2 - beta). The
+        detectors: INS u and ax for the surge load, INS v and ay for the
+        current, the yaw rate for the yaw load. While a channel has a detector
+        with m^2 / V above the chi-square quantile z_on of ``adapt_probability``
+        (the model lags a load it does not know) its factor grows by
+        exp(ln 10 dt / adapt_rise_s sqrt(m^2 / (V z_on))) a step (tenfold per
+        adapt_rise_s at the threshold, faster for a gross bias), up to
+        ``q_*_max / q_*``; otherwise (also while its detectors are absent) it
+        decays to 1 by 10 per ``adapt_decay_s``. Repeated (possibly frozen)
+        samples are not used.
+        """
+        beta, zV, up, down, (tu, tc, tr), clip = self._adapt_c
+        lu, lc, lr, mu, mv, mr, mx, my = adapt
+        sq = math.sqrt
+        hit_u = hit_c = -1.0  # the largest m^2 / (V z_on) per channel; < 0: no detector this step
+        e = innov[_VEL]
+        if e is not None and not mons[_VEL].repeats:
+            i0, i1 = rows[_VEL]
+            w = e[0] / sq(Sl[i0][i0])
+            mu += beta * ((clip if w > clip else -clip if w < -clip else w) - mu)
+            w = e[1] / sq(Sl[i1][i1])
+            mv += beta * ((clip if w > clip else -clip if w < -clip else w) - mv)
+            hit_u, hit_c = mu * mu / zV, mv * mv / zV
+        e = innov[_ACC]
+        if e is not None and not mons[_ACC].repeats:
+            i0, i1 = rows[_ACC]
+            w = e[0] / sq(Sl[i0][i0])
+            mx += beta * ((clip if w > clip else -clip if w < -clip else w) - mx)
+            w = e[1] / sq(Sl[i1][i1])
+            my += beta * ((clip if w > clip else -clip if w < -clip else w) - my)
+            hit_u, hit_c = max(hit_u, mx * mx / zV), max(hit_c, my * my / zV)
+        if hit_u > 1.0 or lu > 1.0:
+            lu = _scale(lu, hit_u, up, down, tu)
+        if hit_c > 1.0 or lc > 1.0:
+            lc = _scale(lc, hit_c, up, down, tc)
+        hit = -1.0
+        e = innov[_YAW]
+        if e is not None and not mons[_YAW].repeats:
+            w = e[0] / sq(Sl[rows[_YAW][0]][rows[_YAW][0]])
+            mr += beta * ((clip if w > clip else -clip if w < -clip else w) - mr)
+            hit = mr * mr / zV
+        if hit > 1.0 or lr > 1.0:
+            lr = _scale(lr, hit, up, down, tr)
+        return (lu, lc, lr, mu, mv, mr, mx, my)
 
     def _drift_step(self, drift, e, Sl, rr, t, alarms):
         """One step of the drift monitor on the position innovation ``e`` (S rows ``rr``).
@@ -1085,19 +1272,39 @@ class NavEkf:
         return m._replace(streak_s=streak, streak_n=n, reject_s=t, alarm_s=alarm_s, rejections=m.rejections + 1)
 
     def _reacquire(self, xs, P, groups, vals, tu):
-        """Reset the states a group measures to its value, with inflated, decorrelated variance."""
+        """Reset the states a group measures to its value, with inflated, decorrelated variance.
+
+        Position, heading, velocity, yaw rate: those states. GNSS velocity: u, v.
+        Accelerations: a_u so that h_ax = ax, and the current's body-sway
+        component v_c so that h_ay = ay (variance f^2 R_ay (m22/d22)^2), its
+        body-surge component keeping its value with the prior variance
+        ``current0_sigma_m_s^2`` (ay does not see it).
+        """
         xl = list(xs)
         P = P.copy()
         f2 = self.tuning.reacquire_sigma_factor ** 2
         for g in groups:
             z = vals[g]
+            if g == _ACC:
+                hz = self._h(_ACC, xl, tu)
+                c, sn = math.cos(xl[2]), math.sin(xl[2])
+                dvc = (z[1] - hz[1]) / self._c[4]
+                xl[_AU] += z[0] - hz[0]
+                xl[_CN] -= sn * dvc
+                xl[_CE] += c * dvc
+                for i in (_AU, _CN, _CE):
+                    P[i, :] = 0.0
+                    P[:, i] = 0.0
+                P[_AU, _AU] = f2 * self._R[_ACC][0]
+                var_u, var_v = self.tuning.current0_sigma_m_s ** 2, f2 * self._R[_ACC][1] / self._c[4] ** 2
+                # R(psi) diag(var_u, var_v) R(psi)^T: body (surge, sway) axes (c, s), (-s, c) in the earth frame
+                P[_CN, _CN] = var_u * c * c + var_v * sn * sn
+                P[_CE, _CE] = var_u * sn * sn + var_v * c * c
+                P[_CN, _CE] = P[_CE, _CN] = (var_u - var_v) * c * sn
+                continue
             if g < _ACC:
                 idx = _DIRECT[g]
                 newv = list(z)
-            elif g == _ACC:  # a_u, a_v that make h(x) = z, the kinematic part unchanged
-                hz = self._h(_ACC, xs, tu)
-                idx = (6, 7)
-                newv = [xl[6] + z[0] - hz[0], xl[7] + z[1] - hz[1]]
             else:
                 c, sn = math.cos(xl[2]), math.sin(xl[2])
                 idx = (3, 4)
@@ -1110,32 +1317,38 @@ class NavEkf:
         xl[2] = ssa(xl[2])
         return tuple(xl), P
 
-    def _output(self, st: NavState, cn, ce, nis, innov, rejected, frozen, alarms, t) -> NavOutput:
-        x, y, q, u, v, r, au, av, ar = st.xs
-        m11, m22, m33 = self.m11_kg, self.m22_kg, self.m33_kg_m2
+    def _output(self, st: NavState, nis, innov, rejected, frozen, alarms, t) -> NavOutput:
+        # the named tuples built with tuple.__new__: their generated __new__ is a Python call each
+        x, y, q, u, v, r, au, ar, cn, ce = xs = st.xs
+        m11, m33 = self.m11_kg, self.m33_kg_m2
+        c, sn = math.cos(q), math.sin(q)
+        du, dr = au * m11, ar * m33
         dg = st.P.diagonal().tolist()
         bv = self._bias_var
         sq = math.sqrt
-        return NavOutput(
-            Measured(x, y, q, u, v, r),
-            Disturbance(au * m11, av * m22, ar * m33),
-            EarthCurrent(*st.current_lp),
-            EarthCurrent(cn, ce),
-            NavStd(sq(dg[0] + bv), sq(dg[1] + bv), sq(dg[2]), sq(dg[3]), sq(dg[4]), sq(dg[5]),
-                   sq(dg[6]) * m11, sq(dg[7]) * m22, sq(dg[8]) * m33),
-            GroupValues(*nis),
-            GroupValues(*innov),
+        new = tuple.__new__
+        return new(NavOutput, (
+            new(Measured, xs[:6]),
+            new(Disturbance, (du + self.d11_kg_s * (cn * c + ce * sn), self.d22_kg_s * (ce * c - cn * sn), dr)),
+            new(LumpedLoad, (du, dr)),
+            new(EarthCurrent, (cn, ce)),
+            new(NavStd, (sq(dg[0] + bv), sq(dg[1] + bv), sq(dg[2]), sq(dg[3]), sq(dg[4]), sq(dg[5]),
+                         sq(dg[6]) * m11, sq(dg[7]) * m33, sq(dg[8]), sq(dg[9]))),
+            new(NoiseScale, st.adapt[:3]),
+            new(GroupValues, nis),
+            new(GroupValues, innov),
             tuple(rejected),
             tuple(frozen),
             tuple(alarms),
             t,
-        )
+        ))
 
     # -- views ---------------------------------------------------------------
     def covariance_si(self, st: NavState) -> np.ndarray:
-        """The 9x9 covariance in SI (forces in N, N m), the GNSS bias variance
-        added to the position block (x, y), as a new array."""
-        s = np.array([1.0, 1.0, 1.0, 1.0, 1.0, 1.0, self.m11_kg, self.m22_kg, self.m33_kg_m2])
+        """The 10x10 covariance in SI (d_u in N, d_r in N m, the current in
+        m/s), the GNSS bias variance added to the position block (x, y), as a
+        new array."""
+        s = np.array([1.0, 1.0, 1.0, 1.0, 1.0, 1.0, self.m11_kg, self.m33_kg_m2, 1.0, 1.0])
         P = st.P * np.outer(s, s)
         P[0, 0] += self._bias_var
         P[1, 1] += self._bias_var

@@ -40,8 +40,10 @@ from autopilot.estimator import ComplementaryFilter  # noqa: E402
 from autopilot.navfilter import NavEkf, NavMeasurement, NavNoise, NavTuning  # noqa: E402
 from plant_emulator.actuators import ActuatorCommand  # noqa: E402
 from plant_emulator.environment import EnvironmentModel  # noqa: E402
+from plant_emulator.model import Loads, ShipParams, ShipState, rk4_step  # noqa: E402
 from plant_emulator.plant import Plant  # noqa: E402
 from plant_emulator.sensors import Origin, SensorModel, get_profile  # noqa: E402
+from shiphil.angles import ssa  # noqa: E402
 from shiphil.config import load_scenario, load_vessel  # noqa: E402
 from shiphil.metrics import tracking_metrics  # noqa: E402
 
@@ -51,52 +53,78 @@ STATES = ("x", "y", "psi", "u", "v", "r")
 
 
 # ------------------------------------------------------------------ 1. step time
-def _samples(n: int, with_accel: bool, pos_every: int = 1) -> list[NavMeasurement]:
-    """A turning ship at 8 m/s with standalone-GNSS noise (seeded)."""
+def _samples(n: int, with_accel: bool, pos_every: int = 1, kinematic: bool = False) -> list[tuple]:
+    """(sample, tau_u, tau_r) of a ship at about 8 m/s with standalone-GNSS noise (seeded).
+
+    Default: the ship integrated by the plant's RK4 under the forces the filter
+    is given (surge 8 d11 + 2e4 sin(0.05 t) N, yaw 4e5 sin(0.05 t) N m), as
+    in the autopilot. ``kinematic``: the sequence of the previous benchmark, a
+    turning ship drawn kinematically (r = 0.02 sin(0.05 t), v = 0) with no yaw
+    moment given: inconsistent with the model, so the load-noise adaptation
+    works on most steps (its cost).
+    """
     rng = np.random.default_rng(0)
     prof = get_profile("standalone-gnss")
     sig = [prof.pos_sigma_m] * 2 + [prof.heading_sigma_rad, prof.vel_sigma_m_s, prof.vel_sigma_m_s,
                                     prof.yaw_rate_sigma_rad_s] + [prof.accel_sigma_m_s2] * 2
+    par = ShipParams.from_config(VESSEL)
     out = []
     x = y = 0.0
+    ship = ShipState(0.0, 0.0, 0.3, 8.0, 0.0, 0.0)
+    prev = ship
     for k in range(n):
         t = 0.02 * k
-        r = 0.02 * math.sin(0.05 * t)
-        psi = 0.3 + 0.4 * (1 - math.cos(0.05 * t))
-        x += 0.02 * 8.0 * math.cos(psi)
-        y += 0.02 * 8.0 * math.sin(psi)
         w = (rng.standard_normal(8) * sig).tolist()
-        z = NavMeasurement(x + w[0], y + w[1], psi + w[2], 8.0 + w[3], w[4], r + w[5],
-                           w[6] if with_accel else None, w[7] if with_accel else None)
+        if kinematic:
+            r = 0.02 * math.sin(0.05 * t)
+            psi = 0.3 + 0.4 * (1 - math.cos(0.05 * t))
+            x += 0.02 * 8.0 * math.cos(psi)
+            y += 0.02 * 8.0 * math.sin(psi)
+            tau_u, tau_r = 8.0 * VESSEL.d11_kg_s, 0.0
+            z = NavMeasurement(x + w[0], y + w[1], psi + w[2], 8.0 + w[3], w[4], r + w[5],
+                               w[6] if with_accel else None, w[7] if with_accel else None)
+        else:
+            tau_u = 8.0 * VESSEL.d11_kg_s + 2e4 * math.sin(0.05 * t)
+            tau_r = 4e5 * math.sin(0.05 * t)
+            ax = (ship.u - prev.u) / 0.02 - ship.r * ship.v
+            ay = (ship.v - prev.v) / 0.02 + ship.r * ship.u
+            z = NavMeasurement(ship.x + w[0], ship.y + w[1], ssa(ship.psi + w[2]), ship.u + w[3], ship.v + w[4],
+                               ship.r + w[5], ax + w[6] if with_accel else None, ay + w[7] if with_accel else None)
+            prev = ship
+            ship = rk4_step(par, ship, 0.02, lambda _, tu=tau_u, tr=tau_r: Loads(tu, tr))
         if k % pos_every:
             z = z._replace(x=None, y=None)
-        out.append(z)
+        out.append((z, tau_u, tau_r))
     return out
 
 
-def step_time(label: str, zs: list[NavMeasurement], repeats: int = 7) -> dict:
+def step_time(label: str, zs: list[tuple], repeats: int = 7) -> dict:
+    """Per-call wall time of ``step`` over the sequence ``zs`` of (sample, tau_u, tau_r);
+    each sample is fused with the forces applied over the period before it."""
     ekf = NavEkf.from_vessel(VESSEL, NavNoise.from_profile(get_profile("standalone-gnss")), 0.02)
     per_call: list[float] = []
     medians: list[float] = []
     cpu: list[float] = []
-    tau_u = 8.0 * VESSEL.d11_kg_s
+    seq = [(zs[k][0], zs[k - 1][1], zs[k - 1][2]) for k in range(1, len(zs))]
+    active = 0
     for _ in range(repeats):
-        st = ekf.initial(zs[0])
+        st = ekf.initial(zs[0][0])
         times = []
         pc = time.perf_counter_ns
-        for z in zs[1:]:
+        for z, tu, tr in seq:
             t0 = pc()
-            st, _ = ekf.step(st, z, tau_u, 0.0)
+            st, out = ekf.step(st, z, tu, tr)
             times.append(pc() - t0)
+            active += max(out.noise_scale) > 1.0
         times = [t / 1e3 for t in times[200:]]  # after the start-up transient
         per_call += times
         medians.append(statistics.median(times))
         # the thread's CPU time per call over a batch: what preemption by other jobs does not inflate
-        st = ekf.initial(zs[0])
+        st = ekf.initial(zs[0][0])
         c0 = time.thread_time_ns()
-        for z in zs[1:]:
-            st, _ = ekf.step(st, z, tau_u, 0.0)
-        cpu.append((time.thread_time_ns() - c0) / (len(zs) - 1) / 1e3)
+        for z, tu, tr in seq:
+            st, _ = ekf.step(st, z, tu, tr)
+        cpu.append((time.thread_time_ns() - c0) / len(seq) / 1e3)
     per_call.sort()
     res = {
         "median_us": statistics.median(per_call),
@@ -104,10 +132,12 @@ def step_time(label: str, zs: list[NavMeasurement], repeats: int = 7) -> dict:
         "best_repeat_median_us": min(medians),
         "cpu_time_per_call_us": statistics.median(cpu),
         "calls": len(per_call),
+        "adaptation_active_fraction": active / (repeats * len(seq)),
     }
     print(f"step {label}: median {res['median_us']:.1f} us, p99 {res['p99_us']:.1f} us, best repeat median "
           f"{res['best_repeat_median_us']:.1f} us, CPU time {res['cpu_time_per_call_us']:.1f} us per call "
-          f"({res['calls']} calls)   target median <= 30 us")
+          f"({res['calls']} calls; adaptation active on {100 * res['adaptation_active_fraction']:.0f} % of "
+          "the steps)   target median <= 30 us")
     return res
 
 
@@ -117,6 +147,8 @@ def bench_step() -> dict:
         "six (x, y, psi, u, v, r)": step_time("six (x, y, psi, u, v, r)", _samples(n, False)),
         "eight (+ ax, ay)": step_time("eight (+ ax, ay)", _samples(n, True)),
         "six, position 1 in 5": step_time("six, position 1 in 5", _samples(n, False, 5)),
+        "six, kinematic sequence (adaptation active)": step_time(
+            "six, kinematic sequence (adaptation active)", _samples(n, False, kinematic=True)),
         "load_average_1min": os.getloadavg()[0],
         "cpus": os.cpu_count(),
     }

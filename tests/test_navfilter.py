@@ -30,7 +30,7 @@ from autopilot.navfilter import (
 )
 from plant_emulator.actuators import ActuatorCommand, IdealActuators
 from plant_emulator.environment import EnvironmentModel, GaussMarkovState
-from plant_emulator.model import Loads, ShipParams, ShipState, rk4_step
+from plant_emulator.model import Loads, ShipParams, ShipState, derivatives, rk4_step
 from plant_emulator.plant import Plant
 from plant_emulator.sensors import Origin, SensorModel, get_profile
 from shiphil.angles import ssa
@@ -278,38 +278,78 @@ def _chi2_interval(dof_total: int, p: float = 0.95) -> tuple[float, float]:
     return q(-zq), q(zq)
 
 
+class RandomWalkEnv:
+    """The filter's own load model as the truth: a surge force, a yaw moment
+    and an earth-frame current that are random walks with the densities of
+    ``tuning`` (Brownian paths sampled every ``h`` s, linear in between)."""
+
+    has_gauss_markov = False
+
+    def __init__(self, tuning: NavTuning, seed: int, T: float, h: float = 0.02):
+        rng = np.random.default_rng(seed)
+        n = int(round(T / h)) + 2
+        sig = np.sqrt(np.array([tuning.q_du_N2_s, tuning.q_dr_N2m2_s, tuning.q_current_m2_s3,
+                                tuning.q_current_m2_s3]) * h)
+        self.h = h
+        self.paths = np.vstack([np.zeros(4), np.cumsum(rng.standard_normal((n - 1, 4)) * sig, axis=0)])
+
+    def _at(self, t):
+        i = min(int(t / self.h), len(self.paths) - 2)
+        f = t / self.h - i
+        return self.paths[i] * (1.0 - f) + self.paths[i + 1] * f
+
+    def paper_forces(self, t):
+        p = self._at(t)
+        return (p[0], 0.0, p[1])
+
+    def current(self, t):
+        p = self._at(t)
+        return p[2], p[3]
+
+    def gm_initial(self, rng):
+        return GaussMarkovState()
+
+    def gm_step(self, st, dt, rng):
+        return st
+
+
 @pytest.mark.parametrize("profile", ["standalone-gnss", "rtk-ins"])
 def test_nis_and_nees_consistent_over_monte_carlo(profile):
     """Bar-Shalom's averaged NIS: over N = 20 seeds, at each time step, the
     mean NIS of a group of dimension m lies in the 95 % interval of
     chi2(N m) / N (m = 2: [1.22, 2.97]; m = 1: [0.48, 1.71]). Required: at
     least 85 % of the steps inside (95 % expected if consistent), and the
-    grand mean within 20 % of m. The NEES of psi, u, v, r against the truth
-    (4 dof, upper bound 5.35): at most 5 % of the steps above it, and a grand
-    mean in [2, 4.4]."""
-    N, T, t0 = 20, 8.0, 2.0
-    # the truth's disturbances drawn from (about) the filter's own model: Gauss-Markov forces
-    # whose increments match the random-walk densities, 2 sigma^2 / T = q
+    grand mean within 20 % of m.
+
+    NEES against the truth: of (psi, u, v, r), 4 dof (95 % upper bound of the
+    20-run mean 5.35): at most 5 % of the steps above it (not overconfident)
+    and a grand mean in [2, 4.4]; of the current (2 dof, bound 2.97): the same,
+    grand mean in [0.5, 2.2]. The truth's loads and current are random walks
+    with the filter's own calm-water densities, so the adaptation should stay
+    idle: its factors are at most 10 on 99 % of the steps."""
+    N, T, t0 = 40, 12.0, 4.0
     tn = NavTuning()
-    tc = 20.0
-    env = EnvironmentModel(gm_time_constant_s=tc, gm_sigma=tuple(
-        math.sqrt(q * tc / 2) for q in (tn.q_du_N2_s, tn.q_dv_N2_s, tn.q_dr_N2m2_s)))
     nis = {g: [] for g in ("position", "heading", "velocity", "yaw_rate", "accel")}
-    nees = []
+    nees, nees_c, lam = [], [], []
     for seed in range(N):
+        env = RandomWalkEnv(tn, 500 + seed, T)
         run = simulate(profile, T=T, seed=100 + seed, physics_step_s=0.02, keep_states=True, env=env)
         keep = run.t >= t0
         for g in nis:
             nis[g].append([getattr(o.nis, g) for o, kk in zip(run.outs, keep) if kk])
-        ne = []
-        for st, tr, kk in zip(run.states, run.truth, keep):
+        ne, nc = [], []
+        for st, tr, cur, kk in zip(run.states, run.truth, run.cur_true, keep):
             if not kk:
                 continue
             e = np.array(st.xs[2:6]) - tr[2:6]
             e[0] = ssa(e[0])
-            Pk = np.asarray(st.P)[2:6, 2:6]
-            ne.append(float(e @ np.linalg.solve(Pk, e)))
+            Pk = np.asarray(st.P)
+            ne.append(float(e @ np.linalg.solve(Pk[2:6, 2:6], e)))
+            ec = np.array(st.xs[8:10]) - cur
+            nc.append(float(ec @ np.linalg.solve(Pk[8:10, 8:10], ec)))
+            lam.append(max(st.adapt[:3]))
         nees.append(ne)
+        nees_c.append(nc)
     for g, rows in nis.items():
         m = 1 if g in ("heading", "yaw_rate") else 2
         avg = np.mean(np.array(rows), axis=0)
@@ -317,12 +357,12 @@ def test_nis_and_nees_consistent_over_monte_carlo(profile):
         inside = np.mean((avg >= lo / N) & (avg <= hi / N))
         assert inside >= 0.85, (g, inside, float(np.mean(avg)))
         assert abs(np.mean(avg) - m) <= 0.2 * m, (g, float(np.mean(avg)))
-    # NEES: not overconfident (the filter is conservative in calm water: its disturbance
-    # random walks allow forces that are not there; measured mean about 3 of 4)
-    avg = np.mean(np.array(nees), axis=0)
-    lo, hi = _chi2_interval(N * 4)
-    assert np.mean(avg <= hi / N) >= 0.95, float(np.mean(avg))
-    assert 0.5 * 4 <= np.mean(avg) <= 4.0 * 1.1, float(np.mean(avg))
+    for rows, m, (lo_m, hi_m) in ((nees, 4, (2.0, 4.4)), (nees_c, 2, (0.5, 2.2))):
+        avg = np.mean(np.array(rows), axis=0)
+        lo, hi = _chi2_interval(N * m)
+        assert np.mean(avg <= hi / N) >= 0.95, (m, float(np.mean(avg)))
+        assert lo_m <= np.mean(avg) <= hi_m, (m, float(np.mean(avg)))
+    assert np.quantile(lam, 0.99) <= 10.0, np.quantile(lam, 0.99)
 
 
 # ------------------------------------------------------------------ (5) outliers
@@ -453,7 +493,7 @@ def test_covariance_symmetric_positive_definite_over_ten_minutes():
     noise = (rng.standard_normal((n, 8)) * sig).tolist()
     ship = ShipState(0.0, 0.0, 0.3, 8.0, 0.0, 0.0)
     st = ekf.initial(NavMeasurement(*ship))
-    worst_asym, worst_eig, std_60 = 0.0, math.inf, None
+    worst_asym, worst_eig, stds = 0.0, math.inf, []
     tau = (2e5, 0.0)
     for k in range(1, n + 1):
         t0 = (k - 1) * dt
@@ -479,12 +519,20 @@ def test_covariance_symmetric_positive_definite_over_ten_minutes():
             C = P / np.outer(d, d)  # the correlation matrix: scale-free
             worst_asym = max(worst_asym, float(np.abs(C - C.T).max()))
             worst_eig = min(worst_eig, float(np.linalg.eigvalsh(0.5 * (C + C.T)).min()))
-        if k == 3000:
-            std_60 = np.array(out.std)
+        if k >= 3000 and k % 50 == 0:
+            stds.append(out.std)
     assert worst_asym < 1e-12, worst_asym
     assert worst_eig > 0.0, worst_eig
-    # bounded: the sigmas at 10 min equal those at 1 min within 20 %
-    assert np.all(np.abs(np.array(out.std) / std_60 - 1.0) < 0.2), np.array(out.std) / std_60
+    # bounded, no trend: the median sigma over minutes 5-10 equals that over minutes 1-5 within
+    # 15 % (measured within 6 %), and every sigma stays within 4x of its median (measured 0.36-1.83:
+    # the load-noise adaptation moves the sigmas with the disturbance, so one sample is not compared
+    # with another)
+    stds = np.array(stds)
+    half = len(stds) // 2
+    ratio = np.median(stds[half:], axis=0) / np.median(stds[:half], axis=0)
+    assert np.all(np.abs(ratio - 1.0) < 0.15), ratio
+    spread = stds / np.median(stds, axis=0)
+    assert spread.max() < 4.0 and spread.min() > 0.25, (spread.max(axis=0), spread.min(axis=0))
     assert abs(ssa(st.xs[2] - ship.psi)) < 0.01 and math.hypot(st.xs[0] - ship.x, st.xs[1] - ship.y) < 1.0
 
 
@@ -496,12 +544,15 @@ NOISE = NavNoise.from_profile(get_profile("standalone-gnss"))
     "field,value",
     [
         ("q_u_m2_s3", 0.0), ("q_v_m2_s3", -1.0), ("q_r_rad2_s3", math.nan), ("q_pos_m2_s", -1e-3),
-        ("q_du_N2_s", math.inf), ("q_dv_N2_s", -1.0), ("q_dr_N2m2_s", "a lot"), ("d_u0_sigma_N", -1.0),
+        ("q_du_N2_s", math.inf), ("q_current_m2_s3", -1.0), ("q_dr_N2m2_s", "a lot"), ("d_u0_sigma_N", -1.0),
+        ("current0_sigma_m_s", -0.1), ("q_du_max_N2_s", 1e6), ("q_current_max_m2_s3", 1e-7),
+        ("q_dr_max_N2m2_s", math.nan), ("adapt_window_s", 0.0), ("adapt_probability", 1.0),
+        ("adapt_rise_s", -1.0), ("adapt_decay_s", math.inf),
         ("vel0_sigma_m_s", 0.0), ("gate_probability", 1.0), ("gate_probability", 0.0),
         ("alarm_probability", 0.5), ("alarm_consecutive", 0), ("reacquire_s", 0.0),
         ("reacquire_sigma_factor", 0.5), ("frozen_s", -0.5), ("frozen_sigmas", 0.0),
-        ("alarm_interval_s", math.nan), ("current_tc_s", 0.0), ("drift_window_s", -1.0),
-        ("gnss_vel_sigma_m_s", 0.0), ("no_such_gain", 1.0),
+        ("alarm_interval_s", math.nan), ("drift_window_s", -1.0),
+        ("gnss_vel_sigma_m_s", 0.0), ("no_such_gain", 1.0), ("q_dv_N2_s", 1e6), ("current_tc_s", 5.0),
     ],
 )
 def test_bad_tuning_names_the_field(field, value):
@@ -615,7 +666,7 @@ def test_state_passed_in_is_not_mutated():
     P_before = np.array(st.P)
     new, out = ekf.step(st, z, 2e5, 1e5)
     assert st.xs == before.xs and st.k == before.k and st.monitors == before.monitors
-    assert st.lasts == before.lasts and st.current_lp == before.current_lp and st.drift == before.drift
+    assert st.lasts == before.lasts and st.drift == before.drift and st.adapt == before.adapt
     assert np.array_equal(np.asarray(st.P), P_before)
     assert new.P is not st.P and not new.P.flags.writeable
     with pytest.raises(ValueError):
@@ -654,33 +705,28 @@ def test_api_output_fields_and_units():
 
 # ------------------------------------------------------------------ the model and its Jacobian
 def _f_reference(xs, tau_u, tau_r):
-    """The filter's continuous model written independently: (x', ..., r', 0, 0, 0), a's in m/s^2."""
-    x, y, q, u, v, r, au, av, ar = xs
-    m11, m22, m33, d11, d22, d33 = PARAMS.m11, PARAMS.m22, PARAMS.m33, PARAMS.d11, PARAMS.d22, PARAMS.d33
-    return np.array([
-        u * math.cos(q) - v * math.sin(q),
-        u * math.sin(q) + v * math.cos(q),
-        r,
-        (m22 * v * r - d11 * u + tau_u) / m11 + au,
-        (-m11 * u * r - d22 * v) / m22 + av,
-        ((m11 - m22) * u * v - d33 * r + tau_r) / m33 + ar,
-        0.0, 0.0, 0.0,
-    ])
+    """The filter's continuous model written independently: the plant's own
+    ``derivatives`` with the lumped loads as body forces and the current as the
+    plant's current (damping on the velocity through the water), then 0 for
+    the four random walks. a_u in m/s^2, a_r in rad/s^2."""
+    x, y, q, u, v, r, au, ar, cn, ce = xs
+    d = derivatives(PARAMS, (x, y, q, u, v, r), Loads(tau_u, tau_r, 0.0, au * PARAMS.m11, 0.0, ar * PARAMS.m33, cn, ce))
+    return np.array([*d, 0.0, 0.0, 0.0, 0.0])
 
 
-STATES_9 = [
-    (10.0, -5.0, 0.3, 8.0, 0.2, 0.03, 0.1, -0.02, 1e-3),
-    (0.0, 0.0, -3.0, 2.0, -0.5, -0.1, -0.2, 0.05, -5e-3),
-    (-50.0, 20.0, 3.1, 10.0, 0.0, 0.08, 0.0, 0.0, 0.0),
+STATES_10 = [
+    (10.0, -5.0, 0.3, 8.0, 0.2, 0.03, 0.1, 1e-3, 0.4, -0.3),
+    (0.0, 0.0, -3.0, 2.0, -0.5, -0.1, -0.2, -5e-3, -0.7, 0.2),
+    (-50.0, 20.0, 3.1, 10.0, 0.0, 0.08, 0.0, 0.0, 0.0, 1.0),
 ]
 
 
-@pytest.mark.parametrize("xs", STATES_9)
+@pytest.mark.parametrize("xs", STATES_10)
 def test_jacobian_is_the_derivative_of_the_model(xs):
     ekf = NavEkf.from_vessel(VESSEL, NOISE, 0.02)
-    A = (ekf._transition(xs) - np.eye(9)) / 0.02
-    A_num = np.zeros((9, 9))
-    for j in range(9):
+    A = (ekf._transition(xs) - np.eye(10)) / 0.02
+    A_num = np.zeros((10, 10))
+    for j in range(10):
         h = 1e-6 * max(1.0, abs(xs[j]))
         xp, xm = list(xs), list(xs)
         xp[j] += h
@@ -689,19 +735,43 @@ def test_jacobian_is_the_derivative_of_the_model(xs):
     np.testing.assert_allclose(A, A_num, rtol=1e-6, atol=1e-9)
 
 
-@pytest.mark.parametrize("xs", STATES_9)
+@pytest.mark.parametrize("xs", STATES_10)
+def test_accel_jacobian_rows_are_the_derivative_of_h(xs):
+    """The accel group's H rows against central differences of h (ax = u' - r v,
+    ay = v' + r u of the same model), to 1e-6 relative."""
+    ekf = NavEkf.from_vessel(VESSEL, NOISE, 0.02)
+    H = np.zeros((2, 10))
+    for j, entries in enumerate(ekf._dense_rows(nf._ACC, xs)):
+        for col, val in entries:
+            H[j, col] = val
+    H_num = np.zeros((2, 10))
+    for j in range(10):
+        h = 1e-6 * max(1.0, abs(xs[j]))
+        xp, xm = list(xs), list(xs)
+        xp[j] += h
+        xm[j] -= h
+        H_num[:, j] = (np.array(ekf._h(nf._ACC, xp, 2e5)) - np.array(ekf._h(nf._ACC, xm, 2e5))) / (2 * h)
+    np.testing.assert_allclose(H, H_num, rtol=1e-6, atol=1e-9)
+    # and h itself is the model's u' - r v, v' + r u
+    f = _f_reference(xs, 2e5, 0.0)
+    np.testing.assert_allclose(ekf._h(nf._ACC, xs, 2e5), (f[3] - xs[5] * xs[4], f[4] + xs[5] * xs[3]), rtol=1e-12)
+
+
+@pytest.mark.parametrize("xs", STATES_10)
 @pytest.mark.parametrize("dt", [0.01, 0.02, 0.1])
 def test_mean_prediction_agrees_with_the_plant_rk4(xs, dt):
     """One RK2 step of the filter against one RK4 step of the plant with the
-    disturbance states applied as constant loads: local error O(dt^3)."""
+    lumped loads applied as constant body loads and the current state as the
+    plant's current: local error O(dt^3)."""
     ekf = NavEkf.from_vessel(VESSEL, NOISE, dt)
     tau_u, tau_r = 2e5, 1e5
     got = np.array(ekf._predict_mean(xs, tau_u, tau_r)[:6])
-    x, y, q, u, v, r, au, av, ar = xs
-    loads = Loads(tau_u, tau_r, 0.0, au * PARAMS.m11, av * PARAMS.m22, ar * PARAMS.m33, 0.0, 0.0)
+    x, y, q, u, v, r, au, ar, cn, ce = xs
+    loads = Loads(tau_u, tau_r, 0.0, au * PARAMS.m11, 0.0, ar * PARAMS.m33, cn, ce)
     ref = np.array(rk4_step(PARAMS, ShipState(x, y, q, u, v, r), dt, lambda _: loads))
     d = got - ref
     d[2] = ssa(d[2])
-    # tolerance: 1 mm, 1e-5 rad, 1e-4 m/s, 1e-5 rad/s at dt = 0.1 s, scaled by (dt / 0.1)^3
-    tol = np.array([1e-3, 1e-3, 1e-5, 1e-4, 1e-4, 1e-5]) * (dt / 0.1) ** 3
+    # tolerance: 1 mm, 1e-5 rad, 3e-4 m/s, 1e-5 rad/s at dt = 0.1 s, scaled by (dt / 0.1)^3 (a 1 m/s
+    # cross current is 0.83 m/s^2 of sway acceleration: measured 1.8e-4 m/s for the third state)
+    tol = np.array([1e-3, 1e-3, 1e-5, 3e-4, 3e-4, 1e-5]) * (dt / 0.1) ** 3
     assert np.all(np.abs(d) <= tol), d / tol
