@@ -41,6 +41,14 @@ r' and a small position wander ``q_pos`` on x', y'. The damping acts on the
 velocity through the water, the Coriolis terms on the velocity over ground,
 exactly as ``plant_emulator/model.py`` (``derivatives``).
 
+The densities are those of calm water, so that r and v come out smooth (the
+yaw law turns their step-to-step change into rudder demand at ~1e8 N m per
+rad/s and ~1.4e7 N m per m/s). A load the model does not predict shows as a
+biased innovation; per channel (surge, current, yaw) a weighted mean of the
+whitened innovations detects it and raises that channel's densities until
+the bias is gone, then lets them decay (Bar-Shalom's adjustable process
+noise; ``NavTuning.q_*_max``, ``adapt_*``).
+
 The API is pure (values in, values out; no I/O, no clocks, no globals)::
 
     ekf = NavEkf.from_vessel(vessel, NavNoise.from_profile(profile), dt_s=0.02)
@@ -228,15 +236,18 @@ class NavTuning:
         INS velocity bias, biases them), s. > 0. The alarm fires when the mean
         is beyond the ``alarm_probability`` chi-square quantile (2 dof) of its
         own distribution under white innovations.
-    q_du_max_N2_s, q_current_max_m2_s3, q_dr_max_N2m2_s : float
-        The largest densities the adaptation may raise q_du_N2_s,
-        q_current_m2_s3 and q_dr_N2m2_s to (>= the base value; equal: no
-        adaptation of that channel). The base densities are those of calm
-        water; a load the model does not predict (a yaw moment of 1e6 N m, a
-        current step) shows as a biased innovation, and the channel's factor
-        rises: surge (q_u_m2_s3 and q_du_N2_s) from the INS u innovation,
-        current (q_v_m2_s3 and q_current_m2_s3) from v, yaw (q_r_rad2_s3 and
-        q_dr_N2m2_s) from the yaw rate (docs/navfilter.md).
+    q_u_max_m2_s3, q_v_max_m2_s3, q_r_max_rad2_s3, q_du_max_N2_s, q_current_max_m2_s3, q_dr_max_N2m2_s : float
+        The largest values the adaptation may raise each density to (each >=
+        its base value; all equal to the base: no adaptation). The base
+        densities are those of calm water; a load the model does not predict
+        (a yaw moment of 1e6 N m, a current step) shows as a biased
+        innovation, and its channel's densities are multiplied by a common
+        factor, each clipped at its maximum: surge (q_u_m2_s3, q_du_N2_s) from
+        the INS u and ax innovations, current (q_v_m2_s3, q_current_m2_s3)
+        from v and ay, yaw (q_r_rad2_s3, q_dr_N2m2_s) from the yaw rate. While
+        any channel detects a lag, the gate of every group is the alarm gate
+        (``alarm_probability``): a model that lags is not an outlier, but a
+        gross jump still is (docs/navfilter.md).
     adapt_window_s : float
         Time constant of the exponentially weighted mean of each channel's
         whitened innovation, s. > 0.
@@ -255,8 +266,8 @@ class NavTuning:
     q_v_m2_s3: float = 1e-8
     q_r_rad2_s3: float = 1e-12
     q_du_N2_s: float = 1e7
-    q_dr_N2m2_s: float = 1e5
-    q_current_m2_s3: float = 1e-6
+    q_dr_N2m2_s: float = 3e4
+    q_current_m2_s3: float = 1e-7
     d_u0_sigma_N: float = 1e5
     d_r0_sigma_Nm: float = 1e6
     current0_sigma_m_s: float = 0.7
@@ -272,13 +283,16 @@ class NavTuning:
     alarm_consecutive: int = 2
     alarm_probability: float = 1.0 - 1e-9
     drift_window_s: float = 10.0
+    q_u_max_m2_s3: float = 1e-4
+    q_v_max_m2_s3: float = 1e-4
+    q_r_max_rad2_s3: float = 1e-5
     q_du_max_N2_s: float = 1e10
     q_current_max_m2_s3: float = 1e-2
     q_dr_max_N2m2_s: float = 1e11
     adapt_window_s: float = 0.5
     adapt_probability: float = 0.9999
     adapt_rise_s: float = 0.2
-    adapt_decay_s: float = 10.0
+    adapt_decay_s: float = 2.0
 
     def __post_init__(self) -> None:
         strict = {"q_u_m2_s3", "q_v_m2_s3", "q_r_rad2_s3", "vel0_sigma_m_s", "yaw_rate0_sigma_rad_s",
@@ -299,7 +313,7 @@ class NavTuning:
                 if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                     raise ValueError(f"filter.alarm_consecutive: {v!r}: must be an integer >= 1")
                 continue
-            if f.name.endswith("_max_N2_s") or f.name.endswith("_max_m2_s3") or f.name.endswith("_max_N2m2_s"):
+            if f.name.startswith("q_") and "_max_" in f.name:
                 base = getattr(self, f.name.replace("_max", ""))
                 object.__setattr__(self, f.name, _finite_ge(f.name, v, base))
                 continue
@@ -489,8 +503,9 @@ class NavStd(NamedTuple):
 
 
 class NoiseScale(NamedTuple):
-    """The adaptation's factors (>= 1) on the random-walk densities of the
-    surge load, the current and the yaw load (up to ``NavTuning.q_*_max``)."""
+    """The adaptation's factors (>= 1) per channel: surge (q_u, q_du), current
+    (q_v, q_current) and yaw (q_r, q_dr); each density is its calm value times
+    the factor, clipped at its ``NavTuning.q_*_max``."""
 
     d_u: float
     current: float
@@ -764,13 +779,17 @@ class NavEkf:
         # initial load and current variances (internal units)
         s(self, "_d0_var", ((tn.d_u0_sigma_N / m11) ** 2, (tn.d_r0_sigma_Nm / m33) ** 2,
                             tn.current0_sigma_m_s ** 2, tn.current0_sigma_m_s ** 2))
-        s(self, "_qh_scaled", (qh[3, 3], qh[4, 4], qh[5, 5], qh[_AU, _AU], qh[_AR, _AR], qh[_CN, _CN]))
-        # load-noise adaptation: EWMA weight, its stationary variance under white unit
-        # innovations, the threshold on mean^2 / variance, the per-step factors
+        # load-noise adaptation: per adapted density (u, v, r, a_u, a_r, c) its Qh entry and the
+        # largest it may become; per channel the largest useful factor
+        hi = 0.5 * dt * np.array([tn.q_u_max_m2_s3, tn.q_v_max_m2_s3, tn.q_r_max_rad2_s3,
+                                  tn.q_du_max_N2_s / m11 ** 2, tn.q_dr_max_N2m2_s / m33 ** 2, tn.q_current_max_m2_s3])
+        lo = np.array([qh[3, 3], qh[4, 4], qh[5, 5], qh[_AU, _AU], qh[_AR, _AR], qh[_CN, _CN]])
+        s(self, "_qh_scaled", tuple(zip(lo.tolist(), hi.tolist())))
+        top = [h / q if q > 0.0 else 1.0 for q, h in zip(lo, hi)]
+        tops = (max(top[0], top[3]), max(top[1], top[5]), max(top[2], top[4]))  # surge, current, yaw
+        # EWMA weight, its stationary variance under white unit innovations times the threshold,
+        # the rise and decay per step
         ab = -math.expm1(-dt / tn.adapt_window_s)
-        tops = tuple(hi / lo if lo > 0.0 else 1.0 for lo, hi in (
-            (tn.q_du_N2_s, tn.q_du_max_N2_s), (tn.q_current_m2_s3, tn.q_current_max_m2_s3),
-            (tn.q_dr_N2m2_s, tn.q_dr_max_N2m2_s)))
         s(self, "_adapt_on", max(tops) > 1.0)
         s(self, "_adapt_c", (ab, ab / (2.0 - ab) * chi2_gate(tn.adapt_probability, 1),
                              math.log(10.0) * dt / tn.adapt_rise_s, 10.0 ** (-dt / tn.adapt_decay_s), tops,
@@ -980,13 +999,13 @@ class NavEkf:
             Qh = self._Qh
         else:  # the channels' white and random-walk densities scaled by the innovation-driven factors
             Qh = self._Qh.copy()
-            q = self._qh_scaled
-            Qh[3, 3] = q[0] * lam_u
-            Qh[4, 4] = q[1] * lam_c
-            Qh[5, 5] = q[2] * lam_r
-            Qh[_AU, _AU] = q[3] * lam_u
-            Qh[_AR, _AR] = q[4] * lam_r
-            Qh[_CN, _CN] = Qh[_CE, _CE] = q[5] * lam_c
+            (q0, h0), (q1, h1), (q2, h2), (q3, h3), (q4, h4), (q5, h5) = self._qh_scaled
+            Qh[3, 3] = min(q0 * lam_u, h0)
+            Qh[4, 4] = min(q1 * lam_c, h1)
+            Qh[5, 5] = min(q2 * lam_r, h2)
+            Qh[_AU, _AU] = min(q3 * lam_u, h3)
+            Qh[_AR, _AR] = min(q4 * lam_r, h4)
+            Qh[_CN, _CN] = Qh[_CE, _CE] = min(q5 * lam_c, h5)
         P = F @ (st.P + Qh) @ F.T + Qh
         k = st.k + 1
         t = k * dt
@@ -1074,8 +1093,11 @@ class NavEkf:
                     a, b, d_ = Sl[i0][i0], Sl[i0][i1], Sl[i1][i1]
                     nis[g] = (d_ * e[0] * e[0] - 2.0 * b * e[0] * e[1] + a * e[1] * e[1]) / (a * d_ - b * b)
             # ---- the load-noise scales, from the innovations before gating
+            gate = self._gate
             if self._adapt_on:
-                adapt = self._adapt_step(adapt, innov, Sl, rows, mons)
+                adapt, lagging = self._adapt_step(adapt, innov, Sl, rows, mons)
+                if lagging:  # the model lags a load: gate at the alarm level (only gross jumps rejected)
+                    gate = self._alarm_gate
             # ---- gate
             use: list[int] = []
             reacq: list[int] = []
@@ -1083,7 +1105,7 @@ class NavEkf:
                 m = mons[g]
                 if m.frozen:
                     frozen_out.append(GROUPS[g])
-                elif nis[g] > self._gate[g]:
+                elif nis[g] > gate[g]:
                     rejected.append(GROUPS[g])
                     m = self._reject(g, m, nis[g], innov[g], t, alarms)
                     if t - m.streak_s >= tn.reacquire_s - 1e-9:
@@ -1152,7 +1174,8 @@ class NavEkf:
         adapt_rise_s at the threshold, faster for a gross bias), up to
         ``q_*_max / q_*``; otherwise (also while its detectors are absent) it
         decays to 1 by 10 per ``adapt_decay_s``. Repeated (possibly frozen)
-        samples are not used.
+        samples are not used. Returns the new adaptation state and whether a
+        channel is beyond its threshold this step (the model lags).
         """
         beta, zV, up, down, (tu, tc, tr), clip = self._adapt_c
         lu, lc, lr, mu, mv, mr, mx, my = adapt
@@ -1186,7 +1209,7 @@ class NavEkf:
             hit = mr * mr / zV
         if hit > 1.0 or lr > 1.0:
             lr = _scale(lr, hit, up, down, tr)
-        return (lu, lc, lr, mu, mv, mr, mx, my)
+        return (lu, lc, lr, mu, mv, mr, mx, my), hit_u > 1.0 or hit_c > 1.0 or hit > 1.0
 
     def _drift_step(self, drift, e, Sl, rr, t, alarms):
         """One step of the drift monitor on the position innovation ``e`` (S rows ``rr``).

@@ -12,10 +12,11 @@ Asserts nothing (the tests in tests/test_navfilter.py do).
    the raw samples and of the estimate per state, both sensor profiles;
    equivalent-current and disturbance recovery.
 3. Consistency: NIS per group over a Monte Carlo of 20 seeds.
-4. Closed loop: the NFTSMC on the paper scenarios fed the true state (the
-   reference), the raw samples, the complementary filter or the EKF, with the
-   sensor profiles of plant_emulator/sensors.py (position error to the
-   truth, saturation).
+4. Closed loop: the NFTSMC through the autopilot core (shiphil.offline) on
+   paper_line, can_line and paper_curve, fed the true state, the raw samples,
+   the complementary filter or the EKF, with the sensor profiles of
+   shiphil/sensor_profiles.py (benchmarks/navfilter_closed_loop.py has the
+   full matrix with SMC).
 
 ``--quick``: the step time only (the other sections of the JSON are kept).
 """
@@ -35,17 +36,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from autopilot.controller import Measured, make_controller  # noqa: E402
-from autopilot.estimator import ComplementaryFilter  # noqa: E402
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
 from autopilot.navfilter import NavEkf, NavMeasurement, NavNoise, NavTuning  # noqa: E402
-from plant_emulator.actuators import ActuatorCommand  # noqa: E402
 from plant_emulator.environment import EnvironmentModel  # noqa: E402
 from plant_emulator.model import Loads, ShipParams, ShipState, rk4_step  # noqa: E402
-from plant_emulator.plant import Plant  # noqa: E402
-from plant_emulator.sensors import Origin, SensorModel, get_profile  # noqa: E402
+from plant_emulator.sensors import get_profile  # noqa: E402
 from shiphil.angles import ssa  # noqa: E402
-from shiphil.config import load_scenario, load_vessel  # noqa: E402
-from shiphil.metrics import tracking_metrics  # noqa: E402
+from shiphil.config import load_vessel  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results" / "navfilter.json"
 VESSEL = load_vessel(ROOT / "configs" / "vessels" / "do_monohull.toml")
@@ -160,17 +158,20 @@ def _rms(a) -> float:
 
 
 def open_loop() -> dict:
+    """RMS errors, step-to-step noise (RMS of the first difference of the estimation
+    error: what the yaw law turns into rudder demand), load and current recovery."""
     from tests.test_navfilter import SineSurge, errors, simulate
 
     out: dict = {}
     cases = {
         "calm": EnvironmentModel(),
+        "paper": EnvironmentModel(surge_N=1e4, sway_N=1e2, yaw_Nm=1e3),
         "paper_hard+current": EnvironmentModel(surge_N=1e5, sway_N=1e2, yaw_Nm=1e6, current_speed_m_s=0.5,
                                                current_direction_rad=2.0),
     }
     for profile in ("standalone-gnss", "rtk-ins"):
         for cname, env in cases.items():
-            for accel in (True, False):
+            for accel in (False, True):
                 run = simulate(profile, T=90.0, seed=3, env=env, accel=accel)
                 e_f, e_m = errors(run, run.est), errors(run, run.raw)
                 row = {"bias_norm_m": float(np.hypot(*run.bias))}
@@ -181,149 +182,109 @@ def open_loop() -> dict:
                                                "ekf": _rms(np.hypot(e_f[:, 0] - b[0], e_f[:, 1] - b[1]))}
                 for i, s in enumerate(STATES[2:], start=2):
                     row[f"{s}_rms"] = {"raw": _rms(e_m[:, i]), "ekf": _rms(e_f[:, i])}
+                    row[f"{s}_step_rms"] = {"raw": _rms(np.diff(e_m[:, i])), "ekf": _rms(np.diff(e_f[:, i]))}
                 late = run.t >= 30.0
                 row["d_err_rms"] = {k: _rms(run.d_est[late, i] - run.d_true[late, i])
                                     for i, k in enumerate(("d_u_N", "d_v_N", "d_r_Nm"))}
                 row["d_true_rms"] = {k: _rms(run.d_true[late, i]) for i, k in enumerate(("d_u_N", "d_v_N", "d_r_Nm"))}
+                row["noise_scale_max"] = [float(x) for x in np.max([o.noise_scale for o in run.outs[1:]], axis=0)]
+                row["alarms"] = sum(len(o.alarms) for o in run.outs[1:])
                 key = f"{profile} / {cname} / {'with' if accel else 'without'} accelerations"
                 out[key] = row
                 print(f"{key}: bias {row['bias_norm_m']:.3f} m; position RMS raw {row['pos_rms_m']['raw']:.3f} "
                       f"ekf {row['pos_rms_m']['ekf']:.3f} m (about the bias: raw "
-                      f"{row['pos_about_bias_rms_m']['raw']:.3f}, ekf {row['pos_about_bias_rms_m']['ekf']:.3f})")
-                print("    " + ", ".join(f"{s} {row[s + '_rms']['raw']:.3g} -> {row[s + '_rms']['ekf']:.3g}"
-                                         for s in STATES[2:])
+                      f"{row['pos_about_bias_rms_m']['raw']:.3f}, ekf {row['pos_about_bias_rms_m']['ekf']:.3f}); "
+                      f"alarms {row['alarms']}")
+                print("    RMS " + ", ".join(f"{s} {row[s + '_rms']['raw']:.3g} -> {row[s + '_rms']['ekf']:.3g}"
+                                             for s in STATES[2:])
                       + "; d error RMS " + ", ".join(f"{k} {v:.3g}" for k, v in row["d_err_rms"].items()))
-    # current: constant 0.5 m/s, and a step
+                print("    step-to-step " + ", ".join(
+                    f"{s} {row[s + '_step_rms']['raw']:.2g} -> {row[s + '_step_rms']['ekf']:.2g}" for s in STATES[2:])
+                      + f"; noise scale max {', '.join(f'{x:.3g}' for x in row['noise_scale_max'])}")
+    # current: constant 0.5 m/s with the ship turning; an instantaneous 0.5 m/s step
     env = EnvironmentModel(current_speed_m_s=0.5, current_direction_rad=2.0)
     cur = {}
     for profile in ("standalone-gnss", "rtk-ins"):
-        for accel in (True, False):
+        for accel in (False, True):
             run = simulate(profile, T=90.0, seed=2, env=env, accel=accel, moment=lambda t: 5e5 * math.sin(0.05 * t))
             late = run.t >= 60.0
             err = np.hypot(*(run.cur_est[late] - run.cur_true[late]).T)
-            inst = np.array([o.current_instant for o in run.outs[1:]])[late[1:]]
-            err_i = np.hypot(*(inst - run.cur_true[late]).T)
             stp = simulate(profile, T=70.0, seed=4, env=SineSurge(t_on=30.0, speed_m_s=0.5, direction_rad=-1.0),
                            accel=accel)
             e_s = np.hypot(*(stp.cur_est - stp.cur_true).T)
             bad = np.where((stp.t >= 30.0) & (e_s > 0.1))[0]
             settle = float(stp.t[bad[-1]] - 30.0) if len(bad) else 0.0
+            rej = sum(len(o.rejected) for o in stp.outs[1:])
+            alarms = sum(len(o.alarms) for o in stp.outs[1:])
             key = f"{profile} / {'with' if accel else 'without'} accelerations"
             cur[key] = {"max_err_after_60s_m_s": float(err.max()), "rms_err_after_60s_m_s": _rms(err),
-                        "instant_rms_err_after_60s_m_s": _rms(err_i), "step_settle_to_0.1_m_s_s": settle}
-            print(f"current 0.5 m/s, {key}: error after 60 s max {err.max():.3f} RMS {_rms(err):.3f} m/s "
-                  f"(unfiltered {_rms(err_i):.3f}); step: within 0.1 m/s after {settle:.1f} s")
+                        "step_settle_to_0.1_m_s_s": settle, "step_rejections": rej, "step_alarms": alarms}
+            print(f"current 0.5 m/s, {key}: error after 60 s max {err.max():.4f} RMS {_rms(err):.4f} m/s; "
+                  f"step: within 0.1 m/s after {settle:.1f} s ({rej} rejected samples, {alarms} alarms)")
     out["current"] = cur
+    # yaw load steps the filter is not told about
+    yaw = {}
+    for profile in ("standalone-gnss", "rtk-ins"):
+        for load in (1e3, 1e5, 1e6):
+            class YawStep(SineSurge):
+                def paper_forces(self, t, load=load):
+                    return (0.0, 0.0, load if t >= 20.0 else 0.0)
+
+            run = simulate(profile, T=40.0, seed=21, env=YawStep(), accel=False, moment=lambda t: 0.0)
+            win = (run.t >= 20.0) & (run.t < 30.0)
+            lst = (run.t >= 28.0) & (run.t < 32.0)
+            lam = np.array([o.noise_scale.d_r for o in run.outs[1:]])
+            calm = run.t[1:][lam > 2.0]
+            row = {"r_err_rms_over_raw_10s": _rms(run.est[win, 5] - run.truth[win, 5])
+                   / _rms(run.raw[win, 5] - run.truth[win, 5]),
+                   "d_r_mean_28_32s_Nm": float(np.mean(run.d_est[lst, 2])),
+                   "alarms": sum(len(o.alarms) for o in run.outs[1:]),
+                   "calm_again_after_s": float(calm.max() - 20.0) if len(calm) else 0.0}
+            yaw[f"{profile} / {load:g} N m"] = row
+            print(f"yaw load step {load:g} N m, {profile}: r error RMS over the 10 s after / raw "
+                  f"{row['r_err_rms_over_raw_10s']:.2f}, d_r mean at 28-32 s {row['d_r_mean_28_32s_Nm']:.4g}, "
+                  f"alarms {row['alarms']}, adaptation back below 2 after {row['calm_again_after_s']:.1f} s")
+    out["yaw_step"] = yaw
     return out
 
 
 # ------------------------------------------------------------------ 3. NIS
 def nis_monte_carlo() -> dict:
-    from tests.test_navfilter import simulate
+    """NIS means over 40 seeds x 8 s (after 4 s), the truth's loads and current random
+    walks with the filter's own densities (as tests/test_navfilter.py), and calm."""
+    from tests.test_navfilter import RandomWalkEnv, simulate
 
     tn = NavTuning()
-    tc = 20.0
-    envs = {
-        "gauss-markov forces matching the random walks": EnvironmentModel(
-            gm_time_constant_s=tc,
-            gm_sigma=tuple(math.sqrt(q * tc / 2) for q in (tn.q_du_N2_s, tn.q_dv_N2_s, tn.q_dr_N2m2_s))),
-        "calm": EnvironmentModel(),
-    }
     res = {}
-    for ename, env in envs.items():
+    for ename in ("random walks with the filter's densities", "calm"):
         for profile in ("standalone-gnss", "rtk-ins"):
             nis = {g: [] for g in ("position", "heading", "velocity", "yaw_rate", "accel")}
-            for seed in range(20):
-                run = simulate(profile, T=8.0, seed=100 + seed, physics_step_s=0.02, env=env)
+            for seed in range(40):
+                env = RandomWalkEnv(tn, 500 + seed, 12.0) if ename != "calm" else EnvironmentModel()
+                run = simulate(profile, T=12.0, seed=100 + seed, physics_step_s=0.02, env=env)
                 for g in nis:
-                    nis[g] += [getattr(o.nis, g) for o, t in zip(run.outs, run.t) if t >= 2.0]
+                    nis[g] += [getattr(o.nis, g) for o, t in zip(run.outs, run.t) if t >= 4.0]
             means = {g: float(np.mean(v)) for g, v in nis.items()}
             res[f"{profile} / {ename}"] = means
-            print(f"NIS mean over 20 seeds, {profile}, {ename}: "
+            print(f"NIS mean over 40 seeds, {profile}, {ename}: "
                   + ", ".join(f"{g} {m:.3f}" for g, m in means.items()) + "  (dof 2, 1, 2, 1, 2)")
     return res
 
 
 # ------------------------------------------------------------------ 4. closed loop
-def closed_loop(scenario: str, profile: str, filt: str, seed: int = 0) -> dict:
-    sc = load_scenario(ROOT / "configs" / "scenarios" / f"{scenario}.toml")
-    ctrl = make_controller("nftsmc", sc.controller, sc.vessel)
-    plant = Plant.from_scenario(sc)
-    traj = sc.make_trajectory()
-    rng = np.random.default_rng(seed)
-    srng = np.random.default_rng(seed + 1)
-    prof = get_profile(profile)
-    sens = SensorModel(prof, Origin(45.0, 10.0, 0.0))
-    sst = sens.initial(srng)
-    Ts = sc.control_period_s
-    n = int(round(sc.duration_s / Ts))
-    pst, cst = plant.initial(rng), ctrl.initial_state()
-    ekf = NavEkf.from_vessel(sc.vessel, NavNoise.from_profile(prof), Ts)
-    cf = ComplementaryFilter()
-    fst, prev, tau = None, None, (0.0, 0.0)
-    T, E, EE, TU, TR, SAT = [], [], [], [], [], []
-    for k in range(n):
-        t = k * Ts
-        ship = pst.ship
-        ax = ay = 0.0
-        if prev is not None:
-            ax = (ship.u - prev.u) / Ts - ship.r * ship.v
-            ay = (ship.v - prev.v) / Ts + ship.r * ship.u
-        vs = sens.measure(sst, ship, (ax, ay), t, srng)
-        m = Measured(vs.x_m, vs.y_m, vs.psi_rad, vs.u_m_s, vs.v_m_s, vs.r_rad_s)
-        if filt == "ekf":
-            z = NavMeasurement(*m, vs.ax_m_s2 if prev else None, vs.ay_m_s2 if prev else None)
-            if fst is None:
-                fst, meas = ekf.initial(z), m
-            else:
-                fst, out = ekf.step(fst, z, *tau)
-                meas = out.estimate
-        elif filt == "truth":
-            meas = Measured(*ship)
-        elif filt == "complementary":
-            fst = cf.initial(m) if fst is None else cf.step(fst, m, Ts)
-            meas = fst
-        else:
-            meas = m
-        ref = traj.sample(t)
-        o = ctrl.step(cst, ref, meas, Ts)
-        cst, cmd, it = o.state, o.command, o.internals
-        acmd = ActuatorCommand(cmd.tau_u_N, cmd.tau_r_Nm)
-        prev = ship
-        pst, info = plant.transition(pst, acmd, Ts, rng)
-        tau = (info.tau_u_N, info.tau_r_Nm)  # applied over the period just simulated
-        SAT.append(plant.actuators.saturated(acmd) or it.tau_u_raw_N != cmd.tau_u_N
-                   or it.tau_r_raw_Nm != cmd.tau_r_Nm)
-        T.append(t)
-        E.append(math.hypot(ship.x - ref.x, ship.y - ref.y))
-        EE.append(math.hypot(meas.x - ship.x, meas.y - ship.y))
-        TU.append(info.tau_u_N)
-        TR.append(info.tau_r_Nm)
-    T, E = np.array(T), np.array(E)
-    met = tracking_metrics(T, E, np.array(TU), np.array(TR), np.array(SAT), sc.metrics.convergence_band_m)
-    late = T >= 60.0
-    return {
-        "rms_error_after_60s_m": _rms(E[late]),
-        "estimate_error_rms_after_60s_m": _rms(np.array(EE)[late]),
-        "bias_norm_m": math.hypot(sst.bias_n_m, sst.bias_e_m),
-        "saturation_fraction": met["saturation_fraction"],
-        "tv_tau_r_Nm": met["tv_tau_r_Nm"],
-        "tv_tau_u_N": met["tv_tau_u_N"],
-    }
-
-
 def bench_closed_loop() -> dict:
+    """Through the autopilot core and the offline runner (benchmarks/navfilter_closed_loop.py):
+    the state filter fed the vessel's sensors; sensors "none" is the true state."""
+    from navfilter_closed_loop import fmt, run_case
+
     res = {}
-    for scenario in ("paper_line", "paper_line_hard", "paper_curve"):
-        for profile, filters in (("standalone-gnss", ("truth", "raw", "complementary", "ekf")),
-                                 ("rtk-ins", ("raw", "ekf"))):
+    for scenario in ("paper_line", "can_line", "paper_curve"):
+        for profile, filters in (("none", ("none",)), ("standalone-gnss", ("none", "complementary", "ekf")),
+                                 ("rtk-ins", ("none", "ekf"))):
             for filt in filters:
-                r = closed_loop(scenario, profile, filt)
-                key = f"{scenario} / {profile} / {filt}"
-                res[key] = r
-                print(f"closed loop {key}: position error RMS after 60 s {r['rms_error_after_60s_m']:.3f} m "
-                      f"(estimate error {r['estimate_error_rms_after_60s_m']:.3f}, bias {r['bias_norm_m']:.3f}), "
-                      f"saturation {100 * r['saturation_fraction']:.1f} %, TV tau_r {r['tv_tau_r_Nm']:.3g} N m")
+                r = run_case((scenario, profile, "nftsmc", filt, {}))
+                res[f"{scenario} / {profile} / {filt}"] = r
+                print("closed loop " + fmt(r))
     return res
 
 

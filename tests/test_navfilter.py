@@ -101,12 +101,16 @@ def simulate(
     accel: bool = True,
     meas_fn: Callable | None = None,
     psi0: float = 0.3,
+    hold_heading_s: float = 0.0,
     u0: float = 8.0,
     physics_step_s: float = 0.01,
     keep_states: bool = False,
     **tuning,
 ) -> Run:
-    """Open-loop run: row k is the sample at t_k and the filter's output after fusing it."""
+    """Open-loop run: row k is the sample at t_k and the filter's output after fusing it.
+
+    ``hold_heading_s``: until then the yaw moment holds the true heading at psi0
+    (a straight line) instead of ``moment``."""
     env = env if env is not None else EnvironmentModel()
     dt = 1.0 / rate_hz
     h = min(physics_step_s, dt)
@@ -160,7 +164,11 @@ def simulate(
         c, s = math.cos(ship.psi), math.sin(ship.psi)
         d_t.append((wu + d11 * (cx * c + cy * s), wv + d22 * (-cx * s + cy * c), wr))
         c_t.append((cx, cy))
-        tau = (min(max(thrust(t), -1.5e5), 3e5), min(max(moment(t), -2e6), 2e6))
+        m_r = moment(t)
+        if t < hold_heading_s:  # a heading hold on the truth: the Munk moment cancelled, psi kept at psi0
+            m_r = ((PARAMS.m22 - PARAMS.m11) * ship.u * ship.v + PARAMS.d33 * ship.r
+                   - PARAMS.m33 * (0.5 * ssa(ship.psi - psi0) + 1.0 * ship.r))
+        tau = (min(max(thrust(t), -1.5e5), 3e5), min(max(m_r, -2e6), 2e6))
         prev = ship
         pst, _ = plant.transition(pst, ActuatorCommand(*tau), dt, rng)
     A = np.array
@@ -224,31 +232,81 @@ def test_rtk_ins_no_worse_than_raw_and_no_lag():
 
 
 # ------------------------------------------------------------------ (3) current, disturbance
-def test_constant_current_recovered_as_equivalent_current():
+# The autopilot core gives the filter no accelerations: the cases below run without them
+# unless they say otherwise.
+@pytest.mark.parametrize("profile", ["standalone-gnss", "rtk-ins"])
+def test_constant_current_recovered_in_a_turn(profile):
     # 0.5 m/s toward 2.0 rad (from about 295 deg), the ship turning: current only
     env = EnvironmentModel(current_speed_m_s=0.5, current_direction_rad=2.0)
-    run = simulate("standalone-gnss", T=75.0, seed=2, env=env, moment=lambda t: 5e5 * math.sin(0.05 * t))
+    run = simulate(profile, T=75.0, seed=2, env=env, accel=False, moment=lambda t: 5e5 * math.sin(0.05 * t))
     late = run.t >= 60.0
     err = np.hypot(*(run.cur_est[late] - run.cur_true[late]).T)
-    assert err.max() <= 0.1, err.max()  # low-passed (current_tc_s = 5 s)
+    assert err.max() <= 0.02, err.max()  # measured 0.004 (standalone), 0.003 (rtk-ins)
 
 
-def test_current_step_settles_within_20_s():
+def test_current_on_a_straight_line_goes_to_the_surge_load_until_the_ship_turns():
+    """On a straight line the current's along-track component and the lumped
+    surge load act alike (through d11 on u), so only their sum is observable:
+    the filter keeps the along-track current at its prior and says so in its
+    covariance, while the cross-track component (through d22 on v) and the
+    whole body loads are estimated. A turn makes the whole current observable."""
+    psi0 = 0.3
+    env = EnvironmentModel(current_speed_m_s=0.5, current_direction_rad=psi0 + math.pi / 4)
+    run = simulate("rtk-ins", T=75.0, seed=20, env=env, accel=False, psi0=psi0, hold_heading_s=50.0,
+                   thrust=lambda t: 2e5, moment=lambda t: 8e5, keep_states=True)
+    k = int(round(50.0 / 0.02))
+    assert np.ptp(run.truth[:k, 2]) < 0.01  # straight: the heading held within 0.01 rad
+
+    c, s = math.cos(psi0), math.sin(psi0)
+    to_body = np.array([[c, s], [-s, c]])
+    err = to_body @ (run.cur_est[k] - run.cur_true[k])  # (along, across) track
+    sig = np.sqrt(np.diag(to_body @ np.asarray(run.states[k].P)[8:10, 8:10] @ to_body.T))
+    assert abs(err[1]) < 0.01, err  # across: 0.35 m/s of it, measured error 0.001
+    assert abs(err[0]) > 0.2, err  # along: not observable, stays near its prior 0 (truth 0.35)
+    assert sig[0] > 10 * sig[1] and sig[0] > abs(err[0]) / 3, (sig, err)  # ... and the covariance knows it
+    # the body loads themselves (what the prediction uses) are right, d_u = m11 a_u + d11 u_c:
+    # mean error over the last 5 s within 500 N of the truth's 7.6e3 and 5.2e4 N (measured 5 and
+    # 29 N; the surge load's sample noise is 850 N RMS with rtk-ins)
+    last = (run.t >= 45.0) & (run.t < 50.0)
+    de = np.mean(run.d_est[last, :2] - run.d_true[last, :2], axis=0)
+    assert np.all(np.abs(de) < 500.0), de
+    # then turning: the sway axis sweeps the current and all of it becomes observable
+    late = run.t >= 70.0
+    assert np.unwrap(run.truth[:, 2])[-1] - psi0 > 1.0  # turned by more than 1 rad
+    err = np.hypot(*(run.cur_est[late] - run.cur_true[late]).T)
+    assert err.max() < 0.05, err.max()
+
+
+@pytest.mark.parametrize("profile", ["standalone-gnss", "rtk-ins"])
+def test_current_step_settles_within_20_s(profile):
+    """An instantaneous 0.5 m/s current step (a sway force step of d22 0.48 = 7e4 N):
+    the adaptation opens the current's random walk; with rtk-ins the velocity
+    error still passes 4 sigma within 0.1 s, so the velocity group is rejected
+    (with an alarm) for about a second before the filter follows. Within
+    0.1 m/s 20 s after the step (measured 18.0 s standalone, 11.7 s rtk-ins)."""
     env = SineSurge(t_on=30.0, speed_m_s=0.5, direction_rad=-1.0)
-    run = simulate("standalone-gnss", T=70.0, seed=4, env=env)
+    run = simulate(profile, T=70.0, seed=4, env=env, accel=False)
     after = run.t >= 50.0  # 20 s after the step
     err = np.hypot(*(run.cur_est[after] - run.cur_true[after]).T)
     assert err.max() <= 0.1, err.max()
+    # the body sway load: its mean error over each second from 5 s after the step on is within
+    # 10 kN of the truth's 7e4 N (measured at most 6.4e3 standalone, 2e3 rtk-ins)
+    k5 = (run.t >= 35.0) & (run.t < 70.0)
+    err = (run.d_est[k5, 1] - run.d_true[k5, 1]).reshape(-1, 50).mean(axis=1)
+    assert np.abs(err).max() < 1e4, np.abs(err).max()
+    assert not any("re-acquired" in a for o in run.outs[1:] for a in o.alarms)
 
 
 @pytest.mark.parametrize("accel", [True, False])
 def test_sinusoidal_surge_disturbance_tracked(accel):
-    # 1e5 N, period 31 s: d_u error RMS below 2e4 N (measured: 2.4e3 with accelerations, 1.0e4 without)
+    # 1e5 N, period 31 s (standalone): measured d_u error RMS 2.5e3 N with accelerations, 1.6e4 without
+    # (the calm-water density lags it; the adaptation raises it about 1e3-fold while the sine lasts)
     run = simulate("standalone-gnss", T=60.0, seed=5, env=SineSurge(1e5, 0.2), accel=accel)
     late = run.t >= 30.0
     err = run.d_est[late, 0] - run.d_true[late, 0]
-    assert rms(err) < 2e4, rms(err)
-    assert rms(err) < 0.3 * rms(run.d_true[late, 0])
+    assert rms(err) < (5e3 if accel else 2.5e4), rms(err)
+    assert rms(err) < 0.35 * rms(run.d_true[late, 0])
+    assert max(o.noise_scale.d_u for o in run.outs[1:]) > 10.0  # the adaptation did it
 
 
 def test_paper_hard_disturbance_tracked_with_accelerations():
@@ -262,6 +320,56 @@ def test_paper_hard_disturbance_tracked_with_accelerations():
     e_f, e_m = errors(run, run.est, 20.0), errors(run, run.raw, 20.0)
     for i in range(2, 6):
         assert rms(e_f[:, i]) < 0.5 * rms(e_m[:, i]), i
+
+
+# ------------------------------------------------------------------ (3b) smooth, and still tracking
+@pytest.mark.parametrize("profile,r_max,v_max", [("rtk-ins", 3e-5, 3e-4), ("standalone-gnss", 6e-5, 1.5e-3)])
+def test_estimate_is_smooth_step_to_step(profile, r_max, v_max):
+    """The yaw law turns the estimate's step-to-step change into rudder demand at
+    ~1e8 N m per rad/s (r) and ~1.4e7 N m per m/s (v). The RMS of the first
+    difference of the estimation error, the paper's disturbance acting, no
+    accelerations: rtk-ins below the lead's 3e-5 rad/s and 3e-4 m/s (measured
+    4.0e-6 and 1.5e-4), standalone below 6e-5 and 1.5e-3 (measured 1.9e-5,
+    6.3e-4); and at least 20x (r) and 40x (v) below the raw samples'."""
+    env = EnvironmentModel(surge_N=1e4, sway_N=1e2, yaw_Nm=1e3)
+    run = simulate(profile, T=60.0, seed=1, env=env, accel=False)
+    e_f, e_m = errors(run, run.est, 10.0), errors(run, run.raw, 10.0)
+    step = lambda e: rms(np.diff(e))  # noqa: E731
+    assert step(e_f[:, 5]) < r_max and step(e_f[:, 4]) < v_max, (step(e_f[:, 5]), step(e_f[:, 4]))
+    assert step(e_f[:, 5]) * 20 < step(e_m[:, 5]) and step(e_f[:, 4]) * 40 < step(e_m[:, 4])
+    assert all(not o.alarms for o in run.outs[1:])
+
+
+@pytest.mark.parametrize("profile", ["standalone-gnss", "rtk-ins"])
+@pytest.mark.parametrize("load_Nm", [1e3, 1e5, 1e6])
+def test_yaw_load_step_tracked(profile, load_Nm):
+    """A yaw moment the filter is not told about, switched on at 20 s: the
+    calm-water density (1e5 N^2 m^2/s) cannot follow 1e5-1e6 N m quickly, the
+    yaw rate's innovations turn biased and the adaptation opens the yaw
+    channel. Required: no re-acquisition; no alarm, except one for 1e6 N m
+    with rtk-ins (0.016 rad/s^2 takes the yaw-rate error past the alarm gate,
+    6 gyro sigmas, before the adaptation has opened the channel: about 0.5 s
+    of rejected samples); the mean d_r over 28-32 s within 10 % of the load
+    (+ 2 kN m); the yaw-rate error RMS over the 10 s after the step below the
+    raw gyro's (measured ratios 0.35-0.6), except 1e6 N m with rtk-ins
+    (measured 2.1: the 0.5 s of rejected samples); and back to calm: the
+    factor on the yaw densities below 2 at 40 s, 20 s after the step
+    (measured: from 16 s after it on)."""
+
+    class YawStep(SineSurge):
+        def paper_forces(self, t):
+            return (0.0, 0.0, load_Nm if t >= 20.0 else 0.0)
+
+    run = simulate(profile, T=40.0, seed=21, env=YawStep(), accel=False, moment=lambda t: 0.0)
+    alarms = [a for o in run.outs[1:] for a in o.alarms]
+    hard = profile == "rtk-ins" and load_Nm == 1e6
+    assert len(alarms) <= (1 if hard else 0) and not any("re-acquired" in a for a in alarms), alarms
+    late = (run.t >= 28.0) & (run.t < 32.0)
+    assert abs(np.mean(run.d_est[late, 2]) - load_Nm) < 0.1 * load_Nm + 2e3, np.mean(run.d_est[late, 2])
+    win = (run.t >= 20.0) & (run.t < 30.0)
+    ratio = rms(run.est[win, 5] - run.truth[win, 5]) / rms(run.raw[win, 5] - run.truth[win, 5])
+    assert ratio < (2.5 if hard else 1.0), ratio
+    assert run.outs[-1].noise_scale.d_r < 2.0, run.outs[-1].noise_scale
 
 
 # ------------------------------------------------------------------ (4) NIS / NEES
@@ -524,15 +632,15 @@ def test_covariance_symmetric_positive_definite_over_ten_minutes():
     assert worst_asym < 1e-12, worst_asym
     assert worst_eig > 0.0, worst_eig
     # bounded, no trend: the median sigma over minutes 5-10 equals that over minutes 1-5 within
-    # 15 % (measured within 6 %), and every sigma stays within 4x of its median (measured 0.36-1.83:
-    # the load-noise adaptation moves the sigmas with the disturbance, so one sample is not compared
-    # with another)
+    # 15 % (measured within 8 %), and every sigma stays within 10x of its median (measured 0.12-4.8:
+    # the load-noise adaptation moves the load and current sigmas with the disturbance, so one
+    # sample is not compared with another)
     stds = np.array(stds)
     half = len(stds) // 2
     ratio = np.median(stds[half:], axis=0) / np.median(stds[:half], axis=0)
     assert np.all(np.abs(ratio - 1.0) < 0.15), ratio
     spread = stds / np.median(stds, axis=0)
-    assert spread.max() < 4.0 and spread.min() > 0.25, (spread.max(axis=0), spread.min(axis=0))
+    assert spread.max() < 10.0 and spread.min() > 0.1, (spread.max(axis=0), spread.min(axis=0))
     assert abs(ssa(st.xs[2] - ship.psi)) < 0.01 and math.hypot(st.xs[0] - ship.x, st.xs[1] - ship.y) < 1.0
 
 
@@ -545,7 +653,7 @@ NOISE = NavNoise.from_profile(get_profile("standalone-gnss"))
     [
         ("q_u_m2_s3", 0.0), ("q_v_m2_s3", -1.0), ("q_r_rad2_s3", math.nan), ("q_pos_m2_s", -1e-3),
         ("q_du_N2_s", math.inf), ("q_current_m2_s3", -1.0), ("q_dr_N2m2_s", "a lot"), ("d_u0_sigma_N", -1.0),
-        ("current0_sigma_m_s", -0.1), ("q_du_max_N2_s", 1e6), ("q_current_max_m2_s3", 1e-7),
+        ("current0_sigma_m_s", -0.1), ("q_du_max_N2_s", 1e6), ("q_current_max_m2_s3", 1e-8),
         ("q_dr_max_N2m2_s", math.nan), ("adapt_window_s", 0.0), ("adapt_probability", 1.0),
         ("adapt_rise_s", -1.0), ("adapt_decay_s", math.inf),
         ("vel0_sigma_m_s", 0.0), ("gate_probability", 1.0), ("gate_probability", 0.0),
