@@ -1107,7 +1107,7 @@ class NavEkf:
                     frozen_out.append(GROUPS[g])
                 elif nis[g] > gate[g]:
                     rejected.append(GROUPS[g])
-                    m = self._reject(g, m, nis[g], innov[g], t, alarms)
+                    m = self._reject(g, m, nis[g], innov[g], t, alarms, gate[g])
                     if t - m.streak_s >= tn.reacquire_s - 1e-9:
                         reacq.append(g)
                     if mons is st.monitors:
@@ -1119,8 +1119,9 @@ class NavEkf:
                             mons = list(mons)
                         mons[g] = m._replace(streak_s=math.nan, streak_n=0)
                     use.append(g)
-            # ---- drift monitor: weighted mean of the whitened, accepted position innovations
-            if use and use[0] == _POS:
+            # ---- drift monitor: weighted mean of the whitened, accepted position innovations (not while
+            # the model lags a load: its position innovations are then biased without a GNSS fault)
+            if use and use[0] == _POS and gate is self._gate:
                 drift = self._drift_step(drift, innov[_POS], Sl, rows[_POS], t, alarms)
             # ---- update: joint over the accepted groups, K^T = S^-1 H P
             if use:
@@ -1276,8 +1277,8 @@ class NavEkf:
                               streak_n=0)
         return m._replace(repeats=reps, motion=mot, frozen=frozen, freezes=freezes)
 
-    def _reject(self, g: int, m: GroupMonitor, nis_g: float, e, t: float, alarms) -> GroupMonitor:
-        """Bookkeeping of a sample that failed the gate; the alarm if due."""
+    def _reject(self, g: int, m: GroupMonitor, nis_g: float, e, t: float, alarms, gate: float) -> GroupMonitor:
+        """Bookkeeping of a sample that failed the gate ``gate`` (NIS); the alarm if due."""
         tn = self.tuning
         if m.streak_n == 0 or t - m.reject_s > tn.reacquire_s + 1e-9:  # a new run (or after a gap)
             streak, n = t, 1
@@ -1289,7 +1290,7 @@ class NavEkf:
             jump = math.sqrt(sum(a * a for a in e)) * _SHOW[g]
             alarms.append(
                 f"{GROUPS[g]} innovation outlier (jump of {jump:.3g} {_UNIT[g]}, NIS {nis_g:.3g} > gate "
-                f"{self._gate[g]:.3g}, {n} in a row): not fused"
+                f"{gate:.3g}, {n} in a row): not fused"
             )
             alarm_s = t
         return m._replace(streak_s=streak, streak_n=n, reject_s=t, alarm_s=alarm_s, rejections=m.rejections + 1)

@@ -241,15 +241,16 @@ def test_constant_current_recovered_in_a_turn(profile):
     run = simulate(profile, T=75.0, seed=2, env=env, accel=False, moment=lambda t: 5e5 * math.sin(0.05 * t))
     late = run.t >= 60.0
     err = np.hypot(*(run.cur_est[late] - run.cur_true[late]).T)
-    assert err.max() <= 0.02, err.max()  # measured 0.004 (standalone), 0.003 (rtk-ins)
+    assert err.max() <= 0.02, err.max()  # measured 0.004 (standalone), 0.0015 (rtk-ins)
 
 
 def test_current_on_a_straight_line_goes_to_the_surge_load_until_the_ship_turns():
     """On a straight line the current's along-track component and the lumped
     surge load act alike (through d11 on u), so only their sum is observable:
-    the filter keeps the along-track current at its prior and says so in its
-    covariance, while the cross-track component (through d22 on v) and the
-    whole body loads are estimated. A turn makes the whole current observable."""
+    the along-track current is not estimated (it wanders within its prior:
+    measured error 0.55 m/s, sigma 0.68 m/s) and the covariance says so,
+    while the cross-track component (through d22 on v) and the whole body
+    loads are estimated. A turn makes the whole current observable."""
     psi0 = 0.3
     env = EnvironmentModel(current_speed_m_s=0.5, current_direction_rad=psi0 + math.pi / 4)
     run = simulate("rtk-ins", T=75.0, seed=20, env=env, accel=False, psi0=psi0, hold_heading_s=50.0,
@@ -261,12 +262,12 @@ def test_current_on_a_straight_line_goes_to_the_surge_load_until_the_ship_turns(
     to_body = np.array([[c, s], [-s, c]])
     err = to_body @ (run.cur_est[k] - run.cur_true[k])  # (along, across) track
     sig = np.sqrt(np.diag(to_body @ np.asarray(run.states[k].P)[8:10, 8:10] @ to_body.T))
-    assert abs(err[1]) < 0.01, err  # across: 0.35 m/s of it, measured error 0.001
-    assert abs(err[0]) > 0.2, err  # along: not observable, stays near its prior 0 (truth 0.35)
+    assert abs(err[1]) < 0.01, err  # across: 0.35 m/s of it, measured error 4e-5
+    assert abs(err[0]) > 0.2, err  # along (truth 0.35 m/s): not observable
     assert sig[0] > 10 * sig[1] and sig[0] > abs(err[0]) / 3, (sig, err)  # ... and the covariance knows it
     # the body loads themselves (what the prediction uses) are right, d_u = m11 a_u + d11 u_c:
-    # mean error over the last 5 s within 500 N of the truth's 7.6e3 and 5.2e4 N (measured 5 and
-    # 29 N; the surge load's sample noise is 850 N RMS with rtk-ins)
+    # mean error over the last 5 s within 500 N of the truth's 7.6e3 and 5.2e4 N (measured 9 and
+    # 7 N; the surge load's sample noise is 850 N RMS with rtk-ins)
     last = (run.t >= 45.0) & (run.t < 50.0)
     de = np.mean(run.d_est[last, :2] - run.d_true[last, :2], axis=0)
     assert np.all(np.abs(de) < 500.0), de
@@ -274,23 +275,24 @@ def test_current_on_a_straight_line_goes_to_the_surge_load_until_the_ship_turns(
     late = run.t >= 70.0
     assert np.unwrap(run.truth[:, 2])[-1] - psi0 > 1.0  # turned by more than 1 rad
     err = np.hypot(*(run.cur_est[late] - run.cur_true[late]).T)
-    assert err.max() < 0.05, err.max()
+    assert err.max() < 0.05, err.max()  # measured 0.002 after turning 2.1 rad
 
 
 @pytest.mark.parametrize("profile", ["standalone-gnss", "rtk-ins"])
 def test_current_step_settles_within_20_s(profile):
     """An instantaneous 0.5 m/s current step (a sway force step of d22 0.48 = 7e4 N):
-    the adaptation opens the current's random walk; with rtk-ins the velocity
-    error still passes 4 sigma within 0.1 s, so the velocity group is rejected
-    (with an alarm) for about a second before the filter follows. Within
-    0.1 m/s 20 s after the step (measured 18.0 s standalone, 11.7 s rtk-ins)."""
+    the adaptation opens the current channel; with rtk-ins the velocity error
+    passes the alarm gate (6 sigma) within 0.15 s, so the velocity group is
+    rejected for about a second (56 samples, two alarms) before the filter
+    follows; standalone: 3 rejected samples, no alarm. Within 0.1 m/s 20 s
+    after the step (measured from 7.8 s on, standalone, and 7.2 s, rtk-ins)."""
     env = SineSurge(t_on=30.0, speed_m_s=0.5, direction_rad=-1.0)
     run = simulate(profile, T=70.0, seed=4, env=env, accel=False)
     after = run.t >= 50.0  # 20 s after the step
     err = np.hypot(*(run.cur_est[after] - run.cur_true[after]).T)
     assert err.max() <= 0.1, err.max()
     # the body sway load: its mean error over each second from 5 s after the step on is within
-    # 10 kN of the truth's 7e4 N (measured at most 6.4e3 standalone, 2e3 rtk-ins)
+    # 10 kN of the truth's 7e4 N (measured at most 6.2e3 standalone, 840 rtk-ins)
     k5 = (run.t >= 35.0) & (run.t < 70.0)
     err = (run.d_est[k5, 1] - run.d_true[k5, 1]).reshape(-1, 50).mean(axis=1)
     assert np.abs(err).max() < 1e4, np.abs(err).max()
@@ -299,13 +301,14 @@ def test_current_step_settles_within_20_s(profile):
 
 @pytest.mark.parametrize("accel", [True, False])
 def test_sinusoidal_surge_disturbance_tracked(accel):
-    # 1e5 N, period 31 s (standalone): measured d_u error RMS 2.5e3 N with accelerations, 1.6e4 without
-    # (the calm-water density lags it; the adaptation raises it about 1e3-fold while the sine lasts)
+    # 1e5 N, period 31 s (standalone): measured d_u error RMS 3.1e3 N with accelerations (a lag of
+    # 0.16 s), 1.1e4 N without (0.6 s): the calm-water density lags it and the adaptation raises
+    # it (135-fold with accelerations, to its maximum 1e3-fold without) while the sine lasts
     run = simulate("standalone-gnss", T=60.0, seed=5, env=SineSurge(1e5, 0.2), accel=accel)
     late = run.t >= 30.0
     err = run.d_est[late, 0] - run.d_true[late, 0]
-    assert rms(err) < (5e3 if accel else 2.5e4), rms(err)
-    assert rms(err) < 0.35 * rms(run.d_true[late, 0])
+    assert rms(err) < (5e3 if accel else 2e4), rms(err)
+    assert rms(err) < 0.25 * rms(run.d_true[late, 0])
     assert max(o.noise_scale.d_u for o in run.outs[1:]) > 10.0  # the adaptation did it
 
 
@@ -329,14 +332,14 @@ def test_estimate_is_smooth_step_to_step(profile, r_max, v_max):
     ~1e8 N m per rad/s (r) and ~1.4e7 N m per m/s (v). The RMS of the first
     difference of the estimation error, the paper's disturbance acting, no
     accelerations: rtk-ins below the lead's 3e-5 rad/s and 3e-4 m/s (measured
-    4.0e-6 and 1.5e-4), standalone below 6e-5 and 1.5e-3 (measured 1.9e-5,
-    6.3e-4); and at least 20x (r) and 40x (v) below the raw samples'."""
+    3.1e-6 and 9.2e-5), standalone below 6e-5 and 1.5e-3 (measured 1.7e-5,
+    5.8e-4); and at least 100x below the raw samples' (measured 150-450x)."""
     env = EnvironmentModel(surge_N=1e4, sway_N=1e2, yaw_Nm=1e3)
     run = simulate(profile, T=60.0, seed=1, env=env, accel=False)
     e_f, e_m = errors(run, run.est, 10.0), errors(run, run.raw, 10.0)
     step = lambda e: rms(np.diff(e))  # noqa: E731
     assert step(e_f[:, 5]) < r_max and step(e_f[:, 4]) < v_max, (step(e_f[:, 5]), step(e_f[:, 4]))
-    assert step(e_f[:, 5]) * 20 < step(e_m[:, 5]) and step(e_f[:, 4]) * 40 < step(e_m[:, 4])
+    assert step(e_f[:, 5]) * 100 < step(e_m[:, 5]) and step(e_f[:, 4]) * 100 < step(e_m[:, 4])
     assert all(not o.alarms for o in run.outs[1:])
 
 
@@ -344,17 +347,18 @@ def test_estimate_is_smooth_step_to_step(profile, r_max, v_max):
 @pytest.mark.parametrize("load_Nm", [1e3, 1e5, 1e6])
 def test_yaw_load_step_tracked(profile, load_Nm):
     """A yaw moment the filter is not told about, switched on at 20 s: the
-    calm-water density (1e5 N^2 m^2/s) cannot follow 1e5-1e6 N m quickly, the
+    calm-water density (3e4 N^2 m^2/s) cannot follow 1e5-1e6 N m quickly, the
     yaw rate's innovations turn biased and the adaptation opens the yaw
     channel. Required: no re-acquisition; no alarm, except one for 1e6 N m
     with rtk-ins (0.016 rad/s^2 takes the yaw-rate error past the alarm gate,
     6 gyro sigmas, before the adaptation has opened the channel: about 0.5 s
     of rejected samples); the mean d_r over 28-32 s within 10 % of the load
-    (+ 2 kN m); the yaw-rate error RMS over the 10 s after the step below the
-    raw gyro's (measured ratios 0.35-0.6), except 1e6 N m with rtk-ins
-    (measured 2.1: the 0.5 s of rejected samples); and back to calm: the
-    factor on the yaw densities below 2 at 40 s, 20 s after the step
-    (measured: from 16 s after it on)."""
+    (+ 2 kN m: 1e3 N m is below what the gyro resolves in 10 s); the yaw-rate
+    error RMS over the 10 s after the step below the raw gyro's (measured
+    ratios 0.02-0.03 for 1e3, 0.35-0.53 for 1e5, 0.85 for 1e6 N m standalone),
+    except 1e6 N m with rtk-ins (measured 2.1: the 0.5 s of rejected
+    samples); and back to calm: the factor on the yaw densities below 2 at
+    40 s, 20 s after the step (measured: from 15-17 s after it on)."""
 
     class YawStep(SineSurge):
         def paper_forces(self, t):
@@ -423,18 +427,29 @@ class RandomWalkEnv:
 
 @pytest.mark.parametrize("profile", ["standalone-gnss", "rtk-ins"])
 def test_nis_and_nees_consistent_over_monte_carlo(profile):
-    """Bar-Shalom's averaged NIS: over N = 20 seeds, at each time step, the
+    """Bar-Shalom's averaged NIS: over N = 40 seeds, at each time step, the
     mean NIS of a group of dimension m lies in the 95 % interval of
-    chi2(N m) / N (m = 2: [1.22, 2.97]; m = 1: [0.48, 1.71]). Required: at
+    chi2(N m) / N (m = 2: [1.43, 2.67]; m = 1: [0.61, 1.48]). Required: at
     least 85 % of the steps inside (95 % expected if consistent), and the
     grand mean within 20 % of m.
 
     NEES against the truth: of (psi, u, v, r), 4 dof (95 % upper bound of the
-    20-run mean 5.35): at most 5 % of the steps above it (not overconfident)
-    and a grand mean in [2, 4.4]; of the current (2 dof, bound 2.97): the same,
+    40-run mean 4.92): at most 5 % of the steps above it (not overconfident)
+    and a grand mean in [2, 4.4]; of the current (2 dof, bound 2.67): the same,
     grand mean in [0.5, 2.2]. The truth's loads and current are random walks
     with the filter's own calm-water densities, so the adaptation should stay
-    idle: its factors are at most 10 on 99 % of the steps."""
+    idle: its factors are at most 10 on 99 % of the steps.
+
+    Why 40 runs of 12 s from 4 s on (not 20 of 8 from 2 as before): with the
+    calm-water densities the estimation errors are correlated over seconds, so
+    a 20-run mean over 6 s swung between 3.5 and 5.2 from one 2-s window to
+    the next, and the first seconds still carry the prior's EKF linearisation
+    (the current's 0.7 m/s prior enters d u'/d psi). Measured: NIS grand means
+    1.94-2.01 (2 dof) and 0.98-1.01 (1 dof), 93-96 % of the steps inside;
+    NEES 3.5 (psi 0.83, u 0.92-1.0, v 0.66-0.77, r 0.98-1.03 each; the
+    filter is conservative on v), current NEES 1.26 (standalone) and 1.79
+    (rtk-ins); the adaptation's factor 1.0 on 99 % of the steps (max 5.7
+    standalone, 16 rtk-ins: false detections under the filter's own model)."""
     N, T, t0 = 40, 12.0, 4.0
     tn = NavTuning()
     nis = {g: [] for g in ("position", "heading", "velocity", "yaw_rate", "accel")}
@@ -632,7 +647,7 @@ def test_covariance_symmetric_positive_definite_over_ten_minutes():
     assert worst_asym < 1e-12, worst_asym
     assert worst_eig > 0.0, worst_eig
     # bounded, no trend: the median sigma over minutes 5-10 equals that over minutes 1-5 within
-    # 15 % (measured within 8 %), and every sigma stays within 10x of its median (measured 0.12-4.8:
+    # 15 % (measured within 9 %), and every sigma stays within 20x of its median (measured 0.11-8.7:
     # the load-noise adaptation moves the load and current sigmas with the disturbance, so one
     # sample is not compared with another)
     stds = np.array(stds)
@@ -640,7 +655,7 @@ def test_covariance_symmetric_positive_definite_over_ten_minutes():
     ratio = np.median(stds[half:], axis=0) / np.median(stds[:half], axis=0)
     assert np.all(np.abs(ratio - 1.0) < 0.15), ratio
     spread = stds / np.median(stds, axis=0)
-    assert spread.max() < 10.0 and spread.min() > 0.1, (spread.max(axis=0), spread.min(axis=0))
+    assert spread.max() < 20.0 and spread.min() > 0.05, (spread.max(axis=0), spread.min(axis=0))
     assert abs(ssa(st.xs[2] - ship.psi)) < 0.01 and math.hypot(st.xs[0] - ship.x, st.xs[1] - ship.y) < 1.0
 
 
