@@ -254,9 +254,10 @@ class NavTuning:
     adapt_probability : float
         The factor rises while that mean is beyond the two-sided quantile of
         this probability of its distribution under white innovations
-        (0.999: 3.3 sigma), in (0, 1).
+        (0.9999: 3.9 sigma), in (0, 1).
     adapt_rise_s : float
-        ... by a factor 10 per this much time, s. > 0.
+        ... by a factor 10 per this much time at the threshold, faster in
+        proportion to the mean's excess over it (in sigmas), s. > 0.
     adapt_decay_s : float
         Otherwise it falls back towards 1 by a factor 10 per this much time, s. > 0.
     """

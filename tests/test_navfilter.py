@@ -572,6 +572,15 @@ def test_frozen_heading_detected_within_one_second(profile):
     assert not any("re-acquired" in a for o in run.outs if o is not None for a in o.alarms)
 
 
+def test_six_measurement_fast_path_agrees_with_the_general_split():
+    # the fast path tests finiteness on the sum: a sum that overflows must still give the values
+    big = NavMeasurement(1e308, 1e308, 0.1, 5.0, 0.2, 0.01)
+    assert nf._split(big) == [(1e308, 1e308), (0.1,), (5.0, 0.2), (0.01,), None, None]
+    bad = NavMeasurement(1.0, 2.0, 0.1, math.inf, 0.2, 0.01)
+    assert nf._split(bad)[2] is nf._NONFINITE and nf._split(bad)[0] == (1.0, 2.0)
+    assert nf._split(Measured(1, 2, 0.1, 5, 0.2, 0.01)) == [(1.0, 2.0), (0.1,), (5.0, 0.2), (0.01,), None, None]
+
+
 def test_non_finite_sample_is_ignored_with_an_alarm():
     def nan_at(k, t, z, ship):
         return z._replace(u=math.nan, v=0.0) if k == 100 else z
