@@ -830,9 +830,20 @@ def test_api_output_fields_and_units():
     assert out.innovation.accel is None and math.isnan(out.nis.accel)
     assert out.std._fields[:6] == ("x_m", "y_m", "psi_rad", "u_m_s", "v_m_s", "r_rad_s")
     assert abs(out.t_s - 0.02) < 1e-15
+    assert out.std._fields[6:] == ("d_u_N", "d_r_Nm", "c_n_m_s", "c_e_m_s")
+    assert out.lumped._fields == ("d_u_N", "d_r_Nm") and out.noise_scale._fields == ("d_u", "current", "d_r")
     P = ekf.covariance_si(st)
+    assert P.shape == (10, 10)
     assert P[6, 6] == pytest.approx(out.std.d_u_N ** 2) and P[0, 0] == pytest.approx(out.std.x_m ** 2)
+    assert P[7, 7] == pytest.approx(out.std.d_r_Nm ** 2) and P[8, 8] == pytest.approx(out.std.c_n_m_s ** 2)
     assert isinstance(ekf.tuning, NavTuning)
+    # the whole body load is the lumped load plus the current through the damping, as the plant has it
+    st = st._replace(xs=st.xs[:6] + (0.05, 1e-4, 0.3, -0.4))
+    st, out = ekf.step(st, NavMeasurement(), 0.0, 0.0)  # nothing measured: the state as predicted
+    x, y, q, u, v, r, au, ar, cn, ce = st.xs
+    uc, vc = cn * math.cos(q) + ce * math.sin(q), -cn * math.sin(q) + ce * math.cos(q)
+    assert out.current == (cn, ce) and out.lumped == pytest.approx((au * PARAMS.m11, ar * PARAMS.m33))
+    assert out.disturbance == pytest.approx((au * PARAMS.m11 + PARAMS.d11 * uc, PARAMS.d22 * vc, ar * PARAMS.m33))
 
 
 # ------------------------------------------------------------------ the model and its Jacobian
