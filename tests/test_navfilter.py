@@ -30,7 +30,7 @@ from autopilot.navfilter import (
 )
 from plant_emulator.actuators import ActuatorCommand, IdealActuators
 from plant_emulator.environment import EnvironmentModel, GaussMarkovState
-from plant_emulator.model import Loads, ShipParams, ShipState, rk4_step
+from plant_emulator.model import Loads, ShipParams, ShipState, derivatives, rk4_step
 from plant_emulator.plant import Plant
 from plant_emulator.sensors import Origin, SensorModel, get_profile
 from shiphil.angles import ssa
@@ -101,12 +101,16 @@ def simulate(
     accel: bool = True,
     meas_fn: Callable | None = None,
     psi0: float = 0.3,
+    hold_heading_s: float = 0.0,
     u0: float = 8.0,
     physics_step_s: float = 0.01,
     keep_states: bool = False,
     **tuning,
 ) -> Run:
-    """Open-loop run: row k is the sample at t_k and the filter's output after fusing it."""
+    """Open-loop run: row k is the sample at t_k and the filter's output after fusing it.
+
+    ``hold_heading_s``: until then the yaw moment holds the true heading at psi0
+    (a straight line) instead of ``moment``."""
     env = env if env is not None else EnvironmentModel()
     dt = 1.0 / rate_hz
     h = min(physics_step_s, dt)
@@ -160,7 +164,11 @@ def simulate(
         c, s = math.cos(ship.psi), math.sin(ship.psi)
         d_t.append((wu + d11 * (cx * c + cy * s), wv + d22 * (-cx * s + cy * c), wr))
         c_t.append((cx, cy))
-        tau = (min(max(thrust(t), -1.5e5), 3e5), min(max(moment(t), -2e6), 2e6))
+        m_r = moment(t)
+        if t < hold_heading_s:  # a heading hold on the truth: the Munk moment cancelled, psi kept at psi0
+            m_r = ((PARAMS.m22 - PARAMS.m11) * ship.u * ship.v + PARAMS.d33 * ship.r
+                   - PARAMS.m33 * (0.5 * ssa(ship.psi - psi0) + 1.0 * ship.r))
+        tau = (min(max(thrust(t), -1.5e5), 3e5), min(max(m_r, -2e6), 2e6))
         prev = ship
         pst, _ = plant.transition(pst, ActuatorCommand(*tau), dt, rng)
     A = np.array
@@ -224,31 +232,84 @@ def test_rtk_ins_no_worse_than_raw_and_no_lag():
 
 
 # ------------------------------------------------------------------ (3) current, disturbance
-def test_constant_current_recovered_as_equivalent_current():
+# The autopilot core gives the filter no accelerations: the cases below run without them
+# unless they say otherwise.
+@pytest.mark.parametrize("profile", ["standalone-gnss", "rtk-ins"])
+def test_constant_current_recovered_in_a_turn(profile):
     # 0.5 m/s toward 2.0 rad (from about 295 deg), the ship turning: current only
     env = EnvironmentModel(current_speed_m_s=0.5, current_direction_rad=2.0)
-    run = simulate("standalone-gnss", T=75.0, seed=2, env=env, moment=lambda t: 5e5 * math.sin(0.05 * t))
+    run = simulate(profile, T=75.0, seed=2, env=env, accel=False, moment=lambda t: 5e5 * math.sin(0.05 * t))
     late = run.t >= 60.0
     err = np.hypot(*(run.cur_est[late] - run.cur_true[late]).T)
-    assert err.max() <= 0.1, err.max()  # low-passed (current_tc_s = 5 s)
+    assert err.max() <= 0.02, err.max()  # measured 0.004 (standalone), 0.0015 (rtk-ins)
 
 
-def test_current_step_settles_within_20_s():
+def test_current_on_a_straight_line_goes_to_the_surge_load_until_the_ship_turns():
+    """On a straight line the current's along-track component and the lumped
+    surge load act alike (through d11 on u), so only their sum is observable:
+    the along-track current is not estimated (it wanders within its prior:
+    measured error 0.55 m/s, sigma 0.68 m/s) and the covariance says so,
+    while the cross-track component (through d22 on v) and the whole body
+    loads are estimated. A turn makes the whole current observable."""
+    psi0 = 0.3
+    env = EnvironmentModel(current_speed_m_s=0.5, current_direction_rad=psi0 + math.pi / 4)
+    run = simulate("rtk-ins", T=75.0, seed=20, env=env, accel=False, psi0=psi0, hold_heading_s=50.0,
+                   thrust=lambda t: 2e5, moment=lambda t: 8e5, keep_states=True)
+    k = int(round(50.0 / 0.02))
+    assert np.ptp(run.truth[:k, 2]) < 0.01  # straight: the heading held within 0.01 rad
+
+    c, s = math.cos(psi0), math.sin(psi0)
+    to_body = np.array([[c, s], [-s, c]])
+    err = to_body @ (run.cur_est[k] - run.cur_true[k])  # (along, across) track
+    sig = np.sqrt(np.diag(to_body @ np.asarray(run.states[k].P)[8:10, 8:10] @ to_body.T))
+    assert abs(err[1]) < 0.01, err  # across: 0.35 m/s of it, measured error 4e-5
+    assert abs(err[0]) > 0.2, err  # along (truth 0.35 m/s): not observable
+    assert sig[0] > 10 * sig[1] and sig[0] > abs(err[0]) / 3, (sig, err)  # ... and the covariance knows it
+    # the body loads themselves (what the prediction uses) are right, d_u = m11 a_u + d11 u_c:
+    # mean error over the last 5 s within 500 N of the truth's 7.6e3 and 5.2e4 N (measured 9 and
+    # 7 N; the surge load's sample noise is 850 N RMS with rtk-ins)
+    last = (run.t >= 45.0) & (run.t < 50.0)
+    de = np.mean(run.d_est[last, :2] - run.d_true[last, :2], axis=0)
+    assert np.all(np.abs(de) < 500.0), de
+    # then turning: the sway axis sweeps the current and all of it becomes observable
+    late = run.t >= 70.0
+    assert np.unwrap(run.truth[:, 2])[-1] - psi0 > 1.0  # turned by more than 1 rad
+    err = np.hypot(*(run.cur_est[late] - run.cur_true[late]).T)
+    assert err.max() < 0.05, err.max()  # measured 0.002 after turning 2.1 rad
+
+
+@pytest.mark.parametrize("profile", ["standalone-gnss", "rtk-ins"])
+def test_current_step_settles_within_20_s(profile):
+    """An instantaneous 0.5 m/s current step (a sway force step of d22 0.48 = 7e4 N):
+    the adaptation opens the current channel; with rtk-ins the velocity error
+    passes the alarm gate (6 sigma) within 0.15 s, so the velocity group is
+    rejected for about a second (56 samples, two alarms) before the filter
+    follows; standalone: 3 rejected samples, no alarm. Within 0.1 m/s 20 s
+    after the step (measured from 7.8 s on, standalone, and 7.2 s, rtk-ins)."""
     env = SineSurge(t_on=30.0, speed_m_s=0.5, direction_rad=-1.0)
-    run = simulate("standalone-gnss", T=70.0, seed=4, env=env)
+    run = simulate(profile, T=70.0, seed=4, env=env, accel=False)
     after = run.t >= 50.0  # 20 s after the step
     err = np.hypot(*(run.cur_est[after] - run.cur_true[after]).T)
     assert err.max() <= 0.1, err.max()
+    # the body sway load: its mean error over each second from 5 s after the step on is within
+    # 10 kN of the truth's 7e4 N (measured at most 6.2e3 standalone, 840 rtk-ins)
+    k5 = (run.t >= 35.0) & (run.t < 70.0)
+    err = (run.d_est[k5, 1] - run.d_true[k5, 1]).reshape(-1, 50).mean(axis=1)
+    assert np.abs(err).max() < 1e4, np.abs(err).max()
+    assert not any("re-acquired" in a for o in run.outs[1:] for a in o.alarms)
 
 
 @pytest.mark.parametrize("accel", [True, False])
 def test_sinusoidal_surge_disturbance_tracked(accel):
-    # 1e5 N, period 31 s: d_u error RMS below 2e4 N (measured: 2.4e3 with accelerations, 1.0e4 without)
+    # 1e5 N, period 31 s (standalone): measured d_u error RMS 3.1e3 N with accelerations (a lag of
+    # 0.16 s), 1.1e4 N without (0.6 s): the calm-water density lags it and the adaptation raises
+    # it (135-fold with accelerations, to its maximum 1e3-fold without) while the sine lasts
     run = simulate("standalone-gnss", T=60.0, seed=5, env=SineSurge(1e5, 0.2), accel=accel)
     late = run.t >= 30.0
     err = run.d_est[late, 0] - run.d_true[late, 0]
-    assert rms(err) < 2e4, rms(err)
-    assert rms(err) < 0.3 * rms(run.d_true[late, 0])
+    assert rms(err) < (5e3 if accel else 2e4), rms(err)
+    assert rms(err) < 0.25 * rms(run.d_true[late, 0])
+    assert max(o.noise_scale.d_u for o in run.outs[1:]) > 10.0  # the adaptation did it
 
 
 def test_paper_hard_disturbance_tracked_with_accelerations():
@@ -262,6 +323,57 @@ def test_paper_hard_disturbance_tracked_with_accelerations():
     e_f, e_m = errors(run, run.est, 20.0), errors(run, run.raw, 20.0)
     for i in range(2, 6):
         assert rms(e_f[:, i]) < 0.5 * rms(e_m[:, i]), i
+
+
+# ------------------------------------------------------------------ (3b) smooth, and still tracking
+@pytest.mark.parametrize("profile,r_max,v_max", [("rtk-ins", 3e-5, 3e-4), ("standalone-gnss", 6e-5, 1.5e-3)])
+def test_estimate_is_smooth_step_to_step(profile, r_max, v_max):
+    """The yaw law turns the estimate's step-to-step change into rudder demand at
+    ~1e8 N m per rad/s (r) and ~1.4e7 N m per m/s (v). The RMS of the first
+    difference of the estimation error, the paper's disturbance acting, no
+    accelerations: rtk-ins below the lead's 3e-5 rad/s and 3e-4 m/s (measured
+    3.1e-6 and 9.2e-5), standalone below 6e-5 and 1.5e-3 (measured 1.7e-5,
+    5.8e-4); and at least 100x below the raw samples' (measured 150-450x)."""
+    env = EnvironmentModel(surge_N=1e4, sway_N=1e2, yaw_Nm=1e3)
+    run = simulate(profile, T=60.0, seed=1, env=env, accel=False)
+    e_f, e_m = errors(run, run.est, 10.0), errors(run, run.raw, 10.0)
+    step = lambda e: rms(np.diff(e))  # noqa: E731
+    assert step(e_f[:, 5]) < r_max and step(e_f[:, 4]) < v_max, (step(e_f[:, 5]), step(e_f[:, 4]))
+    assert step(e_f[:, 5]) * 100 < step(e_m[:, 5]) and step(e_f[:, 4]) * 100 < step(e_m[:, 4])
+    assert all(not o.alarms for o in run.outs[1:])
+
+
+@pytest.mark.parametrize("profile", ["standalone-gnss", "rtk-ins"])
+@pytest.mark.parametrize("load_Nm", [1e3, 1e5, 1e6])
+def test_yaw_load_step_tracked(profile, load_Nm):
+    """A yaw moment the filter is not told about, switched on at 20 s: the
+    calm-water density (3e4 N^2 m^2/s) cannot follow 1e5-1e6 N m quickly, the
+    yaw rate's innovations turn biased and the adaptation opens the yaw
+    channel. Required: no re-acquisition; no alarm, except one for 1e6 N m
+    with rtk-ins (0.016 rad/s^2 takes the yaw-rate error past the alarm gate,
+    6 gyro sigmas, before the adaptation has opened the channel: about 0.5 s
+    of rejected samples); the mean d_r over 28-32 s within 10 % of the load
+    (+ 2 kN m: 1e3 N m is below what the gyro resolves in 10 s); the yaw-rate
+    error RMS over the 10 s after the step below the raw gyro's (measured
+    ratios 0.02-0.03 for 1e3, 0.35-0.53 for 1e5, 0.85 for 1e6 N m standalone),
+    except 1e6 N m with rtk-ins (measured 2.1: the 0.5 s of rejected
+    samples); and back to calm: the factor on the yaw densities below 2 at
+    40 s, 20 s after the step (measured: from 15-17 s after it on)."""
+
+    class YawStep(SineSurge):
+        def paper_forces(self, t):
+            return (0.0, 0.0, load_Nm if t >= 20.0 else 0.0)
+
+    run = simulate(profile, T=40.0, seed=21, env=YawStep(), accel=False, moment=lambda t: 0.0)
+    alarms = [a for o in run.outs[1:] for a in o.alarms]
+    hard = profile == "rtk-ins" and load_Nm == 1e6
+    assert len(alarms) <= (1 if hard else 0) and not any("re-acquired" in a for a in alarms), alarms
+    late = (run.t >= 28.0) & (run.t < 32.0)
+    assert abs(np.mean(run.d_est[late, 2]) - load_Nm) < 0.1 * load_Nm + 2e3, np.mean(run.d_est[late, 2])
+    win = (run.t >= 20.0) & (run.t < 30.0)
+    ratio = rms(run.est[win, 5] - run.truth[win, 5]) / rms(run.raw[win, 5] - run.truth[win, 5])
+    assert ratio < (2.5 if hard else 1.0), ratio
+    assert run.outs[-1].noise_scale.d_r < 2.0, run.outs[-1].noise_scale
 
 
 # ------------------------------------------------------------------ (4) NIS / NEES
@@ -278,38 +390,89 @@ def _chi2_interval(dof_total: int, p: float = 0.95) -> tuple[float, float]:
     return q(-zq), q(zq)
 
 
+class RandomWalkEnv:
+    """The filter's own load model as the truth: a surge force, a yaw moment
+    and an earth-frame current that are random walks with the densities of
+    ``tuning`` (Brownian paths sampled every ``h`` s, linear in between)."""
+
+    has_gauss_markov = False
+
+    def __init__(self, tuning: NavTuning, seed: int, T: float, h: float = 0.02):
+        rng = np.random.default_rng(seed)
+        n = int(round(T / h)) + 2
+        sig = np.sqrt(np.array([tuning.q_du_N2_s, tuning.q_dr_N2m2_s, tuning.q_current_m2_s3,
+                                tuning.q_current_m2_s3]) * h)
+        self.h = h
+        self.paths = np.vstack([np.zeros(4), np.cumsum(rng.standard_normal((n - 1, 4)) * sig, axis=0)])
+
+    def _at(self, t):
+        i = min(int(t / self.h), len(self.paths) - 2)
+        f = t / self.h - i
+        return self.paths[i] * (1.0 - f) + self.paths[i + 1] * f
+
+    def paper_forces(self, t):
+        p = self._at(t)
+        return (p[0], 0.0, p[1])
+
+    def current(self, t):
+        p = self._at(t)
+        return p[2], p[3]
+
+    def gm_initial(self, rng):
+        return GaussMarkovState()
+
+    def gm_step(self, st, dt, rng):
+        return st
+
+
 @pytest.mark.parametrize("profile", ["standalone-gnss", "rtk-ins"])
 def test_nis_and_nees_consistent_over_monte_carlo(profile):
-    """Bar-Shalom's averaged NIS: over N = 20 seeds, at each time step, the
+    """Bar-Shalom's averaged NIS: over N = 40 seeds, at each time step, the
     mean NIS of a group of dimension m lies in the 95 % interval of
-    chi2(N m) / N (m = 2: [1.22, 2.97]; m = 1: [0.48, 1.71]). Required: at
+    chi2(N m) / N (m = 2: [1.43, 2.67]; m = 1: [0.61, 1.48]). Required: at
     least 85 % of the steps inside (95 % expected if consistent), and the
-    grand mean within 20 % of m. The NEES of psi, u, v, r against the truth
-    (4 dof, upper bound 5.35): at most 5 % of the steps above it, and a grand
-    mean in [2, 4.4]."""
-    N, T, t0 = 20, 8.0, 2.0
-    # the truth's disturbances drawn from (about) the filter's own model: Gauss-Markov forces
-    # whose increments match the random-walk densities, 2 sigma^2 / T = q
+    grand mean within 20 % of m.
+
+    NEES against the truth: of (psi, u, v, r), 4 dof (95 % upper bound of the
+    40-run mean 4.92): at most 5 % of the steps above it (not overconfident)
+    and a grand mean in [2, 4.4]; of the current (2 dof, bound 2.67): the same,
+    grand mean in [0.5, 2.2]. The truth's loads and current are random walks
+    with the filter's own calm-water densities, so the adaptation should stay
+    idle: its factors are at most 10 on 99 % of the steps.
+
+    Why 40 runs of 12 s from 4 s on (not 20 of 8 from 2 as before): with the
+    calm-water densities the estimation errors are correlated over seconds, so
+    a 20-run mean over 6 s swung between 3.5 and 5.2 from one 2-s window to
+    the next, and the first seconds still carry the prior's EKF linearisation
+    (the current's 0.7 m/s prior enters d u'/d psi). Measured: NIS grand means
+    1.94-2.01 (2 dof) and 0.98-1.01 (1 dof), 93-96 % of the steps inside;
+    NEES 3.5 (psi 0.83, u 0.92-1.0, v 0.66-0.77, r 0.98-1.03 each; the
+    filter is conservative on v), current NEES 1.26 (standalone) and 1.79
+    (rtk-ins); the adaptation's factor 1.0 on 99 % of the steps (max 5.7
+    standalone, 16 rtk-ins: false detections under the filter's own model)."""
+    N, T, t0 = 40, 12.0, 4.0
     tn = NavTuning()
-    tc = 20.0
-    env = EnvironmentModel(gm_time_constant_s=tc, gm_sigma=tuple(
-        math.sqrt(q * tc / 2) for q in (tn.q_du_N2_s, tn.q_dv_N2_s, tn.q_dr_N2m2_s)))
     nis = {g: [] for g in ("position", "heading", "velocity", "yaw_rate", "accel")}
-    nees = []
+    nees, nees_c, lam = [], [], []
     for seed in range(N):
+        env = RandomWalkEnv(tn, 500 + seed, T)
         run = simulate(profile, T=T, seed=100 + seed, physics_step_s=0.02, keep_states=True, env=env)
         keep = run.t >= t0
         for g in nis:
             nis[g].append([getattr(o.nis, g) for o, kk in zip(run.outs, keep) if kk])
-        ne = []
-        for st, tr, kk in zip(run.states, run.truth, keep):
+        ne, nc = [], []
+        for st, tr, cur, kk in zip(run.states, run.truth, run.cur_true, keep):
             if not kk:
                 continue
             e = np.array(st.xs[2:6]) - tr[2:6]
             e[0] = ssa(e[0])
-            Pk = np.asarray(st.P)[2:6, 2:6]
-            ne.append(float(e @ np.linalg.solve(Pk, e)))
+            Pk = np.asarray(st.P)
+            ne.append(float(e @ np.linalg.solve(Pk[2:6, 2:6], e)))
+            ec = np.array(st.xs[8:10]) - cur
+            nc.append(float(ec @ np.linalg.solve(Pk[8:10, 8:10], ec)))
+            lam.append(max(st.adapt[:3]))
         nees.append(ne)
+        nees_c.append(nc)
     for g, rows in nis.items():
         m = 1 if g in ("heading", "yaw_rate") else 2
         avg = np.mean(np.array(rows), axis=0)
@@ -317,12 +480,12 @@ def test_nis_and_nees_consistent_over_monte_carlo(profile):
         inside = np.mean((avg >= lo / N) & (avg <= hi / N))
         assert inside >= 0.85, (g, inside, float(np.mean(avg)))
         assert abs(np.mean(avg) - m) <= 0.2 * m, (g, float(np.mean(avg)))
-    # NEES: not overconfident (the filter is conservative in calm water: its disturbance
-    # random walks allow forces that are not there; measured mean about 3 of 4)
-    avg = np.mean(np.array(nees), axis=0)
-    lo, hi = _chi2_interval(N * 4)
-    assert np.mean(avg <= hi / N) >= 0.95, float(np.mean(avg))
-    assert 0.5 * 4 <= np.mean(avg) <= 4.0 * 1.1, float(np.mean(avg))
+    for rows, m, (lo_m, hi_m) in ((nees, 4, (2.0, 4.4)), (nees_c, 2, (0.5, 2.2))):
+        avg = np.mean(np.array(rows), axis=0)
+        lo, hi = _chi2_interval(N * m)
+        assert np.mean(avg <= hi / N) >= 0.95, (m, float(np.mean(avg)))
+        assert lo_m <= np.mean(avg) <= hi_m, (m, float(np.mean(avg)))
+    assert np.quantile(lam, 0.99) <= 10.0, np.quantile(lam, 0.99)
 
 
 # ------------------------------------------------------------------ (5) outliers
@@ -409,6 +572,15 @@ def test_frozen_heading_detected_within_one_second(profile):
     assert not any("re-acquired" in a for o in run.outs if o is not None for a in o.alarms)
 
 
+def test_six_measurement_fast_path_agrees_with_the_general_split():
+    # the fast path tests finiteness on the sum: a sum that overflows must still give the values
+    big = NavMeasurement(1e308, 1e308, 0.1, 5.0, 0.2, 0.01)
+    assert nf._split(big) == [(1e308, 1e308), (0.1,), (5.0, 0.2), (0.01,), None, None]
+    bad = NavMeasurement(1.0, 2.0, 0.1, math.inf, 0.2, 0.01)
+    assert nf._split(bad)[2] is nf._NONFINITE and nf._split(bad)[0] == (1.0, 2.0)
+    assert nf._split(Measured(1, 2, 0.1, 5, 0.2, 0.01)) == [(1.0, 2.0), (0.1,), (5.0, 0.2), (0.01,), None, None]
+
+
 def test_non_finite_sample_is_ignored_with_an_alarm():
     def nan_at(k, t, z, ship):
         return z._replace(u=math.nan, v=0.0) if k == 100 else z
@@ -453,7 +625,7 @@ def test_covariance_symmetric_positive_definite_over_ten_minutes():
     noise = (rng.standard_normal((n, 8)) * sig).tolist()
     ship = ShipState(0.0, 0.0, 0.3, 8.0, 0.0, 0.0)
     st = ekf.initial(NavMeasurement(*ship))
-    worst_asym, worst_eig, std_60 = 0.0, math.inf, None
+    worst_asym, worst_eig, stds = 0.0, math.inf, []
     tau = (2e5, 0.0)
     for k in range(1, n + 1):
         t0 = (k - 1) * dt
@@ -479,12 +651,20 @@ def test_covariance_symmetric_positive_definite_over_ten_minutes():
             C = P / np.outer(d, d)  # the correlation matrix: scale-free
             worst_asym = max(worst_asym, float(np.abs(C - C.T).max()))
             worst_eig = min(worst_eig, float(np.linalg.eigvalsh(0.5 * (C + C.T)).min()))
-        if k == 3000:
-            std_60 = np.array(out.std)
+        if k >= 3000 and k % 50 == 0:
+            stds.append(out.std)
     assert worst_asym < 1e-12, worst_asym
     assert worst_eig > 0.0, worst_eig
-    # bounded: the sigmas at 10 min equal those at 1 min within 20 %
-    assert np.all(np.abs(np.array(out.std) / std_60 - 1.0) < 0.2), np.array(out.std) / std_60
+    # bounded, no trend: the median sigma over minutes 5-10 equals that over minutes 1-5 within
+    # 15 % (measured within 9 %), and every sigma stays within 20x of its median (measured 0.11-8.7:
+    # the load-noise adaptation moves the load and current sigmas with the disturbance, so one
+    # sample is not compared with another)
+    stds = np.array(stds)
+    half = len(stds) // 2
+    ratio = np.median(stds[half:], axis=0) / np.median(stds[:half], axis=0)
+    assert np.all(np.abs(ratio - 1.0) < 0.15), ratio
+    spread = stds / np.median(stds, axis=0)
+    assert spread.max() < 20.0 and spread.min() > 0.05, (spread.max(axis=0), spread.min(axis=0))
     assert abs(ssa(st.xs[2] - ship.psi)) < 0.01 and math.hypot(st.xs[0] - ship.x, st.xs[1] - ship.y) < 1.0
 
 
@@ -496,12 +676,15 @@ NOISE = NavNoise.from_profile(get_profile("standalone-gnss"))
     "field,value",
     [
         ("q_u_m2_s3", 0.0), ("q_v_m2_s3", -1.0), ("q_r_rad2_s3", math.nan), ("q_pos_m2_s", -1e-3),
-        ("q_du_N2_s", math.inf), ("q_dv_N2_s", -1.0), ("q_dr_N2m2_s", "a lot"), ("d_u0_sigma_N", -1.0),
+        ("q_du_N2_s", math.inf), ("q_current_m2_s3", -1.0), ("q_dr_N2m2_s", "a lot"), ("d_u0_sigma_N", -1.0),
+        ("current0_sigma_m_s", -0.1), ("q_du_max_N2_s", 1e6), ("q_current_max_m2_s3", 1e-8),
+        ("q_dr_max_N2m2_s", math.nan), ("adapt_window_s", 0.0), ("adapt_probability", 1.0),
+        ("adapt_rise_s", -1.0), ("adapt_decay_s", math.inf),
         ("vel0_sigma_m_s", 0.0), ("gate_probability", 1.0), ("gate_probability", 0.0),
         ("alarm_probability", 0.5), ("alarm_consecutive", 0), ("reacquire_s", 0.0),
         ("reacquire_sigma_factor", 0.5), ("frozen_s", -0.5), ("frozen_sigmas", 0.0),
-        ("alarm_interval_s", math.nan), ("current_tc_s", 0.0), ("drift_window_s", -1.0),
-        ("gnss_vel_sigma_m_s", 0.0), ("no_such_gain", 1.0),
+        ("alarm_interval_s", math.nan), ("drift_window_s", -1.0),
+        ("gnss_vel_sigma_m_s", 0.0), ("no_such_gain", 1.0), ("q_dv_N2_s", 1e6), ("current_tc_s", 5.0),
     ],
 )
 def test_bad_tuning_names_the_field(field, value):
@@ -615,7 +798,7 @@ def test_state_passed_in_is_not_mutated():
     P_before = np.array(st.P)
     new, out = ekf.step(st, z, 2e5, 1e5)
     assert st.xs == before.xs and st.k == before.k and st.monitors == before.monitors
-    assert st.lasts == before.lasts and st.current_lp == before.current_lp and st.drift == before.drift
+    assert st.lasts == before.lasts and st.drift == before.drift and st.adapt == before.adapt
     assert np.array_equal(np.asarray(st.P), P_before)
     assert new.P is not st.P and not new.P.flags.writeable
     with pytest.raises(ValueError):
@@ -647,40 +830,46 @@ def test_api_output_fields_and_units():
     assert out.innovation.accel is None and math.isnan(out.nis.accel)
     assert out.std._fields[:6] == ("x_m", "y_m", "psi_rad", "u_m_s", "v_m_s", "r_rad_s")
     assert abs(out.t_s - 0.02) < 1e-15
+    assert out.std._fields[6:] == ("d_u_N", "d_r_Nm", "c_n_m_s", "c_e_m_s")
+    assert out.lumped._fields == ("d_u_N", "d_r_Nm") and out.noise_scale._fields == ("d_u", "current", "d_r")
     P = ekf.covariance_si(st)
+    assert P.shape == (10, 10)
     assert P[6, 6] == pytest.approx(out.std.d_u_N ** 2) and P[0, 0] == pytest.approx(out.std.x_m ** 2)
+    assert P[7, 7] == pytest.approx(out.std.d_r_Nm ** 2) and P[8, 8] == pytest.approx(out.std.c_n_m_s ** 2)
     assert isinstance(ekf.tuning, NavTuning)
+    # the whole body load is the lumped load plus the current through the damping, as the plant has it
+    st = st._replace(xs=st.xs[:6] + (0.05, 1e-4, 0.3, -0.4))
+    st, out = ekf.step(st, NavMeasurement(), 0.0, 0.0)  # nothing measured: the state as predicted
+    x, y, q, u, v, r, au, ar, cn, ce = st.xs
+    uc, vc = cn * math.cos(q) + ce * math.sin(q), -cn * math.sin(q) + ce * math.cos(q)
+    assert out.current == (cn, ce) and out.lumped == pytest.approx((au * PARAMS.m11, ar * PARAMS.m33))
+    assert out.disturbance == pytest.approx((au * PARAMS.m11 + PARAMS.d11 * uc, PARAMS.d22 * vc, ar * PARAMS.m33))
 
 
 # ------------------------------------------------------------------ the model and its Jacobian
 def _f_reference(xs, tau_u, tau_r):
-    """The filter's continuous model written independently: (x', ..., r', 0, 0, 0), a's in m/s^2."""
-    x, y, q, u, v, r, au, av, ar = xs
-    m11, m22, m33, d11, d22, d33 = PARAMS.m11, PARAMS.m22, PARAMS.m33, PARAMS.d11, PARAMS.d22, PARAMS.d33
-    return np.array([
-        u * math.cos(q) - v * math.sin(q),
-        u * math.sin(q) + v * math.cos(q),
-        r,
-        (m22 * v * r - d11 * u + tau_u) / m11 + au,
-        (-m11 * u * r - d22 * v) / m22 + av,
-        ((m11 - m22) * u * v - d33 * r + tau_r) / m33 + ar,
-        0.0, 0.0, 0.0,
-    ])
+    """The filter's continuous model written independently: the plant's own
+    ``derivatives`` with the lumped loads as body forces and the current as the
+    plant's current (damping on the velocity through the water), then 0 for
+    the four random walks. a_u in m/s^2, a_r in rad/s^2."""
+    x, y, q, u, v, r, au, ar, cn, ce = xs
+    d = derivatives(PARAMS, (x, y, q, u, v, r), Loads(tau_u, tau_r, 0.0, au * PARAMS.m11, 0.0, ar * PARAMS.m33, cn, ce))
+    return np.array([*d, 0.0, 0.0, 0.0, 0.0])
 
 
-STATES_9 = [
-    (10.0, -5.0, 0.3, 8.0, 0.2, 0.03, 0.1, -0.02, 1e-3),
-    (0.0, 0.0, -3.0, 2.0, -0.5, -0.1, -0.2, 0.05, -5e-3),
-    (-50.0, 20.0, 3.1, 10.0, 0.0, 0.08, 0.0, 0.0, 0.0),
+STATES_10 = [
+    (10.0, -5.0, 0.3, 8.0, 0.2, 0.03, 0.1, 1e-3, 0.4, -0.3),
+    (0.0, 0.0, -3.0, 2.0, -0.5, -0.1, -0.2, -5e-3, -0.7, 0.2),
+    (-50.0, 20.0, 3.1, 10.0, 0.0, 0.08, 0.0, 0.0, 0.0, 1.0),
 ]
 
 
-@pytest.mark.parametrize("xs", STATES_9)
+@pytest.mark.parametrize("xs", STATES_10)
 def test_jacobian_is_the_derivative_of_the_model(xs):
     ekf = NavEkf.from_vessel(VESSEL, NOISE, 0.02)
-    A = (ekf._transition(xs) - np.eye(9)) / 0.02
-    A_num = np.zeros((9, 9))
-    for j in range(9):
+    A = (ekf._transition(xs) - np.eye(10)) / 0.02
+    A_num = np.zeros((10, 10))
+    for j in range(10):
         h = 1e-6 * max(1.0, abs(xs[j]))
         xp, xm = list(xs), list(xs)
         xp[j] += h
@@ -689,19 +878,43 @@ def test_jacobian_is_the_derivative_of_the_model(xs):
     np.testing.assert_allclose(A, A_num, rtol=1e-6, atol=1e-9)
 
 
-@pytest.mark.parametrize("xs", STATES_9)
+@pytest.mark.parametrize("xs", STATES_10)
+def test_accel_jacobian_rows_are_the_derivative_of_h(xs):
+    """The accel group's H rows against central differences of h (ax = u' - r v,
+    ay = v' + r u of the same model), to 1e-6 relative."""
+    ekf = NavEkf.from_vessel(VESSEL, NOISE, 0.02)
+    H = np.zeros((2, 10))
+    for j, entries in enumerate(ekf._dense_rows(nf._ACC, xs)):
+        for col, val in entries:
+            H[j, col] = val
+    H_num = np.zeros((2, 10))
+    for j in range(10):
+        h = 1e-6 * max(1.0, abs(xs[j]))
+        xp, xm = list(xs), list(xs)
+        xp[j] += h
+        xm[j] -= h
+        H_num[:, j] = (np.array(ekf._h(nf._ACC, xp, 2e5)) - np.array(ekf._h(nf._ACC, xm, 2e5))) / (2 * h)
+    np.testing.assert_allclose(H, H_num, rtol=1e-6, atol=1e-9)
+    # and h itself is the model's u' - r v, v' + r u
+    f = _f_reference(xs, 2e5, 0.0)
+    np.testing.assert_allclose(ekf._h(nf._ACC, xs, 2e5), (f[3] - xs[5] * xs[4], f[4] + xs[5] * xs[3]), rtol=1e-12)
+
+
+@pytest.mark.parametrize("xs", STATES_10)
 @pytest.mark.parametrize("dt", [0.01, 0.02, 0.1])
 def test_mean_prediction_agrees_with_the_plant_rk4(xs, dt):
     """One RK2 step of the filter against one RK4 step of the plant with the
-    disturbance states applied as constant loads: local error O(dt^3)."""
+    lumped loads applied as constant body loads and the current state as the
+    plant's current: local error O(dt^3)."""
     ekf = NavEkf.from_vessel(VESSEL, NOISE, dt)
     tau_u, tau_r = 2e5, 1e5
     got = np.array(ekf._predict_mean(xs, tau_u, tau_r)[:6])
-    x, y, q, u, v, r, au, av, ar = xs
-    loads = Loads(tau_u, tau_r, 0.0, au * PARAMS.m11, av * PARAMS.m22, ar * PARAMS.m33, 0.0, 0.0)
+    x, y, q, u, v, r, au, ar, cn, ce = xs
+    loads = Loads(tau_u, tau_r, 0.0, au * PARAMS.m11, 0.0, ar * PARAMS.m33, cn, ce)
     ref = np.array(rk4_step(PARAMS, ShipState(x, y, q, u, v, r), dt, lambda _: loads))
     d = got - ref
     d[2] = ssa(d[2])
-    # tolerance: 1 mm, 1e-5 rad, 1e-4 m/s, 1e-5 rad/s at dt = 0.1 s, scaled by (dt / 0.1)^3
-    tol = np.array([1e-3, 1e-3, 1e-5, 1e-4, 1e-4, 1e-5]) * (dt / 0.1) ** 3
+    # tolerance: 1 mm, 1e-5 rad, 3e-4 m/s, 1e-5 rad/s at dt = 0.1 s, scaled by (dt / 0.1)^3 (a 1 m/s
+    # cross current is 0.83 m/s^2 of sway acceleration: measured 1.8e-4 m/s for the third state)
+    tol = np.array([1e-3, 1e-3, 1e-5, 3e-4, 3e-4, 1e-5]) * (dt / 0.1) ** 3
     assert np.all(np.abs(d) <= tol), d / tol
