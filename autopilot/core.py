@@ -92,6 +92,7 @@ class AutopilotCore:
     d33: float
     rate_cap: float = 0.8
     rudder_filter_s: float = 0.0
+    loads_from_filter: bool = False
 
     @classmethod
     def from_scenario(cls, sc, controller: str | None = None, state_filter: str | None = None,
@@ -124,6 +125,7 @@ class AutopilotCore:
             filt,
             vessel.d33_kg_m2_s,
             rudder_filter_s=cc.rudder_filter_s,
+            loads_from_filter=isinstance(filt, NavEkf) and cc.observer.source in ("auto", "filter"),
         )
 
     @property
@@ -142,6 +144,7 @@ class AutopilotCore:
         ref = self.traj.sample(t)
         alarms: list[str] = []
         nav = NO_NAV
+        nout = None
         if self.filter is None:
             est, filt = meas, None
         elif isinstance(self.filter, NavEkf):
@@ -162,6 +165,16 @@ class AutopilotCore:
         if self.observer is not None:
             ost = self.observer.update(cs.obs, est.psi, est.u, est.v, est.r, Ts)
             loads, rates = ost.loads, ost.rates
+            if nout is not None and self.loads_from_filter:
+                # the navigation filter estimates the loads with its model and the
+                # current as a state: its loads, and the rates of the current's
+                # through the damping as the ship turns (d_u' = d11 r v_c, d_v' = -d22 r u_c)
+                cn, ce = nout.current
+                c, sn = math.cos(est.psi), math.sin(est.psi)
+                u_c, v_c = cn * c + ce * sn, -cn * sn + ce * c
+                dd = nout.disturbance
+                loads = Loads(dd[0], dd[1], dd[2])
+                rates = Loads(self.observer.d11 * est.r * v_c, -self.observer.d22 * est.r * u_c, 0.0)
             lo, hi = act.yaw_range(cs.act, u, Ts)
             ctx = StepContext(
                 loads,

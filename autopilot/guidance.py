@@ -87,13 +87,13 @@ class TurnFirst:
 
     @classmethod
     def from_config(cls, cc, vessel, actuators: str = "ideal") -> "TurnFirst":
-        from autopilot.nftsmc import virtual_C
+        from autopilot.nftsmc import far_gains, virtual_C
 
         t = cc.turn_first
         return cls(
             vessel.m11_kg, vessel.m22_kg, vessel.m33_kg_m2,
             vessel.d11_kg_s, vessel.d22_kg_s, vessel.d33_kg_m2_s,
-            cc.virtual.k_m_s, virtual_C(cc, actuators, vessel), cc.virtual.k_far_m_s, cc.virtual.C_far_m2,
+            cc.virtual.k_m_s, virtual_C(cc, actuators, vessel), *far_gains(cc, actuators, vessel),
             vessel.m11_kg * cc.yaw_guard_speed_m_s,
             t.enter_rad, t.exit_rad, t.yaw_rate_rad_s, t.speed_min_m_s, t.speed_max_m_s,
             t.gain_r_per_s, t.gain_u_per_s,

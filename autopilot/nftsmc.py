@@ -79,11 +79,16 @@ def yaw_boundary(cc) -> float:
     return cc.yaw_boundary_layer_m_s2 if cc.variant == "robust" else 0.0
 
 
-def far_gains(cc) -> tuple[float, float]:
-    """The virtual control's far-field closing term (robust variant only)."""
-    if cc.variant == "robust":
-        return cc.virtual.k_far_m_s, cc.virtual.C_far_m2
-    return 0.0, 1.0
+def far_gains(cc, actuators: str = "ideal", vessel=None) -> tuple[float, float]:
+    """The virtual control's far-field closing term (k_far m/s, C_far m^2),
+    robust variant only. Its closing speed scales with the yaw reaching rate:
+    a steering gear slower than mu_v (a rudder at 6 deg/s: 0.17 /s against
+    0.5) gets a gentler approach, k_far (0.17/0.5) = 0.68 m/s, or the heading
+    overshoots the path at each approach into a limit cycle."""
+    if cc.variant != "robust":
+        return 0.0, 1.0
+    scale = 1.0 if vessel is None else yaw_mu(cc, cc.nftsmc, actuators, vessel) / cc.nftsmc.mu_v
+    return cc.virtual.k_far_m_s * min(1.0, scale), cc.virtual.C_far_m2
 
 
 def _sgn(x: float) -> float:
@@ -215,7 +220,7 @@ class Nftsmc:
             vessel.d11_kg_s, vessel.d22_kg_s, vessel.d33_kg_m2_s,
             g.a, g.b, g.gamma, g.eps, k1, k2,
             g.eta1, g.eta2, g.eta3, g.eta4, g.mu,
-            cc.virtual.k_m_s, virtual_C(cc, actuators, vessel), *far_gains(cc),
+            cc.virtual.k_m_s, virtual_C(cc, actuators, vessel), *far_gains(cc, actuators, vessel),
             *switching_bounds(cc),
             vessel.m11_kg * cc.yaw_guard_speed_m_s,
             lim.tau_u_min_N, lim.tau_u_max_N, lim.tau_r_max_Nm,

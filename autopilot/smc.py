@@ -69,7 +69,7 @@ class Smc:
             vessel.m11_kg, vessel.m22_kg, vessel.m33_kg_m2,
             vessel.d11_kg_s, vessel.d22_kg_s, vessel.d33_kg_m2_s,
             g.lam, g.eta_u, g.eta_r, g.mu, g.surge_integral,
-            cc.virtual.k_m_s, virtual_C(cc, actuators, vessel), *far_gains(cc),
+            cc.virtual.k_m_s, virtual_C(cc, actuators, vessel), *far_gains(cc, actuators, vessel),
             *switching_bounds(cc),
             vessel.m11_kg * cc.yaw_guard_speed_m_s,
             lim.tau_u_min_N, lim.tau_u_max_N, lim.tau_r_max_Nm,

@@ -259,6 +259,10 @@ class ObserverConfig(_Model):
     bandwidth_r_rad_s: Positive = 1.0
     rate_time_constant_s: Positive = 0.2  # low-pass on the surge and yaw loads' rate of change
     current_gain_per_s: Positive = 0.2  # the earth-frame current fitted to the sway load
+    # whose load estimate the laws use: the navigation EKF's when it runs (it
+    # carries the loads and the current as states, without differencing the
+    # velocities), this observer's otherwise ("auto"); or always one of them
+    source: Literal["auto", "observer", "filter"] = "auto"
     residual_surge_N: NonNegative = 1e4
     residual_yaw_Nm: NonNegative = 1e3
 
@@ -613,6 +617,10 @@ def _check_cross_fields(scenario: Scenario, path: Path) -> None:
             reason = (f"{L!r}: L Ts = {L * Ts:.3g} at {scenario.control_rate_hz:g} Hz; "
                       f"the discrete observer needs L Ts < 1 (unstable at 2)")
             raise OverrideError(f"{path}: {field}: {reason}", field, reason)
+    if scenario.controller.observer.source == "filter" and scenario.hil.state_filter not in ("auto", "ekf"):
+        field = "controller.observer.source"
+        reason = f"'filter': the loads come from the navigation EKF, but hil.state_filter is {scenario.hil.state_filter!r}"
+        raise OverrideError(f"{path}: {field}: {reason}", field, reason)
     if scenario.actuators == "propeller_rudder":
         from autopilot.feasibility import rudder_turning_problem
 

@@ -1,0 +1,25 @@
+"""The tracking targets through the real bridge: two processes over MAVLink on
+127.0.0.1 (and the commands over the host-local CAN bus), RTK-INS sensors, the
+autopilot's navigation filter, a propeller and a rudder."""
+
+import pytest
+
+from shiphil.bridge import run_bridge, summarise
+from shiphil.config import load_scenario
+from tests.conftest import scenario_path
+
+
+@pytest.mark.parametrize("link", ["mavlink", "can"])
+def test_can_line_with_rtk_ins_converges_and_rarely_saturates(link):
+    """can_line (paper_line through a propeller and a rudder) in lockstep with
+    the default sensors: inside 1 m within 60 s and at most 15% of the steps
+    with a demand at its limit, rudder rate included (measured 23.0 s and 4.7%
+    over both links; before: never converged, 87% saturated)."""
+    p = scenario_path("can_line")
+    s = load_scenario(p, duration_s=90.0)
+    summ = summarise(run_bridge(p, s, "lockstep", "nftsmc", duration_s=90.0, link=link), s, "nftsmc", "lockstep")
+    m = summ["metrics"]
+    assert summ["sensors"] == "rtk-ins" and summ["command_link"] == link
+    assert m["convergence_time_s"] is not None and m["convergence_time_s"] <= 60.0
+    assert m["saturation_fraction"] <= 0.15
+    assert summ["link"]["failsafe_events"] == 0
