@@ -540,7 +540,9 @@ class NavOutput(NamedTuple):
         The current state (m/s, earth frame). Its along-track component is
         separated from d_u only when the heading changes (docs/navfilter.md).
     std : NavStd
-        One-sigma uncertainties.
+        One-sigma uncertainties (a property: computed when asked for, from
+        ``std_source``, the covariance's diagonal; half the cost of a step's
+        output otherwise).
     noise_scale : NoiseScale
         The factors on the load and current densities the next prediction uses.
     nis : GroupValues of float
@@ -561,7 +563,7 @@ class NavOutput(NamedTuple):
     disturbance: Disturbance
     lumped: LumpedLoad
     current: EarthCurrent
-    std: NavStd
+    std_source: tuple  # (diagonal of P, GNSS bias variance, m11, m33)
     noise_scale: NoiseScale
     nis: GroupValues
     innovation: GroupValues
@@ -569,6 +571,13 @@ class NavOutput(NamedTuple):
     frozen: tuple
     alarms: tuple
     t_s: float
+
+    @property
+    def std(self) -> "NavStd":
+        dg, bv, m11, m33 = self.std_source
+        sq = math.sqrt
+        return NavStd(sq(dg[0] + bv), sq(dg[1] + bv), sq(dg[2]), sq(dg[3]), sq(dg[4]), sq(dg[5]),
+                      sq(dg[6]) * m11, sq(dg[7]) * m33, sq(dg[8]), sq(dg[9]))
 
 
 _NONFINITE = ("non-finite",)
@@ -1348,17 +1357,13 @@ class NavEkf:
         m11, m33 = self.m11_kg, self.m33_kg_m2
         c, sn = math.cos(q), math.sin(q)
         du, dr = au * m11, ar * m33
-        dg = st.P.diagonal().tolist()
-        bv = self._bias_var
-        sq = math.sqrt
         new = tuple.__new__
         return new(NavOutput, (
             new(Measured, xs[:6]),
             new(Disturbance, (du + self.d11_kg_s * (cn * c + ce * sn), self.d22_kg_s * (ce * c - cn * sn), dr)),
             new(LumpedLoad, (du, dr)),
             new(EarthCurrent, (cn, ce)),
-            new(NavStd, (sq(dg[0] + bv), sq(dg[1] + bv), sq(dg[2]), sq(dg[3]), sq(dg[4]), sq(dg[5]),
-                         sq(dg[6]) * m11, sq(dg[7]) * m33, sq(dg[8]), sq(dg[9]))),
+            (st.P.diagonal().tolist(), self._bias_var, m11, m33),
             new(NoiseScale, st.adapt[:3]),
             new(GroupValues, nis),
             new(GroupValues, innov),

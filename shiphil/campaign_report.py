@@ -379,9 +379,11 @@ def write_report(directory: str | Path) -> list[Path]:
     for old in figdir.glob("*.png"):
         old.unlink()
     figs = [_success_figure(d, figdir)]
+    bands = sorted({r.get("metrics.convergence_band_m") or 1.0 for r in d.rows})
+    band_text = " or ".join(f"{b:g}" for b in bands) if bands else "1"
     figs.append(_ecdf_figure(d, figdir, "convergence_time_s", "convergence time",
-                             f"time to stay within {d.rows[0].get('metrics.convergence_band_m') or 1:g} m (s)"
-                             if d.rows else "convergence time (s)", log=False))
+                             f"time to stay within the band, {band_text} m (s)" if len(bands) > 1
+                             else f"time to stay within {band_text} m (s)", log=False))
     figs.append(_ecdf_figure(d, figdir, "final_error_m", "final position error", "final position error (m)", log=True))
     heat = _heatmap_figure(d, figdir)
     if heat is not None:

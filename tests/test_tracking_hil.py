@@ -13,7 +13,7 @@ from tests.conftest import scenario_path
 def test_can_line_with_rtk_ins_converges_and_rarely_saturates(link):
     """can_line (paper_line through a propeller and a rudder) in lockstep with
     the default sensors: inside 1 m within 60 s and at most 15% of the steps
-    with a demand at its limit, rudder rate included (measured 23.0 s and 4.7%
+    with a demand at its limit, rudder rate included (measured 24.0 s and 4.3%
     over both links; before: never converged, 87% saturated)."""
     p = scenario_path("can_line")
     s = load_scenario(p, duration_s=90.0)
