@@ -29,6 +29,9 @@ class BridgeError(RuntimeError):
     pass
 
 
+REALTIME_TAIL_S = 5.0  # real time: the vessel publishes this much longer than the autopilot runs
+
+
 def free_udp_port() -> int:
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.bind(("127.0.0.1", 0))
@@ -87,13 +90,18 @@ def run_bridge(
     duration = duration_s or scenario.duration_s
     tmp = Path(tempfile.mkdtemp(prefix="shiphil-"))
     ap_hist, emu_hist = tmp / "autopilot.npz", tmp / "emulator.npz"
-    common = ["--config", str(scenario_path), "--mode", mode, "--duration", repr(duration)]
+    common = ["--config", str(scenario_path), "--mode", mode]
     if profile:
         common += ["--profile", profile]
-    ap_cmd = [sys.executable, "-m", "autopilot.process", *common, "--connect", f"udpin:127.0.0.1:{port}",
-              "--controller", controller, "--history", str(ap_hist)]  # fmt: skip
-    emu_cmd = [sys.executable, "-m", "plant_emulator.emulator", *common, "--connect",
-               f"udpout:127.0.0.1:{port}", "--history", str(emu_hist)]  # fmt: skip
+    # in real time the vessel keeps publishing until the autopilot has run its
+    # whole duration (it starts on the vessel's first fix, a moment after the
+    # vessel's own start), then it is stopped: the autopilot's last steps must
+    # not see a vessel that has already gone quiet
+    emu_duration = duration + REALTIME_TAIL_S if mode == "realtime" else duration
+    ap_cmd = [sys.executable, "-m", "autopilot.process", *common, "--duration", repr(duration),
+              "--connect", f"udpin:127.0.0.1:{port}", "--controller", controller, "--history", str(ap_hist)]  # fmt: skip
+    emu_cmd = [sys.executable, "-m", "plant_emulator.emulator", *common, "--duration", repr(emu_duration),
+               "--connect", f"udpout:127.0.0.1:{port}", "--history", str(emu_hist)]  # fmt: skip
     if sensors:  # the emulator draws the noise, the autopilot's filter knows the profile
         emu_cmd += ["--sensors", sensors]
         ap_cmd += ["--sensors", sensors]
@@ -144,12 +152,16 @@ def run_bridge(
         emu = subprocess.Popen(emu_cmd, stderr=err_files[1], stdout=subprocess.DEVNULL, env=env)
         procs.append(emu)
         end = time.monotonic() + limit
+        stopped_vessel = False
         while any(p.poll() is None for p in procs):
             if time.monotonic() > end:
                 raise BridgeError(f"run did not finish within {limit:.0f} s")
             for p in procs:  # a failed child stops the other
                 if p.poll() not in (None, 0):
                     _terminate(procs)
+            if mode == "realtime" and ap.poll() == 0 and emu.poll() is None and not stopped_vessel:
+                emu.send_signal(signal.SIGTERM)  # the autopilot is done: the vessel may stop
+                stopped_vessel = True
             time.sleep(0.02)
         wall = time.perf_counter() - t0
     except BaseException:

@@ -417,7 +417,7 @@ def test_fuzz_into_real_processes(tmp_path):
     assert int(e["can_rx_frames"]) >= 100_000
     assert int(a["can_port_rx_frames"]) >= 100_000
     assert int(a["can_unknown_ids"]) + int(a["can_rejected"]) > 10_000
-    assert int(a["failsafe_events"]) == 0  # the state still comes over MAVLink: control goes on
+    assert int(a["failsafe_events"]) == 0, run["stderr"]["autopilot"][-2000:]  # the state still comes over MAVLink: control goes on
     assert int(e["can_faults_suppressed"]) > 0  # the nodes did not babble back at the babbler
     codec = CommandCodec()
     cmds = [codec.decode(m.arbitration_id, m.data) for m in can.LogReader(str(tmp_path / "fuzz.asc"))
