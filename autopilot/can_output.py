@@ -22,6 +22,7 @@ from collections import Counter
 
 from drivers.can_codec import (Command, CommandCodec, FaultCode, Mode, NodeFault, PropulsionStatus, Reject,
                                RudderStatus)
+from shipbase.numeric import clip
 from drivers.can_link import CanPort
 
 FEEDBACK = ("rudder", "propulsion")
@@ -33,12 +34,10 @@ TX_FAIL_ALARM = 5  # commands in a row not delivered: alarm
 FINAL_TIMEOUT_S = 0.05  # the neutral commands at shutdown wait this long for the bus each
 
 
-def _clip(x: float, lo: float | None, hi: float | None) -> float:
-    if lo is not None and x < lo:
-        return lo
-    if hi is not None and x > hi:
-        return hi
-    return x
+def _bounds(lim) -> tuple[float, float]:
+    """A (lo, hi) with None for "no limit" as floats."""
+    lo, hi = lim
+    return (-math.inf if lo is None else lo, math.inf if hi is None else hi)
 
 
 class _CommandOutput:
@@ -125,8 +124,8 @@ class DbcCommandOutput(_CommandOutput):
     # ---------------------------------------------------------------- commands
     def send(self, stamp_us: int, thrust_N: float, rudder_rad: float) -> tuple[float, float]:
         """Send an active command; returns the values sent (after clipping)."""
-        t = _clip(float(thrust_N), *self.thrust_lim)
-        r = _clip(float(rudder_rad), *self.rudder_lim)
+        t = clip(float(thrust_N), *_bounds(self.thrust_lim))
+        r = clip(float(rudder_rad), *_bounds(self.rudder_lim))
         self._send(stamp_us, t, r, Mode.ACTIVE)
         return t, r
 
@@ -228,8 +227,8 @@ class DroneCanCommandOutput(_CommandOutput):
 
     def send(self, stamp_us: int, thrust_N: float, rudder_rad: float) -> tuple[float, float]:
         lo, hi = self.thrust_lim
-        t = _clip(float(thrust_N), lo, hi)
-        r = _clip(float(rudder_rad), *self.rudder_lim)
+        t = clip(float(thrust_N), *_bounds((lo, hi)))
+        r = clip(float(rudder_rad), *_bounds(self.rudder_lim))
         n = t / hi if t >= 0 else t / -lo
         self._send(n, r)
         return t, r

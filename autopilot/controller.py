@@ -100,14 +100,3 @@ class Controller(Protocol):
 
     def step(self, state: Any, ref, meas: Measured, dt: float, ctx: StepContext = NO_CONTEXT) -> StepResult: ...
 
-
-def make_controller(kind: str, scenario_controller, vessel, actuators: str = "ideal") -> Controller:
-    """Build the controller named ``kind`` ("nftsmc" or "smc") from config."""
-    from autopilot.nftsmc import Nftsmc
-    from autopilot.smc import Smc
-
-    if kind == "nftsmc":
-        return Nftsmc.from_config(scenario_controller, vessel, actuators)
-    if kind == "smc":
-        return Smc.from_config(scenario_controller, vessel, actuators)
-    raise ValueError(f"controller: {kind!r} is not one of nftsmc, smc")

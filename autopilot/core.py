@@ -32,7 +32,8 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 from autopilot.allocation import ActuatorBelief, ActuatorEstimate, Allocation
-from autopilot.controller import Internals, Measured, StepContext, make_controller
+from autopilot.controller import Internals, Measured, StepContext
+from autopilot.controllers import make_controller
 from autopilot.estimator import ComplementaryFilter
 from autopilot.navfilter import NavEkf, NavMeasurement, NavNoise
 from autopilot.guidance import TRACK, TURN, TurnFirst
@@ -69,7 +70,7 @@ class CoreStep(NamedTuple):
     tau_u_N: float  # the law's surge force and yaw moment, saturated
     tau_r_Nm: float
     est: Measured  # the state the laws used
-    ref: Any  # the reference sample (autopilot.trajectory.RefSample)
+    ref: Any  # the reference sample (shipbase.trajectory.RefSample)
     internals: Internals
     loads: Loads  # the observer's estimate
     mode: int  # TRACK or TURN
@@ -107,7 +108,7 @@ class AutopilotCore:
         if kind == "complementary":
             filt = ComplementaryFilter(sc.hil.filter_position_tc_s, sc.hil.filter_velocity_tc_s)
         elif kind == "ekf":
-            from shiphil.sensor_profiles import get_profile
+            from shipbase.sensor_profiles import get_profile
 
             filt = NavEkf.from_vessel(vessel, NavNoise.from_profile(get_profile(sensors)), sc.control_period_s,
                                       **sc.hil.navfilter)

@@ -20,7 +20,7 @@ import math
 from dataclasses import dataclass
 
 from autopilot.controller import Measured
-from shiphil.angles import ssa
+from shipbase.angles import ssa
 
 # the filter's state is its estimate of the measured state itself
 FilterState = Measured

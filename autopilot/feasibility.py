@@ -23,6 +23,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from shipbase.config import rudder_turning_problem  # noqa: F401  (a vessel rule, checked at load)
+
 
 @dataclass(frozen=True)
 class Finding:
@@ -84,20 +86,4 @@ def check_reference(traj, duration_s: float, vessel, actuators: str, margin: flo
             return Finding(t, s.x, s.y, "yaw", abs(tau_r), avail_r, U, radius)
         if tau_u > margin * lim.tau_u_max_N:
             return Finding(t, s.x, s.y, "surge", tau_u, lim.tau_u_max_N, U, radius)
-    return None
-
-
-def rudder_turning_problem(vessel) -> str | None:
-    """Why the rudder cannot turn the ship at all, or None: at full speed
-    (thrust limit over surge damping) its steady yaw rate must reach
-    0.005 rad/s (a turning circle under 2.8 km at 14 m/s)."""
-    pr = vessel.propeller_rudder
-    u_max = vessel.limits.tau_u_max_N / vessel.d11_kg_s
-    r_max = pr.n_delta_Ns2_rad * u_max * u_max * pr.rudder_max_rad / vessel.d33_kg_m2_s
-    if r_max < 0.005:
-        return (
-            f"the rudder cannot turn the ship: at full speed ({u_max:.1f} m/s) it holds a yaw rate of "
-            f"{r_max:.2g} rad/s at most (turning circle {u_max / max(r_max, 1e-300):.3g} m); "
-            f"n_delta_Ns2_rad or rudder_max_deg is far too small"
-        )
     return None

@@ -39,7 +39,8 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
-from shiphil.angles import ssa
+from autopilot.laws import far_gains, virtual_C
+from shipbase.angles import ssa
 
 TRACK = 0
 TURN = 1
@@ -87,8 +88,6 @@ class TurnFirst:
 
     @classmethod
     def from_config(cls, cc, vessel, actuators: str = "ideal") -> "TurnFirst":
-        from autopilot.nftsmc import far_gains, virtual_C
-
         t = cc.turn_first
         return cls(
             vessel.m11_kg, vessel.m22_kg, vessel.m33_kg_m2,

@@ -37,7 +37,7 @@ import numpy as np
 
 from autopilot.controller import Measured
 from autopilot.core import AutopilotCore
-from drivers.can_link import CanPort, CanPortError
+from drivers.can_link import CanPort
 from drivers.geodesy import LocalTangentPlane
 from drivers.link import LinkError
 from drivers.mav import mavlink2
@@ -51,10 +51,9 @@ from drivers.mavlink_codec import (
 )
 from drivers.mavlink_link import MavLink
 from shiphil import can_setup, recording
-from shiphil.config import ConfigError, load_scenario
+from shipbase.config import load_scenario
 
-EXIT_USAGE = 2
-EXIT_FAILED = 1
+from shipbase.errors import EXIT_FAILED, EXIT_USAGE, UsageError  # noqa: E402
 SPIN_S = 0.001  # lockstep: busy-wait this long for the next sample before sleeping
 
 A_COLUMNS = (
@@ -555,7 +554,7 @@ def main(argv: list[str] | None = None) -> int:
             if can_out is not None:
                 can_out.port.close()
             raise
-    except (ConfigError, LinkError, CanPortError) as exc:
+    except UsageError as exc:  # config, link, bus: the user's mistake, one line
         print(f"autopilot: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     ap = Autopilot(sc, link, args.mode, args.controller, can_out=can_out)

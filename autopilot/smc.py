@@ -22,8 +22,9 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 from autopilot.controller import NO_CONTEXT, Command, Internals, Measured, StepContext, StepResult
-from autopilot.nftsmc import _clip, _sgn, far_gains, switching_bounds, virtual_C, yaw_boundary, yaw_law, yaw_mu
+from autopilot.laws import far_gains, switching_bounds, virtual_C, yaw_boundary, yaw_law, yaw_mu
 from autopilot.virtual import virtual_terms
+from shipbase.numeric import clip, sgn
 
 
 class SmcState(NamedTuple):
@@ -94,9 +95,9 @@ class Smc:
         s1 = u_e + lam * integ
         k_u = self.eta_u + self.tau_wu_bound / m11
         tau_u_raw = (
-            m11 * (vt0.dalpha_u - lam * u_e - k_u * _sgn(s1) - mu * s1) - m22 * v * r + d11 * u - d_u
+            m11 * (vt0.dalpha_u - lam * u_e - k_u * sgn(s1) - mu * s1) - m22 * v * r + d11 * u - d_u
         )
-        tau_u = _clip(tau_u_raw, self.tau_u_min, self.tau_u_max)
+        tau_u = clip(tau_u_raw, self.tau_u_min, self.tau_u_max)
         # conditional integration: freeze the integral while saturated
         new_int = integ + dt * u_e if (tau_u == tau_u_raw and self.surge_integral) else integ
 

@@ -50,7 +50,7 @@ def _strip(rows):
 
 _PLAIN = """
 import sys, time
-from shiphil.config import load_scenario
+from shipbase.config import load_scenario
 from shiphil.offline import run_offline
 sc = load_scenario(sys.argv[1])
 t = time.perf_counter()

@@ -51,7 +51,7 @@ def codecs() -> None:
 
 def runs() -> None:
     from shiphil.bridge import run_bridge, summarise
-    from shiphil.config import load_scenario
+    from shipbase.config import load_scenario
 
     for name, link in (("can_line", "mavlink"), ("can_line", "can"), ("can_line_dronecan", "can")):
         path = ROOT / f"configs/scenarios/{name}.toml"

@@ -42,8 +42,8 @@ from autopilot.navfilter import NavEkf, NavMeasurement, NavNoise, NavTuning  # n
 from plant_emulator.environment import EnvironmentModel  # noqa: E402
 from plant_emulator.model import Loads, ShipParams, ShipState, rk4_step  # noqa: E402
 from plant_emulator.sensors import get_profile  # noqa: E402
-from shiphil.angles import ssa  # noqa: E402
-from shiphil.config import load_vessel  # noqa: E402
+from shipbase.angles import ssa  # noqa: E402
+from shipbase.config import load_vessel  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results" / "navfilter.json"
 VESSEL = load_vessel(ROOT / "configs" / "vessels" / "do_monohull.toml")

@@ -40,7 +40,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from plant_emulator.sensors import Origin, SensorModel, get_profile  # noqa: E402
-from shiphil.config import load_scenario  # noqa: E402
+from shipbase.config import load_scenario  # noqa: E402
 from shiphil.offline import run_offline  # noqa: E402
 
 

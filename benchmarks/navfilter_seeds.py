@@ -20,7 +20,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from shiphil.config import load_scenario  # noqa: E402
+from shipbase.config import load_scenario  # noqa: E402
 from shiphil.offline import run_offline  # noqa: E402
 
 

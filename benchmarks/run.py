@@ -21,10 +21,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from autopilot.controller import Measured, make_controller  # noqa: E402
+from autopilot.controller import Measured  # noqa: E402
+from autopilot.controllers import make_controller  # noqa: E402
 from plant_emulator.environment import EnvironmentModel  # noqa: E402
 from plant_emulator.model import Loads, ShipParams, ShipState, rk4_step  # noqa: E402
-from shiphil.config import load_scenario  # noqa: E402
+from shipbase.config import load_scenario  # noqa: E402
 from shiphil.offline import run_offline  # noqa: E402
 
 

@@ -59,7 +59,7 @@ from typing import Any, Mapping, Sequence, Union
 import cantools
 from cantools.database.errors import Error as CantoolsError
 
-from drivers.checks import finite
+from shipbase.numeric import finite
 
 DEFAULT_DBC = Path(__file__).resolve().parent.parent / "configs" / "can" / "shiphil.dbc"
 

@@ -23,13 +23,14 @@ from typing import Any
 
 import can
 
+from shipbase.errors import UsageError
 from drivers.can_local import open_bus
 
 
 LOG_CHANNEL = 0  # one bus per log: python-can's writers show channel 0 as "1" in .asc
 
 
-class CanPortError(Exception):
+class CanPortError(UsageError):
     """The bus could not be opened: a one-line message naming interface and channel."""
 
 

@@ -40,7 +40,6 @@ leak into the bus.
 from __future__ import annotations
 
 import collections
-import errno
 import os
 import secrets
 import select

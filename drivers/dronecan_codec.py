@@ -123,7 +123,7 @@ import dronecan
 from dronecan import transport as _tp
 
 from drivers.can_codec import Reject  # the same Reject as the DBC codec's
-from drivers.checks import finite
+from shipbase.numeric import finite
 
 # ----------------------------------------------------------------- wire facts
 _U = dronecan.uavcan

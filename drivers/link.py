@@ -20,11 +20,13 @@ from __future__ import annotations
 import ipaddress
 from dataclasses import dataclass
 
+from shipbase.errors import UsageError
+
 DEFAULT_BAUD = 57600
 _BAUDS = {9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600, 1500000}
 
 
-class LinkError(ValueError):
+class LinkError(UsageError):
     """A user mistake in a connection string or link setting."""
 
 

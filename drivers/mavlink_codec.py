@@ -40,7 +40,7 @@ import operator
 from dataclasses import dataclass
 from typing import Any, Iterable, Sequence
 
-from drivers.checks import finite
+from shipbase.numeric import denormalise, finite, normalise  # noqa: F401  (normalise is part of the codec interface)
 from drivers.mav import FramePacker, MAVLink, mavlink2, reset_parser
 
 __all__ = [
@@ -581,40 +581,6 @@ def decode_manual_control(msg: Any) -> ManualControl | None:
 
 
 # ---------------------------------------------------------------- normalisation
-def _check_limits(lo: float, hi: float) -> tuple[float, float]:
-    lo, hi = float(lo), float(hi)
-    if not (math.isfinite(lo) and math.isfinite(hi) and lo <= 0.0 <= hi and lo < hi):
-        raise ValueError(f"need finite lo <= 0 <= hi, lo < hi; got {lo}, {hi}")
-    return lo, hi
-
-
-def normalise(value: float, lo: float, hi: float) -> float:
-    """Physical value -> [-1, 1], piecewise linear: lo -> -1, 0 -> 0, hi -> +1, clipped.
-
-    Raises ValueError on a non-finite value (NaN or inf: must never reach an actuator).
-    With lo == 0 (or hi == 0) that side maps to 0.
-    """
-    lo, hi = _check_limits(lo, hi)
-    x = float(value)
-    if not math.isfinite(x):
-        raise ValueError(f"cannot normalise non-finite value {value!r}")
-    if x >= 0.0:
-        n = x / hi if hi > 0.0 else 0.0
-    else:
-        n = x / -lo if lo < 0.0 else 0.0
-    return min(1.0, max(-1.0, n))
-
-
-def denormalise(n: float, lo: float, hi: float) -> float:
-    """[-1, 1] -> physical value, inverse of :func:`normalise` (input clipped to [-1, 1])."""
-    lo, hi = _check_limits(lo, hi)
-    x = float(n)
-    if not math.isfinite(x):
-        raise ValueError(f"cannot denormalise non-finite value {n!r}")
-    x = min(1.0, max(-1.0, x))
-    return x * hi if x >= 0.0 else -x * lo
-
-
 # ---------------------------------------------------------------- stream parsing
 def parse_stream(mav: MAVLink, data: bytes) -> tuple[list[Any], int]:
     """Feed ``data`` to ``mav``'s parser and drain it; returns ``(good_messages, n_bad)``.

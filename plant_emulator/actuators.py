@@ -18,6 +18,8 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
+from shipbase.numeric import clip
+
 
 class ActuatorCommand(NamedTuple):
     """What the autopilot sends: surge thrust (N) and either a yaw moment (N m,
@@ -32,10 +34,6 @@ class ActuatorState(NamedTuple):
 
     thrust_N: float = 0.0
     steer: float = 0.0  # yaw moment (ideal) or rudder angle (propeller_rudder)
-
-
-def _clip(x: float, lo: float, hi: float) -> float:
-    return lo if x < lo else hi if x > hi else x
 
 
 @dataclass(frozen=True, slots=True)
@@ -53,8 +51,8 @@ class IdealActuators:
 
     def step(self, st: ActuatorState, cmd: ActuatorCommand, dt: float) -> ActuatorState:
         return ActuatorState(
-            _clip(cmd.thrust_N, self.tau_u_min_N, self.tau_u_max_N),
-            _clip(cmd.steer, -self.tau_r_max_Nm, self.tau_r_max_Nm),
+            clip(cmd.thrust_N, self.tau_u_min_N, self.tau_u_max_N),
+            clip(cmd.steer, -self.tau_r_max_Nm, self.tau_r_max_Nm),
         )
 
     def loads(self, st: ActuatorState) -> tuple[float, float, float]:
@@ -89,12 +87,12 @@ class PropellerRudder:
     def step(self, st: ActuatorState, cmd: ActuatorCommand, dt: float) -> ActuatorState:
         """Advance the actuators by ``dt`` (s): exact first-order lag on the
         saturated thrust demand, rate-limited rudder towards its saturated demand."""
-        t_dem = _clip(cmd.thrust_N, self.thrust_min_N, self.thrust_max_N)
+        t_dem = clip(cmd.thrust_N, self.thrust_min_N, self.thrust_max_N)
         a = 1.0 - math.exp(-dt / self.thrust_time_constant_s)
         thrust = st.thrust_N + a * (t_dem - st.thrust_N)
-        d_dem = _clip(cmd.steer, -self.rudder_max_rad, self.rudder_max_rad)
+        d_dem = clip(cmd.steer, -self.rudder_max_rad, self.rudder_max_rad)
         max_move = self.rudder_rate_max_rad_s * dt
-        delta = st.steer + _clip(d_dem - st.steer, -max_move, max_move)
+        delta = st.steer + clip(d_dem - st.steer, -max_move, max_move)
         return ActuatorState(thrust, delta)
 
     def loads(self, st: ActuatorState) -> tuple[float, float, float]:

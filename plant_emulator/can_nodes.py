@@ -37,8 +37,8 @@ from typing import NamedTuple
 
 import can
 
-from drivers.can_codec import (Command, CommandCodec, FaultCode, Mode, NodeId, PropulsionStatus,
-                               Reject, RejectReason)
+from drivers.can_codec import (Command, CommandCodec, FaultCode, Mode, NodeId, Reject, RejectReason)
+from shipbase.numeric import clip
 
 FAULT_REPEAT_S = 0.1  # a node sends at most one fault frame this often
 MAX_COUNTER_DELTA = 3  # an alive counter may skip this many - 1 frames (lost on the bus)
@@ -191,10 +191,6 @@ def _range(lo: float | None, hi: float | None) -> tuple[float, float]:
     return (-math.inf if lo is None else lo, math.inf if hi is None else hi)
 
 
-def _clip(x: float, lo: float, hi: float) -> float:
-    return lo if x < lo else hi if x > hi else x
-
-
 def shaft_rpm(thrust_N: float, diameter_m: float, kt: float, rho: float = 1025.0) -> float:
     """Shaft speed of a propeller giving ``thrust_N``: T = K_T rho n^2 D^4 (sign kept)."""
     n = math.sqrt(abs(thrust_N) / (kt * rho * diameter_m**4))
@@ -323,9 +319,9 @@ class DbcNodes:
         c["rudder"] = (c["rudder"] + 1) % 16
         c["propulsion"] = (c["propulsion"] + 1) % 16
         lim = self._status_limits
-        rud = _clip(rudder_rad, *lim["rudder_angle"])
-        thr = _clip(thrust_N, *lim["thrust"])
-        rpm = _clip(shaft_rpm(thr, self.diameter_m, self.kt), *lim["shaft_speed"])
+        rud = clip(rudder_rad, *lim["rudder_angle"])
+        thr = clip(thrust_N, *lim["thrust"])
+        rpm = clip(shaft_rpm(thr, self.diameter_m, self.kt), *lim["shaft_speed"])
         return [
             self.codec.encode_rudder_status(rud, flags(self.state["rudder"]), c["rudder"]),
             self.codec.encode_propulsion_status(thr, rpm, flags(self.state["propulsion"]), c["propulsion"]),

@@ -31,7 +31,7 @@ import time
 
 import numpy as np
 
-from drivers.can_link import CanPort, CanPortError
+from drivers.can_link import CanPort
 from drivers.link import LinkError
 from drivers.mav import mavlink2
 from drivers.mavlink_codec import (
@@ -49,10 +49,9 @@ from plant_emulator.actuators import ActuatorCommand
 from plant_emulator.plant import Plant
 from plant_emulator.sensors import Origin, SensorModel, get_profile
 from shiphil import can_setup, recording
-from shiphil.config import ConfigError, load_scenario
+from shipbase.config import ConfigError, load_scenario
 
-EXIT_USAGE = 2
-EXIT_FAILED = 1
+from shipbase.errors import EXIT_FAILED, EXIT_USAGE, UsageError  # noqa: E402
 SPIN_S = 0.001  # lockstep: busy-wait this long for the answer before sleeping
 
 H_COLUMNS = (
@@ -478,7 +477,7 @@ def main(argv: list[str] | None = None) -> int:
             if can is not None:
                 can[0].close()
             raise
-    except (ConfigError, LinkError, CanPortError) as exc:
+    except UsageError as exc:  # config, link, bus: the user's mistake, one line
         print(f"plant-emulator: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     emu = Emulator(sc, link, args.mode, can=can)

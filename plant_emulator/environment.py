@@ -24,7 +24,7 @@ class GaussMarkovState(NamedTuple):
 
 @dataclass(frozen=True, slots=True)
 class EnvironmentModel:
-    """Environment parameters (see :class:`shiphil.config.Environment`).
+    """Environment parameters (see :class:`shipbase.config.Environment`).
 
     Paper disturbance (section 4), with amplitudes ``surge_N, sway_N, yaw_Nm``::
 

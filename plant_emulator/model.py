@@ -22,7 +22,7 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
-from shiphil.angles import ssa
+from shipbase.angles import ssa
 
 
 class ShipState(NamedTuple):

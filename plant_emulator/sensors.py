@@ -28,8 +28,8 @@ import numpy as np
 from drivers.geodesy import LocalTangentPlane
 from drivers.mavlink_codec import VesselState
 from plant_emulator.model import ShipState
-from shiphil.angles import ssa
-from shiphil.sensor_profiles import FIX_3D, FIX_RTK_FIXED, PROFILES, SensorProfile, get_profile  # noqa: F401
+from shipbase.angles import ssa
+from shipbase.sensor_profiles import FIX_3D, FIX_RTK_FIXED, PROFILES, SensorProfile, get_profile  # noqa: F401
 
 
 @dataclass(frozen=True, slots=True)

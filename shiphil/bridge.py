@@ -22,10 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
+from shipbase.errors import RunError
 from shiphil.metrics import tracking_metrics
 
 
-class BridgeError(RuntimeError):
+class BridgeError(RunError):
     pass
 
 

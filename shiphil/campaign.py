@@ -65,7 +65,7 @@ class CaseTask:
     case_id: str
     controller: str
     mode: str
-    scenario: Any  # shiphil.config.Scenario
+    scenario: Any  # shipbase.config.Scenario
     success: Mapping[str, Bound]
     record: str
     timeout_s: float

@@ -28,7 +28,7 @@ Cases are every explicit case (or the base alone) x every grid point x every
 draw; each runs with every controller. Draw j is the same for every grid point
 and explicit case (common random numbers: the grid points are compared on the
 same initial states). A dotted path goes into the scenario as
-:func:`shiphil.config.load_scenario_dotted` applies it; a table value at a
+:func:`shipbase.config.load_scenario_dotted` applies it; a table value at a
 typed section (``environment.current = {...}``) sets those fields, at a free
 table (``trajectory``, ``can.options``) it replaces the table whole.
 
@@ -59,7 +59,7 @@ from typing import Annotated, Any, Literal, Mapping, Sequence
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from shiphil.config import (
+from shipbase.config import (
     ConfigError,
     ControllerConfig,
     OverrideError,

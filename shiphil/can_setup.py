@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from shiphil.config import ConfigError
+from shipbase.config import ConfigError
 
 if TYPE_CHECKING:  # cantools and python-can load only when CAN is used
     from drivers.can_codec import CommandCodec

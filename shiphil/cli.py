@@ -22,9 +22,8 @@ import sys
 import time
 from pathlib import Path
 
-from shiphil.config import ConfigError
-
-EXIT_USAGE = 2
+from shipbase.config import ConfigError
+from shipbase.errors import EXIT_INTERRUPTED, EXIT_USAGE, ShiphilError
 
 
 class _Parser(argparse.ArgumentParser):
@@ -60,7 +59,7 @@ def _rrd_path(args, scenario, kind: str) -> str | None:
 
 
 def _cmd_run(args) -> int:
-    from shiphil.config import load_scenario
+    from shipbase.config import load_scenario
     from shiphil.metrics import format_metrics_table
     from shiphil.offline import run_offline
 
@@ -141,7 +140,7 @@ def _cmd_compare(args) -> int:
 
 
 def _cmd_report(args) -> int:
-    from shiphil.inspect import report
+    from shiphil.paper import report
 
     for p in report(args.rrd, args.out):
         print(p)
@@ -152,7 +151,7 @@ def _cmd_demo(args) -> int:
     """The straight line, both controllers, autopilot and emulator as two
     processes in lockstep over MAVLink on loopback; the comparison printed."""
     from shiphil.bridge import run_bridge, summarise
-    from shiphil.config import load_scenario
+    from shipbase.config import load_scenario
     from shiphil.metrics import format_metrics_table
 
     path = _project_root() / "configs" / "scenarios" / "paper_line.toml"
@@ -293,26 +292,12 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _sigterm)
     try:
         return args.func(args)
-    except ConfigError as exc:
+    except ShiphilError as exc:  # a user mistake (2) or a failed run (1): one line
         print(f"shiphil: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except ValueError as exc:  # RecordingError and other bad input: one line
-        from shiphil.inspect import RecordingError
-
-        if isinstance(exc, RecordingError):
-            print(f"shiphil: error: {exc}", file=sys.stderr)
-            return EXIT_USAGE
-        raise
+        return exc.exit_code
     except KeyboardInterrupt:
         print("shiphil: interrupted", file=sys.stderr)
-        return 130
-    except Exception as exc:  # a failed child process or a dead link: one line, exit 1
-        from shiphil.bridge import BridgeError
-
-        if isinstance(exc, BridgeError):
-            print(f"shiphil: error: {exc}", file=sys.stderr)
-            return 1
-        raise
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from shipbase.errors import UsageError
 from shiphil.offline import COLUMNS, RunHistory
 from shiphil.recording import OFFLINE_MAP
 
@@ -34,7 +35,6 @@ __all__ = [
     "metrics_from_recording",
     "inspect_text",
     "compare_text",
-    "report",
 ]
 
 SCALAR_COL = "Scalars:scalars"
@@ -47,7 +47,7 @@ BASE_ENTITY = "/reference/x_d"
 ENTITY_OF = {k: (v[0] if isinstance(v, tuple) else v) for k, v in OFFLINE_MAP.items()}
 
 
-class RecordingError(ValueError):
+class RecordingError(UsageError):
     """A recording that is missing, unreadable, empty or not a shiphil run."""
 
 
@@ -323,21 +323,3 @@ def compare_text(paths: Iterable[str | Path], band_m: float = 1.0) -> str:
         lines.append(f"{lab}: {h.scenario}, {h.controller}, {h.mode}, {h.duration_s:.2f} s, {len(h['t'])} steps ({p})")
     table = format_metrics_table([(lab, h.metrics(band_m)) for lab, h in zip(labels, hists)])
     return "\n".join(lines) + "\n\n" + table
-
-
-def report(paths: Iterable[str | Path], out_dir: str | Path, title: str | None = None,
-           stem: str | None = None) -> list[Path]:
-    """Paper-style comparison figures (shiphil.paper.plot_comparison) of the
-    recordings, one line per recording (label = file stem); returns the PNGs."""
-    from shiphil.paper import plot_comparison
-
-    ps = [Path(p) for p in paths]
-    if not ps:
-        raise ValueError("report needs at least one recording")
-    runs = {lab: history_from_recording(p) for lab, p in zip(_labels(ps), ps)}
-    scen = sorted({h.scenario for h in runs.values()})
-    if title is None:
-        title = ", ".join(scen)
-    if stem is None:
-        stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", scen[0] if len(scen) == 1 else "compare")
-    return plot_comparison(runs, title, Path(out_dir), stem)

@@ -14,6 +14,7 @@ canvas directly: no pyplot, no global state, no display needed.
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
@@ -21,7 +22,8 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from shiphil.config import load_scenario
+from shipbase.config import load_scenario
+from shiphil.inspect import _labels, history_from_recording
 from shiphil.metrics import metrics_markdown_table
 from shiphil.offline import RunHistory, run_offline
 
@@ -394,8 +396,6 @@ def make_paper(
     results: dict[str, dict[str, Any]] = {}
     md: list[str] = ["# NFTSMC vs SMC: the paper's scenarios, offline", ""]
     used: list[str] = []
-    from shiphil.inspect import history_from_recording
-
     rec_dir = Path(runs_dir) if runs_dir is not None else out_dir / "runs"
     for spath in scenarios:
         path = _resolve(spath)
@@ -453,3 +453,19 @@ def make_paper(
         json.dumps(results, indent=2, allow_nan=False) + "\n", encoding="utf-8"
     )
     return results
+
+
+def report(paths: Iterable[str | Path], out_dir: str | Path, title: str | None = None,
+           stem: str | None = None) -> list[Path]:
+    """Paper-style comparison figures (:func:`plot_comparison`) of the
+    recordings, one line per recording (label = file stem); returns the PNGs."""
+    ps = [Path(p) for p in paths]
+    if not ps:
+        raise ValueError("report needs at least one recording")
+    runs = {lab: history_from_recording(p) for lab, p in zip(_labels(ps), ps)}
+    scen = sorted({h.scenario for h in runs.values()})
+    if title is None:
+        title = ", ".join(scen)
+    if stem is None:
+        stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", scen[0] if len(scen) == 1 else "compare")
+    return plot_comparison(runs, title, Path(out_dir), stem)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from shiphil.bridge import free_udp_port, merged, run_bridge, summarise
-from shiphil.config import load_scenario
+from shipbase.config import load_scenario
 from shiphil.offline import run_offline
 from tests.conftest import SCENARIOS, scenario_path
 
@@ -129,7 +129,6 @@ def test_sigterm_stops_both_children_no_orphans():
 
 def test_dead_child_fails_the_run_with_its_message():
     # the emulator is killed mid-run: the run fails naming it, and stops the autopilot
-    import threading
 
     p = subprocess.Popen(
         [sys.executable, "-m", "shiphil.cli", "run", str(scenario_path("paper_line")), "--mode", "realtime",

@@ -23,7 +23,7 @@ from shiphil.campaign_spec import (
     load_campaign,
     success_rate,
 )
-from shiphil.config import load_scenario
+from shipbase.config import load_scenario
 from tests.conftest import ROOT, SCENARIOS
 
 BASE = SCENARIOS / "paper_line.toml"

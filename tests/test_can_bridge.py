@@ -19,7 +19,7 @@ from drivers.can_codec import CommandCodec, FaultCode, Mode, NodeFault, Propulsi
 from drivers.can_local import LocalCanBus
 from plant_emulator.can_nodes import FLAG_REJECTED, FLAG_TIMEOUT
 from shiphil.bridge import merged, run_bridge, summarise
-from shiphil.config import load_scenario
+from shipbase.config import load_scenario
 from shiphil.offline import run_offline
 from tests.conftest import scenario_path
 

@@ -12,7 +12,7 @@ import pytest
 from drivers.can_codec import CommandCodec, FaultCode, Mode, NodeFault
 from plant_emulator.can_nodes import (FLAG_REJECTED, FLAG_TIMEOUT, DbcNodes, NodeState, Supervision, flags,
                                       on_bad, on_command, on_tick, output, shaft_rpm)
-from shiphil.config import CanConfig, load_scenario
+from shipbase.config import load_scenario
 
 SUP = Supervision(timeout_s=0.25, frozen_frames=3, recover_frames=5, hold_when_safe=False)
 HOLD = Supervision(timeout_s=0.25, frozen_frames=3, recover_frames=5, hold_when_safe=True)

@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from shiphil.config import ConfigError, load_scenario
+from shipbase.config import ConfigError, load_scenario
 from tests.conftest import SCENARIOS, scenario_path
 
 BASE = (SCENARIOS / "paper_line.toml").read_text()

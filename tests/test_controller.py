@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 
 from autopilot.allocation import Allocation
-from autopilot.controller import Measured, make_controller
-from autopilot.trajectory import Line, RefSample
-from shiphil.config import load_scenario
+from autopilot.controller import Measured
+from autopilot.controllers import make_controller
+from shipbase.trajectory import Line, RefSample
+from shipbase.config import load_scenario
 from shiphil.offline import run_offline
 from tests.conftest import scenario_path
 
@@ -100,7 +101,6 @@ def ctrls():
 def test_singular_points_give_finite_commands_within_limits(ctrls, kind):
     s, cs = ctrls
     c = cs[kind]
-    lim = s.vessel.limits
     ref = RefSample(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # zero reference speed
     cases = [
         Measured(0.0, 0.0, 0.0, 0.0, 0.0, 0.0),  # at the reference at rest: u_e = u = alpha_u = F = 0

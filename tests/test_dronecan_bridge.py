@@ -14,7 +14,7 @@ import pytest
 from drivers import dronecan_codec as dc
 from plant_emulator.can_nodes import DroneCanNodes
 from shiphil.bridge import merged, run_bridge, summarise
-from shiphil.config import load_scenario
+from shipbase.config import load_scenario
 from tests.conftest import scenario_path
 from tests.test_can_bridge import _Vessel
 

@@ -24,14 +24,13 @@ import struct
 import time
 import tracemalloc
 
-import pytest
 
 from autopilot.process import Autopilot
 from drivers.link import parse_connection
 from drivers.mav import mavlink2, new_mav, pack
 from drivers.mavlink_codec import decode_hil_actuator_controls, parse_stream
 from plant_emulator.emulator import Emulator
-from shiphil.config import load_scenario
+from shipbase.config import load_scenario
 
 from conftest import scenario_path
 

@@ -1,7 +1,6 @@
 """drivers.geodesy: scalar WGS-84 NED <-> geodetic against pymap3d (reference only)."""
 
 import dataclasses
-import math
 import random
 
 import pymap3d

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import math
-import os
 
 import numpy as np
 import pytest
 
 
-from shiphil.config import load_scenario  # noqa: E402
+from shipbase.config import load_scenario  # noqa: E402
 from shiphil.inspect import (  # noqa: E402
     RecordingError,
     compare_text,
@@ -18,10 +17,9 @@ from shiphil.inspect import (  # noqa: E402
     load_series,
     load_static_texts,
     metrics_from_recording,
-    report,
 )
 from shiphil.offline import run_offline  # noqa: E402
-from shiphil.paper import PROJECT_ROOT  # noqa: E402
+from shiphil.paper import PROJECT_ROOT, report  # noqa: E402
 
 SCENARIO = PROJECT_ROOT / "configs/scenarios/paper_line.toml"
 

@@ -8,7 +8,7 @@ import pytest
 from plant_emulator.actuators import ActuatorCommand, ActuatorState, IdealActuators, PropellerRudder
 from plant_emulator.environment import EnvironmentModel
 from plant_emulator.model import Loads, ShipParams, ShipState, kinetic_energy, rk4_step
-from shiphil.angles import ssa
+from shipbase.angles import ssa
 
 P = ShipParams(1.2e5, 1.779e5, 6.36e7, 2.15e4, 1.47e5, 8.02e6)
 

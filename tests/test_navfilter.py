@@ -33,8 +33,8 @@ from plant_emulator.environment import EnvironmentModel, GaussMarkovState
 from plant_emulator.model import Loads, ShipParams, ShipState, derivatives, rk4_step
 from plant_emulator.plant import Plant
 from plant_emulator.sensors import Origin, SensorModel, get_profile
-from shiphil.angles import ssa
-from shiphil.config import load_vessel
+from shipbase.angles import ssa
+from shipbase.config import load_vessel
 from tests.conftest import ROOT
 
 VESSEL = load_vessel(ROOT / "configs" / "vessels" / "do_monohull.toml")

@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from shiphil.config import load_scenario
+from shipbase.config import load_scenario
 from shiphil.offline import run_offline
 from tests.conftest import scenario_path
 

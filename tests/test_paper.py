@@ -11,7 +11,7 @@ import json
 import numpy as np
 import pytest
 
-from shiphil.config import load_scenario
+from shipbase.config import load_scenario
 from shiphil.metrics import METRIC_KEYS
 from shiphil.offline import run_offline
 from shiphil.paper import PROJECT_ROOT, _robust_range, make_paper, plot_comparison

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from shiphil.bridge import run_bridge
-from shiphil.config import load_scenario
+from shipbase.config import load_scenario
 from tests.conftest import scenario_path
 
 ENV = dict(os.environ)  # conftest points XDG at a private dir with rerun analytics disabled

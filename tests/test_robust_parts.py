@@ -12,10 +12,10 @@ from autopilot.feasibility import check_reference, rudder_turning_problem
 from autopilot.guidance import TRACK, TURN, TurnFirst
 from autopilot.monitor import ErrorGrowthMonitor
 from autopilot.observer import DisturbanceObserver
-from autopilot.trajectory import Circle, Line, RefSample
+from shipbase.trajectory import Circle, Line, RefSample
 from plant_emulator.model import Loads as PlantLoads
 from plant_emulator.model import ShipParams, ShipState, rk4_step
-from shiphil.config import ConfigError, load_scenario, load_scenario_dotted
+from shipbase.config import ConfigError, load_scenario, load_scenario_dotted
 from tests.conftest import scenario_path
 
 Ts = 0.02

@@ -5,10 +5,9 @@ written are in the docstrings."""
 
 import math
 
-import numpy as np
 import pytest
 
-from shiphil.config import load_scenario, load_scenario_dotted
+from shipbase.config import load_scenario, load_scenario_dotted
 from shiphil.offline import run_offline
 from tests.conftest import scenario_path
 

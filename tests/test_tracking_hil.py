@@ -5,7 +5,7 @@ autopilot's navigation filter, a propeller and a rudder."""
 import pytest
 
 from shiphil.bridge import run_bridge, summarise
-from shiphil.config import load_scenario
+from shipbase.config import load_scenario
 from tests.conftest import scenario_path
 
 

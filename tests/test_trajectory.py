@@ -1,4 +1,4 @@
-"""Tests for autopilot.trajectory: analytic derivatives, paper values, waypoint spline."""
+"""Tests for shipbase.trajectory: analytic derivatives, paper values, waypoint spline."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.interpolate import make_interp_spline
 
-from autopilot.trajectory import (
+from shipbase.trajectory import (
     Circle,
     Line,
     RefSample,

@@ -29,8 +29,7 @@ from pydantic import (
 )
 
 
-class ConfigError(ValueError):
-    """A user mistake in a configuration file or option: one line, no traceback."""
+from shipbase.errors import ConfigError  # noqa: E402,F401  (raised by every loader here)
 
 
 class _Model(BaseModel):
@@ -457,7 +456,7 @@ class Scenario(_Model):
     @field_validator("trajectory")
     @classmethod
     def _trajectory(cls, v: dict[str, Any]) -> dict[str, Any]:
-        from autopilot.trajectory import make_trajectory
+        from shipbase.trajectory import make_trajectory
 
         params = dict(v)
         kind = params.pop("kind", None)
@@ -474,7 +473,7 @@ class Scenario(_Model):
         return 1.0 / self.control_rate_hz
 
     def make_trajectory(self):
-        from autopilot.trajectory import make_trajectory
+        from shipbase.trajectory import make_trajectory
 
         params = dict(self.trajectory)
         return make_trajectory(params.pop("kind"), **params)
@@ -605,6 +604,22 @@ def _validate_at(model: type[_Model], data: dict[str, Any], file: str, prefix: s
         raise OverrideError(msg, prefix + field if field else None, reason) from None
 
 
+def rudder_turning_problem(vessel) -> str | None:
+    """Why the rudder cannot turn the ship at all, or None: at full speed
+    (thrust limit over surge damping) its steady yaw rate must reach
+    0.005 rad/s (a turning circle under 2.8 km at 14 m/s)."""
+    pr = vessel.propeller_rudder
+    u_max = vessel.limits.tau_u_max_N / vessel.d11_kg_s
+    r_max = pr.n_delta_Ns2_rad * u_max * u_max * pr.rudder_max_rad / vessel.d33_kg_m2_s
+    if r_max < 0.005:
+        return (
+            f"the rudder cannot turn the ship: at full speed ({u_max:.1f} m/s) it holds a yaw rate of "
+            f"{r_max:.2g} rad/s at most (turning circle {u_max / max(r_max, 1e-300):.3g} m); "
+            f"n_delta_Ns2_rad or rudder_max_deg is far too small"
+        )
+    return None
+
+
 def _check_cross_fields(scenario: Scenario, path: Path) -> None:
     """The rules that join fields: the observer gains against the control
     rate, the navigation filter's tuning against the vessel and the rate."""
@@ -622,20 +637,20 @@ def _check_cross_fields(scenario: Scenario, path: Path) -> None:
         reason = f"'filter': the loads come from the navigation EKF, but hil.state_filter is {scenario.hil.state_filter!r}"
         raise OverrideError(f"{path}: {field}: {reason}", field, reason)
     if scenario.actuators == "propeller_rudder":
-        from autopilot.feasibility import rudder_turning_problem
-
         why = rudder_turning_problem(scenario.vessel)
         if why is not None:
             field = "vessel.propeller_rudder.n_delta_Ns2_rad"
             raise OverrideError(f"{path}: {field}: {scenario.vessel.propeller_rudder.n_delta_Ns2_rad!r}: {why}",
                                 field, why)
     if scenario.hil.navfilter or scenario.hil.state_filter == "ekf":
-        from autopilot.navfilter import NavEkf, NavNoise
-        from shiphil.sensor_profiles import get_profile
+        from shipbase.navtuning import NavNoise, check_filter_step, make_tuning
+        from shipbase.sensor_profiles import get_profile
 
+        v = scenario.vessel
         try:
-            NavEkf.from_vessel(scenario.vessel, NavNoise.from_profile(get_profile(scenario.hil.sensors)), Ts,
-                               **scenario.hil.navfilter)
+            NavNoise.from_profile(get_profile(scenario.hil.sensors))
+            make_tuning(**scenario.hil.navfilter)
+            check_filter_step(v.m11_kg, v.m22_kg, v.m33_kg_m2, v.d11_kg_s, v.d22_kg_s, v.d33_kg_m2_s, Ts)
         except (ValueError, TypeError) as exc:
             msg = str(exc)
             field, _, reason = msg.partition(": ")
