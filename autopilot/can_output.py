@@ -95,6 +95,24 @@ class _CommandOutput:
             self._pending_alarms.append(("tx", f"{TX_FAIL_ALARM} commands in a row not delivered on "
                                                f"{self.port.description} (bus off, or a node's queue full)"))
 
+    # the CommandPort interface (autopilot/ports.py)
+    def fileno(self) -> int | None:
+        return self.port.fileno()
+
+    def feedback(self) -> tuple:
+        return (self.fb_rudder, self.fb_thrust, self.fb_rpm, self.fb_fault, self.port.rx_frames,
+                sum(self.rejects.values()) + self.unknown_ids)
+
+    def describe(self) -> str:
+        c = self.cfg
+        return (f"commands over CAN, profile {self.profile}\nbus: {self.port.description}\n"
+                f"frame log: {self.port.log_path or 'none'}\n"
+                f"node command timeout {c.command_timeout_s:g} s, frozen counter after "
+                f"{c.frozen_frames} frames, rudder safe state: {c.rudder_safe}")
+
+    def close(self) -> None:
+        self.port.close()
+
     def counts(self) -> dict[str, int]:
         return {"can_tx_commands": self.tx_commands, "can_rx_feedback": self.rx_feedback,
                 "can_unknown_ids": self.unknown_ids, "can_rejected": sum(self.rejects.values()),

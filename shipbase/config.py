@@ -700,3 +700,25 @@ def load_scenario_dotted(path: str | Path, dotted: Mapping[str, Any], **override
                   f"{scenario.control_period_s:g} s into a whole number of steps")
         raise OverrideError(f"{path}: physics_step_s: {reason}", "physics_step_s", reason)
     return scenario
+
+
+# ------------------------------------------------- run-time rules ----------
+
+
+def apply_cli_overrides(scenario: Scenario, **hil: Any) -> Scenario:
+    """The processes' command-line flags that replace ``hil.*`` fields
+    (``command_profile``, ``state_filter``, ``command_link``, ``sensors``);
+    None leaves a field as the file has it. The one place both processes
+    and the CLI apply them."""
+    upd = {k: v for k, v in hil.items() if v is not None}
+    if not upd:
+        return scenario
+    return scenario.model_copy(update={"hil": scenario.hil.model_copy(update=upd)})
+
+
+def check_mode(scenario: Scenario, mode: str, path: str | Path) -> None:
+    """The rules that join a scenario to a clock mode: in lockstep every INS
+    sample is one control step, so the INS rate must equal the control rate."""
+    if mode == "lockstep" and abs(scenario.hil.ins_rate_hz - scenario.control_rate_hz) > 1e-9:
+        reason = f"{scenario.hil.ins_rate_hz!r}: must equal control_rate_hz in lockstep"
+        raise OverrideError(f"{path}: hil.ins_rate_hz: {reason}", "hil.ins_rate_hz", reason)

@@ -99,9 +99,9 @@ def run_bridge(
     # vessel's own start), then it is stopped: the autopilot's last steps must
     # not see a vessel that has already gone quiet
     emu_duration = duration + REALTIME_TAIL_S if mode == "realtime" else duration
-    ap_cmd = [sys.executable, "-m", "autopilot.process", *common, "--duration", repr(duration),
+    ap_cmd = [sys.executable, "-m", "shiphil.autopilot_app", *common, "--duration", repr(duration),
               "--connect", f"udpin:127.0.0.1:{port}", "--controller", controller, "--history", str(ap_hist)]  # fmt: skip
-    emu_cmd = [sys.executable, "-m", "plant_emulator.emulator", *common, "--duration", repr(emu_duration),
+    emu_cmd = [sys.executable, "-m", "shiphil.emulator_app", *common, "--duration", repr(emu_duration),
                "--connect", f"udpout:127.0.0.1:{port}", "--history", str(emu_hist)]  # fmt: skip
     if sensors:  # the emulator draws the noise, the autopilot's filter knows the profile
         emu_cmd += ["--sensors", sensors]

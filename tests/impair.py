@@ -301,7 +301,7 @@ class Run:
             if not self.proxy.running:
                 self.proxy.start()
             self.ap = subprocess.Popen(
-                [sys.executable, "-m", "autopilot.process", *common, *ap_d, "--connect", f"udpin:{HOST}:{self.ap_port}",
+                [sys.executable, "-m", "shiphil.autopilot_app", *common, *ap_d, "--connect", f"udpin:{HOST}:{self.ap_port}",
                  "--history", str(self.tmp / "autopilot.npz")],
                 stdout=subprocess.DEVNULL, stderr=open(self.tmp / "autopilot.err", "w"), env=env, cwd=ROOT,
             )  # fmt: skip
@@ -310,7 +310,7 @@ class Run:
             while not _udp_bound(self.ap_port) and time.monotonic() < end and self.ap.poll() is None:
                 time.sleep(0.02)
             self.emu = subprocess.Popen(
-                [sys.executable, "-m", "plant_emulator.emulator", *common, *emu_d, "--connect",
+                [sys.executable, "-m", "shiphil.emulator_app", *common, *emu_d, "--connect",
                  f"udpout:{HOST}:{self.proxy.vessel_port}", "--history", str(self.tmp / "emulator.npz"),
                  "--sensors", "none"],
                 stdout=subprocess.DEVNULL, stderr=open(self.tmp / "emulator.err", "w"), env=env, cwd=ROOT,

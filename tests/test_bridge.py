@@ -74,7 +74,7 @@ def _one_line_exit_2(r):
     return lines[0]
 
 
-@pytest.mark.parametrize("mod", ["autopilot.process", "plant_emulator.emulator"])
+@pytest.mark.parametrize("mod", ["shiphil.autopilot_app", "shiphil.emulator_app"])
 def test_malformed_connection_string(mod):
     r = _cli(sys.executable, "-m", mod, "--config", str(scenario_path("paper_line")), "--connect", "udpin:nowhere")
     assert "udpin:nowhere" in _one_line_exit_2(r)
@@ -87,7 +87,7 @@ def test_port_in_use():
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.bind(("127.0.0.1", port))
     try:
-        r = _cli(sys.executable, "-m", "autopilot.process", "--config", str(scenario_path("paper_line")),
+        r = _cli(sys.executable, "-m", "shiphil.autopilot_app", "--config", str(scenario_path("paper_line")),
                  "--connect", f"udpin:127.0.0.1:{port}")
         assert "already in use" in _one_line_exit_2(r)
     finally:
@@ -99,7 +99,7 @@ def test_no_heartbeat_within_timeout(tmp_path):
     cfg = tmp_path / "s.toml"
     cfg.write_text(text + "\n[hil]\nconnect_timeout_s = 1.0\n")
     t0 = time.monotonic()
-    r = _cli(sys.executable, "-m", "autopilot.process", "--config", str(cfg),
+    r = _cli(sys.executable, "-m", "shiphil.autopilot_app", "--config", str(cfg),
              "--connect", f"udpin:127.0.0.1:{free_udp_port()}")
     line = _one_line_exit_2(r)
     assert "no HEARTBEAT" in line and "1 s" in line
@@ -136,7 +136,7 @@ def test_dead_child_fails_the_run_with_its_message():
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
     )
     time.sleep(4.0)
-    kids = subprocess.run(["pgrep", "-g", str(p.pid), "-f", "plant_emulator.emulator"], capture_output=True, text=True)
+    kids = subprocess.run(["pgrep", "-g", str(p.pid), "-f", "shiphil.emulator_app"], capture_output=True, text=True)
     pids = [int(x) for x in kids.stdout.split()]
     assert pids, "emulator process not found"
     os.kill(pids[0], signal.SIGKILL)

@@ -10,6 +10,14 @@ Scenario: ``paper_line`` (13 s), except the "control unaffected" cases
 line at the line's speed, so that "final error within 1 m" is meaningful in a
 13 s run (from the paper's start at (40, 20) m the error is still ~10 m).
 
+The supervisor's rules alone (position jump and re-acquisition, time going
+backwards, duplicated stamps, hold until the stale limit) are unit tests on a
+simulated clock in tests/test_supervisor.py; the assembler's (out-of-range
+latitude, NaN fields, duplicates, a vessel restart, reordering) in
+tests/test_mavlink_codec.py. What stays here needs the real processes: a
+stream drop, the emulator's watchdog when the autopilot stops, a NaN frame and
+reordering on the wire, and the baseline.
+
 Windows are on the proxy's clock (from the first vessel datagram ~ the
 emulator's mission time; the autopilot's mission time starts within a few ms of
 it, see ``Run.start``).
@@ -38,14 +46,11 @@ STALE_S = 0.5  # HilConfig.stale_s
 SLACK_S = 0.05  # scheduling slack on a loaded 2-CPU machine (all runs are concurrent)
 DROP = (6.0, 7.5)
 STOP_AT, STOP_FOR = 5.0, 2.0  # SIGSTOP of the autopilot, s after the emulator started
-JUMP = (6.0, 7.0)
-BACK = (6.0, 6.5)
-LAT = (6.0, 7.0)
 NAN_AT = (5.0, 7.0, 9.0)  # one NaN LOCAL_POSITION_NED at each (vessel stamps)
 
 # concurrent runs per batch: the failsafe cases, then the "control unaffected" ones on a
 # less loaded machine (2 CPUs here)
-BATCHES = (("drop", "sigstop", "nan", "lat", "jump", "back"), ("baseline", "dup", "reorder"))
+BATCHES = (("drop", "sigstop", "nan"), ("baseline", "reorder"))
 
 
 
@@ -90,10 +95,6 @@ def runs(tmp_path_factory):
         "drop": (line, _proxy(drop=[DROP]), ()),
         "sigstop": (line, _proxy(), ((STOP_AT, _sigstop), (STOP_AT + STOP_FOR, _sigcont))),
         "nan": (line, _proxy(mutate=impair.nan_local_x_once_at(NAN_AT)), ()),
-        "lat": (line, _proxy(mutate=impair.lat_out_of_range, mutate_windows=[LAT]), ()),
-        "jump": (line, _proxy(mutate=impair.position_jump(100.0), mutate_windows=[JUMP]), ()),
-        "back": (line, _proxy(mutate=impair.time_backwards(3000), mutate_windows=[BACK]), ()),
-        "dup": (on_line, _proxy(mutate=impair.duplicate), ()),
         "reorder": (on_line, _proxy(reorder=True), ()),
     }
     started: dict[str, Run] = {}
@@ -224,45 +225,6 @@ def test_single_nan_frame_needs_no_failsafe(runs):
     for t in NAN_AT:
         near |= (a["t"] > t - 0.2) & (a["t"] < t + 0.2)
     assert not (a["failsafe"][near] > 0.5).any()
-
-
-def test_lat_out_of_range_rejected(runs):
-    r = runs["lat"]
-    _ok(r)
-    assert _count(r, "asm_rejected") > 0
-    # GLOBAL_POSITION_INT and GPS_RAW_INT of 1 s rejected: the last good fix is recent
-    # (global_timeout 2 s), so the code keeps control: no failsafe stretch
-    _after_ok(r["autopilot"], 1.0)
-
-
-def test_position_jump_rejected_then_recovers(runs):
-    r = runs["jump"]
-    _ok(r)
-    a = r["autopilot"]
-    assert _count(r, "jump_rejects") > 0
-    assert _count(r, "failsafe_events") >= 1 and _count(r, "recoveries") >= 1
-    inside = (a["t"] > JUMP[0] + 0.2) & (a["t"] < JUMP[1] - 0.2)
-    assert (a["failsafe"][inside] > 0.5).all()  # the jumped samples are never used
-    _after_ok(a, JUMP[1] + 0.3)
-
-
-def test_time_backwards(runs):
-    r = runs["back"]
-    _ok(r)
-    assert _count(r, "asm_stale") > 0 or _count(r, "asm_time_resets") > 0
-    # 3 s back is > time_reset_ms (2 s): taken as a vessel restart (time_resets); the
-    # autopilot goes neutral briefly ('time went backwards' / 'fix lost' until a GPS_RAW_INT
-    # of the new clock) and resumes after the window
-    assert _count(r, "failsafe_events") >= 1
-    _after_ok(r["autopilot"], BACK[1] + 0.3)
-
-
-def test_duplicated_frames(runs):
-    r = runs["dup"]
-    _ok(r)
-    assert _count(r, "asm_stale") > 500  # every second copy of a sample is stale
-    assert _final_error(r) < 1.0
-    _after_ok(r["autopilot"], 0.2)
 
 
 def test_reordered_frames_no_crash(runs):

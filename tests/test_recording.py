@@ -144,7 +144,7 @@ def test_a_child_killed_hard_still_leaves_its_recording(tmp_path):
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, start_new_session=True,
     )
     time.sleep(8.0)
-    kids = subprocess.run(["pgrep", "-g", str(p.pid), "-f", "plant_emulator.emulator"], capture_output=True, text=True)
+    kids = subprocess.run(["pgrep", "-g", str(p.pid), "-f", "shiphil.emulator_app"], capture_output=True, text=True)
     pids = [int(x) for x in kids.stdout.split()]
     assert pids
     os.kill(min(pids), signal.SIGKILL)  # the emulator itself (its recorder has a larger pid)

@@ -1,0 +1,269 @@
+"""The vessel's seam for commands: where thrust and rudder demands come from.
+
+One ``CommandSource`` interface, two kinds:
+
+    MavlinkCommandSource   the MAVLink link, in a profile of MAVLINK_DECODERS:
+                           hil (HIL_ACTUATOR_CONTROLS, stamped with the state it
+                           answers) or ardupilot (MANUAL_CONTROL to our system id);
+                           the vessel-side watchdog is the source's
+    CanCommandSource       the CAN bus and its rudder and propulsion nodes
+                           (plant_emulator/can_nodes.py, DBC or DroneCAN), which
+                           supervise their command stream themselves
+
+The emulator's loops (plant_emulator/emulator.py) call the same methods
+whichever it has: ``after_publish`` (the nodes' status frames), ``answer``
+and ``lockstep_demand`` (lockstep), ``tick`` and ``take`` (realtime).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Callable, NamedTuple
+
+from drivers.mavlink_codec import decode_hil_actuator_controls, decode_manual_control
+from plant_emulator.actuators import ActuatorCommand
+from shipbase.numeric import denormalise, normalise
+
+SPIN_S = 0.001  # lockstep: busy-wait this long for the answer before sleeping
+NO_CAN = (math.nan, math.nan, 0.0, 0.0, 0, 0)
+
+
+class Demand(NamedTuple):
+    """The command in effect: normalised (-1..1) for the record, the actuator
+    command (N, rad or N m), and whether the vessel's safe state holds it."""
+
+    applied_n: tuple[float, float]
+    act: ActuatorCommand
+    watchdog: bool
+
+
+def _hil(msg, sysid: int):
+    c = decode_hil_actuator_controls(msg)
+    return None if c is None else (c.time_usec, c.thrust, c.steer)
+
+
+def _manual(msg, sysid: int):
+    c = decode_manual_control(msg)
+    return None if c is None or c.target_system != sysid else (None, c.thrust, c.steer)
+
+
+# MAVLink command profiles: name -> (message type, decoder -> (answered stamp or None, thrust, steer) | None)
+MAVLINK_DECODERS = {"hil": ("HIL_ACTUATOR_CONTROLS", _hil), "ardupilot": ("MANUAL_CONTROL", _manual)}
+
+
+class MavlinkCommandSource:
+    """Commands from the MAVLink link, with the vessel-side watchdog."""
+
+    what = "command"
+
+    def __init__(self, link, hil, thrust_lim, steer_lim, event: Callable[[float, str, str], None]) -> None:
+        self.link = link
+        self.hil = hil
+        self._type, self._decode_fn = MAVLINK_DECODERS[hil.command_profile]
+        self.sysid = hil.vessel_system_id
+        self.thrust_lim, self.steer_lim = thrust_lim, steer_lim
+        self.event = event
+        self.commands_ok = self.commands_bad = self.watchdog_events = 0
+        self.nodes = None
+        self._answer = (0.0, 0.0)
+        self._cmd_n = (0.0, 0.0)
+        self._last_cmd_t = -math.inf
+        self._watchdog = True  # no command yet: neutral
+        self._pending: list = []
+
+    def decode(self, msg):
+        """(answered stamp or None, thrust, steer) in -1..1, or None if not a valid command."""
+        if msg.get_type() != self._type:
+            return None
+        d = self._decode_fn(msg, self.sysid)
+        if d is None:
+            self.commands_bad += 1
+        return d
+
+    def actuator_command(self, n) -> ActuatorCommand:
+        """Normalised (thrust, steer) -> the actuator command (N; rad or N m)."""
+        return ActuatorCommand(denormalise(n[0], *self.thrust_lim), denormalise(n[1], *self.steer_lim))
+
+    def stamp_key(self, stamp_us: int) -> int:
+        return stamp_us
+
+    def fileno(self):
+        return self.link.fileno()
+
+    def after_publish(self, pst) -> None:
+        pass
+
+    def record_fields(self) -> tuple:
+        return NO_CAN
+
+    # ---------------------------------------------------------------- lockstep
+    def answer(self, t: float, stamp_us: int, timeout_s: float) -> bool:
+        """Whether the command answering ``stamp_us`` (or, without a stamp in the
+        profile, the first valid one) came within ``timeout_s``."""
+        for msg in self.link.poll(timeout_s, spin_s=SPIN_S):
+            d = self.decode(msg)
+            if d is not None and (d[0] is None or d[0] == stamp_us):
+                self.commands_ok += 1
+                self._answer = (d[1], d[2])
+                return True
+        return False
+
+    def lockstep_demand(self, t: float) -> Demand:
+        return Demand(self._answer, self.actuator_command(self._answer), False)
+
+    # ---------------------------------------------------------------- realtime
+    def tick(self, t: float) -> Demand:
+        """The command for the tick at ``t``: the latest taken since the last
+        tick, or the safe state when none came for ``watchdog_s``."""
+        for d in self._pending:
+            self._cmd_n = (d[1], d[2])
+            self._last_cmd_t = t
+        self._pending.clear()
+        hil = self.hil
+        stale = t - self._last_cmd_t > hil.watchdog_s
+        if stale and not self._watchdog and self._last_cmd_t > -math.inf:
+            self.watchdog_events += 1
+            self.event(t, f"watchdog: no valid command for {hil.watchdog_s:g} s; thrust zero, rudder amidships",
+                       "WARN")
+        if not stale and self._watchdog and self._last_cmd_t > -math.inf and t > 0:
+            # the first command engages; only after a watchdog event is it a resumption
+            self.event(t, "commands resumed" if self.watchdog_events else "commands engaged", "INFO")
+        self._watchdog = stale
+        applied = (0.0, 0.0) if stale else self._cmd_n
+        return Demand(applied, self.actuator_command(applied), stale)
+
+    def take(self, mission_time: Callable[[], float], timeout_s: float, latest_key: int) -> list[int]:
+        """Take the commands arriving within ``timeout_s``; the stamps they
+        answer. ``mission_time()``: the mission time now (for the CAN nodes)."""
+        out = []
+        for msg in self.link.poll(timeout_s):
+            d = self.decode(msg)
+            if d is None:
+                continue
+            self.commands_ok += 1
+            self._pending.append(d)
+            if d[0] is not None:
+                out.append(d[0])
+        return out
+
+    def counts(self) -> dict[str, int]:
+        return {}
+
+
+class CanCommandSource:
+    """Commands over CAN to the rudder and propulsion nodes."""
+
+    what = "CAN command"
+
+    def __init__(self, link, port, nodes, physics_step_s: float, thrust_lim, steer_lim,
+                 event: Callable[[float, str, str], None]) -> None:
+        self.link = link  # the MAVLink link: the autopilot's heartbeats are drained from it
+        self.port = port
+        self.nodes = nodes
+        self.physics_step_s = physics_step_s
+        self.thrust_lim, self.steer_lim = thrust_lim, steer_lim
+        self.event = event
+        self.commands_ok = self.commands_bad = self.watchdog_events = 0
+        self.status_errors = 0
+
+    def stamp_key(self, stamp_us: int) -> int:
+        return (stamp_us // 1000) & 0xFFFF  # CAN commands name the state by the low 16 bits of its ms stamp
+
+    def fileno(self):
+        return self.link.fileno()
+
+    def _send(self, frame) -> None:
+        """A frame as (id, data) of the DBC profile, or a can.Message (DroneCAN)."""
+        if isinstance(frame, tuple):
+            self.port.send(*frame)
+        else:
+            self.port.send_message(frame)
+
+    def _flush(self, t: float) -> None:
+        nodes = self.nodes
+        for frame in nodes.outbox:
+            self._send(frame)
+        nodes.outbox.clear()
+        for te, text, level in nodes.events:
+            self.event(te, f"CAN {text}", level)
+        nodes.events.clear()
+
+    def _take(self, t: float, timeout_s: float = 0.0, limit: int = 1000) -> list:
+        """Feed the queued frames (at most ``limit``) to the nodes; the commands accepted as new."""
+        out = []
+        for msg in self.port.receive(timeout_s, limit):
+            c = self.nodes.handle(msg, t)
+            if c is not None:
+                out.append(c)
+        self._flush(t)
+        return out
+
+    def after_publish(self, pst) -> None:
+        """The nodes' status frames for the state just published."""
+        a = pst.actuators
+        try:
+            frames = self.nodes.status(a.thrust_N, a.steer)
+        except ValueError as exc:  # a value the frame cannot carry: counted, never fatal
+            self.status_errors += 1
+            if self.status_errors == 1:
+                self.event(pst.steps * self.physics_step_s, f"CAN status frame not sent: {exc}", "WARN")
+            return
+        for frame in frames:
+            self._send(frame)
+
+    def record_fields(self) -> tuple:
+        nodes = self.nodes
+        sp, sr = nodes.safe()
+        return (*nodes.demands(), float(sp), float(sr), nodes.rx_frames, sum(nodes.faults_sent.values()))
+
+    def _demand(self) -> Demand:
+        thrust, rudder = self.nodes.demands()
+        return Demand((normalise(thrust, *self.thrust_lim), normalise(rudder, *self.steer_lim)),
+                      ActuatorCommand(thrust, rudder), any(self.nodes.safe()))
+
+    # ---------------------------------------------------------------- lockstep
+    def answer(self, t: float, stamp_us: int, timeout_s: float) -> bool:
+        """True once the nodes accepted the command whose StampMs names
+        ``stamp_us`` (without a stamp signal, the first new command); busy-waits
+        SPIN_S, then sleeps up to ``timeout_s`` on the bus and the MAVLink socket."""
+        want_ms = self.stamp_key(stamp_us)
+        stamped = self.nodes.has_stamp
+        spin_end = time.perf_counter() + SPIN_S
+        while True:
+            # one frame at a time: what follows the answer is the next step's
+            for c in self._take(t, limit=1):
+                if not stamped or c.stamp_ms == want_ms:
+                    return True
+            if time.perf_counter() >= spin_end:
+                break
+        self.link.poll(0.0)  # the autopilot's heartbeats: drained, not needed
+        fd = self.link.fileno()
+        self.port.wait([fd] if fd is not None else [], timeout_s)
+        return False
+
+    def lockstep_demand(self, t: float) -> Demand:
+        self.nodes.tick(t)
+        self._flush(t)
+        return self._demand()
+
+    # ---------------------------------------------------------------- realtime
+    def tick(self, t: float) -> Demand:
+        self.nodes.tick(t)  # the nodes supervise their command stream themselves
+        self._flush(t)
+        return self._demand()
+
+    def take(self, mission_time: Callable[[], float], timeout_s: float, latest_key: int) -> list[int]:
+        fd = self.link.fileno()
+        self.port.wait([fd] if fd is not None else [], timeout_s)
+        out = []
+        for c in self._take(mission_time()):
+            self.commands_ok += 1
+            stamp_ms = getattr(c, "stamp_ms", -1)
+            out.append(latest_key if stamp_ms < 0 else stamp_ms)  # DroneCAN commands answer the latest state
+        self.link.poll(0.0)  # heartbeats from the autopilot: drained
+        return out
+
+    def counts(self) -> dict[str, int]:
+        return {**self.nodes.counts(), "can_status_errors": self.status_errors,
+                **{f"can_port_{k}": v for k, v in self.port.stats().items()}}

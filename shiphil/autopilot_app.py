@@ -1,0 +1,126 @@
+"""The autopilot process's entry point (the ``autopilot`` command).
+
+    autopilot --config FILE --connect URL [--mode lockstep|realtime] [--link mavlink|can]
+
+Everything the loop (autopilot/process.py) should not know: arguments, the
+scenario's overrides, opening the MAVLink link and the CAN bus, the recorder,
+exit codes and the last neutral command. Waits for the vessel's HEARTBEAT and
+a valid fix (with a timeout); takes the local origin from config or from the
+first fix; failsafe and recovery are the supervisor's (autopilot/supervisor.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+
+import numpy as np
+
+from autopilot.can_output import DbcCommandOutput, DroneCanCommandOutput
+from autopilot.process import Autopilot, command_limits
+from drivers.can_link import CanPort
+from drivers.link import LinkError
+from drivers.mavlink_link import MavLink
+from shipbase.config import apply_cli_overrides, load_scenario
+from shipbase.errors import EXIT_USAGE, ShiphilError, UsageError
+from shiphil import can_setup, recording
+
+
+class _Stop(Exception):
+    pass
+
+
+def _on_signal(signum, frame):
+    raise _Stop()
+
+
+def open_can_output(sc, config_path: str, args):
+    """The CAN command port of the scenario's [can] section (ConfigError or
+    CanPortError, one line, on anything wrong)."""
+    codec = can_setup.check_can(sc, config_path)  # the DBC codec, None for DroneCAN
+    cfg = sc.can
+    port = CanPort.open(cfg, interface=args.can_interface, channel=args.can_channel, log_path=args.can_log)
+    thrust_lim, rudder_lim = command_limits(sc, True)
+    if cfg.profile == "dronecan":
+        return DroneCanCommandOutput(cfg, port, thrust_lim, rudder_lim)
+    return DbcCommandOutput(cfg, port, codec, thrust_lim, rudder_lim)
+
+
+def record_to(ap: Autopilot, recorder) -> None:
+    """Attach the run's rows and events to a recorder (shiphil/recording.py)."""
+    ap.recorder = recorder
+    for ent, text in recording.scenario_texts(ap.sc).items():
+        recorder.static_text(ent.replace("/static/", "/static/autopilot_"), text)
+    can = ap.sc.hil.command_link == "can"
+    if can:
+        recorder.static_text("/static/can", ap.commands.describe())
+    amap = {**recording.AUTOPILOT_MAP, **(recording.AUTOPILOT_CAN_MAP if can else {})}
+    recorder.attach(ap.rows, 1, recording.columns_for(ap.COLUMNS, amap), time_scale=1e-6)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="autopilot", description="NFTSMC trajectory-tracking autopilot over MAVLink")
+    p.add_argument("--config", required=True, help="scenario or autopilot TOML")
+    p.add_argument("--connect", required=True, help="MAVLink connection string, e.g. udpin:127.0.0.1:14550")
+    p.add_argument("--mode", choices=["lockstep", "realtime"], default="realtime")
+    p.add_argument("--controller", choices=["nftsmc", "smc"])
+    p.add_argument("--profile", choices=["hil", "ardupilot"], help="command profile")
+    p.add_argument("--filter", choices=["auto", "none", "complementary", "ekf"], help="state filter (hil.state_filter)")
+    p.add_argument("--sensors", choices=["none", "rtk-ins", "standalone-gnss"],
+                   help="the vessel's sensor profile (hil.sensors): the navigation filter's noise")
+    can_setup.add_arguments(p, log=True)
+    p.add_argument("--duration", type=float, metavar="S")
+    p.add_argument("--history", metavar="PATH.npz", help="write the per-step history here")
+    recording.add_arguments(p, peer="emulator")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    signal.signal(signal.SIGTERM, _on_signal)
+    try:
+        sc = apply_cli_overrides(load_scenario(args.config, duration_s=args.duration), command_profile=args.profile,
+                                 state_filter=args.filter, command_link=args.link, sensors=args.sensors)
+        can_out = open_can_output(sc, args.config, args) if sc.hil.command_link == "can" else None
+        try:
+            link = MavLink.open(args.connect, sc.hil.autopilot_system_id, sc.hil.autopilot_component_id)
+        except LinkError:
+            if can_out is not None:
+                can_out.close()
+            raise
+    except UsageError as exc:  # config, link, bus: the user's mistake, one line
+        print(f"autopilot: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    ap = Autopilot.over_mavlink(sc, link, args.mode, args.controller, commands=can_out)
+    recorder = recording.from_arguments(args)
+    if recorder is not None:
+        record_to(ap, recorder)
+    rc = 0
+    try:
+        ap.run(sc.duration_s)
+    except UsageError as exc:
+        print(f"autopilot: error: {exc}", file=sys.stderr)
+        rc = exc.exit_code
+    except (_Stop, KeyboardInterrupt):
+        print("autopilot: stopped by signal; neutral command sent", file=sys.stderr)
+    except ShiphilError as exc:
+        print(f"autopilot: {exc}", file=sys.stderr)
+        rc = exc.exit_code
+    finally:
+        try:
+            ap.send_neutral(0, final=True)  # a CAN port waits for it: the nodes should hear it
+        except Exception:
+            pass
+        link.close()
+        if can_out is not None:
+            can_out.close()
+        if recorder is not None:
+            recorder.close()  # every row up to the stop, and the footer
+        if args.history:
+            np.savez(args.history, **ap.history(), **ap.counters(), **{f"link_{k}": v for k, v in link.stats().items()})
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,127 @@
+"""The plant emulator process's entry point (the ``plant-emulator`` command).
+
+    plant-emulator --config SCENARIO.toml --connect URL [--mode lockstep|realtime] [--link mavlink|can]
+
+Arguments, overrides and the rules joining a scenario to a clock mode, the
+MAVLink link and the CAN bus with its nodes, the recorder and exit codes; the
+vessel itself is plant_emulator/emulator.py.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+
+import numpy as np
+
+from drivers.can_link import CanPort
+from drivers.link import LinkError
+from drivers.mavlink_link import MavLink
+from plant_emulator.can_nodes import DbcNodes, DroneCanNodes
+from plant_emulator.emulator import Emulator
+from shipbase.config import apply_cli_overrides, check_mode, load_scenario
+from shipbase.errors import EXIT_USAGE, ShiphilError, UsageError
+from shiphil import can_setup, recording
+
+
+class _Stop(Exception):
+    pass
+
+
+def _on_signal(signum, frame):
+    raise _Stop()
+
+
+def open_can_nodes(sc, config_path: str, args):
+    """(CanPort, nodes) of the scenario's [can] section; ConfigError or
+    CanPortError (one line) on anything wrong."""
+    codec = can_setup.check_can(sc, config_path)  # the DBC codec, None for DroneCAN
+    cfg = sc.can
+    if cfg.profile == "dronecan":
+        nodes = DroneCanNodes(cfg, sc.vessel)
+    else:
+        nodes = DbcNodes(cfg, codec, sc.vessel)
+    port = CanPort.open(cfg, interface=args.can_interface, channel=args.can_channel)
+    return port, nodes
+
+
+def record_to(emu: Emulator, recorder) -> None:
+    """Attach the vessel's rows (ground truth, sensors, commands) and events to a recorder."""
+    emu.recorder = recorder
+    sc = emu.sc
+    for ent, text in recording.scenario_texts(sc).items():
+        recorder.static_text(ent, text)
+    recorder.static_map(recording.reference_path(sc.make_trajectory(), sc.duration_s), sc.vessel.length_m,
+                        sc.vessel.beam_m)
+    emap = {**recording.EMULATOR_MAP, **(recording.EMULATOR_CAN_MAP if emu.can_nodes is not None else {})}
+    recorder.attach(emu.rows, 0, recording.columns_for(emu.COLUMNS, emap), pose=(1, 2, 3), time_scale=1e-6)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="plant-emulator", description="the plant emulator: the ship, its environment, "
+                                "actuators and a GNSS-aided INS, speaking MAVLink 2 as a boat does")
+    p.add_argument("--config", required=True, help="scenario TOML")
+    p.add_argument("--connect", required=True, help="MAVLink connection string, e.g. udpout:127.0.0.1:14550")
+    p.add_argument("--mode", choices=["lockstep", "realtime"], default="realtime")
+    p.add_argument("--duration", type=float, metavar="S")
+    p.add_argument("--sensors", choices=["none", "rtk-ins", "standalone-gnss"])
+    p.add_argument("--profile", choices=["hil", "ardupilot"], help="command profile")
+    can_setup.add_arguments(p)
+    p.add_argument("--history", metavar="PATH.npz", help="write the ground truth per step here")
+    recording.add_arguments(p, peer="autopilot")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    signal.signal(signal.SIGTERM, _on_signal)
+    try:
+        sc = apply_cli_overrides(load_scenario(args.config, duration_s=args.duration), sensors=args.sensors,
+                                 command_profile=args.profile, command_link=args.link)
+        check_mode(sc, args.mode, args.config)
+        can = open_can_nodes(sc, args.config, args) if sc.hil.command_link == "can" else None
+        try:
+            link = MavLink.open(args.connect, sc.hil.vessel_system_id, sc.hil.vessel_component_id)
+        except LinkError:
+            if can is not None:
+                can[0].close()
+            raise
+    except UsageError as exc:  # config, link, bus: the user's mistake, one line
+        print(f"plant-emulator: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    emu = Emulator(sc, link, args.mode, can=can)
+    recorder = recording.from_arguments(args)
+    if recorder is not None:
+        record_to(emu, recorder)
+    rc = 0
+    try:
+        emu.run(sc.duration_s)
+    except (_Stop, KeyboardInterrupt):
+        print("plant-emulator: stopped by signal", file=sys.stderr)
+    except ShiphilError as exc:
+        print(f"plant-emulator: {exc}", file=sys.stderr)
+        rc = exc.exit_code
+    finally:
+        link.close()
+        if can is not None:
+            can[0].close()
+        if recorder is not None:
+            recorder.close()  # every row up to the stop, and the footer
+        if args.history:
+            np.savez(
+                args.history,
+                **emu.history(),
+                latency_ms=np.array(emu.latency_ms, dtype=np.float64),
+                watchdog_events=emu.watchdog_events,
+                loop_wall_s=emu.loop_wall_s,
+                commands_ok=emu.commands_ok,
+                commands_bad=emu.commands_bad,
+                **emu.commands.counts(),
+                **{f"link_{k}": v for k, v in link.stats().items()},
+            )
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())
