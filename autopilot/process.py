@@ -38,19 +38,11 @@ from drivers.mavlink_codec import encode_heartbeat
 from shipbase.clock import WALL, Clock
 from shipbase.errors import RunError, UsageError
 from shipbase.numeric import normalise
+from shipbase.rows import AUTOPILOT_ROW
 
 SPIN_S = 0.001  # lockstep: busy-wait this long for the next sample before sleeping
 
-A_COLUMNS = (
-    "t", "stamp_us", "x", "y", "psi", "u", "v", "r",
-    "x_d", "y_d", "dx_d", "dy_d",
-    "x_e", "y_e", "u_e", "v_e", "alpha_u", "alpha_v", "s1", "s2",
-    "branch_u", "branch_v", "guard",
-    "tau_u_cmd", "tau_r_cmd", "thrust_n", "steer_n", "saturated", "failsafe",
-    "lateness_ms", "compute_us", "n_rx_frames", "n_bad_frames", "n_tx_commands",
-    "fb_rudder", "fb_thrust", "fb_rpm", "fb_fault", "n_can_rx", "n_can_bad",
-    "mode", "d_u", "d_v", "d_r",
-)  # fmt: skip
+A_COLUMNS = AUTOPILOT_ROW.names  # one row per control step (shipbase/rows.py)
 
 _NO_CORE = (math.nan, math.nan, math.nan, math.nan)
 
@@ -344,8 +336,7 @@ class Autopilot:
                 last_hb = wake
 
     def history(self) -> dict[str, np.ndarray]:
-        arr = np.array(self.rows, dtype=np.float64).reshape(-1, len(A_COLUMNS))
-        return {name: arr[:, i].copy() for i, name in enumerate(A_COLUMNS)}
+        return AUTOPILOT_ROW.arrays(self.rows)
 
     def counters(self) -> dict[str, int]:
         return {

@@ -39,14 +39,9 @@ from plant_emulator.command_sources import CanCommandSource, MavlinkCommandSourc
 from plant_emulator.plant import Plant
 from plant_emulator.sensors import Origin, SensorModel, get_profile
 from shipbase.errors import RunError
+from shipbase.rows import EMULATOR_ROW
 
-H_COLUMNS = (
-    "stamp_us", "x", "y", "psi", "u", "v", "r", "tau_u", "tau_r",
-    "w_u", "w_v", "w_r", "cmd_thrust", "cmd_steer", "watchdog",
-    "sens_x", "sens_y", "sens_psi", "sens_u", "sens_v", "sens_r",
-    "can_thrust_demand", "can_rudder_demand", "can_safe_propulsion", "can_safe_rudder",
-    "can_node_rx", "can_node_faults",
-)  # fmt: skip
+H_COLUMNS = EMULATOR_ROW.names  # one row per vessel step (shipbase/rows.py)
 
 
 class LockstepStall(RunError):
@@ -246,5 +241,4 @@ class Emulator:
                         self.latency_ms.append((time.perf_counter() - sent) * 1e3)
 
     def history(self) -> dict[str, np.ndarray]:
-        arr = np.array(self.rows, dtype=np.float64).reshape(-1, len(H_COLUMNS))
-        return {name: arr[:, i].copy() for i, name in enumerate(H_COLUMNS)}
+        return EMULATOR_ROW.arrays(self.rows)

@@ -24,6 +24,7 @@ from drivers.link import LinkError
 from drivers.mavlink_link import MavLink
 from shipbase.config import apply_cli_overrides, load_scenario
 from shipbase.errors import EXIT_USAGE, ShiphilError, UsageError
+from shipbase.rows import AUTOPILOT_ROW
 from shiphil import can_setup, recording
 
 
@@ -55,8 +56,7 @@ def record_to(ap: Autopilot, recorder) -> None:
     can = ap.sc.hil.command_link == "can"
     if can:
         recorder.static_text("/static/can", ap.commands.describe())
-    amap = {**recording.AUTOPILOT_MAP, **(recording.AUTOPILOT_CAN_MAP if can else {})}
-    recorder.attach(ap.rows, 1, recording.columns_for(ap.COLUMNS, amap), time_scale=1e-6)
+    recorder.attach(ap.rows, 1, recording.columns_for(ap.COLUMNS, AUTOPILOT_ROW.entity_map(can)), time_scale=1e-6)
 
 
 def build_parser() -> argparse.ArgumentParser:

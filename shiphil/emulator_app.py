@@ -22,6 +22,7 @@ from plant_emulator.can_nodes import DbcNodes, DroneCanNodes
 from plant_emulator.emulator import Emulator
 from shipbase.config import apply_cli_overrides, check_mode, load_scenario
 from shipbase.errors import EXIT_USAGE, ShiphilError, UsageError
+from shipbase.rows import EMULATOR_ROW
 from shiphil import can_setup, recording
 
 
@@ -54,7 +55,7 @@ def record_to(emu: Emulator, recorder) -> None:
         recorder.static_text(ent, text)
     recorder.static_map(recording.reference_path(sc.make_trajectory(), sc.duration_s), sc.vessel.length_m,
                         sc.vessel.beam_m)
-    emap = {**recording.EMULATOR_MAP, **(recording.EMULATOR_CAN_MAP if emu.can_nodes is not None else {})}
+    emap = EMULATOR_ROW.entity_map(can=emu.can_nodes is not None)
     recorder.attach(emu.rows, 0, recording.columns_for(emu.COLUMNS, emap), pose=(1, 2, 3), time_scale=1e-6)
 
 

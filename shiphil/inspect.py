@@ -24,8 +24,8 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from shipbase.errors import UsageError
+from shipbase.rows import OFFLINE_ROW
 from shiphil.offline import COLUMNS, RunHistory
-from shiphil.recording import OFFLINE_MAP
 
 __all__ = [
     "RecordingError",
@@ -44,7 +44,7 @@ BASE_ENTITY = "/reference/x_d"
 
 # history column -> entity: the offline layout, with the truth (not the
 # autopilot's /estimate/*, which is not the vessel's position) for the state
-ENTITY_OF = {k: (v[0] if isinstance(v, tuple) else v) for k, v in OFFLINE_MAP.items()}
+ENTITY_OF = OFFLINE_ROW.entity_map()
 
 
 class RecordingError(UsageError):

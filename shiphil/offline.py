@@ -20,21 +20,11 @@ from autopilot.core import AutopilotCore
 from plant_emulator.actuators import ActuatorCommand
 from plant_emulator.plant import Plant
 from plant_emulator.sensors import Origin, SensorModel, get_profile
+from shipbase.rows import OFFLINE_ROW
 from shiphil.metrics import tracking_metrics
 
-# Columns of the history, one row per control step (SI units, rad).
-COLUMNS = (
-    "t", "x", "y", "psi", "u", "v", "r",
-    "x_d", "y_d", "dx_d", "dy_d",
-    "x_e", "y_e", "u_e", "v_e", "alpha_u", "alpha_v", "s1", "s2",
-    "branch_u", "branch_v", "guard", "F",
-    "tau_u_cmd", "tau_r_cmd", "tau_u_raw", "tau_r_raw",
-    "thrust_cmd", "steer_cmd",
-    "tau_u", "tau_r", "saturated",
-    "w_u", "w_v", "w_r",
-    "est_x", "est_y", "est_psi", "est_u", "est_v", "est_r",
-    "mode", "d_u", "d_v", "d_r", "nav_current_n", "nav_current_e", "nav_nis_pos",
-)  # fmt: skip
+# Columns of the history, one row per control step (shipbase/rows.py: names, units, entities)
+COLUMNS = OFFLINE_ROW.names
 
 
 @dataclass
@@ -112,16 +102,15 @@ def run_offline(
         recorder.static_map(
             rec.reference_path(core.traj, n_steps * Ts), scenario.vessel.length_m, scenario.vessel.beam_m
         )
-        recorder.attach(rows, 0, rec.columns_for(COLUMNS, rec.OFFLINE_MAP), pose=(1, 2, 3))
+        recorder.attach(rows, 0, rec.columns_for(COLUMNS, OFFLINE_ROW.entity_map()), pose=(1, 2, 3))
         recorder.event(0.0, f"offline run: {scenario.name}, {kind}; sensors {sensors}")
     try:
         _loop(plant, core, sm, rng, scenario.seed, Ts, n_steps, rows.append, events, recorder)
     finally:
         if recorder is not None:
             recorder.close()
-    arr = np.array(rows, dtype=np.float64).reshape(-1, len(COLUMNS))
     hist = RunHistory(scenario.name, kind, "offline", scenario.control_rate_hz, events=events, sensors=sensors)
-    hist.data = {name: arr[:, i].copy() for i, name in enumerate(COLUMNS)}
+    hist.data = OFFLINE_ROW.arrays(rows)
     return hist
 
 

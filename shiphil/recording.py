@@ -51,6 +51,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+
 # rerun is imported only where it is used (the recorder process, readers):
 # the control processes never load it.
 
@@ -410,55 +411,3 @@ def columns_for(names: Sequence[str], mapping: dict[str, str | tuple[str, ...]])
     return out
 
 
-STATE = ("x", "y", "psi", "u", "v", "r")
-# what every controller step records, offline and in the autopilot process
-CONTROL_MAP = {
-    "t": "/control/mission_time",
-    "x_d": "/reference/x_d", "y_d": "/reference/y_d", "dx_d": "/reference/dx_d", "dy_d": "/reference/dy_d",
-    "x_e": "/errors/x_e", "y_e": "/errors/y_e", "u_e": "/errors/u_e", "v_e": "/errors/v_e",
-    "alpha_u": "/control/virtual/alpha_u", "alpha_v": "/control/virtual/alpha_v",
-    "s1": "/control/surge/s1", "branch_u": "/control/surge/branch",
-    "s2": "/control/yaw/s2", "branch_v": "/control/yaw/branch", "guard": "/control/yaw/guard",
-    "tau_u_cmd": "/control/command/tau_u", "tau_r_cmd": "/control/command/tau_r",
-    "saturated": "/control/saturated",
-    "mode": "/control/mode",
-    "d_u": "/control/observer/d_u", "d_v": "/control/observer/d_v", "d_r": "/control/observer/d_r",
-}  # fmt: skip
-# offline: the truth is also what the controller measured, and the plant's side
-# is in the same rows
-OFFLINE_MAP = {
-    **{k: f"/truth/{k}" for k in STATE},
-    **{f"est_{k}": f"/estimate/{k}" for k in STATE},
-    **CONTROL_MAP,
-    "F": "/control/yaw/F",
-    "thrust_cmd": "/actuators/demand/thrust", "steer_cmd": "/actuators/demand/steer",
-    "tau_u": "/actuators/tau_u", "tau_r": "/actuators/tau_r",
-    "w_u": "/truth/disturbance/w_u", "w_v": "/truth/disturbance/w_v", "w_r": "/truth/disturbance/w_r",
-}  # fmt: skip
-AUTOPILOT_MAP = {
-    **{k: f"/estimate/{k}" for k in STATE},
-    **CONTROL_MAP,
-    "thrust_n": "/control/sent/thrust", "steer_n": "/control/sent/steer",
-    "failsafe": "/control/failsafe",
-    "lateness_ms": "/timing/lateness_ms", "compute_us": "/timing/compute_us",
-    "n_rx_frames": "/link/rx_frames", "n_bad_frames": "/link/bad_frames", "n_tx_commands": "/link/tx_commands",
-}  # fmt: skip
-# commands over CAN: the nodes' feedback as the autopilot received it
-AUTOPILOT_CAN_MAP = {
-    "fb_rudder": "/can/feedback/rudder_angle", "fb_thrust": "/can/feedback/thrust",
-    "fb_rpm": "/can/feedback/shaft_rpm", "fb_fault": "/can/feedback/fault_flags",
-    "n_can_rx": "/can/rx_frames", "n_can_bad": "/can/bad_frames",
-}  # fmt: skip
-EMULATOR_CAN_MAP = {
-    "can_thrust_demand": "/can/node/thrust_demand", "can_rudder_demand": "/can/node/rudder_demand",
-    "can_safe_propulsion": "/can/node/propulsion_safe", "can_safe_rudder": "/can/node/rudder_safe",
-    "can_node_rx": "/can/node/rx_frames", "can_node_faults": "/can/node/faults_sent",
-}  # fmt: skip
-EMULATOR_MAP = {
-    **{k: f"/truth/{k}" for k in STATE},
-    "tau_u": "/actuators/tau_u", "tau_r": "/actuators/tau_r",
-    "w_u": "/truth/disturbance/w_u", "w_v": "/truth/disturbance/w_v", "w_r": "/truth/disturbance/w_r",
-    "cmd_thrust": "/actuators/demand/thrust", "cmd_steer": "/actuators/demand/steer",
-    "watchdog": "/actuators/watchdog",
-    **{f"sens_{k}": f"/sensors/{k}" for k in STATE},
-}  # fmt: skip
