@@ -60,8 +60,7 @@ import cantools
 from cantools.database.errors import Error as CantoolsError
 
 from shipbase.numeric import finite
-
-DEFAULT_DBC = Path(__file__).resolve().parent.parent / "configs" / "can" / "shiphil.dbc"
+from shipbase.resources import DEFAULT_DBC  # noqa: F401  (the shipped configs/can/shiphil.dbc)
 
 FRAME_LENGTH = 8
 CHECKSUM_SIGNAL = "Checksum"

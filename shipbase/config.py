@@ -30,6 +30,7 @@ from pydantic import (
 
 
 from shipbase.errors import ConfigError  # noqa: E402,F401  (raised by every loader here)
+from shipbase.resources import scenario_path
 
 
 class _Model(BaseModel):
@@ -410,7 +411,7 @@ class CanConfig(_Model):
     exactly as given (python-can's environment variables and ~/.canrc are
     ignored). "local" is shiphil's host-local bus between processes
     (drivers/can_local.py). ``dbc`` is relative to the scenario file; empty
-    means configs/can/shiphil.dbc.
+    means the shipped configs/can/shiphil.dbc (shipbase.resources.DEFAULT_DBC).
     """
 
     profile: Literal["dbc", "dronecan"] = "dbc"
@@ -542,6 +543,8 @@ def load_vessel(path: str | Path) -> VesselConfig:
 
 def load_scenario(path: str | Path, **overrides: Any) -> Scenario:
     """Load and validate a scenario file; its ``vessel`` path is relative to it.
+    ``path`` may also name a shipped scenario (``"paper_line"``, see
+    :func:`shipbase.resources.scenario_path`).
 
     ``overrides`` replace top-level scenario fields (``duration_s=...``) and are
     validated like the file's own values.
@@ -668,7 +671,7 @@ def load_scenario_dotted(path: str | Path, dotted: Mapping[str, Any], **override
     scenario). A value that is a table replaces the table at its path whole.
     Errors are :class:`OverrideError` (a :class:`ConfigError`) naming the field.
     """
-    path = Path(path)
+    path = scenario_path(path)
     data = _read_toml(path)
     vessel_dotted = {}
     for key, value in dotted.items():

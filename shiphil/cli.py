@@ -1,10 +1,10 @@
 """``shiphil``: the user's entry point.
 
-    shiphil run SCENARIO.toml --mode offline [--controller nftsmc|smc]
+    shiphil run SCENARIO.toml|NAME --mode offline [--controller nftsmc|smc]
                 [--duration S] [--actuators ideal|propeller_rudder] [--summary PATH.json]
     shiphil paper [--out DIR] [--actuators ...]
     shiphil demo
-    shiphil campaign FILE.toml [--out DIR] [--workers N] [--address ADDR] [--resume]
+    shiphil campaign FILE.toml|NAME [--out DIR] [--workers N] [--address ADDR] [--resume]
                      [--record failures|all|none]
     shiphil campaign-report DIR
 
@@ -24,15 +24,12 @@ from pathlib import Path
 
 from shipbase.config import ConfigError
 from shipbase.errors import EXIT_INTERRUPTED, EXIT_USAGE, ShiphilError
+from shipbase.resources import campaign_path, scenario_path
 
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str):  # one line, exit 2 (argparse prints usage too)
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
-
-
-def _project_root() -> Path:
-    return Path(__file__).resolve().parent.parent
 
 
 def _summary(hist, scenario) -> dict:
@@ -63,7 +60,8 @@ def _cmd_run(args) -> int:
     from shiphil.metrics import format_metrics_table
     from shiphil.offline import run_offline
 
-    scenario = load_scenario(args.scenario, duration_s=args.duration, actuators=args.actuators)
+    path = str(scenario_path(args.scenario))  # a file, or a shipped scenario's name
+    scenario = load_scenario(path, duration_s=args.duration, actuators=args.actuators)
     if args.actuators and args.mode != "offline":
         raise ConfigError("--actuators: only with --mode offline (the processes read the scenario file)")
     controllers = [args.controller] if args.controller else [scenario.controller.kind]
@@ -86,7 +84,7 @@ def _cmd_run(args) -> int:
         else:
             from shiphil.bridge import run_bridge, summarise
 
-            run = run_bridge(args.scenario, scenario, args.mode, kind, args.profile, args.sensors, args.duration,
+            run = run_bridge(path, scenario, args.mode, kind, args.profile, args.sensors, args.duration,
                              state_filter=args.filter, rrd=rrd, viewer=args.viewer, link=args.link)
             summ = summarise(run, scenario, kind, args.mode)
         if rrd is not None:
@@ -154,7 +152,7 @@ def _cmd_demo(args) -> int:
     from shipbase.config import load_scenario
     from shiphil.metrics import format_metrics_table
 
-    path = _project_root() / "configs" / "scenarios" / "paper_line.toml"
+    path = scenario_path("paper_line")  # the shipped one, wherever shiphil is installed
     scenario = load_scenario(path)
     rows, notes = [], []
     for kind in ("nftsmc", "smc"):
@@ -179,7 +177,8 @@ def _cmd_campaign(args) -> int:
     from shiphil.campaign import default_out, run_campaign
     from shiphil.campaign_spec import load_campaign
 
-    spec = load_campaign(args.file)
+    file = str(campaign_path(args.file))  # a file, or a shipped campaign's name
+    spec = load_campaign(file)
     out = Path(args.out) if args.out else default_out(spec)
     planned = len(spec.cases) * len(spec.controllers)
     where = f"Ray at {args.address}" if args.address else f"local Ray, {args.workers or os.cpu_count()} workers"
@@ -193,7 +192,7 @@ def _cmd_campaign(args) -> int:
           f"success rate {rates}; {s['ran_this_time']} run in {s['wall_s']:.1f} s")
     if outcome.interrupted:
         print(f"shiphil: interrupted: {s['cases']} of {s['planned']} runs kept in {out}; continue with: "
-              f"shiphil campaign {args.file} --out {out} --resume", file=sys.stderr)
+              f"shiphil campaign {file} --out {out} --resume", file=sys.stderr)
         return 130
     print(f"table: {out / 'results.parquet'} (and .csv); report: {out / 'report.md'}")
     return 0
@@ -222,7 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
 
     r = sub.add_parser("run", help="run a scenario")
-    r.add_argument("scenario", help="scenario TOML file (configs/scenarios/...)")
+    r.add_argument("scenario", help="scenario TOML file, or a shipped scenario's name (paper_line, can_line, ...)")
     r.add_argument("--mode", choices=["offline", "lockstep", "realtime"], default="offline")
     r.add_argument("--profile", choices=["hil", "ardupilot"], help="command profile (bridge modes)")
     r.add_argument("--sensors", choices=["none", "rtk-ins", "standalone-gnss"],
@@ -266,7 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=_cmd_demo)
 
     cp = sub.add_parser("campaign", help="many runs on Ray (local or a cluster): one table and figures")
-    cp.add_argument("file", help="campaign TOML file (configs/campaigns/...)")
+    cp.add_argument("file", help="campaign TOML file, or a shipped campaign's name (demo, robustness)")
     cp.add_argument("--out", metavar="DIR", help="output directory (default runs/campaigns/NAME-TIME/)")
     cp.add_argument("--workers", type=_workers, metavar="N", help="parallel cases (default: the machine's cores)")
     cp.add_argument("--address", metavar="ADDR",

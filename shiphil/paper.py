@@ -23,14 +23,14 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from shipbase.config import load_scenario
+from shipbase.resources import config_root, scenario_path
 from shiphil.inspect import _labels, history_from_recording
 from shiphil.metrics import metrics_markdown_table
 from shiphil.offline import RunHistory, run_offline
 
-__all__ = ["plot_comparison", "make_paper", "PROJECT_ROOT", "DEFAULT_SCENARIOS"]
+__all__ = ["plot_comparison", "make_paper", "DEFAULT_SCENARIOS"]
 
-PROJECT_ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_SCENARIOS = ("configs/scenarios/paper_line.toml", "configs/scenarios/paper_curve.toml")
+DEFAULT_SCENARIOS = ("paper_line", "paper_curve")  # the shipped ones (shipbase.resources)
 
 DPI = 110
 FIGSIZE = (9.0, 6.0)
@@ -332,20 +332,17 @@ def plot_comparison(runs: dict[str, RunHistory], title: str, out_dir: Path, stem
 # -------------------------------------------------------------------- paper --
 
 
-def _resolve(path: str | Path) -> Path:
-    p = Path(path)
-    if not p.is_absolute() and not p.exists():
-        alt = PROJECT_ROOT / p
-        if alt.exists():
-            return alt
-    return p
-
-
 def _display_path(p: Path) -> str:
-    try:
-        return str(p.resolve().relative_to(PROJECT_ROOT))
-    except ValueError:
-        return str(p)
+    """A shipped file as configs/... (where it is in the repository, and how
+    scenario_path finds it from anywhere); another relative to the current
+    directory when under it."""
+    p = p.resolve()
+    for base, prefix in ((config_root().resolve(), Path("configs")), (Path.cwd().resolve(), Path())):
+        try:
+            return (prefix / p.relative_to(base)).as_posix()
+        except ValueError:
+            pass
+    return str(p)
 
 
 def _label(controller: str) -> str:
@@ -398,7 +395,7 @@ def make_paper(
     used: list[str] = []
     rec_dir = Path(runs_dir) if runs_dir is not None else out_dir / "runs"
     for spath in scenarios:
-        path = _resolve(spath)
+        path = scenario_path(spath)
         base = load_scenario(path, actuators=actuators, duration_s=duration_s)
         results[base.name] = {}
         used.append(f"`{_display_path(path)}` at {base.control_rate_hz:g} Hz")

@@ -19,9 +19,10 @@ from shiphil.inspect import (  # noqa: E402
     metrics_from_recording,
 )
 from shiphil.offline import run_offline  # noqa: E402
-from shiphil.paper import PROJECT_ROOT, report  # noqa: E402
+from shipbase.resources import config_file  # noqa: E402
+from shiphil.paper import report  # noqa: E402
 
-SCENARIO = PROJECT_ROOT / "configs/scenarios/paper_line.toml"
+SCENARIO = config_file("scenarios/paper_line.toml")
 
 # recorded columns that must come back bit for bit
 EXACT = (

@@ -12,12 +12,13 @@ import numpy as np
 import pytest
 
 from shipbase.config import load_scenario
+from shipbase.resources import config_file
 from shiphil.metrics import METRIC_KEYS
 from shiphil.offline import run_offline
-from shiphil.paper import PROJECT_ROOT, _robust_range, make_paper, plot_comparison
+from shiphil.paper import _robust_range, make_paper, plot_comparison
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-LINE = PROJECT_ROOT / "configs/scenarios/paper_line.toml"
+LINE = config_file("scenarios/paper_line.toml")
 SUFFIXES = ("trajectory", "position", "position_error", "velocity_error", "controls")
 
 
@@ -64,7 +65,7 @@ def test_robust_range_clips_short_spikes():
 
 
 def test_make_paper_short(tmp_path, monkeypatch):
-    # Relative scenario paths resolve against the project root from any CWD.
+    # The default scenarios are the shipped ones, found from any CWD.
     monkeypatch.chdir(tmp_path)
     out = tmp_path / "paper" / "out"
     res = make_paper(out, duration_s=4.0)
