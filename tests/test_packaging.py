@@ -1,0 +1,119 @@
+"""shiphil as a user gets it: a wheel (not the editable install) in a fresh
+virtual environment, run from an empty directory.
+
+No network: the wheel is built from a copy of the sources with this
+environment's setuptools (no build isolation, so nothing is fetched), and the
+fresh environment gets only the wheel; its dependencies come from this
+environment's site-packages through a .pth line (read as a path, so the
+editable install's finder there is never loaded). About 15 s.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import sysconfig
+import venv
+import zipfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+# nothing of these goes into the wheel
+_NOT_SOURCES = {".git", ".venv", ".ci", "build", "dist", "runs", "docs", "tests", "benchmarks", ".pytest_cache"}
+
+pytestmark = pytest.mark.timeout(300)
+
+
+def _run(cmd, cwd, env, timeout=120):
+    r = subprocess.run([str(c) for c in cmd], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+    assert r.returncode == 0, f"{cmd}: exit {r.returncode}\nstdout:\n{r.stdout}\nstderr:\n{r.stderr}"
+    return r
+
+
+@pytest.fixture(scope="module")
+def installed(tmp_path_factory):
+    """(wheel, venv python, venv site-packages, a clean environment, an empty directory)."""
+    import setuptools
+
+    if int(setuptools.__version__.split(".")[0]) < 77:
+        pytest.fail(f"setuptools {setuptools.__version__} here, the build needs >= 77: pip install -e '.[test]'")
+    tmp = tmp_path_factory.mktemp("packaging")
+    src = tmp / "src"  # a copy, so the build leaves nothing in the repository and sees no stale build/
+    shutil.copytree(ROOT, src, ignore=lambda d, names: [
+        n for n in names
+        if (Path(d) == ROOT and n in _NOT_SOURCES) or n == "__pycache__" or n.endswith(".egg-info")
+    ])
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME", "VIRTUAL_ENV")}
+    env["MPLBACKEND"] = "Agg"
+    _run([sys.executable, "-m", "pip", "wheel", ".", "--no-deps", "--no-build-isolation", "--no-index",
+          "-q", "-w", tmp / "dist"], cwd=src, env=env)
+    (wheel,) = (tmp / "dist").glob("shiphil-*.whl")
+
+    target = tmp / "venv"
+    venv.create(target, with_pip=False)  # no pip of its own: this pip installs into it
+    py = target / "bin" / "python"
+    _run([sys.executable, "-m", "pip", "--python", py, "install", "--no-deps", "--no-index", "-q", wheel],
+         cwd=tmp, env=env)
+    site = Path(_run([py, "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"], tmp, env).stdout.strip())
+    deps = {sysconfig.get_path("purelib"), sysconfig.get_path("platlib")}
+    (site / "_shiphil_test_deps.pth").write_text("".join(f"{d}\n" for d in sorted(deps)))
+    empty = tmp / "elsewhere"
+    empty.mkdir()
+    return wheel, py, site, env, empty
+
+
+def test_the_wheel_holds_every_module_and_every_config(installed):
+    wheel = installed[0]
+    names = set(zipfile.ZipFile(wheel).namelist())
+    packages = [p.parent for p in ROOT.glob("*/__init__.py") if p.parent.name not in ("tests", "configs")]
+    assert {p.name for p in packages} >= {"shipbase", "autopilot", "plant_emulator", "drivers", "shiphil"}
+    missing = [rel for pkg in packages for f in pkg.rglob("*.py")
+               if "__pycache__" not in f.parts and (rel := f.relative_to(ROOT).as_posix()) not in names]
+    assert not missing, f"not in the wheel (pyproject.toml [tool.setuptools] packages?): {missing}"
+    configs = [f for f in (ROOT / "configs").rglob("*") if f.is_file() and "__pycache__" not in f.parts]
+    assert any(f.suffix == ".dbc" for f in configs) and len(configs) >= 10
+    missing = [f"shipbase/configs/{f.relative_to(ROOT / 'configs').as_posix()}" for f in configs]
+    missing = [m for m in missing if m not in names]
+    assert not missing, f"not in the wheel (pyproject.toml package-data?): {missing}"
+
+
+def test_installed_shiphil_runs_a_scenario_by_name_from_an_empty_directory(installed):
+    _, py, site, env, empty = installed
+    bindir = py.parent
+    # the code and the configs are the installed ones, not the repository's
+    code = ("import json, shiphil, shipbase.resources as r; print(json.dumps([shiphil.__file__, str(r.config_root()), "
+            "str(r.scenario_path('paper_line')), str(r.campaign_path('demo')), str(r.DEFAULT_DBC)]))")
+    where = [Path(p).resolve() for p in json.loads(_run([py, "-c", code], empty, env).stdout)]
+    for p in where:
+        assert p.is_relative_to(site.resolve()) and p.exists(), p
+        assert not p.is_relative_to(ROOT / "configs") and not p.is_relative_to(ROOT / "shiphil"), p
+    assert where[2] == site.resolve() / "shipbase" / "configs" / "scenarios" / "paper_line.toml"
+
+    assert "demo" in _run([bindir / "shiphil", "--help"], empty, env).stdout
+    # lockstep: the autopilot and the emulator processes are handed the shipped file
+    r = _run([bindir / "shiphil", "run", "paper_line", "--mode", "lockstep", "--duration", "5",
+              "--controller", "nftsmc", "--summary", "s.json"], empty, env)
+    assert r.stdout.startswith("recording: runs/paper_line-nftsmc-lockstep-")
+    summary = json.loads((empty / "s.json").read_text())
+    assert summary["scenario"] == "paper_line" and summary["duration_s"] == pytest.approx(5.0)
+    assert summary["link"]["tx_commands"] > 200 and summary["link"]["failsafe_events"] == 0
+    assert list((empty / "runs").glob("paper_line-nftsmc-lockstep-*.rrd"))  # outputs in the current directory
+    # a name that is no shipped scenario: one line, exit 2, the shipped ones listed
+    r = subprocess.run([bindir / "shiphil", "run", "paper_lin", "--no-record"], cwd=empty, env=env,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "paper_line" in r.stderr, r.stderr
+
+
+def test_installed_demo_from_an_empty_directory(installed):
+    _, py, _, env, empty = installed
+    cwd = empty / "demo"
+    cwd.mkdir()
+    r = _run([py.parent / "shiphil", "demo"], cwd, env)
+    assert "paper_line" in r.stdout and "NFTSMC" in r.stdout and "SMC" in r.stdout
+    assert sorted(p.name for p in (cwd / "runs").iterdir()) == ["demo-paper_line-nftsmc.rrd",
+                                                              "demo-paper_line-smc.rrd"]
