@@ -21,7 +21,7 @@ from plant_emulator.can_nodes import FLAG_REJECTED, FLAG_TIMEOUT
 from shiphil.bridge import merged, run_bridge, summarise
 from shipbase.config import load_scenario
 from shiphil.offline import run_offline
-from tests.conftest import scenario_path
+from tests.conftest import fuzz_frames, scenario_path
 
 CAN_LINE = scenario_path("can_line")
 
@@ -348,7 +348,8 @@ def test_fuzz_both_sides_in_process():
     rng = random.Random(20261213)
     tracemalloc.start()
     mem = []
-    for k in range(100_000):
+    n = fuzz_frames(100_000)
+    for k in range(n):
         t = k * 0.001
         msg = _random_frame(rng, known, codec)
         nodes.handle(msg, t)
@@ -364,30 +365,32 @@ def test_fuzz_both_sides_in_process():
             out.poll(t)
             for v in (out.fb_rudder, out.fb_thrust, out.fb_rpm):
                 assert math.isnan(v) or math.isfinite(v)
-        if k in (50_000, 99_999):
+        if k in (n // 2, n - 1):
             mem.append(tracemalloc.get_traced_memory()[0])
     tracemalloc.stop()
     assert mem[1] - mem[0] < 200_000, mem  # flat: counters only
     c = nodes.counts()
-    assert c["can_rx_frames"] == 100_000
-    assert c["can_unknown_ids"] > 10_000 and sum(v for k, v in c.items() if k.startswith("can_reject_")) > 10_000
-    assert out.rx_feedback > 100 and out.unknown_ids > 10_000 and sum(out.rejects.values()) > 1000
+    assert c["can_rx_frames"] == n
+    assert c["can_unknown_ids"] > n // 10 and sum(v for k, v in c.items() if k.startswith("can_reject_")) > n // 10
+    assert out.rx_feedback > 100 and out.unknown_ids > n // 10 and sum(out.rejects.values()) > n // 100
 
 
 def test_fuzz_into_real_processes(tmp_path):
-    """100,000 random frames onto the bus of a running realtime bridge, at
-    8,000 frames/s (a saturated 1 Mbit/s bus; both processes receive every
-    one): neither crashes, both count them, and the commands sent stay finite
-    and in range."""
+    """Random frames (100,000 x SHIPHIL_FUZZ_SCALE) onto the bus of a running
+    realtime bridge, at 8,000 frames/s (a saturated 1 Mbit/s bus; both
+    processes receive every one): neither crashes, both count them, and the
+    commands sent stay finite and in range."""
     import threading
 
-    s = load_scenario(CAN_LINE, duration_s=16.0)
+    n = fuzz_frames(100_000)
+    duration = 4.0 + n / 8000 * 1.5  # start-up, the frames at 8,000/s with slack
+    s = load_scenario(CAN_LINE, duration_s=duration)
     ch = _channel("fuzz")
     result = {}
 
     def bridge():
         try:
-            result["run"] = run_bridge(CAN_LINE, s, "realtime", "nftsmc", duration_s=16.0, link="can",
+            result["run"] = run_bridge(CAN_LINE, s, "realtime", "nftsmc", duration_s=duration, link="can",
                                        can_channel=ch, can_log=tmp_path / "fuzz.asc")
         except Exception as exc:  # reported below
             result["error"] = exc
@@ -403,10 +406,10 @@ def test_fuzz_into_real_processes(tmp_path):
         rng = random.Random(7)
         codec = CommandCodec()
         known = [i for i in codec.ids.values()]
-        frames = [_random_frame(rng, known, codec) for _ in range(100_000)]
+        frames = [_random_frame(rng, known, codec) for _ in range(n)]
         sent = 0
         t0 = time.monotonic()
-        while sent < len(frames) and time.monotonic() - t0 < 14.0:
+        while sent < len(frames) and time.monotonic() - t0 < duration - 2.0:
             due = min(len(frames), int((time.monotonic() - t0) * 8000) + 1)
             while sent < due:
                 bus.send(frames[sent], timeout=0.5)  # delivered to both, or the test fails
@@ -416,12 +419,12 @@ def test_fuzz_into_real_processes(tmp_path):
         th.join(60)
         bus.shutdown()
     assert "error" not in result, result.get("error")
-    assert sent == 100_000, f"only {sent} frames sent in 14 s"
+    assert sent == n, f"only {sent} of {n} frames sent in {duration - 2.0:g} s"
     run = result["run"]
     a, e = run["autopilot"], run["emulator"]
-    assert int(e["can_rx_frames"]) >= 100_000
-    assert int(a["can_port_rx_frames"]) >= 100_000
-    assert int(a["can_unknown_ids"]) + int(a["can_rejected"]) > 10_000
+    assert int(e["can_rx_frames"]) >= n
+    assert int(a["can_port_rx_frames"]) >= n
+    assert int(a["can_unknown_ids"]) + int(a["can_rejected"]) > n // 10
     assert int(a["failsafe_events"]) == 0, run["stderr"]["autopilot"][-2000:]  # the state still comes over MAVLink: control goes on
     assert int(e["can_faults_suppressed"]) > 0  # the nodes did not babble back at the babbler
     codec = CommandCodec()

@@ -15,7 +15,7 @@ from drivers import dronecan_codec as dc
 from plant_emulator.can_nodes import DroneCanNodes
 from shiphil.bridge import merged, run_bridge, summarise
 from shipbase.config import load_scenario
-from tests.conftest import scenario_path
+from tests.conftest import fuzz_frames, scenario_path
 from tests.test_can_bridge import _Vessel
 
 DC_LINE = scenario_path("can_line_dronecan")
@@ -182,7 +182,8 @@ def test_dronecan_fuzz_both_sides():
              *dc.DroneCanCodec(20).encode_actuator_status(0, 0.1), *dc.DroneCanCodec(21).encode_esc_status(0, 900.0),
              *dc.DroneCanCodec(21).encode_node_status(3, dc.HEALTH_ERROR, dc.MODE_OPERATIONAL, 4)]
     frames = []
-    for _ in range(100_000):
+    n = fuzz_frames(100_000)
+    for _ in range(n):
         if rng.random() < 0.5:
             m = rng.choice(valid)
             data = bytearray(m.data)
@@ -208,9 +209,9 @@ def test_dronecan_fuzz_both_sides():
         if k % 10 == 0:
             out.poll(t)
             assert math.isnan(out.fb_rudder) or math.isfinite(out.fb_rudder)
-        if k in (50_000, 99_999):
+        if k in (n // 2, n - 1):
             mem.append(tracemalloc.get_traced_memory()[0])
     tracemalloc.stop()
     assert mem[1] - mem[0] < 200_000, mem
-    assert nodes.rx_frames == 100_000 and nodes.unknown_ids > 1000
-    assert out.unknown_ids + sum(out.rejects.values()) > 1000
+    assert nodes.rx_frames == n and nodes.unknown_ids > n // 100
+    assert out.unknown_ids + sum(out.rejects.values()) > n // 100

@@ -23,6 +23,7 @@ import pytest
 import dronecan
 from dronecan import transport as tp
 from drivers import dronecan_codec as dc
+from tests.conftest import fuzz_frames
 from drivers.dronecan_codec import (ActuatorStatus, DroneCanCodec, EscStatus, NodeStatus, RawCommand,
                                     Reject, RejectReason, RudderCommand)
 
@@ -595,7 +596,7 @@ def test_pure_no_bus_socket_or_clock(monkeypatch):
 
 
 # ------------------------------------------------------------------------ fuzz
-FUZZ_FRAMES = 100_000
+FUZZ_FRAMES = max(60_000, fuzz_frames(100_000))  # enough to fill the partial-transfer cap
 MEMORY_SLACK = 200_000       # bytes
 
 
@@ -754,7 +755,7 @@ def test_fuzz_never_raises_no_nan_memory_flat():
     assert max_partials == rx.max_partial_transfers          # the cap was actually reached
     assert decoded_types == {RawCommand, RudderCommand, ActuatorStatus, EscStatus, NodeStatus}
     assert sum(rx.stats.values()) == FUZZ_FRAMES             # one outcome per frame
-    assert rx.stats["decoded"] > 2000 and rx.echo_count > 500
+    assert rx.stats["decoded"] > FUZZ_FRAMES // 50 and rx.echo_count > FUZZ_FRAMES // 200
     assert rx.expired_count > 0 and rx.evicted_count > 0
     # the fuzz reached every reject reason except the caller-clock one
     assert {r for r in RejectReason if rx.stats[r]} == set(RejectReason) - {RejectReason.INVALID_NOW}, rx.stats

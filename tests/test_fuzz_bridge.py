@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import gc
 import math
-import os
 import random
 import struct
 import time
@@ -33,11 +32,10 @@ from drivers.mavlink_codec import decode_hil_actuator_controls, parse_stream
 from plant_emulator.emulator import Emulator
 from shipbase.config import load_scenario
 
-from conftest import scenario_path
+from conftest import fuzz_frames, scenario_path
 
-# 30 000 frames keep the suite fast; SHIPHIL_FUZZ_FRAMES=1000000 for the long run
-N_FRAMES = int(os.environ.get("SHIPHIL_FUZZ_FRAMES", "30000"))
-WARMUP = 5_000
+N_FRAMES = fuzz_frames(100_000)  # SHIPHIL_FUZZ_SCALE=10 for a million
+WARMUP = N_FRAMES // 10
 MEM_BOUND_B = 1_000_000  # 1 MB: a leak of 40 B a frame after the warm-up shows
 
 SPECIAL_F = (math.nan, -math.nan, math.inf, -math.inf, 3.4e38, -3.4e38, 1e30, -1e30, 1e-45, 0.0, -0.0)
