@@ -197,13 +197,28 @@ def shaft_rpm(thrust_N: float, diameter_m: float, kt: float, rho: float = 1025.0
     return math.copysign(60.0 * n, thrust_N)
 
 
+class NodeCommand(NamedTuple):
+    """A command both nodes accepted as new, in either profile: thrust (N),
+    rudder (rad) and the state stamp it answers (low 16 bits of its ms; None
+    when the profile carries no stamp, as DroneCAN's commands do)."""
+
+    thrust_N: float
+    rudder_rad: float
+    stamp_ms: int | None
+
+
+def _frame(fid_data: tuple[int, bytes]) -> can.Message:
+    return can.Message(arbitration_id=fid_data[0], data=fid_data[1], is_extended_id=False, is_rx=False)
+
+
 class DbcNodes:
     """The rudder and propulsion nodes of the DBC profile on one bus.
 
     ``handle(msg, t)`` feeds one received frame and returns the command if the
     frame was a command both nodes accepted as new (lockstep matches its stamp);
     ``tick(t)`` applies the timeout; ``status(...)`` builds the feedback frames.
-    Fault frames to send are queued in :attr:`outbox` as (id, data).
+    Fault frames to send are queued in :attr:`outbox`; frames are python-can
+    Messages in both profiles.
     """
 
     def __init__(self, can_cfg, codec: CommandCodec, vessel) -> None:
@@ -223,7 +238,7 @@ class DbcNodes:
             for msg, sig in (("rudder_status", "rudder_angle"), ("propulsion_status", "thrust"),
                              ("propulsion_status", "shaft_speed"))
         }
-        self.outbox: list[tuple[int, bytes]] = []
+        self.outbox: list[can.Message] = []
         self.counter = {"rudder": 0, "propulsion": 0, "fault": 0}
         self.rx_frames = 0
         self.accepted = 0
@@ -247,11 +262,12 @@ class DbcNodes:
         self._pending[node] = None
         self._last_fault_t[node] = t
         self.counter["fault"] = (self.counter["fault"] + 1) % 16
-        self.outbox.append(self.codec.encode_node_fault(self.node_id[node], code, source_id, self.counter["fault"]))
+        self.outbox.append(_frame(self.codec.encode_node_fault(self.node_id[node], code, source_id,
+                                                               self.counter["fault"])))
         self.faults_sent[code.name.lower()] += 1
         self.events.append((t, f"{node} node: {code.name.lower()} (id 0x{source_id:03X}); safe state", "WARN"))
 
-    def handle(self, msg, t: float) -> Command | None:
+    def handle(self, msg, t: float) -> NodeCommand | None:
         self.rx_frames += 1
         fid = getattr(msg, "arbitration_id", None)
         if fid != self.command_id or getattr(msg, "is_extended_id", False):
@@ -290,7 +306,7 @@ class DbcNodes:
                 self.events.append((t, f"{node} node: commands trusted again; safe state left", "INFO"))
         if news:
             self.accepted += 1
-            return res
+            return NodeCommand(res.thrust_N, res.rudder_rad, res.stamp_ms if self.has_stamp else None)
         self.rejects["stale_counter"] += 1  # repeated, old or out of sequence: not applied
         return None
 
@@ -313,7 +329,7 @@ class DbcNodes:
     def safe(self) -> tuple[bool, bool]:
         return self.state["propulsion"].safe, self.state["rudder"].safe
 
-    def status(self, thrust_N: float, rudder_rad: float) -> list[tuple[int, bytes]]:
+    def status(self, thrust_N: float, rudder_rad: float) -> list[can.Message]:
         """RUDDER_STATUS and PROPULSION_STATUS for the actual actuator outputs."""
         c = self.counter
         c["rudder"] = (c["rudder"] + 1) % 16
@@ -323,8 +339,8 @@ class DbcNodes:
         thr = clip(thrust_N, *lim["thrust"])
         rpm = clip(shaft_rpm(thr, self.diameter_m, self.kt), *lim["shaft_speed"])
         return [
-            self.codec.encode_rudder_status(rud, flags(self.state["rudder"]), c["rudder"]),
-            self.codec.encode_propulsion_status(thr, rpm, flags(self.state["propulsion"]), c["propulsion"]),
+            _frame(self.codec.encode_rudder_status(rud, flags(self.state["rudder"]), c["rudder"])),
+            _frame(self.codec.encode_propulsion_status(thr, rpm, flags(self.state["propulsion"]), c["propulsion"])),
         ]
 
     def counts(self) -> dict[str, int]:
@@ -468,10 +484,10 @@ class DroneCanNodes:
             self.events.append((t, f"{node} node: commands trusted again; safe state left", "INFO"))
         self._pair[node] = res
         if self._pair["rudder"] is not None and self._pair["propulsion"] is not None:
-            pair = (self._pair["propulsion"], self._pair["rudder"])
             self._pair = {"rudder": None, "propulsion": None}
             self.accepted += 1
-            return pair
+            thrust, rudder = self.demands()
+            return NodeCommand(thrust, rudder, None)
         return None
 
     def _node_of(self, msg) -> str | None:

@@ -174,11 +174,7 @@ class CanCommandSource:
         return self.link.fileno()
 
     def _send(self, frame) -> None:
-        """A frame as (id, data) of the DBC profile, or a can.Message (DroneCAN)."""
-        if isinstance(frame, tuple):
-            self.port.send(*frame)
-        else:
-            self.port.send_message(frame)
+        self.port.send_message(frame)
 
     def _flush(self, t: float) -> None:
         nodes = self.nodes
@@ -228,12 +224,11 @@ class CanCommandSource:
         ``stamp_us`` (without a stamp signal, the first new command); busy-waits
         SPIN_S, then sleeps up to ``timeout_s`` on the bus and the MAVLink socket."""
         want_ms = self.stamp_key(stamp_us)
-        stamped = self.nodes.has_stamp
         spin_end = time.perf_counter() + SPIN_S
         while True:
             # one frame at a time: what follows the answer is the next step's
             for c in self._take(t, limit=1):
-                if not stamped or c.stamp_ms == want_ms:
+                if c.stamp_ms is None or c.stamp_ms == want_ms:
                     return True
             if time.perf_counter() >= spin_end:
                 break
@@ -259,8 +254,8 @@ class CanCommandSource:
         out = []
         for c in self._take(mission_time()):
             self.commands_ok += 1
-            stamp_ms = getattr(c, "stamp_ms", -1)
-            out.append(latest_key if stamp_ms < 0 else stamp_ms)  # DroneCAN commands answer the latest state
+            # a command without a stamp (DroneCAN) answers the latest state
+            out.append(latest_key if c.stamp_ms is None else c.stamp_ms)
         self.link.poll(0.0)  # heartbeats from the autopilot: drained
         return out
 

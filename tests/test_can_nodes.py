@@ -115,11 +115,11 @@ def test_dbc_nodes_apply_commands_and_report_faults(nodes):
     bad = bytes(data[:7]) + bytes([data[7] ^ 0x01])
     assert nodes.handle(_msg(fid, bad), 0.08) is None
     assert nodes.demands() == (0.0, 0.0) and nodes.safe() == (True, True)
-    faults = [codec.decode(f, d) for f, d in nodes.outbox]
+    faults = [codec.decode_message(m) for m in nodes.outbox]
     assert [(x.node_id.name, x.fault_code, x.source_id) for x in faults] == [
         ("RUDDER", FaultCode.CHECKSUM_BAD, 0x100), ("PROPULSION", FaultCode.CHECKSUM_BAD, 0x100)]
     assert all(isinstance(x, NodeFault) for x in faults)
-    st = [codec.decode(f, d) for f, d in nodes.status(5e4, 0.05)]
+    st = [codec.decode_message(m) for m in nodes.status(5e4, 0.05)]
     assert st[0].fault == FLAG_REJECTED and st[1].fault == FLAG_REJECTED
     assert st[1].shaft_rpm == pytest.approx(shaft_rpm(5e4, 1.2, 0.3), abs=0.05)
     # a new reason while safe: reported, but not sooner than 0.1 s after the last report
@@ -129,12 +129,12 @@ def test_dbc_nodes_apply_commands_and_report_faults(nodes):
     nodes.tick(0.15)
     assert nodes.outbox == []
     nodes.tick(0.19)  # the interval is over: the latest reason goes out
-    assert [codec.decode(f, d).fault_code for f, d in nodes.outbox] == [FaultCode.WRONG_LENGTH] * 2
+    assert [codec.decode_message(m).fault_code for m in nodes.outbox] == [FaultCode.WRONG_LENGTH] * 2
     nodes.outbox.clear()
     nodes.tick(0.3)
     assert nodes.outbox == []  # once; the last command (t = 0.06) times out after 0.31
     nodes.tick(0.32)
-    assert [codec.decode(f, d).fault_code for f, d in nodes.outbox] == [FaultCode.COMMAND_TIMEOUT] * 2
+    assert [codec.decode_message(m).fault_code for m in nodes.outbox] == [FaultCode.COMMAND_TIMEOUT] * 2
     # an unknown id, an extended id
     n0 = nodes.unknown_ids
     nodes.handle(_msg(0x123, bytes(8)), 0.1)
@@ -152,7 +152,7 @@ def test_out_of_range_signal_is_rejected(nodes):
     raw[7] = ((sum(raw[:7]) + 0x00) & 0xFF) ^ 0xFF
     assert nodes.handle(_msg(0x100, bytes(raw)), 0.04) is None
     assert nodes.safe() == (True, True)
-    assert codec.decode(*nodes.outbox[0]).fault_code == FaultCode.SIGNAL_OUT_OF_RANGE
+    assert codec.decode_message(nodes.outbox[0]).fault_code == FaultCode.SIGNAL_OUT_OF_RANGE
 
 
 def test_one_process_over_python_can_virtual_bus():
@@ -172,8 +172,8 @@ def test_one_process_over_python_can_virtual_bus():
             out.send(k * 20_000, 1e5, 0.1)
             got = [nodes.handle(m, t) for m in node_port.receive(0.5)]
             assert [c.stamp_ms for c in got if c is not None] == [20 * k]
-            for fid, data in nodes.status(9e4, 0.05):
-                node_port.send(fid, data)
+            for m in nodes.status(9e4, 0.05):
+                node_port.send_message(m)
             time.sleep(0.001)
             assert out.poll(t) == []
         assert nodes.demands() == pytest.approx((1e5, 0.1), abs=1e-4)
@@ -271,7 +271,7 @@ def test_rudder_beyond_the_gear_is_out_of_range():
     nodes.handle(_msg(*codec.encode_command(1e5, 0.1, Mode.ACTIVE, 20, 1)), 0.02)
     nodes.handle(_msg(*codec.encode_command(1e5, 0.6, Mode.ACTIVE, 40, 2)), 0.04)
     assert nodes.safe() == (True, True)
-    assert codec.decode(*nodes.outbox[0]).fault_code == FaultCode.SIGNAL_OUT_OF_RANGE
+    assert codec.decode_message(nodes.outbox[0]).fault_code == FaultCode.SIGNAL_OUT_OF_RANGE
 
 
 def test_shaft_speed_beyond_the_dbc_is_clipped_not_fatal():
@@ -280,8 +280,7 @@ def test_shaft_speed_beyond_the_dbc_is_clipped_not_fatal():
     vessel = sc.vessel.model_copy(update={"propeller_rudder": pr})
     n = DbcNodes(sc.can, CommandCodec(), vessel)
     assert shaft_rpm(3e5, 0.4, 0.3) > 3000
-    fid, data = n.status(3e5, 0.0)[1]
-    assert CommandCodec().decode(fid, data).shaft_rpm == pytest.approx(3000.0, abs=0.1)
+    assert CommandCodec().decode_message(n.status(3e5, 0.0)[1]).shaft_rpm == pytest.approx(3000.0, abs=0.1)
 
 
 def test_a_dbc_in_other_units_is_refused(tmp_path):
