@@ -38,6 +38,7 @@ from drivers.mavlink_link import MavLink
 from plant_emulator.command_sources import CanCommandSource, MavlinkCommandSource
 from plant_emulator.plant import Plant
 from plant_emulator.sensors import Origin, SensorModel, get_profile
+from shipbase.clock import WALL, Clock
 from shipbase.errors import RunError
 from shipbase.rows import EMULATOR_ROW
 
@@ -54,9 +55,11 @@ class Emulator:
 
     COLUMNS = H_COLUMNS
 
-    def __init__(self, scenario, link: MavLink, mode: str, can=None) -> None:
-        """``can``: (CanPort, DbcNodes or DroneCanNodes) when commands come over CAN."""
+    def __init__(self, scenario, link: MavLink, mode: str, can=None, clock: Clock = WALL) -> None:
+        """``can``: (CanPort, DbcNodes or DroneCanNodes) when commands come over CAN;
+        ``clock``: the ticks' and timeouts' clock (wall, or simulated in tests)."""
         self.sc = scenario
+        self.clock = clock
         self.hil = scenario.hil
         self.link = link
         self.mode = mode
@@ -142,7 +145,7 @@ class Emulator:
         gc.collect()
         gc.freeze()
         gc.set_threshold(50_000, 20, 1000)
-        self.loop_start = time.perf_counter()
+        self.loop_start = self.clock.now()
         self.loop_wall_s = 0.0
         self.first_answer_wall = None
         try:
@@ -154,7 +157,7 @@ class Emulator:
             # lockstep: from the first command on (the autopilot's start-up is not
             # the bridge's throughput); realtime: the whole loop
             start = (self.first_answer_wall or self.loop_start) if self.mode == "lockstep" else self.loop_start
-            self.loop_wall_s = time.perf_counter() - start
+            self.loop_wall_s = self.clock.now() - start
 
     def _run_lockstep(self, duration_s: float) -> None:
         Ts = self.sc.control_period_s
@@ -171,12 +174,12 @@ class Emulator:
                 last_hb = t
             self._publish(pst, t, k, prev)
             src.after_publish(pst)
-            t_pub = time.perf_counter()  # the state (and the CAN nodes' feedback) are out
+            t_pub = self.clock.now()  # the state (and the CAN nodes' feedback) are out
             self._await_answer(t, k, lambda timeout: src.answer(t, stamp, timeout), src.what)
             d = src.lockstep_demand(t)
-            self.latency_ms.append((time.perf_counter() - t_pub) * 1e3)
+            self.latency_ms.append((self.clock.now() - t_pub) * 1e3)
             if self.first_answer_wall is None:
-                self.first_answer_wall = time.perf_counter()
+                self.first_answer_wall = self.clock.now()
             prev = pst.ship
             pst2, info = self.plant.transition(pst, d.act, Ts, self.rng)
             self._record(stamp, pst, info, d.applied_n, d.watchdog)
@@ -188,12 +191,12 @@ class Emulator:
         drawn once) every 0.2 s in case the autopilot was not listening yet;
         LockstepStall after the connect (first step) or lockstep timeout."""
         limit = self.hil.connect_timeout_s if k == 0 else self.hil.lockstep_timeout_s
-        now = time.monotonic()
+        now = self.clock.now()
         deadline, resend = now + limit, now + 0.2
         while True:
             if try_answer(min(0.05, max(0.0, deadline - now))):
                 return
-            now = time.monotonic()
+            now = self.clock.now()
             if now > deadline:
                 raise LockstepStall(f"lockstep: no {what} answering t = {t:.3f} s within {limit:g} s")
             if now > resend:
@@ -211,17 +214,17 @@ class Emulator:
         prev = None
         published: dict[int, float] = {}  # stamp key -> wall time it was sent
         last_hb = -1.0
-        t_next = time.perf_counter()
+        t_next = self.clock.now()
         for k in range(n_steps):
             t = k * dt
-            tick_wall = time.perf_counter()
+            tick_wall = self.clock.now()
             d = src.tick(t)
             if t - last_hb >= 1.0:
                 self._heartbeat(t)
                 last_hb = t
             self._publish(pst, t, k, prev)
             stamp_key = src.stamp_key(int(round(t * 1e6)))
-            published[stamp_key] = time.perf_counter()
+            published[stamp_key] = self.clock.now()
             if len(published) > 64:
                 del published[next(iter(published))]
             src.after_publish(pst)
@@ -230,15 +233,15 @@ class Emulator:
             self._record(int(round(t * 1e6)), pst, info, d.applied_n, d.watchdog)
             pst = pst2
             t_next += period_wall
-            mission_time = lambda: t + (time.perf_counter() - tick_wall) * hil.speed_factor  # noqa: E731
+            mission_time = lambda: t + (self.clock.now() - tick_wall) * hil.speed_factor  # noqa: E731
             while True:  # until the next tick, take commands as they arrive
-                now = time.perf_counter()
+                now = self.clock.now()
                 if now >= t_next:
                     break
                 for key in src.take(mission_time, t_next - now, stamp_key):
                     sent = published.pop(key, None)
                     if sent is not None:
-                        self.latency_ms.append((time.perf_counter() - sent) * 1e3)
+                        self.latency_ms.append((self.clock.now() - sent) * 1e3)
 
     def history(self) -> dict[str, np.ndarray]:
         return EMULATOR_ROW.arrays(self.rows)
