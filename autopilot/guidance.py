@@ -41,6 +41,7 @@ from typing import NamedTuple
 
 from autopilot.laws import far_gains, virtual_C
 from shipbase.angles import ssa
+from shipbase.model import ShipCoefficients
 
 TRACK = 0
 TURN = 1
@@ -64,15 +65,9 @@ def course_of(ref, x: float, y: float, k: float, C: float, k_far: float, C_far: 
 
 
 @dataclass(frozen=True, slots=True)
-class TurnFirst:
+class TurnFirst(ShipCoefficients):
     """The supervisor and the turn mode's two loops (see the module docstring)."""
 
-    m11: float
-    m22: float
-    m33: float
-    d11: float
-    d22: float
-    d33: float
     k: float
     C: float
     k_far: float

@@ -29,9 +29,25 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
-from autopilot.controller import NO_CONTEXT, Command, Internals, Measured, StepContext, StepResult
-from autopilot.laws import far_gains, surge_force, switching_bounds, virtual_C, yaw_boundary, yaw_law, yaw_mu
+from autopilot.controller import (
+    NO_CONTEXT,
+    Command,
+    Internals,
+    Measured,
+    StepContext,
+    StepResult,
+)
+from autopilot.laws import (
+    far_gains,
+    surge_force,
+    switching_bounds,
+    virtual_C,
+    yaw_boundary,
+    yaw_law,
+    yaw_mu,
+)
 from autopilot.virtual import virtual_terms
+from shipbase.model import ShipCoefficients
 from shipbase.numeric import clip, sgn
 
 
@@ -42,15 +58,9 @@ class NftsmcState(NamedTuple):
 
 
 @dataclass(frozen=True, slots=True)
-class Nftsmc:
+class Nftsmc(ShipCoefficients):
     """NFTSMC with the paper's structure; gains and nominal model frozen."""
 
-    m11: float
-    m22: float
-    m33: float
-    d11: float
-    d22: float
-    d33: float
     a: float
     b: float
     gamma: float

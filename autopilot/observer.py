@@ -40,6 +40,8 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
+from shipbase.model import ShipCoefficients
+
 
 class Loads(NamedTuple):
     """Lumped body-frame loads: surge N, sway N, yaw N m."""
@@ -71,15 +73,9 @@ class ObserverState(NamedTuple):
 
 
 @dataclass(frozen=True, slots=True)
-class DisturbanceObserver:
+class DisturbanceObserver(ShipCoefficients):
     """Gains ``L_*`` (1/s) per channel and the nominal model."""
 
-    m11: float
-    m22: float
-    m33: float
-    d11: float
-    d22: float
-    d33: float
     L_u: float
     L_v: float
     L_r: float

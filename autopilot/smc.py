@@ -21,9 +21,24 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
-from autopilot.controller import NO_CONTEXT, Command, Internals, Measured, StepContext, StepResult
-from autopilot.laws import far_gains, switching_bounds, virtual_C, yaw_boundary, yaw_law, yaw_mu
+from autopilot.controller import (
+    NO_CONTEXT,
+    Command,
+    Internals,
+    Measured,
+    StepContext,
+    StepResult,
+)
+from autopilot.laws import (
+    far_gains,
+    switching_bounds,
+    virtual_C,
+    yaw_boundary,
+    yaw_law,
+    yaw_mu,
+)
 from autopilot.virtual import virtual_terms
+from shipbase.model import ShipCoefficients
 from shipbase.numeric import clip, sgn
 
 
@@ -34,13 +49,7 @@ class SmcState(NamedTuple):
 
 
 @dataclass(frozen=True, slots=True)
-class Smc:
-    m11: float
-    m22: float
-    m33: float
-    d11: float
-    d22: float
-    d33: float
+class Smc(ShipCoefficients):
     lam: float
     eta_u: float
     eta_r: float

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 from shipbase.angles import ssa
+from shipbase.model import ShipCoefficients
 
 
 class ShipState(NamedTuple):
@@ -37,15 +38,8 @@ class ShipState(NamedTuple):
 
 
 @dataclass(frozen=True, slots=True)
-class ShipParams:
-    """Inertia (incl. added mass) and linear damping of eq. 2."""
-
-    m11: float
-    m22: float
-    m33: float
-    d11: float
-    d22: float
-    d33: float
+class ShipParams(ShipCoefficients):
+    """Inertia (incl. added mass) and linear damping of eq. 2 (the true ship's)."""
 
     @classmethod
     def from_config(cls, vessel) -> "ShipParams":
