@@ -153,7 +153,7 @@ def _cmd_demo(args) -> int:
     from shiphil.metrics import format_metrics_table
 
     path = scenario_path("paper_line")  # the shipped one, wherever shiphil is installed
-    scenario = load_scenario(path)
+    scenario = load_scenario(path, duration_s=args.duration)
     rows, notes = [], []
     for kind in ("nftsmc", "smc"):
         rrd = Path("runs") / f"demo-{scenario.name}-{kind}.rrd"
@@ -262,6 +262,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.set_defaults(func=_cmd_report)
 
     d = sub.add_parser("demo", help="the straight line, both controllers, lockstep over MAVLink")
+    d.add_argument("--duration", type=float, metavar="S", help="a shorter (or longer) run than the scenario's")
     d.set_defaults(func=_cmd_demo)
 
     cp = sub.add_parser("campaign", help="many runs on Ray (local or a cluster): one table and figures")

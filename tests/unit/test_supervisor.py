@@ -1,7 +1,7 @@
 """The vessel supervisor and the autopilot's loops without sockets: a
 simulated clock, a scripted state source and a recording command port.
 
-What tests/test_failsafe.py checked over two real processes and an impairment
+What tests/integration/test_failsafe.py checked over two real processes and an impairment
 proxy (stale stream, hold until the stale limit, jump, time backwards,
 duplicates, reordering, recovery), here on a simulated clock in milliseconds
 and exactly: the windows are the clock's, not a loaded machine's.

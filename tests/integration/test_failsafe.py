@@ -12,9 +12,9 @@ line at the line's speed, so that "final error within 1 m" is meaningful in a
 
 The supervisor's rules alone (position jump and re-acquisition, time going
 backwards, duplicated stamps, hold until the stale limit) are unit tests on a
-simulated clock in tests/test_supervisor.py; the assembler's (out-of-range
+simulated clock in tests/unit/test_supervisor.py; the assembler's (out-of-range
 latitude, NaN fields, duplicates, a vessel restart, reordering) in
-tests/test_mavlink_codec.py. What stays here needs the real processes: a
+tests/unit/test_mavlink_codec.py. What stays here needs the real processes: a
 stream drop, the emulator's watchdog when the autopilot stops, a NaN frame and
 reordering on the wire, and the baseline.
 

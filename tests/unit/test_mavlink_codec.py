@@ -44,7 +44,7 @@ from drivers.mavlink_codec import (
     wrap_pi,
 )
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 THRUST_LO, THRUST_HI = -1.5e5, 3e5
 
 

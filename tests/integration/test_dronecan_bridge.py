@@ -16,7 +16,7 @@ from plant_emulator.can_nodes import DroneCanNodes
 from shiphil.bridge import merged, run_bridge, summarise
 from shipbase.config import load_scenario
 from tests.conftest import fuzz_frames, scenario_path
-from tests.test_can_bridge import _Vessel
+from tests.integration.test_can_bridge import _Vessel
 
 DC_LINE = scenario_path("can_line_dronecan")
 

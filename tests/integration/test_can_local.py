@@ -14,7 +14,7 @@ import pytest
 
 from drivers.can_local import FRAME_SIZE, LocalCanBus, open_bus
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture
