@@ -23,6 +23,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results" / "campaign.json"
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from benchjson import detail, record  # noqa: E402
 
 
 def _campaign(path: Path, name: str, mode: str, samples: int) -> Path:
@@ -78,6 +81,8 @@ def machine_reference(n: int = 16) -> dict:
     print(f"machine reference, two plain processes (no Ray) against one: {out['ratio']:.2f}x "
           f"({out['one_process_runs_per_s']:.2f} -> {out['two_processes_runs_per_s']:.2f} runs/s); "
           f"load average {out['loadavg_1min']}")
+    record("campaign.reference_two_processes_ratio", out["ratio"], "x",
+           "machine reference: two plain processes against one (no Ray)", readme=True, **out)
     return out
 
 
@@ -148,6 +153,17 @@ def offline(tmp: Path, workers: int = 2) -> dict:
           f"({out['ratio_end_to_end']:.2f}x with Ray's start and stop)   target >= 1.8x; tables equal: {same}")
     print(f"  CPU: serial {serial_cpu:.1f} s, Ray (driver, raylet, GCS, workers) {ray_cpu:.1f} s: Ray costs "
           f"{100 * out['ray_cpu_overhead']:.1f}% more CPU for the same runs   target < 10%")
+    record("campaign.offline_serial_runs_per_s", out["serial_runs_per_s"], "runs/s",
+           f"campaign offline, {runs} runs of paper_line 150 s at 50 Hz: serial", readme=True)
+    record("campaign.offline_ray_runs_per_s", out["ray_runs_per_s"], "runs/s",
+           f"campaign offline, {runs} runs: Ray, {workers} workers", readme=True)
+    record("campaign.offline_ray_ratio", out["ratio"], "x", f"campaign offline: Ray ({workers} workers) / serial",
+           target=(">=", 1.8), end_to_end=out["ratio_end_to_end"])
+    record("campaign.offline_ray_cpu_overhead", 100 * out["ray_cpu_overhead"], "%",
+           "campaign offline: Ray's CPU over the serial loop's for the same runs", target=("<", 10.0),
+           serial_cpu_s=serial_cpu, ray_cpu_s=ray_cpu)
+    record("campaign.offline_tables_equal", same, "", "campaign offline: serial and Ray tables equal",
+           target=("==", True))
     return out
 
 
@@ -180,6 +196,12 @@ def lockstep(tmp: Path, workers: int = 2) -> dict:
           f"({s['run_s']:.1f} s; {out['sim_s_per_wall_s']:.0f} simulated s per wall s); each run's loop at "
           f"{out['realtime_factor_median']}x real time (median; min {out['realtime_factor_min']}x); "
           f"ok {s['ok']} failed {s['failed']} errors {s['errors']}")
+    record("campaign.lockstep_runs_per_s", out["runs_per_s"], "runs/s",
+           f"campaign lockstep, {runs} runs of paper_line 150 s, {workers} at a time", readme=True,
+           sim_s_per_wall_s=out["sim_s_per_wall_s"])
+    record("campaign.lockstep_realtime_factor_median", out["realtime_factor_median"], "x",
+           "campaign lockstep: each run's loop, real time factor (median)", readme=True,
+           min=out["realtime_factor_min"])
     return out
 
 
@@ -194,6 +216,7 @@ def main() -> dict:
     }
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(result, indent=2) + "\n")
+    detail("campaign", result)  # the same numbers in latest.json
     print(f"campaign numbers written to {RESULTS.relative_to(ROOT)}")
     return result
 

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import can
 
+from benchjson import record
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -31,19 +33,25 @@ def codecs() -> None:
     c = CommandCodec()
     fid, data = c.encode_command(1e5, 0.1, Mode.ACTIVE, 20, 1)
     msg = can.Message(arbitration_id=fid, data=data, is_extended_id=False)
-    print(f"DBC AP_COMMAND encode: {_us(lambda i: c.encode_command(1e5, 0.1, Mode.ACTIVE, i, i)):.1f} us, "
-          f"decode: {_us(lambda i: c.decode_message(msg)):.1f} us")
+    enc, dec = _us(lambda i: c.encode_command(1e5, 0.1, Mode.ACTIVE, i, i)), _us(lambda i: c.decode_message(msg))
+    print(f"DBC AP_COMMAND encode: {enc:.1f} us, decode: {dec:.1f} us")
+    record("can.dbc_command_encode", enc, "us", "DBC AP_COMMAND encode (cantools)")
+    record("can.dbc_command_decode", dec, "us", "DBC AP_COMMAND decode (cantools)")
     d = dc.DroneCanCodec(10)
     rc = d.encode_raw_command(0.3)[0]
     rx = dc.DroneCanCodec(20)
-    print(f"DroneCAN RawCommand encode: {_us(lambda i: d.encode_raw_command(0.3), n=1000):.1f} us, "
-          f"decode: {_us(lambda i: rx.feed(rc, 0.0), n=1000):.1f} us")
+    enc, dec = _us(lambda i: d.encode_raw_command(0.3), n=1000), _us(lambda i: rx.feed(rc, 0.0), n=1000)
+    print(f"DroneCAN RawCommand encode: {enc:.1f} us, decode: {dec:.1f} us")
+    record("can.dronecan_raw_command_encode", enc, "us", "DroneCAN RawCommand encode")
+    record("can.dronecan_raw_command_decode", dec, "us", "DroneCAN RawCommand decode")
     a, b = LocalCanBus("bench-a"), LocalCanBus("bench-a")
     try:
         def one_way(i):
             a.send(msg, timeout=1.0)
             b.recv(1.0)
-        print(f"local CAN bus, one frame sent and received: {_us(one_way):.1f} us")
+        us = _us(one_way)
+        print(f"local CAN bus, one frame sent and received: {us:.1f} us")
+        record("can.local_bus_one_frame", us, "us", "local CAN bus, one frame sent and received")
     finally:
         a.shutdown()
         b.shutdown()
@@ -63,6 +71,11 @@ def runs() -> None:
         print(f"lockstep {name} 150 s, commands over {link} ({prof}): {tm['realtime_factor']:.1f}x real time; "
               f"state-to-command p50 {tm['sensor_to_command_ms']['p50']:.3f} ms; converged at "
               f"{summ['metrics']['convergence_time_s']} s")
+        key = "mavlink" if link == "mavlink" else sc.can.profile
+        record(f"can.lockstep_{key}.realtime_factor", tm["realtime_factor"], "x",
+               f"lockstep {name} 150 s, commands over {link} ({prof}): real time factor", readme=True,
+               state_to_command_p50_ms=tm["sensor_to_command_ms"]["p50"],
+               convergence_time_s=summ["metrics"]["convergence_time_s"])
     for name in ("can_line", "can_line_dronecan"):
         path = ROOT / f"configs/scenarios/{name}.toml"
         sc = load_scenario(path)
@@ -74,6 +87,12 @@ def runs() -> None:
             s2c_text += " (to the latest state: DroneCAN commands carry no stamp)"
         print(f"realtime {name} 60 s over CAN ({sc.can.profile}): lateness p99 {lat['p99']:.3f} max {lat['max']:.3f} ms, "
               f"compute p99 {tm['compute_us']['p99']:.0f} us, overruns {tm['overruns']}; state-to-command {s2c_text}")
+        what = f"realtime {name} 60 s over CAN ({sc.can.profile})"
+        key = sc.can.profile
+        record(f"can.realtime_{key}.lateness_p99", lat["p99"], "ms", f"{what}: lateness p99", readme=True,
+               max=lat["max"], overruns=tm["overruns"], compute_p99_us=tm["compute_us"]["p99"])
+        record(f"can.realtime_{key}.state_to_command_p99", s2c["p99"], "ms", f"{what}: state-to-command p99",
+               readme=True, p50=s2c["p50"])
 
 
 if __name__ == "__main__":
