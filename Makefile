@@ -5,7 +5,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test demo bench paper clean
+.PHONY: install test demo bench bench-readme paper clean
 
 install: $(STAMP)
 
@@ -21,8 +21,14 @@ test: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/shiphil demo
 
+# every number also goes to benchmarks/results/latest.json, and the README's
+# benchmark tables are rendered from it
 bench: $(STAMP)
 	$(PY) benchmarks/run.py
+	$(PY) benchmarks/readme_table.py
+
+bench-readme: $(STAMP)
+	$(PY) benchmarks/readme_table.py
 
 paper: $(STAMP)
 	$(VENV)/bin/shiphil paper --out docs/paper --runs runs/paper
