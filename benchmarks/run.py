@@ -242,6 +242,12 @@ def profile() -> None:
     for k, v in r["by_category"].items():
         record("profile." + k.replace(": ", ".").replace(" ", "_").replace("/", "_"), v, "us",
                f"lockstep step, {k} (component run)")
+    import hotpath_alternatives
+
+    print("what the proposals of benchmarks/README.md would save (prototypes, one process):")
+    for key, what, today, sketch in hotpath_alternatives.main():
+        record(f"alternatives.{key}", today - sketch, "us", f"{what}: saved a call", today_us=today,
+               sketch_us=sketch)
 
 
 def bridge() -> None:
