@@ -75,6 +75,9 @@ class Results:
         self.details: dict[str, Any] = {}
         self.started = time.time()
         self.loadavg_start = _loadavg()
+        # the code measured: taken at the start (the run itself rewrites tracked
+        # files such as results/campaign.json, which must not count as changes)
+        self.git = git_info()
         self.argv: list[str] = []
         self.section_name: str | None = None
 
@@ -119,7 +122,7 @@ class Results:
                 "wall_s": round(finished - self.started, 1),
                 "loadavg_start": self.loadavg_start,
                 "loadavg_end": _loadavg(),
-                "git": git_info(),
+                "git": self.git,
             },
             "results": self.entries,
             "details": self.details,
@@ -180,7 +183,7 @@ def machine() -> dict:
 
 
 def git_info(root: Path = ROOT) -> dict:
-    """Commit, branch and whether the tree had changes (None outside git)."""
+    """Commit, branch and whether tracked files had changes (None outside git)."""
     def git(*args: str) -> str | None:
         try:
             r = subprocess.run(["git", *args], cwd=root, capture_output=True, text=True, timeout=10)

@@ -237,8 +237,9 @@ def profile() -> None:
         return
     bench.detail("lockstep_profile", r)
     for k, v in r["timeline"].items():
-        record(f"profile.{k}_median", v["median_us"], "us", f"lockstep step, {k.replace('_', ' ')} (median, "
-               "timeline run)", readme=True, mean_us=v["mean_us"], n=v["n"])
+        what = "lockstep step" if k == "step" else f"lockstep step, {k.replace('_', ' ')}"
+        record(f"profile.{k}_median", v["median_us"], "us", f"{what} (median, timeline run)", readme=True,
+               mean_us=v["mean_us"], n=v["n"])
     for k, v in r["by_category"].items():
         record("profile." + k.replace(": ", ".").replace(" ", "_").replace("/", "_"), v, "us",
                f"lockstep step, {k} (component run)")
