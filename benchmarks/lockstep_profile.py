@@ -41,8 +41,8 @@ WARMUP_STEPS = 200  # steps dropped (start-up, first hand-overs, caches)
 # (target "module:attr.path", label, category); module-level functions are
 # patched where they are used (the importing module's name)
 AUTOPILOT_HOOKS = [
-    ("autopilot.process:Autopilot._run_lockstep", "lockstep loop (own code)", "loop bookkeeping"),
-    ("autopilot.process:Autopilot._heartbeat", "heartbeat (1 Hz)", "loop bookkeeping"),
+    ("autopilot.process:Autopilot.run_lockstep", "lockstep loop (own code)", "loop bookkeeping"),
+    ("autopilot.ports:MavlinkStateSource.poll", "state source poll (own code)", "MAVLink parse"),
     ("drivers.mavlink_link:MavLink.poll", "MavLink.poll (own code: spin loop, drain)", "wait for the peer"),
     ("@poller.poll", "select.poll().poll(0) readiness checks", "wait for the peer"),
     ("@select.select", "select.select (sleep)", "wait for the peer"),
@@ -52,8 +52,7 @@ AUTOPILOT_HOOKS = [
     ("drivers.mavlink_link:decode_frames", "decode_frames (pymavlink decode, CRC, objects)", "MAVLink parse"),
     ("drivers.mavlink_codec:StateAssembler.feed", "StateAssembler.feed (checks, pairing, estimate)", "MAVLink parse"),
     ("autopilot.process:Autopilot.step", "Autopilot.step (own code)", "controller/core"),
-    ("autopilot.process:Autopilot._frame", "Autopilot._frame (local frame)", "controller/core"),
-    ("autopilot.process:Autopilot._valid", "Autopilot._valid (jump gate)", "controller/core"),
+    ("autopilot.supervisor:VesselSupervisor.decide", "supervisor (frame, jump gate, failsafe)", "controller/core"),
     ("shipbase.trajectory:Line.sample", "trajectory sample (x2: step and core)", "controller/core"),
     ("autopilot.core:AutopilotCore.step", "AutopilotCore.step (own code)", "controller/core"),
     ("autopilot.navfilter:NavEkf.step", "navigation EKF step", "controller/core"),
@@ -63,7 +62,8 @@ AUTOPILOT_HOOKS = [
     ("autopilot.guidance:TurnFirst.mode", "turn-first mode", "controller/core"),
     ("autopilot.monitor:ErrorGrowthMonitor.step", "error-growth monitor", "controller/core"),
     ("autopilot.process:Autopilot._send", "Autopilot._send (own code: normalise)", "MAVLink pack"),
-    ("autopilot.process:encode_hil_actuator_controls", "encode_hil_actuator_controls", "MAVLink pack"),
+    ("autopilot.ports:MavlinkCommandPort.send", "command port send (normalise, frame)", "MAVLink pack"),
+    ("autopilot.ports:encode_hil_actuator_controls", "encode_hil_actuator_controls", "MAVLink pack"),
     ("drivers.mavlink_link:MavLink.send", "socket send (mavutil write, sendto)", "socket send"),
     ("autopilot.process:Autopilot._row", "Autopilot._row (row append)", "row appends"),
 ]
@@ -72,7 +72,7 @@ EMULATOR_HOOKS = [
     ("plant_emulator.emulator:Emulator._run_lockstep", "lockstep loop (own code)", "loop bookkeeping"),
     ("plant_emulator.emulator:Emulator._heartbeat", "heartbeat, SYSTEM_TIME (1 Hz)", "loop bookkeeping"),
     ("plant_emulator.emulator:Emulator._await_answer", "_await_answer (own code)", "wait for the peer"),
-    ("plant_emulator.emulator:Emulator._mav_answer", "_mav_answer (own code)", "MAVLink parse"),
+    ("plant_emulator.command_sources:MavlinkCommandSource.answer", "command source answer (own code)", "MAVLink parse"),
     ("drivers.mavlink_link:MavLink.poll", "MavLink.poll (own code: spin loop, drain)", "wait for the peer"),
     ("@poller.poll", "select.poll().poll(0) readiness checks", "wait for the peer"),
     ("@select.select", "select.select (sleep)", "wait for the peer"),
@@ -80,8 +80,8 @@ EMULATOR_HOOKS = [
     ("drivers.mavlink_link:MavLink._read", "socket recv (mavutil recv, recvfrom)", "socket recv"),
     ("drivers.mavlink_link:v2_frames", "v2_frames (split the datagram by headers)", "MAVLink parse"),
     ("drivers.mavlink_link:decode_frames", "decode_frames (pymavlink decode, CRC, objects)", "MAVLink parse"),
-    ("plant_emulator.emulator:Emulator._decode", "Emulator._decode (command checks)", "MAVLink parse"),
-    ("plant_emulator.emulator:Emulator._actuator_command", "_actuator_command (denormalise)", "plant step"),
+    ("plant_emulator.command_sources:MavlinkCommandSource.decode", "command decode (checks)", "MAVLink parse"),
+    ("plant_emulator.command_sources:MavlinkCommandSource.lockstep_demand", "demand (denormalise)", "plant step"),
     ("plant_emulator.plant:Plant.transition", "Plant.transition (own code: loads closure)", "plant step"),
     ("plant_emulator.plant:rk4_step", "rk4_step (x2 per step at 100 Hz physics)", "plant step"),
     ("plant_emulator.environment:EnvironmentModel.gm_step", "Gauss-Markov forces step", "plant step"),
@@ -247,10 +247,10 @@ def side(which: str, out: Path, argv: list[str], timeline_only: bool = False) ->
     overhead = timers.overhead_ns()  # before the run: the machine as the run finds it
     if which == "autopilot":
         hooks, counter = AUTOPILOT_HOOKS, "autopilot.process:Autopilot.step"
-        module = "autopilot.process"
+        module = "shiphil.autopilot_app"
     else:
         hooks, counter = EMULATOR_HOOKS, "plant_emulator.plant:Plant.transition"
-        module = "plant_emulator.emulator"
+        module = "shiphil.emulator_app"
     skipped = _install(timers, hooks, counter, timeline_only)
     for s in skipped:
         print(f"lockstep_profile: {which}: hook {s} not found, skipped", file=sys.stderr)
