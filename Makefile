@@ -15,8 +15,10 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
+# three workers on two cores: the realtime tests wait more than they compute, so a
+# third worker fills the gaps; a file (and its module fixtures) stays on one worker
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 3 --dist loadfile
 
 demo: $(STAMP)
 	$(VENV)/bin/shiphil demo

@@ -18,6 +18,9 @@ from shiphil.campaign_spec import STATUSES, load_campaign, tally
 from shiphil.offline import run_offline
 from tests.conftest import SCENARIOS
 
+# one xdist worker runs this module: its tests share a module-scoped fixture
+pytestmark = pytest.mark.xdist_group("campaign")
+
 BASE = (SCENARIOS / "paper_line.toml").as_posix()
 
 SMALL = f"""name = "small"

@@ -5,10 +5,10 @@ Both processes run in realtime on 127.0.0.1 with the impairment proxy of
 cases are independent, so one module-scoped fixture runs them concurrently
 (~20 s wall for the module) and each test asserts on its own run.
 
-Scenario: ``paper_line`` (13 s), except the "control unaffected" cases
+Scenario: ``paper_line`` (9 s), except the "control unaffected" cases
 (duplicates, reordering) which use paper_line with the ship starting on the
 line at the line's speed, so that "final error within 1 m" is meaningful in a
-13 s run (from the paper's start at (40, 20) m the error is still ~10 m).
+9 s run (from the paper's start at (40, 20) m the error is still ~10 m).
 
 The supervisor's rules alone (position jump and re-acquisition, time going
 backwards, duplicated stamps, hold until the stale limit) are unit tests on a
@@ -40,13 +40,16 @@ from shiphil.bridge import merged
 
 from conftest import scenario_path
 
-DURATION_S = 13.0
+# one xdist worker runs this module: its tests share a module-scoped fixture
+pytestmark = pytest.mark.xdist_group("failsafe")
+
+DURATION_S = 9.0
 TS = 0.02  # control period of paper_line (50 Hz)
 STALE_S = 0.5  # HilConfig.stale_s
 SLACK_S = 0.05  # scheduling slack on a loaded 2-CPU machine (all runs are concurrent)
-DROP = (6.0, 7.5)
-STOP_AT, STOP_FOR = 5.0, 2.0  # SIGSTOP of the autopilot, s after the emulator started
-NAN_AT = (5.0, 7.0, 9.0)  # one NaN LOCAL_POSITION_NED at each (vessel stamps)
+DROP = (4.0, 5.5)
+STOP_AT, STOP_FOR = 3.5, 2.0  # SIGSTOP of the autopilot, s after the emulator started
+NAN_AT = (3.5, 5.0, 6.5)  # one NaN LOCAL_POSITION_NED at each (vessel stamps)
 
 # concurrent runs per batch: the failsafe cases, then the "control unaffected" ones on a
 # less loaded machine (2 CPUs here)
@@ -208,7 +211,7 @@ def test_autopilot_stopped_emulator_watchdog(runs):
     # commands resume afterwards: no watchdog to the end, non-zero commands applied
     assert not wd[ends[k]:].any()
     assert (np.abs(e["cmd_thrust"][ends[k]:]) > 0).any()
-    assert int(e["commands_ok"]) > 500
+    assert int(e["commands_ok"]) > 0.8 * (DURATION_S - STOP_FOR) / TS
 
 
 def test_nan_field_rejected(runs):

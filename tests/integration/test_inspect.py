@@ -22,6 +22,9 @@ from shiphil.offline import run_offline  # noqa: E402
 from shipbase.resources import config_file  # noqa: E402
 from shiphil.paper import report  # noqa: E402
 
+# one xdist worker runs this module: its tests share a module-scoped fixture
+pytestmark = pytest.mark.xdist_group("inspect")
+
 SCENARIO = config_file("scenarios/paper_line.toml")
 
 # recorded columns that must come back bit for bit

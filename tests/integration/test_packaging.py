@@ -26,7 +26,8 @@ ROOT = Path(__file__).resolve().parents[2]
 # nothing of these goes into the wheel
 _NOT_SOURCES = {".git", ".venv", ".ci", "build", "dist", "runs", "docs", "tests", "benchmarks", ".pytest_cache"}
 
-pytestmark = pytest.mark.timeout(300)
+# one xdist worker runs this module: its tests share the module-scoped wheel and venv
+pytestmark = [pytest.mark.timeout(300), pytest.mark.xdist_group("packaging")]
 
 
 def _run(cmd, cwd, env, timeout=120):

@@ -17,6 +17,9 @@ from shiphil.metrics import METRIC_KEYS
 from shiphil.offline import run_offline
 from shiphil.paper import _robust_range, make_paper, plot_comparison
 
+# one xdist worker runs this module: its tests share a module-scoped fixture
+pytestmark = pytest.mark.xdist_group("paper")
+
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 LINE = config_file("scenarios/paper_line.toml")
 SUFFIXES = ("trajectory", "position", "position_error", "velocity_error", "controls")

@@ -16,6 +16,9 @@ from drivers import can_codec as cc
 from drivers.can_codec import (Command, CommandCodec, FaultCode, Mode, NodeFault, NodeId,
                                PropulsionStatus, Reject, RejectReason, RudderStatus)
 
+# one xdist worker runs this module: its tests share a module-scoped fixture
+pytestmark = pytest.mark.xdist_group("can_codec")
+
 
 @pytest.fixture(scope="module")
 def codec() -> CommandCodec:

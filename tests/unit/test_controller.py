@@ -14,6 +14,9 @@ from shipbase.config import load_scenario
 from shiphil.offline import run_offline
 from tests.conftest import scenario_path
 
+# one xdist worker runs this module: its tests share a module-scoped fixture
+pytestmark = pytest.mark.xdist_group("controller")
+
 
 def upd(m, **kw):
     return m.model_copy(update=kw)

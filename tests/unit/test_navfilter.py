@@ -37,6 +37,9 @@ from shipbase.angles import ssa
 from shipbase.config import load_vessel
 from tests.conftest import ROOT
 
+# one xdist worker runs this module: its tests share a module-scoped fixture
+pytestmark = pytest.mark.xdist_group("navfilter")
+
 VESSEL = load_vessel(ROOT / "configs" / "vessels" / "do_monohull.toml")
 PARAMS = ShipParams.from_config(VESSEL)
 ORIGIN = Origin(45.0, 10.0, 0.0)

@@ -11,6 +11,9 @@ from shipbase.config import load_scenario
 from shiphil.offline import run_offline
 from tests.conftest import scenario_path
 
+# one xdist worker runs this module: its tests share a module-scoped fixture
+pytestmark = pytest.mark.xdist_group("offline")
+
 
 @pytest.fixture(scope="module")
 def paper_runs():

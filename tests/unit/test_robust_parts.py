@@ -18,6 +18,9 @@ from plant_emulator.model import ShipParams, ShipState, rk4_step
 from shipbase.config import ConfigError, load_scenario, load_scenario_dotted
 from tests.conftest import scenario_path
 
+# one xdist worker runs this module: its tests share a module-scoped fixture
+pytestmark = pytest.mark.xdist_group("robust_parts")
+
 Ts = 0.02
 
 
