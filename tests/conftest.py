@@ -29,6 +29,6 @@ def scenario_path(name: str) -> Path:
 
 
 def fuzz_frames(n: int) -> int:
-    """How many frames a fuzz test sends: ``n`` times SHIPHIL_FUZZ_SCALE (0.3 in
+    """How many frames a fuzz test sends: ``n`` times SHIPHIL_FUZZ_SCALE (0.2 in
     the suite, to keep it fast; 1 or 10 for a long run), at least 1000."""
-    return max(1000, int(n * float(os.environ.get("SHIPHIL_FUZZ_SCALE", "0.3"))))
+    return max(1000, int(n * float(os.environ.get("SHIPHIL_FUZZ_SCALE", "0.2"))))

@@ -47,8 +47,9 @@ def test_lockstep_reproduces_offline(sc):
     assert mb["tv_tau_r_Nm"] == pytest.approx(mo["tv_tau_r_Nm"], rel=1e-3)
 
 
-@pytest.mark.parametrize("profile", ["hil", "ardupilot"])
-@pytest.mark.parametrize("sc", ["paper_line", "paper_curve"])
+# each profile on one scenario and each scenario with one profile (the profiles' wire
+# formats, round trips and watchdogs are tests/conformance/test_ports.py's)
+@pytest.mark.parametrize(("sc", "profile"), [("paper_line", "ardupilot"), ("paper_curve", "hil")])
 def test_both_profiles_close_the_loop_with_rtk_ins_noise(sc, profile):
     p = scenario_path(sc)
     s = load_scenario(p)

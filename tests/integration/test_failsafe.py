@@ -3,7 +3,7 @@
 Both processes run in realtime on 127.0.0.1 with the impairment proxy of
 ``tests/impair.py`` between them (vessel -> autopilot traffic impaired). All
 cases are independent, so one module-scoped fixture runs them concurrently
-(~20 s wall for the module) and each test asserts on its own run.
+(~12 s wall for the module) and each test asserts on its own run.
 
 Scenario: ``paper_line`` (9 s), except the "control unaffected" cases
 (duplicates, reordering) which use paper_line with the ship starting on the
@@ -51,9 +51,8 @@ DROP = (4.0, 5.5)
 STOP_AT, STOP_FOR = 3.5, 2.0  # SIGSTOP of the autopilot, s after the emulator started
 NAN_AT = (3.5, 5.0, 6.5)  # one NaN LOCAL_POSITION_NED at each (vessel stamps)
 
-# concurrent runs per batch: the failsafe cases, then the "control unaffected" ones on a
-# less loaded machine (2 CPUs here)
-BATCHES = (("drop", "sigstop", "nan"), ("baseline", "reorder"))
+# concurrent runs per batch: all five at once (ten processes at 50 Hz, a few per cent of a core each)
+BATCHES = (("drop", "sigstop", "nan", "baseline", "reorder"),)
 
 
 

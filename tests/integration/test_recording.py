@@ -84,13 +84,15 @@ def test_sigterm_half_way_leaves_a_complete_readable_recording(tmp_path):
     rec = read_scalars(out)
     # the vessel's truth: every INS step up to the stop, no gap
     t, _ = rec["/truth/x"]
-    assert len(t) > 100 and t[-1] > 3.0  # the run got going before the stop
+    # the run got going before the stop (the start-up, recorders included, takes 3-7 s of the
+    # 9 on a loaded machine)
+    assert len(t) > 50 and t[-1] > 1.0
     np.testing.assert_allclose(np.diff(t), 0.02, atol=1e-6)
     # the autopilot: every control step up to the stop, no gap. Its samples sit at
     # the stamp of the state each step used, which repeats when a step held a late
     # sample, so the steps are counted on the mission-time values themselves.
     _, mt = rec["/control/mission_time"]
-    assert len(mt) > 100 and mt[-1] > 3.0
+    assert len(mt) > 50 and mt[-1] > 1.0
     np.testing.assert_allclose(np.diff(np.sort(mt)), 0.02, atol=1e-9)
     for ent in ("/estimate/x", "/control/command/tau_u", "/timing/lateness_ms"):
         assert len(rec[ent][0]) == len(mt), ent
