@@ -15,10 +15,8 @@ import sys
 
 import numpy as np
 
-from drivers.can_link import CanPort
 from drivers.link import LinkError
 from drivers.mavlink_link import MavLink
-from plant_emulator.can_nodes import DbcNodes, DroneCanNodes
 from plant_emulator.emulator import Emulator
 from shipbase.config import apply_cli_overrides, check_mode, load_scenario
 from shipbase.errors import EXIT_USAGE, ShiphilError, UsageError
@@ -37,6 +35,10 @@ def _on_signal(signum, frame):
 def open_can_nodes(sc, config_path: str, args):
     """(CanPort, nodes) of the scenario's [can] section; ConfigError or
     CanPortError (one line) on anything wrong."""
+    # python-can and cantools load only when CAN is used
+    from drivers.can_link import CanPort
+    from plant_emulator.can_nodes import DbcNodes, DroneCanNodes
+
     codec = can_setup.check_can(sc, config_path)  # the DBC codec, None for DroneCAN
     cfg = sc.can
     if cfg.profile == "dronecan":
