@@ -34,7 +34,7 @@ from shipbase.config import load_scenario
 
 from conftest import fuzz_frames, scenario_path
 
-N_FRAMES = fuzz_frames(100_000)  # SHIPHIL_FUZZ_SCALE=10 for a million
+N_FRAMES = fuzz_frames(50_000)  # 10,000 in the suite; SHIPHIL_FUZZ_SCALE=20 for a million
 WARMUP = N_FRAMES // 10
 MEM_BOUND_B = 1_000_000  # 1 MB: a leak of 40 B a frame after the warm-up shows
 

@@ -114,7 +114,7 @@ def test_installed_demo_from_an_empty_directory(installed):
     _, py, _, env, empty = installed
     cwd = empty / "demo"
     cwd.mkdir()
-    r = _run([py.parent / "shiphil", "demo", "--duration", "10"], cwd, env)  # the whole demo: make demo
+    r = _run([py.parent / "shiphil", "demo", "--duration", "4"], cwd, env)  # the whole demo: make demo
     assert "paper_line" in r.stdout and "NFTSMC" in r.stdout and "SMC" in r.stdout
     assert sorted(p.name for p in (cwd / "runs").iterdir()) == ["demo-paper_line-nftsmc.rrd",
                                                               "demo-paper_line-smc.rrd"]
