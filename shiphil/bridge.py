@@ -139,6 +139,7 @@ def run_bridge(
                 cmd += ["--rrd", str(part)]
     env = dict(os.environ, PYTHONUNBUFFERED="1", **(extra_env or {}))
     procs: list[subprocess.Popen] = []
+    first_failed = None
     err_files = [tempfile.TemporaryFile(), tempfile.TemporaryFile()]
     limit = timeout_s if timeout_s is not None else (
         60.0 + (duration * 1.5 if mode == "realtime" else duration)
@@ -154,11 +155,13 @@ def run_bridge(
         procs.append(emu)
         end = time.monotonic() + limit
         stopped_vessel = False
+        first_failed = None
         while any(p.poll() is None for p in procs):
             if time.monotonic() > end:
                 raise BridgeError(f"run did not finish within {limit:.0f} s")
             for p in procs:  # a failed child stops the other
                 if p.poll() not in (None, 0):
+                    first_failed = first_failed or p  # the cause, not the child we then stop
                     _terminate(procs)
             if mode == "realtime" and ap.poll() == 0 and emu.poll() is None and not stopped_vessel:
                 emu.send_signal(signal.SIGTERM)  # the autopilot is done: the vessel may stop
@@ -189,7 +192,9 @@ def run_bridge(
         f.seek(0)
         errs[name] = f.read().decode("utf-8", "replace")
         f.close()
-    for name, p in zip(("autopilot", "plant-emulator"), procs):
+    named = list(zip(("autopilot", "plant-emulator"), procs))
+    named.sort(key=lambda np_: np_[1] is not first_failed)  # the child that failed first is the news
+    for name, p in named:
         if p.returncode != 0:
             lines = [ln for ln in errs[name].strip().splitlines() if ln.strip()]
             last = lines[-1] if lines else f"exit code {p.returncode}"
