@@ -129,14 +129,13 @@ class Recorder:
         application_id: str = APP_ID,
         with_blueprint: bool = True,
     ) -> None:
-        import multiprocessing as mp
 
         if path is None and connect_url is None:
             raise ValueError("Recorder: a path or a connect URL is needed")
         if path is not None:
             Path(path).parent.mkdir(parents=True, exist_ok=True)
         self.path = Path(path) if path is not None else None
-        ctx = mp.get_context("spawn")
+        ctx = _recorder_context()
         self._conn, child = ctx.Pipe(duplex=True)
         self._proc = ctx.Process(
             target=_recorder_main,
@@ -225,6 +224,25 @@ class Recorder:
         self._proc.join(timeout_s)
         if self._proc.is_alive():
             self._proc.kill()
+
+
+_CTX = None
+
+
+def _recorder_context():
+    """Recorder processes are forked from a forkserver that has imported rerun
+    and this module once (the first recorder of a process pays ~0.5 s, every
+    later one ~0.05 s: make paper, campaigns and the test suite start dozens).
+    The forkserver is a clean single-threaded process, so forking it is safe
+    whatever threads the parent runs."""
+    global _CTX
+    if _CTX is None:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(["rerun", "shiphil.recording"])
+        _CTX = ctx
+    return _CTX
 
 
 def _recorder_main(conn, application_id, recording_id, path, connect_url, with_blueprint) -> None:
