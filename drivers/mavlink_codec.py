@@ -40,6 +40,7 @@ import operator
 from dataclasses import dataclass
 from typing import Any, Iterable, Sequence
 
+from shipbase.angles import ssa
 from shipbase.numeric import denormalise, finite, normalise  # noqa: F401  (normalise is part of the codec interface)
 from drivers.mav import FramePacker, MAVLink, mavlink2, reset_parser
 
@@ -164,15 +165,7 @@ class ManualControl:
 
 
 # ---------------------------------------------------------------- helpers
-def wrap_pi(angle_rad: float) -> float:
-    """Wrap to [-pi, pi)."""
-    a = math.fmod(angle_rad + math.pi, 2.0 * math.pi)
-    if a < 0.0:
-        a += 2.0 * math.pi
-    a -= math.pi
-    if a >= math.pi:  # rounding at the upper edge
-        a -= 2.0 * math.pi
-    return a
+wrap_pi = ssa  # the one wrap to [-pi, pi) (shipbase/angles.py), by the name the codec used
 
 
 def hdg_cdeg(psi_rad: float) -> int:

@@ -18,4 +18,5 @@ def ssa(angle_rad: float) -> float:
     float
         The same direction in [-pi, pi), rad.
     """
-    return (angle_rad + math.pi) % _TWO_PI - math.pi
+    a = (angle_rad + math.pi) % _TWO_PI - math.pi
+    return a - _TWO_PI if a >= math.pi else a  # a tiny negative sum rounds up to 2 pi
