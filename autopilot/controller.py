@@ -16,17 +16,11 @@ from __future__ import annotations
 from typing import Any, NamedTuple, Protocol
 
 from autopilot.observer import ZERO_LOADS, Loads
+from shipbase.state import ShipState
 
 
-class Measured(NamedTuple):
-    """The ship state as the autopilot measures it (SI, rad)."""
-
-    x: float
-    y: float
-    psi: float
-    u: float
-    v: float
-    r: float
+# the ship state as the autopilot measures it: the same type as the plant's
+Measured = ShipState
 
 
 class Command(NamedTuple):

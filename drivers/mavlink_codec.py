@@ -41,6 +41,7 @@ from dataclasses import dataclass
 from typing import Any, Iterable, Sequence
 
 from shipbase.angles import ssa
+from shipbase.state import VesselState  # noqa: F401  (what encode_state takes, re-exported)
 from shipbase.numeric import denormalise, finite, normalise  # noqa: F401  (normalise is part of the codec interface)
 from drivers.mav import FramePacker, MAVLink, mavlink2, reset_parser
 
@@ -105,26 +106,6 @@ _IMU_FIELDS = (
 
 
 # ---------------------------------------------------------------- types
-@dataclass(frozen=True, slots=True)
-class VesselState:
-    """What the emulated vessel's INS publishes (one sample)."""
-
-    time_usec: int  # simulation time stamp of the sample
-    lat_deg: float
-    lon_deg: float
-    alt_m: float  # above MSL
-    x_m: float  # local NED north
-    y_m: float  # local NED east
-    psi_rad: float  # heading, clockwise from north
-    u_m_s: float  # body surge
-    v_m_s: float  # body sway (starboard positive)
-    r_rad_s: float  # yaw rate
-    ax_m_s2: float  # body x acceleration
-    ay_m_s2: float  # body y acceleration
-    fix_type: int  # GPS_FIX_TYPE (0..8)
-    h_acc_m: float  # horizontal position accuracy
-
-
 @dataclass(frozen=True, slots=True)
 class StateEstimate:
     """What the autopilot gets from one complete (LOCAL_POSITION_NED + ATTITUDE) sample."""

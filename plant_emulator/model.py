@@ -24,17 +24,7 @@ from typing import NamedTuple
 
 from shipbase.angles import ssa
 from shipbase.model import ShipCoefficients
-
-
-class ShipState(NamedTuple):
-    """Ship state: earth-fixed pose and body-fixed velocities (SI, rad)."""
-
-    x: float
-    y: float
-    psi: float
-    u: float
-    v: float
-    r: float
+from shipbase.state import ShipState  # noqa: F401  (the plant's state type, re-exported)
 
 
 @dataclass(frozen=True, slots=True)

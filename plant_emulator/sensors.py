@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.geodesy import LocalTangentPlane
-from drivers.mavlink_codec import VesselState
+from shipbase.state import VesselState
 from plant_emulator.model import ShipState
 from shipbase.angles import ssa
 from shipbase.sensor_profiles import FIX_3D, FIX_RTK_FIXED, PROFILES, SensorProfile, get_profile  # noqa: F401
