@@ -105,9 +105,12 @@ class Emulator:
         self._sent = (vs.x_m, vs.y_m, vs.psi_rad, vs.u_m_s, vs.v_m_s, vs.r_rad_s)
         mav = self.link.mav
         gnss_every = max(1, round(self.hil.ins_rate_hz / self.hil.gnss_rate_hz))
+        # GPS_RAW_INT leads the datagram (the fix state before the sample it qualifies), so it
+        # is packed first too: the sequence numbers then run in the order the frames go out
+        gps = encode_gps(mav, vs) if step % gnss_every == 0 else None
         frames = encode_state(mav, vs)
-        if step % gnss_every == 0:
-            frames.insert(0, encode_gps(mav, vs))
+        if gps is not None:
+            frames.insert(0, gps)
         # one datagram per INS sample: several MAVLink frames in one UDP
         # packet is ordinary (MAVLink routers do it) and saves syscalls
         self._last_datagram = b"".join(frames)

@@ -216,8 +216,21 @@ def _workers(text: str) -> int:
     return n
 
 
+def _version() -> str:
+    """The installed distribution's version (the package's own when run from a tree)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("shiphil")
+    except PackageNotFoundError:
+        from shiphil import __version__
+
+        return __version__
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="shiphil", description="HIL autopilot bridge for underactuated ships")
+    p.add_argument("--version", action="version", version=f"shiphil {_version()}")
     sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
 
     r = sub.add_parser("run", help="run a scenario")

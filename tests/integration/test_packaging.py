@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -96,6 +97,9 @@ def test_installed_shiphil_runs_a_scenario_by_name_from_an_empty_directory(insta
     assert where[2] == site.resolve() / "shipbase" / "configs" / "scenarios" / "paper_line.toml"
 
     assert "demo" in _run([bindir / "shiphil", "--help"], empty, env).stdout
+    # the installed distribution's version, the one pyproject.toml declares
+    declared = re.search(r'^version = "([^"]+)"', (ROOT / "pyproject.toml").read_text(), re.M).group(1)
+    assert _run([bindir / "shiphil", "--version"], empty, env).stdout.strip() == f"shiphil {declared}"
     # lockstep: the autopilot and the emulator processes are handed the shipped file
     r = _run([bindir / "shiphil", "run", "paper_line", "--mode", "lockstep", "--duration", "5",
               "--controller", "nftsmc", "--summary", "s.json"], empty, env)

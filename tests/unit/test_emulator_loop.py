@@ -107,3 +107,19 @@ def test_lockstep_answers_each_state_by_its_stamp_and_stalls_when_silent():
     assert len(h["stamp_us"]) == 50 and emu.commands_ok == 50
     # HIL_ACTUATOR_CONTROLS carries float32: the value exact to its quantum
     assert (h["cmd_thrust"] == np.float32(0.3)).all() and (h["cmd_steer"] == np.float32(-0.1)).all()
+
+
+def test_sequence_numbers_run_in_the_order_the_frames_go_out():
+    """A ground station counts a gap in MAVLink's sequence numbers as loss: every frame the
+    vessel sends (state, GPS, heartbeat, system time) is one more than the one before."""
+    clock = SimClock()
+    link = ScriptLink(clock, lambda now, sent: [])
+    Emulator(SC, link, "realtime", clock=clock).run(2.0)
+    parser = new_mav(255, 0)
+    seqs = []
+    for datagram in link.sent:
+        msgs, bad = parse_stream(parser, datagram)
+        assert bad == 0
+        seqs += [m.get_seq() for m in msgs]
+    assert len(seqs) > 400
+    assert all((b - a) % 256 == 1 for a, b in zip(seqs, seqs[1:]))
