@@ -36,6 +36,7 @@ from autopilot.supervisor import VesselSupervisor
 from drivers.mav import mavlink2
 from drivers.mavlink_codec import encode_heartbeat
 from shipbase.clock import WALL, Clock
+from shipbase.config import command_limits
 from shipbase.errors import RunError, UsageError
 from shipbase.numeric import normalise
 from shipbase.rows import AUTOPILOT_ROW
@@ -78,7 +79,7 @@ class Autopilot:
         self.core = AutopilotCore.from_scenario(scenario, controller)
         self.ctrl = self.core.ctrl
         self.traj = self.core.traj
-        self.thrust_lim, self.steer_lim = command_limits(scenario, self.core.alloc is not None)
+        self.thrust_lim, self.steer_lim = command_limits(scenario)
         self.sup = VesselSupervisor(self.hil)
         self.Ts = scenario.control_period_s
         self.rows: list[tuple] = []
@@ -101,9 +102,8 @@ class Autopilot:
         hil = scenario.hil
         source = MavlinkStateSource(link, hil.vessel_system_id)
         if commands is None:
-            has_alloc = scenario.actuators == "propeller_rudder"
             commands = MavlinkCommandPort(link, hil.command_profile, hil.vessel_system_id,
-                                          *command_limits(scenario, has_alloc))
+                                          *command_limits(scenario))
         hb = lambda: link.send(  # noqa: E731
             encode_heartbeat(link.mav, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID))
         return cls(scenario, source, commands, mode, controller, clock, hb)
@@ -349,13 +349,3 @@ class Autopilot:
             "alarms_suppressed": self.alarms_suppressed,
             **self.source.counts(),
         }
-
-
-def command_limits(scenario, has_rudder: bool) -> tuple[tuple[float, float], tuple[float, float]]:
-    """The thrust (N) and steer limits the commands are normalised by: the yaw
-    moment (N m) with ideal actuators, the rudder angle (rad) with a rudder."""
-    lim = scenario.vessel.limits
-    if has_rudder:
-        rm = scenario.vessel.propeller_rudder.rudder_max_rad
-        return (lim.tau_u_min_N, lim.tau_u_max_N), (-rm, rm)
-    return (lim.tau_u_min_N, lim.tau_u_max_N), (-lim.tau_r_max_Nm, lim.tau_r_max_Nm)

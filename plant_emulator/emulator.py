@@ -39,6 +39,7 @@ from plant_emulator.command_sources import CanCommandSource, MavlinkCommandSourc
 from plant_emulator.plant import Plant
 from plant_emulator.sensors import Origin, SensorModel, get_profile
 from shipbase.clock import WALL, Clock
+from shipbase.config import command_limits
 from shipbase.errors import RunError
 from shipbase.rows import EMULATOR_ROW
 
@@ -70,13 +71,7 @@ class Emulator:
             get_profile(self.hil.sensors),
             Origin(self.hil.origin_lat_deg, self.hil.origin_lon_deg, self.hil.origin_alt_m),
         )
-        lim = scenario.vessel.limits
-        thrust_lim = (lim.tau_u_min_N, lim.tau_u_max_N)
-        if self.plant.actuators.kind == "ideal":
-            steer_lim = (-lim.tau_r_max_Nm, lim.tau_r_max_Nm)
-        else:
-            rm = scenario.vessel.propeller_rudder.rudder_max_rad
-            steer_lim = (-rm, rm)
+        thrust_lim, steer_lim = command_limits(scenario)  # the autopilot's, from the same rule
         if can is None:
             self.commands = MavlinkCommandSource(link, self.hil, thrust_lim, steer_lim, self._event)
         else:

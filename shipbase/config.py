@@ -725,3 +725,16 @@ def check_mode(scenario: Scenario, mode: str, path: str | Path) -> None:
     if mode == "lockstep" and abs(scenario.hil.ins_rate_hz - scenario.control_rate_hz) > 1e-9:
         reason = f"{scenario.hil.ins_rate_hz!r}: must equal control_rate_hz in lockstep"
         raise OverrideError(f"{path}: hil.ins_rate_hz: {reason}", "hil.ins_rate_hz", reason)
+
+
+def command_limits(scenario: Scenario) -> tuple[tuple[float, float], tuple[float, float]]:
+    """The thrust (N) and steer limits both ends of a link normalise commands
+    by: the yaw moment (N m) with ideal actuators, the rudder angle (rad) with
+    a propeller and rudder."""
+    v = scenario.vessel
+    lim = v.limits
+    thrust = (lim.tau_u_min_N, lim.tau_u_max_N)
+    if scenario.actuators == "propeller_rudder":
+        rm = v.propeller_rudder.rudder_max_rad
+        return thrust, (-rm, rm)
+    return thrust, (-lim.tau_r_max_Nm, lim.tau_r_max_Nm)

@@ -17,10 +17,10 @@ import sys
 
 import numpy as np
 
-from autopilot.process import Autopilot, command_limits
+from autopilot.process import Autopilot
 from drivers.link import LinkError
 from drivers.mavlink_link import MavLink
-from shipbase.config import apply_cli_overrides, load_scenario
+from shipbase.config import apply_cli_overrides, command_limits, load_scenario
 from shipbase.errors import EXIT_USAGE, ShiphilError, UsageError
 from shipbase.rows import AUTOPILOT_ROW
 from shiphil import can_setup, recording
@@ -44,7 +44,7 @@ def open_can_output(sc, config_path: str, args):
     codec = can_setup.check_can(sc, config_path)  # the DBC codec, None for DroneCAN
     cfg = sc.can
     port = CanPort.open(cfg, interface=args.can_interface, channel=args.can_channel, log_path=args.can_log)
-    thrust_lim, rudder_lim = command_limits(sc, True)
+    thrust_lim, rudder_lim = command_limits(sc)  # CAN needs the rudder (can_setup checks)
     if cfg.profile == "dronecan":
         return DroneCanCommandOutput(cfg, port, thrust_lim, rudder_lim)
     return DbcCommandOutput(cfg, port, codec, thrust_lim, rudder_lim)

@@ -155,7 +155,6 @@ def run_bridge(
         procs.append(emu)
         end = time.monotonic() + limit
         stopped_vessel = False
-        first_failed = None
         while any(p.poll() is None for p in procs):
             if time.monotonic() > end:
                 raise BridgeError(f"run did not finish within {limit:.0f} s")

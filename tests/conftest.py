@@ -33,17 +33,3 @@ def fuzz_frames(n: int) -> int:
     the suite, to keep it fast; 1 or 10 for a long run), at least 1000."""
     return max(1000, int(n * float(os.environ.get("SHIPHIL_FUZZ_SCALE", "0.2"))))
 
-
-# The longest files first (their wall time on this 2-core machine, longest first), so
-# that the xdist workers (make test: -n 3, a file to a worker) do not end on a long file
-# started last; the order within a file is kept, and a file not listed runs after these.
-LONGEST_FIRST = (
-    "test_bridge.py", "test_campaign.py", "test_recording.py", "test_can_nodes_live.py", "test_can_bridge.py",
-    "test_paper.py", "test_navfilter.py", "test_dronecan_bridge.py", "test_failsafe.py", "test_tracking.py",
-    "test_fuzz_bridge.py", "test_packaging.py", "test_tracking_hil.py", "test_dronecan_codec.py",
-)
-
-
-def pytest_collection_modifyitems(session, config, items):
-    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))

@@ -17,11 +17,10 @@ import math
 import pytest
 
 from autopilot.ports import COMMAND_PORTS, MAVLINK_PROFILES, MavlinkCommandPort
-from autopilot.process import command_limits
 from drivers.mav import new_mav
 from drivers.mavlink_codec import MANUAL_SCALE, parse_stream
 from plant_emulator.command_sources import MAVLINK_DECODERS, MavlinkCommandSource
-from shipbase.config import load_scenario
+from shipbase.config import command_limits, load_scenario
 
 from conftest import scenario_path
 
@@ -72,7 +71,7 @@ class MavlinkConformance:
     def ends(self):
         hil = SC.hil.model_copy(update={"command_profile": self.profile})
         ap_link, v_link = pair()
-        thrust_lim, steer_lim = command_limits(SC, False)
+        thrust_lim, steer_lim = command_limits(SC)  # paper_line: ideal actuators
         port = MavlinkCommandPort(ap_link, self.profile, hil.vessel_system_id, thrust_lim, steer_lim)
         events = []
         src = MavlinkCommandSource(v_link, hil, thrust_lim, steer_lim, lambda t, text, lvl: events.append((t, text)))

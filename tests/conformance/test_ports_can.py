@@ -19,11 +19,10 @@ import pytest
 
 from autopilot.can_output import DbcCommandOutput, DroneCanCommandOutput
 from autopilot.ports import COMMAND_PORTS
-from autopilot.process import command_limits
 from drivers.can_link import CanPort
 from plant_emulator.can_nodes import DbcNodes, DroneCanNodes, NodeCommand
 from plant_emulator.command_sources import CanCommandSource
-from shipbase.config import load_scenario
+from shipbase.config import command_limits, load_scenario
 from shiphil.can_setup import check_can
 
 from conftest import scenario_path
@@ -53,7 +52,7 @@ class CanConformance:
                                         "channel": f"conformance-{self.profile}-{random.randrange(1 << 30)}"})
         codec = check_can(sc, str(path))
         ap_port, v_port = CanPort.open(cfg), CanPort.open(cfg)
-        thrust_lim, rudder_lim = command_limits(sc, True)
+        thrust_lim, rudder_lim = command_limits(sc)
         if self.profile == "dronecan":
             port = DroneCanCommandOutput(cfg, ap_port, thrust_lim, rudder_lim)
             nodes = DroneCanNodes(cfg, sc.vessel)
@@ -80,7 +79,7 @@ class CanConformance:
     @pytest.mark.parametrize("frac", [-1.0, -0.37, 0.0, 0.123, 0.5, 1.0])
     def test_round_trip_exact_to_the_wire(self, ends, frac):
         port, src, sc = ends
-        (lo, hi), (_, rm) = command_limits(sc, True)
+        (lo, hi), (_, rm) = command_limits(sc)
         thrust = frac * (hi if frac >= 0 else -lo)
         rudder = frac * rm
         port.send(20_000, thrust, rudder)
