@@ -1,7 +1,7 @@
 """Navigation EKF benchmark: step time, accuracy, consistency, closed loop.
 
 Prints the numbers and writes them to ``benchmarks/results/navfilter.json``.
-Asserts nothing (the tests in tests/test_navfilter.py do).
+Asserts nothing (the tests in tests/unit/test_navfilter.py do).
 
 1. Step time of :meth:`autopilot.navfilter.NavEkf.step` (target: median
    <= 30 us with the six basic measurements x, y, psi, u, v, r), per call,
@@ -251,7 +251,7 @@ def open_loop() -> dict:
 # ------------------------------------------------------------------ 3. NIS
 def nis_monte_carlo() -> dict:
     """NIS means over 40 seeds x 8 s (after 4 s), the truth's loads and current random
-    walks with the filter's own densities (as tests/test_navfilter.py), and calm."""
+    walks with the filter's own densities (as tests/unit/test_navfilter.py), and calm."""
     from tests.test_navfilter import RandomWalkEnv, simulate
 
     tn = NavTuning()

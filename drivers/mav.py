@@ -104,7 +104,7 @@ class FramePacker:
         frame = GPI(mav, time_boot_ms, lat, lon, ...)   # fields as cls() takes them
 
     Uses and advances ``mav``'s sequence and counters as :func:`pack`; a link
-    that signs goes through :func:`pack` (tests/test_mavlink_codec.py holds the
+    that signs goes through :func:`pack` (tests/unit/test_mavlink_codec.py holds the
     two byte for byte equal over every message type of the dialect).
     """
 
