@@ -407,11 +407,18 @@ class RandomWalkEnv:
                                 tuning.q_current_m2_s3]) * h)
         self.h = h
         self.paths = np.vstack([np.zeros(4), np.cumsum(rng.standard_normal((n - 1, 4)) * sig, axis=0)])
+        self._rows = self.paths.tolist()  # plain floats: the same arithmetic, without 4-element arrays
+        self._last = (None, None)  # the plant asks for forces and current at the same stage time
 
     def _at(self, t):
-        i = min(int(t / self.h), len(self.paths) - 2)
+        if t == self._last[0]:
+            return self._last[1]
+        i = min(int(t / self.h), len(self._rows) - 2)
         f = t / self.h - i
-        return self.paths[i] * (1.0 - f) + self.paths[i + 1] * f
+        a, b = self._rows[i], self._rows[i + 1]
+        p = [x * (1.0 - f) + y * f for x, y in zip(a, b)]
+        self._last = (t, p)
+        return p
 
     def paper_forces(self, t):
         p = self._at(t)
