@@ -45,6 +45,13 @@ def _finite(v: float) -> float:
 
 Finite = Annotated[float, AfterValidator(_finite)]
 Positive = Annotated[float, Field(gt=0), AfterValidator(_finite)]
+
+# the longest run a scenario may ask for: 30 days (a longer mission is several runs);
+# 1e300 s would otherwise run until memory or patience runs out
+MAX_DURATION_S = 30 * 86400.0
+# a control period split into more physics steps than this is a typing mistake
+# (1e-300 s would hang the plant in one step)
+MAX_PHYSICS_STEPS_PER_PERIOD = 10_000
 NonNegative = Annotated[float, Field(ge=0), AfterValidator(_finite)]
 
 
@@ -361,7 +368,9 @@ class HilConfig(_Model):
     filter_velocity_tc_s: Positive = 0.3
     connect_timeout_s: Positive = 10.0
     lockstep_timeout_s: Positive = 5.0
-    speed_factor: Positive = 1.0
+    # realtime runs the wall clock times this: at 1e-3 a 50 Hz step is 20 s of wall time,
+    # at 1e3 it is 20 us, below what two processes over UDP hand over
+    speed_factor: Annotated[float, Field(ge=1e-3, le=1e3), AfterValidator(_finite)] = 1.0
 
 
 class CanMessages(_Model):
@@ -441,9 +450,9 @@ class Scenario(_Model):
     description: str = ""
     vessel_file: str
     vessel: VesselConfig
-    duration_s: Positive
-    control_rate_hz: Positive = 50.0
-    physics_step_s: Positive = 0.01
+    duration_s: Annotated[float, Field(gt=0, le=MAX_DURATION_S), AfterValidator(_finite)]
+    control_rate_hz: Annotated[float, Field(ge=0.1, le=1000.0), AfterValidator(_finite)] = 50.0
+    physics_step_s: Annotated[float, Field(ge=1e-5), AfterValidator(_finite)] = 0.01
     actuators: Literal["ideal", "propeller_rudder"] = "ideal"
     seed: Annotated[int, Field(ge=0)] = 0
     initial_state: InitialState = InitialState()
@@ -696,12 +705,20 @@ def load_scenario_dotted(path: str | Path, dotted: Mapping[str, Any], **override
         can["dbc"] = str((path.parent / can["dbc"]).resolve())
     data.update({k: v for k, v in overrides.items() if v is not None})
     scenario = _validate_at(Scenario, data, str(path))
-    _check_cross_fields(scenario, path)
+    if scenario.duration_s < scenario.control_period_s:
+        reason = (f"{scenario.duration_s!r}: shorter than one control period "
+                  f"({scenario.control_period_s:g} s at {scenario.control_rate_hz:g} Hz)")
+        raise OverrideError(f"{path}: duration_s: {reason}", "duration_s", reason)
     steps = scenario.control_period_s / scenario.physics_step_s
+    if steps > MAX_PHYSICS_STEPS_PER_PERIOD:
+        reason = (f"{scenario.physics_step_s!r}: {steps:.3g} physics steps per control period "
+                  f"({scenario.control_period_s:g} s); at most {MAX_PHYSICS_STEPS_PER_PERIOD}")
+        raise OverrideError(f"{path}: physics_step_s: {reason}", "physics_step_s", reason)
     if abs(steps - round(steps)) > 1e-9 * max(1.0, steps) or round(steps) < 1:
         reason = (f"{scenario.physics_step_s!r}: must divide the control period "
                   f"{scenario.control_period_s:g} s into a whole number of steps")
         raise OverrideError(f"{path}: physics_step_s: {reason}", "physics_step_s", reason)
+    _check_cross_fields(scenario, path)
     return scenario
 
 

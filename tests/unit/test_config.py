@@ -29,6 +29,17 @@ CASES = [
     ("controller kind", BASE.replace('kind = "nftsmc"', 'kind = "pid"'), "controller.kind", "pid"),
     ("physics step", BASE.replace("physics_step_s = 0.01", "physics_step_s = 0.003"), "physics_step_s", "0.003"),
     ("not toml", "name = [", "", "invalid TOML"),
+    # the edges that ran for ever, hung or overflowed instead of failing at once
+    ("huge duration", BASE.replace("duration_s = 150.0", "duration_s = 1e300"), "duration_s", "2592000"),
+    ("duration below a period", BASE.replace("duration_s = 150.0", "duration_s = 1e-9"), "duration_s",
+     "shorter than one control period"),
+    ("tiny physics step", BASE.replace("physics_step_s = 0.01", "physics_step_s = 1e-300"), "physics_step_s", "1e-300"),
+    ("too many physics steps", BASE.replace("physics_step_s = 0.01", "physics_step_s = 2e-5").replace(
+        "control_rate_hz = 50.0", "control_rate_hz = 1.0"), "physics_step_s",
+     "at most 10000"),
+    ("huge control rate", BASE.replace("control_rate_hz = 50.0", "control_rate_hz = 1e6"), "control_rate_hz", "1000"),
+    ("tiny speed factor", BASE + "\n[hil]\nspeed_factor = 1e-300\n", "hil.speed_factor", "0.001"),
+    ("huge speed factor", BASE + "\n[hil]\nspeed_factor = 1e9\n", "hil.speed_factor", "1000"),
 ]
 
 
@@ -76,6 +87,7 @@ def test_cli_bad_config_exit_2_one_line(tmp_path):
     "args",
     [["run", "missing.toml"], ["run", str(scenario_path("paper_line")), "--controller", "pid"],
      ["run", str(scenario_path("paper_line")), "--duration", "-3"],
+     ["run", str(scenario_path("paper_line")), "--mode", "lockstep", "--duration", "1e-9"],
      ["run", str(scenario_path("paper_line")), "--mode", "sideways"]],
 )
 def test_cli_bad_options_exit_2(args):
