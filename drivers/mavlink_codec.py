@@ -246,14 +246,40 @@ def encode_state(mav: MAVLink, st: VesselState, boot_time_usec: int = 0) -> list
     ]
 
 
-def encode_gps(mav: MAVLink, st: VesselState) -> bytes:
-    """Pack GPS_RAW_INT for ``st`` (time_usec = st.time_usec).
+def encode_gps(
+    mav: MAVLink,
+    st: VesselState,
+    *,
+    hdop: float | None = None,
+    vdop: float | None = None,
+    satellites: int | None = None,
+    v_acc_m: float | None = None,
+    vel_acc_m_s: float | None = None,
+    hdg_acc_deg: float | None = None,
+) -> bytes:
+    """Pack GPS_RAW_INT for ``st`` (time_usec = st.time_usec: the fix's time).
 
     vel/cog are ground speed/course from the NED velocity (cog = UINT16_MAX when
     the speed rounds to 0 cm/s); yaw is the heading in cdeg with 36000 for north
-    (0 means "unknown" in MAVLink); eph/epv and satellites_visible are sent as
-    "unknown" (UINT16_MAX / UINT8_MAX), h_acc in mm.
+    (0 means "unknown" in MAVLink). The receiver's quality, each None for
+    "unknown" as common.xml spells it: eph/epv = HDOP/VDOP x 100 (UINT16_MAX
+    unknown), satellites_visible (UINT8_MAX unknown); h_acc (from
+    ``st.h_acc_m``), v_acc in mm, vel_acc in mm/s, hdg_acc in degE5, where 0
+    would read as perfect: an unknown one is sent as 0 only because the field
+    has no other way to say it, and a known positive one is at least 1.
     """
+    def _quality(name: str, value: float | None, scale: float, unknown: int, bits: int, top: int | None = None) -> int:
+        """A GPS_RAW_INT quality field: ``value * scale`` rounded, ``unknown`` for
+        None; at least 1 when the value is positive (0 would read as perfect or as
+        not reported), at most ``top`` (the largest value that is not ``unknown``)."""
+        if value is None:
+            return unknown
+        v = finite(name, value)
+        if v < 0.0:
+            raise ValueError(f"{name} is negative: {v}")
+        q = max(1, round(v * scale)) if v > 0.0 else 0
+        return _uint(name, min(q, top if top is not None else (1 << bits) - 1), bits)
+
     t = _uint("time_usec", st.time_usec, 64)
     fix = _uint("fix_type", st.fix_type, 8)
     if fix > _GPS_FIX_MAX:
@@ -279,16 +305,16 @@ def encode_gps(mav: MAVLink, st: VesselState) -> bytes:
         round(lat * 1e7),
         round(lon * 1e7),
         round(alt * 1000.0),
-        _UINT16_MAX,  # eph unknown
-        _UINT16_MAX,  # epv unknown
+        _quality("hdop", hdop, 100.0, _UINT16_MAX, 16, _UINT16_MAX - 1),  # eph
+        _quality("vdop", vdop, 100.0, _UINT16_MAX, 16, _UINT16_MAX - 1),  # epv
         vel_cm,
         cog,
-        _UINT8_MAX,  # satellites_visible unknown
+        _quality("satellites", satellites, 1.0, _UINT8_MAX, 8, _UINT8_MAX - 1),
         0,  # alt_ellipsoid
         h_acc_mm,
-        0,  # v_acc
-        0,  # vel_acc
-        0,  # hdg_acc
+        _quality("v_acc_m", v_acc_m, 1000.0, 0, 32),
+        _quality("vel_acc_m_s", vel_acc_m_s, 1000.0, 0, 32),
+        _quality("hdg_acc_deg", hdg_acc_deg, 1e5, 0, 32),
         yaw,
     )
 
@@ -493,16 +519,17 @@ def _command_value(name: str, value: float) -> float:
     return v
 
 
-def encode_hil_actuator_controls(mav: MAVLink, cmd: HilCommand) -> bytes:
+def encode_hil_actuator_controls(mav: MAVLink, cmd: HilCommand, flags: int = 0) -> bytes:
     """HIL_ACTUATOR_CONTROLS: controls[0] = thrust, controls[1] = steer, rest 0.
 
-    mode = SAFETY_ARMED | HIL_ENABLED when ``cmd.armed`` else HIL_ENABLED; flags = 0.
+    mode = SAFETY_ARMED | HIL_ENABLED when ``cmd.armed`` else HIL_ENABLED;
+    ``flags``: HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP (1) in lockstep, else 0.
     """
     controls = [0.0] * 16
     controls[0] = _command_value("thrust", cmd.thrust)
     controls[1] = _command_value("steer", cmd.steer)
     mode = ARMED_MODE if cmd.armed else mavlink2.MAV_MODE_FLAG_HIL_ENABLED
-    return _PACK_HIL_ACT(mav, _uint("time_usec", cmd.time_usec, 64), controls, mode, 0)
+    return _PACK_HIL_ACT(mav, _uint("time_usec", cmd.time_usec, 64), controls, mode, _uint("flags", flags, 64))
 
 
 def _is_type(msg: Any, mtype: str) -> bool:

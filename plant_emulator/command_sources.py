@@ -1,14 +1,23 @@
 """The vessel's seam for commands: where thrust and rudder demands come from.
 
-One ``CommandSource`` interface, two kinds:
+One ``CommandSource`` interface, three kinds:
 
     MavlinkCommandSource   the MAVLink link, in a profile of MAVLINK_DECODERS:
                            hil (HIL_ACTUATOR_CONTROLS, stamped with the state it
                            answers) or ardupilot (MANUAL_CONTROL to our system id);
                            the vessel-side watchdog is the source's
+    RoverCommandSource     the "ardupilot-rover" vessel profile: MANUAL_CONTROL
+                           as ArduPilot Rover takes it (only from SYSID_MYGCS,
+                           target this system, y steering, z throttle; the
+                           override lapses after RC_OVERRIDE_TIME), applied
+                           only when the vessel is armed in a pilot mode
     CanCommandSource       the CAN bus and its rudder and propulsion nodes
                            (plant_emulator/can_nodes.py, DBC or DroneCAN), which
                            supervise their command stream themselves
+
+Every other message on the MAVLink link (a ground station's commands,
+parameter requests, heartbeats) goes to ``on_message(msg, t)``, the
+vessel's services (plant_emulator/services.py).
 
 The emulator's loops (plant_emulator/emulator.py) call the same methods
 whichever it has: ``after_publish`` (the nodes' status frames), ``answer``
@@ -57,9 +66,11 @@ class MavlinkCommandSource:
 
     what = "command"
 
-    def __init__(self, link, hil, thrust_lim, steer_lim, event: Callable[[float, str, str], None]) -> None:
+    def __init__(self, link, hil, thrust_lim, steer_lim, event: Callable[[float, str, str], None],
+                 on_message: Callable[[object, float], None] | None = None) -> None:
         self.link = link
         self.hil = hil
+        self.on_message = on_message or (lambda msg, t: None)
         self._type, self._decode_fn = MAVLINK_DECODERS[hil.command_profile]
         self.sysid = hil.vessel_system_id
         self.thrust_lim, self.steer_lim = thrust_lim, steer_lim
@@ -72,9 +83,11 @@ class MavlinkCommandSource:
         self._watchdog = True  # no command yet: neutral
         self._pending: list = []
 
-    def decode(self, msg):
-        """(answered stamp or None, thrust, steer) in -1..1, or None if not a valid command."""
+    def decode(self, msg, t: float = 0.0):
+        """(answered stamp or None, thrust, steer) in -1..1, or None if not a
+        valid command; a message of another type goes to ``on_message``."""
         if msg.get_type() != self._type:
+            self.on_message(msg, t)
             return None
         d = self._decode_fn(msg, self.sysid)
         if d is None:
@@ -100,14 +113,21 @@ class MavlinkCommandSource:
     # ---------------------------------------------------------------- lockstep
     def answer(self, t: float, stamp_us: int, timeout_s: float) -> bool:
         """Whether the command answering ``stamp_us`` (or, without a stamp in the
-        profile, the first valid one) came within ``timeout_s``."""
+        profile, the first valid one) came within ``timeout_s``. The other
+        messages of the batch still reach ``on_message``; commands after the
+        answer are dropped (they answer nothing yet)."""
+        answered = False
         for msg in self.link.poll(timeout_s, spin_s=SPIN_S):
-            d = self.decode(msg)
+            if answered:
+                if msg.get_type() != self._type:
+                    self.on_message(msg, t)
+                continue
+            d = self.decode(msg, t)
             if d is not None and (d[0] is None or d[0] == stamp_us):
                 self.commands_ok += 1
                 self._answer = (d[1], d[2])
-                return True
-        return False
+                answered = True
+        return answered
 
     def lockstep_demand(self, t: float) -> Demand:
         return Demand(self._answer, self.actuator_command(self._answer), False)
@@ -137,8 +157,10 @@ class MavlinkCommandSource:
         """Take the commands arriving within ``timeout_s``; the stamps they
         answer. ``mission_time()``: the mission time now (for the CAN nodes)."""
         out = []
-        for msg in self.link.poll(timeout_s):
-            d = self.decode(msg)
+        msgs = self.link.poll(timeout_s)
+        t = mission_time() if msgs else 0.0
+        for msg in msgs:
+            d = self.decode(msg, t)
             if d is None:
                 continue
             self.commands_ok += 1
@@ -151,14 +173,104 @@ class MavlinkCommandSource:
         return {}
 
 
+_INT16_MAX = 32767  # MANUAL_CONTROL: "this axis is not used" (the channel's override released)
+
+
+class RoverCommandSource(MavlinkCommandSource):
+    """MANUAL_CONTROL as ArduPilot Rover takes it (GCS_Common.cpp
+    handle_manual_control, Rover's handle_manual_control_axes): only from the
+    system SYSID_MYGCS and only to this system, y the steering and z the
+    throttle channel's override (-1000..1000 around the channel's trim,
+    clamped to the channel's range; INT16_MAX releases it), x and r ignored;
+    RC_OVERRIDE_TIME after the last one the overrides lapse (-1 never, 0
+    overrides disabled) and the channels go back to trim: no thrust, rudder
+    amidships. The overrides reach the actuators only while the vessel
+    (plant_emulator/vessel_profiles.py RoverVessel) is armed in MANUAL, ACRO
+    or STEERING; otherwise, and in HOLD, thrust zero and rudder amidships.
+    A Rover ignores the other senders silently; the emulator counts them
+    (``manual_control_ignored``) and says so once on its console."""
+
+    def __init__(self, link, hil, thrust_lim, steer_lim, event, vessel, on_message=None) -> None:
+        super().__init__(link, hil.model_copy(update={"command_profile": "ardupilot"}), thrust_lim, steer_lim,
+                         event, on_message)
+        self.vessel = vessel
+        self.cfg = hil.rover
+        self.ignored = 0
+        self._said: set[str] = set()
+        self._lapsed = False
+
+    def _once(self, key: str, t: float, text: str) -> None:
+        if key not in self._said:
+            self._said.add(key)
+            self.event(t, text, "WARN", wire=False)
+
+    def decode(self, msg, t: float = 0.0):
+        mtype = msg.get_type()
+        if mtype == "HIL_ACTUATOR_CONTROLS":
+            self.ignored += 1
+            self._once("hil", t, "ignoring HIL_ACTUATOR_CONTROLS: an ArduPilot Rover takes MANUAL_CONTROL "
+                       "(run the autopilot with --profile ardupilot)")
+            return None
+        if mtype != "MANUAL_CONTROL":
+            self.on_message(msg, t)
+            return None
+        try:
+            src, target, y, z = int(msg.get_srcSystem()), int(msg.target), int(msg.y), int(msg.z)
+        except Exception:
+            self.commands_bad += 1
+            return None
+        if target != self.sysid:
+            self.ignored += 1
+            self._once(f"target{target}", t, f"MANUAL_CONTROL to system {target} ignored: this vessel is "
+                       f"system {self.sysid}")
+            return None
+        if src != self.cfg.sysid_mygcs:
+            self.ignored += 1
+            self._once(f"src{src}", t, f"MANUAL_CONTROL from system {src} ignored, as a Rover does: SYSID_MYGCS "
+                       f"is {self.cfg.sysid_mygcs} ([hil.rover] sysid_mygcs)")
+            return None
+        if self.cfg.rc_override_time_s == 0.0:  # RC_OVERRIDE_TIME 0: overrides disabled
+            self.ignored += 1
+            return None
+
+        def axis(v: int) -> float:
+            return 0.0 if v == _INT16_MAX else max(-1000, min(1000, v)) / 1000.0
+
+        return (None, axis(z), axis(y))
+
+    def tick(self, t: float) -> Demand:
+        for d in self._pending:
+            self._cmd_n = (d[1], d[2])
+            self._last_cmd_t = t
+        self._pending.clear()
+        timeout = self.cfg.rc_override_time_s
+        seen = self._last_cmd_t > -math.inf
+        lapsed = not seen or (timeout > 0 and t - self._last_cmd_t > timeout)
+        if lapsed and seen and not self._lapsed:
+            self.watchdog_events += 1
+            self.event(t, f"RC override lapsed: no MANUAL_CONTROL for {timeout:g} s (RC_OVERRIDE_TIME); "
+                       f"throttle and steering at trim", "WARN")
+        if not lapsed and self._lapsed and seen:
+            self.event(t, "RC override resumed" if self.watchdog_events else "RC override engaged", "INFO")
+        self._lapsed = lapsed
+        self._watchdog = lapsed
+        applied = self._cmd_n if not lapsed and self.vessel.applies_commands() else (0.0, 0.0)
+        return Demand(applied, self.actuator_command(applied), lapsed)
+
+    def counts(self) -> dict[str, int]:
+        return {"manual_control_ignored": self.ignored}
+
+
 class CanCommandSource:
     """Commands over CAN to the rudder and propulsion nodes."""
 
     what = "CAN command"
 
     def __init__(self, link, port, nodes, physics_step_s: float, thrust_lim, steer_lim,
-                 event: Callable[[float, str, str], None]) -> None:
-        self.link = link  # the MAVLink link: the autopilot's heartbeats are drained from it
+                 event: Callable[[float, str, str], None],
+                 on_message: Callable[[object, float], None] | None = None) -> None:
+        self.link = link  # the MAVLink link: heartbeats and a ground station's requests come on it
+        self.on_message = on_message or (lambda msg, t: None)
         self.port = port
         self.nodes = nodes
         self.physics_step_s = physics_step_s
@@ -232,7 +344,8 @@ class CanCommandSource:
                     return True
             if time.perf_counter() >= spin_end:
                 break
-        self.link.poll(0.0)  # the autopilot's heartbeats: drained, not needed
+        for msg in self.link.poll(0.0):  # heartbeats, a ground station's requests
+            self.on_message(msg, t)
         fd = self.link.fileno()
         self.port.wait([fd] if fd is not None else [], timeout_s)
         return False
@@ -256,7 +369,11 @@ class CanCommandSource:
             self.commands_ok += 1
             # a command without a stamp (DroneCAN) answers the latest state
             out.append(latest_key if c.stamp_ms is None else c.stamp_ms)
-        self.link.poll(0.0)  # heartbeats from the autopilot: drained
+        msgs = self.link.poll(0.0)  # heartbeats, a ground station's requests
+        if msgs:
+            t = mission_time()
+            for msg in msgs:
+                self.on_message(msg, t)
         return out
 
     def counts(self) -> dict[str, int]:

@@ -3,13 +3,23 @@ GNSS-aided INS, speaking MAVLink 2 as a boat does.
 
     plant-emulator --config SCENARIO.toml --connect URL [--mode lockstep|realtime]
 
-Publishes HEARTBEAT (MAV_TYPE_SURFACE_BOAT) and SYSTEM_TIME at 1 Hz,
-GPS_RAW_INT at the GNSS rate, GLOBAL_POSITION_INT, ATTITUDE,
-LOCAL_POSITION_NED and HIGHRES_IMU at the INS rate. Takes
-HIL_ACTUATOR_CONTROLS (profile "hil": channel 0 thrust, channel 1 rudder or yaw
-moment, each -1..1 of the vessel's limits) or MANUAL_CONTROL (profile
-"ardupilot": z throttle, y steering). A vessel-side watchdog brings thrust to
-zero and the rudder amidships when no valid command came for ``watchdog_s``.
+Vessel profile "hil" (``hil.vessel_profile``, the default): publishes
+HEARTBEAT (MAV_TYPE_SURFACE_BOAT) and SYSTEM_TIME at 1 Hz, GPS_RAW_INT at the
+GNSS rate, GLOBAL_POSITION_INT, ATTITUDE, LOCAL_POSITION_NED and HIGHRES_IMU
+at the INS rate (one datagram per INS sample, every message stamped with the
+sample's time), and what a ground station looks for: SYS_STATUS (1 Hz),
+VFR_HUD (4 Hz; 1 Hz in lockstep), HOME_POSITION (0.2 Hz and on request),
+STATUSTEXT for the emulator's alarms and watchdog events, COMMAND_ACK for
+every COMMAND_LONG, the parameter list (plant_emulator/services.py). Takes
+HIL_ACTUATOR_CONTROLS (command profile "hil": channel 0 thrust, channel 1
+rudder or yaw moment, each -1..1 of the vessel's limits) or MANUAL_CONTROL
+(command profile "ardupilot": z throttle, y steering). A vessel-side watchdog
+brings thrust to zero and the rudder amidships when no valid command came for
+``watchdog_s``.
+
+Vessel profile "ardupilot-rover" (real time only): the wire as ArduPilot
+Rover has it, telemetry in independent streams, arming, modes, MANUAL_CONTROL
+from SYSID_MYGCS only (plant_emulator/vessel_profiles.py).
 With ``--link can`` (hil.command_link) the commands come over CAN instead, to
 the rudder and propulsion nodes of plant_emulator/can_nodes.py (DBC or
 DroneCAN profile), which supervise them and publish their feedback.
@@ -29,15 +39,19 @@ import gc
 import math
 import sys
 import time
+from dataclasses import replace
 
 import numpy as np
 
 from drivers.mav import mavlink2
 from drivers.mavlink_codec import encode_gps, encode_heartbeat, encode_state, encode_system_time
 from drivers.mavlink_link import MavLink
-from plant_emulator.command_sources import CanCommandSource, MavlinkCommandSource
+from plant_emulator.command_sources import CanCommandSource, MavlinkCommandSource, RoverCommandSource
+from plant_emulator.gnss_report import gnss_report
 from plant_emulator.plant import Plant
 from plant_emulator.sensors import Origin, SensorModel, get_profile
+from plant_emulator.services import VehicleServices
+from plant_emulator.vessel_profiles import check_vessel_profile, make_vessel
 from shipbase.clock import WALL, Clock
 from shipbase.config import command_limits
 from shipbase.errors import RunError
@@ -71,12 +85,27 @@ class Emulator:
             get_profile(self.hil.sensors),
             Origin(self.hil.origin_lat_deg, self.hil.origin_lon_deg, self.hil.origin_alt_m),
         )
+        check_vessel_profile(self.hil.vessel_profile, mode, "hil.vessel_profile")
+        # what the receiver reports of its fix; "none" reports 1 mm, not 0 (read as "not reported")
+        self.gnss = gnss_report(self.hil.sensors, self.sensors.profile)
+        self._fix_h_acc = None if self.sensors.profile.h_acc_m > 0 else self.gnss.h_acc_m
+        self.services = None
+        self.vessel = make_vessel(self.hil, mode, lambda t, text, level: self._event(t, text, level),
+                                  fix_ok=lambda: self.services is not None and self.services.fix_ok())
+        self.rover = self.vessel.name == "ardupilot-rover"
+        self._mission_now = lambda: 0.0  # the vessel's clock now (s): set by the loops
+        self.services = VehicleServices(self.vessel, link, self.hil, self.gnss, separate_datagrams=self.rover,
+                                        now_s=lambda: self._mission_now())
         thrust_lim, steer_lim = command_limits(scenario)  # the autopilot's, from the same rule
-        if can is None:
-            self.commands = MavlinkCommandSource(link, self.hil, thrust_lim, steer_lim, self._event)
-        else:
+        on_message = self.services.handle
+        if can is not None:
             self.commands = CanCommandSource(link, can[0], can[1], scenario.physics_step_s, thrust_lim, steer_lim,
-                                             self._event)
+                                             self._event, on_message)
+        elif self.rover:
+            self.commands = RoverCommandSource(link, self.hil, thrust_lim, steer_lim, self._event, self.vessel,
+                                               on_message)
+        else:
+            self.commands = MavlinkCommandSource(link, self.hil, thrust_lim, steer_lim, self._event, on_message)
         self.can_nodes = self.commands.nodes
         self.rows: list[tuple] = []
         self._sent = (math.nan,) * 6
@@ -89,6 +118,12 @@ class Emulator:
 
     # ---------------------------------------------------------------- publishing
     def _publish(self, pst, t_s: float, step: int, prev_ship) -> None:
+        """The INS sample of this step, measured and sent (profile "hil")."""
+        self._send_state(self._measure(pst, t_s, step, prev_ship), step)
+
+    def _measure(self, pst, t_s: float, step: int, prev_ship):
+        """The INS sample of this step (the sensor noise is drawn here, once
+        per step, whatever the profile); the services' latest sample and fix."""
         ship = pst.ship
         dt = self.sc.control_period_s if self.mode == "lockstep" else 1.0 / self.hil.ins_rate_hz
         if prev_ship is None:
@@ -98,11 +133,17 @@ class Emulator:
             ay = (ship.v - prev_ship.v) / dt + ship.r * ship.u
         vs = self.sensors.measure(self.sensor_state, ship, (ax, ay), t_s, self.sensor_rng)
         self._sent = (vs.x_m, vs.y_m, vs.psi_rad, vs.u_m_s, vs.v_m_s, vs.r_rad_s)
+        services = self.services
+        services.latest = vs
+        if step % self._gnss_every == 0:
+            services.latest_fix = vs if self._fix_h_acc is None else replace(vs, h_acc_m=self._fix_h_acc)
+        return vs
+
+    def _send_state(self, vs, step: int) -> None:
         mav = self.link.mav
-        gnss_every = max(1, round(self.hil.ins_rate_hz / self.hil.gnss_rate_hz))
         # GPS_RAW_INT leads the datagram (the fix state before the sample it qualifies), so it
         # is packed first too: the sequence numbers then run in the order the frames go out
-        gps = encode_gps(mav, vs) if step % gnss_every == 0 else None
+        gps = encode_gps(mav, self.services.latest_fix, **self._gps_quality) if step % self._gnss_every == 0 else None
         frames = encode_state(mav, vs)
         if gps is not None:
             frames.insert(0, gps)
@@ -112,32 +153,41 @@ class Emulator:
         self.link.send(self._last_datagram)
 
     def _heartbeat(self, t_s: float) -> None:
+        """HEARTBEAT (with the profile's autopilot, mode and state) and, under
+        "hil", SYSTEM_TIME (the rover streams it in EXTRA3). In lockstep the
+        ground station's extras and answers go out here too, and only here."""
         mav = self.link.mav
-        self.link.send(
-            encode_heartbeat(
-                mav,
-                mavlink2.MAV_TYPE_SURFACE_BOAT,
-                mavlink2.MAV_AUTOPILOT_GENERIC,
-                base_mode=mavlink2.MAV_MODE_FLAG_HIL_ENABLED,
-            )
-        )
-        self.link.send(encode_system_time(mav, int(time.time() * 1e6), int(t_s * 1000)))
+        ap, base, custom, status = self.vessel.heartbeat()
+        self.link.send(encode_heartbeat(mav, mavlink2.MAV_TYPE_SURFACE_BOAT, ap, base, custom, status))
+        if not self.rover:
+            self.link.send(encode_system_time(mav, int(time.time() * 1e6), int(t_s * 1000)))
+        if self.mode == "lockstep":
+            self._mission_now = lambda: t_s
+            self.services.tick(t_s)
 
     def _record(self, stamp_us, pst, info, cmd_n, watchdog) -> None:
         s = pst.ship
+        self.services.throttle_n = cmd_n[0]
+        v = self.vessel
         self.rows.append(
             (stamp_us, *s, info.tau_u_N, info.tau_r_Nm, info.w_u, info.w_v, info.w_r, *cmd_n, float(watchdog),
-             *self._sent, *self.commands.record_fields())
+             *self._sent, *self.commands.record_fields(), float(v.armed), float(v.custom_mode))
         )  # fmt: skip
 
-    def _event(self, t: float, text: str, level: str = "INFO") -> None:
+    def _event(self, t: float, text: str, level: str = "INFO", wire: bool = True) -> None:
+        """An event: on the console, in the recording and (``wire``) as a
+        STATUSTEXT to whoever listens on the link."""
         print(f"plant-emulator: {text} (t = {t:.2f} s)", file=sys.stderr, flush=True)
         if self.recorder is not None:
             self.recorder.event(t, f"vessel: {text}", level)
+        if wire and self.services is not None:
+            self.services.statustext(text, level)
 
     # ---------------------------------------------------------------- loops
     def run(self, duration_s: float) -> None:
         self.sensor_state = self.sensors.initial(self.sensor_rng)
+        self._gnss_every = max(1, round(self.hil.ins_rate_hz / self.hil.gnss_rate_hz))
+        self._gps_quality = self.gnss.fields()
         # the loop allocates only short-lived tuples and the per-step rows:
         # freeze start-up objects and collect the young generation rarely
         gc.collect()
@@ -203,8 +253,14 @@ class Emulator:
                 resend = now + 0.2
 
     def _run_realtime(self, duration_s: float) -> None:
+        """One tick per INS sample on the wall clock (times ``speed_factor``):
+        the command in effect, the heartbeat (1 Hz), the services (answers,
+        texts, the ground station's extras or the rover's streams: all before
+        the state), the state (profile "hil"), one plant step; then commands
+        and requests taken as they arrive until the next tick."""
         hil = self.hil
         src = self.commands
+        services = self.services
         dt = 1.0 / hil.ins_rate_hz
         n_steps = int(round(duration_s / dt))
         period_wall = dt / hil.speed_factor
@@ -212,15 +268,21 @@ class Emulator:
         prev = None
         published: dict[int, float] = {}  # stamp key -> wall time it was sent
         last_hb = -1.0
+        busy_s = 0.0  # the loop's work (not its waiting) over the last second: SYS_STATUS.load
+        load_since = self.clock.now()
         t_next = self.clock.now()
         for k in range(n_steps):
             t = k * dt
             tick_wall = self.clock.now()
+            self._mission_now = mission_time = lambda: t + (self.clock.now() - tick_wall) * hil.speed_factor  # noqa: E731
             d = src.tick(t)
+            vs = self._measure(pst, t, k, prev)
             if t - last_hb >= 1.0:
                 self._heartbeat(t)
                 last_hb = t
-            self._publish(pst, t, k, prev)
+            services.tick(t)
+            if not self.rover:  # the rover's state goes out in its streams (services.tick)
+                self._send_state(vs, k)
             stamp_key = src.stamp_key(int(round(t * 1e6)))
             published[stamp_key] = self.clock.now()
             if len(published) > 64:
@@ -231,7 +293,11 @@ class Emulator:
             self._record(int(round(t * 1e6)), pst, info, d.applied_n, d.watchdog)
             pst = pst2
             t_next += period_wall
-            mission_time = lambda: t + (self.clock.now() - tick_wall) * hil.speed_factor  # noqa: E731
+            now = self.clock.now()
+            busy_s += now - tick_wall
+            if now - load_since >= 1.0:
+                services.load_permille = round(1000.0 * busy_s / (now - load_since))
+                busy_s, load_since = 0.0, now
             while True:  # until the next tick, take commands as they arrive
                 now = self.clock.now()
                 if now >= t_next:

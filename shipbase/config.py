@@ -322,7 +322,56 @@ class ControllerConfig(_Model):
     monitor: MonitorConfig = MonitorConfig()
 
 
-class HilConfig(_Model):
+# ------------------------------------------- the emulated vessel's profile ----
+# (plant_emulator/vessel_profiles.py; the autopilot's own keys live elsewhere)
+
+#: Rover's mode numbers (ArduPilot Rover/mode.h, Mode::Number) the emulator
+#: can be put in; the others (LOITER 5, AUTO 10, RTL 11, GUIDED 15, ...) need
+#: navigation it does not emulate and are refused.
+ROVER_START_MODES = ("MANUAL", "ACRO", "STEERING", "HOLD")
+
+
+def _override_time(v: float) -> float:
+    if v != -1.0 and v < 0.0:
+        raise ValueError("must be -1 (never lapse), 0 (overrides disabled) or > 0")
+    return v
+
+
+class RoverConfig(_Model):
+    """``[hil.rover]``: the ``ardupilot-rover`` vessel profile's parameters,
+    named after ArduPilot Rover's (the emulator's parameter list shows them
+    under those names). Defaults are Rover's own: SYSID_MYGCS 255,
+    RC_OVERRIDE_TIME 3 s, FS_GCS_ENABLE 0, FS_GCS_TIMEOUT 5 s; the stream
+    rates (Hz) are the SRn_ defaults of Rover/GCS_Mavlink.cpp
+    (GCS_MAVLINK_Parameters::var_info: 1 Hz each; in 4.7+ the same values
+    come from libraries/GCS_MAVLink/GCS_MAVLink_Parameters.cpp, MAVn_*). Two
+    departures: the boat starts disarmed in HOLD (Rover's INITIAL_MODE is
+    MANUAL; a human arms a boat and picks its mode), and HIGHRES_IMU, which
+    Rover streams in no group, is sent only when asked for."""
+
+    sysid_mygcs: Annotated[int, Field(ge=1, le=255)] = 255
+    rc_override_time_s: Annotated[float, AfterValidator(_finite), AfterValidator(_override_time)] = 3.0
+    fs_gcs_enable: Annotated[int, Field(ge=0, le=2)] = 0
+    fs_gcs_timeout_s: Positive = 5.0
+    start_armed: bool = False
+    start_mode: Literal["MANUAL", "ACRO", "STEERING", "HOLD"] = "HOLD"
+    sr_ext_stat_hz: Annotated[float, Field(ge=0, le=50)] = 1.0  # SYS_STATUS, GPS_RAW_INT
+    sr_position_hz: Annotated[float, Field(ge=0, le=50)] = 1.0  # GLOBAL_POSITION_INT, LOCAL_POSITION_NED
+    sr_extra1_hz: Annotated[float, Field(ge=0, le=50)] = 1.0  # ATTITUDE
+    sr_extra2_hz: Annotated[float, Field(ge=0, le=50)] = 1.0  # VFR_HUD
+    sr_extra3_hz: Annotated[float, Field(ge=0, le=50)] = 1.0  # SYSTEM_TIME
+
+
+class VesselProfileKeys(_Model):
+    """Mixed into :class:`HilConfig`: which vessel the emulator plays on the
+    wire (``hil.vessel_profile``) and the rover profile's ``[hil.rover]``."""
+
+    vessel_profile: Literal["hil", "ardupilot-rover"] = "hil"
+    rover: RoverConfig = RoverConfig()
+
+
+
+class HilConfig(VesselProfileKeys):
     """The bridge: what the vessel (emulated or real) and the autopilot agree on.
 
     The local frame's origin (the paper's O_n) is ``origin`` = "config" (the

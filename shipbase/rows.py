@@ -102,6 +102,9 @@ EMULATOR_ROW = RowSchema("emulator", [
     Field("can_safe_rudder", "0|1", "/can/node/rudder_safe", can=True),
     Field("can_node_rx", "frames", "/can/node/rx_frames", can=True),
     Field("can_node_faults", "frames", "/can/node/faults_sent", can=True),
+    # the vessel's state as it announces it (plant_emulator/vessel_profiles.py): under "hil" always 1, 0
+    Field("vessel_armed", "0|1", "/vessel/armed"),
+    Field("vessel_mode", "custom mode", "/vessel/mode"),
 ])  # fmt: skip
 
 OFFLINE_ROW = RowSchema("offline", [

@@ -1,6 +1,7 @@
 """The plant emulator process's entry point (the ``plant-emulator`` command).
 
     plant-emulator --config SCENARIO.toml --connect URL [--mode lockstep|realtime] [--link mavlink|can]
+                   [--vessel-profile hil|ardupilot-rover]
 
 Arguments, overrides and the rules joining a scenario to a clock mode, the
 MAVLink link and the CAN bus with its nodes, the recorder and exit codes; the
@@ -18,6 +19,7 @@ import numpy as np
 from drivers.link import LinkError
 from drivers.mavlink_link import MavLink
 from plant_emulator.emulator import Emulator
+from plant_emulator.vessel_profiles import VESSEL_PROFILES, check_vessel_profile
 from shipbase.config import apply_cli_overrides, check_mode, load_scenario
 from shipbase.errors import EXIT_USAGE, ShiphilError, UsageError
 from shipbase.rows import EMULATOR_ROW
@@ -70,6 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, metavar="S")
     p.add_argument("--sensors", choices=["none", "rtk-ins", "standalone-gnss"])
     p.add_argument("--profile", choices=["hil", "ardupilot"], help="command profile")
+    p.add_argument("--vessel-profile", metavar="NAME",
+                   help=f"the vessel on the wire (hil.vessel_profile): {' or '.join(VESSEL_PROFILES)}")
     can_setup.add_arguments(p)
     p.add_argument("--history", metavar="PATH.npz", help="write the ground truth per step here")
     recording.add_arguments(p, peer="autopilot")
@@ -80,9 +84,13 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     signal.signal(signal.SIGTERM, _on_signal)
     try:
+        if args.vessel_profile is not None:  # checked here: a flag's mistake names the flag
+            check_vessel_profile(args.vessel_profile, args.mode, "--vessel-profile")
         sc = apply_cli_overrides(load_scenario(args.config, duration_s=args.duration), sensors=args.sensors,
-                                 command_profile=args.profile, command_link=args.link)
+                                 command_profile=args.profile, command_link=args.link,
+                                 vessel_profile=args.vessel_profile)
         check_mode(sc, args.mode, args.config)
+        check_vessel_profile(sc.hil.vessel_profile, args.mode, f"{args.config}: hil.vessel_profile")
         can = open_can_nodes(sc, args.config, args) if sc.hil.command_link == "can" else None
         try:
             link = MavLink.open(args.connect, sc.hil.vessel_system_id, sc.hil.vessel_component_id)
@@ -121,6 +129,7 @@ def main(argv: list[str] | None = None) -> int:
                 commands_ok=emu.commands_ok,
                 commands_bad=emu.commands_bad,
                 **emu.commands.counts(),
+                **{f"services_{k}": v for k, v in emu.services.counts.items()},
                 **{f"link_{k}": v for k, v in link.stats().items()},
             )
     return rc
