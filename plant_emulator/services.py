@@ -172,7 +172,9 @@ class VehicleServices:
         return f is not None and f.fix_type >= M.GPS_FIX_TYPE_3D_FIX
 
     def _sys_status(self) -> list[bytes]:
-        health = SENSORS
+        # health also has the geofence's bit, absent but not breached, as ArduPilot sends it
+        # (GCS_Common.cpp): a ground station that watches it (MAVProxy) reads 0 as "fence breach"
+        health = SENSORS | M.MAV_SYS_STATUS_GEOFENCE
         if not self.fix_ok():
             health &= ~(M.MAV_SYS_STATUS_SENSOR_GPS | M.MAV_SYS_STATUS_PREARM_CHECK)
         return [encode_sys_status(self.link.mav, SENSORS, SENSORS, health, self.load_permille,

@@ -185,6 +185,9 @@ def test_hil_heartbeat_status_and_hud():
     for bit in (M.MAV_SYS_STATUS_SENSOR_GPS, M.MAV_SYS_STATUS_SENSOR_3D_GYRO, M.MAV_SYS_STATUS_PREARM_CHECK):
         assert ss[-1].onboard_control_sensors_present & bit and ss[-1].onboard_control_sensors_health & bit
     assert not ss[-1].onboard_control_sensors_present & M.MAV_SYS_STATUS_SENSOR_3D_MAG  # no magnetometer
+    # no fence, and none breached: the health bit set as ArduPilot sets it (MAVProxy reads 0 as a breach)
+    assert ss[-1].onboard_control_sensors_health & M.MAV_SYS_STATUS_GEOFENCE
+    assert not ss[-1].onboard_control_sensors_present & M.MAV_SYS_STATUS_GEOFENCE
     assert (ss[-1].voltage_battery, ss[-1].current_battery, ss[-1].battery_remaining) == (65535, -1, -1)
     assert 0 <= ss[-1].load <= 1000
     assert 18 <= len(link.msgs("VFR_HUD")) <= 21  # 4 Hz
