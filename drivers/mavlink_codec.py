@@ -16,17 +16,19 @@ Autopilot -> plant emulator:
 Frames: the ship model uses x north, y east, psi clockwise from north, which *is*
 MAVLink's local NED (x, y) and yaw, so no axis swap is needed; body (u, v) is FRD.
 
-Time stamps: every message of one state sample carries the same stamp, derived
-from ``VesselState.time_usec``: ``time_boot_ms = time_usec // 1000`` in
+Time stamps: every message of one state sample we send carries the same stamp,
+derived from ``VesselState.time_usec``: ``time_boot_ms = time_usec // 1000`` in
 GLOBAL_POSITION_INT / ATTITUDE / LOCAL_POSITION_NED and ``time_usec`` itself in
-HIGHRES_IMU / GPS_RAW_INT.  The receiver pairs LOCAL_POSITION_NED with ATTITUDE
-by ``time_boot_ms``, so estimate stamps have 1 ms resolution.
+HIGHRES_IMU / GPS_RAW_INT.  The receiver does not rely on it: a real vessel
+(ArduPilot) sends position and attitude in separate streams, each stamped when
+sent, so the assembler keeps the latest of each quantity with its own stamp
+(estimate stamps have 1 ms resolution).
 
 Distrust of received data: pymavlink decodes UNKNOWN_<id> before any CRC check,
 does not check payload length (short payloads are zero padded) and a corrupted
 frame passes CRC-16 about once in 30,000; duplicates are not dropped.  Hence
 every field that is acted upon is range checked, UNKNOWN/BAD_DATA are discarded
-and the assembler drops samples that are not newer than the last one emitted.
+and the assembler drops a quantity's message that is not newer than its last.
 
 Encoders raise ``ValueError`` on values that are non-finite or not
 representable (a NaN must never be sent); decoders and the assembler never
@@ -43,7 +45,8 @@ from typing import Any, Iterable, Sequence
 from shipbase.angles import ssa
 from shipbase.state import VesselState  # noqa: F401  (what encode_state takes, re-exported)
 from shipbase.numeric import denormalise, finite, normalise  # noqa: F401  (normalise is part of the codec interface)
-from drivers.mav import FramePacker, MAVLink, mavlink2, reset_parser
+from drivers.geodesy import LocalTangentPlane
+from drivers.mav import FramePacker, MAVLink, mavlink2, pack, reset_parser
 
 __all__ = [
     "ARMED_MODE",
@@ -52,6 +55,7 @@ __all__ = [
     "MAX_LOCAL_M",
     "MAX_SPEED_M_S",
     "MAX_YAW_RATE_RAD_S",
+    "POSITION_SOURCES",
     "StateAssembler",
     "StateEstimate",
     "VesselState",
@@ -84,6 +88,9 @@ _INT16_LIM = 32767
 _INT32_LIM = 2**31 - 1
 _GPS_FIX_MAX = mavlink2.GPS_FIX_TYPE_PPP  # 8: largest defined GPS_FIX_TYPE
 
+#: where the autopilot's position comes from (hil.position_source)
+POSITION_SOURCES = frozenset({"local", "global"})
+
 #: HIL_ACTUATOR_CONTROLS.mode sent with every command: armed, in HIL.
 ARMED_MODE = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED | mavlink2.MAV_MODE_FLAG_HIL_ENABLED
 
@@ -108,9 +115,17 @@ _IMU_FIELDS = (
 # ---------------------------------------------------------------- types
 @dataclass(frozen=True, slots=True)
 class StateEstimate:
-    """What the autopilot gets from one complete (LOCAL_POSITION_NED + ATTITUDE) sample."""
+    """One state sample: the latest position, velocity, attitude and fix the
+    vessel sent (:class:`StateAssembler`), each with its own stamp and arrival.
 
-    time_usec: int  # = time_boot_ms * 1000 of the sample
+    ``time_usec`` is the sample's stamp, the newer of ``pos_time_usec`` and
+    ``att_time_usec`` (vessel boot clock, 1 ms resolution); the ``*_rx_s`` are
+    arrival times on the receiver's clock (see :class:`StateAssembler`), from
+    which the autopilot judges each quantity's freshness. The trailing fields
+    default to "the sample's own stamp" for samples built by hand.
+    """
+
+    time_usec: int
     x_m: float
     y_m: float
     psi_rad: float  # wrapped to [-pi, pi)
@@ -119,7 +134,21 @@ class StateEstimate:
     r_rad_s: float
     lat_deg: float | None  # None: no recent valid global position
     lon_deg: float | None
-    fix_ok: bool  # recent GPS_RAW_INT with fix_type >= 3D
+    fix_ok: bool  # a recent GPS_RAW_INT with fix_type >= 3D
+    pos_time_usec: int | None = None  # stamp of the position and velocity (None: time_usec)
+    att_time_usec: int | None = None  # stamp of heading and yaw rate (None: time_usec)
+    pos_rx_s: float = math.nan  # arrival of the position (nan: unknown)
+    att_rx_s: float = math.nan  # arrival of the attitude
+    fix_rx_s: float = math.nan  # arrival of the last GPS_RAW_INT (nan: none yet)
+    fix_type: int = -1  # its fix_type (-1: none yet)
+
+    @property
+    def pos_stamp_usec(self) -> int:
+        return self.time_usec if self.pos_time_usec is None else self.pos_time_usec
+
+    @property
+    def att_stamp_usec(self) -> int:
+        return self.time_usec if self.att_time_usec is None else self.att_time_usec
 
 
 @dataclass(frozen=True, slots=True)
@@ -320,77 +349,171 @@ def encode_system_time(mav: MAVLink, unix_usec: int, boot_ms: int) -> bytes:
 
 # ---------------------------------------------------------------- autopilot side: state assembly
 class StateAssembler:
-    """Turns decoded vessel messages into :class:`StateEstimate` samples.
+    """Turns decoded vessel messages into :class:`StateEstimate` samples, as
+    real vessels send them.
 
-    A sample is complete when a LOCAL_POSITION_NED and an ATTITUDE with the same
-    ``time_boot_ms`` have both been accepted; position/velocity/heading/yaw rate
-    come from these float messages (NED velocity rotated into body axes with the
-    ATTITUDE yaw).  GLOBAL_POSITION_INT (preferred) / GPS_RAW_INT supply lat/lon,
-    GPS_RAW_INT supplies ``fix_ok``; each must be within ``global_timeout_usec``
-    of the sample stamp to be used.  The integer velocities/heading of
-    GLOBAL_POSITION_INT are never used.
+    It keeps the latest accepted value of each quantity, with the vessel's
+    stamp and the arrival time of the message that carried it:
 
-    Counters: ``rejected`` (a message of a used type with an invalid field; it is
-    ignored), ``stale`` (halves/samples not newer than the last emitted sample,
-    e.g. duplicates), ``ignored`` (BAD_DATA, UNKNOWN_*, other sources),
-    ``time_resets`` (a complete sample more than ``time_reset_ms`` older than the
-    last one is taken as an emulator restart and accepted).  ``feed`` never raises.
+    * position and velocity: LOCAL_POSITION_NED (``position_source="local"``,
+      float m and m/s in the vessel's local frame, whose origin is the
+      vessel's EKF origin) or GLOBAL_POSITION_INT (``"global"``: WGS-84
+      lat/lon converted to NED around ``origin``, the configured origin, with
+      drivers/geodesy.py; velocity in cm/s, heading not used);
+    * attitude and yaw rate: ATTITUDE;
+    * the fix: GPS_RAW_INT's fix_type, lat/lon (its ``time_usec`` may be UNIX
+      time or boot time, so its age is judged by arrival, never by comparing
+      it with ``time_boot_ms``);
+    * lat/lon of GLOBAL_POSITION_INT in "local" mode (the supervisor places the
+      vessel's local origin with it once).
+
+    A sample is the latest of each: :meth:`update` takes one message,
+    :meth:`estimate` builds the sample once position and attitude have both
+    been seen; :meth:`feed` does both per message. No stamp has to match
+    another, and how the frames are packed into datagrams does not matter.
+    The sample's ``time_usec`` is the newer of its position and attitude
+    stamps; with our emulator (every frame of a sample with one
+    ``time_boot_ms``, in one datagram) the sample after a datagram is exactly
+    the one the former stamp-pairing assembler gave.
+
+    Arrival times (``rx_s``) are on the caller's clock (the autopilot passes
+    its loop's clock); without one, the vessel's own clock stands in: the
+    newest ``time_boot_ms`` accepted so far, so lockstep stays repeatable.
+    ``fix_ok`` is a 3D fix (or better) from a GPS_RAW_INT that arrived within
+    ``global_timeout_usec`` of the newest arrival; lat/lon of "local" mode
+    come from a GLOBAL_POSITION_INT stamped within that much of the position
+    (both are the vessel's boot clock), else from a 2D-or-better GPS_RAW_INT.
+
+    Counters: ``rejected`` (a message of a used type with an invalid field; it
+    is ignored), ``stale`` (a quantity's message not newer than the last one
+    accepted, e.g. duplicates), ``ignored`` (BAD_DATA, UNKNOWN_*, other
+    sources), ``time_resets`` (a stamp more than ``time_reset_ms`` older than
+    its quantity's last is taken as a vessel restart: everything is
+    forgotten and the message accepted). ``feed`` and ``update`` never raise.
     """
 
     _FIX_OK = mavlink2.GPS_FIX_TYPE_3D_FIX
+    _FIX_2D = mavlink2.GPS_FIX_TYPE_2D_FIX
 
     def __init__(
         self,
         source_system: int | None = None,
         global_timeout_usec: int = 2_000_000,
         time_reset_ms: int = 2_000,
-        max_pending: int = 8,
+        position_source: str = "local",
+        origin: tuple[float, float, float] | None = None,
     ) -> None:
+        if position_source not in POSITION_SOURCES:
+            raise ValueError(f"position_source must be one of {sorted(POSITION_SOURCES)}, got {position_source!r}")
+        if position_source == "global" and origin is None:
+            raise ValueError("position_source 'global' needs the origin (lat_deg, lon_deg, alt_m)")
         self.source_system = source_system
         self.global_timeout_usec = global_timeout_usec
         self.time_reset_ms = time_reset_ms
-        self.max_pending = max_pending
+        self.position_source = position_source
+        self.plane = LocalTangentPlane(*origin) if origin is not None else None
         self.rejected = 0
         self.stale = 0
         self.ignored = 0
         self.time_resets = 0
+        self._handlers = dict(self._HANDLERS)
+        if position_source == "global":
+            self._handlers["GLOBAL_POSITION_INT"] = StateAssembler._on_global_as_position
+            self._handlers["LOCAL_POSITION_NED"] = StateAssembler._on_unused
         self.reset()
 
     def reset(self) -> None:
         """Forget all buffered data (not the counters)."""
-        self._pending: dict[int, list[Any]] = {}  # time_boot_ms -> [lpn, att]
-        self._last_ms: int | None = None
-        self._global: tuple[int, float, float] | None = None  # (t_usec, lat, lon)
-        self._gps: tuple[int, int, float, float] | None = None  # (t_usec, fix, lat, lon)
+        self._pos: tuple | None = None  # (t_ms, x, y, vn, ve, rx_s)
+        self._att: tuple | None = None  # (t_ms, yaw, yawspeed, rx_s)
+        self._global: tuple | None = None  # (t_ms, lat, lon)
+        self._gps: tuple | None = None  # (rx_s or None, fix, lat, lon)
+        self._boot_ms: int | None = None  # newest time_boot_ms accepted (the vessel's clock)
+        self._rx: float = 0.0  # newest arrival
 
-    # -- entry point
-    def feed(self, msg: Any) -> StateEstimate | None:
+    # -- what is there (for error messages)
+    @property
+    def position_message(self) -> str:
+        return "LOCAL_POSITION_NED" if self.position_source == "local" else "GLOBAL_POSITION_INT"
+
+    def missing(self) -> list[str]:
+        """The messages a sample still lacks (position, attitude), by name."""
+        out = []
+        if self._pos is None:
+            out.append(self.position_message)
+        if self._att is None:
+            out.append("ATTITUDE")
+        return out
+
+    @property
+    def fix_type(self) -> int | None:
+        """The last GPS_RAW_INT's fix_type (None: none received)."""
+        return None if self._gps is None else self._gps[1]
+
+    # -- entry points
+    def update(self, msg: Any, rx_s: float | None = None) -> bool:
+        """Take one message; True when it updated position or attitude."""
         try:
             mtype = msg.get_type()
             if mtype == "BAD_DATA" or mtype.startswith("UNKNOWN"):
                 self.ignored += 1
-                return None
+                return False
             if self.source_system is not None and msg.get_srcSystem() != self.source_system:
                 self.ignored += 1
-                return None
-            handler = self._HANDLERS.get(mtype)
+                return False
+            handler = self._handlers.get(mtype)
             if handler is None:
-                return None
-            return handler(self, msg)
+                return False
+            return handler(self, msg, rx_s)
         except Exception:  # a malformed/hand-made object: never let it escape
             self.rejected += 1
-            return None
+            return False
 
-    def feed_all(self, msgs: Iterable[Any]) -> list[StateEstimate]:
-        out = []
+    def feed(self, msg: Any, rx_s: float | None = None) -> StateEstimate | None:
+        """:meth:`update`, and the new sample when position or attitude changed."""
+        return self.estimate() if self.update(msg, rx_s) else None
+
+    def feed_all(self, msgs: Iterable[Any], rx_s: float | None = None) -> list[StateEstimate]:
+        """:meth:`update` with each message (one batch: a datagram, a poll of
+        the link), then ``[the sample]`` if position or attitude changed, else []."""
+        changed = False
         for m in msgs:
-            est = self.feed(m)
-            if est is not None:
-                out.append(est)
-        return out
+            changed = self.update(m, rx_s) or changed
+        est = self.estimate() if changed else None
+        return [] if est is None else [est]
 
-    # -- per-type handlers (return an estimate when a sample completes)
-    def _on_local_position(self, msg: Any) -> StateEstimate | None:
+    # -- stamps and arrival
+    def _arrival(self, rx_s: float | None, t_ms: int | None = None) -> float | None:
+        """The arrival time of a message (stamped ``t_ms``, or None for one
+        without a boot stamp). Without a clock a message with no stamp of its
+        own (GPS_RAW_INT) takes the next stamp accepted: None until then."""
+        if rx_s is None:
+            if t_ms is None:
+                return None
+            if self._boot_ms is None or t_ms > self._boot_ms:
+                self._boot_ms = t_ms
+            rx_s = self._boot_ms / 1000.0
+            gps = self._gps
+            if gps is not None and gps[0] is None:
+                self._gps = (rx_s, *gps[1:])
+        if rx_s > self._rx:
+            self._rx = rx_s
+        return rx_s
+
+    def _newer(self, last: tuple | None, t_ms: int, count: bool = True) -> bool:
+        """Whether a quantity's message stamped ``t_ms`` is to be taken (a
+        vessel restart forgets everything first)."""
+        if last is None or t_ms > last[0]:
+            return True
+        if last[0] - t_ms > self.time_reset_ms:
+            self.time_resets += 1
+            self.reset()
+            return True
+        self.stale += count
+        return False
+
+    # -- per-type handlers
+    def _on_local_position(self, msg: Any, rx_s: float | None) -> bool:
         if not (
             _ok(msg.x, MAX_LOCAL_M)
             and _ok(msg.y, MAX_LOCAL_M)
@@ -399,34 +522,70 @@ class StateAssembler:
             and math.hypot(msg.vx, msg.vy) < MAX_SPEED_M_S
         ):
             self.rejected += 1
-            return None
-        return self._half(int(msg.time_boot_ms), 0, msg)
+            return False
+        t_ms = int(msg.time_boot_ms)
+        if not self._newer(self._pos, t_ms):
+            return False
+        rx = self._arrival(rx_s, t_ms)
+        self._pos = (t_ms, float(msg.x), float(msg.y), float(msg.vx), float(msg.vy), rx)
+        return True
 
-    def _on_attitude(self, msg: Any) -> StateEstimate | None:
+    def _on_attitude(self, msg: Any, rx_s: float | None) -> bool:
         if not (
             _ok(msg.yaw, math.pi + _YAW_SLACK_RAD)
             and _ok(msg.yawspeed, MAX_YAW_RATE_RAD_S)
             and abs(msg.yawspeed) < MAX_YAW_RATE_RAD_S
         ):
             self.rejected += 1
-            return None
-        return self._half(int(msg.time_boot_ms), 1, msg)
+            return False
+        t_ms = int(msg.time_boot_ms)
+        if not self._newer(self._att, t_ms):
+            return False
+        rx = self._arrival(rx_s, t_ms)
+        self._att = (t_ms, float(msg.yaw), float(msg.yawspeed), rx)
+        return True
 
-    def _on_global_position(self, msg: Any) -> None:
+    def _global_fields(self, msg: Any) -> tuple[int, int, int] | None:
         lat, lon = int(msg.lat), int(msg.lon)
         if abs(lat) > 900_000_000 or abs(lon) > 1_800_000_000:
             self.rejected += 1
             return None
-        self._global = (int(msg.time_boot_ms) * 1000, lat / 1e7, lon / 1e7)
-        return None
+        return int(msg.time_boot_ms), lat, lon
 
-    def _on_gps_raw(self, msg: Any) -> None:
+    def _on_global_position(self, msg: Any, rx_s: float | None) -> bool:
+        g = self._global_fields(msg)
+        if g is not None and self._newer(self._global, g[0], count=False):
+            self._arrival(rx_s, g[0])
+            self._global = (g[0], g[1] / 1e7, g[2] / 1e7)
+        return False
+
+    def _on_global_as_position(self, msg: Any, rx_s: float | None) -> bool:
+        g = self._global_fields(msg)
+        if g is None:
+            return False
+        vn, ve = int(msg.vx) / 100.0, int(msg.vy) / 100.0
+        if not math.hypot(vn, ve) < MAX_SPEED_M_S:
+            self.rejected += 1
+            return False
+        t_ms, lat, lon = g[0], g[1] / 1e7, g[2] / 1e7
+        if not self._newer(self._pos, t_ms):
+            return False
+        n, e, _ = self.plane.geodetic_to_ned(lat, lon)
+        rx = self._arrival(rx_s, t_ms)
+        self._global = (t_ms, lat, lon)
+        self._pos = (t_ms, n, e, vn, ve, rx)
+        return True
+
+    def _on_gps_raw(self, msg: Any, rx_s: float | None) -> bool:
         fix, lat, lon = int(msg.fix_type), int(msg.lat), int(msg.lon)
         if not 0 <= fix <= _GPS_FIX_MAX or abs(lat) > 900_000_000 or abs(lon) > 1_800_000_000:
             self.rejected += 1
-            return None
-        self._gps = (int(msg.time_usec), fix, lat / 1e7, lon / 1e7)
-        return None
+            return False
+        self._gps = (self._arrival(rx_s), fix, lat / 1e7, lon / 1e7)
+        return False
+
+    def _on_unused(self, msg: Any, rx_s: float | None) -> bool:
+        return False
 
     _HANDLERS = {
         "LOCAL_POSITION_NED": _on_local_position,
@@ -435,53 +594,42 @@ class StateAssembler:
         "GPS_RAW_INT": _on_gps_raw,
     }
 
-    # -- sample pairing
-    def _is_reset(self, t_ms: int) -> bool:
-        return self._last_ms is not None and self._last_ms - t_ms > self.time_reset_ms
-
-    def _half(self, t_ms: int, slot: int, msg: Any) -> StateEstimate | None:
-        if self._last_ms is not None and t_ms <= self._last_ms and not self._is_reset(t_ms):
-            self.stale += 1
+    # -- the sample
+    def estimate(self) -> StateEstimate | None:
+        """The latest of each quantity as one sample; None until position and
+        attitude have both been received."""
+        pos, att = self._pos, self._att
+        if pos is None or att is None:
             return None
-        entry = self._pending.get(t_ms)
-        if entry is None:
-            entry = self._pending[t_ms] = [None, None]
-            while len(self._pending) > self.max_pending:
-                del self._pending[next(iter(self._pending))]
-        entry[slot] = msg
-        if entry[0] is None or entry[1] is None:
-            return None
-        del self._pending[t_ms]
-        if self._is_reset(t_ms):
-            self.time_resets += 1
-            self._pending.clear()
-        self._last_ms = t_ms
-        return self._estimate(t_ms, entry[0], entry[1])
-
-    def _recent(self, t_usec: int, sample_usec: int) -> bool:
-        return abs(t_usec - sample_usec) <= self.global_timeout_usec
-
-    def _estimate(self, t_ms: int, lpn: Any, att: Any) -> StateEstimate:
-        t_usec = t_ms * 1000
-        psi = wrap_pi(float(att.yaw))
-        u, v = _ned_to_body(float(lpn.vx), float(lpn.vy), psi)
+        timeout_us = self.global_timeout_usec
+        gps = self._gps
+        if gps is not None and gps[0] is not None and (self._rx - gps[0]) * 1e6 > timeout_us:
+            gps = None
         lat = lon = None
-        gps = self._gps if self._gps is not None and self._recent(self._gps[0], t_usec) else None
-        if self._global is not None and self._recent(self._global[0], t_usec):
-            lat, lon = self._global[1], self._global[2]
-        elif gps is not None and gps[1] >= mavlink2.GPS_FIX_TYPE_2D_FIX:
+        g = self._global
+        if g is not None and abs(g[0] - pos[0]) * 1000 <= timeout_us:
+            lat, lon = g[1], g[2]
+        elif gps is not None and gps[1] >= self._FIX_2D:
             lat, lon = gps[2], gps[3]
+        psi = wrap_pi(att[1])
+        u, v = _ned_to_body(pos[3], pos[4], psi)
         return StateEstimate(
-            time_usec=t_usec,
-            x_m=float(lpn.x),
-            y_m=float(lpn.y),
-            psi_rad=psi,
-            u_m_s=u,
-            v_m_s=v,
-            r_rad_s=float(att.yawspeed),
-            lat_deg=lat,
-            lon_deg=lon,
-            fix_ok=gps is not None and gps[1] >= self._FIX_OK,
+            (pos[0] if pos[0] >= att[0] else att[0]) * 1000,
+            pos[1],
+            pos[2],
+            psi,
+            u,
+            v,
+            att[2],
+            lat,
+            lon,
+            gps is not None and gps[1] >= self._FIX_OK,
+            pos[0] * 1000,
+            att[0] * 1000,
+            pos[5],
+            att[3],
+            math.nan if self._gps is None or self._gps[0] is None else self._gps[0],
+            -1 if self._gps is None else self._gps[1],
         )
 
 
@@ -621,3 +769,199 @@ def decode_frames(mav: MAVLink, frames: Iterable[bytes]) -> tuple[list[Any], int
         else:
             n_bad += 1
     return msgs, n_bad
+
+
+# ---------------------------------------------------------------- autopilot <-> vessel: the vessel link
+# What a companion autopilot says to a vessel besides its commands (requests
+# for streams, parameters, arming and mode) and what it reads back (HEARTBEAT,
+# COMMAND_ACK, PARAM_VALUE). Not on the hot path: pymavlink's message classes.
+__all__ += [
+    "CommandAck",
+    "ParamValue",
+    "VesselHeartbeat",
+    "decode_command_ack",
+    "decode_heartbeat",
+    "decode_param_value",
+    "encode_arm",
+    "encode_command_long",
+    "encode_param_request_read",
+    "encode_request_data_stream",
+    "encode_set_message_interval",
+    "encode_set_mode",
+    "enum_name",
+    "result_text",
+]
+
+#: the MAVLink data streams of REQUEST_DATA_STREAM that carry what the autopilot needs
+#: (ArduPilot: POSITION = GLOBAL_POSITION_INT, LOCAL_POSITION_NED; EXTRA1 = ATTITUDE;
+#: EXTENDED_STATUS = GPS_RAW_INT, SYS_STATUS)
+STREAM_OF_MESSAGE = {
+    "LOCAL_POSITION_NED": mavlink2.MAV_DATA_STREAM_POSITION,
+    "GLOBAL_POSITION_INT": mavlink2.MAV_DATA_STREAM_POSITION,
+    "ATTITUDE": mavlink2.MAV_DATA_STREAM_EXTRA1,
+    "GPS_RAW_INT": mavlink2.MAV_DATA_STREAM_EXTENDED_STATUS,
+}
+__all__ += ["STREAM_OF_MESSAGE"]
+
+
+def enum_name(enum: str, value: int, prefix: str | None = None) -> str:
+    """The MAVLink name of an enum value, without its prefix: ``enum_name("MAV_TYPE", 11)``
+    is "SURFACE_BOAT"; an unknown value is "<enum> <value>"."""
+    entry = mavlink2.enums.get(enum, {}).get(value)
+    if entry is None or entry.name.endswith("_ENUM_END"):
+        return f"{enum} {value}"
+    p = (prefix if prefix is not None else enum) + "_"
+    return entry.name[len(p):] if entry.name.startswith(p) else entry.name
+
+
+_RESULT_WORDS = {
+    mavlink2.MAV_RESULT_ACCEPTED: "accepted",
+    mavlink2.MAV_RESULT_TEMPORARILY_REJECTED: "temporarily rejected (try again later)",
+    mavlink2.MAV_RESULT_DENIED: "denied",
+    mavlink2.MAV_RESULT_UNSUPPORTED: "unsupported (the vessel does not know this command)",
+    mavlink2.MAV_RESULT_FAILED: "failed",
+    mavlink2.MAV_RESULT_IN_PROGRESS: "in progress",
+}
+
+
+def result_text(result: int | None) -> str:
+    """A COMMAND_ACK result in words; None is "no answer"."""
+    if result is None:
+        return "no answer"
+    return _RESULT_WORDS.get(result, f"result {result}")
+
+
+@dataclass(frozen=True, slots=True)
+class VesselHeartbeat:
+    """A decoded HEARTBEAT: what the vessel is and what state it is in."""
+
+    system: int
+    component: int
+    mav_type: int
+    autopilot: int
+    base_mode: int
+    custom_mode: int
+    system_status: int
+
+    @property
+    def armed(self) -> bool:
+        return bool(self.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    @property
+    def type_name(self) -> str:
+        return enum_name("MAV_TYPE", self.mav_type)
+
+    @property
+    def autopilot_name(self) -> str:
+        return enum_name("MAV_AUTOPILOT", self.autopilot)
+
+
+def decode_heartbeat(msg: Any) -> VesselHeartbeat | None:
+    """VesselHeartbeat of a HEARTBEAT (None for anything else or bad fields)."""
+    if not _is_type(msg, "HEARTBEAT"):
+        return None
+    try:
+        hb = VesselHeartbeat(int(msg.get_srcSystem()), int(msg.get_srcComponent()), int(msg.type),
+                             int(msg.autopilot), int(msg.base_mode), int(msg.custom_mode), int(msg.system_status))
+    except Exception:
+        return None
+    if not (0 <= hb.mav_type <= 255 and 0 <= hb.autopilot <= 255 and 0 <= hb.base_mode <= 255):
+        return None
+    return hb
+
+
+@dataclass(frozen=True, slots=True)
+class CommandAck:
+    system: int  # who answered
+    command: int
+    result: int
+    target_system: int
+    target_component: int
+
+
+def decode_command_ack(msg: Any) -> CommandAck | None:
+    """CommandAck of a COMMAND_ACK. target_system/component are MAVLink 2
+    extensions: 0 when the sender leaves them out (then the ack is for anyone)."""
+    if not _is_type(msg, "COMMAND_ACK"):
+        return None
+    try:
+        return CommandAck(int(msg.get_srcSystem()), int(msg.command), int(msg.result),
+                          int(getattr(msg, "target_system", 0) or 0), int(getattr(msg, "target_component", 0) or 0))
+    except Exception:
+        return None
+
+
+@dataclass(frozen=True, slots=True)
+class ParamValue:
+    system: int
+    name: str
+    value: float
+
+
+def decode_param_value(msg: Any) -> ParamValue | None:
+    """ParamValue of a PARAM_VALUE (name without its NUL padding); None if not finite."""
+    if not _is_type(msg, "PARAM_VALUE"):
+        return None
+    try:
+        name = msg.param_id
+        if isinstance(name, bytes):
+            name = name.decode("ascii", "replace")
+        value = float(msg.param_value)
+        system = int(msg.get_srcSystem())
+    except Exception:
+        return None
+    if not math.isfinite(value):
+        return None
+    return ParamValue(system, str(name).rstrip("\x00"), value)
+
+
+def encode_command_long(mav: MAVLink, target_system: int, target_component: int, command: int,
+                        params: Sequence[float] = (), confirmation: int = 0) -> bytes:
+    """COMMAND_LONG with up to seven params (the rest 0)."""
+    p = [finite(f"param{i + 1}", float(v)) for i, v in enumerate(params)]
+    if len(p) > 7:
+        raise ValueError(f"COMMAND_LONG takes 7 params, got {len(p)}")
+    p += [0.0] * (7 - len(p))
+    return pack(mav, mavlink2.MAVLink_command_long_message(
+        _uint("target_system", target_system, 8), _uint("target_component", target_component, 8),
+        _uint("command", command, 16), _uint("confirmation", confirmation, 8), *p))
+
+
+def encode_set_message_interval(mav: MAVLink, target_system: int, target_component: int, message_id: int,
+                                rate_hz: float) -> bytes:
+    """MAV_CMD_SET_MESSAGE_INTERVAL (511): param1 the message id, param2 the interval in us."""
+    rate = finite("rate_hz", rate_hz)
+    if rate <= 0:
+        raise ValueError(f"rate_hz must be > 0: {rate}")
+    return encode_command_long(mav, target_system, target_component, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL,
+                               (message_id, round(1e6 / rate)))
+
+
+def encode_request_data_stream(mav: MAVLink, target_system: int, target_component: int, stream_id: int,
+                               rate_hz: float, start: bool = True) -> bytes:
+    """REQUEST_DATA_STREAM (deprecated by MAVLink, still what ArduPilot's SRn_ streams answer)."""
+    rate = max(1, min(0xFFFF, round(finite("rate_hz", rate_hz))))
+    return pack(mav, mavlink2.MAVLink_request_data_stream_message(
+        _uint("target_system", target_system, 8), _uint("target_component", target_component, 8),
+        _uint("stream_id", stream_id, 8), rate, 1 if start else 0))
+
+
+def encode_param_request_read(mav: MAVLink, target_system: int, target_component: int, name: str) -> bytes:
+    """PARAM_REQUEST_READ by name (param_index -1)."""
+    if not name or len(name) > 16 or not name.isascii():
+        raise ValueError(f"parameter name must be 1..16 ASCII characters: {name!r}")
+    return pack(mav, mavlink2.MAVLink_param_request_read_message(
+        _uint("target_system", target_system, 8), _uint("target_component", target_component, 8),
+        name.encode("ascii"), -1))
+
+
+def encode_arm(mav: MAVLink, target_system: int, target_component: int, arm: bool = True) -> bytes:
+    """MAV_CMD_COMPONENT_ARM_DISARM (400), param1 1 to arm, 0 to disarm."""
+    return encode_command_long(mav, target_system, target_component, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM,
+                               (1.0 if arm else 0.0,))
+
+
+def encode_set_mode(mav: MAVLink, target_system: int, target_component: int, custom_mode: int) -> bytes:
+    """MAV_CMD_DO_SET_MODE (176): param1 MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, param2 the custom mode."""
+    return encode_command_long(mav, target_system, target_component, mavlink2.MAV_CMD_DO_SET_MODE,
+                               (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, _uint("custom_mode", custom_mode, 32)))

@@ -425,10 +425,13 @@ def test_emulator_restart_is_accepted(tx, rx):
 def test_pairing_survives_reordering(tx, rx):
     f1 = encode_state(tx, make_state(time_usec=1_000_000, x_m=1.0))
     f2 = encode_state(tx, make_state(time_usec=1_020_000, x_m=2.0))
-    # ATT(t2) overtakes LPN(t1): both samples must still come out, in order
-    order = [f1[0], f1[1], f2[1], f1[2], f2[0], f2[2]]
-    ests = StateAssembler().feed_all(parse_stream(rx, b"".join(order))[0])
-    assert [e.x_m for e in ests] == [1.0, 2.0]
+    # ATT(t2) overtakes LPN(t1): each quantity's latest is taken, an older frame after a newer one dropped
+    order = [f1[0], f1[1], f2[1], f1[2], f2[0], f1[1], f2[2]]
+    a = StateAssembler()
+    ests = [e for e in (a.feed(m) for m in parse_stream(rx, b"".join(order))[0]) if e is not None]
+    assert [(e.x_m, e.pos_time_usec, e.att_time_usec) for e in ests] == [(1.0, 1_000_000, 1_020_000),
+                                                                         (2.0, 1_020_000, 1_020_000)]
+    assert [e.time_usec for e in ests] == [1_020_000, 1_020_000] and a.stale == 1
 
 
 def test_global_position_timeout_and_gps_fallback(tx, rx):
