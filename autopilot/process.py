@@ -49,8 +49,9 @@ _NO_CORE = (math.nan, math.nan, math.nan, math.nan)
 
 
 class VesselTimeout(UsageError):
-    """The vessel never showed itself (no HEARTBEAT, or no valid fix): most
-    often the wrong address or system id, so the user's to fix (exit 2)."""
+    """The vessel never showed itself (no HEARTBEAT, or a message or the fix
+    missing, named), or is no boat: most often the wrong address or system
+    id, so the user's to fix (exit 2)."""
 
 
 class LockstepStall(RunError):
@@ -94,13 +95,16 @@ class Autopilot:
         self._alarm_last: dict[str, float] = {}
         self.alarms_suppressed = 0
         self._rx = getattr(source, "link", None)  # frame counters for the rows
+        self._vessel_why: str | None = None  # why the vessel does not take commands now
+        self._vessel_alarm = (None, -math.inf)  # (reason, loop time) of the last vessel alarm
+        self._ages = (math.nan,) * 4  # the row's stream ages (ms)
 
     @classmethod
     def over_mavlink(cls, scenario, link, mode: str, controller: str | None = None, clock: Clock = WALL,
                      commands=None) -> "Autopilot":
         """State from a MAVLink link; commands on it too unless ``commands`` is given."""
         hil = scenario.hil
-        source = MavlinkStateSource(link, hil.vessel_system_id)
+        source = MavlinkStateSource(link, hil, clock if mode == "realtime" else None, hil.command_profile)
         if commands is None:
             commands = MavlinkCommandPort(link, hil.command_profile, hil.vessel_system_id,
                                           *command_limits(scenario))
@@ -139,7 +143,7 @@ class Autopilot:
         tr = self.sup.last_transitions
         if tr.reacquired:
             self._alarm(f"position re-acquired after a jump at t = {t:.2f} s")
-        if tr.entered is not None:
+        if tr.entered is not None and tr.entered != self._vessel_why:  # the vessel's own alarm says it
             self._alarm(f"failsafe at t = {t:.2f} s: {tr.entered}; neutral command", t)
         if tr.left:
             self.cstate = self.core.initial()
@@ -162,6 +166,52 @@ class Autopilot:
     def send_neutral(self, stamp_us: int, final: bool = False) -> None:
         self.commands.send_neutral(stamp_us, final)
         self.tx_commands += 1
+
+    # ---------------------------------------------------------------- the vessel
+    def _service(self, t: float | None = None) -> None:
+        """The exchanges with the vessel (rates, parameters, arming); report what they say."""
+        for key, text, alarm in self.source.service():
+            if alarm:
+                self._alarm(text, t, key=key)
+            else:
+                print(f"autopilot: {text}", file=sys.stderr, flush=True)
+                if self.recorder is not None:
+                    self.recorder.event(self._sim_time(t), text)
+
+    def _check_vessel(self, now: float, t: float) -> str | None:
+        """Why the vessel would not act on a command now (VesselWatch), alarmed
+        when it changes and every 5 s while it lasts."""
+        why = self.source.watch.why_not(now)
+        last, when = self._vessel_alarm
+        if why is not None and (why != last or now - when >= 5.0):
+            self._alarm(f"{why} at t = {t:.2f} s: neutral command", t)
+            self._vessel_alarm = (why, now)
+        elif why is None and last is not None:
+            print(f"autopilot: vessel takes commands at t = {t:.2f} s ({self.source.watch.describe()})",
+                  file=sys.stderr, flush=True)
+            self._vessel_alarm = (None, -math.inf)
+        self._vessel_why = why
+        return why
+
+    def freshness(self, est, now: float) -> bool | str:
+        """Whether each quantity of ``est`` is fresh on the loop's clock (True),
+        or the text naming the stale ones."""
+        lim = self.hil.stale_s
+        stale = []
+        if est.pos_rx_s == est.pos_rx_s and now - est.pos_rx_s > lim:
+            stale.append(self.source.asm.position_message if hasattr(self.source, "asm") else "position")
+        if est.att_rx_s == est.att_rx_s and now - est.att_rx_s > lim:
+            stale.append("ATTITUDE")
+        if not stale:
+            return True
+        return f"no fresh {' or '.join(stale)} for {lim:g} s"
+
+    def _row_ages(self, est, now: float) -> tuple[float, float, float, float]:
+        w = self.source.watch
+        hb = math.nan if w.t_last is None else (now - w.t_last) * 1e3
+        if est is None:
+            return (math.nan, math.nan, math.nan, hb)
+        return ((now - est.pos_rx_s) * 1e3, (now - est.att_rx_s) * 1e3, (now - est.fix_rx_s) * 1e3, hb)
 
     def _poll_commands(self, t: float) -> None:
         for kind, text in self.commands.poll(t):
@@ -186,8 +236,12 @@ class Autopilot:
         c0 = time.perf_counter_ns()
         stamp = est.time_usec if est is not None else 0
         self._poll_commands(t)  # the actuator nodes' feedback, faults, silence (CAN)
+        self._service(t)
+        now = self.source.now()
+        vessel = self._check_vessel(now, t)
+        self._ages = self._row_ages(est, now)
         had_origin = self.sup.offset is not None
-        d = self.sup.decide(est, fresh)
+        d = self.sup.decide(est, fresh, vessel)
         if not had_origin and self.sup.offset is not None:
             self.source.origin_known()
         self._transitions(t)
@@ -227,26 +281,39 @@ class Autopilot:
         self.rows.append(
             (t, stamp, *m, ref.x, ref.y, ref.dx, ref.dy, *i, *cmd, *n, float(sat),
              float(self.sup.failsafe), lateness_ms, compute_us, rx, bad, self.tx_commands,
-             *self.commands.feedback(), *core)
+             *self.commands.feedback(), *core, self.source.watch.armed_value(), self.source.watch.mode_value(),
+             *self._ages)
         )  # fmt: skip
 
     # ---------------------------------------------------------------- loops
     def wait_for_vessel(self) -> None:
-        """HEARTBEAT from the vessel and a first complete, fixed sample."""
+        """HEARTBEAT from the vessel (a boat) and a first complete, fixed sample;
+        the exchanges with the vessel (rates, parameters) start meanwhile."""
         clock = self.clock
         deadline = clock.now() + self.hil.connect_timeout_s
         last_hb = -math.inf
+        src = self.source
         while clock.now() < deadline:
             now = clock.now()
             if now - last_hb >= 1.0:
                 self._send_heartbeat()
                 last_hb = now
-            est = self.source.poll(0.05)
-            if est is not None and self.source.heartbeat_seen() and est.fix_ok and est.lat_deg is not None:
+            est = src.poll(0.05)
+            if est is not None:
                 self.pending = est
+            self._service()
+            wrong = src.watch.wrong_type()
+            if wrong is not None:
+                raise VesselTimeout(wrong)
+            est = self.pending
+            if est is not None and src.heartbeat_seen() and est.fix_ok and est.lat_deg is not None:
                 return
-        what = "HEARTBEAT" if not self.source.heartbeat_seen() else "valid fix"
-        where = self.source.describe() if hasattr(self.source, "describe") else "the link"
+        where = src.describe() if hasattr(src, "describe") else "the link"
+        if not src.heartbeat_seen():
+            what = "HEARTBEAT"
+        else:
+            what = (src.missing() if hasattr(src, "missing") else None) or "valid fix"
+            what = what[3:] if what.startswith("no ") else what
         raise VesselTimeout(
             f"no {what} from vessel system {self.hil.vessel_system_id} on "
             f"{where} within {self.hil.connect_timeout_s:g} s"
@@ -322,7 +389,10 @@ class Autopilot:
             lateness = (wake - deadline) * 1e3
             if lateness > period * 1e3:
                 self.overruns += 1
-            fresh = (wake - self.last_est_wall) * self.hil.speed_factor <= self.hil.stale_s
+            if latest is not None and latest.pos_rx_s == latest.pos_rx_s:  # each quantity by its own age
+                fresh = self.freshness(latest, self.source.now())
+            else:
+                fresh = (wake - self.last_est_wall) * self.hil.speed_factor <= self.hil.stale_s
             self.step(k * self.Ts, latest, fresh, lateness)
             if latest is not used:  # phase lock: aim at a lead of 0.5 ms
                 lead = deadline - arrival

@@ -14,8 +14,15 @@ the neutral command, and why. What it watches:
 * re-acquisition after a jump: the new position is believed once the samples
   have agreed with each other for ``hil.jump_confirm_s`` (a GNSS reset that
   stays, not a burst of bad frames);
+* the vessel: no command while it would not act on one (disarmed, a mode
+  that ignores MANUAL_CONTROL, HEARTBEAT lost: ``VesselWatch`` below);
 * failsafe transitions: entering (an alarm), leaving (the controller state is
   re-initialised; a recovery unless it is the first engagement).
+
+Below the supervisor, the other pure parts of the vessel link: what the
+vessel's HEARTBEAT says (``VesselWatch``), the measured rates of the streams
+the autopilot needs (``StreamMonitor``), COMMAND_LONGs waiting for their
+COMMAND_ACK (``CommandQueue``). All run on the loop's clock handed in.
 
 A sample is new when it is another object than the last one handed in (state
 sources hand the same object until they assemble a new one).
@@ -24,9 +31,12 @@ sources hand the same object until they assemble a new one).
 from __future__ import annotations
 
 import math
+from collections import deque
 from typing import NamedTuple
 
 from drivers.geodesy import LocalTangentPlane
+from drivers.mav import mavlink2
+from drivers.mavlink_codec import STREAM_OF_MESSAGE, STREAM_PARAM, rover_mode_name
 
 
 class Decision(NamedTuple):
@@ -47,10 +57,16 @@ class Transitions(NamedTuple):
 _HOLD = Transitions(None, False, False, False)
 
 
+def _pos_stamp(est) -> int:
+    """The stamp of a sample's position (its own stamp for a hand-made sample)."""
+    p = getattr(est, "pos_time_usec", None)
+    return est.time_usec if p is None else p
+
+
 def dead_reckoning_miss(prev, pxy, est, xy) -> float:
     """Distance between a sample's position and the one predicted from the
-    previous sample's velocity (m)."""
-    dt = (est.time_usec - prev.time_usec) / 1e6
+    previous sample's velocity (m), over the time between their position stamps."""
+    dt = (_pos_stamp(est) - _pos_stamp(prev)) / 1e6
     c, s = math.cos(prev.psi_rad), math.sin(prev.psi_rad)
     vx = prev.u_m_s * c - prev.v_m_s * s
     vy = prev.u_m_s * s + prev.v_m_s * c
@@ -102,7 +118,7 @@ class VesselSupervisor:
             prev, pxy = self.last
             if est.time_usec < prev.time_usec:
                 return "time went backwards"
-            if self._prev_stamp is not None and (est.time_usec - self._prev_stamp) / 1e6 > self.hil.stale_s:
+            if self._prev_stamp is not None and (_pos_stamp(est) - self._prev_stamp) / 1e6 > self.hil.stale_s:
                 # the vessel's clock jumped (or its stream paused) by more than
                 # stale_s since the previous sample: dead reckoning from the
                 # last good one says nothing about this one, so no jump test
@@ -117,9 +133,9 @@ class VesselSupervisor:
         if c is not None and dead_reckoning_miss(c[0], c[1], est, xy) <= self.hil.position_gate_m:
             start = c[2]
         else:
-            start = est.time_usec
+            start = _pos_stamp(est)
         self._jump_track = (est, xy, start)
-        return (est.time_usec - start) / 1e6 >= self.hil.jump_confirm_s
+        return (_pos_stamp(est) - start) / 1e6 >= self.hil.jump_confirm_s
 
     # ---------------------------------------------------------------- one step
     def _neutral(self, why: str, reacquired: bool = False) -> Decision:
@@ -131,10 +147,18 @@ class VesselSupervisor:
         self.last_transitions = Transitions(entered, False, False, reacquired)
         return Decision(None, why)
 
-    def decide(self, est, fresh: bool) -> Decision:
-        """The decision for one control step on the latest sample ``est``."""
-        if not fresh or est is None:
-            return self._neutral(f"no fresh state for {self.hil.stale_s:g} s")
+    def decide(self, est, fresh: bool | str, vessel: str | None = None) -> Decision:
+        """The decision for one control step on the latest sample ``est``.
+
+        ``fresh``: True, or False / a text naming what is stale (the state is
+        then not used); ``vessel``: why the vessel would not act on a command
+        (VesselWatch.why_not), None when it takes them. Samples are checked
+        and tracked while the vessel does not take commands, so that control
+        engages from a known position once it does.
+        """
+        if fresh is not True or est is None:
+            why = fresh if isinstance(fresh, str) and fresh else f"no fresh state for {self.hil.stale_s:g} s"
+            return self._neutral(why)
         if est is self._last_bad:  # the same invalid sample again: stay neutral
             self.last_transitions = _HOLD
             return Decision(None, "invalid sample held")
@@ -144,7 +168,7 @@ class VesselSupervisor:
         else:
             xy = self.frame(est)
             why = "no valid fix yet" if xy is None else self._invalid(est, xy)
-            self._prev_stamp = est.time_usec
+            self._prev_stamp = _pos_stamp(est)
             if why is not None and "jump" in why:
                 self.jump_rejects += 1
                 if self._reacquired(est, xy):
@@ -157,6 +181,8 @@ class VesselSupervisor:
                 return self._neutral(why)
             self._jump_track = None
             self.last = (est, xy)
+        if vessel is not None:
+            return self._neutral(vessel, reacquired)
         left = recovered = False
         if self.failsafe:
             self.failsafe = False
@@ -170,3 +196,224 @@ class VesselSupervisor:
     def fault(self, why: str) -> Decision:
         """Something downstream (a non-finite command) forces the neutral command."""
         return self._neutral(why)
+
+
+# ---------------------------------------------------------------- the vessel's state and streams
+def _pilot_modes() -> dict[int, str]:
+    """Rover's modes that drive from pilot input (MANUAL_CONTROL): MANUAL, ACRO, STEERING."""
+    return {n: rover_mode_name(n) for n in (0, 1, 3)}
+
+
+class VesselWatch:
+    """What the vessel's HEARTBEAT says and whether it will act on our commands.
+
+    Pure: ``heartbeat(t, hb)`` with each decoded HEARTBEAT (drivers.mavlink_codec.
+    decode_heartbeat), ``why_not(t)`` before each command. Thrust is allowed
+    only once a HEARTBEAT of the vessel (its system and component) has shown
+    MAV_MODE_FLAG_SAFETY_ARMED and, with the ``ardupilot`` command profile, a
+    Rover mode that takes MANUAL_CONTROL (MANUAL, ACRO, STEERING). A vessel
+    whose last HEARTBEAT is older than ``timeout_s`` is in an unknown state.
+    ``t`` is the loop's clock (seconds); None for a HEARTBEAT that came before
+    the clock was known (lockstep's first): it is dated by the next question.
+    """
+
+    BOAT_TYPES = frozenset({mavlink2.MAV_TYPE_SURFACE_BOAT, mavlink2.MAV_TYPE_GROUND_ROVER})
+
+    def __init__(self, system: int, component: int, command_profile: str, timeout_s: float = 3.0) -> None:
+        self.system = system
+        self.component = component
+        self.profile = command_profile
+        self.timeout_s = timeout_s
+        self.last = None  # the last HEARTBEAT of the vessel
+        self.t_last: float | None = None
+        self.seen = 0
+        self.others = 0  # HEARTBEATs of other systems or components
+
+    def heartbeat(self, t: float | None, hb) -> str | None:
+        """Take one HEARTBEAT; returns a line when the armed state or mode changed."""
+        if hb.system != self.system or hb.component != self.component:
+            self.others += 1
+            return None
+        prev, self.last, self.t_last = self.last, hb, t
+        self.seen += 1
+        if prev is None or prev.armed != hb.armed or prev.custom_mode != hb.custom_mode:
+            return f"vessel {self.describe()}"
+        return None
+
+    def mode_name(self) -> str:
+        hb = self.last
+        if hb is None:
+            return "unknown"
+        if hb.autopilot == mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA or self.profile == "ardupilot":
+            return rover_mode_name(hb.custom_mode)
+        return f"custom mode {hb.custom_mode}"
+
+    def describe(self) -> str:
+        hb = self.last
+        if hb is None:
+            return "not seen"
+        arm = "armed" if hb.armed else "disarmed"
+        return f"{arm}, {self.mode_name()} ({hb.autopilot_name} {hb.type_name})"
+
+    def wrong_type(self) -> str | None:
+        """Why the vessel is not one this autopilot can drive, or None."""
+        hb = self.last
+        if hb is None or hb.mav_type in self.BOAT_TYPES:
+            return None
+        return (f"vessel system {self.system} is a {hb.type_name} ({hb.autopilot_name}), not a boat "
+                f"(SURFACE_BOAT or GROUND_ROVER): check --connect and hil.vessel_system_id")
+
+    def why_not(self, t: float) -> str | None:
+        """Why thrust must not be sent now (None: the vessel takes it)."""
+        hb = self.last
+        if hb is None:
+            return "no vessel HEARTBEAT yet"
+        if self.t_last is None:
+            self.t_last = t
+        if t - self.t_last > self.timeout_s:
+            return f"no vessel HEARTBEAT for {t - self.t_last:.1f} s: armed state unknown"
+        wrong = self.wrong_type()
+        if wrong is not None:
+            return wrong
+        if not hb.armed:
+            return "vessel disarmed"
+        if self.profile == "ardupilot" and hb.custom_mode not in _pilot_modes():
+            return f"vessel in {self.mode_name()}: it ignores MANUAL_CONTROL"
+        return None
+
+    def armed_value(self) -> float:
+        """1/0, NaN while unknown (for the rows)."""
+        return math.nan if self.last is None else float(self.last.armed)
+
+    def mode_value(self) -> float:
+        return math.nan if self.last is None else float(self.last.custom_mode)
+
+
+def stream_hint(name: str) -> str:
+    """Where a message's rate is set on ArduPilot (the SRn_/MAVn_ stream parameter)."""
+    stream = STREAM_PARAM.get(STREAM_OF_MESSAGE.get(name))
+    hint = f"SRn_{stream} (MAVn_{stream} in 4.7+) or " if stream else ""
+    return f"{hint}MAV_CMD_SET_MESSAGE_INTERVAL"
+
+
+class StreamMonitor:
+    """Measured rates of the messages the autopilot needs, against what it needs.
+
+    Pure: ``arrival(name, t)`` per message, ``check(t)`` now and then, on the
+    loop's clock. A stream is slow below ``slow_fraction`` of its needed rate
+    over the last ``window_s``; nothing is judged before ``start(t)`` plus a
+    window. ``check`` returns the changes: (key, text, is_alarm).
+    """
+
+    def __init__(self, needed: dict[str, float], window_s: float = 2.0, slow_fraction: float = 0.7) -> None:
+        self.needed = dict(needed)
+        self.window_s = window_s
+        self.slow_fraction = slow_fraction
+        self._times: dict[str, deque] = {n: deque() for n in needed}
+        self._last: dict[str, float] = {}
+        self._bad: dict[str, bool] = {}
+        self.t_start: float | None = None
+
+    def start(self, t: float) -> None:
+        self.t_start = t
+
+    def arrival(self, name: str, t: float) -> None:
+        q = self._times.get(name)
+        if q is not None:
+            q.append(t)
+            self._last[name] = t
+            while q and q[0] <= t - self.window_s:
+                q.popleft()
+
+    def rate(self, name: str, t: float) -> float:
+        """Arrivals per second over the last window (Hz)."""
+        q = self._times.get(name)
+        if not q:
+            return 0.0
+        return sum(1 for a in q if a > t - self.window_s) / self.window_s
+
+    def age(self, name: str, t: float) -> float:
+        """Seconds since the last arrival (inf: never)."""
+        a = self._last.get(name)
+        return math.inf if a is None else t - a
+
+    def check(self, t: float) -> list[tuple[str, str, bool]]:
+        if self.t_start is None or t - self.t_start < self.window_s:
+            return []
+        out = []
+        for name, need in self.needed.items():
+            got = self.rate(name, t)
+            bad = got < self.slow_fraction * need
+            if bad == self._bad.get(name, False):
+                continue
+            self._bad[name] = bad
+            if not bad:
+                out.append((f"stream:{name}", f"{name} at {got:.1f} Hz again (needs {need:g} Hz)", False))
+            elif got == 0.0:
+                out.append((f"stream:{name}", f"no {name} for {min(self.age(name, t), t - self.t_start):.1f} s "
+                            f"(needs {need:g} Hz): set {stream_hint(name)}", True))
+            else:
+                out.append((f"stream:{name}", f"{name} at {got:.1f} Hz, needs {need:g} Hz: "
+                            f"set {stream_hint(name)}", True))
+        return out
+
+    def slow(self) -> list[str]:
+        return [n for n, b in self._bad.items() if b]
+
+
+class CommandQueue:
+    """COMMAND_LONGs one at a time, each answered by a COMMAND_ACK (matched by
+    command id) or given up after ``timeout_s`` (MAV_RESULT_IN_PROGRESS
+    extends the wait). Pure: the caller sends what ``poll`` hands it.
+
+        q.add("SET_MESSAGE_INTERVAL ATTITUDE", 511, payload)
+        send, done = q.poll(t)      # send: an item to send now; done: [(item, result or None)]
+        q.ack(t, command, result)
+    """
+
+    class Item(NamedTuple):
+        label: str
+        command: int
+        payload: object
+
+    def __init__(self, timeout_s: float = 1.0) -> None:
+        self.timeout_s = timeout_s
+        self._queue: deque = deque()
+        self._flight: CommandQueue.Item | None = None
+        self._deadline = math.inf
+        self._done: list = []
+
+    def add(self, label: str, command: int, payload: object = None) -> None:
+        self._queue.append(CommandQueue.Item(label, command, payload))
+
+    def clear(self) -> list:
+        """Drop what has not been sent yet; returns it."""
+        out = list(self._queue)
+        self._queue.clear()
+        return out
+
+    @property
+    def idle(self) -> bool:
+        return self._flight is None and not self._queue
+
+    def ack(self, t: float, command: int, result: int) -> bool:
+        f = self._flight
+        if f is None or command != f.command:
+            return False
+        if result == mavlink2.MAV_RESULT_IN_PROGRESS:
+            self._deadline = t + self.timeout_s
+            return True
+        self._done.append((f, result))
+        self._flight = None
+        return True
+
+    def poll(self, t: float):
+        if self._flight is not None and t >= self._deadline:
+            self._done.append((self._flight, None))
+            self._flight = None
+        send = None
+        if self._flight is None and self._queue:
+            send = self._flight = self._queue.popleft()
+            self._deadline = t + self.timeout_s
+        done, self._done = self._done, []
+        return send, done

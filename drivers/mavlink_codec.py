@@ -965,3 +965,30 @@ def encode_set_mode(mav: MAVLink, target_system: int, target_component: int, cus
     """MAV_CMD_DO_SET_MODE (176): param1 MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, param2 the custom mode."""
     return encode_command_long(mav, target_system, target_component, mavlink2.MAV_CMD_DO_SET_MODE,
                                (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, _uint("custom_mode", custom_mode, 32)))
+
+#: the ArduPilot parameter suffix of each stream (SRn_<suffix>, MAVn_<suffix> in 4.7+)
+STREAM_PARAM = {
+    mavlink2.MAV_DATA_STREAM_POSITION: "POSITION",
+    mavlink2.MAV_DATA_STREAM_EXTRA1: "EXTRA1",
+    mavlink2.MAV_DATA_STREAM_EXTENDED_STATUS: "EXT_STAT",
+}
+__all__ += ["STREAM_PARAM", "rover_mode_name", "rover_mode_number"]
+
+
+def _rover_modes() -> dict[int, str]:
+    from drivers import mav  # pymavlink's mavutil holds ArduPilot's mode tables (loaded on first use)
+
+    return mav.mavutil.mode_mapping_rover
+
+
+def rover_mode_name(custom_mode: int) -> str:
+    """ArduPilot Rover's name of a custom mode (pymavlink's table): 0 -> "MANUAL", 4 -> "HOLD"."""
+    return _rover_modes().get(custom_mode, f"mode {custom_mode}")
+
+
+def rover_mode_number(name: str) -> int | None:
+    """The custom mode number of a Rover mode name (None: not a Rover mode)."""
+    for n, m in _rover_modes().items():
+        if m == name.upper():
+            return n
+    return None

@@ -118,7 +118,9 @@ class Emulator:
                 mav,
                 mavlink2.MAV_TYPE_SURFACE_BOAT,
                 mavlink2.MAV_AUTOPILOT_GENERIC,
-                base_mode=mavlink2.MAV_MODE_FLAG_HIL_ENABLED,
+                # the vessel-link contract's "hil" vessel: armed and taking commands from the start
+                base_mode=mavlink2.MAV_MODE_FLAG_HIL_ENABLED | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+                | mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
             )
         )
         self.link.send(encode_system_time(mav, int(time.time() * 1e6), int(t_s * 1000)))

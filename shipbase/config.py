@@ -363,6 +363,21 @@ class HilConfig(_Model):
     lockstep_timeout_s: Positive = 5.0
     speed_factor: Positive = 1.0
 
+    # ---- the vessel link, autopilot side: what the autopilot asks of a real
+    # vessel and checks on it (README "Driving an ArduPilot boat").
+    # Position and velocity from LOCAL_POSITION_NED ("local": the vessel's local
+    # frame, whose origin is its EKF origin, offset once against the fix) or
+    # GLOBAL_POSITION_INT ("global": WGS-84 lat/lon around origin_lat/lon_deg,
+    # velocity in cm/s).
+    position_source: Literal["local", "global"] = "local"
+    # realtime only (never in lockstep): ask the vessel for the position and
+    # attitude messages at ins_rate_hz and GPS_RAW_INT at gnss_rate_hz
+    # (MAV_CMD_SET_MESSAGE_INTERVAL, else REQUEST_DATA_STREAM), and alarm on a
+    # stream slower than 70 % of that
+    request_streams: bool = True
+    # no vessel HEARTBEAT for this long: its armed state and mode are unknown, neutral command
+    heartbeat_timeout_s: Positive = 3.0
+
 
 class CanMessages(_Model):
     """Which DBC message plays which role (a vessel's own DBC may name them otherwise)."""

@@ -89,6 +89,11 @@ AUTOPILOT_ROW = RowSchema("autopilot", [
     Field("fb_fault", "bits", "/can/feedback/fault_flags", can=True),
     Field("n_can_rx", "frames", "/can/rx_frames", can=True), Field("n_can_bad", "frames", "/can/bad_frames", can=True),
     *_CORE,
+    # the vessel link: what the vessel's HEARTBEAT said (NaN before the first) and the age
+    # of the latest of each stream at the step, on the loop's clock (lockstep: the vessel's stamps)
+    Field("vessel_armed", "0|1", "/vessel/armed"), Field("vessel_mode", "custom mode", "/vessel/custom_mode"),
+    Field("age_position_ms", "ms", "/link/age/position_ms"), Field("age_attitude_ms", "ms", "/link/age/attitude_ms"),
+    Field("age_fix_ms", "ms", "/link/age/fix_ms"), Field("age_heartbeat_ms", "ms", "/link/age/heartbeat_ms"),
 ])  # fmt: skip
 
 EMULATOR_ROW = RowSchema("emulator", [

@@ -14,9 +14,10 @@ import math
 import pytest
 
 from autopilot.process import Autopilot, LockstepStall, VesselTimeout
-from autopilot.supervisor import VesselSupervisor, dead_reckoning_miss
+from autopilot.supervisor import VesselSupervisor, VesselWatch, dead_reckoning_miss
 from drivers.geodesy import LocalTangentPlane
-from drivers.mavlink_codec import StateEstimate
+from drivers.mav import mavlink2
+from drivers.mavlink_codec import StateEstimate, VesselHeartbeat
 from shipbase.clock import SimClock
 from shipbase.config import load_scenario
 
@@ -28,6 +29,11 @@ TS = SC.control_period_s
 PSI = math.atan2(1.0, 10.0)
 U = math.hypot(10.0, 1.0)
 PLANE = LocalTangentPlane(HIL.origin_lat_deg, HIL.origin_lon_deg, HIL.origin_alt_m)
+_HIL_MODE = (mavlink2.MAV_MODE_FLAG_HIL_ENABLED | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+             | mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
+# the contract's "hil" vessel: armed from the start, custom mode 0
+ARMED_HIL = VesselHeartbeat(1, 1, mavlink2.MAV_TYPE_SURFACE_BOAT, mavlink2.MAV_AUTOPILOT_GENERIC, _HIL_MODE, 0,
+                            mavlink2.MAV_STATE_ACTIVE)
 
 
 def sample(t: float, dx: float = 0.0, fix: bool = True, stamp_t: float | None = None) -> StateEstimate:
@@ -161,12 +167,29 @@ def test_dead_reckoning_miss_is_zero_on_the_line():
 class ScriptedSource:
     """State samples arriving at scripted clock times; ``poll`` lets time pass."""
 
-    def __init__(self, clock: SimClock, arrivals: list[tuple[float, StateEstimate]], heartbeat: bool = True):
+    def __init__(self, clock: SimClock, arrivals: list[tuple[float, StateEstimate]], heartbeat: bool = True,
+                 heartbeats=None):
         self.clock = clock
         self.arrivals = sorted(arrivals, key=lambda a: a[0])
         self.i = 0
         self.hb = heartbeat
         self.origin_calls = 0
+        self.watch = VesselWatch(HIL.vessel_system_id, HIL.vessel_component_id, "hil")
+        # (clock time, VesselHeartbeat): by default one armed HIL vessel's, repeated every second
+        if heartbeats is None:
+            heartbeats = [(clock.now() + k, ARMED_HIL) for k in range(-1, 120)] if heartbeat else []
+        self.heartbeats = sorted(heartbeats, key=lambda h: h[0])
+        self.j = 0
+
+    def now(self) -> float:
+        return self.clock.now()
+
+    def service(self):
+        while self.j < len(self.heartbeats) and self.heartbeats[self.j][0] <= self.clock.now():
+            t, hb = self.heartbeats[self.j]
+            self.watch.heartbeat(t, hb)
+            self.j += 1
+        return []
 
     def poll(self, timeout_s: float, spin_s: float = 0.0):
         now = self.clock.now()
@@ -182,7 +205,8 @@ class ScriptedSource:
         return latest
 
     def heartbeat_seen(self) -> bool:
-        return self.hb
+        self.service()
+        return self.watch.last is not None
 
     def origin_known(self) -> None:
         self.origin_calls += 1
@@ -227,11 +251,12 @@ class RecordingPort:
         pass
 
 
-def _autopilot(arrivals, mode="realtime", heartbeat=True, t0=100.0):
+def _autopilot(arrivals, mode="realtime", heartbeat=True, t0=100.0, heartbeats=None, sc=SC):
     clock = SimClock(t0)
-    src = ScriptedSource(clock, [(t0 + a, s) for a, s in arrivals], heartbeat)
+    hbs = None if heartbeats is None else [(t0 + a, h) for a, h in heartbeats]
+    src = ScriptedSource(clock, [(t0 + a, s) for a, s in arrivals], heartbeat, hbs)
     port = RecordingPort(clock)
-    ap = Autopilot(SC, src, port, mode, clock=clock)
+    ap = Autopilot(sc, src, port, mode, clock=clock)
     return ap, src, port, clock
 
 
