@@ -279,16 +279,13 @@ class MavlinkStateSource:
                 return self._flush()
             self._start(t)
         mav = self.link.mav
-        send, done = self.requests.poll(t)
-        for item, result in done:
+        for item, result in self.requests.finished(t):
             name, _, hz = item.payload
             if result == mavlink2.MAV_RESULT_ACCEPTED:
                 continue
             if result is None:  # the vessel does not answer: the old way for everything
                 streams = [self._fallback_stream(n, h) for n, h in self.needed.items()]
-                for _ in self.requests.clear():
-                    pass
-                send = None
+                self.requests.clear()
                 self._events.append((
                     "rates", f"vessel {self.vessel_system_id} did not answer SET_MESSAGE_INTERVAL ({name}) "
                     f"within 1 s: asked with REQUEST_DATA_STREAM instead ({', '.join(dict.fromkeys(streams))})",
@@ -298,6 +295,7 @@ class MavlinkStateSource:
                 self._events.append(("rates", f"vessel {self.vessel_system_id}: SET_MESSAGE_INTERVAL {name} at "
                                      f"{hz:g} Hz {result_text(result)}: asked with REQUEST_DATA_STREAM {stream}",
                                      result != mavlink2.MAV_RESULT_UNSUPPORTED))
+        send = self.requests.next(t)
         if send is not None:
             name, mid, hz = send.payload
             self._send(encode_set_message_interval(mav, *self._target(), mid, hz))
@@ -311,13 +309,13 @@ class MavlinkStateSource:
         return self._flush()
 
     def _service_commands(self, t: float) -> None:
-        send, done = self.commands.poll(t)
-        for item, result in done:
+        for item, result in self.commands.finished(t):
             self.acks.append((item.label, result))
             ok = result == mavlink2.MAV_RESULT_ACCEPTED
             self._events.append(("command", f"{item.label} (COMMAND_LONG {enum_name('MAV_CMD', item.command)}): "
                                  f"{result_text(result)}" + ("" if ok else " by the vessel" if result is not None
                                                              else " within 1 s"), not ok))
+        send = self.commands.next(t)
         if send is not None:
             mav = self.link.mav
             if send.payload[0] == "arm":

@@ -301,13 +301,17 @@ class StreamMonitor:
 
     Pure: ``arrival(name, t)`` per message, ``check(t)`` now and then, on the
     loop's clock. A stream is slow below ``slow_fraction`` of its needed rate
-    over the last ``window_s``; nothing is judged before ``start(t)`` plus a
-    window. ``check`` returns the changes: (key, text, is_alarm).
+    over the last ``window_s``; nothing is judged before ``start(t)`` (the
+    requests answered) plus ``settle_s`` (a vessel applies a new interval from
+    its next message) plus a window. ``check`` returns the changes: (key,
+    text, is_alarm).
     """
 
-    def __init__(self, needed: dict[str, float], window_s: float = 2.0, slow_fraction: float = 0.7) -> None:
+    def __init__(self, needed: dict[str, float], window_s: float = 2.0, slow_fraction: float = 0.7,
+                 settle_s: float = 1.0) -> None:
         self.needed = dict(needed)
         self.window_s = window_s
+        self.settle_s = settle_s
         self.slow_fraction = slow_fraction
         self._times: dict[str, deque] = {n: deque() for n in needed}
         self._last: dict[str, float] = {}
@@ -338,7 +342,7 @@ class StreamMonitor:
         return math.inf if a is None else t - a
 
     def check(self, t: float) -> list[tuple[str, str, bool]]:
-        if self.t_start is None or t - self.t_start < self.window_s:
+        if self.t_start is None or t - self.t_start < self.window_s + self.settle_s:
             return []
         out = []
         for name, need in self.needed.items():
@@ -367,7 +371,8 @@ class CommandQueue:
     extends the wait). Pure: the caller sends what ``poll`` hands it.
 
         q.add("SET_MESSAGE_INTERVAL ATTITUDE", 511, payload)
-        send, done = q.poll(t)      # send: an item to send now; done: [(item, result or None)]
+        for item, result in q.finished(t): ...   # answered (result) or timed out (None)
+        item = q.next(t)                         # send it now (None: wait)
         q.ack(t, command, result)
     """
 
@@ -407,13 +412,18 @@ class CommandQueue:
         self._flight = None
         return True
 
-    def poll(self, t: float):
+    def finished(self, t: float) -> list:
+        """The commands answered or timed out since the last call: [(item, result or None)]."""
         if self._flight is not None and t >= self._deadline:
             self._done.append((self._flight, None))
             self._flight = None
-        send = None
-        if self._flight is None and self._queue:
-            send = self._flight = self._queue.popleft()
-            self._deadline = t + self.timeout_s
         done, self._done = self._done, []
-        return send, done
+        return done
+
+    def next(self, t: float):
+        """The command to send now (None: one is in flight, or none is queued)."""
+        if self._flight is not None or not self._queue:
+            return None
+        self._flight = self._queue.popleft()
+        self._deadline = t + self.timeout_s
+        return self._flight

@@ -1,12 +1,16 @@
 """The autopilot process's entry point (the ``autopilot`` command).
 
     autopilot --config FILE --connect URL [--mode lockstep|realtime] [--link mavlink|can]
+              [--set-mode MANUAL] [--arm]
 
 Everything the loop (autopilot/process.py) should not know: arguments, the
 scenario's overrides, opening the MAVLink link and the CAN bus, the recorder,
 exit codes and the last neutral command. Waits for the vessel's HEARTBEAT and
 a valid fix (with a timeout); takes the local origin from config or from the
 first fix; failsafe and recovery are the supervisor's (autopilot/supervisor.py).
+The exchanges with the vessel (stream rates, SYSID_MYGCS, and with
+``--set-mode`` / ``--arm`` its mode and arming, off by default: a human arms a
+boat) are the state source's (autopilot/ports.py).
 """
 
 from __future__ import annotations
@@ -19,11 +23,16 @@ import numpy as np
 
 from autopilot.process import Autopilot
 from drivers.link import LinkError
+from drivers.mavlink_codec import rover_mode_number
 from drivers.mavlink_link import MavLink
 from shipbase.config import apply_cli_overrides, command_limits, load_scenario
 from shipbase.errors import EXIT_USAGE, ShiphilError, UsageError
 from shipbase.rows import AUTOPILOT_ROW
 from shiphil import can_setup, recording
+
+
+#: Rover modes that drive from MANUAL_CONTROL (what --set-mode offers)
+PILOT_MODES = ("MANUAL", "ACRO", "STEERING")
 
 
 class _Stop(Exception):
@@ -72,6 +81,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sensors", choices=["none", "rtk-ins", "standalone-gnss"],
                    help="the vessel's sensor profile (hil.sensors): the navigation filter's noise")
     can_setup.add_arguments(p, log=True)
+    p.add_argument("--set-mode", choices=list(PILOT_MODES), metavar="MODE",
+                   help="ask the vessel for this Rover mode first (MAV_CMD_DO_SET_MODE): one of "
+                        f"{', '.join(PILOT_MODES)}; realtime only, off by default")
+    p.add_argument("--arm", action="store_true",
+                   help="ask the vessel to arm (MAV_CMD_COMPONENT_ARM_DISARM); realtime only, off by default: "
+                        "a human arms a boat")
     p.add_argument("--duration", type=float, metavar="S")
     p.add_argument("--history", metavar="PATH.npz", help="write the per-step history here")
     recording.add_arguments(p, peer="emulator")
@@ -84,6 +99,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         sc = apply_cli_overrides(load_scenario(args.config, duration_s=args.duration), command_profile=args.profile,
                                  state_filter=args.filter, command_link=args.link, sensors=args.sensors)
+        if (args.arm or args.set_mode) and args.mode != "realtime":
+            raise UsageError(f"--arm and --set-mode: realtime only (mode {args.mode!r}): a lockstep HIL vessel "
+                             "is armed from the start")
         can_out = open_can_output(sc, args.config, args) if sc.hil.command_link == "can" else None
         try:
             link = MavLink.open(args.connect, sc.hil.autopilot_system_id, sc.hil.autopilot_component_id)
@@ -95,6 +113,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"autopilot: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     ap = Autopilot.over_mavlink(sc, link, args.mode, args.controller, commands=can_out)
+    if args.set_mode:  # sent once the vessel's HEARTBEAT is seen, mode before arming
+        ap.source.set_mode(rover_mode_number(args.set_mode))
+    if args.arm:
+        ap.source.arm()
     recorder = recording.from_arguments(args)
     if recorder is not None:
         record_to(ap, recorder)
