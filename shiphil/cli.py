@@ -292,7 +292,17 @@ def build_parser() -> argparse.ArgumentParser:
     cr = sub.add_parser("campaign-report", help="redraw a campaign's figures and report.md")
     cr.add_argument("dir", metavar="DIR", help="the campaign's output directory")
     cr.set_defaults(func=_cmd_campaign_report)
+
+    from shiphil import vessel_check
+
+    vessel_check.add_parser(sub).set_defaults(func=_cmd_vessel_check)
     return p
+
+
+def _cmd_vessel_check(args) -> int:
+    from shiphil import vessel_check
+
+    return vessel_check.main(args)
 
 
 def _sigterm(signum, frame):
