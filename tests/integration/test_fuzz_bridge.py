@@ -165,7 +165,8 @@ class VesselGen:
         else:
             msg = rng.choice(
                 (
-                    mavlink2.MAVLink_heartbeat_message(11, 0, 0, 0, 4, 3),
+                    # an armed boat (SAFETY_ARMED | CUSTOM_MODE_ENABLED): the autopilot commands it
+                    mavlink2.MAVLink_heartbeat_message(11, 0, 129, 0, 4, 3),
                     mavlink2.MAVLink_system_time_message(_i(rng, 0, 2**63, 64, False), t),
                     mavlink2.MAVLink_highres_imu_message(t * 1000, *(_f(rng, -1, 1) for _ in range(13)), 7),
                 )
@@ -191,8 +192,8 @@ def test_fuzz_autopilot_receive_path():
         nonlocal n_cmds
         for frame in link.sent:
             m = cmd_parser.decode(bytearray(frame))  # checks the CRC
-            if m.get_type() == "HEARTBEAT":
-                continue
+            if m.get_type() in ("HEARTBEAT", "COMMAND_LONG", "REQUEST_DATA_STREAM", "PARAM_REQUEST_READ"):
+                continue  # the vessel link's own traffic (rate requests)
             c = decode_hil_actuator_controls(m)
             assert c is not None, m
             assert math.isfinite(c.thrust) and math.isfinite(c.steer)
@@ -203,11 +204,10 @@ def test_fuzz_autopilot_receive_path():
     for i, data in enumerate(_frames(rng, gen)):
         msgs, _ = parse_stream(parser, data)
         fresh = True
-        for m in msgs:
-            e = ap.source.asm.feed(m)
-            if e is not None:
-                latest = e
-                n_est += 1
+        e = ap.source.take(msgs)  # the state source's path: assembler, HEARTBEATs, answers
+        if e is not None:
+            latest = e
+            n_est += 1
         r = rng.random()
         if r < 0.05:
             fresh = False
