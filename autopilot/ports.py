@@ -1,7 +1,8 @@
 """The autopilot's seams to the vessel: where state comes from, where commands go.
 
 ``StateSource``: the vessel's state samples (MAVLink today: HEARTBEAT, GPS,
-position and attitude assembled into ``StateEstimate``s).
+position and attitude assembled into ``StateEstimate``s), the vessel's armed
+state and mode, and the requests a companion autopilot makes of a vessel.
 ``CommandPort``: thrust (N) and steer (rad of rudder, or N m of yaw moment
 with ideal actuators) to the vessel, in one of the profiles of ``COMMAND_PORTS``:
 
@@ -59,6 +60,16 @@ class StateSource(Protocol):
     def fileno(self) -> int | None: ...
 
     def counts(self) -> dict[str, int]: ...
+
+    watch: VesselWatch  # the vessel's HEARTBEAT: armed, mode, type
+
+    def now(self) -> float:
+        """The loop's clock (mission seconds) the sample arrivals are stamped on."""
+        ...
+
+    def service(self) -> list[tuple[str, str, bool]]:
+        """The exchanges with the vessel due now; lines to report as (key, text, is_alarm)."""
+        ...
 
 
 class CommandPort(Protocol):

@@ -3,8 +3,9 @@ emulated or real, through two ports (autopilot/ports.py) and a clock
 (shipbase/clock.py) it is handed.
 
 Each step reads like a functional environment step: supervise the latest
-sample (autopilot/supervisor.py: staleness, the origin frame, jump gate,
-re-acquisition, failsafe), run the core (autopilot/core.py: estimator,
+sample (autopilot/supervisor.py: staleness of each quantity, the origin
+frame, jump gate, re-acquisition, whether the vessel takes commands (armed,
+mode: no thrust before it has been seen armed), failsafe), run the core (autopilot/core.py: estimator,
 guidance, controller, allocation) or take the neutral command, publish it on
 the command port, record one row. The process's ``main`` (argument parsing,
 opening links and buses, recording) is the application layer's:

@@ -262,3 +262,35 @@ def test_command_queue_one_at_a_time_with_timeouts():
     assert done[0].label == "a" and done[1] is None
     assert q.next(1.3).label == "b" and q.ack(1.4, 400, 0)
     assert [(i.label, r) for i, r in q.finished(1.4)] == [("b", 0)] and q.idle
+
+
+def test_lockstep_source_takes_our_emulators_datagrams_exactly_and_asks_for_nothing():
+    """Our emulator's traffic (all frames of a sample with one time_boot_ms, in one
+    datagram): one sample a datagram, stamped with it, as the stamp-pairing assembler gave."""
+    from autopilot.ports import MavlinkStateSource
+    from drivers.mav import new_mav
+    from drivers.mavlink_codec import VesselState, encode_gps, encode_heartbeat, encode_state, parse_stream
+    from fakeboat import PSI
+
+    class Link:
+        wanted = None
+        mav = new_mav(245, 191)
+        sent: list = []
+
+        def send(self, f):
+            self.sent.append(f)
+
+    link, tx = Link(), new_mav(1, 1)
+    src = MavlinkStateSource(link, SC.hil, None, "ardupilot")
+    hb = mavlink2.MAV_MODE_FLAG_HIL_ENABLED | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED | 1
+    src.take(parse_stream(link.mav, encode_heartbeat(tx, 11, 8, hb))[0])
+    for k in range(100):
+        t_us = 20_000 * k
+        st = VesselState(t_us, 24.588, 118.097, 0.0, 0.2 * k, 0.02 * k, PSI, 10.05, 0.0, 0.0, 0.0, 0.0, 3, 0.02)
+        frames = ([encode_gps(tx, st)] if k % 5 == 0 else []) + encode_state(tx, st)
+        est = src.take(parse_stream(link.mav, b"".join(frames))[0])
+        assert est.time_usec == est.pos_time_usec == est.att_time_usec == t_us and est.fix_ok
+        assert est.x_m == pytest.approx(0.2 * k, rel=1e-7) and est.pos_rx_s == t_us / 1e6
+        src.service()
+        assert src.watch.why_not(src.now()) is None
+    assert all(parse_stream(new_mav(1, 1), f)[0][0].get_type() == "PARAM_REQUEST_READ" for f in link.sent)
