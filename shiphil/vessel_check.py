@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 from dataclasses import dataclass, field
 
 from drivers.mav import mavlink2
@@ -199,6 +198,3 @@ def main(args) -> int:
     print(report.text())
     return 0 if report.usable else 1
 
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(1)
