@@ -56,6 +56,10 @@ class Transitions(NamedTuple):
 
 _HOLD = Transitions(None, False, False, False)
 
+# the local frame's offset is set from a global and a local position at most this far
+# apart in time (the rest carried by the velocity)
+MAX_FRAME_PAIR_S = 0.25
+
 
 def _pos_stamp(est) -> int:
     """The stamp of a sample's position (its own stamp for a hand-made sample)."""
@@ -104,7 +108,21 @@ class VesselSupervisor:
             else:
                 self.plane = LocalTangentPlane(est.lat_deg, est.lon_deg, h.origin_alt_m)
                 n, e = 0.0, 0.0
-            off = (n - est.x_m, e - est.y_m)
+            # the global position and the local one need not be of the same instant (ArduPilot
+            # stamps each message when it sends it, and the fix may be a stream of its own at
+            # 1 Hz): carry the local position to the global one's time with the velocity, or
+            # wait for a pair closer in time (an offset off by 0.2 s is 2 m at 10 m/s, for ever)
+            if est.global_time_usec is not None:
+                dt = (est.global_time_usec - est.pos_stamp_usec) / 1e6
+            elif math.isfinite(est.fix_rx_s) and math.isfinite(est.pos_rx_s):
+                dt = est.fix_rx_s - est.pos_rx_s
+            else:
+                dt = 0.0
+            if abs(dt) > MAX_FRAME_PAIR_S:
+                return None
+            c, s = math.cos(est.psi_rad), math.sin(est.psi_rad)
+            vn, ve = est.u_m_s * c - est.v_m_s * s, est.u_m_s * s + est.v_m_s * c
+            off = (n - (est.x_m + vn * dt), e - (est.y_m + ve * dt))
             if math.hypot(*off) < 0.05:
                 off = (0.0, 0.0)  # same origin to within the fix's quantisation (1e-7 deg ~ 1 cm)
             self.offset = off

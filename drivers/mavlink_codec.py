@@ -141,6 +141,9 @@ class StateEstimate:
     att_rx_s: float = math.nan  # arrival of the attitude
     fix_rx_s: float = math.nan  # arrival of the last GPS_RAW_INT (nan: none yet)
     fix_type: int = -1  # its fix_type (-1: none yet)
+    # stamp of lat/lon when they come from GLOBAL_POSITION_INT (None: from GPS_RAW_INT,
+    # whose time_usec may be UNIX time; its arrival fix_rx_s tells its age then)
+    global_time_usec: int | None = None
 
     @property
     def pos_stamp_usec(self) -> int:
@@ -631,10 +634,10 @@ class StateAssembler:
         gps = self._gps
         if gps is not None and gps[0] is not None and (self._rx - gps[0]) * 1e6 > timeout_us:
             gps = None
-        lat = lon = None
+        lat = lon = g_us = None
         g = self._global
         if g is not None and abs(g[0] - pos[0]) * 1000 <= timeout_us:
-            lat, lon = g[1], g[2]
+            lat, lon, g_us = g[1], g[2], g[0] * 1000
         elif gps is not None and gps[1] >= self._FIX_2D:
             lat, lon = gps[2], gps[3]
         psi = wrap_pi(att[1])
@@ -656,6 +659,7 @@ class StateAssembler:
             att[3],
             math.nan if self._gps is None or self._gps[0] is None else self._gps[0],
             -1 if self._gps is None else self._gps[1],
+            g_us,
         )
 
 

@@ -211,13 +211,26 @@ def run_bridge(
     return out
 
 
+# a state stamp pairs with the vessel step it was measured at: the same stamp (our
+# emulator's "hil" profile stamps every frame of a step with the step's time), or the last
+# step at most this far before it (ArduPilot-shaped streams stamp each message when it is
+# sent, a millisecond or two after the step)
+PAIR_TOLERANCE_US = 5_000
+
+
 def merged(run: dict) -> dict[str, np.ndarray]:
-    """Autopilot rows joined with the emulator's truth at the same state stamp."""
+    """Autopilot rows joined with the emulator's truth at the step of their state's stamp
+    (the last vessel step at or before it, within ``PAIR_TOLERANCE_US``)."""
     a, e = run["autopilot"], run["emulator"]
-    idx = {int(s): i for i, s in enumerate(e["stamp_us"])}
-    rows = [i for i, s in enumerate(a["stamp_us"]) if int(s) in idx]
-    ai = np.array(rows, dtype=int)
-    ei = np.array([idx[int(a["stamp_us"][i])] for i in rows], dtype=int)
+    es = np.asarray(e["stamp_us"], dtype=np.int64)
+    order = np.argsort(es, kind="stable")
+    es_sorted = es[order]
+    st = np.asarray(a["stamp_us"], dtype=np.int64)
+    j = np.searchsorted(es_sorted, st, side="right") - 1
+    ok = j >= 0
+    ok[ok] &= (st[ok] - es_sorted[j[ok]]) <= PAIR_TOLERANCE_US
+    ai = np.flatnonzero(ok)
+    ei = order[j[ok]]
     out = {f"ap_{k}": v[ai] for k, v in a.items() if isinstance(v, np.ndarray) and v.ndim == 1 and len(v) == len(a["t"])}
     out.update({f"true_{k}": v[ei] for k, v in e.items() if isinstance(v, np.ndarray) and v.ndim == 1 and len(v) == len(e["stamp_us"])})
     return out

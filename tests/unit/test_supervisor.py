@@ -53,6 +53,33 @@ def test_first_valid_sample_engages_without_a_recovery():
     assert sup.offset == (0.0, 0.0)  # the vessel's local origin is ours, to within the fix's quantisation
 
 
+@pytest.mark.parametrize("global_age_s", [0.0, 0.02, 0.2])
+def test_local_frame_offset_pairs_the_global_position_with_the_local_one_of_its_time(global_age_s):
+    """ArduPilot stamps GLOBAL_POSITION_INT and LOCAL_POSITION_NED as it sends them:
+    a global position 0.2 s older than the local one, taken as simultaneous, put
+    the frame 2 m off at 10 m/s for the whole run (seen against the rover profile).
+    The local frame here is 5 m north, 3 m west of ours."""
+    import dataclasses
+
+    t = 10.0
+    n_then, e_then = 10.0 * (t - global_age_s), t - global_age_s
+    lat, lon, _ = PLANE.ned_to_geodetic(n_then, e_then, 0.0)
+    est = dataclasses.replace(sample(t), x_m=10.0 * t - 5.0, y_m=t + 3.0, lat_deg=lat, lon_deg=lon,
+                              global_time_usec=int(round((t - global_age_s) * 1e6)))
+    sup = VesselSupervisor(HIL)
+    assert sup.frame(est) == pytest.approx((10.0 * t, t), abs=0.01)
+    assert sup.offset == pytest.approx((5.0, -3.0), abs=0.01)
+
+
+def test_local_frame_waits_for_a_global_position_close_in_time():
+    import dataclasses
+
+    lat, lon, _ = PLANE.ned_to_geodetic(90.0, 9.0, 0.0)  # 1 s old
+    est = dataclasses.replace(sample(10.0), lat_deg=lat, lon_deg=lon, global_time_usec=9_000_000)
+    sup = VesselSupervisor(HIL)
+    assert sup.frame(est) is None and sup.offset is None
+
+
 def test_no_fix_yet_is_neutral_and_no_failsafe_event():
     sup = VesselSupervisor(HIL)
     d = sup.decide(sample(0.0, fix=False), True)
