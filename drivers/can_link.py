@@ -11,7 +11,23 @@ The bus comes from :func:`drivers.can_local.open_bus`, so python-can's
 environment variables and ~/.canrc never override the config. The log is
 python-can's own writer for the suffix (``.asc``, ``.blf``, ``.log``,
 ``.csv``), fed with every frame sent and received (sent frames marked Tx),
-readable with ``can.LogReader`` and by the usual CAN tools.
+readable with ``can.LogReader``, replayed by ``python -m can.player`` and read
+by the usual CAN tools.
+
+One clock per log
+-----------------
+python-can's writers take each message's own ``timestamp``, and a received
+frame carries whatever its bus put there (the local bus: the sender's
+``time.time()`` at sending; another process's clock, so a log mixing it with
+our own sends goes backwards, and ``can.player`` then sleeps for the gap).
+The port therefore stamps every frame itself, with one clock: a sent frame
+when it is handed to the bus, a received one when the port takes it from the
+bus. The clock (:meth:`CanPort.clock`) is the wall time at the port's opening
+(the run's start) plus ``time.monotonic()`` since then: it never goes back
+(whatever NTP does to the wall clock) and keeps python-can's convention of
+epoch seconds. An .asc log starts its measurement at the port's opening, so
+its times are seconds since the run's start (.blf stores them relative to its
+first frame); frames are written in the order they were stamped.
 """
 
 from __future__ import annotations
@@ -38,8 +54,14 @@ class CanPort:
     def __init__(self, bus: can.BusABC, description: str, log_path: str | Path | None = None) -> None:
         self.bus = bus
         self.description = description
+        self._mono0 = time.monotonic()
+        self.start_s = time.time()  # the run's start on the wall clock: clock() at the opening
         self.log = can.Logger(str(log_path)) if log_path else None
         self.log_path = str(log_path) if log_path else None
+        if isinstance(self.log, can.ASCWriter):
+            # the measurement starts now, not at the first frame: times in the file
+            # are seconds since the run's start
+            self.log.log_event(f"shiphil {description}: frames stamped by this process", self.start_s)
         self.tx_frames = 0
         self.tx_dropped = 0  # frames some peer could not take (its queue full) or the bus refused
         self.rx_frames = 0
@@ -73,12 +95,17 @@ class CanPort:
         msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=extended, is_rx=False)
         return self.send_message(msg, timeout_s=timeout_s)
 
+    def clock(self) -> float:
+        """This port's time (s): the wall time at its opening plus the monotonic
+        time since, so it never goes back; every logged frame is stamped by it."""
+        return self.start_s + (time.monotonic() - self._mono0)
+
     def send_message(self, msg: can.Message, timeout_s: float = 0.0) -> bool:
         """Send (by default without blocking); False, and counted, if the
-        frame was not delivered everywhere (a peer's queue full, bus off, ...)."""
+        frame was not delivered everywhere (a peer's queue full, bus off, ...).
+        ``msg.timestamp`` becomes the port's clock at sending."""
         ok = True
-        if not msg.timestamp:
-            msg.timestamp = time.time()
+        msg.timestamp = self.clock()
         try:
             self.bus.send(msg, timeout=timeout_s)
         except can.CanError:
@@ -92,7 +119,9 @@ class CanPort:
         return ok
 
     def receive(self, timeout_s: float = 0.0, limit: int = 1000) -> list[can.Message]:
-        """Frames queued now; if none, wait up to ``timeout_s`` for the first."""
+        """Frames queued now; if none, wait up to ``timeout_s`` for the first.
+        Each frame's ``timestamp`` is re-stamped with the port's clock on
+        arrival (the bus's own stamp may be another process's clock)."""
         out: list[can.Message] = []
         t = timeout_s
         while len(out) < limit:
@@ -102,6 +131,7 @@ class CanPort:
                 break
             if msg is None:
                 break
+            msg.timestamp = self.clock()
             out.append(msg)
             t = 0.0
         self.rx_frames += len(out)
