@@ -35,6 +35,19 @@ is dropped and counted in :attr:`LocalCanBus.malformed_count`.
 Construction goes through :func:`open_bus`, which never lets python-can's
 configuration (``CAN_INTERFACE``/``CAN_CHANNEL``/``CAN_CONFIG``, ``~/.canrc``)
 leak into the bus.
+
+A python-can interface
+----------------------
+The bus is registered with python-can as the interface ``shiphil-local``
+(:data:`INTERFACE`; the ``can.interface`` entry point in pyproject.toml), so
+once shiphil is installed python-can's own tools open it like any other::
+
+    python -m can.logger -i shiphil-local -c shiphil -f frames.asc
+    python -m can.player -i shiphil-local -c shiphil frames.asc
+
+(the channel is the config's ``can.channel``; the socket directory is the
+default one unless ``--socket_dir=DIR`` is given). In a scenario,
+``interface = "local"`` and ``"shiphil-local"`` are the same bus.
 """
 
 from __future__ import annotations
@@ -53,8 +66,11 @@ from typing import Any
 import can
 import can.interfaces
 
-__all__ = ["FRAME_SIZE", "LocalCanBus", "check_interface", "default_socket_dir", "open_bus", "pack_frame",
-           "unpack_frame"]
+__all__ = ["FRAME_SIZE", "INTERFACE", "LOCAL_NAMES", "LocalCanBus", "check_interface", "default_socket_dir",
+           "open_bus", "pack_frame", "unpack_frame"]
+
+INTERFACE = "shiphil-local"  # the name python-can knows this bus by (pyproject.toml's can.interface entry point)
+LOCAL_NAMES = ("local", INTERFACE)  # what a scenario's can.interface may call it
 
 _MAGIC = b"LC"
 _VERSION = 1
@@ -302,30 +318,45 @@ class LocalCanBus(can.BusABC):
 
     @staticmethod
     def _detect_available_configs() -> list[dict[str, Any]]:
+        """The channels with a node on them now, in the default socket directory."""
+        base = default_socket_dir()
+        try:
+            names = sorted(os.listdir(base))
+        except OSError:
+            return []
+        return [{"interface": INTERFACE, "channel": n} for n in names
+                if any(f.endswith(".sock") for f in _listdir(os.path.join(base, n)))]
+
+
+def _listdir(path: str) -> list[str]:
+    try:
+        return os.listdir(path)
+    except OSError:
         return []
 
 
 def open_bus(interface: str, channel: str, **options: Any) -> can.BusABC:
     """Open a bus from exactly these arguments, never from python-can's config.
 
-    ``interface="local"`` builds a :class:`LocalCanBus`; any other python-can
-    interface goes through ``can.Bus(..., ignore_config=True)`` so the
+    ``interface="local"`` (or ``"shiphil-local"``) builds a :class:`LocalCanBus`
+    directly, installed or not; any other python-can interface goes through
+    ``can.Bus(..., ignore_config=True)`` so the
     ``CAN_INTERFACE``/``CAN_CHANNEL``/``CAN_CONFIG`` environment variables and
     ``~/.canrc`` have no say.  An unknown interface raises ValueError.
     """
     check_interface(interface)
-    if interface == "local":
+    if interface in LOCAL_NAMES:
         return LocalCanBus(channel=channel, **options)
     return can.Bus(interface=interface, channel=channel, ignore_config=True, **options)
 
 
 def check_interface(interface: str) -> None:
-    """ValueError (one line) unless ``interface`` is "local" or a python-can interface."""
-    if interface == "local":
+    """ValueError (one line) unless ``interface`` is "local" (shiphil-local) or a python-can interface."""
+    if interface in LOCAL_NAMES:
         return
     if interface == "udp_multicast":
         raise ValueError("can.interface: 'udp_multicast' sends every frame to a multicast group on the network; "
                          "use 'local' between processes on this host, or socketcan/slcan on a real bus")
     if interface not in can.interfaces.VALID_INTERFACES:
-        valid = sorted((set(can.interfaces.VALID_INTERFACES) | {"local"}) - {"udp_multicast"})
+        valid = sorted((set(can.interfaces.VALID_INTERFACES) | set(LOCAL_NAMES)) - {"udp_multicast"})
         raise ValueError(f"can.interface: {interface!r} is not a python-can interface (one of {', '.join(valid)})")

@@ -112,7 +112,7 @@ def run_bridge(
         can_args = ["--link", "can"]
         if can_channel is not None:
             can_args += ["--can-channel", can_channel]
-        elif scenario.can.interface == "local":  # a bus of this run's own
+        elif scenario.can.interface in ("local", "shiphil-local"):  # a bus of this run's own
             can_args += ["--can-channel", f"run-{os.getpid()}-{port}"]
         ap_cmd += can_args
         emu_cmd += can_args

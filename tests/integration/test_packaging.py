@@ -122,3 +122,15 @@ def test_installed_demo_from_an_empty_directory(installed):
     assert "paper_line" in r.stdout and "NFTSMC" in r.stdout and "SMC" in r.stdout
     assert sorted(p.name for p in (cwd / "runs").iterdir()) == ["demo-paper_line-nftsmc.rrd",
                                                               "demo-paper_line-smc.rrd"]
+
+
+def test_the_installed_local_bus_is_a_python_can_interface(installed):
+    """pyproject.toml's can.interface entry point: python-can (and so its
+    can.logger and can.player) opens shiphil's local bus by name."""
+    _, py, site, env, empty = installed
+    code = ("import json, can, drivers.can_local as m; b = can.Bus(interface='shiphil-local', channel='pkg-test'); "
+            "print(json.dumps([list(can.interfaces.BACKENDS['shiphil-local']), type(b).__name__, m.__file__])); "
+            "b.shutdown()")
+    backend, cls, module = json.loads(_run([py, "-c", code], empty, env).stdout)
+    assert backend == ["drivers.can_local", "LocalCanBus"] and cls == "LocalCanBus"
+    assert Path(module).resolve().is_relative_to(site.resolve())
