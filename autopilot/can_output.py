@@ -217,25 +217,35 @@ class DbcCommandOutput(_CommandOutput):
 
 
 class DroneCanCommandOutput(_CommandOutput):
-    """Commands in the DroneCAN profile: uavcan.equipment.esc.RawCommand for
-    thrust (-8191..8191 of the astern/ahead limits, 0 = stop) and
-    uavcan.equipment.actuator.ArrayCommand for the rudder angle (rad, float16),
-    one of each per step, and this node's NodeStatus at 1 Hz. Feedback:
+    """Commands in the DroneCAN profile, by ``[can.dronecan]``'s convention:
+    uavcan.equipment.esc.RawCommand for thrust (-8191..8191 of the
+    astern/ahead limits, 0 = stop) and uavcan.equipment.actuator.ArrayCommand
+    for the rudder (entry ``rudder_actuator_id``: the angle in rad, POSITION,
+    or -1..1 of the hard-over, UNITLESS), one of each per step; or, with
+    ``thrust_actuator_id``, one ArrayCommand a step holding both (the thrust
+    UNITLESS, -1..1 of the astern/ahead limits), as ArduPilot drives DroneCAN
+    servos. This node's NodeStatus goes out at 1 Hz and it answers
+    uavcan.protocol.GetNodeInfo (name ``shiphil.autopilot``). Feedback:
     actuator.Status (rudder position) and esc.Status (shaft rpm) from the
     nodes; a node's NodeStatus with health other than OK is its fault report
     (its vendor-specific status code names the fault), a node silent beyond
     ``feedback_timeout_s`` an alarm."""
 
     profile = "dronecan"
+    NAME = "shiphil.autopilot"
 
-    def __init__(self, can_cfg, port: CanPort, thrust_lim, rudder_lim) -> None:
+    def __init__(self, can_cfg, port: CanPort, thrust_lim, rudder_lim,
+                 software_version: tuple[int, int] = (0, 0)) -> None:
         from drivers import dronecan_codec as dc
 
         super().__init__(can_cfg, port)  # fb_thrust stays NaN: an ESC reports speed, not thrust
         self.dc = dc
         d = can_cfg.dronecan
-        self.codec = dc.DroneCanCodec(d.autopilot_node_id, esc_index=d.esc_index,
-                                      rudder_actuator_id=d.rudder_actuator_id)
+        self.codec = dc.DroneCanCodec.from_config(d, d.autopilot_node_id, rudder_lim[1])
+        self.thrust_by_actuator = d.thrust_actuator_id is not None
+        self.software_version = software_version
+        self.unique_id = dc.node_unique_id(self.NAME, d.autopilot_node_id)
+        self.node_info_answered = 0
         self.thrust_lim = thrust_lim
         self.rudder_lim = rudder_lim
         self.nodes = {d.rudder_node_id: "rudder", d.esc_node_id: "propulsion"}
@@ -256,7 +266,10 @@ class DroneCanCommandOutput(_CommandOutput):
             self._send(0.0, 0.0, FINAL_TIMEOUT_S if final else 0.0)
 
     def _send(self, thrust_n: float, rudder_rad: float, timeout_s: float = 0.0) -> None:
-        msgs = [*self.codec.encode_raw_command(thrust_n), *self.codec.encode_rudder_command(rudder_rad)]
+        if self.thrust_by_actuator:  # one ArrayCommand: the rudder's and the thrust's entries
+            msgs = self.codec.encode_rudder_command(rudder_rad, thrust=thrust_n)
+        else:
+            msgs = [*self.codec.encode_raw_command(thrust_n), *self.codec.encode_rudder_command(rudder_rad)]
         ok = True
         for m in msgs:
             ok = self.port.send_message(m, timeout_s=timeout_s) and ok
@@ -277,6 +290,9 @@ class DroneCanCommandOutput(_CommandOutput):
             res = self.codec.feed(msg, t)
             if res is None:
                 continue
+            if isinstance(res, dc.GetNodeInfoRequest):
+                self._answer_node_info(res, t)
+                continue
             if isinstance(res, dc.Reject):
                 if res.reason in (dc.RejectReason.UNKNOWN_DATA_TYPE, dc.RejectReason.STANDARD_ID,
                                   dc.RejectReason.NO_ENTRY_FOR_US):
@@ -286,7 +302,7 @@ class DroneCanCommandOutput(_CommandOutput):
                 continue
             node = self.nodes.get(res.source_node_id)
             if node is None:
-                if isinstance(res, (dc.RawCommand, dc.RudderCommand)):
+                if isinstance(res, (dc.RawCommand, dc.ActuatorCommand)):
                     self.rejects["foreign_command"] += 1
                     alarms.append(("foreign", f"another node ({res.source_node_id}) is sending commands on the bus"))
                 else:
@@ -312,6 +328,22 @@ class DroneCanCommandOutput(_CommandOutput):
             alarms += self._heard(node, t)
         return alarms + self._silence(t)
 
+
+
+    def _answer_node_info(self, req, t: float) -> None:
+        if req.dest_node_id != self.codec.node_id:  # a request to another node
+            self.unknown_ids += 1
+            return
+        dc = self.dc
+        for m in self.codec.encode_get_node_info_response(
+                req, name=self.NAME, unique_id=self.unique_id, software_version=self.software_version,
+                uptime_sec=int(max(0.0, t - (self._t0 if self._t0 is not None else t))),
+                health=dc.HEALTH_OK, mode=dc.MODE_OPERATIONAL):
+            self.port.send_message(m)
+        self.node_info_answered += 1
+
+    def counts(self) -> dict[str, int]:
+        return {**super().counts(), "can_node_info_answered": self.node_info_answered}
 
 
 _CODES = frozenset(int(c) for c in FaultCode)

@@ -297,6 +297,10 @@ class LocalCanBus(can.BusABC):
             except OSError:  # socket closed by a concurrent shutdown: reported at the loop top
                 pass
 
+    def flush_tx_buffer(self) -> None:
+        """Nothing to flush: a send returns once every peer has the frame (the
+        dronecan package's python-can driver calls this after each send)."""
+
     def fileno(self) -> int:
         """The receive socket: readable when a peer's frame is queued (own echoes are not signalled)."""
         return self._rx.fileno()

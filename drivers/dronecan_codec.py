@@ -32,9 +32,18 @@ Data types used (payload sizes with tail-array optimisation, classic CAN):
     multi-frame (5 entries = 9 payload bytes = 2 frames).
 ``uavcan.equipment.actuator.ArrayCommand`` DTID 1010, AUTOPILOT -> RUDDER, priority 8
     ``Command[<=15] commands``; ``Command`` = ``uint8 actuator_id``,
-    ``uint8 command_type``, ``float16 command_value``.  This codec sends one
-    command: (rudder_actuator_id, COMMAND_TYPE_POSITION, rudder angle in rad),
-    4 payload bytes, single frame.
+    ``uint8 command_type``, ``float16 command_value``.  This codec sends the
+    rudder's command (rudder_actuator_id, ``command_type``, value) and, when
+    thrust goes by actuator (``thrust_actuator_id`` set), the thrust's
+    (thrust_actuator_id, UNITLESS, -1..1) in the same transfer, in actuator id
+    order: one command is 4 payload bytes (single frame), two are 8 (2 frames).
+    ``command_type`` POSITION (the default): the rudder angle in rad.
+    UNITLESS: -1..1 of ``rudder_full_scale_rad`` (the gear's hard-over),
+    clipped, as ArduPilot sends its DroneCAN servo outputs
+    (libraries/AP_DroneCAN/AP_DroneCAN.cpp, SRV_send_actuator:
+    ``actuator_id = servo channel index + 1``, i.e. the n of SERVOn,
+    ``COMMAND_TYPE_UNITLESS``, ``(pwm - 1000) / 500 - 1`` constrained to
+    -1..1).
 ``uavcan.equipment.actuator.Status`` DTID 1011, RUDDER -> AUTOPILOT, priority 16
     ``uint8 actuator_id, float16 position, float16 force, float16 speed,
     void1, uint7 power_rating_pct``: 8 payload bytes, so always 2 frames.
@@ -45,6 +54,15 @@ Data types used (payload sizes with tail-array optimisation, classic CAN):
 ``uavcan.protocol.NodeStatus`` DTID 341, every node, priority 16
     ``uint32 uptime_sec, uint2 health, uint3 mode, uint3 sub_mode,
     uint16 vendor_specific_status_code``: 7 bytes, single frame.
+``uavcan.protocol.GetNodeInfo`` service 1, answered by every node
+    The request is empty (one frame: the tail byte); the response
+    (:meth:`DroneCanCodec.encode_get_node_info_response`) is the node's
+    NodeStatus, software version, hardware version with a 16-byte unique id,
+    and its name (``[a-z0-9._-]``, 1..80 characters), about 60 bytes, 9-10
+    frames.  Service frame id: bits 24..28 priority, 16..23 service type id,
+    bit 15 request-not-response, 8..14 destination node id, bit 7 = 1,
+    0..6 source node id.  The response carries the request's transfer id and
+    priority, as libuavcan answers.
 
 Priorities: commands at 8 (libcanard's "HIGH"), all status including
 NodeStatus at 16 ("MEDIUM"); see :data:`PRIORITY_COMMAND`,
@@ -61,26 +79,32 @@ Decoding (``feed``; first failure wins, see :class:`RejectReason`)
 ------------------------------------------------------------------
 object not a CAN message, ``now_s`` not finite, remote/error frame, CAN FD
 frame, standard 11-bit id, id wider than 29 bits, data length outside 1..8,
-DLC disagreeing with the data length; then from the id: service frame ->
-``None`` (ignored; this codec serves no services), anonymous frame (source
-node 0) -> reject, source node == our node id -> reject ``OWN_NODE_ID`` (an
+DLC disagreeing with the data length; then from the id: service frame (see
+GetNodeInfo above), anonymous frame (source node 0) -> reject, source node == our node id -> reject ``OWN_NODE_ID`` (an
 echo; counted in :attr:`DroneCanCodec.echo_count`, never decoded), data type
-id not one of the five above -> reject; then the tail byte / reassembly
+id not one of the five above -> reject (a service frame: a GetNodeInfo
+request -> :class:`GetNodeInfoRequest` for the caller to answer if it is
+addressed to one of its nodes; any other service -> ``None``); then the tail byte / reassembly
 (``TRANSFER_ERROR``, ``TRANSFER_TIMEOUT``; a transfer longer than its data
 type allows is a ``TRANSFER_ERROR``); DSDL deserialisation (``DECODE_ERROR``:
 payload too short, stray trailing bits, a RawCommand with more than 20
-entries); non-finite float16 (``NON_FINITE``); physical range
-(``OUT_OF_RANGE``); a command with no entry for this codec's ``esc_index`` /
-``rudder_actuator_id`` (``NO_ENTRY_FOR_US``).
+entries); a command with no entry for this codec's ``esc_index``, or an
+ArrayCommand with no entry of ``command_type`` for ``rudder_actuator_id`` or
+``thrust_actuator_id`` (``NO_ENTRY_FOR_US``: an ArduPilot-style servo ignores
+other actuator ids and command types; the detail lists what the command
+held); non-finite float16 (``NON_FINITE``); physical range (``OUT_OF_RANGE``).
 
-Physical ranges checked on receipt: rudder command and actuator position
-|x| <= pi + one float16 step at pi (2**-9 rad, so an encoded +-pi is
-accepted); thrust raw |cmd| <= 8192 (always true for int14, kept as a guard);
+Physical ranges checked on receipt: a POSITION rudder command and actuator
+position |x| <= pi + one float16 step at pi (2**-9 rad, so an encoded +-pi is
+accepted); a UNITLESS command |x| <= 1 + one float16 step at 1 (2**-10,
+then clipped to 1); thrust raw |cmd| <= 8192 (always true for int14, kept as a guard);
 actuator ``power_rating_pct`` 0..100 or 127 (unknown); ESC temperature >= 0 K;
 NodeStatus ``mode`` one of the defined modes (0, 1, 2, 3, 7).  Decoded thrust
 is ``raw / 8191`` clipped to [-1, 1] (raw -8192 reads as -1).  For an
-ArrayCommand only entries with our ``rudder_actuator_id`` and
-``COMMAND_TYPE_POSITION`` count; if there are several the last one wins.
+ArrayCommand only entries with our ``rudder_actuator_id`` (or
+``thrust_actuator_id``) and our ``command_type`` count; if there are several
+the last one wins.  It decodes to :class:`ActuatorCommand` (the rudder in
+rad whatever the command type, the thrust -1..1; either None if absent).
 Status messages are returned for every actuator id / ESC index (the caller
 filters).
 
@@ -113,6 +137,7 @@ from __future__ import annotations
 
 import collections
 import enum
+import hashlib
 import math
 import operator
 from dataclasses import dataclass
@@ -133,12 +158,14 @@ DT_ACTUATOR_COMMAND = _U.equipment.actuator.Command
 DT_ACTUATOR_STATUS = _U.equipment.actuator.Status
 DT_ESC_STATUS = _U.equipment.esc.Status
 DT_NODE_STATUS = _U.protocol.NodeStatus
+DT_GET_NODE_INFO = _U.protocol.GetNodeInfo
 
 DTID_RAW_COMMAND = 1030
 DTID_ARRAY_COMMAND = 1010
 DTID_ACTUATOR_STATUS = 1011
 DTID_ESC_STATUS = 1034
 DTID_NODE_STATUS = 341
+STID_GET_NODE_INFO = 1  # a service type id (8 bits)
 
 PRIORITY_COMMAND = 8    # libcanard CANARD_TRANSFER_PRIORITY_HIGH
 PRIORITY_STATUS = 16    # libcanard CANARD_TRANSFER_PRIORITY_MEDIUM
@@ -149,6 +176,7 @@ RAW_COMMAND_LIMIT = 8192        # |raw| beyond this is rejected (int14 cannot ex
 RAW_COMMAND_MAX_ENTRIES = 20
 RUDDER_LIMIT_RAD = math.pi
 RUDDER_TOLERANCE_RAD = 2.0 ** -9    # one float16 step at pi
+UNITLESS_TOLERANCE = 2.0 ** -10     # one float16 step at 1
 FLOAT16_MAX = 65504.0
 RPM_MIN, RPM_MAX = -(1 << 17), (1 << 17) - 1          # int18
 UINT32_MAX = (1 << 32) - 1
@@ -158,6 +186,10 @@ COMMAND_TYPE_POSITION = 1
 COMMAND_TYPE_FORCE = 2
 COMMAND_TYPE_SPEED = 3
 COMMAND_TYPE_PWM = 4
+COMMAND_TYPE_NAMES = {COMMAND_TYPE_UNITLESS: "UNITLESS", COMMAND_TYPE_POSITION: "POSITION",
+                      COMMAND_TYPE_FORCE: "FORCE", COMMAND_TYPE_SPEED: "SPEED", COMMAND_TYPE_PWM: "PWM"}
+# the [can.dronecan] command_type values
+COMMAND_TYPES = {"position": COMMAND_TYPE_POSITION, "unitless": COMMAND_TYPE_UNITLESS}
 
 POWER_RATING_PCT_UNKNOWN = 127
 
@@ -182,7 +214,7 @@ def _check_dsdl() -> None:
     """Fail at import if the installed DSDL disagrees with the constants above."""
     for dtype, dtid in ((DT_RAW_COMMAND, DTID_RAW_COMMAND), (DT_ARRAY_COMMAND, DTID_ARRAY_COMMAND),
                         (DT_ACTUATOR_STATUS, DTID_ACTUATOR_STATUS), (DT_ESC_STATUS, DTID_ESC_STATUS),
-                        (DT_NODE_STATUS, DTID_NODE_STATUS)):
+                        (DT_NODE_STATUS, DTID_NODE_STATUS), (DT_GET_NODE_INFO, STID_GET_NODE_INFO)):
         if dtype.default_dtid != dtid:
             raise ImportError(f"{dtype.full_name}: DTID {dtype.default_dtid}, expected {dtid}")
     expected = {
@@ -249,10 +281,27 @@ class RawCommand:
 
 
 @dataclass(frozen=True)
-class RudderCommand:
+class ActuatorCommand:
+    """An ArrayCommand's entries for us: the rudder (rad, whatever the command
+    type) and, when thrust goes by actuator, the thrust (-1..1); None if absent."""
+
     source_node_id: int
-    rudder_rad: float
+    rudder_rad: float | None
     transfer_id: int = 0
+    thrust: float | None = None
+
+
+RudderCommand = ActuatorCommand  # the name before thrust could come by actuator
+
+
+@dataclass(frozen=True)
+class GetNodeInfoRequest:
+    """A uavcan.protocol.GetNodeInfo request: answer it if ``dest_node_id`` is ours."""
+
+    source_node_id: int
+    dest_node_id: int
+    transfer_id: int
+    priority: int
 
 
 @dataclass(frozen=True)
@@ -290,7 +339,9 @@ class NodeStatus:
     transfer_id: int = 0
 
 
-Decoded = Union[RawCommand, RudderCommand, ActuatorStatus, EscStatus, NodeStatus]
+Decoded = Union[RawCommand, ActuatorCommand, ActuatorStatus, EscStatus, NodeStatus, GetNodeInfoRequest]
+
+_NAME_CHARS = frozenset("abcdefghijklmnopqrstuvwxyz0123456789._-")
 
 
 # -------------------------------------------------------------------- helpers
@@ -304,6 +355,14 @@ def _int(name: str, value: Any, lo: int, hi: int) -> int:
     if not lo <= v <= hi:
         raise ValueError(f"{name} = {v} outside [{lo}, {hi}]")
     return v
+
+
+def node_unique_id(name: str, node_id: int) -> bytes:
+    """A 16-byte unique id for a node (GetNodeInfo's hardware_version.unique_id):
+    fixed for its name and node id, as a device's does not change between runs;
+    never all zero."""
+    uid = hashlib.blake2b(f"{name}/{node_id}".encode(), digest_size=16).digest()
+    return uid if any(uid) else b"\x01" + uid[1:]
 
 
 class _Partial:
@@ -321,11 +380,32 @@ class DroneCanCodec:
     """Encoder/decoder for the five DroneCAN messages of the ship's actuator bus."""
 
     def __init__(self, node_id: int, *, esc_index: int = 0, rudder_actuator_id: int = 0,
+                 command_type: int = COMMAND_TYPE_POSITION, thrust_actuator_id: int | None = None,
+                 rudder_full_scale_rad: float | None = None,
                  transfer_timeout_s: float = DEFAULT_TRANSFER_TIMEOUT_S,
                  max_partial_transfers: int = DEFAULT_MAX_PARTIAL_TRANSFERS):
         self.node_id = _int("node_id", node_id, 1, 127)
         self.esc_index = _int("esc_index", esc_index, 0, RAW_COMMAND_MAX_ENTRIES - 1)
         self.rudder_actuator_id = _int("rudder_actuator_id", rudder_actuator_id, 0, 255)
+        if command_type not in (COMMAND_TYPE_POSITION, COMMAND_TYPE_UNITLESS):
+            raise ValueError(f"command_type = {command_type!r}: POSITION ({COMMAND_TYPE_POSITION}) "
+                             f"or UNITLESS ({COMMAND_TYPE_UNITLESS})")
+        self.command_type = command_type
+        self.thrust_actuator_id = (None if thrust_actuator_id is None
+                                   else _int("thrust_actuator_id", thrust_actuator_id, 0, 255))
+        if self.thrust_actuator_id is not None:
+            if command_type != COMMAND_TYPE_UNITLESS:
+                raise ValueError("thrust_actuator_id: a thrust by actuator is UNITLESS (-1..1), "
+                                 "so is the rudder's command type")
+            if self.thrust_actuator_id == self.rudder_actuator_id:
+                raise ValueError(f"thrust_actuator_id = {self.thrust_actuator_id} is the rudder's actuator id")
+        self.rudder_full_scale_rad = None
+        if command_type == COMMAND_TYPE_UNITLESS:
+            if rudder_full_scale_rad is None:
+                raise ValueError("rudder_full_scale_rad: a UNITLESS rudder command needs the angle of +-1")
+            self.rudder_full_scale_rad = finite("rudder_full_scale_rad", rudder_full_scale_rad, RUDDER_LIMIT_RAD)
+            if self.rudder_full_scale_rad <= 0:
+                raise ValueError("rudder_full_scale_rad must be > 0")
         self.transfer_timeout_s = finite("transfer_timeout_s", transfer_timeout_s)
         if self.transfer_timeout_s <= 0:
             raise ValueError("transfer_timeout_s must be > 0")
@@ -364,12 +444,64 @@ class DroneCanCodec:
         cmd[self.esc_index] = value
         return self._frames(DT_RAW_COMMAND(cmd=cmd), PRIORITY_COMMAND)
 
-    def encode_rudder_command(self, rudder_rad: float) -> list[can.Message]:
-        """Actuator ArrayCommand: one POSITION command for ``rudder_actuator_id``."""
+    @classmethod
+    def from_config(cls, d: Any, node_id: int, rudder_full_scale_rad: float) -> "DroneCanCodec":
+        """A codec for node ``node_id`` following ``[can.dronecan]`` (``d``)."""
+        return cls(node_id, esc_index=d.esc_index, rudder_actuator_id=d.rudder_actuator_id,
+                   command_type=COMMAND_TYPES[d.command_type], thrust_actuator_id=d.thrust_actuator_id,
+                   rudder_full_scale_rad=rudder_full_scale_rad)
+
+    def encode_rudder_command(self, rudder_rad: float, thrust: float | None = None) -> list[can.Message]:
+        """Actuator ArrayCommand: the rudder's command for ``rudder_actuator_id``
+        (POSITION: rad; UNITLESS: -1..1 of ``rudder_full_scale_rad``, clipped)
+        and, with ``thrust`` (-1..1, clipped), the thrust's UNITLESS command for
+        ``thrust_actuator_id``, in actuator id order."""
         r = finite("rudder_rad", rudder_rad, RUDDER_LIMIT_RAD)
-        cmd = DT_ACTUATOR_COMMAND(actuator_id=self.rudder_actuator_id,
-                                  command_type=COMMAND_TYPE_POSITION, command_value=r)
-        return self._frames(DT_ARRAY_COMMAND(commands=[cmd]), PRIORITY_COMMAND)
+        if self.command_type == COMMAND_TYPE_UNITLESS:
+            r = max(-1.0, min(1.0, r / self.rudder_full_scale_rad))
+        cmds = [(self.rudder_actuator_id, r)]
+        if thrust is not None:
+            if self.thrust_actuator_id is None:
+                raise ValueError("thrust by ArrayCommand needs thrust_actuator_id (else esc.RawCommand)")
+            cmds.append((self.thrust_actuator_id, max(-1.0, min(1.0, finite("thrust", thrust)))))
+        payload = DT_ARRAY_COMMAND(commands=[
+            DT_ACTUATOR_COMMAND(actuator_id=aid, command_type=self.command_type, command_value=v)
+            for aid, v in sorted(cmds)])
+        return self._frames(payload, PRIORITY_COMMAND)
+
+    def encode_get_node_info_response(self, request: GetNodeInfoRequest, *, name: str, unique_id: bytes,
+                                      software_version: tuple[int, int] = (0, 0),
+                                      hardware_version: tuple[int, int] = (0, 0), uptime_sec: int = 0,
+                                      health: int = HEALTH_OK, mode: int = MODE_OPERATIONAL,
+                                      vendor_specific_status_code: int = 0) -> list[can.Message]:
+        """This node's answer to ``request``: its status, versions, unique id and name."""
+        if not isinstance(name, str) or not 1 <= len(name) <= 80 or not set(name) <= _NAME_CHARS:
+            raise ValueError(f"node name {name!r}: 1..80 characters of a-z 0-9 . - _")
+        uid = bytes(unique_id)
+        if len(uid) != 16 or not any(uid):
+            raise ValueError("unique_id: 16 bytes, not all zero")
+        resp = DT_GET_NODE_INFO.Response()
+        st = resp.status
+        st.uptime_sec = _int("uptime_sec", uptime_sec, 0, UINT32_MAX)
+        st.health = _int("health", health, HEALTH_OK, HEALTH_CRITICAL)
+        st.mode = _int("mode", mode, 0, 7)
+        st.vendor_specific_status_code = _int("vendor_specific_status_code", vendor_specific_status_code, 0, 0xFFFF)
+        for version, (major, minor) in ((resp.software_version, software_version),
+                                        (resp.hardware_version, hardware_version)):
+            version.major = _int("major", major, 0, 255)
+            version.minor = _int("minor", minor, 0, 255)
+        resp.hardware_version.unique_id = list(uid)
+        resp.name = name
+        src = _int("request.source_node_id", request.source_node_id, 1, 127)
+        try:
+            transfer = _tp.Transfer(transfer_id=request.transfer_id & TAIL_TID_MASK, source_node_id=self.node_id,
+                                    dest_node_id=src, payload=resp, transfer_priority=request.priority & 0x1F,
+                                    request_not_response=False, service_not_message=True)
+            frames = transfer.to_frames()
+        except (ValueError, OverflowError, AttributeError, IndexError, AssertionError) as exc:
+            raise ValueError(f"GetNodeInfo response: cannot encode: {exc}") from None
+        return [can.Message(arbitration_id=f.message_id, data=bytes(f.bytes), is_extended_id=True)
+                for f in frames]
 
     def encode_actuator_status(self, actuator_id: int, position_rad: float, force: float = 0.0,
                                speed: float = 0.0, power_rating_pct: int = 0) -> list[can.Message]:
@@ -471,8 +603,8 @@ class DroneCanCodec:
         if dlc is not None and dlc != n:
             return Reject(RejectReason.DLC_MISMATCH, f"dlc {dlc!r}, {n} data bytes", arb)
 
-        if arb & 0x80:                      # service frame: none served here
-            return None
+        if arb & 0x80:                      # service frame: GetNodeInfo requests only
+            return self._service(arb, data)
         source = arb & 0x7F
         if source == 0:
             return Reject(RejectReason.ANONYMOUS, f"anonymous frame 0x{arb:08X}", arb)
@@ -534,6 +666,18 @@ class DroneCanCodec:
         del self._partials[key]
         return self._decode(dtype, part.chunks, arb)
 
+    def _service(self, arb: int, data: bytes) -> GetNodeInfoRequest | Reject | None:
+        if (arb >> 16) & 0xFF != STID_GET_NODE_INFO or not arb & 0x8000:
+            return None                     # another service, or a response: not served here
+        source, dest = arb & 0x7F, (arb >> 8) & 0x7F
+        if source == 0 or dest == 0:
+            return Reject(RejectReason.ANONYMOUS, f"service frame 0x{arb:08X} from or to node 0", arb)
+        tail = data[-1]
+        if len(data) != 1 or tail & (TAIL_SOT | TAIL_EOT | TAIL_TOGGLE) != TAIL_SOT | TAIL_EOT:
+            return Reject(RejectReason.TRANSFER_ERROR, f"GetNodeInfo request of {len(data)} bytes, tail {tail:#x} "
+                          "(the request is empty: one frame, the tail byte)", arb)
+        return GetNodeInfoRequest(source, dest, tail & TAIL_TID_MASK, (arb >> 24) & 0x1F)
+
     def _expire(self, now: float) -> None:
         parts = self._partials
         while parts:
@@ -581,19 +725,37 @@ class DroneCanCodec:
         thrust = max(-1.0, min(1.0, raw[self.esc_index] / RAW_COMMAND_MAX))
         return RawCommand(src, thrust, raw, tid)
 
-    def _rudder_command(self, p, src, tid, arb) -> RudderCommand | Reject:
-        value = None
+    def _rudder_command(self, p, src, tid, arb) -> ActuatorCommand | Reject:
+        rudder = thrust = None
         for c in p.commands:
-            if c.actuator_id == self.rudder_actuator_id and c.command_type == COMMAND_TYPE_POSITION:
-                value = float(c.command_value)
-        if value is None:
-            return Reject(RejectReason.NO_ENTRY_FOR_US,
-                          f"no POSITION command for actuator {self.rudder_actuator_id}", arb)
-        if not math.isfinite(value):
-            return Reject(RejectReason.NON_FINITE, f"rudder command {value!r}", arb)
-        if abs(value) > RUDDER_LIMIT_RAD + RUDDER_TOLERANCE_RAD:
-            return Reject(RejectReason.OUT_OF_RANGE, f"rudder command {value!r} rad beyond +-pi", arb)
-        return RudderCommand(src, value, tid)
+            if c.command_type != self.command_type:
+                continue
+            if c.actuator_id == self.rudder_actuator_id:
+                rudder = float(c.command_value)
+            elif c.actuator_id == self.thrust_actuator_id:
+                thrust = float(c.command_value)
+        ctype = COMMAND_TYPE_NAMES[self.command_type]
+        if rudder is None and thrust is None:
+            want = f"actuator {self.rudder_actuator_id}" + (
+                f" or {self.thrust_actuator_id}" if self.thrust_actuator_id is not None else "")
+            held = ", ".join(f"{int(c.actuator_id)} {COMMAND_TYPE_NAMES.get(int(c.command_type), int(c.command_type))}"
+                             for c in p.commands) or "none"
+            return Reject(RejectReason.NO_ENTRY_FOR_US, f"ArrayCommand has no {ctype} command for {want} "
+                          f"(it holds: {held})", arb)
+        for what, v in (("rudder", rudder), ("thrust", thrust)):
+            if v is not None and not math.isfinite(v):
+                return Reject(RejectReason.NON_FINITE, f"{what} command {v!r}", arb)
+        if self.command_type == COMMAND_TYPE_UNITLESS:
+            for what, v in (("rudder", rudder), ("thrust", thrust)):
+                if v is not None and abs(v) > 1.0 + UNITLESS_TOLERANCE:
+                    return Reject(RejectReason.OUT_OF_RANGE, f"UNITLESS {what} command {v!r} beyond +-1", arb)
+            if rudder is not None:
+                rudder = max(-1.0, min(1.0, rudder)) * self.rudder_full_scale_rad
+            if thrust is not None:
+                thrust = max(-1.0, min(1.0, thrust))
+        elif abs(rudder) > RUDDER_LIMIT_RAD + RUDDER_TOLERANCE_RAD:
+            return Reject(RejectReason.OUT_OF_RANGE, f"rudder command {rudder!r} rad beyond +-pi", arb)
+        return ActuatorCommand(src, rudder, tid, thrust)
 
     def _actuator_status(self, p, src, tid, arb) -> ActuatorStatus | Reject:
         pos, force, speed = float(p.position), float(p.force), float(p.speed)

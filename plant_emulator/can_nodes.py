@@ -354,8 +354,20 @@ class DbcNodes:
 
 class DroneCanNodes:
     """The rudder node (actuator.ArrayCommand in, actuator.Status out) and the
-    propulsion node (an ESC: esc.RawCommand in, esc.Status out) of the
-    DroneCAN profile, each with its own node id and NodeStatus at 1 Hz.
+    propulsion node (an ESC: esc.RawCommand in, esc.Status out; or, with
+    ``can.dronecan.thrust_actuator_id``, a servo output taking its UNITLESS
+    entry of the same ArrayCommand) of the DroneCAN profile, each with its own
+    node id, NodeStatus at 1 Hz and answering uavcan.protocol.GetNodeInfo
+    (name ``shiphil.emulator.rudder`` / ``shiphil.emulator.esc``, the software
+    version given, hardware version 0.0, a unique id derived from the name and
+    node id).
+
+    The nodes follow ``[can.dronecan]``'s convention (actuator ids, command
+    type; shipbase/config.py DroneCanConfig) and, as ArduPilot-style servos
+    do, ignore commands with no entry of that type for their actuator id (and
+    a RawCommand when the thrust goes by actuator): counted in
+    ``ignored_commands`` and reported at most once a second per node. An
+    ignored command is no sign of life: the timeout still runs.
 
     DroneCAN has no alive counter or checksum in the payload: the transfer id
     (5 bits, rolling, per data type and source) is supervised as the alive
@@ -373,17 +385,24 @@ class DroneCanNodes:
     """
 
     has_stamp = False
+    NAMES = {"rudder": "shiphil.emulator.rudder", "propulsion": "shiphil.emulator.esc"}
 
-    def __init__(self, can_cfg, vessel) -> None:
+    def __init__(self, can_cfg, vessel, software_version: tuple[int, int] = (0, 0)) -> None:
         from drivers import dronecan_codec as dc
 
         self.dc = dc
         d = can_cfg.dronecan
-        self.rx = dc.DroneCanCodec(d.rudder_node_id, esc_index=d.esc_index, rudder_actuator_id=d.rudder_actuator_id)
-        self.tx = {"rudder": self.rx,
-                   "propulsion": dc.DroneCanCodec(d.esc_node_id, esc_index=d.esc_index,
-                                                  rudder_actuator_id=d.rudder_actuator_id)}
+        full_scale = vessel.propeller_rudder.rudder_max_rad  # a UNITLESS rudder's +-1
+        self.rx = dc.DroneCanCodec.from_config(d, d.rudder_node_id, full_scale)
+        self.tx = {"rudder": self.rx, "propulsion": dc.DroneCanCodec.from_config(d, d.esc_node_id, full_scale)}
         self.ids = {"rudder": d.rudder_node_id, "propulsion": d.esc_node_id}
+        self.node_of_id = {v: k for k, v in self.ids.items()}
+        self.thrust_by_actuator = d.thrust_actuator_id is not None
+        self.software_version = software_version
+        self.unique_id = {node: dc.node_unique_id(self.NAMES[node], self.ids[node]) for node in self.ids}
+        self.ignored_commands = 0
+        self.node_info_answered = 0
+        self._last_ignored_alarm = {"rudder": -math.inf, "propulsion": -math.inf}
         self.esc_index, self.actuator_id = d.esc_index, d.rudder_actuator_id
         self.autopilot_node_id = d.autopilot_node_id
         # a transfer id is a 5-bit rolling counter per data type and source:
@@ -436,6 +455,30 @@ class DroneCanNodes:
         self.state[node], f = on_bad(self.sup[node], before, code, t)
         self._fault(node, f, t)
 
+    def _ignored(self, nodes: tuple[str, ...], why: str, t: float) -> None:
+        """A command not for these nodes' actuator ids or command type: counted,
+        reported at most once a second per node."""
+        self.ignored_commands += 1
+        for node in nodes:
+            if t - self._last_ignored_alarm[node] >= 1.0:
+                self._last_ignored_alarm[node] = t
+                self.events.append((t, f"{node} node: {why}; ignored (not its actuator id or command type)", "WARN"))
+
+    def _answer_node_info(self, req, t: float) -> None:
+        node = self.node_of_id.get(req.dest_node_id)
+        if node is None:  # a request to another node
+            self.unknown_ids += 1
+            return
+        st = self.state[node]
+        dc = self.dc
+        bad = st.safe and st.reason is not None
+        self.outbox += self.tx[node].encode_get_node_info_response(
+            req, name=self.NAMES[node], unique_id=self.unique_id[node], software_version=self.software_version,
+            uptime_sec=int(max(0.0, t - (self._t0 if self._t0 is not None else t))),
+            health=dc.HEALTH_ERROR if bad else dc.HEALTH_OK, mode=dc.MODE_OPERATIONAL,
+            vendor_specific_status_code=int(st.reason or 0))
+        self.node_info_answered += 1
+
     def handle(self, msg, t: float):
         if self._t0 is None:
             self._t0 = t
@@ -444,10 +487,18 @@ class DroneCanNodes:
         res = self.rx.feed(msg, t)
         if res is None:
             return None
+        if isinstance(res, dc.GetNodeInfoRequest):
+            self._answer_node_info(res, t)
+            return None
         if isinstance(res, dc.Reject):
             r = res.reason
-            if r in (dc.RejectReason.NO_ENTRY_FOR_US, dc.RejectReason.UNKNOWN_DATA_TYPE,
-                     dc.RejectReason.STANDARD_ID, dc.RejectReason.OWN_NODE_ID, dc.RejectReason.ANONYMOUS):
+            if r is dc.RejectReason.NO_ENTRY_FOR_US:
+                node = self._node_of(msg)
+                nodes = ("rudder", "propulsion") if node == "rudder" and self.thrust_by_actuator else (node,)
+                self._ignored(tuple(n for n in nodes if n is not None), res.detail, t)
+                return None
+            if r in (dc.RejectReason.UNKNOWN_DATA_TYPE, dc.RejectReason.STANDARD_ID, dc.RejectReason.OWN_NODE_ID,
+                     dc.RejectReason.ANONYMOUS):
                 self.unknown_ids += 1  # not ours
                 return None
             node = self._node_of(msg)
@@ -459,36 +510,48 @@ class DroneCanNodes:
                     else FaultCode.WRONG_LENGTH)
             self._bad(node, code, t)
             return None
+        values: dict[str, float] = {}  # node -> the demand this command carries for it
         if isinstance(res, dc.RawCommand):
-            node, value = "propulsion", res.thrust
-            value = value * (self.thrust_lim[1] if value >= 0 else -self.thrust_lim[0])
-        elif isinstance(res, dc.RudderCommand):
-            node, value = "rudder", res.rudder_rad
-            if abs(value) > self.rudder_limit:
-                self._bad(node, FaultCode.SIGNAL_OUT_OF_RANGE, t)
+            if self.thrust_by_actuator:  # the propulsion node is a servo output: an ESC command is not for it
+                self._ignored(("propulsion",), f"esc.RawCommand from node {res.source_node_id}", t)
                 return None
+            values["propulsion"] = self._thrust_N(res.thrust)
+        elif isinstance(res, dc.ActuatorCommand):
+            if res.rudder_rad is not None:
+                if abs(res.rudder_rad) > self.rudder_limit:
+                    self._bad("rudder", FaultCode.SIGNAL_OUT_OF_RANGE, t)
+                    return None
+                values["rudder"] = res.rudder_rad
+            if res.thrust is not None:
+                values["propulsion"] = self._thrust_N(res.thrust)
         else:  # status traffic of other nodes
             self.unknown_ids += 1
             return None
         if res.source_node_id != self.autopilot_node_id:  # only our autopilot commands these nodes
             self.rejects["foreign_source"] += 1
             return None
-        before = self.state[node]
-        self.state[node], f = on_command(self.sup[node], before, value, res.transfer_id, t)
-        if self.state[node].last_ok_s != t or self.state[node].stale_run:
+        fresh = False
+        for node, value in values.items():
+            before = self.state[node]
+            self.state[node], f = on_command(self.sup[node], before, value, res.transfer_id, t)
             self._fault(node, f, t)
-            self.rejects["stale_transfer_id"] += 1  # repeated, old or out of sequence: not applied
-            return None
-        self._fault(node, f, t)
-        if before.safe and not self.state[node].safe and before.reason is not None:
-            self.events.append((t, f"{node} node: commands trusted again; safe state left", "INFO"))
-        self._pair[node] = res
-        if self._pair["rudder"] is not None and self._pair["propulsion"] is not None:
+            if self.state[node].last_ok_s != t or self.state[node].stale_run:
+                self.rejects["stale_transfer_id"] += 1  # repeated, old or out of sequence: not applied
+                continue
+            if before.safe and not self.state[node].safe and before.reason is not None:
+                self.events.append((t, f"{node} node: commands trusted again; safe state left", "INFO"))
+            self._pair[node] = res
+            fresh = True
+        if fresh and self._pair["rudder"] is not None and self._pair["propulsion"] is not None:
             self._pair = {"rudder": None, "propulsion": None}
             self.accepted += 1
             thrust, rudder = self.demands()
             return NodeCommand(thrust, rudder, None)
         return None
+
+    def _thrust_N(self, thrust: float) -> float:
+        """-1..1 of the astern/ahead limits, in N."""
+        return thrust * (self.thrust_lim[1] if thrust >= 0 else -self.thrust_lim[0])
 
     def _node_of(self, msg) -> str | None:
         """Which node a rejected frame was meant for, from its data type id."""
@@ -530,5 +593,6 @@ class DroneCanNodes:
     def counts(self) -> dict[str, int]:
         return {"can_rx_frames": self.rx_frames, "can_accepted": self.accepted,
                 "can_unknown_ids": self.unknown_ids, "can_faults_suppressed": self.faults_suppressed,
+                "can_ignored_commands": self.ignored_commands, "can_node_info_answered": self.node_info_answered,
                 **{f"can_reject_{k}": v for k, v in self.rejects.items()},
                 **{f"can_fault_{k}": v for k, v in self.faults_sent.items()}}

@@ -46,7 +46,7 @@ def open_can_output(sc, config_path: str, args):
     port = CanPort.open(cfg, interface=args.can_interface, channel=args.can_channel, log_path=args.can_log)
     thrust_lim, rudder_lim = command_limits(sc)  # CAN needs the rudder (can_setup checks)
     if cfg.profile == "dronecan":
-        return DroneCanCommandOutput(cfg, port, thrust_lim, rudder_lim)
+        return DroneCanCommandOutput(cfg, port, thrust_lim, rudder_lim, can_setup.software_version())
     return DbcCommandOutput(cfg, port, codec, thrust_lim, rudder_lim)
 
 

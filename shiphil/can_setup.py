@@ -12,6 +12,14 @@ if TYPE_CHECKING:  # cantools and python-can load only when CAN is used
     from drivers.can_codec import CommandCodec
 
 
+def software_version() -> tuple[int, int]:
+    """(major, minor) of shiphil, what its DroneCAN nodes answer GetNodeInfo with."""
+    from shiphil import __version__
+
+    major, minor, *_ = (__version__.split(".") + ["0", "0"])
+    return int(major) % 256, int(minor) % 256
+
+
 def add_arguments(p, log: bool = False) -> None:
     """The processes' CAN options (``log``: the autopilot's frame log)."""
     p.add_argument("--link", choices=["mavlink", "can"], help="command link (hil.command_link)")

@@ -42,7 +42,7 @@ def open_can_nodes(sc, config_path: str, args):
     codec = can_setup.check_can(sc, config_path)  # the DBC codec, None for DroneCAN
     cfg = sc.can
     if cfg.profile == "dronecan":
-        nodes = DroneCanNodes(cfg, sc.vessel)
+        nodes = DroneCanNodes(cfg, sc.vessel, can_setup.software_version())
     else:
         nodes = DbcNodes(cfg, codec, sc.vessel)
     port = CanPort.open(cfg, interface=args.can_interface, channel=args.can_channel)

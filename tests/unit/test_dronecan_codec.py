@@ -547,12 +547,19 @@ def test_echo_is_counted_not_acted_on(vessel):
     assert vessel.echo_count == 4 and vessel.partial_transfer_count == 0
 
 
-def test_service_frames_ignored(vessel):
-    # GetNodeInfo request (service id 1) to us from node 5
+def test_get_node_info_requests_decoded_other_services_ignored(vessel):
+    # GetNodeInfo request (service id 1) to us from node 5, transfer id 3: the caller answers it
     arb = (16 << 24) | (1 << 16) | (1 << 15) | (VESSEL << 8) | 0x80 | 5
-    assert vessel.feed(mk(arb, b"\xc0"), 0.0) is None
-    arb = (16 << 24) | (1 << 16) | (1 << 15) | (99 << 8) | 0x80 | 5       # to another node
-    assert vessel.feed(mk(arb, bytes(7) + b"\x80"), 0.0) is None
+    assert vessel.feed(mk(arb, b"\xc3"), 0.0) == dc.GetNodeInfoRequest(5, VESSEL, 3, 16)
+    # to another node: decoded too (a codec may serve several nodes), the caller checks dest_node_id
+    arb = (16 << 24) | (1 << 16) | (1 << 15) | (99 << 8) | 0x80 | 5
+    assert vessel.feed(mk(arb, b"\xc0"), 0.0).dest_node_id == 99
+    # the request is empty: a longer one is a transfer error, never a partial transfer
+    out = vessel.feed(mk(arb, bytes(7) + b"\x80"), 0.0)
+    assert isinstance(out, Reject) and out.reason is RejectReason.TRANSFER_ERROR
+    # a GetNodeInfo response, and any other service (here GetTransportStats, 4): ignored
+    assert vessel.feed(mk(arb & ~(1 << 15), bytes(7) + b"\x80"), 0.0) is None
+    assert vessel.feed(mk((16 << 24) | (4 << 16) | (1 << 15) | (VESSEL << 8) | 0x80 | 5, b"\xc0"), 0.0) is None
     assert vessel.partial_transfer_count == 0
 
 
@@ -759,3 +766,123 @@ def test_fuzz_never_raises_no_nan_memory_flat():
     assert rx.expired_count > 0 and rx.evicted_count > 0
     # the fuzz reached every reject reason except the caller-clock one
     assert {r for r in RejectReason if rx.stats[r]} == set(RejectReason) - {RejectReason.INVALID_NOW}, rx.stats
+
+
+# ------------------------------------------------- ArduPilot's servo convention
+RM = math.radians(35.0)  # a rudder hard-over: a UNITLESS command's +-1
+
+
+def _ardupilot(node_id: int = VESSEL, **kw) -> DroneCanCodec:
+    """Steering on SERVO1, throttle on SERVO3: actuator ids 1 and 3, UNITLESS."""
+    return DroneCanCodec(node_id, rudder_actuator_id=1, thrust_actuator_id=3,
+                         command_type=dc.COMMAND_TYPE_UNITLESS, rudder_full_scale_rad=RM, **kw)
+
+
+def _servos(values: dict[int, float], command_type=dc.COMMAND_TYPE_UNITLESS, src: int = AP):
+    """An ArrayCommand as ArduPilot's SRV_send_actuator builds it: one entry per
+    servo output in CAN_D1_UC_SRV_BM, in channel order."""
+    cmds = [dc.DT_ACTUATOR_COMMAND(actuator_id=a, command_type=command_type, command_value=v)
+            for a, v in sorted(values.items())]
+    return dc_frames(dc.DT_ARRAY_COMMAND(commands=cmds), src)
+
+
+def test_ardupilot_array_command_with_other_servos_gives_our_two_entries():
+    out = feed_all(_ardupilot(), _servos({1: -0.5, 2: 0.9, 3: 0.25, 4: -1.0}))
+    assert isinstance(out, dc.ActuatorCommand)
+    assert out.rudder_rad == pytest.approx(-0.5 * RM, abs=RM * 2 ** -11)
+    assert out.thrust == pytest.approx(0.25, abs=2 ** -11)
+
+
+def test_unitless_round_trip_clipped_and_in_actuator_order():
+    tx, rx = _ardupilot(AP), _ardupilot()
+    frames = tx.encode_rudder_command(-2 * RM, thrust=1.7)  # beyond full scale: clipped to -1 and 1
+    assert len(frames) == 2  # two commands = 8 payload bytes: a 2-frame transfer
+    t = tp.Transfer()
+    t.from_frames([tp.Frame(m.arbitration_id, bytes(m.data)) for m in frames])
+    assert [(c.actuator_id, c.command_type, float(c.command_value)) for c in t.payload.commands] == \
+        [(1, dc.COMMAND_TYPE_UNITLESS, -1.0), (3, dc.COMMAND_TYPE_UNITLESS, 1.0)]
+    for r, th in ((0.3, -0.4), (0.0, 0.0), (RM, -1.0)):
+        out = feed_all(rx, tx.encode_rudder_command(r, thrust=th))
+        assert out.rudder_rad == pytest.approx(r, abs=RM * 2 ** -11) and out.thrust == pytest.approx(th, abs=2 ** -11)
+    # only the rudder: thrust None (the thrust then comes from elsewhere, or not at all)
+    out = feed_all(rx, tx.encode_rudder_command(0.2))
+    assert out.thrust is None and out.rudder_rad == pytest.approx(0.2, abs=RM * 2 ** -11)
+    with pytest.raises(ValueError):
+        tx.encode_rudder_command(0.1, thrust=math.nan)
+    with pytest.raises(ValueError, match="thrust_actuator_id"):
+        DroneCanCodec(AP).encode_rudder_command(0.1, thrust=0.5)
+
+
+@pytest.mark.parametrize("values, ctype, reason", [
+    ({1: 0.2, 3: 0.1}, dc.COMMAND_TYPE_POSITION, RejectReason.NO_ENTRY_FOR_US),   # the other type
+    ({1: 0.2, 3: 0.1}, dc.COMMAND_TYPE_PWM, RejectReason.NO_ENTRY_FOR_US),
+    ({0: 0.2, 2: 0.1}, dc.COMMAND_TYPE_UNITLESS, RejectReason.NO_ENTRY_FOR_US),   # other ids
+    ({1: 1.01, 3: 0.1}, dc.COMMAND_TYPE_UNITLESS, RejectReason.OUT_OF_RANGE),     # beyond +-1
+    ({1: 0.1, 3: -1.5}, dc.COMMAND_TYPE_UNITLESS, RejectReason.OUT_OF_RANGE),
+    ({1: math.inf}, dc.COMMAND_TYPE_UNITLESS, RejectReason.OUT_OF_RANGE),      # dronecan saturates to 65504
+])
+def test_ardupilot_style_node_ignores_other_ids_and_types(values, ctype, reason):
+    out = feed_all(_ardupilot(), _servos(values, ctype))
+    assert isinstance(out, Reject) and out.reason is reason, out
+    if reason is RejectReason.NO_ENTRY_FOR_US:  # the detail says what the command held
+        assert "no UNITLESS command for actuator 1 or 3" in out.detail and "(it holds: " in out.detail
+
+
+def test_position_codec_ignores_unitless_commands(vessel):
+    out = feed_all(vessel, _servos({RUDDER_ID: 0.2}))
+    assert isinstance(out, Reject) and out.reason is RejectReason.NO_ENTRY_FOR_US
+    assert out.detail == f"ArrayCommand has no POSITION command for actuator {RUDDER_ID} (it holds: {RUDDER_ID} UNITLESS)"
+
+
+@pytest.mark.parametrize("kw, match", [
+    ({"command_type": dc.COMMAND_TYPE_PWM}, "command_type"),
+    ({"command_type": dc.COMMAND_TYPE_UNITLESS}, "rudder_full_scale_rad"),
+    ({"command_type": dc.COMMAND_TYPE_UNITLESS, "rudder_full_scale_rad": 0.0}, "rudder_full_scale_rad"),
+    ({"thrust_actuator_id": 3}, "UNITLESS"),
+    ({"thrust_actuator_id": 0, "command_type": dc.COMMAND_TYPE_UNITLESS, "rudder_full_scale_rad": RM}, "rudder's"),
+])
+def test_convention_arguments_checked(kw, match):
+    with pytest.raises(ValueError, match=match):
+        DroneCanCodec(AP, **kw)
+
+
+# ------------------------------------------------------------- GetNodeInfo
+def test_get_node_info_response_as_dronecan_reads_it(vessel):
+    req = dc.GetNodeInfoRequest(source_node_id=100, dest_node_id=VESSEL, transfer_id=7, priority=30)
+    uid = dc.node_unique_id("shiphil.emulator.rudder", VESSEL)
+    frames = vessel.encode_get_node_info_response(req, name="shiphil.emulator.rudder", unique_id=uid,
+                                                  software_version=(0, 1), hardware_version=(2, 3), uptime_sec=42,
+                                                  health=dc.HEALTH_WARNING, vendor_specific_status_code=9)
+    assert len(frames) > 1 and all(m.is_extended_id and len(m.data) <= 8 for m in frames)
+    t = tp.Transfer()
+    t.from_frames([tp.Frame(m.arbitration_id, bytes(m.data)) for m in frames])
+    assert (t.service_not_message, t.request_not_response) == (True, False)
+    assert (t.source_node_id, t.dest_node_id, t.transfer_id, t.transfer_priority) == (VESSEL, 100, 7, 30)
+    r = t.payload
+    assert r.name.decode() == "shiphil.emulator.rudder" and bytes(r.hardware_version.unique_id) == uid
+    assert (r.software_version.major, r.software_version.minor) == (0, 1)
+    assert (r.hardware_version.major, r.hardware_version.minor) == (2, 3)
+    assert (r.status.uptime_sec, r.status.health, r.status.vendor_specific_status_code) == (42, 1, 9)
+    # the next message transfers are not disturbed by answering (its transfer id is the request's)
+    assert vessel.next_transfer_id(dc.DTID_NODE_STATUS) == 0
+    # the codec's own request decoding, round trip through dronecan's request encoder
+    q = tp.Transfer(transfer_id=5, source_node_id=100, dest_node_id=VESSEL, payload=dc.DT_GET_NODE_INFO.Request(),
+                    transfer_priority=24, request_not_response=True, service_not_message=True)
+    assert feed_all(vessel, to_messages(q)) == dc.GetNodeInfoRequest(100, VESSEL, 5, 24)
+
+
+@pytest.mark.parametrize("kw, match", [
+    ({"name": ""}, "node name"), ({"name": "Shiphil"}, "node name"), ({"name": "a" * 81}, "node name"),
+    ({"unique_id": bytes(16)}, "unique_id"), ({"unique_id": b"\x01" * 15}, "unique_id"),
+    ({"software_version": (256, 0)}, "major"),
+])
+def test_get_node_info_response_checks_its_fields(vessel, kw, match):
+    req = dc.GetNodeInfoRequest(100, VESSEL, 0, 30)
+    args = {"name": "x", "unique_id": b"\x01" * 16, **kw}
+    with pytest.raises(ValueError, match=match):
+        vessel.encode_get_node_info_response(req, **args)
+
+
+def test_node_unique_ids_fixed_and_distinct():
+    a, b = dc.node_unique_id("shiphil.emulator.rudder", 20), dc.node_unique_id("shiphil.emulator.esc", 21)
+    assert a == dc.node_unique_id("shiphil.emulator.rudder", 20) and a != b and len(a) == 16 and any(a)
