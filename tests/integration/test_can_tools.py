@@ -28,7 +28,7 @@ import pytest
 from drivers.can_link import CanPort
 from drivers.can_local import INTERFACE, LocalCanBus
 from shipbase.config import load_scenario
-from shiphil.bridge import run_bridge
+from shiphil.bridge import run_bridge, summarise
 from tests.conftest import scenario_path
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -150,22 +150,46 @@ def test_can_player_replays_onto_the_local_bus(tool_env, tmp_path):
     assert [(m.arbitration_id, bytes(m.data)) for m in got] == logged
 
 
-def test_the_log_of_a_real_dronecan_run_replays(tool_env, tmp_path):
-    """A short lockstep run: the autopilot's .asc has one clock (seconds since
-    its start, never backwards, within the run) and can.player replays every
-    frame in order in about the run's time."""
-    path = scenario_path("can_line_dronecan")
+def test_a_real_run_in_ardupilots_convention_logs_and_replays(tool_env, tmp_path):
+    """A short lockstep run with [can.dronecan] as ArduPilot drives DroneCAN
+    servos (steering SERVO1, throttle SERVO3: actuator ids 1 and 3, UNITLESS):
+    both processes follow it (one ArrayCommand a step carries both, no
+    RawCommand, nothing ignored or rejected); the autopilot's .asc has one
+    clock (seconds since its start, never backwards, within the run) and
+    can.player replays every frame in order in about the run's time."""
+    from dronecan import transport
+
+    from drivers import dronecan_codec as dc
+
+    base = scenario_path("can_line_dronecan")
+    text = base.read_text().replace('vessel = "../vessels/do_monohull.toml"',
+                                    f'vessel = {str(ROOT / "configs/vessels/do_monohull.toml")!r}')
+    path = tmp_path / "ardupilot.toml"
+    path.write_text(text + '\n[can.dronecan]\ncommand_type = "unitless"\nrudder_actuator_id = 1\n'
+                    'thrust_actuator_id = 3\n')
     s = load_scenario(path, duration_s=2.0)
     log = tmp_path / "run.asc"
     t0 = time.monotonic()
-    run_bridge(path, s, "lockstep", "nftsmc", sensors="none", duration_s=2.0, link="can", can_log=log)
+    run = run_bridge(path, s, "lockstep", "nftsmc", sensors="none", duration_s=2.0, link="can", can_log=log)
     wall = time.monotonic() - t0
-    frames = list(can.LogReader(str(log)))
-    ts = [m.timestamp for m in frames]
-    tx = [m for m in frames if not m.is_rx]
-    rx = [m for m in frames if m.is_rx]
     n = int(2.0 * s.control_rate_hz)
-    assert len(tx) >= 2 * n and len(rx) >= 2 * (n - 5)  # RawCommand + ArrayCommand a step; two statuses back
+    c = summarise(run, s, "nftsmc", "lockstep")["can"]
+    assert c["tx_commands"] == n + 3 and c["node_accepted"] >= n
+    assert c["rejected"] == 0 and c["node_faults"] == 0 and c["node_ignored_commands"] == 0
+
+    frames = list(can.LogReader(str(log)))
+    tx = [m for m in frames if not m.is_rx]
+    arrays = [m for m in tx if (m.arbitration_id >> 8) & 0xFFFF == dc.DTID_ARRAY_COMMAND]
+    assert not [m for m in tx if (m.arbitration_id >> 8) & 0xFFFF == dc.DTID_RAW_COMMAND]
+    assert len(arrays) == 2 * (n + 3)  # two commands: a 2-frame transfer a step
+    t = transport.Transfer()
+    t.from_frames([transport.Frame(m.arbitration_id, bytes(m.data)) for m in arrays[:2]])
+    assert [(e.actuator_id, e.command_type) for e in t.payload.commands] == \
+        [(1, dc.COMMAND_TYPE_UNITLESS), (3, dc.COMMAND_TYPE_UNITLESS)]
+    assert all(abs(float(e.command_value)) <= 1.0 for e in t.payload.commands)
+
+    ts = [m.timestamp for m in frames]
+    assert len([m for m in frames if m.is_rx]) >= 2 * (n - 5)  # actuator.Status and esc.Status a step
     assert _monotone(ts) and 0.0 <= ts[0] and ts[-1] <= wall, (ts[0], ts[-1], wall)
     got, took = _replay(tool_env, log, tmp_path)
     assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(m.arbitration_id, bytes(m.data)) for m in frames]
