@@ -342,6 +342,14 @@ class DroneCanCommandOutput(_CommandOutput):
             self.port.send_message(m)
         self.node_info_answered += 1
 
+    def describe(self) -> str:
+        d = self.cfg.dronecan
+        thrust = (f"thrust: ArrayCommand actuator {d.thrust_actuator_id} UNITLESS" if self.thrust_by_actuator
+                  else f"thrust: esc.RawCommand index {d.esc_index}")
+        return (f"{super().describe()}\nrudder: ArrayCommand actuator {d.rudder_actuator_id} "
+                f"{d.command_type.upper()}, {thrust}; node ids: autopilot {d.autopilot_node_id}, "
+                f"rudder {d.rudder_node_id}, ESC {d.esc_node_id}")
+
     def counts(self) -> dict[str, int]:
         return {**super().counts(), "can_node_info_answered": self.node_info_answered}
 
