@@ -93,6 +93,37 @@ class _DcVessel(_Vessel):
                 return
 
 
+def _node_info(v, node_ids) -> dict[int, str]:
+    """Ask each node for its GetNodeInfo (the test is node 10); the names answered."""
+    from dronecan import transport
+
+    for nid in node_ids:
+        q = transport.Transfer(transfer_id=nid & 31, source_node_id=10, dest_node_id=nid, transfer_priority=30,
+                               payload=dc.DT_GET_NODE_INFO.Request(), request_not_response=True,
+                               service_not_message=True)
+        for f in q.to_frames():
+            v.bus.send(can.Message(arbitration_id=f.message_id, data=bytes(f.bytes), is_extended_id=True))
+    frames: dict[int, list] = {}
+    names: dict[int, str] = {}
+    end = time.monotonic() + 3.0
+    while len(names) < len(node_ids) and time.monotonic() < end:
+        m = v.bus.recv(0.01)
+        arb = m.arbitration_id if m is not None else 0
+        if arb & 0x80 and not arb & 0x8000 and (arb >> 16) & 0xFF == dc.STID_GET_NODE_INFO and (arb >> 8) & 0x7F == 10:
+            got = frames.setdefault(arb & 0x7F, [])
+            got.append(transport.Frame(arb, bytes(m.data)))
+            if m.data[-1] & 0x40:  # end of transfer
+                t = transport.Transfer()
+                t.from_frames(got)
+                names[t.source_node_id] = t.payload.name.decode()
+        try:
+            while True:
+                v.sink.recv(4096)
+        except BlockingIOError:
+            pass
+    return names
+
+
 def test_dronecan_nodes_safety_rules_with_a_real_emulator(tmp_path):
     """Range, a frozen transfer id, a malformed transfer and the timeout, each
     answered by the right node's NodeStatus (health ERROR, the fault code)."""
@@ -144,6 +175,8 @@ def test_dronecan_nodes_safety_rules_with_a_real_emulator(tmp_path):
         # the rudder goes amidships at the gear's rate (6 deg/s): actuator.Status shows it
         pos = [f.position_rad for t, f in v.frames if t > t1 + 0.3 and isinstance(f, dc.ActuatorStatus)]
         assert pos and pos[-1] < pos[0]
+        # both nodes of the running emulator answer GetNodeInfo
+        assert _node_info(v, (20, 21)) == {20: "shiphil.emulator.rudder", 21: "shiphil.emulator.esc"}
     finally:
         rc, err = v.close()
     assert rc == 0, err
