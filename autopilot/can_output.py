@@ -222,7 +222,7 @@ class DroneCanCommandOutput(_CommandOutput):
     astern/ahead limits, 0 = stop) and uavcan.equipment.actuator.ArrayCommand
     for the rudder (entry ``rudder_actuator_id``: the angle in rad, POSITION,
     or -1..1 of the hard-over, UNITLESS), one of each per step; or, with
-    ``thrust_actuator_id``, one ArrayCommand a step holding both (the thrust
+    ``thrust_via = "actuator"``, one ArrayCommand a step holding both (the thrust
     UNITLESS, -1..1 of the astern/ahead limits), as ArduPilot drives DroneCAN
     servos. This node's NodeStatus goes out at 1 Hz and it answers
     uavcan.protocol.GetNodeInfo (name ``shiphil.autopilot``). Feedback:
@@ -242,7 +242,7 @@ class DroneCanCommandOutput(_CommandOutput):
         self.dc = dc
         d = can_cfg.dronecan
         self.codec = dc.DroneCanCodec.from_config(d, d.autopilot_node_id, rudder_lim[1])
-        self.thrust_by_actuator = d.thrust_actuator_id is not None
+        self.thrust_by_actuator = d.thrust_via == "actuator"
         self.software_version = software_version
         self.unique_id = dc.node_unique_id(self.NAME, d.autopilot_node_id)
         self.node_info_answered = 0

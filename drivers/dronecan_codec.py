@@ -448,7 +448,8 @@ class DroneCanCodec:
     def from_config(cls, d: Any, node_id: int, rudder_full_scale_rad: float) -> "DroneCanCodec":
         """A codec for node ``node_id`` following ``[can.dronecan]`` (``d``)."""
         return cls(node_id, esc_index=d.esc_index, rudder_actuator_id=d.rudder_actuator_id,
-                   command_type=COMMAND_TYPES[d.command_type], thrust_actuator_id=d.thrust_actuator_id,
+                   command_type=COMMAND_TYPES[d.command_type],
+                   thrust_actuator_id=d.thrust_actuator_id if d.thrust_via == "actuator" else None,
                    rudder_full_scale_rad=rudder_full_scale_rad)
 
     def encode_rudder_command(self, rudder_rad: float, thrust: float | None = None) -> list[can.Message]:

@@ -355,7 +355,7 @@ class DbcNodes:
 class DroneCanNodes:
     """The rudder node (actuator.ArrayCommand in, actuator.Status out) and the
     propulsion node (an ESC: esc.RawCommand in, esc.Status out; or, with
-    ``can.dronecan.thrust_actuator_id``, a servo output taking its UNITLESS
+    ``can.dronecan.thrust_via = "actuator"``, a servo output taking its UNITLESS
     entry of the same ArrayCommand) of the DroneCAN profile, each with its own
     node id, NodeStatus at 1 Hz and answering uavcan.protocol.GetNodeInfo
     (name ``shiphil.emulator.rudder`` / ``shiphil.emulator.esc``, the software
@@ -397,7 +397,7 @@ class DroneCanNodes:
         self.tx = {"rudder": self.rx, "propulsion": dc.DroneCanCodec.from_config(d, d.esc_node_id, full_scale)}
         self.ids = {"rudder": d.rudder_node_id, "propulsion": d.esc_node_id}
         self.node_of_id = {v: k for k, v in self.ids.items()}
-        self.thrust_by_actuator = d.thrust_actuator_id is not None
+        self.thrust_by_actuator = d.thrust_via == "actuator"
         self.software_version = software_version
         self.unique_id = {node: dc.node_unique_id(self.NAMES[node], self.ids[node]) for node in self.ids}
         self.ignored_commands = 0

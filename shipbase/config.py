@@ -402,17 +402,18 @@ class DroneCanConfig(_Model):
     uavcan.equipment.actuator.ArrayCommand, of ``command_type`` "position"
     (rad; the default) or "unitless" (-1..1 of the vessel's rudder hard-over).
     The thrust is entry ``esc_index`` of a uavcan.equipment.esc.RawCommand
-    (the default), or, with ``thrust_actuator_id`` set, a UNITLESS entry of the
-    same ArrayCommand (-1 full astern .. 1 full ahead). A node ignores (counts,
+    (``thrust_via = "esc"``, the default), or (``thrust_via = "actuator"``) the
+    UNITLESS entry ``thrust_actuator_id`` of the same ArrayCommand (-1 full
+    astern .. 1 full ahead); ``thrust_actuator_id`` is used only then. A node ignores (counts,
     and reports at most once a second) commands for other actuator ids or of
     another type, as an ArduPilot-style servo does.
 
     ArduPilot's DroneCAN servo outputs (SERVOn in CAN_D1_UC_SRV_BM) send
     ``actuator_id = n`` (the servo channel index + 1), UNITLESS: for a boat
     with steering on SERVO1 and throttle on SERVO3, ``command_type =
-    "unitless"``, ``rudder_actuator_id = 1``, ``thrust_actuator_id = 3`` (a
-    throttle on a DroneCAN ESC instead: leave ``thrust_actuator_id`` out and
-    set ``esc_index``).
+    "unitless"``, ``rudder_actuator_id = 1``, ``thrust_via = "actuator"``,
+    ``thrust_actuator_id = 3`` (a throttle on a DroneCAN ESC instead:
+    ``thrust_via = "esc"`` and its ``esc_index``).
     """
 
     autopilot_node_id: Annotated[int, Field(ge=1, le=127)] = 10
@@ -421,7 +422,8 @@ class DroneCanConfig(_Model):
     esc_index: Annotated[int, Field(ge=0, le=19)] = 0
     rudder_actuator_id: Annotated[int, Field(ge=0, le=255)] = 0
     command_type: Literal["position", "unitless"] = "position"
-    thrust_actuator_id: Annotated[int, Field(ge=0, le=255)] | None = None
+    thrust_via: Literal["esc", "actuator"] = "esc"
+    thrust_actuator_id: Annotated[int, Field(ge=0, le=255)] = 3  # ArduPilot Rover's throttle: SERVO3
 
     @model_validator(mode="after")
     def _check(self) -> "DroneCanConfig":
@@ -431,9 +433,9 @@ class DroneCanConfig(_Model):
             other = [n for n, w in ids.items() if w == v and n != name]
             if other:
                 raise _FieldError(name, v, f"the same node id as {other[0]}: every node needs its own")
-        if self.thrust_actuator_id is not None:
+        if self.thrust_via == "actuator":
             if self.command_type != "unitless":
-                raise _FieldError("thrust_actuator_id", self.thrust_actuator_id,
+                raise _FieldError("thrust_via", self.thrust_via,
                                   'a thrust by actuator is UNITLESS (-1..1): needs command_type = "unitless"')
             if self.thrust_actuator_id == self.rudder_actuator_id:
                 raise _FieldError("thrust_actuator_id", self.thrust_actuator_id, "the rudder's actuator id")

@@ -165,7 +165,7 @@ class TestDroneCan(CanConformance):
     scenario = "can_line_dronecan"
     rudder_step_rad = 2.0 ** -11  # float16 below 1 rad: 2^-11 at 0.5..1
     # what the other convention's autopilot sends (the nodes must ignore it)
-    other = {"command_type": "unitless", "rudder_actuator_id": 1, "thrust_actuator_id": 3}
+    other = {"command_type": "unitless", "rudder_actuator_id": 1, "thrust_via": "actuator", "thrust_actuator_id": 3}
     # the nodes that consume a command type the other convention sends (an ESC never reads an ArrayCommand)
     ignoring = ("rudder",)
 
@@ -192,7 +192,7 @@ class TestDroneCan(CanConformance):
             want = [(d.rudder_actuator_id, dc.COMMAND_TYPE_POSITION, -0.5 * rm)]
         else:
             want = [(d.rudder_actuator_id, dc.COMMAND_TYPE_UNITLESS, -0.5)]
-        if d.thrust_actuator_id is None:  # thrust as esc.RawCommand entry esc_index
+        if d.thrust_via == "esc":  # thrust as esc.RawCommand entry esc_index
             raw = transport.Transfer()
             raw.from_frames(by_type.pop(dc.DTID_RAW_COMMAND))
             assert list(raw.payload.cmd)[d.esc_index] == round(0.5 * 8191)
@@ -223,6 +223,7 @@ class TestDroneCan(CanConformance):
             times = [t for t, text in ignored if text.startswith(f"CAN {node} node")]
             assert times == (pytest.approx([0.0, 1.0, 2.0]) if node in self.ignoring else []), ignored  # one a second
 
+    @pytest.mark.filterwarnings("ignore:The 'bustype' argument is deprecated:DeprecationWarning")  # dronecan's driver
     def test_every_node_answers_get_node_info(self, ends, monkeypatch):
         """The dronecan library's own node asks each node (the autopilot's too)
         for its info, as a DroneCAN GUI tool lists nodes by name."""
@@ -269,8 +270,8 @@ class TestDroneCanArduPilot(TestDroneCan):
     """ArduPilot's DroneCAN servo convention: steering on SERVO1, throttle on
     SERVO3 -> actuator ids 1 and 3, UNITLESS -1..1, one ArrayCommand a step."""
 
-    dronecan = {"command_type": "unitless", "rudder_actuator_id": 1, "thrust_actuator_id": 3}
-    other = {"command_type": "position", "rudder_actuator_id": 0, "thrust_actuator_id": None}  # shiphil's default
+    dronecan = {"command_type": "unitless", "rudder_actuator_id": 1, "thrust_via": "actuator", "thrust_actuator_id": 3}
+    other = {"command_type": "position", "rudder_actuator_id": 0, "thrust_via": "esc"}  # shiphil's default
     ignoring = ("rudder", "propulsion")  # a servo-output throttle ignores the RawCommand too
     rudder_step_rad = 0.6109 * 2.0 ** -11  # float16 of rudder / hard-over (35 deg)
 

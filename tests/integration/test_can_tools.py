@@ -166,7 +166,7 @@ def test_a_real_run_in_ardupilots_convention_logs_and_replays(tool_env, tmp_path
                                     f'vessel = {str(ROOT / "configs/vessels/do_monohull.toml")!r}')
     path = tmp_path / "ardupilot.toml"
     path.write_text(text + '\n[can.dronecan]\ncommand_type = "unitless"\nrudder_actuator_id = 1\n'
-                    'thrust_actuator_id = 3\n')
+                    'thrust_via = "actuator"\nthrust_actuator_id = 3\n')
     s = load_scenario(path, duration_s=2.0)
     log = tmp_path / "run.asc"
     t0 = time.monotonic()

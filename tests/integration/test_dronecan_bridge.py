@@ -130,6 +130,8 @@ def test_dronecan_nodes_safety_rules_with_a_real_emulator(tmp_path):
     v = _DcVessel(tmp_path, duration_s=10.0)
     try:
         v.wait_started()
+        # both nodes of the running emulator answer GetNodeInfo
+        assert _node_info(v, (20, 21)) == {20: "shiphil.emulator.rudder", 21: "shiphil.emulator.esc"}
         v.command(seconds=0.6)
         ok = [f for _, f in _node_statuses(v, time.monotonic() - 0.6)]
         assert all(f.health == dc.HEALTH_OK for f in ok)
@@ -175,8 +177,6 @@ def test_dronecan_nodes_safety_rules_with_a_real_emulator(tmp_path):
         # the rudder goes amidships at the gear's rate (6 deg/s): actuator.Status shows it
         pos = [f.position_rad for t, f in v.frames if t > t1 + 0.3 and isinstance(f, dc.ActuatorStatus)]
         assert pos and pos[-1] < pos[0]
-        # both nodes of the running emulator answer GetNodeInfo
-        assert _node_info(v, (20, 21)) == {20: "shiphil.emulator.rudder", 21: "shiphil.emulator.esc"}
     finally:
         rc, err = v.close()
     assert rc == 0, err
