@@ -13,6 +13,8 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
+	# a real ground station for the tests, headless: its GUI dependencies (vtk, opencv) not installed
+	$(PY) -m pip install --quiet --no-deps MAVProxy==1.8.75
 	touch $(STAMP)
 
 # three workers on two cores: the realtime tests wait more than they compute, so a

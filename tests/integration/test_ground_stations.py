@@ -61,7 +61,7 @@ def _udp_sockets_of_this_process() -> list[tuple[str, int, bool]]:
 
 
 def test_mavsdk_sees_a_rover_it_can_arm():
-    mavsdk = pytest.importorskip("mavsdk")
+    import mavsdk
     from mavsdk.plugins.action import Action
     from mavsdk.plugins.telemetry import Telemetry
 
@@ -111,7 +111,7 @@ def test_mavsdk_sees_a_rover_it_can_arm():
 
 
 def test_mavproxy_and_pymavlink_lose_nothing_and_read_the_parameters(tmp_path):
-    pytest.importorskip("MAVProxy")
+    import MAVProxy  # noqa: F401  (installed by make install; a missing client fails the test)
     from drivers.mav import mavutil
 
     p1, p2 = free_udp_port(), free_udp_port()
