@@ -34,7 +34,21 @@ Timelines: ``sim_time`` (a duration, s: the vessel's state stamp) and
     /map/reference                    LineStrips2D (static): the reference path
     /map/track                        Points2D per step: the ship's position
     /map/ship                         Transform3D per step; /map/ship/hull LineStrips2D (static)
+    /map/grid, /map/grid/labels       LineStrips2D, Points2D (static): a grid in metres, labelled
+    /map/north                        Arrows2D (static): a north arrow
     /static/*                         TextDocument (static): vessel, gains, scenario, versions
+
+The map is drawn north up and east right. Positions are NED (x north, y east)
+and Rerun's 2D view draws +x right and +y down, so every /map entity is in the
+*map frame* (:func:`ned_to_map`): map x = east y, map y = -north x, in metres.
+A rotation by +psi about the map's z axis (into the screen) turns the screen's
+up toward its right, clockwise as seen, as a heading turns north toward east:
+the ship's Transform3D carries the heading itself, and its hull is drawn bow
+up (heading 0, north) in its own frame.
+
+The blueprint (:func:`blueprint`) puts each kind of scalar on a panel of its
+own, from the units in shipbase/rows.py: 0/1 flags, frame and command counts,
+latencies in ms and compute times in us never share an axis.
 
 Rerun's usage analytics follow the user's own rerun configuration (``rerun analytics disable``
 turns them off); tests and CI run with XDG directories of their own with analytics disabled.
@@ -63,6 +77,14 @@ def new_recording_id() -> str:
     return str(uuid.uuid4())
 
 
+def ned_to_map(north_m, east_m) -> np.ndarray:
+    """NED horizontal positions -> the map frame of Rerun's 2D view (x right =
+    east, y down = south): ``(east, -north)``, an (n, 2) array in metres."""
+    n = np.asarray(north_m, dtype=np.float64)
+    e = np.asarray(east_m, dtype=np.float64)
+    return np.stack([e, -n], axis=-1)
+
+
 def hull_outline(length_m: float, beam_m: float) -> np.ndarray:
     """A ship-shaped outline in the body frame (x forward, y starboard), m."""
     L, B = length_m, beam_m
@@ -71,17 +93,107 @@ def hull_outline(length_m: float, beam_m: float) -> np.ndarray:
     )
 
 
+def hull_on_map(length_m: float, beam_m: float) -> np.ndarray:
+    """The hull outline at heading 0 in the map frame: bow up (north),
+    starboard right (east)."""
+    h = hull_outline(length_m, beam_m)
+    return ned_to_map(h[:, 0], h[:, 1])
+
+
+def nice_step(span_m: float, lines: int = 6) -> float:
+    """A grid spacing of 1, 2 or 5 times a power of ten giving about ``lines``
+    lines over ``span_m``."""
+    raw = max(float(span_m), 1e-3) / max(lines, 1)
+    p = 10.0 ** np.floor(np.log10(raw))
+    for m in (1.0, 2.0, 5.0, 10.0):
+        if m * p >= raw:
+            return float(m * p)
+    return float(10.0 * p)
+
+
+def map_grid(north_m: np.ndarray, east_m: np.ndarray, margin_m: float = 10.0) -> dict:
+    """A labelled grid covering the NED points (plus a margin), in the map frame.
+
+    Returns ``strips`` (lines of constant north and of constant east), ``step``
+    (m), ``label_xy`` and ``labels`` ("N 200 m" at the left end of each line of
+    constant north, "E 50 m" at the lower end of each line of constant east),
+    and ``north_arrow`` ((origin, vector) of an arrow pointing north, at the
+    upper left corner)."""
+    n = np.asarray(north_m, dtype=np.float64)
+    e = np.asarray(east_m, dtype=np.float64)
+    n, e = n[np.isfinite(n)], e[np.isfinite(e)]
+    if n.size == 0 or e.size == 0:
+        n = e = np.zeros(1)
+    span = max(float(np.ptp(n)), float(np.ptp(e)), 10.0)
+    pad = 0.05 * span + margin_m
+    step = nice_step(span + 2 * pad)
+    n0, n1 = np.floor((n.min() - pad) / step) * step, np.ceil((n.max() + pad) / step) * step
+    e0, e1 = np.floor((e.min() - pad) / step) * step, np.ceil((e.max() + pad) / step) * step
+    ns = np.arange(n0, n1 + 0.5 * step, step)
+    es = np.arange(e0, e1 + 0.5 * step, step)
+    strips, label_xy, labels = [], [], []
+    for v in ns:  # a line of constant north: horizontal on the map
+        strips.append(ned_to_map([v, v], [e0, e1]))
+        label_xy.append(ned_to_map(v, e0))
+        labels.append(f"N {v:g} m")
+    for v in es:  # a line of constant east: vertical on the map
+        strips.append(ned_to_map([n0, n1], [v, v]))
+        label_xy.append(ned_to_map(n0, v))
+        labels.append(f"E {v:g} m")
+    arrow_len = step
+    origin = ned_to_map(n1 - arrow_len, e0 + 0.5 * step)
+    return {
+        "strips": strips,
+        "step": step,
+        "label_xy": np.array(label_xy),
+        "labels": labels,
+        "north_arrow": (origin, ned_to_map(arrow_len, 0.0)),
+    }
+
+
+# the panels of the health column: (title, units of shipbase.rows fields shown on it)
+HEALTH_PANELS = (
+    ("flags (0/1)", ("0|1", "0 track|1 turn")),
+    ("link counters (cumulative)", ("frames", "commands")),
+    ("latency (ms)", ("ms",)),
+    ("compute (us)", ("us",)),
+)
+_HEALTH_ROOTS = ("/timing/", "/link/", "/control/failsafe", "/control/saturated", "/control/mode",
+                 "/actuators/watchdog", "/can/")
+
+
+def health_panels() -> list[tuple[str, list[str]]]:
+    """(title, entities) of the health panels, from the units of the row
+    schemas: one unit kind per panel, so a 0/1 axis never carries counts."""
+    from shipbase.rows import AUTOPILOT_ROW, EMULATOR_ROW
+
+    out = []
+    for title, units in HEALTH_PANELS:
+        ents: list[str] = []
+        for schema in (AUTOPILOT_ROW, EMULATOR_ROW):
+            for f in schema.fields:
+                if f.entity and f.unit in units and f.entity.startswith(_HEALTH_ROOTS) and f.entity not in ents:
+                    ents.append(f.entity)
+        out.append((title, ents))
+    return out
+
+
 def blueprint():
-    """The map beside time series mirroring the paper's figures, and a panel for
-    timing and link health."""
+    """The map (north up, east right, a grid in metres) beside time series
+    mirroring the paper's figures, and a column of health panels: flags,
+    cumulative counters, latencies and compute times each on their own axis."""
     import rerun.blueprint as rrb
 
     def ts(name: str, *paths: str):
         return rrb.TimeSeriesView(name=name, origin="/", contents=list(paths))
 
+    health = [ts(title, *ents) for title, ents in health_panels() if ents]
+    whole_track = rrb.VisibleTimeRange(
+        "sim_time", start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.cursor_relative()
+    )
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial2DView(name="map", origin="/map"),
+            rrb.Spatial2DView(name="map: north up, east right, grid in m", origin="/map", time_ranges=whole_track),
             rrb.Vertical(
                 ts("position vs reference", "/truth/x", "/truth/y", "/reference/x_d", "/reference/y_d"),
                 ts("yaw", "/truth/psi", "/estimate/psi"),
@@ -92,10 +204,10 @@ def blueprint():
                 ts("surge force", "/actuators/tau_u", "/control/command/tau_u"),
                 ts("yaw moment", "/actuators/tau_r", "/control/command/tau_r"),
                 ts("surfaces", "/control/surge/s1", "/control/yaw/s2"),
-                ts("timing and link", "/timing/**", "/link/**", "/control/failsafe", "/actuators/watchdog"),
                 rrb.TextLogView(name="events", origin="/log"),
             ),
-            column_shares=[2, 3, 3],
+            rrb.Vertical(*health),
+            column_shares=[3, 3, 3, 2],
         ),
         collapse_panels=True,
     )
@@ -128,6 +240,7 @@ class Recorder:
         flush_s: float = 0.5,
         application_id: str = APP_ID,
         with_blueprint: bool = True,
+        progress_file: str | Path | None = None,
     ) -> None:
 
         if path is None and connect_url is None:
@@ -156,6 +269,7 @@ class Recorder:
         self._stop = threading.Event()
         self._flush_s = flush_s
         self._closed = False
+        self._progress_file = progress_file
         self._thread = threading.Thread(target=self._writer, name="rerun-feeder", daemon=True)
         self._thread.start()
 
@@ -179,7 +293,7 @@ class Recorder:
         the map. NaN values (no estimate in failsafe) are left out."""
         with self._lock:
             i = len(self._sources)
-            self._sources.append({"rows": rows, "done": 0})
+            self._sources.append({"rows": rows, "done": 0, "t": time_index, "scale": time_scale})
             self._put(("attach", i, time_index, list(columns), pose, skip_nan, time_scale))
 
     def event(self, sim_time_s: float, text: str, level: str = "INFO") -> None:
@@ -209,6 +323,8 @@ class Recorder:
         while not self._stop.wait(self._flush_s):
             with self._lock:
                 self._feed()
+            if self._progress_file is not None:
+                write_progress(self._progress_file, self._sources)
 
     def close(self, timeout_s: float = 60.0) -> None:
         """Send what is left, let the recorder write its footer; idempotent."""
@@ -219,11 +335,78 @@ class Recorder:
         self._thread.join(timeout=10.0)
         with self._lock:
             self._feed()
+        if self._progress_file is not None:
+            write_progress(self._progress_file, self._sources)
         self._put(("close",))
         self._conn.close()
         self._proc.join(timeout_s)
         if self._proc.is_alive():
             self._proc.kill()
+
+
+def write_progress(path: str | Path, sources: Sequence[dict]) -> None:
+    """Write the latest sim time (s) of the attached rows to ``path``, atomically
+    (a reader never sees half a number): the bridge's progress line reads it."""
+    t = None
+    for src in sources:
+        rows = src["rows"]
+        if rows:
+            v = float(rows[-1][src["t"]]) * src["scale"]
+            if np.isfinite(v):
+                t = v if t is None else max(t, v)
+    if t is None:
+        return
+    tmp = f"{path}.tmp"
+    try:
+        with open(tmp, "w") as f:
+            f.write(repr(t))
+        os.replace(tmp, path)
+    except OSError:
+        pass  # a progress line is not worth failing a run for
+
+
+def read_progress(path: str | Path) -> float | None:
+    """The sim time :func:`write_progress` last wrote, None before the first."""
+    try:
+        return float(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+class ProgressFeed:
+    """The recorder's interface without a recording: only the progress file
+    (``--progress-file`` with ``--no-record``). A thread reads the last row's
+    time every ``every_s``: a length check and one float, nothing the control
+    loop would notice."""
+
+    def __init__(self, progress_file: str | Path, every_s: float = 1.0) -> None:
+        self._path = progress_file
+        self._sources: list[dict] = []
+        self._stop = threading.Event()
+        self._every_s = every_s
+        self._thread = threading.Thread(target=self._run, name="progress-feed", daemon=True)
+        self._thread.start()
+
+    def attach(self, rows: list, time_index: int, columns=(), pose=None, skip_nan=True, time_scale=1.0) -> None:
+        self._sources.append({"rows": rows, "t": time_index, "scale": time_scale})
+
+    def event(self, sim_time_s: float, text: str, level: str = "INFO") -> None:
+        pass
+
+    def static_text(self, entity: str, text: str) -> None:
+        pass
+
+    def static_map(self, reference_xy, length_m: float, beam_m: float) -> None:
+        pass
+
+    def _run(self) -> None:
+        while not self._stop.wait(self._every_s):
+            write_progress(self._path, self._sources)
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        self._stop.set()
+        self._thread.join(timeout_s)
+        write_progress(self._path, self._sources)
 
 
 _CTX = None
@@ -294,8 +477,7 @@ def _recorder_main(conn, application_id, recording_id, path, connect_url, with_b
                 rec.log(msg[1], rr.TextDocument(msg[2], media_type="text/markdown"), static=True)
             elif kind == "map":
                 _, ref, L, B = msg
-                rec.log("/map/reference", rr.LineStrips2D([ref], colors=[[120, 120, 120]]), static=True)
-                rec.log("/map/ship/hull", rr.LineStrips2D([hull_outline(L, B)], colors=[[220, 60, 40]]), static=True)
+                _log_map(rec, ref, L, B)
             elif kind == "attach":
                 _, i, ti, cols, pose, skip_nan, scale = msg
                 sources[i] = {"t": ti, "cols": cols, "pose": pose, "skip_nan": skip_nan, "scale": scale}
@@ -343,17 +525,37 @@ def _send_rows(rec, src: dict, arr: np.ndarray, wall: np.ndarray) -> None:
         if ok.any():
             x, y, psi, tt = arr[ok, ix], arr[ok, iy], arr[ok, ip], t[ok]
             idx = [rr.TimeColumn("sim_time", duration=tt)]
-            rec.send_columns("/map/track", indexes=idx, columns=rr.Points2D.columns(positions=np.c_[x, y]))
-            # heading psi turns the body x axis (north) toward y (east): a rotation of
-            # +psi about z, as a quaternion (x, y, z, w)
+            xy = ned_to_map(x, y)
+            rec.send_columns("/map/track", indexes=idx, columns=rr.Points2D.columns(positions=xy))
+            # the heading psi (from north toward east) is a rotation of +psi about the map's
+            # z axis (into the screen), turning its up toward its right: quaternion (x, y, z, w)
             z = np.zeros(len(x))
             rec.send_columns(
                 "/map/ship",
                 indexes=idx,
                 columns=rr.Transform3D.columns(
-                    translation=np.c_[x, y, z], quaternion=np.c_[z, z, np.sin(psi / 2), np.cos(psi / 2)]
+                    translation=np.c_[xy, z], quaternion=np.c_[z, z, np.sin(psi / 2), np.cos(psi / 2)]
                 ),
             )
+
+
+def _log_map(rec, ref_ned: np.ndarray, length_m: float, beam_m: float) -> None:
+    """The static part of the map, in the map frame: reference, hull, grid, north arrow."""
+    import rerun as rr
+
+    ref = np.asarray(ref_ned, dtype=np.float64).reshape(-1, 2)
+    rec.log("/map/reference", rr.LineStrips2D([ned_to_map(ref[:, 0], ref[:, 1])], colors=[[120, 120, 120]],
+                                               labels=["reference"]), static=True)
+    rec.log("/map/ship/hull", rr.LineStrips2D([hull_on_map(length_m, beam_m)], colors=[[220, 60, 40]]), static=True)
+    g = map_grid(ref[:, 0], ref[:, 1], margin_m=max(10.0, 2.0 * length_m))
+    ui = rr.components.Radius.ui_points  # screen-space widths: thin at any zoom
+    rec.log("/map/grid", rr.LineStrips2D(g["strips"], colors=[[200, 200, 200, 110]], radii=[ui(0.5)],
+                                         draw_order=-10.0), static=True)
+    rec.log("/map/grid/labels", rr.Points2D(g["label_xy"], labels=g["labels"], radii=[ui(1.5)],
+                                            colors=[[160, 160, 160]], show_labels=True), static=True)
+    origin, vec = g["north_arrow"]
+    rec.log("/map/north", rr.Arrows2D(origins=[origin], vectors=[vec], labels=["N"], radii=[ui(2.0)],
+                                      colors=[[60, 60, 200]], show_labels=True), static=True)
 
 
 def add_arguments(parser, peer: str) -> None:
@@ -361,13 +563,18 @@ def add_arguments(parser, peer: str) -> None:
     parser.add_argument("--rrd", metavar="PATH.rrd", help="record to this Rerun file")
     parser.add_argument("--viewer", metavar="URL", help="stream the recording to a Rerun viewer (gRPC URL)")
     parser.add_argument("--recording-id", help=f"Rerun recording id (shared with the {peer})")
+    parser.add_argument("--progress-file", metavar="PATH",
+                        help="write the sim time reached here about every second (shiphil run's progress line)")
 
 
-def from_arguments(args) -> "Recorder | None":
-    """The recorder the options ask for, started; None when not recording."""
+def from_arguments(args) -> "Recorder | ProgressFeed | None":
+    """The recorder the options ask for, started; a :class:`ProgressFeed` when
+    only ``--progress-file`` is given; None when neither."""
+    progress_file = getattr(args, "progress_file", None)
     if not (args.rrd or args.viewer):
-        return None
-    return Recorder(args.recording_id or new_recording_id(), path=args.rrd, connect_url=args.viewer)
+        return ProgressFeed(progress_file) if progress_file else None
+    return Recorder(args.recording_id or new_recording_id(), path=args.rrd, connect_url=args.viewer,
+                    progress_file=progress_file)
 
 
 def versions() -> str:

@@ -36,18 +36,87 @@ def read_scalars(path):
     return out
 
 
+def read_map(path):
+    """The /map entities as drawn: {entity: array}; per-step ones sorted by sim_time."""
+    import rerun.chunk as rc
+
+    static, steps = {}, {}
+    for ch in rc.RrdReader(str(path)).stream().to_chunks():
+        ent = str(ch.entity_path)
+        if not ent.startswith("/map"):
+            continue
+        b = ch.to_record_batch()
+        for col in b.schema.names:
+            if ":" not in col:
+                continue
+            vals = b.column(col).to_pylist()
+            if ch.is_static:
+                static[f"{ent}:{col.split(':')[1]}"] = vals[-1]
+            else:
+                t = b.column("sim_time").cast("int64").to_numpy()
+                steps.setdefault(f"{ent}:{col.split(':')[1]}", []).extend(zip(t, [v[0] for v in vals]))
+    out = dict(static)
+    for k, tv in steps.items():
+        tv.sort(key=lambda p: p[0])
+        out[k] = np.array([v for _, v in tv], dtype=np.float64)
+    return out
+
+
 def verify(path):
     r = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(path)], capture_output=True,
                        text=True, env=ENV, timeout=120)
     assert r.returncode == 0, r.stderr
 
 
+def test_map_draws_north_up_and_east_right(tmp_path):
+    """A recording written and read back: a point due north of the origin is
+    drawn up (Rerun's 2D view: +y down), one due east to the right; the ship's
+    bow points along its heading; the reference is in the same frame."""
+    from shiphil.recording import Recorder, new_recording_id
+
+    path = tmp_path / "map.rrd"
+    L, B = 32.0, 7.0
+    rows = [(0.0, 100.0, 0.0, 0.0), (1.0, 0.0, 100.0, np.pi / 2)]  # t, x north, y east, psi
+    rec = Recorder(new_recording_id(), path=path)
+    rec.static_map(np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 100.0]]), L, B)  # north, then east
+    rec.attach(rows, 0, [(1, "/truth/x"), (2, "/truth/y")], pose=(1, 2, 3))
+    rec.close()
+    m = read_map(path)
+    north, east = m["/map/track:positions"]
+    assert north[1] < -99.0 and abs(north[0]) < 1e-6  # up
+    assert east[0] > 99.0 and abs(east[1]) < 1e-6  # right
+    ref = np.array(m["/map/reference:strips"][0])
+    np.testing.assert_allclose(ref, [[0, 0], [0, -100], [100, -100]], atol=1e-6)
+    np.testing.assert_allclose(m["/map/ship:translation"][:, :2], [north, east], atol=1e-6)
+    hull = np.array(m["/map/ship/hull:strips"][0])
+    for q, bow_dir in zip(m["/map/ship:quaternion"], ((0.0, -1.0), (1.0, 0.0))):
+        qv, w = q[:3], q[3]
+        v3 = np.c_[hull, np.zeros(len(hull))]
+        t = 2.0 * np.cross(qv, v3)
+        turned = (v3 + w * t + np.cross(qv, t))[:, :2]
+        np.testing.assert_allclose(turned[np.argmax(turned @ bow_dir)], 0.5 * L * np.array(bow_dir), atol=1e-5)
+    assert any(lab.startswith("N ") for lab in m["/map/grid/labels:labels"])
+    assert m["/map/north:labels"] == ["N"] and m["/map/north:vectors"][0][1] < 0
+
+
 def test_lockstep_recording_has_every_step_of_both_processes(tmp_path):
+    import io
+
+    from shiphil.progress import Progress
+    from shiphil.recording import ned_to_map
+
     p = scenario_path("paper_line")
     s = load_scenario(p, duration_s=20.0)
     out = tmp_path / "run.rrd"
-    run = run_bridge(p, s, "lockstep", "nftsmc", duration_s=20.0, rrd=out)
+    prog = Progress(20.0, "run", io.StringIO(), delay_s=0.0, interval_s=0.0, tty=False)
+    run = run_bridge(p, s, "lockstep", "nftsmc", duration_s=20.0, rrd=out, progress=prog)
     verify(out)
+    # the progress line followed the autopilot's sim time to the end
+    sims = [float(line.split(": ")[1].split(" /")[0]) for line in prog.lines]
+    assert sims and sims == sorted(sims) and sims[-1] == 20.0, prog.lines
+    # the merged map: the truth as the track, north up and east right
+    track = read_map(out)["/map/track:positions"]
+    np.testing.assert_allclose(track, ned_to_map(run["emulator"]["x"], run["emulator"]["y"]), atol=1e-3)
     rec = read_scalars(out)
     e, a = run["emulator"], run["autopilot"]
     n = int(round(20.0 * s.control_rate_hz))
