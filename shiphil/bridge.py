@@ -24,6 +24,8 @@ import numpy as np
 
 from shipbase.errors import RunError
 from shiphil.metrics import tracking_metrics
+from shiphil.progress import make as make_progress
+from shiphil.recording import read_progress
 
 
 class BridgeError(RunError):
@@ -70,6 +72,7 @@ def run_bridge(
     link: str | None = None,
     can_log: str | Path | None = None,
     can_channel: str | None = None,
+    progress=False,
 ) -> dict:
     """Run both processes; return {"autopilot": npz dict, "emulator": npz dict, "wall_s", ...}.
 
@@ -81,6 +84,10 @@ def run_bridge(
     over the scenario's CAN bus; on the host-local interface each run gets a
     channel of its own. Every CAN frame is logged to ``can_log`` (default:
     beside the recording, ``RUN.asc``).
+
+    ``progress=True`` prints a progress line on stderr (shiphil.progress) from
+    the sim time the autopilot reaches (its ``--progress-file``, written about
+    once a second); a Progress is reported into; False (default) is silent.
     """
     link = link or scenario.hil.command_link
     if link == "can":  # a mistake in [can] is the user's: exit 2 before anything starts
@@ -91,6 +98,8 @@ def run_bridge(
     duration = duration_s or scenario.duration_s
     tmp = Path(tempfile.mkdtemp(prefix="shiphil-"))
     ap_hist, emu_hist = tmp / "autopilot.npz", tmp / "emulator.npz"
+    prog = make_progress(progress, duration, f"{scenario.name} {controller} {mode}")
+    progress_file = tmp / "progress"
     common = ["--config", str(scenario_path), "--mode", mode]
     if profile:
         common += ["--profile", profile]
@@ -108,6 +117,8 @@ def run_bridge(
         ap_cmd += ["--sensors", sensors]
     if state_filter:
         ap_cmd += ["--filter", state_filter]
+    if prog is not None:  # the autopilot's mission runs the run's duration: its time is the progress
+        ap_cmd += ["--progress-file", str(progress_file)]
     if link == "can":
         can_args = ["--link", "can"]
         if can_channel is not None:
@@ -155,7 +166,13 @@ def run_bridge(
         procs.append(emu)
         end = time.monotonic() + limit
         stopped_vessel = False
+        next_progress = 0.0
         while any(p.poll() is None for p in procs):
+            if prog is not None and time.monotonic() >= next_progress:
+                next_progress = time.monotonic() + 0.5
+                sim = read_progress(progress_file)
+                if sim is not None:
+                    prog.update(sim)
             if time.monotonic() > end:
                 raise BridgeError(f"run did not finish within {limit:.0f} s")
             for p in procs:  # a failed child stops the other
@@ -175,6 +192,15 @@ def run_bridge(
             if p.poll() is None:
                 p.kill()
                 p.wait()
+        if prog is not None:
+            sim = read_progress(progress_file)
+            if all(p.returncode == 0 for p in procs) and len(procs) == 2:
+                sim = duration  # the last step ran from duration - Ts to the end
+            if sim is not None:
+                prog.update(sim)
+            prog.done()
+            for f in (progress_file, Path(f"{progress_file}.tmp")):
+                f.unlink(missing_ok=True)
         if parts:  # merged even when the run failed or was stopped: the evidence
             from shiphil.recording import merge, wait_complete
 

@@ -1,8 +1,8 @@
 """``shiphil``: the user's entry point.
 
     shiphil run SCENARIO.toml|NAME --mode offline [--controller nftsmc|smc]
-                [--duration S] [--actuators ideal|propeller_rudder] [--summary PATH.json]
-    shiphil paper [--out DIR] [--actuators ...]
+                [--duration S] [--actuators ideal|propeller_rudder] [--summary PATH.json] [--quiet]
+    shiphil paper [--out DIR] [--actuators ...] [--quiet]
     shiphil demo
     shiphil campaign FILE.toml|NAME [--out DIR] [--workers N] [--address ADDR] [--resume]
                      [--record failures|all|none]
@@ -76,7 +76,7 @@ def _cmd_run(args) -> int:
         rrd = _rrd_path(args, scenario, kind)
         if args.mode == "offline":
             hist = run_offline(scenario, kind, rrd=rrd, viewer=args.viewer, sensors=args.sensors,
-                               state_filter=args.filter)
+                               state_filter=args.filter, progress=not args.quiet)
             summ = _summary(hist, scenario)
             summ["sensors"] = hist.sensors
             for t, text in hist.events:
@@ -85,7 +85,8 @@ def _cmd_run(args) -> int:
             from shiphil.bridge import run_bridge, summarise
 
             run = run_bridge(path, scenario, args.mode, kind, args.profile, args.sensors, args.duration,
-                             state_filter=args.filter, rrd=rrd, viewer=args.viewer, link=args.link)
+                             state_filter=args.filter, rrd=rrd, viewer=args.viewer, link=args.link,
+                             progress=not args.quiet)
             summ = summarise(run, scenario, kind, args.mode)
         if rrd is not None:
             summ["recording"] = str(rrd)
@@ -115,7 +116,7 @@ def _cmd_paper(args) -> int:
     from shiphil.paper import make_paper
 
     out = Path(args.out)
-    results = make_paper(out, actuators=args.actuators, runs_dir=args.runs)
+    results = make_paper(out, actuators=args.actuators, runs_dir=args.runs, progress=not args.quiet)
     print((out / "results.md").read_text())
     print(f"figures and tables written to {out}/ ({len(results)} scenarios)")
     return 0
@@ -157,7 +158,8 @@ def _cmd_demo(args) -> int:
     rows, notes = [], []
     for kind in ("nftsmc", "smc"):
         rrd = Path("runs") / f"demo-{scenario.name}-{kind}.rrd"
-        summ = summarise(run_bridge(str(path), scenario, "lockstep", kind, rrd=rrd), scenario, kind, "lockstep")
+        run = run_bridge(str(path), scenario, "lockstep", kind, rrd=rrd, progress=not args.quiet)
+        summ = summarise(run, scenario, kind, "lockstep")
         rows.append((kind.upper(), summ["metrics"]))
         tm, ln = summ["timing"], summ["link"]
         notes.append(
@@ -250,12 +252,14 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--rrd", metavar="PATH.rrd", help="Rerun recording (default runs/SCENARIO-CONTROLLER-MODE-TIME.rrd)")
     r.add_argument("--viewer", metavar="URL", help="stream to a running Rerun viewer (e.g. rerun+http://127.0.0.1:9876/proxy)")
     r.add_argument("--no-record", action="store_true", help="do not record")
+    r.add_argument("--quiet", action="store_true", help="no progress line on stderr")
     r.set_defaults(func=_cmd_run)
 
     pp = sub.add_parser("paper", help="reproduce the paper's comparison (figures and table)")
     pp.add_argument("--out", default="docs/paper", help="output directory")
     pp.add_argument("--actuators", choices=["ideal", "propeller_rudder"])
     pp.add_argument("--runs", default="runs/paper", help="where the recordings of the runs go")
+    pp.add_argument("--quiet", action="store_true", help="no progress line on stderr")
     pp.set_defaults(func=_cmd_paper)
 
     i = sub.add_parser("inspect", help="a recording's summary: the metrics computed from the .rrd")
@@ -276,6 +280,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demo", help="the straight line, both controllers, lockstep over MAVLink")
     d.add_argument("--duration", type=float, metavar="S", help="a shorter (or longer) run than the scenario's")
+    d.add_argument("--quiet", action="store_true", help="no progress line on stderr")
     d.set_defaults(func=_cmd_demo)
 
     cp = sub.add_parser("campaign", help="many runs on Ray (local or a cluster): one table and figures")

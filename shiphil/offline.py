@@ -22,6 +22,7 @@ from plant_emulator.plant import Plant
 from plant_emulator.sensors import Origin, SensorModel, get_profile
 from shipbase.rows import OFFLINE_ROW
 from shiphil.metrics import tracking_metrics
+from shiphil.progress import make as make_progress
 
 # Columns of the history, one row per control step (shipbase/rows.py: names, units, entities)
 COLUMNS = OFFLINE_ROW.names
@@ -68,6 +69,7 @@ def run_offline(
     viewer: str | None = None,
     sensors: str | None = None,
     state_filter: str | None = None,
+    progress=False,
 ) -> RunHistory:
     """Simulate ``scenario`` with the named controller (default: the scenario's).
 
@@ -77,6 +79,9 @@ def run_offline(
     without the wire; ``state_filter`` overrides ``hil.state_filter``.
     With ``rrd`` (a path) or ``viewer`` (a Rerun gRPC URL) the run is recorded
     with the same entities as the bridge's processes (shiphil.recording).
+    ``progress``: True prints a progress line on stderr when the run takes more
+    than a few seconds (shiphil.progress); a Progress (or a batch's Stage) is
+    reported into; False (the default) is silent.
     """
     sensors = sensors or "none"
     core = AutopilotCore.from_scenario(scenario, controller, state_filter, sensors)
@@ -90,6 +95,7 @@ def run_offline(
 
     Ts = scenario.control_period_s
     n_steps = int(round((duration_s or scenario.duration_s) / Ts))
+    prog = make_progress(progress, n_steps * Ts, f"{scenario.name} {kind} offline")
     rows = []
     events: list = []
     recorder = None
@@ -105,8 +111,10 @@ def run_offline(
         recorder.attach(rows, 0, rec.columns_for(COLUMNS, OFFLINE_ROW.entity_map()), pose=(1, 2, 3))
         recorder.event(0.0, f"offline run: {scenario.name}, {kind}; sensors {sensors}")
     try:
-        _loop(plant, core, sm, rng, scenario.seed, Ts, n_steps, rows.append, events, recorder)
+        _loop(plant, core, sm, rng, scenario.seed, Ts, n_steps, rows.append, events, recorder, prog)
     finally:
+        if prog is not None:
+            prog.done()
         if recorder is not None:
             recorder.close()
     hist = RunHistory(scenario.name, kind, "offline", scenario.control_rate_hz, events=events, sensors=sensors)
@@ -114,7 +122,10 @@ def run_offline(
     return hist
 
 
-def _loop(plant, core, sm, rng, seed, Ts, n_steps, append, events, recorder) -> None:
+PROGRESS_EVERY = 50  # steps between two progress reports (a clock read each: negligible)
+
+
+def _loop(plant, core, sm, rng, seed, Ts, n_steps, append, events, recorder, prog=None) -> None:
     pst = plant.initial(rng)
     cs = core.initial()
     if sm is not None:  # the emulator's sensor seeding: lockstep draws the same noise
@@ -156,4 +167,8 @@ def _loop(plant, core, sm, rng, seed, Ts, n_steps, append, events, recorder) -> 
                 recorder.event(t, f"ALARM: {text}", "WARN")
         if not all(math.isfinite(x) for x in pst.ship):
             raise FloatingPointError(f"plant state became non-finite at t = {t:.2f} s")
+        if prog is not None and k % PROGRESS_EVERY == 0:
+            prog.update(t + Ts)
+    if prog is not None:
+        prog.update(n_steps * Ts)
 

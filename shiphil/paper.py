@@ -27,6 +27,7 @@ from shipbase.resources import config_root, scenario_path
 from shiphil.inspect import _labels, history_from_recording
 from shiphil.metrics import metrics_markdown_table
 from shiphil.offline import RunHistory, run_offline
+from shiphil.progress import make as make_progress
 
 __all__ = ["plot_comparison", "make_paper", "DEFAULT_SCENARIOS"]
 
@@ -123,17 +124,34 @@ def _fmt_conv(tc: float | None) -> str:
 # ------------------------------------------------------------------ figures --
 
 
+EAST_LABEL = "east, y (m)"
+NORTH_LABEL = "north, x (m)"
+
+
+def _map_axes(ax) -> None:
+    """A plan view as on a chart and in the Rerun map: east to the right, north
+    up, one metre the same length on both axes."""
+    ax.set_xlabel(EAST_LABEL)
+    ax.set_ylabel(NORTH_LABEL)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.35)
+
+
 def _plot_trajectory(runs, order, styles, title, out_dir, stem) -> Path:
+    """The paths in the horizontal plane, east right and north up at equal
+    scale (NED: x north, y east, so y is drawn across and x up).
+
+    A long straight run is a thin strip at equal scale: it is drawn whole in a
+    narrow panel, beside (a northward run) or above (an eastward one) a zoom on
+    the approach (1.5x the slowest convergence, + 5 s), both at equal scale.
+    """
     ref = runs[order[-1]]
     xr, yr = ref["x_d"], ref["y_d"]
     xs = np.concatenate([xr] + [runs[k]["x"] for k in order])
     ys = np.concatenate([yr] + [runs[k]["y"] for k in order])
-    span_x = float(np.ptp(xs)) or 1.0
-    span_y = float(np.ptp(ys)) or 1.0
-    # A long straight line is a thin strip at equal aspect: draw it to
-    # unequal scale and add a zoom on the approach (1.5x the slowest
-    # convergence, + 5 s) at equal scale.
-    elongated = max(span_x / span_y, span_y / span_x) > 3.0
+    span_n = float(np.ptp(xs)) or 1.0
+    span_e = float(np.ptp(ys)) or 1.0
+    tall, wide = span_n / span_e > 3.0, span_e / span_n > 3.0
     tcs = [_conv_time(runs[k]) for k in order]
     t_end = float(ref["t"][-1])
     t_zoom = min(t_end, 1.5 * max([tc for tc in tcs if tc is not None] or [t_end / 4]) + 5.0)
@@ -141,34 +159,34 @@ def _plot_trajectory(runs, order, styles, title, out_dir, stem) -> Path:
     fig = Figure(figsize=FIGSIZE, dpi=DPI, layout="constrained")
     FigureCanvasAgg(fig)
     fig.suptitle(title, fontsize=12)
-    if elongated:
-        ax_full, ax_zoom = fig.subplots(2, 1, height_ratios=[1, 1.6])
+    if tall:  # the whole run as a narrow column at the left, the zoom beside it
+        ax_full, ax_zoom = fig.subplots(1, 2, width_ratios=[1, 1.6])
+    elif wide:
+        ax_full, ax_zoom = fig.subplots(2, 1, height_ratios=[1, 2.2])
     else:
         ax_full, ax_zoom = fig.subplots(1, 1), None
 
     for ax, zoom in ((ax_full, False), (ax_zoom, True)):
         if ax is None:
             continue
-        ax.grid(True, alpha=0.35)
         sel = ref["t"] <= t_zoom if zoom else slice(None)
-        ax.plot(xr[sel], yr[sel], **REF_STYLE)
-        ax.plot(xr[0], yr[0], marker="o", mfc="white", mec="black", ms=6, ls="none", zorder=6,
+        ax.plot(yr[sel], xr[sel], **REF_STYLE)
+        ax.plot(yr[0], xr[0], marker="o", mfc="white", mec="black", ms=6, ls="none", zorder=6,
                 label="reference start")
         for k in order:
             r = runs[k]
             s = r["t"] <= t_zoom if zoom else slice(None)
             st = styles[k]
-            ax.plot(r["x"][s], r["y"][s], color=st["color"], lw=max(st["linewidth"], 1.1),
+            ax.plot(r["y"][s], r["x"][s], color=st["color"], lw=max(st["linewidth"], 1.1),
                     alpha=st["alpha"], zorder=st["zorder"], label=k)
-            ax.plot(r["x"][0], r["y"][0], marker="s", mfc="none", mec=st["color"], mew=1.5,
+            ax.plot(r["y"][0], r["x"][0], marker="s", mfc="none", mec=st["color"], mew=1.5,
                     ms=7 + 3 * (st["zorder"] < 4), ls="none", zorder=7, label=f"{k} start")
-        ax.set_xlabel("x (m)")
-        ax.set_ylabel("y (m)")
-        ax.set_aspect("equal", adjustable="datalim")
-    if elongated:
-        ax_full.set_aspect("auto")
-        ax_full.set_title("whole run (axes not to scale)", fontsize=9)
-        ax_zoom.set_title(f"approach, first {t_zoom:.0f} s (equal scale)", fontsize=9)
+        _map_axes(ax)
+    if ax_zoom is not None:
+        ax_full.set_title("whole run", fontsize=9)
+        ax_zoom.set_title(f"approach, first {t_zoom:.0f} s", fontsize=9)
+        if tall:
+            ax_full.tick_params(axis="x", labelrotation=90)
     _fig_legend(fig, [ax_full])
     return _save(fig, out_dir, f"{stem}_trajectory.png")
 
@@ -190,7 +208,7 @@ def _plot_position(runs, order, styles, title, out_dir, stem) -> Path:
     axes[1].plot(t, ref["y_d"], **dict(REF_STYLE, label="reference $x_d$, $y_d$"))
     axes[2].plot(t, course, **dict(REF_STYLE, linestyle=":", linewidth=1.6,
                                    label="reference course atan2($\\dot y_d$, $\\dot x_d$)"))
-    for ax, lab in zip(axes, ("x (m)", "y (m)", "yaw ψ (deg, unwrapped)")):
+    for ax, lab in zip(axes, ("north x (m)", "east y (m)", "yaw ψ (deg, unwrapped)")):
         ax.set_ylabel(lab)
     axes[-1].set_xlabel("time (s)")
     _fig_legend(fig, axes)
@@ -367,6 +385,7 @@ def make_paper(
     duration_s: float | None = None,
     runs_dir: str | Path | None = None,
     variants: Iterable[str] = ("paper", "robust"),
+    progress=False,
 ) -> dict:
     """Run every scenario with every controller offline; figures and tables.
 
@@ -384,7 +403,9 @@ def make_paper(
     files, control rate and actuator model used) and ``results.json``
     (``{scenario: {variant: {controller: metrics}}}``) into ``out_dir``.
     ``actuators`` and ``duration_s`` override the scenario files' values when
-    given. Returns the ``results.json`` dict.
+    given. ``progress=True`` prints a progress line for the whole batch on
+    stderr (shiphil.progress): simulated time of all runs, speed, ETA.
+    Returns the ``results.json`` dict.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -394,48 +415,62 @@ def make_paper(
     md: list[str] = ["# NFTSMC vs SMC: the paper's scenarios, offline", ""]
     used: list[str] = []
     rec_dir = Path(runs_dir) if runs_dir is not None else out_dir / "runs"
+    loaded = []
     for spath in scenarios:
         path = scenario_path(spath)
-        base = load_scenario(path, actuators=actuators, duration_s=duration_s)
-        results[base.name] = {}
-        used.append(f"`{_display_path(path)}` at {base.control_rate_hz:g} Hz")
-        note = f" (actuators set to `{actuators}` for this run)" if actuators is not None else ""
-        md += [
-            f"## {base.name}",
-            "",
-            base.description + note,
-            "",
-            f"Config: `{_display_path(path)}` (vessel `{_display_path(Path(base.vessel_file))}`); "
-            f"control rate {base.control_rate_hz:g} Hz (Ts = {base.control_period_s * 1e3:g} ms), "
-            f"physics step {base.physics_step_s:g} s, actuators `{base.actuators}`, "
-            f"duration {base.duration_s:g} s, seed {base.seed}.",
-            "",
-        ]
-        for variant in variants:
-            scenario = _with_variant(base, variant)
-            # each run is recorded, and the figures and tables are drawn from the
-            # recordings (what `shiphil report` does), so they show what a user
-            # inspecting the .rrd files would see
-            runs: dict[str, RunHistory] = {}
-            suffix = "" if variant == "paper" else f"_{variant}"
-            for ctrl in controllers:
-                rrd = rec_dir / f"{scenario.name}{suffix}-{ctrl}.rrd"
-                run_offline(scenario, ctrl, rrd=str(rrd))
-                runs[_label(ctrl)] = history_from_recording(rrd)
-            metrics = {ctrl: runs[_label(ctrl)].metrics() for ctrl in controllers}
-            results[base.name][variant] = metrics
-            head = scenario.description.split(";")[0].strip()
-            title = f"{scenario.name}: {head}" if head else scenario.name
-            title += f" ({scenario.actuators} actuators, {variant} variant)"
-            figs = plot_comparison(runs, title, out_dir, scenario.name + suffix)
+        loaded.append((path, load_scenario(path, actuators=actuators, duration_s=duration_s)))
+    n_runs = len(loaded) * len(variants) * len(controllers)
+    batch = make_progress(progress, sum(b.duration_s for _, b in loaded) * len(variants) * len(controllers),
+                          "paper")
+    done_s, i_run = 0.0, 0
+    try:
+        for path, base in loaded:
+            results[base.name] = {}
+            used.append(f"`{_display_path(path)}` at {base.control_rate_hz:g} Hz")
+            note = f" (actuators set to `{actuators}` for this run)" if actuators is not None else ""
             md += [
-                f"### {variant} variant: {VARIANTS.get(variant, variant)}",
+                f"## {base.name}",
                 "",
-                metrics_markdown_table([(_label(c), metrics[c]) for c in controllers]),
+                base.description + note,
                 "",
-                "Figures: " + ", ".join(f"[{p.name}]({p.name})" for p in figs),
+                f"Config: `{_display_path(path)}` (vessel `{_display_path(Path(base.vessel_file))}`); "
+                f"control rate {base.control_rate_hz:g} Hz (Ts = {base.control_period_s * 1e3:g} ms), "
+                f"physics step {base.physics_step_s:g} s, actuators `{base.actuators}`, "
+                f"duration {base.duration_s:g} s, seed {base.seed}.",
                 "",
             ]
+            for variant in variants:
+                scenario = _with_variant(base, variant)
+                # each run is recorded, and the figures and tables are drawn from the
+                # recordings (what `shiphil report` does), so they show what a user
+                # inspecting the .rrd files would see
+                runs: dict[str, RunHistory] = {}
+                suffix = "" if variant == "paper" else f"_{variant}"
+                for ctrl in controllers:
+                    rrd = rec_dir / f"{scenario.name}{suffix}-{ctrl}.rrd"
+                    i_run += 1
+                    name = f"run {i_run}/{n_runs} {scenario.name}{suffix} {ctrl}"
+                    stage = batch.stage(done_s, name) if batch is not None else False
+                    run_offline(scenario, ctrl, rrd=str(rrd), progress=stage)
+                    done_s += scenario.duration_s
+                    runs[_label(ctrl)] = history_from_recording(rrd)
+                metrics = {ctrl: runs[_label(ctrl)].metrics() for ctrl in controllers}
+                results[base.name][variant] = metrics
+                head = scenario.description.split(";")[0].strip()
+                title = f"{scenario.name}: {head}" if head else scenario.name
+                title += f" ({scenario.actuators} actuators, {variant} variant)"
+                figs = plot_comparison(runs, title, out_dir, scenario.name + suffix)
+                md += [
+                    f"### {variant} variant: {VARIANTS.get(variant, variant)}",
+                    "",
+                    metrics_markdown_table([(_label(c), metrics[c]) for c in controllers]),
+                    "",
+                    "Figures: " + ", ".join(f"[{p.name}]({p.name})" for p in figs),
+                    "",
+                ]
+    finally:
+        if batch is not None:
+            batch.done()
     md[2:2] = [
         "Offline runs (run_offline), controllers "
         + ", ".join(_label(c) for c in controllers)

@@ -6,6 +6,7 @@ the figures' content is checked by eye, here only that they are real PNGs.
 
 from __future__ import annotations
 
+import io
 import json
 
 import numpy as np
@@ -16,6 +17,7 @@ from shipbase.resources import config_file
 from shiphil.metrics import METRIC_KEYS
 from shiphil.offline import run_offline
 from shiphil.paper import _robust_range, make_paper, plot_comparison
+from shiphil.progress import Progress
 
 # one xdist worker runs this module: its tests share a module-scoped fixture
 pytestmark = pytest.mark.xdist_group("paper")
@@ -71,7 +73,11 @@ def test_make_paper_short(tmp_path, monkeypatch):
     # The default scenarios are the shipped ones, found from any CWD.
     monkeypatch.chdir(tmp_path)
     out = tmp_path / "paper" / "out"
-    res = make_paper(out, duration_s=4.0)
+    prog = Progress(32.0, "paper", io.StringIO(), delay_s=0.0, interval_s=0.0, tty=False)
+    res = make_paper(out, duration_s=4.0, progress=prog)
+    # one line over the batch: 2 scenarios x 2 variants x 2 controllers x 4 s
+    assert prog.lines[-1].startswith("paper: run 8/8 paper_curve_robust smc: 32.0 / 32 s sim (100%)")
+    assert len(prog.lines) == 10
 
     assert set(res) == {"paper_line", "paper_curve"}
     for scen in res.values():
