@@ -6,7 +6,9 @@ emulator (sending to it), waits for both, and merges their per-step histories
 by the state stamp: the truth comes from the emulator, the reference, commands
 and timing from the autopilot. Ctrl-C or SIGTERM stops both (SIGTERM, then
 SIGKILL after a grace period); a child that fails fails the run with its
-message. No orphan: children are killed in every exit path.
+message. No orphan: children are killed in every exit path. With ``progress``
+the sim time the autopilot reaches (its ``--progress-file``) drives a progress
+line on stderr (shiphil.progress).
 """
 
 from __future__ import annotations

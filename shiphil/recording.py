@@ -116,7 +116,8 @@ def map_grid(north_m: np.ndarray, east_m: np.ndarray, margin_m: float = 10.0) ->
 
     Returns ``strips`` (lines of constant north and of constant east), ``step``
     (m), ``label_xy`` and ``labels`` ("N 200 m" at the left end of each line of
-    constant north, "E 50 m" at the lower end of each line of constant east),
+    constant north, "E 50 m" at the lower end of each line of constant east but
+    the leftmost),
     and ``north_arrow`` ((origin, vector) of an arrow pointing north, at the
     upper left corner)."""
     n = np.asarray(north_m, dtype=np.float64)
@@ -138,8 +139,9 @@ def map_grid(north_m: np.ndarray, east_m: np.ndarray, margin_m: float = 10.0) ->
         labels.append(f"N {v:g} m")
     for v in es:  # a line of constant east: vertical on the map
         strips.append(ned_to_map([n0, n1], [v, v]))
-        label_xy.append(ned_to_map(n0, v))
-        labels.append(f"E {v:g} m")
+        if v != e0:  # the lower left corner has the north label already
+            label_xy.append(ned_to_map(n0, v))
+            labels.append(f"E {v:g} m")
     arrow_len = step
     origin = ned_to_map(n1 - arrow_len, e0 + 0.5 * step)
     return {
