@@ -8,7 +8,9 @@ offline run stays silent). On a terminal one line is rewritten in place
 CI) a plain line is printed each time another tenth of the run is done, at most
 every ``interval_s``. :meth:`Progress.done` ends the line. Callers report the
 simulated time reached; the class measures the wall time itself, on an
-injected clock so tests run without waiting.
+injected clock so tests run without waiting. While running, the speed (and the
+ETA) is measured from the first report on, so a bridge's process start-up does
+not slow the estimate; the final line gives the end-to-end speed.
 
 A batch (``shiphil paper``) is one :class:`Progress` over the sum of its runs'
 durations; :meth:`Progress.stage` gives each run a view that adds its offset
@@ -68,6 +70,7 @@ class Progress:
         self.detail = ""
         self._last_print = None  # wall time of the last line
         self._last_sim = None  # sim time of the last line
+        self._base = None  # (wall, sim) of the first report
         self._last_tenth = 0
         self._width = 0  # of the line on the terminal, to blank what is left of a longer one
         self._open = False  # a terminal line without its newline yet
@@ -81,6 +84,8 @@ class Progress:
         if detail is not None:
             self.detail = detail
         now = self.clock()
+        if self._base is None:  # the speed is measured from the first report on: start-up excluded
+            self._base = (now, self.sim_s)
         if now - self.t0 < self.delay_s:
             return
         if self._last_print is not None and now - self._last_print < self.interval_s:
@@ -115,7 +120,11 @@ class Progress:
     def text(self, now: float | None = None) -> str:
         now = self.clock() if now is None else now
         wall = max(now - self.t0, 1e-9)
-        speed = self.sim_s / wall
+        speed = self.sim_s / wall  # end to end, start-up included
+        if self._base is not None and self.sim_s < self.total_s:
+            w0, s0 = self._base
+            if now - w0 >= 0.5 and self.sim_s > s0:  # the pace now, for the ETA
+                speed = (self.sim_s - s0) / (now - w0)
         frac = self.sim_s / self.total_s
         head = f"{self.label}: " if self.label else ""
         if self.detail:

@@ -77,6 +77,19 @@ def test_interrupted_run_ends_on_what_it_reached():
     assert last.startswith("x: 40.0 / 100 s sim (40%), 2x real time, ETA 30 s")
 
 
+def test_the_pace_excludes_the_start_up_and_the_end_is_end_to_end():
+    out, clock = io.StringIO(), Clock()
+    p = Progress(20.0, "rt", out, clock=clock, tty=False)
+    clock.t = 5.0  # 5 s of process start-up before the first sim time is known
+    for k in range(0, 41):
+        clock.t = 5.0 + 0.25 * k
+        p.update(0.5 * k)  # then 2x real time
+    p.done()
+    lines = out.getvalue().splitlines()
+    assert lines[0] == "rt: 2.0 / 20 s sim (10%), 2x real time, ETA 9 s"
+    assert lines[-1] == "rt: 20.0 / 20 s sim (100%), 1.33x real time, done in 15 s"
+
+
 def test_a_batch_adds_the_stage_offsets():
     out, clock = io.StringIO(), Clock()
     p = Progress(200.0, "paper", out, clock=clock, tty=False, delay_s=0.0, interval_s=0.0)
