@@ -160,21 +160,24 @@ HEALTH_PANELS = (
     ("latency (ms)", ("ms",)),
     ("compute (us)", ("us",)),
 )
-_HEALTH_ROOTS = ("/timing/", "/link/", "/control/failsafe", "/control/saturated", "/control/mode",
-                 "/actuators/watchdog", "/can/")
+# the controller's switching internals are 0/1 too, but chatter at the control rate: they
+# stay with their surfaces, off the health panels
+_NOT_HEALTH = ("/control/surge/", "/control/yaw/")
 
 
 def health_panels() -> list[tuple[str, list[str]]]:
     """(title, entities) of the health panels, from the units of the row
-    schemas: one unit kind per panel, so a 0/1 axis never carries counts."""
-    from shipbase.rows import AUTOPILOT_ROW, EMULATOR_ROW
+    schemas: one unit kind per panel, so a 0/1 axis never carries counts. A
+    field added to shipbase/rows.py with one of these units (a new flag, a
+    counter) lands on its panel without a change here."""
+    from shipbase.rows import AUTOPILOT_ROW, EMULATOR_ROW, OFFLINE_ROW
 
     out = []
     for title, units in HEALTH_PANELS:
         ents: list[str] = []
-        for schema in (AUTOPILOT_ROW, EMULATOR_ROW):
+        for schema in (AUTOPILOT_ROW, EMULATOR_ROW, OFFLINE_ROW):
             for f in schema.fields:
-                if f.entity and f.unit in units and f.entity.startswith(_HEALTH_ROOTS) and f.entity not in ents:
+                if f.entity and f.unit in units and not f.entity.startswith(_NOT_HEALTH) and f.entity not in ents:
                     ents.append(f.entity)
         out.append((title, ents))
     return out

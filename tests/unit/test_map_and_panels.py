@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from shipbase.rows import AUTOPILOT_ROW, EMULATOR_ROW
+from shipbase.rows import AUTOPILOT_ROW, EMULATOR_ROW, OFFLINE_ROW
 from shiphil.recording import HEALTH_PANELS, health_panels, hull_on_map, map_grid, ned_to_map, nice_step
 
 
@@ -72,7 +72,7 @@ def test_nice_step(span, step):
     assert nice_step(span) == step
 
 
-UNIT_OF = {f.entity: f.unit for schema in (AUTOPILOT_ROW, EMULATOR_ROW) for f in schema.fields if f.entity}
+UNIT_OF = {f.entity: f.unit for schema in (AUTOPILOT_ROW, EMULATOR_ROW, OFFLINE_ROW) for f in schema.fields if f.entity}
 
 
 def test_each_health_panel_has_one_kind_of_unit():
