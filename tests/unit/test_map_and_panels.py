@@ -84,7 +84,8 @@ def test_each_health_panel_has_one_kind_of_unit():
     flags = panels["flags (0/1)"]
     assert {"/control/failsafe", "/actuators/watchdog"} <= set(flags)
     assert "/link/rx_frames" in panels["link counters (cumulative)"]
-    assert panels["latency (ms)"] == ["/timing/lateness_ms"]
+    assert "/timing/lateness_ms" in panels["latency (ms)"]
+    assert panels["compute (us)"] == ["/timing/compute_us"]
 
 
 def test_no_blueprint_panel_mixes_flags_with_counts():
