@@ -20,6 +20,7 @@ new_mav()       a socket-less ``MAVLink`` object (``file=None``, robust parsing)
 pack()          serialise one message with a MAVLink object and advance its sequence
 FramePacker     fields of one message type -> the frame ``pack`` would give, without
                 building the message object (the senders' hot path)
+crc16_mcrf4xx() MAVLink's frame CRC of some bytes (drivers/frames.py checks frames with it)
 reset_parser()  drop any partially received frame held by a MAVLink object
 mavutil         ``pymavlink.mavutil`` (imported lazily on first access, ~0.25 s, for
                 the processes that open real links), already set to the same dialect
@@ -52,6 +53,7 @@ __all__ = [
     "FramePacker",
     "MAVLink",
     "MAVLinkMessage",
+    "crc16_mcrf4xx",
     "mavlink2",
     "mavutil",
     "new_mav",
@@ -90,8 +92,12 @@ _mcrf4xx = getattr(mavlink2, "mcrf4xx", None)  # fastcrc's CRC-16/MCRF4XX when i
 assert float(mavlink2.WIRE_PROTOCOL_VERSION) == 2.0
 
 
-def _x25(buf: bytes) -> int:
+def crc16_mcrf4xx(buf: bytes) -> int:
+    """MAVLink's CRC-16/MCRF4XX (X.25) of ``buf``: fastcrc's when installed, else pymavlink's ``x25crc``."""
     return _mcrf4xx(buf, 0xFFFF) if _mcrf4xx is not None else mavlink2.x25crc(buf).crc
+
+
+_x25 = crc16_mcrf4xx
 
 
 class FramePacker:

@@ -43,6 +43,7 @@ from typing import Any, Iterable, Sequence
 from shipbase.angles import ssa
 from shipbase.state import VesselState  # noqa: F401  (what encode_state takes, re-exported)
 from shipbase.numeric import denormalise, finite, normalise  # noqa: F401  (normalise is part of the codec interface)
+from drivers.frames import decode_frames as _decode_frames
 from drivers.mav import FramePacker, MAVLink, mavlink2, reset_parser
 
 __all__ = [
@@ -600,24 +601,11 @@ def decode_frames(mav: MAVLink, frames: Iterable[bytes]) -> tuple[list[Any], int
     """Decode whole MAVLink 2 frames one by one; ``(good_messages, n_bad)``.
 
     For frames split by their headers (``drivers.mavlink_link.v2_frames``):
-    the same messages and count as :func:`parse_stream` of their concatenation
-    gives (the checks of pymavlink's robust parser, incompatibility flags, then
-    its ``decode`` with the CRC check), without its byte-buffer bookkeeping
-    (about 9 us a frame). ``mav``'s partial-frame buffer is not touched. Never raises.
+    the same messages, field for field, and the same count as
+    :func:`parse_stream` of their concatenation gives, without its byte-buffer
+    bookkeeping. The hot-path types (``drivers.frames.FAST_TYPES``) come back
+    as light records (``drivers.frames.Record``: the same attributes and
+    ``get_*`` accessors, no message object); the others, and signed frames, are
+    pymavlink's messages. ``mav``'s partial-frame buffer is not touched. Never raises.
     """
-    msgs: list[Any] = []
-    n_bad = 0
-    for f in frames:
-        if f[2] & ~mavlink2.MAVLINK_IFLAG_SIGNED:  # what the robust parser turns into BAD_DATA
-            n_bad += 1
-            continue
-        try:
-            m = mav.decode(bytearray(f))
-        except Exception:  # MAVError: bad CRC, length, signature, payload
-            n_bad += 1
-            continue
-        if _usable(m):
-            msgs.append(m)
-        else:
-            n_bad += 1
-    return msgs, n_bad
+    return _decode_frames(mav, frames)

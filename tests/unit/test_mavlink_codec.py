@@ -28,7 +28,6 @@ from drivers.mavlink_codec import (
     StateAssembler,
     StateEstimate,
     VesselState,
-    decode_frames,
     decode_hil_actuator_controls,
     decode_manual_control,
     denormalise,
@@ -595,56 +594,8 @@ def test_reset_parser_drops_partial_frame(tx, rx):
     assert len(msgs) == 1 and n_bad == 0
 
 
+# decode_frames against pymavlink's stream parser, field for field: tests/unit/test_frames.py
 
-def _same_messages(a: list, b: list) -> bool:
-    """Same type, header, frame bytes and field values (NaN-aware) in the same order."""
-
-    def key(m):
-        return (m.get_type(), vars(m.get_header()), bytes(m.get_msgbuf()), m.get_crc(), m.get_signed(),
-                repr([getattr(m, f) for f in m.get_fieldnames()]))  # fmt: skip
-
-    return [key(m) for m in a] == [key(m) for m in b]
-
-
-def test_decode_frames_is_parse_stream_for_split_datagrams():
-    """Datagrams of whole v2 frames (valid, corrupted, unknown id, bad flags,
-    signed) decoded frame by frame give what the stream parser gives."""
-    from drivers.mavlink_link import v2_frames
-
-    rng = random.Random(13)
-    tx = new_mav(1, 1)
-    pool = [f for k in range(32) for f in sample_frames(tx, random_state(rng, time_usec=20_000 * k))]
-    pool += [encode_heartbeat(tx, 11, 0), encode_system_time(tx, 1, 2)]
-    signer = new_mav(1, 1)
-    signer.signing.secret_key, signer.signing.sign_outgoing = bytes(32), True
-    pool.append(pack(signer, mavlink2.MAVLink_attitude_message(5, 0.0, 0.0, 0.5, 0.0, 0.0, 0.01)))
-    split = bad = 0
-    for _ in range(4000):
-        frames = []
-        for _ in range(rng.randint(1, 6)):
-            f = bytearray(rng.choice(pool))
-            r = rng.random()
-            if r < 0.15:
-                f[rng.randrange(3, len(f))] ^= 1 << rng.randrange(8)  # CRC fails (or header field changed)
-            elif r < 0.25:
-                f[7:10] = (rng.randrange(256), rng.randrange(256), 0)  # unknown id or CRC fails
-            elif r < 0.3 and not f[2] & 1:
-                f[2] |= 1 << rng.randrange(1, 8)  # an incompatibility flag we do not know, CRC re-sealed
-                f = bytearray(recrc(f))
-            elif r < 0.4:
-                f[10 + rng.randrange(f[1])] = rng.randrange(256)
-                f = bytearray(recrc(f)) if not f[2] else f  # CRC re-sealed: reaches the decoder
-            frames.append(bytes(f))
-        data = b"".join(frames)
-        kept = v2_frames(data)
-        if kept is None:
-            continue
-        split += 1
-        rx_a, rx_b = new_mav(255, 190), new_mav(255, 190)
-        got, want = decode_frames(rx_a, kept[0]), parse_stream(rx_b, data)
-        assert got[1] == want[1] and _same_messages(got[0], want[0])
-        bad += got[1]
-    assert split > 3000 and bad > 500
 
 # ---------------------------------------------------------------- robustness (fuzz)
 def check_outputs(msgs, asm: StateAssembler) -> int:
