@@ -1,17 +1,25 @@
 """A MAVLink 2 link over a real transport, opened from a connection string.
 
-The transport (UDP, TCP, serial) is pymavlink's ``mavutil`` connection, so the
-strings users type work as in every MAVLink tool; framing and parsing go
-through our own socket-less parser (:func:`drivers.mavlink_codec.parse_stream`),
-so bad bytes are counted and never raise.
+The transport (UDP, TCP, serial) is opened by pymavlink's ``mavutil``, so the
+strings users type work as in every MAVLink tool. Over UDP the link then sends
+and receives on mavutil's socket itself (``sendto`` / ``recvfrom``: mavutil's
+``mavudp`` keeps a client set and calls ``time.time()`` per datagram), with
+mavutil's addressing: ``udpout`` sends to its address, ``udpin`` to every
+address it has heard from. A datagram of whole MAVLink 2 frames is decoded
+frame by frame (:func:`drivers.frames.decode_datagram`: the hot-path types
+without pymavlink's message objects); anything else, and TCP and serial, goes
+through the stream parser (:func:`drivers.mavlink_codec.parse_stream`). Bad
+bytes are counted and never raise.
 
-    link = MavLink.open("udpin:127.0.0.1:14550", system_id=245, component_id=191)
+    link = MavLink.open("udpin:127.0.0.1:14550", system_id=245, component_id=191,
+                        tlog="run.tlog")     # optional telemetry log, both directions
     link.send(frame_bytes)
     msgs = link.poll(timeout_s=0.01)     # good messages, possibly []
-    link.close()
+    link.close()                         # closes (and flushes) the tlog too
 
 Counters: ``rx_frames`` (good messages), ``bad_frames`` (BAD_DATA and
-UNKNOWN_*), ``tx_frames``. A link is a context manager; ``close`` is
+UNKNOWN_*), ``skipped_frames`` (frames of ids not ``wanted``, not decoded),
+``tx_frames`` (``send`` calls). A link is a context manager; ``close`` is
 idempotent.
 """
 
@@ -24,9 +32,17 @@ import socket
 import time
 from typing import Any
 
+from drivers.frames import decode_datagram
 from drivers.link import Connection, LinkError, parse_connection
 from drivers.mav import mavutil, new_mav, reset_parser
-from drivers.mavlink_codec import decode_frames, parse_stream
+from drivers.mavlink_codec import parse_stream
+from drivers.tlog import TlogWriter, split_frames
+
+#: ``poll(spin_s=...)``: how long the spin polls the socket without yielding the
+#: core (the peer's answer in lockstep comes within 0.1-0.2 ms; a yield on a busy
+#: machine can hand the core away for milliseconds); after it, it yields between polls
+SPIN_HOT_S = 0.0002
+_UDP_MAX = 65536
 
 
 def _check_port_free(conn: Connection) -> None:
@@ -79,7 +95,8 @@ def v2_frames(data: bytes, wanted: frozenset[int] | None = None) -> tuple[list[b
 
 
 class MavLink:
-    def __init__(self, conn: Connection, transport: Any, system_id: int, component_id: int) -> None:
+    def __init__(self, conn: Connection, transport: Any, system_id: int, component_id: int,
+                 tlog: TlogWriter | None = None) -> None:
         self.connection = conn
         self._t = transport
         self.mav = new_mav(system_id, component_id)  # packs with our ids, parses input
@@ -91,9 +108,22 @@ class MavLink:
         self.wanted: frozenset[int] | None = None  # decode only these message ids (UDP)
         self.skipped_frames = 0
         self._poller: Any = None  # select.poll on the socket, made at the first poll()
+        fd = getattr(transport, "fd", None)
+        self._fd = fd if isinstance(fd, int) and fd >= 0 else None
+        # UDP: mavutil's socket, used directly (see the module docstring)
+        sock = getattr(transport, "port", None) if self._datagrams else None
+        self._sock: socket.socket | None = sock if isinstance(sock, socket.socket) else None
+        self._dest: tuple[str, int] | None = None  # udpout: where every datagram goes
+        self._peers: list[tuple[str, int]] = []  # udpin: every address heard from (mavutil's clients)
+        self._last_addr: Any = None
+        if self._sock is not None and conn.kind == "udpout":
+            self._dest = (socket.gethostbyname(conn.host), conn.port)
+        self._tlog: TlogWriter | None = tlog
 
     @classmethod
-    def open(cls, spec: str, system_id: int, component_id: int) -> "MavLink":
+    def open(cls, spec: str, system_id: int, component_id: int, tlog: str | os.PathLike | None = None) -> "MavLink":
+        """Open the link of connection string ``spec``; with ``tlog``, write every
+        frame sent and received to that .tlog file (see :meth:`start_tlog`)."""
         conn = parse_connection(spec)
         _check_port_free(conn)
         try:
@@ -107,20 +137,77 @@ class MavLink:
                 )
         except (OSError, ValueError) as exc:
             raise LinkError(f"connection '{spec}': {exc}") from None
-        return cls(conn, t, system_id, component_id)
+        link = cls(conn, t, system_id, component_id)
+        if tlog is not None:
+            try:
+                link.start_tlog(tlog)
+            except BaseException:
+                link.close()
+                raise
+        return link
+
+    def start_tlog(self, path: str | os.PathLike) -> TlogWriter:
+        """From now on, write every frame sent and received to a new .tlog at
+        ``path`` (MAVProxy's format, drivers/tlog.py), in the order they go and
+        come; it is flushed and closed with the link. A datagram that splits
+        into MAVLink 2 frames is logged frame by frame as it was on the wire
+        (a corrupted frame too: the log is a capture); other received bytes (a
+        stream, a datagram that does not split) as the frames the parser accepted.
+        Raises UsageError (one line naming the path) if it cannot be created."""
+        if self._tlog is not None:
+            self._tlog.close()
+        self._tlog = TlogWriter(path)
+        return self._tlog
+
+    @property
+    def tlog(self) -> TlogWriter | None:
+        return self._tlog
 
     def fileno(self) -> int | None:
-        fd = getattr(self._t, "fd", None)
-        return fd if isinstance(fd, int) and fd >= 0 else None
+        return self._fd
+
+    def _log_out(self, data: bytes) -> None:
+        frames = split_frames(data)
+        self._tlog.frames(frames if frames is not None else (data,))  # type: ignore[union-attr]
 
     def send(self, frame: bytes) -> None:
+        """Send one datagram (UDP: ``frame`` may hold several frames) or these bytes."""
+        sock = self._sock
+        if sock is not None:
+            dest = self._dest
+            if dest is not None:
+                try:
+                    sock.sendto(frame, dest)
+                except OSError:
+                    pass  # as mavutil: a UDP peer not there yet
+            else:
+                for addr in self._peers:
+                    try:
+                        sock.sendto(frame, addr)
+                    except OSError:
+                        pass
+            self.tx_frames += 1
+            if self._tlog is not None and (dest is not None or self._peers):
+                self._log_out(frame)
+            return
         try:
             self._t.write(frame)
             self.tx_frames += 1
         except OSError:
-            pass  # a UDP peer not there yet; counted as not sent
+            return  # a UDP peer not there yet; counted as not sent
+        if self._tlog is not None:
+            self._log_out(frame)
 
     def _read(self) -> bytes:
+        sock = self._sock
+        if sock is not None:
+            try:
+                data, addr = sock.recvfrom(_UDP_MAX)
+            except OSError:
+                return b""
+            if addr != self._last_addr:
+                self._heard(addr)
+            return data
         try:
             data = self._t.recv()
         except OSError:
@@ -129,14 +216,24 @@ class MavLink:
             return data.encode("latin-1")
         return bytes(data) if data else b""
 
+    def _heard(self, addr: Any) -> None:
+        """A datagram from ``addr``: a udpin link answers every address it has heard from."""
+        self._last_addr = addr
+        if self._dest is None and addr not in self._peers:
+            self._peers.append(addr)
+            clients = getattr(self._t, "clients", None)
+            if isinstance(clients, set):  # mavutil's own view, kept in step
+                clients.add(addr)
+
     def poll(self, timeout_s: float = 0.0, spin_s: float = 0.0) -> list[Any]:
         """Good messages received within ``timeout_s`` (returns early on data).
 
         ``spin_s``: first busy-poll this long before sleeping in ``select``
         (lockstep: the peer answers within about 0.1 ms, and a sleeping process
-        pays the scheduler's wake-up at every hand-over).
+        pays the scheduler's wake-up at every hand-over); for the first
+        ``SPIN_HOT_S`` without giving the core away, then yielding between polls.
         """
-        fd = self.fileno()
+        fd = self._fd
         out: list[Any] = []
         poller = self._poller
         if poller is None and fd is not None:
@@ -145,30 +242,38 @@ class MavLink:
         if timeout_s > 0.0 and fd is not None:
             ready = False
             if spin_s > 0.0:
-                end = time.perf_counter() + min(spin_s, timeout_s)
-                while not ready and time.perf_counter() < end:
-                    ready = bool(poller.poll(0))
-                    if not ready:
+                clock = time.perf_counter
+                now = clock()
+                end = now + min(spin_s, timeout_s)
+                hot = now + min(SPIN_HOT_S, spin_s, timeout_s)
+                check = poller.poll
+                while not (ready := bool(check(0))):
+                    now = clock()
+                    if now >= end:
+                        break
+                    if now >= hot:
                         os.sched_yield()  # let background work (the recorder) have the core
             if not ready and not select.select([fd], [], [], timeout_s)[0]:
                 return out
+        tlog = self._tlog
         for i in range(256):  # drain what is queued, bounded
             if i and self._datagrams and poller is not None and not poller.poll(0):
-                break  # nothing more queued: spare the read that fails (an exception in mavutil)
+                break  # nothing more queued: spare the read that fails
             data = self._read()
             if not data:
                 break
-            split = None
-            if self._datagrams:  # a datagram holds whole frames: no carry-over
-                split = v2_frames(data, self.wanted)
-                if split is None:
-                    reset_parser(self.mav)
+            split = decode_datagram(self.mav, data, self.wanted) if self._datagrams else None
             if split is not None:  # whole frames: each decoded on its own, no stream parser
-                frames, skipped = split
+                msgs, n_bad, skipped = split
                 self.skipped_frames += skipped
-                msgs, n_bad = decode_frames(self.mav, frames)
+                if tlog is not None:
+                    tlog.frames(split_frames(data) or ())
             else:
+                if self._datagrams:  # a datagram holds whole frames: no carry-over
+                    reset_parser(self.mav)
                 msgs, n_bad = parse_stream(self.mav, data)
+                if tlog is not None and msgs:
+                    tlog.frames(bytes(m.get_msgbuf()) for m in msgs)
             self.bad_frames += n_bad
             self.rx_frames += len(msgs)
             out.extend(msgs)
@@ -181,6 +286,8 @@ class MavLink:
                 self._t.close()
             except OSError:
                 pass
+            if self._tlog is not None:
+                self._tlog.close()
 
     def __enter__(self) -> "MavLink":
         return self

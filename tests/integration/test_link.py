@@ -100,3 +100,81 @@ def test_udp_poll_drains_every_queued_datagram_and_answers_back():
         rx.send(encode_heartbeat(rx.mav, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, 8))
         (hb,) = tx.poll(0.5)
         assert hb.get_type() == "HEARTBEAT" and hb.get_srcSystem() == 255
+
+
+def test_tlog_of_an_exchange_as_mavlogdump_lists_it(tmp_path):
+    """Both ends log (one given at open, one started after): pymavlink's
+    mavlogdump.py lists every frame each end sent and received, in order, with
+    the sender's ids and sequence numbers, stamped within the exchange; frames
+    not decoded (not ``wanted``) are logged too, and of a datagram that does
+    not split into frames, what the parser accepted."""
+    import re
+    import socket
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    from drivers.mav import mavlink2
+    from drivers.mavlink_codec import (HilCommand, VesselState, encode_gps, encode_heartbeat,
+                                       encode_hil_actuator_controls, encode_state)
+    from drivers.mavlink_link import MavLink
+    from shiphil.bridge import free_udp_port
+
+    def ids(frames):  # (type, srcSystem, seq) of each frame
+        out = []
+        for f in frames:
+            msgid = f[7] | f[8] << 8 | f[9] << 16
+            out.append((mavlink2.mavlink_map[msgid].msgname, f[5], f[4]))
+        return out
+
+    port = free_udp_port()
+    t0 = time.time()
+    vessel_log, ap_log = tmp_path / "vessel.tlog", tmp_path / "ap.tlog"
+    vessel_seen, ap_seen = [], []
+    with MavLink.open(f"udpin:127.0.0.1:{port}", 1, 1, tlog=vessel_log) as vessel, MavLink.open(
+        f"udpout:127.0.0.1:{port}", 245, 191
+    ) as ap:
+        ap.start_tlog(ap_log)
+        ap.wanted = frozenset({0, 24, 30, 32, 33})  # HIGHRES_IMU (105) skipped, yet logged
+        vessel.send(encode_heartbeat(vessel.mav, 11, 0))  # no peer yet: not sent, not logged
+        hb = encode_heartbeat(ap.mav, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, 8)
+        ap.send(hb)
+        assert len(vessel.poll(0.5)) == 1
+        vessel_seen += [hb]
+        ap_seen += [hb]
+        for k in range(3):
+            st = VesselState(20_000 * k, 52.0, 4.0, 0.0, 100.0 + k, 20.0, 0.1, 9.8, 0.05, 0.001, 0.1, 0.01, 3, 0.02)
+            state = ([encode_gps(vessel.mav, st)] if k != 1 else []) + encode_state(vessel.mav, st)
+            vessel.send(b"".join(state))
+            assert len(ap.poll(0.5)) == len(state) - 1
+            cmd = encode_hil_actuator_controls(ap.mav, HilCommand(st.time_usec, 0.1, -0.2))
+            ap.send(cmd)
+            assert len(vessel.poll(0.5)) == 1
+            vessel_seen += [*state, cmd]
+            ap_seen += [*state, cmd]
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:  # a datagram with garbage first
+            other = encode_heartbeat(ap.mav, 6, 8)
+            raw.sendto(b"\x00garbage" + other, ("127.0.0.1", port))
+            assert len(vessel.poll(0.5)) == 1 and vessel.bad_frames == 1
+            vessel_seen += [other]
+        assert vessel.tlog.records == len(vessel_seen) and ap.tlog.records == len(ap_seen)
+    t1 = time.time()
+    assert vessel.tlog.closed and ap.tlog.closed
+    dump = Path(sys.executable).with_name("mavlogdump.py")
+    line = re.compile(r"^\S+ \S+: (\w+) \{.*\} srcSystem=(\d+) srcComponent=\d+ seq=(\d+)$")
+    for path, seen in ((vessel_log, vessel_seen), (ap_log, ap_seen)):
+        r = subprocess.run([sys.executable, str(dump), "--show-source", "--show-seq", str(path)],
+                           capture_output=True, text=True, timeout=60)  # fmt: skip
+        assert r.returncode == 0, r.stderr
+        got = [m.groups() for m in map(line.match, r.stdout.splitlines()) if m]
+        assert [(t, int(s), int(q)) for t, s, q in got] == ids(seen)
+        # the file itself: each record is 8 bytes of stamp (us, big-endian), then the frame
+        data, frames, stamps, i = path.read_bytes(), [], [], 0
+        while i < len(data):
+            n = 8 + 12 + data[i + 9]
+            stamps.append(int.from_bytes(data[i : i + 8], "big") / 1e6)
+            frames.append(data[i + 8 : i + n])
+            i += n
+        assert frames == seen
+        assert stamps == sorted(stamps) and t0 - 1e-3 <= stamps[0] and stamps[-1] <= t1 + 1e-3
