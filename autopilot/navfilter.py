@@ -436,8 +436,9 @@ class NavEkf:
     Notes
     -----
     The object holds constants only (and a cache of measurement layouts keyed
-    by which groups are present); every step allocates its own arrays, so one
-    filter object can serve several independent states.
+    by which groups are present, and the one prior :meth:`predict_ahead` made,
+    used only by a step of that very state); every step allocates its own
+    arrays, so one filter object can serve several independent states.
     """
 
     m11_kg: float
@@ -563,6 +564,7 @@ class NavEkf:
                              math.log(10.0) * dt / tn.adapt_rise_s, 10.0 ** (-dt / tn.adapt_decay_s), tops,
                              math.sqrt(self._gate[_YAW])))
         s(self, "_layout", {})  # cache: present groups -> measurement layout
+        s(self, "_ahead", [None])  # predict_ahead's prior: (state, tau_u, tau_r, mean, covariance)
 
     # -- model --------------------------------------------------------------
     def _predict_mean(self, xs, tu, tr, c=None, sn=None):
@@ -723,6 +725,38 @@ class NavEkf:
                         (0.0, 0.0, 0.0, -math.inf, 0.0), _ADAPT0)
 
     # -- step ----------------------------------------------------------------
+    def _predict(self, st: NavState, tu: float, tr: float) -> tuple[tuple, np.ndarray]:
+        """The prior of a step: the mean by RK2, the covariance with F = I + A dt (A at the start)."""
+        x0 = st.xs
+        c0, s0 = math.cos(x0[2]), math.sin(x0[2])
+        xp = self._predict_mean(x0, tu, tr, c0, s0)
+        F = self._transition(x0, c0, s0)
+        adapt = st.adapt
+        lam_u, lam_c, lam_r = adapt[0], adapt[1], adapt[2]
+        if lam_u == 1.0 and lam_c == 1.0 and lam_r == 1.0:
+            Qh = self._Qh
+        else:  # the channels' white and random-walk densities scaled by the innovation-driven factors
+            Qh = self._Qh.copy()
+            (q0, h0), (q1, h1), (q2, h2), (q3, h3), (q4, h4), (q5, h5) = self._qh_scaled
+            Qh[3, 3] = min(q0 * lam_u, h0)
+            Qh[4, 4] = min(q1 * lam_c, h1)
+            Qh[5, 5] = min(q2 * lam_r, h2)
+            Qh[_AU, _AU] = min(q3 * lam_u, h3)
+            Qh[_AR, _AR] = min(q4 * lam_r, h4)
+            Qh[_CN, _CN] = Qh[_CE, _CE] = min(q5 * lam_c, h5)
+        return xp, F @ (st.P + Qh) @ F.T + Qh
+
+    def predict_ahead(self, st: NavState, tau_u_N: float, tau_r_Nm: float) -> None:
+        """Compute the prior of the next :meth:`step` from ``st`` now (it needs
+        only the state and the inputs applied over the coming period), so that
+        the step, called with this very ``st`` and these inputs, only fuses its
+        measurement. The result is the same to the bit; the prior is kept for
+        one step call, whatever its arguments (a lockstep autopilot calls this
+        after sending its command, while the vessel computes)."""
+        tu, tr = float(tau_u_N), float(tau_r_Nm)
+        if tu - tu == 0.0 and tr - tr == 0.0:  # a non-finite input: step() raises on it
+            self._ahead[0] = (st, tu, tr, *self._predict(st, tu, tr))
+
     def step(self, st: NavState, meas: NavMeasurement, tau_u_N: float, tau_r_Nm: float
              ) -> tuple[NavState, NavOutput]:
         """Predict over dt with the inputs applied during the last period, then fuse ``meas``.
@@ -757,24 +791,13 @@ class NavEkf:
         dt = self.dt_s
         tn = self.tuning
         x0 = st.xs
-        # ---- predict: mean by RK2, covariance with F = I + A dt (A at the start of the step)
-        c0, s0 = math.cos(x0[2]), math.sin(x0[2])
-        xp = self._predict_mean(x0, tu, tr, c0, s0)
-        F = self._transition(x0, c0, s0)
+        ahead = self._ahead[0]
+        if ahead is not None and ahead[0] is st and ahead[1] == tu and ahead[2] == tr:
+            xp, P = ahead[3], ahead[4]  # predicted while the vessel computed (predict_ahead)
+        else:
+            xp, P = self._predict(st, tu, tr)
+        self._ahead[0] = None
         adapt = st.adapt
-        lam_u, lam_c, lam_r = adapt[0], adapt[1], adapt[2]
-        if lam_u == 1.0 and lam_c == 1.0 and lam_r == 1.0:
-            Qh = self._Qh
-        else:  # the channels' white and random-walk densities scaled by the innovation-driven factors
-            Qh = self._Qh.copy()
-            (q0, h0), (q1, h1), (q2, h2), (q3, h3), (q4, h4), (q5, h5) = self._qh_scaled
-            Qh[3, 3] = min(q0 * lam_u, h0)
-            Qh[4, 4] = min(q1 * lam_c, h1)
-            Qh[5, 5] = min(q2 * lam_r, h2)
-            Qh[_AU, _AU] = min(q3 * lam_u, h3)
-            Qh[_AR, _AR] = min(q4 * lam_r, h4)
-            Qh[_CN, _CN] = Qh[_CE, _CE] = min(q5 * lam_c, h5)
-        P = F @ (st.P + Qh) @ F.T + Qh
         k = st.k + 1
         t = k * dt
 

@@ -269,10 +269,14 @@ class Autopilot:
         est = self.pending
         self.first_stamp = est.time_usec
         last_hb = idle_since = clock.now()
+        # the navigation filter's next prior, computed while the vessel computes (same bits)
+        ahead = getattr(self.core.filter, "predict_ahead", None)
         k = 0
         while k < n_steps:
             if est is not None:
                 self.step((est.time_usec - self.first_stamp) / 1e6, est, True, 0.0)
+                if ahead is not None and self.cstate.filt is not None:
+                    ahead(self.cstate.filt, *self.cstate.applied)
                 k += 1
                 est = None
                 idle_since = clock.now()

@@ -811,6 +811,47 @@ def test_state_passed_in_is_not_mutated():
     assert again.xs == new.xs and out2 == out
 
 
+def test_predict_ahead_gives_the_same_bits_and_is_used_once():
+    """The prior computed ahead (lockstep: while the vessel computes) is the step's
+    own, to the bit, over noise, a rejected jump and adapting process noise; it
+    is used only by a step of that very state and inputs, and only once."""
+    ekf = NavEkf.from_vessel(VESSEL, NOISE, 0.02)
+    rng = np.random.default_rng(3)
+    z0 = NavMeasurement(1.0, 2.0, 0.3, 5.0, 0.1, 0.01, 0.01, 0.0)
+    a = b = ekf.initial(z0)
+    calls = []
+    real = ekf._predict
+    object.__setattr__(ekf, "_predict", lambda *args: calls.append(1) or real(*args))
+    for k in range(300):
+        n = rng.normal(size=6) * (0.5 if 100 <= k < 120 else 0.05)  # a noisy spell: the noise adapts
+        z = z0._replace(x=1.0 + 0.1 * k + n[0] + (40.0 if k == 200 else 0.0), y=2.0 + n[1], psi=0.3 + 0.1 * n[2],
+                        u=5.0 + n[3], v=0.1 + 0.1 * n[4], r=0.01 + 0.01 * n[5])  # fmt: skip
+        tau = (2e5 + 1e3 * k, 1e5 * math.sin(0.1 * k))
+        a, out_a = ekf.step(a, z, *tau)
+        ekf.predict_ahead(b, *tau)
+        before = len(calls)
+        b, out_b = ekf.step(b, z, *tau)
+        assert len(calls) == before  # the step used the prior made ahead
+        assert a.xs == b.xs and np.array_equal(a.P, b.P) and repr(out_a) == repr(out_b)
+        assert a.adapt == b.adapt and a.monitors == b.monitors
+    assert max(a.adapt[:3]) > 1.0  # the noisy spell did scale the process noise
+    def predicts(st, *tau):
+        before = len(calls)
+        ekf.step(st, z, *tau)
+        return len(calls) - before
+
+    ekf.predict_ahead(b, 1.0, 2.0)
+    assert predicts(b, 2e5, 1e5) == 1  # other inputs: not this prior
+    ekf.predict_ahead(a, 2e5, 1e5)
+    assert predicts(b, 2e5, 1e5) == 1  # another state (equal, not the same object): computed afresh
+    assert predicts(a, 2e5, 1e5) == 1  # and the prior was dropped by that step
+    ekf.predict_ahead(a, 2e5, 1e5)
+    assert predicts(a, 2e5, 1e5) == 0 and predicts(a, 2e5, 1e5) == 1  # used once
+    ekf.predict_ahead(a, math.nan, 0.0)  # the step raises on it, as without
+    with pytest.raises(ValueError):
+        ekf.step(a, z, math.nan, 0.0)
+
+
 def test_public_solver_gives_the_same_answer(monkeypatch):
     z = NavMeasurement(1.1, 2.1, 0.31, 5.1, 0.1, 0.01, 0.01, 0.0)
     ekf = NavEkf.from_vessel(VESSEL, NOISE, 0.02)
