@@ -47,9 +47,8 @@ AUTOPILOT_HOOKS = [
     ("@poller.poll", "select.poll().poll(0) readiness checks", "wait for the peer"),
     ("@select.select", "select.select (sleep)", "wait for the peer"),
     ("@os.sched_yield", "os.sched_yield in the spin", "wait for the peer"),
-    ("drivers.mavlink_link:MavLink._read", "socket recv (mavutil recv, recvfrom)", "socket recv"),
-    ("drivers.mavlink_link:v2_frames", "v2_frames (split the datagram by headers)", "MAVLink parse"),
-    ("drivers.mavlink_link:decode_frames", "decode_frames (pymavlink decode, CRC, objects)", "MAVLink parse"),
+    ("drivers.mavlink_link:MavLink._read", "socket recv (recvfrom)", "socket recv"),
+    ("drivers.mavlink_link:decode_datagram", "decode_datagram (header walk, CRC, unpack to records)", "MAVLink parse"),
     ("drivers.mavlink_codec:StateAssembler.feed", "StateAssembler.feed (checks, pairing, estimate)", "MAVLink parse"),
     ("autopilot.process:Autopilot.step", "Autopilot.step (own code)", "controller/core"),
     ("autopilot.supervisor:VesselSupervisor.decide", "supervisor (frame, jump gate, failsafe)", "controller/core"),
@@ -64,7 +63,7 @@ AUTOPILOT_HOOKS = [
     ("autopilot.process:Autopilot._send", "Autopilot._send (own code: normalise)", "MAVLink pack"),
     ("autopilot.ports:MavlinkCommandPort.send", "command port send (normalise, frame)", "MAVLink pack"),
     ("autopilot.ports:encode_hil_actuator_controls", "encode_hil_actuator_controls", "MAVLink pack"),
-    ("drivers.mavlink_link:MavLink.send", "socket send (mavutil write, sendto)", "socket send"),
+    ("drivers.mavlink_link:MavLink.send", "socket send (sendto)", "socket send"),
     ("autopilot.process:Autopilot._row", "Autopilot._row (row append)", "row appends"),
 ]
 
@@ -77,9 +76,8 @@ EMULATOR_HOOKS = [
     ("@poller.poll", "select.poll().poll(0) readiness checks", "wait for the peer"),
     ("@select.select", "select.select (sleep)", "wait for the peer"),
     ("@os.sched_yield", "os.sched_yield in the spin", "wait for the peer"),
-    ("drivers.mavlink_link:MavLink._read", "socket recv (mavutil recv, recvfrom)", "socket recv"),
-    ("drivers.mavlink_link:v2_frames", "v2_frames (split the datagram by headers)", "MAVLink parse"),
-    ("drivers.mavlink_link:decode_frames", "decode_frames (pymavlink decode, CRC, objects)", "MAVLink parse"),
+    ("drivers.mavlink_link:MavLink._read", "socket recv (recvfrom)", "socket recv"),
+    ("drivers.mavlink_link:decode_datagram", "decode_datagram (header walk, CRC, unpack to records)", "MAVLink parse"),
     ("plant_emulator.command_sources:MavlinkCommandSource.decode", "command decode (checks)", "MAVLink parse"),
     ("plant_emulator.command_sources:MavlinkCommandSource.lockstep_demand", "demand (denormalise)", "plant step"),
     ("plant_emulator.plant:Plant.transition", "Plant.transition (own code: loads closure)", "plant step"),
@@ -90,7 +88,7 @@ EMULATOR_HOOKS = [
     ("plant_emulator.sensors:SensorModel.measure", "SensorModel.measure (noise, geodesy)", "sensor model"),
     ("plant_emulator.emulator:encode_state", "encode_state (4 frames)", "MAVLink pack"),
     ("plant_emulator.emulator:encode_gps", "encode_gps (every 5th step)", "MAVLink pack"),
-    ("drivers.mavlink_link:MavLink.send", "socket send (mavutil write, sendto)", "socket send"),
+    ("drivers.mavlink_link:MavLink.send", "socket send (sendto)", "socket send"),
 ]
 
 
