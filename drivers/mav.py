@@ -127,6 +127,16 @@ class FramePacker:
         plain = all(ln == 0 for _, ln in self._wire)
         idx = [i for i, _ in self._wire]
         self._order = operator.itemgetter(*idx) if plain and len(idx) > 1 else None
+        # pack_wire: the header and the payload in one struct; the frame's fixed header bytes
+        fmt = self._struct.format
+        self._frame = struct.Struct("<BBBBBBBHB" + (fmt.decode() if isinstance(fmt, bytes) else fmt)[1:])
+        self._size = self._struct.size
+        # wire values -> the constructor's fields (for a signing link): (first value, count) per field
+        starts, k = {}, 0
+        for i, ln in self._wire:
+            starts[i] = (k, ln)
+            k += ln or 1
+        self._from_wire = [starts[i] for i in range(len(names))]
 
     def _values(self, fields: tuple) -> tuple:
         if self._order is not None:
@@ -156,6 +166,31 @@ class FramePacker:
         mav.total_packets_sent += 1
         mav.total_bytes_sent += len(buf)
         return buf
+
+
+    def pack_wire(self, mav: MAVLink, *values: Any) -> bytes:
+        """:meth:`__call__` with the values already in the payload's order (the
+        order of ``cls.ordered_fieldnames``, arrays spread element by element):
+        one ``struct`` pack of header and payload, the MAVLink 2 trailing-zero
+        truncation, the CRC. The same bytes as ``__call__`` (tested), for the
+        encoders of the hot path, which check their values themselves."""
+        if mav.signing.sign_outgoing:
+            fields = [values[k] if not ln else list(values[k:k + ln]) for k, ln in self._from_wire]
+            return pack(mav, self.cls(*fields))
+        mid = self.msgid
+        buf = self._frame.pack(0xFD, self._size, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, mid & 0xFFFF,
+                               mid >> 16, *values)  # fmt: skip
+        if buf[-1] == 0:  # MAVLink 2 drops the payload's trailing zeros, keeping at least one byte
+            n = max(1, len(buf.rstrip(b"\x00")) - 10)
+            buf = b"\xfd" + _LENGTH[n] + buf[2:10 + n]
+        buf += _CRC16.pack(_x25(buf[1:] + self._extra))
+        mav.seq = (mav.seq + 1) % 256
+        mav.total_packets_sent += 1
+        mav.total_bytes_sent += len(buf)
+        return buf
+
+
+_LENGTH = [bytes((n,)) for n in range(256)]
 
 
 def reset_parser(mav: MAVLink) -> None:

@@ -80,6 +80,8 @@ _YAW_SLACK_RAD = 1e-5  # ATTITUDE.yaw is float32 in [-pi, pi]; float32(pi) > pi
 MANUAL_SCALE = 1000  # MANUAL_CONTROL axes: -1000..1000
 
 _UINT16_MAX = 0xFFFF
+_UINT32_MAX = 0xFFFFFFFF
+_UINT64_MAX = 0xFFFFFFFFFFFFFFFF
 _UINT8_MAX = 0xFF
 _INT16_LIM = 32767
 _INT32_LIM = 2**31 - 1
@@ -197,6 +199,23 @@ def _time_boot_ms(time_usec: int) -> int:
     return _uint("time_usec // 1000 (time_boot_ms)", t // 1000, 32)
 
 
+_TB_LIMIT_USEC = (_UINT32_MAX + 1) * 1000  # time_usec from which time_boot_ms no longer fits uint32
+_ALT_LIM_M = _INT32_LIM / 1000.0
+_IMU_ZEROS = (0.0,) * 7  # xmag .. temperature
+
+
+def _checked_state(st: VesselState, boot_time_usec: int) -> tuple:
+    """Every field encode_state uses, checked one by one: ValueError naming the first bad one."""
+    tb = _time_boot_ms(st.time_usec)
+    if _uint("boot_time_usec", boot_time_usec, 64) > st.time_usec:
+        raise ValueError("boot_time_usec is after the state stamp")
+    return (tb, _bounded("lat_deg", st.lat_deg, 90.0), _bounded("lon_deg", st.lon_deg, 180.0),
+            _bounded("alt_m", st.alt_m, _ALT_LIM_M), _bounded("x_m", st.x_m, MAX_LOCAL_M),
+            _bounded("y_m", st.y_m, MAX_LOCAL_M), finite("psi_rad", st.psi_rad), finite("u_m_s", st.u_m_s),
+            finite("v_m_s", st.v_m_s), finite("r_rad_s", st.r_rad_s), finite("ax_m_s2", st.ax_m_s2),
+            finite("ay_m_s2", st.ay_m_s2))  # fmt: skip
+
+
 def encode_state(mav: MAVLink, st: VesselState, boot_time_usec: int = 0) -> list[bytes]:
     """Pack one INS sample: [GLOBAL_POSITION_INT, ATTITUDE, LOCAL_POSITION_NED, HIGHRES_IMU].
 
@@ -206,45 +225,42 @@ def encode_state(mav: MAVLink, st: VesselState, boot_time_usec: int = 0) -> list
     ``boot_time_usec`` is validated but does not shift the stamps: as specified,
     every message is stamped from ``st.time_usec`` (time_boot_ms = time_usec // 1000),
     i.e. the simulation clock is taken to start at emulator boot.
+
+    Every field is checked (finite, in range) before anything is packed: all
+    at once first, and one by one only when that fails, to name the bad one.
     """
-    tb = _time_boot_ms(st.time_usec)
-    if _uint("boot_time_usec", boot_time_usec, 64) > st.time_usec:
-        raise ValueError("boot_time_usec is after the state stamp")
-    lat = _bounded("lat_deg", st.lat_deg, 90.0)
-    lon = _bounded("lon_deg", st.lon_deg, 180.0)
-    alt = _bounded("alt_m", st.alt_m, _INT32_LIM / 1000.0)
-    x = _bounded("x_m", st.x_m, MAX_LOCAL_M)
-    y = _bounded("y_m", st.y_m, MAX_LOCAL_M)
-    psi = finite("psi_rad", st.psi_rad)
-    u = finite("u_m_s", st.u_m_s)
-    v = finite("v_m_s", st.v_m_s)
-    r = finite("r_rad_s", st.r_rad_s)
-    ax = finite("ax_m_s2", st.ax_m_s2)
-    ay = finite("ay_m_s2", st.ay_m_s2)
-    vn, ve = _body_to_ned(u, v, psi)
+    t = st.time_usec
+    try:
+        lat, lon, alt = float(st.lat_deg), float(st.lon_deg), float(st.alt_m)
+        x, y, psi = float(st.x_m), float(st.y_m), float(st.psi_rad)
+        u, v, r = float(st.u_m_s), float(st.v_m_s), float(st.r_rad_s)
+        ax, ay = float(st.ax_m_s2), float(st.ay_m_s2)
+        total = psi + u + v + r + ax + ay
+        ok = (type(t) is int and type(boot_time_usec) is int and 0 <= boot_time_usec <= t < _TB_LIMIT_USEC
+              and abs(lat) <= 90.0 and abs(lon) <= 180.0 and abs(alt) <= _ALT_LIM_M and abs(x) <= MAX_LOCAL_M
+              and abs(y) <= MAX_LOCAL_M and total - total == 0.0)  # fmt: skip
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if ok:
+        tb = t // 1000
+    else:  # raises, naming the field, unless only the all-at-once test was too strict (a sum overflowing)
+        tb, lat, lon, alt, x, y, psi, u, v, r, ax, ay = _checked_state(st, boot_time_usec)
+        t = int(st.time_usec)
+    c, s = math.cos(psi), math.sin(psi)
+    vn, ve = c * u - s * v, s * u + c * v
     vn_cm, ve_cm = round(vn * 100.0), round(ve * 100.0)
     if abs(vn_cm) > _INT16_LIM or abs(ve_cm) > _INT16_LIM:
         raise ValueError(f"NED velocity not representable in int16 cm/s: {vn}, {ve}")
     alt_mm = round(alt * 1000.0)
-
+    # the values in each payload's order (FramePacker.pack_wire); relative_alt = alt:
+    # home taken at 0 m MSL (sea surface); HIGHRES_IMU's extension id 0 is pymavlink's default
     return [
-        _PACK_GPI(
-            mav,
-            tb,
-            round(lat * 1e7),
-            round(lon * 1e7),
-            alt_mm,
-            alt_mm,  # relative_alt: home taken at 0 m MSL (sea surface)
-            vn_cm,
-            ve_cm,
-            0,
-            hdg_cdeg(psi),
-        ),
-        _PACK_ATT(mav, tb, 0.0, 0.0, wrap_pi(psi), 0.0, 0.0, r),
-        _PACK_LPN(mav, tb, x, y, 0.0, vn, ve, 0.0),
-        # id 0: pymavlink's default of HIGHRES_IMU's extension field
-        _PACK_IMU(mav, st.time_usec, ax, ay, 0.0, 0.0, 0.0, r, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, _IMU_FIELDS, 0),
-    ]
+        _PACK_GPI.pack_wire(mav, tb, round(lat * 1e7), round(lon * 1e7), alt_mm, alt_mm, vn_cm, ve_cm, 0,
+                            hdg_cdeg(psi)),
+        _PACK_ATT.pack_wire(mav, tb, 0.0, 0.0, wrap_pi(psi), 0.0, 0.0, r),
+        _PACK_LPN.pack_wire(mav, tb, x, y, 0.0, vn, ve, 0.0),
+        _PACK_IMU.pack_wire(mav, t, ax, ay, 0.0, 0.0, 0.0, r, *_IMU_ZEROS, _IMU_FIELDS, 0),
+    ]  # fmt: skip
 
 
 def encode_gps(mav: MAVLink, st: VesselState) -> bytes:
@@ -494,16 +510,25 @@ def _command_value(name: str, value: float) -> float:
     return v
 
 
+_HIL_ZEROS = (0.0,) * 14  # controls[2:16]
+_HIL_DISARMED = mavlink2.MAV_MODE_FLAG_HIL_ENABLED
+
+
 def encode_hil_actuator_controls(mav: MAVLink, cmd: HilCommand) -> bytes:
     """HIL_ACTUATOR_CONTROLS: controls[0] = thrust, controls[1] = steer, rest 0.
 
     mode = SAFETY_ARMED | HIL_ENABLED when ``cmd.armed`` else HIL_ENABLED; flags = 0.
+    Raises ValueError on a thrust or steer not finite in [-1, 1] (never sent).
     """
-    controls = [0.0] * 16
-    controls[0] = _command_value("thrust", cmd.thrust)
-    controls[1] = _command_value("steer", cmd.steer)
-    mode = ARMED_MODE if cmd.armed else mavlink2.MAV_MODE_FLAG_HIL_ENABLED
-    return _PACK_HIL_ACT(mav, _uint("time_usec", cmd.time_usec, 64), controls, mode, 0)
+    thrust, steer, t = cmd.thrust, cmd.steer, cmd.time_usec
+    if not (type(thrust) is float and type(steer) is float and -1.0 <= thrust <= 1.0 and -1.0 <= steer <= 1.0):
+        thrust = _command_value("thrust", thrust)
+        steer = _command_value("steer", steer)
+    if type(t) is not int or not 0 <= t <= _UINT64_MAX:
+        t = _uint("time_usec", t, 64)
+    mode = ARMED_MODE if cmd.armed else _HIL_DISARMED
+    # the payload's order: time_usec, flags, controls[16], mode
+    return _PACK_HIL_ACT.pack_wire(mav, t, 0, thrust, steer, *_HIL_ZEROS, mode)
 
 
 def _is_type(msg: Any, mtype: str) -> bool:

@@ -190,6 +190,27 @@ def test_frame_packer_is_byte_identical_to_pymavlink_for_every_message_type():
         theirs.seq, theirs.total_packets_sent, theirs.total_bytes_sent)  # fmt: skip
 
 
+def test_pack_wire_is_byte_identical_to_pymavlink_for_every_message_type():
+    """The encoders' path (values in the payload's order, one struct with the
+    header) gives pymavlink's bytes, trailing-zero truncation included; a
+    signing link's frames too (they go through pymavlink)."""
+    rng = random.Random(12)
+    ours, theirs = new_mav(7, 9), new_mav(7, 9)
+    signing = [new_mav(7, 9), new_mav(7, 9)]
+    for m in signing:
+        m.signing.secret_key, m.signing.sign_outgoing, m.signing.timestamp = bytes(range(32)), True, 1234
+    for cls in mavlink2.mavlink_map.values():
+        packer = FramePacker(cls)
+        for k in range(40):
+            fields = _random_fields(rng, cls, zero=k == 0)
+            wire = packer._values(tuple(fields))
+            assert packer.pack_wire(ours, *wire) == pack(theirs, cls(*fields)), cls.__name__
+            if k < 2:
+                assert packer.pack_wire(signing[0], *wire) == pack(signing[1], cls(*fields)), cls.__name__
+    assert (ours.seq, ours.total_packets_sent, ours.total_bytes_sent) == (
+        theirs.seq, theirs.total_packets_sent, theirs.total_bytes_sent)  # fmt: skip
+
+
 def test_frame_packer_signing_link_goes_through_pymavlink():
     ours, theirs = new_mav(7, 9), new_mav(7, 9)
     for m in (ours, theirs):
@@ -462,6 +483,25 @@ def test_encoders_refuse_bad_states(tx):
     for kw in (dict(fix_type=9), dict(h_acc_m=-1.0), dict(lon_deg=math.nan)):
         with pytest.raises(ValueError):
             encode_gps(tx, make_state(**kw))
+
+
+def test_encode_state_names_the_bad_field_and_sends_nothing(tx):
+    import numpy as np
+
+    for name in ("lat_deg", "lon_deg", "alt_m", "x_m", "y_m", "psi_rad", "u_m_s", "v_m_s", "r_rad_s", "ax_m_s2",
+                 "ay_m_s2"):  # fmt: skip
+        for bad in (math.nan, -math.inf, None):
+            seq = tx.seq
+            with pytest.raises(ValueError, match=name):
+                encode_state(tx, make_state(**{name: bad}))
+            assert tx.seq == seq  # nothing packed
+    with pytest.raises(ValueError, match="boot_time_usec"):
+        encode_state(tx, make_state(), boot_time_usec=make_state().time_usec + 1)
+    # other number types take the one-by-one path and give the same bytes
+    st = make_state()
+    odd = make_state(time_usec=np.uint64(st.time_usec), x_m=np.float32(st.x_m), lat_deg=np.float64(st.lat_deg))
+    a, b = new_mav(1, 1), new_mav(1, 1)
+    assert encode_state(a, odd) == encode_state(b, make_state(x_m=float(np.float32(st.x_m))))
 
 
 # ---------------------------------------------------------------- commands
