@@ -93,6 +93,8 @@ class SensorModel:
                 p.accel_sigma_m_s2,
             ]
         )
+        self._sigmas = tuple(float(x) for x in self._sigma)
+        self._fix_type, self._h_acc = p.fix_type, p.h_acc_m
 
     def initial(self, rng: np.random.Generator) -> SensorState:
         b = self.profile.pos_bias_m
@@ -109,28 +111,18 @@ class SensorModel:
         t_s: float,
         rng: np.random.Generator,
     ) -> VesselState:
-        p = self.profile
-        # Always draw (fixed consumption per sample); zero sigma -> zero noise.
-        w = (rng.standard_normal(8) * self._sigma).tolist()
-        n = ship.x + sensor_state.bias_n_m + w[0]
-        e = ship.y + sensor_state.bias_e_m + w[1]
+        s0, s1, s2, s3, s4, s5, s6, s7 = self._sigmas
+        # Always draw (fixed consumption per sample); zero sigma -> zero noise. The
+        # scaling in Python floats: the same IEEE products as numpy's, without an array op
+        w0, w1, w2, w3, w4, w5, w6, w7 = rng.standard_normal(8).tolist()
+        n = ship.x + sensor_state.bias_n_m + w0 * s0
+        e = ship.y + sensor_state.bias_e_m + w1 * s1
         lat, lon, alt = self._plane.ned_to_geodetic(n, e)
-        psi = ssa(ship.psi + w[2])
+        psi = ssa(ship.psi + w2 * s2)
         if psi >= math.pi:  # float rounding in ssa can land on +pi
             psi -= 2.0 * math.pi
-        return VesselState(
-            time_usec=round(t_s * 1e6),
-            lat_deg=lat,
-            lon_deg=lon,
-            alt_m=alt,
-            x_m=n,
-            y_m=e,
-            psi_rad=psi,
-            u_m_s=ship.u + w[3],
-            v_m_s=ship.v + w[4],
-            r_rad_s=ship.r + w[5],
-            ax_m_s2=accel_body[0] + w[6],
-            ay_m_s2=accel_body[1] + w[7],
-            fix_type=p.fix_type,
-            h_acc_m=p.h_acc_m,
-        )
+        # positional, in VesselState's field order: time_usec, lat, lon, alt, x, y, psi, u, v, r,
+        # ax, ay, fix_type, h_acc (keywords cost 1.5 us more per sample)
+        return VesselState(round(t_s * 1e6), lat, lon, alt, n, e, psi, ship.u + w3 * s3, ship.v + w4 * s4,
+                           ship.r + w5 * s5, accel_body[0] + w6 * s6, accel_body[1] + w7 * s7, self._fix_type,
+                           self._h_acc)  # fmt: skip

@@ -15,6 +15,7 @@ from plant_emulator.sensors import (
     get_profile,
     ned_to_geodetic,
 )
+from shipbase.angles import ssa
 
 ORIGINS = [Origin(0.0, 0.0, 0.0), Origin(45.0, 10.0, 5.0), Origin(60.0, -5.0, 0.0), Origin(-33.9, 151.2, 0.0)]
 SHIP = ShipState(x=120.0, y=-45.0, psi=3.0, u=2.0, v=-0.3, r=0.05)
@@ -51,6 +52,26 @@ def test_none_profile_reproduces_truth():
     assert (out.u_m_s, out.v_m_s, out.r_rad_s) == (SHIP.u, SHIP.v, SHIP.r)
     assert (out.ax_m_s2, out.ay_m_s2) == ACC
     assert out.fix_type == 3 and out.h_acc_m == 0.0
+
+
+@pytest.mark.parametrize("name", ["rtk-ins", "standalone-gnss"])
+def test_noise_is_the_sigmas_times_the_generators_normals_to_the_bit(name):
+    """Each output is truth + sigma * the generator's next normal, in field order."""
+    prof = get_profile(name)
+    m = SensorModel(prof, ORIGINS[0])
+    rng, ref = np.random.default_rng(5), np.random.default_rng(5)
+    s = m.initial(rng)
+    assert m.initial(ref) == s
+    sig = np.array([prof.pos_sigma_m, prof.pos_sigma_m, prof.heading_sigma_rad, prof.vel_sigma_m_s,
+                    prof.vel_sigma_m_s, prof.yaw_rate_sigma_rad_s, prof.accel_sigma_m_s2, prof.accel_sigma_m_s2])  # fmt: skip
+    for k in range(200):
+        out = m.measure(s, SHIP, ACC, 0.02 * k, rng)
+        w = (ref.standard_normal(8) * sig).tolist()
+        assert (out.x_m, out.y_m) == (SHIP.x + s.bias_n_m + w[0], SHIP.y + s.bias_e_m + w[1])
+        assert out.psi_rad == ssa(SHIP.psi + w[2])
+        assert (out.u_m_s, out.v_m_s, out.r_rad_s) == (SHIP.u + w[3], SHIP.v + w[4], SHIP.r + w[5])
+        assert (out.ax_m_s2, out.ay_m_s2) == (ACC[0] + w[6], ACC[1] + w[7])
+        assert (out.time_usec, out.fix_type, out.h_acc_m) == (round(0.02 * k * 1e6), prof.fix_type, prof.h_acc_m)
 
 
 def test_heading_wrapped():
