@@ -173,6 +173,7 @@ class Emulator:
             self._publish(pst, t, k, prev)
             src.after_publish(pst)
             t_pub = self.clock.now()  # the state (and the CAN nodes' feedback) are out
+            self.plant.prepare(pst, Ts)  # what the step needs of time alone, while the autopilot computes
             self._await_answer(t, k, lambda timeout: src.answer(t, stamp, timeout), src.what)
             d = src.lockstep_demand(t)
             self.latency_ms.append((self.clock.now() - t_pub) * 1e3)

@@ -13,7 +13,7 @@ The same transition serves the offline runner and the emulator process
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
@@ -47,6 +47,8 @@ class Plant:
     actuators: object  # IdealActuators | PropellerRudder
     physics_step_s: float
     initial_ship: ShipState
+    # the environment's time-only loads of one transition, made ahead (see prepare)
+    _ahead: list = field(default_factory=lambda: [None], compare=False, repr=False)
 
     @classmethod
     def from_scenario(cls, scenario) -> "Plant":
@@ -61,6 +63,31 @@ class Plant:
     def initial(self, rng: np.random.Generator) -> PlantState:
         return PlantState(0, self.initial_ship, self.actuators.initial(), self.env.gm_initial(rng))
 
+    def _environment(self, steps: int, n: int) -> list:
+        """The sinusoidal disturbance and the current at the RK4 stage times of
+        ``n`` physics steps from step ``steps``: per step, per stage (0, h/2, h),
+        ``(wu, wv, wr, cx, cy)``. They depend on time only."""
+        h = self.physics_step_s
+        env = self.env
+        out = []
+        for j in range(n):
+            tj = (steps + j) * h
+            stages = []
+            for dt in (0.0, 0.5 * h, h):
+                wu, wv, wr = env.paper_forces(tj + dt)
+                cx, cy = env.current(tj + dt)
+                stages.append((wu, wv, wr, cx, cy))
+            out.append(stages)
+        return out
+
+    def prepare(self, st: PlantState, duration_s: float) -> None:
+        """Compute what :meth:`transition` from ``st`` over ``duration_s`` needs
+        that does not depend on the command (the environment at its stage times),
+        so that the transition does less once the command is there (lockstep:
+        called while the autopilot computes). The results are the same bits."""
+        n = max(1, round(duration_s / self.physics_step_s))
+        self._ahead[0] = (st.steps, n, self._environment(st.steps, n))
+
     def transition(
         self, st: PlantState, cmd: ActuatorCommand, duration_s: float, rng: np.random.Generator
     ) -> tuple[PlantState, StepInfo]:
@@ -68,25 +95,28 @@ class Plant:
         h = self.physics_step_s
         n = max(1, round(duration_s / h))
         env, act, p = self.env, self.actuators, self.params
-        t0 = st.steps * h
         ship, ast, gm = st.ship, st.actuators, st.gm
-        w0 = env.paper_forces(t0)
+        ahead = self._ahead[0]
+        if ahead is not None and ahead[0] == st.steps and ahead[1] == n:
+            table = ahead[2]
+        else:
+            table = self._environment(st.steps, n)
+        gm_on = env.has_gauss_markov  # without it gm_step returns its state and draws nothing
+        hh = 0.5 * h
         info = None
         for j in range(n):
-            tj = (st.steps + j) * h
             ast = act.step(ast, cmd, h)
-            if info is None:
-                info = StepInfo(
-                    ast.thrust_N, act.yaw_moment(ast, ship.u), w0[0] + gm.wu, w0[1] + gm.wv, w0[2] + gm.wr
-                )
+            (a0, a1, a2, a3, a4), (m0, m1, m2, m3, m4), (b0, b1, b2, b3, b4) = table[j]
+            if info is None:  # the loads at the start of the transition
+                info = StepInfo(ast.thrust_N, act.yaw_moment(ast, ship.u), a0 + gm.wu, a1 + gm.wv, a2 + gm.wr)
             tu, tr, rg = act.loads(ast)
             gmu, gmv, gmr = gm
-
-            def loads_at(dt, tj=tj, tu=tu, tr=tr, rg=rg, gmu=gmu, gmv=gmv, gmr=gmr):
-                wu, wv, wr = env.paper_forces(tj + dt)
-                cx, cy = env.current(tj + dt)
-                return Loads(tu, tr, rg, wu + gmu, wv + gmv, wr + gmr, cx, cy)
-
-            ship = rk4_step(p, ship, h, loads_at)
-            gm = env.gm_step(gm, h, rng)
+            stage = {
+                0.0: Loads(tu, tr, rg, a0 + gmu, a1 + gmv, a2 + gmr, a3, a4),
+                hh: Loads(tu, tr, rg, m0 + gmu, m1 + gmv, m2 + gmr, m3, m4),
+                h: Loads(tu, tr, rg, b0 + gmu, b1 + gmv, b2 + gmr, b3, b4),
+            }
+            ship = rk4_step(p, ship, h, stage.__getitem__)  # rk4_step asks for 0, h/2, h
+            if gm_on:
+                gm = env.gm_step(gm, h, rng)
         return PlantState(st.steps + n, ship, ast, gm), info
