@@ -43,6 +43,7 @@ from typing import Any, Iterable, Sequence
 from shipbase.angles import ssa
 from shipbase.state import VesselState  # noqa: F401  (what encode_state takes, re-exported)
 from shipbase.numeric import denormalise, finite, normalise  # noqa: F401  (normalise is part of the codec interface)
+from drivers.frames import UNPACKERS
 from drivers.frames import decode_frames as _decode_frames
 from drivers.mav import FramePacker, MAVLink, mavlink2, reset_parser
 
@@ -511,6 +512,8 @@ def _command_value(name: str, value: float) -> float:
 
 
 _HIL_ZEROS = (0.0,) * 14  # controls[2:16]
+_HIL_RECORD = UNPACKERS[mavlink2.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS].record
+_SAFETY_ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
 _HIL_DISARMED = mavlink2.MAV_MODE_FLAG_HIL_ENABLED
 
 
@@ -543,6 +546,14 @@ def decode_hil_actuator_controls(msg: Any) -> HilCommand | None:
 
     A disarmed message (no MAV_MODE_FLAG_SAFETY_ARMED) decodes to thrust = steer = 0.
     """
+    if type(msg) is _HIL_RECORD:  # drivers.frames' record: floats and ints as struct unpacked them
+        c = msg.controls
+        thrust, steer, mode = c[0], c[1], msg.mode
+        if not (-1.0 <= thrust <= 1.0 and -1.0 <= steer <= 1.0):
+            return None
+        if mode & _SAFETY_ARMED:
+            return HilCommand(msg.time_usec, thrust, steer, True)
+        return HilCommand(msg.time_usec, 0.0, 0.0, False)
     if not _is_type(msg, "HIL_ACTUATOR_CONTROLS"):
         return None
     try:

@@ -235,3 +235,24 @@ def test_random_bytes_never_raise():
         out = decode_datagram(mav, data)
         if out is not None:
             assert out[0] == [] or all(key(m) for m in out[0])
+
+
+def test_command_decoders_give_the_same_answer_on_records_and_messages():
+    """decode_hil_actuator_controls / decode_manual_control on a record and on
+    pymavlink's message of the same frame: the same command or the same None
+    (random payloads: NaN, out of range, disarmed, truncated)."""
+    rng = random.Random(15)
+    for cls, decode in ((mavlink2.MAVLink_hil_actuator_controls_message, decode_hil_actuator_controls),
+                        (mavlink2.MAVLink_manual_control_message, decode_manual_control)):  # fmt: skip
+        answers = set()
+        for k in range(3000):
+            payload = bytearray(random_payload(rng, cls))
+            if cls.id == 93 and k % 2 and len(payload) >= 16:  # plausible controls[0..1] in [-1, 1]
+                payload[16:24] = struct.pack("<ff", rng.uniform(-1.2, 1.2), rng.uniform(-1.2, 1.2))
+            frame = seal(cls, bytes(payload))
+            (want,), _ = reference(frame)
+            got = UNPACKERS[cls.id].unpack(frame)
+            a, b = decode(got), decode(want)
+            assert repr(a) == repr(b)
+            answers.add(a is None)
+        assert answers == {True, False}
