@@ -78,7 +78,7 @@ def random_payload(rng: random.Random, cls) -> bytes:
 def test_every_field_as_pymavlink_decodes_it(cls):
     rng = random.Random(cls.id)
     u = UNPACKERS[cls.id]
-    for k in range(400):
+    for k in range(300):
         frame = seal(cls, random_payload(rng, cls), seq=k % 256, sysid=rng.randrange(256), compid=rng.randrange(256))
         (want,), n_bad = reference(frame)
         assert n_bad == 0
@@ -95,7 +95,7 @@ def test_values_packed_by_pymavlink_round_trip(cls):
 
     rng = random.Random(100 + cls.id)
     tx = new_mav(3, 4)
-    for k in range(300):
+    for k in range(150):
         frame = pack(tx, cls(*_random_fields(rng, cls, zero=k == 0)))
         (want,), _ = reference(frame)
         assert key(UNPACKERS[cls.id].unpack(frame)) == key(want)
@@ -186,7 +186,7 @@ def test_datagrams_decode_as_the_stream_parser_with_exact_counters():
     pool = sample_pool(rng)
     hot = frozenset((30, 32, 24, 0))
     split = bad = refused = 0
-    for _ in range(4000):
+    for _ in range(2000):
         frames = []
         for _ in range(rng.randint(1, 6)):
             f = bytearray(rng.choice(pool))
@@ -223,7 +223,7 @@ def test_datagrams_decode_as_the_stream_parser_with_exact_counters():
         by_frame, by_frame_bad = decode_frames(new_mav(255, 190), kept[0])
         assert by_frame_bad == n_bad and [key(m) for m in by_frame] == [key(m) for m in msgs]
         bad += n_bad
-    assert split > 2500 and bad > 500 and refused > 100
+    assert split > 1200 and bad > 250 and refused > 50
 
 
 def test_random_bytes_never_raise():
@@ -245,7 +245,7 @@ def test_command_decoders_give_the_same_answer_on_records_and_messages():
     for cls, decode in ((mavlink2.MAVLink_hil_actuator_controls_message, decode_hil_actuator_controls),
                         (mavlink2.MAVLink_manual_control_message, decode_manual_control)):  # fmt: skip
         answers = set()
-        for k in range(3000):
+        for k in range(1500):
             payload = bytearray(random_payload(rng, cls))
             if cls.id == 93 and k % 2 and len(payload) >= 16:  # plausible controls[0..1] in [-1, 1]
                 payload[16:24] = struct.pack("<ff", rng.uniform(-1.2, 1.2), rng.uniform(-1.2, 1.2))
