@@ -18,6 +18,10 @@ keeps the same MAVLink frames on the wire (same bytes, same CRC check):
   depends only on the previous state and the command already sent, so it can
   run while the vessel computes).
 
+Items 1, 2, 3, 5 and 4 of the README's plan are done (drivers/frames.py, the
+link's own socket, FramePacker.pack_wire, NavEkf.predict_ahead): "today" is now
+that code, so these lines say what is left between it and the sketches.
+
 Each figure is the median of 5 batches, us per call; the two processes of a
 lockstep step run colder than this loop (their caches are shared with the
 spin and the peer), so the bridge pays more for each, in proportion.
