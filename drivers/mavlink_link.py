@@ -38,12 +38,6 @@ from drivers.mav import mavutil, new_mav, reset_parser
 from drivers.mavlink_codec import parse_stream
 from drivers.tlog import TlogWriter, split_frames
 
-#: ``poll(spin_s=...)`` yields the core between its polls; a yield that took longer
-#: than this gave the core to another process: the machine has more work than cores
-YIELD_LOST_S = 50e-6
-#: and then the link sleeps in ``select`` instead of spinning, for this long: a
-#: spinner on a busy machine holds a core its peer (or the peer's competitor) needs
-SPIN_BACKOFF_S = 0.5
 _UDP_MAX = 65536
 
 
@@ -110,8 +104,6 @@ class MavLink:
         self.wanted: frozenset[int] | None = None  # decode only these message ids (UDP)
         self.skipped_frames = 0
         self._poller: Any = None  # select.poll on the socket, made at the first poll()
-        self._spin_again = 0.0  # perf_counter time from which poll() spins again (see YIELD_LOST_S)
-        self.spin_backoffs = 0
         fd = getattr(transport, "fd", None)
         self._fd = fd if isinstance(fd, int) and fd >= 0 else None
         # UDP: mavutil's socket, used directly (see the module docstring)
@@ -235,10 +227,8 @@ class MavLink:
         ``spin_s``: first busy-poll this long before sleeping in ``select``
         (lockstep: the peer answers within about 0.1 ms, and a sleeping process
         pays the scheduler's wake-up at every hand-over), yielding the core
-        between polls. A yield that lost the core for more than ``YIELD_LOST_S``
-        means the machine has more work than cores: then the link only sleeps
-        in ``select`` for ``SPIN_BACKOFF_S`` (``spin_backoffs`` counts these),
-        since a spinner there delays the very peer it waits for.
+        between polls (benchmarks/README.md: not yielding, or sleeping in
+        ``select`` when yields lose the core, were both measured slower).
         """
         fd = self._fd
         out: list[Any] = []
@@ -250,19 +240,10 @@ class MavLink:
             ready = False
             if spin_s > 0.0:
                 clock = time.perf_counter
-                now = clock()
-                if now >= self._spin_again:
-                    end = now + min(spin_s, timeout_s)
-                    check = poller.poll
-                    while not (ready := bool(check(0))):
-                        now = clock()
-                        if now >= end:
-                            break
-                        os.sched_yield()  # let background work (the recorder) have the core
-                        if clock() - now > YIELD_LOST_S:  # it did: other work wants this core
-                            self._spin_again = clock() + SPIN_BACKOFF_S
-                            self.spin_backoffs += 1
-                            break
+                end = clock() + min(spin_s, timeout_s)
+                check = poller.poll
+                while not (ready := bool(check(0))) and clock() < end:
+                    os.sched_yield()  # let background work (the recorder) have the core
             if not ready and not select.select([fd], [], [], timeout_s)[0]:
                 return out
         tlog = self._tlog

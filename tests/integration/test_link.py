@@ -179,30 +179,3 @@ def test_tlog_of_an_exchange_as_mavlogdump_lists_it(tmp_path):
         assert frames == seen
         assert stamps == sorted(stamps) and t0 - 1e-3 <= stamps[0] and stamps[-1] <= t1 + 1e-3
 
-
-def test_spin_backs_off_to_select_when_a_yield_loses_the_core(monkeypatch):
-    """A yield that took the core away for longer than YIELD_LOST_S (here: a
-    yield that sleeps 1 ms) stops the spin; for SPIN_BACKOFF_S the link sleeps
-    in select without spinning, and data still wakes it at once."""
-    import time
-
-    import drivers.mavlink_link as ml
-    from drivers.mavlink_codec import encode_heartbeat
-    from drivers.mavlink_link import MavLink
-    from shiphil.bridge import free_udp_port
-
-    yields = []
-
-    def lost_core():
-        yields.append(1)
-        time.sleep(0.001)
-
-    monkeypatch.setattr(ml.os, "sched_yield", lost_core)
-    port = free_udp_port()
-    with MavLink.open(f"udpin:127.0.0.1:{port}", 255, 190) as rx, MavLink.open(f"udpout:127.0.0.1:{port}", 1, 1) as tx:
-        assert rx.poll(0.01, spin_s=0.005) == []
-        assert len(yields) == 1 and rx.spin_backoffs == 1
-        assert rx.poll(0.01, spin_s=0.005) == [] and len(yields) == 1  # backing off: no spin
-        tx.send(encode_heartbeat(tx.mav, 11, 0))
-        t0 = time.perf_counter()
-        assert len(rx.poll(0.5, spin_s=0.005)) == 1 and time.perf_counter() - t0 < 0.25
