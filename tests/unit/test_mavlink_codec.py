@@ -28,7 +28,6 @@ from drivers.mavlink_codec import (
     StateAssembler,
     StateEstimate,
     VesselState,
-    decode_frames,
     decode_hil_actuator_controls,
     decode_manual_control,
     denormalise,
@@ -187,6 +186,27 @@ def test_frame_packer_is_byte_identical_to_pymavlink_for_every_message_type():
         for k in range(40):
             fields = _random_fields(rng, cls, zero=k == 0)
             assert packer(ours, *fields) == pack(theirs, cls(*fields)), cls.__name__
+    assert (ours.seq, ours.total_packets_sent, ours.total_bytes_sent) == (
+        theirs.seq, theirs.total_packets_sent, theirs.total_bytes_sent)  # fmt: skip
+
+
+def test_pack_wire_is_byte_identical_to_pymavlink_for_every_message_type():
+    """The encoders' path (values in the payload's order, one struct with the
+    header) gives pymavlink's bytes, trailing-zero truncation included; a
+    signing link's frames too (they go through pymavlink)."""
+    rng = random.Random(12)
+    ours, theirs = new_mav(7, 9), new_mav(7, 9)
+    signing = [new_mav(7, 9), new_mav(7, 9)]
+    for m in signing:
+        m.signing.secret_key, m.signing.sign_outgoing, m.signing.timestamp = bytes(range(32)), True, 1234
+    for cls in mavlink2.mavlink_map.values():
+        packer = FramePacker(cls)
+        for k in range(40):
+            fields = _random_fields(rng, cls, zero=k == 0)
+            wire = packer._values(tuple(fields))
+            assert packer.pack_wire(ours, *wire) == pack(theirs, cls(*fields)), cls.__name__
+            if k < 2:
+                assert packer.pack_wire(signing[0], *wire) == pack(signing[1], cls(*fields)), cls.__name__
     assert (ours.seq, ours.total_packets_sent, ours.total_bytes_sent) == (
         theirs.seq, theirs.total_packets_sent, theirs.total_bytes_sent)  # fmt: skip
 
@@ -468,6 +488,25 @@ def test_encoders_refuse_bad_states(tx):
             encode_gps(tx, make_state(**kw))
 
 
+def test_encode_state_names_the_bad_field_and_sends_nothing(tx):
+    import numpy as np
+
+    for name in ("lat_deg", "lon_deg", "alt_m", "x_m", "y_m", "psi_rad", "u_m_s", "v_m_s", "r_rad_s", "ax_m_s2",
+                 "ay_m_s2"):  # fmt: skip
+        for bad in (math.nan, -math.inf, None):
+            seq = tx.seq
+            with pytest.raises(ValueError, match=name):
+                encode_state(tx, make_state(**{name: bad}))
+            assert tx.seq == seq  # nothing packed
+    with pytest.raises(ValueError, match="boot_time_usec"):
+        encode_state(tx, make_state(), boot_time_usec=make_state().time_usec + 1)
+    # other number types take the one-by-one path and give the same bytes
+    st = make_state()
+    odd = make_state(time_usec=np.uint64(st.time_usec), x_m=np.float32(st.x_m), lat_deg=np.float64(st.lat_deg))
+    a, b = new_mav(1, 1), new_mav(1, 1)
+    assert encode_state(a, odd) == encode_state(b, make_state(x_m=float(np.float32(st.x_m))))
+
+
 # ---------------------------------------------------------------- commands
 @pytest.mark.parametrize("thrust,steer", [(0.0, 0.0), (1.0, -1.0), (-1.0, 1.0), (0.3, -0.7), (1e-9, -0.999)])
 def test_hil_actuator_controls_round_trip(tx, rx, thrust, steer):
@@ -598,56 +637,8 @@ def test_reset_parser_drops_partial_frame(tx, rx):
     assert len(msgs) == 1 and n_bad == 0
 
 
+# decode_frames against pymavlink's stream parser, field for field: tests/unit/test_frames.py
 
-def _same_messages(a: list, b: list) -> bool:
-    """Same type, header, frame bytes and field values (NaN-aware) in the same order."""
-
-    def key(m):
-        return (m.get_type(), vars(m.get_header()), bytes(m.get_msgbuf()), m.get_crc(), m.get_signed(),
-                repr([getattr(m, f) for f in m.get_fieldnames()]))  # fmt: skip
-
-    return [key(m) for m in a] == [key(m) for m in b]
-
-
-def test_decode_frames_is_parse_stream_for_split_datagrams():
-    """Datagrams of whole v2 frames (valid, corrupted, unknown id, bad flags,
-    signed) decoded frame by frame give what the stream parser gives."""
-    from drivers.mavlink_link import v2_frames
-
-    rng = random.Random(13)
-    tx = new_mav(1, 1)
-    pool = [f for k in range(32) for f in sample_frames(tx, random_state(rng, time_usec=20_000 * k))]
-    pool += [encode_heartbeat(tx, 11, 0), encode_system_time(tx, 1, 2)]
-    signer = new_mav(1, 1)
-    signer.signing.secret_key, signer.signing.sign_outgoing = bytes(32), True
-    pool.append(pack(signer, mavlink2.MAVLink_attitude_message(5, 0.0, 0.0, 0.5, 0.0, 0.0, 0.01)))
-    split = bad = 0
-    for _ in range(4000):
-        frames = []
-        for _ in range(rng.randint(1, 6)):
-            f = bytearray(rng.choice(pool))
-            r = rng.random()
-            if r < 0.15:
-                f[rng.randrange(3, len(f))] ^= 1 << rng.randrange(8)  # CRC fails (or header field changed)
-            elif r < 0.25:
-                f[7:10] = (rng.randrange(256), rng.randrange(256), 0)  # unknown id or CRC fails
-            elif r < 0.3 and not f[2] & 1:
-                f[2] |= 1 << rng.randrange(1, 8)  # an incompatibility flag we do not know, CRC re-sealed
-                f = bytearray(recrc(f))
-            elif r < 0.4:
-                f[10 + rng.randrange(f[1])] = rng.randrange(256)
-                f = bytearray(recrc(f)) if not f[2] else f  # CRC re-sealed: reaches the decoder
-            frames.append(bytes(f))
-        data = b"".join(frames)
-        kept = v2_frames(data)
-        if kept is None:
-            continue
-        split += 1
-        rx_a, rx_b = new_mav(255, 190), new_mav(255, 190)
-        got, want = decode_frames(rx_a, kept[0]), parse_stream(rx_b, data)
-        assert got[1] == want[1] and _same_messages(got[0], want[0])
-        bad += got[1]
-    assert split > 3000 and bad > 500
 
 # ---------------------------------------------------------------- robustness (fuzz)
 def check_outputs(msgs, asm: StateAssembler) -> int:
