@@ -365,25 +365,31 @@ class MavlinkStateSource:
         return out
 
 
-def _hil_frame(mav, sysid: int, stamp_us: int, tn: float, sn: float) -> bytes:
-    return encode_hil_actuator_controls(mav, HilCommand(stamp_us, tn, sn))
+_LOCKSTEP_FLAG = mavlink2.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP
 
 
-def _manual_frame(mav, sysid: int, stamp_us: int, tn: float, sn: float) -> bytes:
+def _hil_frame(mav, sysid: int, stamp_us: int, tn: float, sn: float, lockstep: bool = False) -> bytes:
+    # the spec's flag: this command answers the state stamped stamp_us, in lockstep
+    return encode_hil_actuator_controls(mav, HilCommand(stamp_us, tn, sn), _LOCKSTEP_FLAG if lockstep else 0)
+
+
+def _manual_frame(mav, sysid: int, stamp_us: int, tn: float, sn: float, lockstep: bool = False) -> bytes:
     return encode_manual_control(mav, sysid, tn, sn)
 
 
-# MAVLink command profiles: name -> frame of (mav, vessel sysid, stamp, thrust, steer normalised)
+# MAVLink command profiles: name -> frame of (mav, vessel sysid, stamp, thrust, steer normalised, lockstep)
 MAVLINK_PROFILES: dict[str, Callable[..., bytes]] = {"hil": _hil_frame, "ardupilot": _manual_frame}
 
 
 class MavlinkCommandPort:
     """Commands over the MAVLink link the state comes on, in one of MAVLINK_PROFILES."""
 
-    def __init__(self, link, profile: str, vessel_system_id: int, thrust_lim, steer_lim) -> None:
+    def __init__(self, link, profile: str, vessel_system_id: int, thrust_lim, steer_lim,
+                 lockstep: bool = False) -> None:
         self.link = link
         self.profile = profile
         self._frame = MAVLINK_PROFILES[profile]
+        self.lockstep = lockstep
         self.sysid = vessel_system_id
         self.thrust_lim = thrust_lim
         self.steer_lim = steer_lim
@@ -391,10 +397,10 @@ class MavlinkCommandPort:
     def send(self, stamp_us: int, thrust_N: float, steer: float) -> None:
         tn = normalise(thrust_N, *self.thrust_lim)  # raises on NaN: never sent
         sn = normalise(steer, *self.steer_lim)
-        self.link.send(self._frame(self.link.mav, self.sysid, stamp_us, tn, sn))
+        self.link.send(self._frame(self.link.mav, self.sysid, stamp_us, tn, sn, self.lockstep))
 
     def send_neutral(self, stamp_us: int, final: bool = False) -> None:
-        self.link.send(self._frame(self.link.mav, self.sysid, stamp_us, 0.0, 0.0))
+        self.link.send(self._frame(self.link.mav, self.sysid, stamp_us, 0.0, 0.0, self.lockstep))
 
     def poll(self, t: float) -> list[tuple[str, str]]:
         return []

@@ -108,7 +108,7 @@ class Autopilot:
         source = MavlinkStateSource(link, hil, clock if mode == "realtime" else None, hil.command_profile)
         if commands is None:
             commands = MavlinkCommandPort(link, hil.command_profile, hil.vessel_system_id,
-                                          *command_limits(scenario))
+                                          *command_limits(scenario), lockstep=mode == "lockstep")
         hb = lambda: link.send(  # noqa: E731
             encode_heartbeat(link.mav, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID))
         return cls(scenario, source, commands, mode, controller, clock, hb)

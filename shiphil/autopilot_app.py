@@ -88,6 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ask the vessel to arm (MAV_CMD_COMPONENT_ARM_DISARM); realtime only, off by default: "
                         "a human arms a boat")
     p.add_argument("--duration", type=float, metavar="S")
+    p.add_argument("--tlog", metavar="PATH.tlog",
+                   help="write every MAVLink frame sent and received to this telemetry log (MAVProxy's format)")
     p.add_argument("--history", metavar="PATH.npz", help="write the per-step history here")
     recording.add_arguments(p, peer="emulator")
     return p
@@ -104,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
                              "is armed from the start")
         can_out = open_can_output(sc, args.config, args) if sc.hil.command_link == "can" else None
         try:
-            link = MavLink.open(args.connect, sc.hil.autopilot_system_id, sc.hil.autopilot_component_id)
+            link = MavLink.open(args.connect, sc.hil.autopilot_system_id, sc.hil.autopilot_component_id, tlog=args.tlog)
         except LinkError:
             if can_out is not None:
                 can_out.close()

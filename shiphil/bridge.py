@@ -137,6 +137,13 @@ def run_bridge(
     else:
         ap_cmd += ["--link", "mavlink"]
         emu_cmd += ["--link", "mavlink"]
+    tlogs = None
+    if rrd is not None:  # the telemetry logs beside the recording: RUN.autopilot.tlog, RUN.vessel.tlog
+        stem = Path(rrd).with_suffix("")
+        tlogs = {"autopilot": f"{stem}.autopilot.tlog", "vessel": f"{stem}.vessel.tlog"}
+        Path(rrd).parent.mkdir(parents=True, exist_ok=True)
+        ap_cmd += ["--tlog", tlogs["autopilot"]]
+        emu_cmd += ["--tlog", tlogs["vessel"]]
     parts = []
     if rrd is not None or viewer is not None:
         from shiphil.recording import new_recording_id
@@ -233,6 +240,7 @@ def run_bridge(
            "state_filter": state_filter or scenario.hil.state_filter,
            "command_link": link, "can_log": str(can_log) if link == "can" and can_log is not None else None}  # fmt: skip
     out["rrd"] = str(rrd) if rrd is not None else None
+    out["tlogs"] = tlogs
     for f in (ap_hist, emu_hist):
         f.unlink(missing_ok=True)
     tmp.rmdir()

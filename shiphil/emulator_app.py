@@ -75,6 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vessel-profile", metavar="NAME",
                    help=f"the vessel on the wire (hil.vessel_profile): {' or '.join(VESSEL_PROFILES)}")
     can_setup.add_arguments(p)
+    p.add_argument("--tlog", metavar="PATH.tlog",
+                   help="write every MAVLink frame sent and received to this telemetry log (MAVProxy's format)")
     p.add_argument("--history", metavar="PATH.npz", help="write the ground truth per step here")
     recording.add_arguments(p, peer="autopilot")
     return p
@@ -93,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
         check_vessel_profile(sc.hil.vessel_profile, args.mode, f"{args.config}: hil.vessel_profile")
         can = open_can_nodes(sc, args.config, args) if sc.hil.command_link == "can" else None
         try:
-            link = MavLink.open(args.connect, sc.hil.vessel_system_id, sc.hil.vessel_component_id)
+            link = MavLink.open(args.connect, sc.hil.vessel_system_id, sc.hil.vessel_component_id, tlog=args.tlog)
         except LinkError:
             if can is not None:
                 can[0].close()

@@ -154,3 +154,26 @@ class TestArdupilotProfile(MavlinkConformance):
 def test_every_mavlink_profile_has_a_conformance_suite():
     suites = {c.profile for c in MavlinkConformance.__subclasses__()}
     assert suites == {p for p, link in COMMAND_PORTS.items() if link == "mavlink"}
+
+
+@pytest.mark.parametrize("lockstep", [True, False])
+def test_hil_commands_carry_the_lockstep_flag_in_lockstep_only(lockstep):
+    """HIL_ACTUATOR_CONTROLS.flags: HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP (1) in lockstep, 0 in realtime."""
+    from autopilot.ports import MavlinkCommandPort
+    from drivers.mav import mavlink2, new_mav
+
+    class Wire:
+        mav = new_mav(245, 191)
+        frames: list = []
+
+        def send(self, frame):
+            self.frames.append(frame)
+
+    w = Wire()
+    port = MavlinkCommandPort(w, "hil", 1, (-1e5, 1e5), (-1e6, 1e6), lockstep=lockstep)
+    port.send(20_000, 5e4, -2e5)
+    port.send_neutral(40_000)
+    rx = new_mav(1, 1)
+    msgs = [rx.decode(bytearray(f)) for f in w.frames]
+    assert [m.flags for m in msgs] == [mavlink2.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP if lockstep else 0] * 2
+    assert msgs[0].controls[0] == pytest.approx(0.5) and msgs[0].controls[1] == pytest.approx(-0.2)

@@ -136,6 +136,19 @@ def test_lockstep_recording_has_every_step_of_both_processes(tmp_path):
         assert len(t) == len(a["t"]) == n, ent
         np.testing.assert_array_equal(np.round(t * 1e6), a["stamp_us"])
         np.testing.assert_array_equal(v, a[col])
+    # both telemetry logs beside the recording, read by pymavlink's own mavlogdump: every
+    # command the autopilot sent and every state the vessel published, in order
+    assert run["tlogs"] == {"autopilot": str(tmp_path / "run.autopilot.tlog"),
+                            "vessel": str(tmp_path / "run.vessel.tlog")}
+    for side, sent in (("autopilot", "HIL_ACTUATOR_CONTROLS"), ("vessel", "LOCAL_POSITION_NED")):
+        dump = subprocess.run([sys.executable, "-m", "pymavlink.tools.mavlogdump", "--types", sent,
+                               run["tlogs"][side]], capture_output=True, text=True, timeout=60)
+        assert dump.returncode == 0, dump.stderr
+        lines = [ln for ln in dump.stdout.splitlines() if sent in ln]
+        assert len(lines) >= n, (side, len(lines))  # lockstep: one a step (the vessel may resend the first)
+        usec = [int(ln.split("time_usec : " if sent == "HIL_ACTUATOR_CONTROLS" else "time_boot_ms : ")[1]
+                    .split(",")[0]) for ln in lines]
+        assert usec == sorted(usec)
 
 
 def test_sigterm_half_way_leaves_a_complete_readable_recording(tmp_path):
