@@ -120,8 +120,8 @@ def test_installed_demo_from_an_empty_directory(installed):
     cwd.mkdir()
     r = _run([py.parent / "shiphil", "demo", "--duration", "4"], cwd, env)  # the whole demo: make demo
     assert "paper_line" in r.stdout and "NFTSMC" in r.stdout and "SMC" in r.stdout
-    assert sorted(p.name for p in (cwd / "runs").iterdir()) == ["demo-paper_line-nftsmc.rrd",
-                                                              "demo-paper_line-smc.rrd"]
+    assert sorted(p.name for p in (cwd / "runs").iterdir()) == [  # each run's recording and telemetry logs
+        f"demo-paper_line-{c}.{kind}" for c in ("nftsmc", "smc") for kind in ("autopilot.tlog", "rrd", "vessel.tlog")]
 
 
 def test_the_installed_local_bus_is_a_python_can_interface(installed):

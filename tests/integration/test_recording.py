@@ -145,10 +145,12 @@ def test_lockstep_recording_has_every_step_of_both_processes(tmp_path):
                                run["tlogs"][side]], capture_output=True, text=True, timeout=60)
         assert dump.returncode == 0, dump.stderr
         lines = [ln for ln in dump.stdout.splitlines() if sent in ln]
-        assert len(lines) >= n, (side, len(lines))  # lockstep: one a step (the vessel may resend the first)
-        usec = [int(ln.split("time_usec : " if sent == "HIL_ACTUATOR_CONTROLS" else "time_boot_ms : ")[1]
-                    .split(",")[0]) for ln in lines]
-        assert usec == sorted(usec)
+        stamps = [int(ln.split("time_usec : " if sent == "HIL_ACTUATOR_CONTROLS" else "time_boot_ms : ")[1]
+                      .split(",")[0]) for ln in lines]
+        if side == "autopilot":  # one command a step, answering each state in turn, then the neutral at exit
+            assert stamps[:-1] == [k * 20_000 for k in range(n)] and "controls : [0.0, 0.0," in lines[-1]
+        else:  # one state a step in order (the first may be resent while the autopilot starts)
+            assert sorted(set(stamps)) == stamps[-n:] == [k * 20 for k in range(n)]
 
 
 def test_sigterm_half_way_leaves_a_complete_readable_recording(tmp_path):
