@@ -207,7 +207,9 @@ def test_fuzz_into_real_processes(tmp_path):
     import threading
 
     n = fuzz_frames(100_000)
-    duration = 4.0 + n / 8000 * 1.5  # start-up, the frames at 8,000/s with slack
+    # start-up, then the frames at up to 8,000/s: the window allows 2,000/s, what one sender
+    # thread on a loaded 2-core machine keeps up with (at 1.5x slack it fell 3% short)
+    duration = 4.0 + n / 2000
     s = load_scenario(CAN_LINE, duration_s=duration)
     ch = _channel("fuzz")
     result = {}
