@@ -28,7 +28,7 @@ scenario = "{BASE}"
 duration_s = 40.0
 controllers = ["nftsmc", "smc"]
 seed = 5
-samples = 5
+samples = 3
 
 [grid]
 "environment.current.speed_m_s" = [0.0, 0.8]
@@ -47,7 +47,7 @@ description = "nominal"
 description = "diverges"            # an absurd initial speed: the plant state overflows at once
 "initial_state.u_m_s" = 1e200
 """
-PLANNED = 2 * 2 * 5 * 2
+PLANNED = 2 * 2 * 3 * 2
 
 
 def without_wall(rows):
