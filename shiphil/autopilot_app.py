@@ -40,6 +40,12 @@ class _Stop(Exception):
 
 
 def _on_signal(signum, frame):
+    # the first SIGINT or SIGTERM stops the run; the cleanup after it (the neutral command,
+    # the recording's last rows and footer, the history) is not cut short by a second one:
+    # a Ctrl-C on `shiphil run` reaches every process of the group, and the bridge then
+    # sends its children SIGTERM
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     raise _Stop()
 
 
@@ -98,6 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     signal.signal(signal.SIGTERM, _on_signal)
+    signal.signal(signal.SIGINT, _on_signal)
     try:
         sc = apply_cli_overrides(load_scenario(args.config, duration_s=args.duration), command_profile=args.profile,
                                  state_filter=args.filter, command_link=args.link, sensors=args.sensors)

@@ -58,6 +58,19 @@ def _terminate(procs, grace_s: float = 5.0) -> None:
             p.wait()
 
 
+def _report_unclean_stops(procs, err_files) -> None:
+    """A run stopped by the user: say which child did not stop cleanly (a non-zero exit,
+    a traceback out of its cleanup) with its last line; a clean stop says nothing."""
+    for name, p, f in zip(("autopilot", "plant-emulator"), procs, err_files):
+        f.seek(0)
+        text = f.read().decode("utf-8", "replace")
+        f.seek(0, 2)
+        if p.returncode not in (0, None) or "Traceback" in text:
+            lines = [ln for ln in text.strip().splitlines() if ln.strip()]
+            last = lines[-1] if lines else "no output"
+            print(f"shiphil: {name} did not stop cleanly (exit {p.returncode}): {last}", file=sys.stderr)
+
+
 def run_bridge(
     scenario_path: str,
     scenario,
@@ -195,6 +208,7 @@ def run_bridge(
         wall = time.perf_counter() - t0
     except BaseException:
         _terminate(procs)
+        _report_unclean_stops(procs, err_files)
         raise
     finally:
         for p in procs:

@@ -31,6 +31,12 @@ class _Stop(Exception):
 
 
 def _on_signal(signum, frame):
+    # the first SIGINT or SIGTERM stops the run; the cleanup after it (the neutral command,
+    # the recording's last rows and footer, the history) is not cut short by a second one:
+    # a Ctrl-C on `shiphil run` reaches every process of the group, and the bridge then
+    # sends its children SIGTERM
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     raise _Stop()
 
 
@@ -85,6 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     signal.signal(signal.SIGTERM, _on_signal)
+    signal.signal(signal.SIGINT, _on_signal)
     try:
         if args.vessel_profile is not None:  # checked here: a flag's mistake names the flag
             check_vessel_profile(args.vessel_profile, args.mode, "--vessel-profile")

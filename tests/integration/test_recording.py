@@ -154,6 +154,10 @@ def test_lockstep_recording_has_every_step_of_both_processes(tmp_path):
 
 
 def test_sigterm_half_way_leaves_a_complete_readable_recording(tmp_path):
+    """A Ctrl-C as a terminal sends it (SIGINT to every process of the group), then a
+    SIGTERM to the group while the processes clean up (the bridge sends its children
+    one too): both children stop cleanly (it used to be a traceback out of the cleanup,
+    exit 1), and the recording is whole up to the stop."""
     out = tmp_path / "stopped.rrd"
     proc = subprocess.Popen(
         [sys.executable, "-m", "shiphil.cli", "run", str(scenario_path("paper_line")), "--mode", "realtime",
@@ -161,8 +165,12 @@ def test_sigterm_half_way_leaves_a_complete_readable_recording(tmp_path):
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, start_new_session=True,
     )
     time.sleep(9.0)
-    proc.send_signal(signal.SIGTERM)
-    proc.communicate(timeout=60)
+    os.killpg(proc.pid, signal.SIGINT)
+    time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert "Traceback" not in err and "did not stop cleanly" not in err, err
+    assert err.strip().splitlines()[-1] == "shiphil: interrupted", err
     assert out.exists()
     verify(out)
     rec = read_scalars(out)
@@ -241,3 +249,38 @@ def test_a_child_killed_hard_still_leaves_its_recording(tmp_path):
     t, _ = rec["/truth/x"]
     assert t[-1] > 3.0  # the truth up to the last flush before the kill (0.5 s batches)
     np.testing.assert_allclose(np.diff(t), 0.02, atol=1e-6)
+
+
+def test_a_second_signal_during_cleanup_does_not_crash_either_process(tmp_path):
+    """SIGINT, then SIGTERM 20 ms later while the process cleans up (its neutral command,
+    its recording's footer): a clean stop, exit 0, the recording whole. It used to be a
+    traceback out of the cleanup and exit 1 in both processes."""
+    from shiphil.bridge import free_udp_port
+
+    port = free_udp_port()
+    cfg = str(scenario_path("paper_line"))
+    common = ["--config", cfg, "--mode", "realtime", "--duration", "30"]
+    emu = subprocess.Popen([sys.executable, "-m", "shiphil.emulator_app", *common, "--connect",
+                            f"udpout:127.0.0.1:{port}", "--rrd", str(tmp_path / "e.rrd")],
+                           stderr=subprocess.PIPE, text=True, env=ENV)
+    ap = subprocess.Popen([sys.executable, "-m", "shiphil.autopilot_app", *common, "--connect",
+                           f"udpin:127.0.0.1:{port}", "--rrd", str(tmp_path / "a.rrd")],
+                          stderr=subprocess.PIPE, text=True, env=ENV)
+    procs = {"autopilot": ap, "plant-emulator": emu}
+    try:
+        time.sleep(6.0)
+        for p in procs.values():
+            p.send_signal(signal.SIGINT)
+        time.sleep(0.02)
+        for p in procs.values():
+            p.send_signal(signal.SIGTERM)
+        errs = {name: p.communicate(timeout=60)[1] for name, p in procs.items()}
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+    for name, p in procs.items():
+        assert p.returncode == 0 and "Traceback" not in errs[name], (name, errs[name])
+        assert "stopped by signal" in errs[name]
+    for part in ("a.rrd", "e.rrd"):
+        verify(tmp_path / part)
