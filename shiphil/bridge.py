@@ -58,6 +58,21 @@ def _terminate(procs, grace_s: float = 5.0) -> None:
             p.wait()
 
 
+def _hold_signals() -> dict | None:
+    """Ignore SIGINT and SIGTERM until :func:`_release_signals` (main thread only: a
+    campaign's workers run the bridge elsewhere); the handlers they replaced."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return {s: signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)}
+
+
+def _release_signals(held: dict | None) -> None:
+    for s, h in (held or {}).items():
+        signal.signal(s, h)
+
+
 def _report_unclean_stops(procs, err_files) -> None:
     """A run stopped by the user: say which child did not stop cleanly (a non-zero exit,
     a traceback out of its cleanup) with its last line; a clean stop says nothing."""
@@ -172,6 +187,7 @@ def run_bridge(
                 cmd += ["--rrd", str(part)]
     env = dict(os.environ, PYTHONUNBUFFERED="1", **(extra_env or {}))
     procs: list[subprocess.Popen] = []
+    held = None  # the signal handlers set aside while a stopped run cleans up
     first_failed = None
     err_files = [tempfile.TemporaryFile(), tempfile.TemporaryFile()]
     limit = timeout_s if timeout_s is not None else (
@@ -207,6 +223,10 @@ def run_bridge(
             time.sleep(0.02)
         wall = time.perf_counter() - t0
     except BaseException:
+        # stopped (Ctrl-C, SIGTERM): the cleanup below stops the children and merges the
+        # recordings; a second signal (a terminal's Ctrl-C reaches the whole group, then
+        # SIGTERM follows) must not cut it short and lose the recording
+        held = _hold_signals()
         _terminate(procs)
         _report_unclean_stops(procs, err_files)
         raise
@@ -235,6 +255,7 @@ def run_bridge(
             for pt in parts:
                 pt.unlink(missing_ok=True)
                 Path(str(pt) + ".done").unlink(missing_ok=True)
+        _release_signals(held)
     errs = {}
     for name, f in zip(("autopilot", "plant-emulator"), err_files):
         f.seek(0)

@@ -310,14 +310,19 @@ def _cmd_vessel_check(args) -> int:
     return vessel_check.main(args)
 
 
-def _sigterm(signum, frame):
+def _stop(signum, frame):
+    # SIGINT and SIGTERM stop a run alike; the first one only: the cleanup it starts
+    # (children stopped, recordings merged, a campaign's finished rows kept) ignores the rest
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     raise KeyboardInterrupt
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     # SIGTERM stops a run like Ctrl-C: the bridge then stops both children
-    signal.signal(signal.SIGTERM, _sigterm)
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
     try:
         return args.func(args)
     except ShiphilError as exc:  # a user mistake (2) or a failed run (1): one line
