@@ -102,6 +102,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except (_Stop, KeyboardInterrupt):  # a signal before the run started (opening links, recorders)
+        print("autopilot: stopped by signal before the run started", file=sys.stderr)
+        return 0
+
+
+def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)

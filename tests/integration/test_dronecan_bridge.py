@@ -105,7 +105,7 @@ def _node_info(v, node_ids) -> dict[int, str]:
             v.bus.send(can.Message(arbitration_id=f.message_id, data=bytes(f.bytes), is_extended_id=True))
     frames: dict[int, list] = {}
     names: dict[int, str] = {}
-    end = time.monotonic() + 3.0
+    end = time.monotonic() + 10.0  # at once on a quiet machine; a loaded one took over 3 s (CI)
     while len(names) < len(node_ids) and time.monotonic() < end:
         m = v.bus.recv(0.01)
         arb = m.arbitration_id if m is not None else 0

@@ -164,11 +164,16 @@ def test_sigterm_half_way_leaves_a_complete_readable_recording(tmp_path):
          "--duration", "30", "--rrd", str(out)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, start_new_session=True,
     )
-    time.sleep(9.0)
+    seen = []
+    for line in proc.stderr:  # stopped once the run is going: its first progress line (10 %, 3 s sim)
+        seen.append(line)
+        if " s sim (" in line:
+            break
     os.killpg(proc.pid, signal.SIGINT)
     time.sleep(0.05)
     os.killpg(proc.pid, signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
+    err = "".join(seen) + err
     assert "Traceback" not in err and "did not stop cleanly" not in err, err
     assert err.strip().splitlines()[-1] == "shiphil: interrupted", err
     assert out.exists()
@@ -247,7 +252,9 @@ def test_a_child_killed_hard_still_leaves_its_recording(tmp_path):
     verify(out)
     rec = read_scalars(out)
     t, _ = rec["/truth/x"]
-    assert t[-1] > 3.0  # the truth up to the last flush before the kill (0.5 s batches)
+    # the truth up to the last flush before the kill (0.5 s batches); the start-up takes 3-7 s
+    # of the 8 on a loaded machine (CI saw 2.9 s of run), so the run need only have got going
+    assert t[-1] > 1.0
     np.testing.assert_allclose(np.diff(t), 0.02, atol=1e-6)
 
 
