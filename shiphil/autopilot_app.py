@@ -39,13 +39,18 @@ class _Stop(Exception):
     pass
 
 
+def _quiet(signum, frame) -> None:
+    """Signals after the first: taken and dropped (not SIG_IGN: a signal already pending
+    then raises "Signal 15 ignored due to race condition" out of the cleanup)."""
+
+
 def _on_signal(signum, frame):
     # the first SIGINT or SIGTERM stops the run; the cleanup after it (the neutral command,
     # the recording's last rows and footer, the history) is not cut short by a second one:
     # a Ctrl-C on `shiphil run` reaches every process of the group, and the bridge then
     # sends its children SIGTERM
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, _quiet)
+    signal.signal(signal.SIGTERM, _quiet)
     raise _Stop()
 
 

@@ -65,7 +65,12 @@ def _hold_signals() -> dict | None:
 
     if threading.current_thread() is not threading.main_thread():
         return None
-    return {s: signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)}
+    return {s: signal.signal(s, _no_op) for s in (signal.SIGINT, signal.SIGTERM)}
+
+
+def _no_op(signum, frame) -> None:
+    """A handler that does nothing: unlike SIG_IGN, a signal already pending when it is
+    set is taken quietly (CPython raises "Signal 15 ignored due to race condition")."""
 
 
 def _release_signals(held: dict | None) -> None:
@@ -237,8 +242,8 @@ def run_bridge(
                 p.wait()
         if prog is not None:
             sim = read_progress(progress_file)
-            if all(p.returncode == 0 for p in procs) and len(procs) == 2:
-                sim = duration  # the last step ran from duration - Ts to the end
+            if all(p.returncode == 0 for p in procs) and len(procs) == 2 and held is None:
+                sim = duration  # the last step ran from duration - Ts to the end (not when stopped)
             if sim is not None:
                 prog.update(sim)
             prog.done()

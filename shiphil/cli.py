@@ -310,11 +310,16 @@ def _cmd_vessel_check(args) -> int:
     return vessel_check.main(args)
 
 
+def _quiet(signum, frame) -> None:
+    """Signals after the first: taken and dropped (not SIG_IGN: a signal already pending
+    then raises "Signal 15 ignored due to race condition" out of the cleanup)."""
+
+
 def _stop(signum, frame):
     # SIGINT and SIGTERM stop a run alike; the first one only: the cleanup it starts
     # (children stopped, recordings merged, a campaign's finished rows kept) ignores the rest
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, _quiet)
+    signal.signal(signal.SIGTERM, _quiet)
     raise KeyboardInterrupt
 
 

@@ -429,8 +429,29 @@ def _recorder_context():
 
         ctx = mp.get_context("forkserver")
         ctx.set_forkserver_preload(["rerun", "shiphil.recording"])
+        _start_forkserver_deaf()
         _CTX = ctx
     return _CTX
+
+
+def _start_forkserver_deaf() -> None:
+    """Start the forkserver with SIGINT and SIGTERM ignored (an ignored signal stays
+    ignored across exec, and Python then installs no KeyboardInterrupt): a Ctrl-C on
+    the terminal reaches the whole process group, and the forkserver printed a
+    KeyboardInterrupt traceback into the run's output. It ends with its parent."""
+    import signal as _signal
+    from multiprocessing import forkserver
+
+    try:
+        held = {s: _signal.signal(s, _signal.SIG_IGN) for s in (_signal.SIGINT, _signal.SIGTERM)}
+    except ValueError:  # not the main thread: leave the signals as they are
+        forkserver.ensure_running()
+        return
+    try:
+        forkserver.ensure_running()
+    finally:
+        for s, h in held.items():
+            _signal.signal(s, h)
 
 
 def _recorder_main(conn, application_id, recording_id, path, connect_url, with_blueprint) -> None:
