@@ -16,7 +16,6 @@ boat) are the state source's (autopilot/ports.py).
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 
 import numpy as np
@@ -28,30 +27,11 @@ from drivers.mavlink_link import MavLink
 from shipbase.config import apply_cli_overrides, command_limits, load_scenario
 from shipbase.errors import EXIT_USAGE, ShiphilError, UsageError
 from shipbase.rows import AUTOPILOT_ROW
-from shiphil import can_setup, recording
+from shiphil import can_setup, recording, stopping
 
 
 #: Rover modes that drive from MANUAL_CONTROL (what --set-mode offers)
 PILOT_MODES = ("MANUAL", "ACRO", "STEERING")
-
-
-class _Stop(Exception):
-    pass
-
-
-def _quiet(signum, frame) -> None:
-    """Signals after the first: taken and dropped (not SIG_IGN: a signal already pending
-    then raises "Signal 15 ignored due to race condition" out of the cleanup)."""
-
-
-def _on_signal(signum, frame):
-    # the first SIGINT or SIGTERM stops the run; the cleanup after it (the neutral command,
-    # the recording's last rows and footer, the history) is not cut short by a second one:
-    # a Ctrl-C on `shiphil run` reaches every process of the group, and the bridge then
-    # sends its children SIGTERM
-    signal.signal(signal.SIGINT, _quiet)
-    signal.signal(signal.SIGTERM, _quiet)
-    raise _Stop()
 
 
 def open_can_output(sc, config_path: str, args):
@@ -107,17 +87,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    try:
-        return _main(argv)
-    except (_Stop, KeyboardInterrupt):  # a signal before the run started (opening links, recorders)
-        print("autopilot: stopped by signal before the run started", file=sys.stderr)
-        return 0
+    return stopping.run_main("autopilot", _main, argv)
 
 
 def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
-    signal.signal(signal.SIGTERM, _on_signal)
-    signal.signal(signal.SIGINT, _on_signal)
+    stopping.stop_once()
     try:
         sc = apply_cli_overrides(load_scenario(args.config, duration_s=args.duration), command_profile=args.profile,
                                  state_filter=args.filter, command_link=args.link, sensors=args.sensors)
@@ -148,7 +123,7 @@ def _main(argv: list[str] | None) -> int:
     except UsageError as exc:
         print(f"autopilot: error: {exc}", file=sys.stderr)
         rc = exc.exit_code
-    except (_Stop, KeyboardInterrupt):
+    except KeyboardInterrupt:
         print("autopilot: stopped by signal; neutral command sent", file=sys.stderr)
     except ShiphilError as exc:
         print(f"autopilot: {exc}", file=sys.stderr)

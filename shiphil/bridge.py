@@ -27,6 +27,7 @@ import numpy as np
 from shipbase.errors import RunError
 from shiphil.metrics import tracking_metrics
 from shiphil.progress import make as make_progress
+from shiphil import stopping
 from shiphil.recording import read_progress
 
 
@@ -56,26 +57,6 @@ def _terminate(procs, grace_s: float = 5.0) -> None:
         except subprocess.TimeoutExpired:
             p.kill()
             p.wait()
-
-
-def _hold_signals() -> dict | None:
-    """Ignore SIGINT and SIGTERM until :func:`_release_signals` (main thread only: a
-    campaign's workers run the bridge elsewhere); the handlers they replaced."""
-    import threading
-
-    if threading.current_thread() is not threading.main_thread():
-        return None
-    return {s: signal.signal(s, _no_op) for s in (signal.SIGINT, signal.SIGTERM)}
-
-
-def _no_op(signum, frame) -> None:
-    """A handler that does nothing: unlike SIG_IGN, a signal already pending when it is
-    set is taken quietly (CPython raises "Signal 15 ignored due to race condition")."""
-
-
-def _release_signals(held: dict | None) -> None:
-    for s, h in (held or {}).items():
-        signal.signal(s, h)
 
 
 def _report_unclean_stops(procs, err_files) -> None:
@@ -231,7 +212,7 @@ def run_bridge(
         # stopped (Ctrl-C, SIGTERM): the cleanup below stops the children and merges the
         # recordings; a second signal (a terminal's Ctrl-C reaches the whole group, then
         # SIGTERM follows) must not cut it short and lose the recording
-        held = _hold_signals()
+        held = stopping.hold()
         _terminate(procs)
         _report_unclean_stops(procs, err_files)
         raise
@@ -260,7 +241,7 @@ def run_bridge(
             for pt in parts:
                 pt.unlink(missing_ok=True)
                 Path(str(pt) + ".done").unlink(missing_ok=True)
-        _release_signals(held)
+        stopping.release(held)
     errs = {}
     for name, f in zip(("autopilot", "plant-emulator"), err_files):
         f.seek(0)

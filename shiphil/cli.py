@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import sys
 import time
 from pathlib import Path
@@ -25,6 +24,7 @@ from pathlib import Path
 from shipbase.config import ConfigError
 from shipbase.errors import EXIT_INTERRUPTED, EXIT_USAGE, ShiphilError
 from shipbase.resources import campaign_path, scenario_path
+from shiphil import stopping
 
 
 class _Parser(argparse.ArgumentParser):
@@ -310,24 +310,10 @@ def _cmd_vessel_check(args) -> int:
     return vessel_check.main(args)
 
 
-def _quiet(signum, frame) -> None:
-    """Signals after the first: taken and dropped (not SIG_IGN: a signal already pending
-    then raises "Signal 15 ignored due to race condition" out of the cleanup)."""
-
-
-def _stop(signum, frame):
-    # SIGINT and SIGTERM stop a run alike; the first one only: the cleanup it starts
-    # (children stopped, recordings merged, a campaign's finished rows kept) ignores the rest
-    signal.signal(signal.SIGINT, _quiet)
-    signal.signal(signal.SIGTERM, _quiet)
-    raise KeyboardInterrupt
-
-
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    # SIGTERM stops a run like Ctrl-C: the bridge then stops both children
-    signal.signal(signal.SIGTERM, _stop)
-    signal.signal(signal.SIGINT, _stop)
+    # SIGTERM stops a run like Ctrl-C, once: the bridge then stops both children
+    stopping.stop_once()
     try:
         return args.func(args)
     except ShiphilError as exc:  # a user mistake (2) or a failed run (1): one line

@@ -11,7 +11,6 @@ vessel itself is plant_emulator/emulator.py.
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 
 import numpy as np
@@ -23,26 +22,7 @@ from plant_emulator.vessel_profiles import VESSEL_PROFILES, check_vessel_profile
 from shipbase.config import apply_cli_overrides, check_mode, load_scenario
 from shipbase.errors import EXIT_USAGE, ShiphilError, UsageError
 from shipbase.rows import EMULATOR_ROW
-from shiphil import can_setup, recording
-
-
-class _Stop(Exception):
-    pass
-
-
-def _quiet(signum, frame) -> None:
-    """Signals after the first: taken and dropped (not SIG_IGN: a signal already pending
-    then raises "Signal 15 ignored due to race condition" out of the cleanup)."""
-
-
-def _on_signal(signum, frame):
-    # the first SIGINT or SIGTERM stops the run; the cleanup after it (the neutral command,
-    # the recording's last rows and footer, the history) is not cut short by a second one:
-    # a Ctrl-C on `shiphil run` reaches every process of the group, and the bridge then
-    # sends its children SIGTERM
-    signal.signal(signal.SIGINT, _quiet)
-    signal.signal(signal.SIGTERM, _quiet)
-    raise _Stop()
+from shiphil import can_setup, recording, stopping
 
 
 def open_can_nodes(sc, config_path: str, args):
@@ -94,17 +74,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    try:
-        return _main(argv)
-    except (_Stop, KeyboardInterrupt):  # a signal before the run started (opening links, recorders)
-        print("plant-emulator: stopped by signal before the run started", file=sys.stderr)
-        return 0
+    return stopping.run_main("plant-emulator", _main, argv)
 
 
 def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
-    signal.signal(signal.SIGTERM, _on_signal)
-    signal.signal(signal.SIGINT, _on_signal)
+    stopping.stop_once()
     try:
         if args.vessel_profile is not None:  # checked here: a flag's mistake names the flag
             check_vessel_profile(args.vessel_profile, args.mode, "--vessel-profile")
@@ -130,7 +105,7 @@ def _main(argv: list[str] | None) -> int:
     rc = 0
     try:
         emu.run(sc.duration_s)
-    except (_Stop, KeyboardInterrupt):
+    except KeyboardInterrupt:
         print("plant-emulator: stopped by signal", file=sys.stderr)
     except ShiphilError as exc:
         print(f"plant-emulator: {exc}", file=sys.stderr)
