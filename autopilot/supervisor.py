@@ -56,8 +56,14 @@ class Transitions(NamedTuple):
 
 _HOLD = Transitions(None, False, False, False)
 
-# the local frame's offset is set from a global and a local position at most this far
-# apart in time (the rest carried by the velocity)
+# the local frame's offset is set once, from a global and a local position of the same
+# instant: within FRAME_PAIR_S (ArduPilot sends both in its POSITION stream, a millisecond
+# or two apart) if such a pair comes within FRAME_PAIR_WAIT_S of the first one seen, else
+# at most MAX_FRAME_PAIR_S apart; the residual carried by the velocity. Two samples of
+# different instants carry different position noise: with standalone GNSS a pair 0.2 s
+# apart put the frame 1.4 m off for the whole run
+FRAME_PAIR_S = 0.005
+FRAME_PAIR_WAIT_S = 2.0
 MAX_FRAME_PAIR_S = 0.25
 
 
@@ -88,6 +94,7 @@ class VesselSupervisor:
         self.recoveries = 0
         self.jump_rejects = 0
         self.offset: tuple[float, float] | None = None  # vessel local frame -> ours (n, e)
+        self._frame_since_us: int | None = None  # stamp of the first sample that could set it
         self.plane: LocalTangentPlane | None = None
         self.last: tuple | None = None  # (last good sample, its xy)
         self._last_bad = None
@@ -118,7 +125,10 @@ class VesselSupervisor:
                 dt = est.fix_rx_s - est.pos_rx_s
             else:
                 dt = 0.0
-            if abs(dt) > MAX_FRAME_PAIR_S:
+            if self._frame_since_us is None:
+                self._frame_since_us = est.pos_stamp_usec
+            waited_s = (est.pos_stamp_usec - self._frame_since_us) / 1e6
+            if abs(dt) > (FRAME_PAIR_S if waited_s < FRAME_PAIR_WAIT_S else MAX_FRAME_PAIR_S):
                 return None
             c, s = math.cos(est.psi_rad), math.sin(est.psi_rad)
             vn, ve = est.u_m_s * c - est.v_m_s * s, est.u_m_s * s + est.v_m_s * c

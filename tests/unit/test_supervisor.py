@@ -53,31 +53,38 @@ def test_first_valid_sample_engages_without_a_recovery():
     assert sup.offset == (0.0, 0.0)  # the vessel's local origin is ours, to within the fix's quantisation
 
 
-@pytest.mark.parametrize("global_age_s", [0.0, 0.02, 0.2])
-def test_local_frame_offset_pairs_the_global_position_with_the_local_one_of_its_time(global_age_s):
-    """ArduPilot stamps GLOBAL_POSITION_INT and LOCAL_POSITION_NED as it sends them:
-    a global position 0.2 s older than the local one, taken as simultaneous, put
-    the frame 2 m off at 10 m/s for the whole run (seen against the rover profile).
-    The local frame here is 5 m north, 3 m west of ours."""
+def _paired(t: float, global_age_s: float) -> StateEstimate:
+    """The ship at t in a local frame 5 m north, 3 m west of ours, with a global position
+    of ``global_age_s`` earlier."""
     import dataclasses
 
-    t = 10.0
-    n_then, e_then = 10.0 * (t - global_age_s), t - global_age_s
-    lat, lon, _ = PLANE.ned_to_geodetic(n_then, e_then, 0.0)
-    est = dataclasses.replace(sample(t), x_m=10.0 * t - 5.0, y_m=t + 3.0, lat_deg=lat, lon_deg=lon,
-                              global_time_usec=int(round((t - global_age_s) * 1e6)))
+    lat, lon, _ = PLANE.ned_to_geodetic(10.0 * (t - global_age_s), t - global_age_s, 0.0)
+    return dataclasses.replace(sample(t), x_m=10.0 * t - 5.0, y_m=t + 3.0, lat_deg=lat, lon_deg=lon,
+                               global_time_usec=int(round((t - global_age_s) * 1e6)))
+
+
+@pytest.mark.parametrize("global_age_s", [0.0, 0.002, 0.004])
+def test_local_frame_offset_pairs_the_global_position_with_the_local_one_of_its_time(global_age_s):
+    """ArduPilot stamps GLOBAL_POSITION_INT and LOCAL_POSITION_NED as it sends them, a
+    millisecond or two apart in its POSITION stream: the pair sets the frame at once, the
+    residual carried by the velocity (a global position 0.18 s older, taken as
+    simultaneous, put the frame 1.8 m off at 10 m/s for the whole run)."""
     sup = VesselSupervisor(HIL)
-    assert sup.frame(est) == pytest.approx((10.0 * t, t), abs=0.01)
+    assert sup.frame(_paired(10.0, global_age_s)) == pytest.approx((100.0, 10.0), abs=0.01)
     assert sup.offset == pytest.approx((5.0, -3.0), abs=0.01)
 
 
-def test_local_frame_waits_for_a_global_position_close_in_time():
-    import dataclasses
-
-    lat, lon, _ = PLANE.ned_to_geodetic(90.0, 9.0, 0.0)  # 1 s old
-    est = dataclasses.replace(sample(10.0), lat_deg=lat, lon_deg=lon, global_time_usec=9_000_000)
+def test_local_frame_waits_for_a_simultaneous_pair_then_takes_a_close_one():
+    """Positions of different instants carry different noise (standalone GNSS: a pair
+    0.2 s apart put the frame 1.4 m off): a pair 0.2 s apart waits up to 2 s for a
+    simultaneous one, then is taken with the velocity; one 1 s apart never is."""
     sup = VesselSupervisor(HIL)
-    assert sup.frame(est) is None and sup.offset is None
+    assert sup.frame(_paired(10.0, 0.2)) is None and sup.offset is None
+    assert sup.frame(_paired(11.9, 0.2)) is None and sup.offset is None
+    assert sup.frame(_paired(12.1, 0.2)) == pytest.approx((121.0, 12.1), abs=0.01)
+    assert sup.offset == pytest.approx((5.0, -3.0), abs=0.01)
+    late = VesselSupervisor(HIL)
+    assert all(late.frame(_paired(t, 1.0)) is None for t in (10.0, 13.0, 20.0)) and late.offset is None
 
 
 def test_no_fix_yet_is_neutral_and_no_failsafe_event():
