@@ -151,6 +151,8 @@ class MavlinkStateSource:
         self._param_done = self.profile != "ardupilot"
         self._next_check = 0.0
         self.acks: list[tuple[str, int | None]] = []  # (what, result) of every command sent
+        # the link's trust events (signing rejects, the source lock), when it has them
+        self._link_events = getattr(link, "take_events", None)
         # decode only what the autopilot acts on (HIGHRES_IMU, SYSTEM_TIME are skipped)
         link.wanted = frozenset(
             getattr(mavlink2, f"MAVLINK_MSG_ID_{n}")
@@ -285,6 +287,9 @@ class MavlinkStateSource:
     def service(self, t: float | None = None) -> list[tuple[str, str, bool]]:
         """The exchanges with the vessel due at loop time ``t``; the lines to report."""
         t = self.now() if t is None else t
+        if self._link_events is not None:  # alarms: the loop says each kind at most once a second
+            for kind, text, alarm in self._link_events():
+                self._events.append((f"link-{kind}", text, alarm))
         if not self._started:
             if self.watch.last is None:
                 return self._flush()

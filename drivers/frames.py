@@ -219,16 +219,24 @@ def _pymavlink(mav: MAVLink, frame: bytes) -> Any | None:
     return m
 
 
-def decode_frames(mav: MAVLink, frames: Iterable[bytes]) -> tuple[list[Any], int]:
+def decode_frames(mav: MAVLink, frames: Iterable[bytes], signed_ok: bool = False) -> tuple[list[Any], int]:
     """Decode whole MAVLink 2 frames one by one: ``(good_messages, n_bad)``; the
     types of :data:`FAST_TYPES` as records, the others (and signed frames) by
-    pymavlink. Never raises."""
+    pymavlink. ``signed_ok``: the signed frames' signatures were checked by the
+    caller (drivers/signing.py): those of FAST_TYPES are decoded here too, their
+    13 signature bytes past the CRC ignored. Never raises."""
     msgs: list[Any] = []
     n_bad = 0
     fast = UNPACKERS
     for f in frames:
-        u = fast.get(f[7] | f[8] << 8 | f[9] << 16) if len(f) >= 12 and f[2] == 0 else None
-        m = u.unpack(f) if u is not None else _pymavlink(mav, f)
+        flags = f[2] if len(f) >= 12 else -1
+        u = fast.get(f[7] | f[8] << 8 | f[9] << 16) if flags == 0 or (signed_ok and flags == _SIGNED) else None
+        if u is None:
+            m = _pymavlink(mav, f)
+        elif flags == 0:
+            m = u.unpack(f)
+        else:  # signed, checked: the frame's CRC and payload as an unsigned one's
+            m = u.at(f, 0, f[1]) if len(f) == 25 + f[1] and u.msgid == (f[7] | f[8] << 8 | f[9] << 16) else None
         if m is None:
             n_bad += 1
         else:

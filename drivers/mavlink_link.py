@@ -21,6 +21,23 @@ Counters: ``rx_frames`` (good messages), ``bad_frames`` (BAD_DATA and
 UNKNOWN_*), ``skipped_frames`` (frames of ids not ``wanted``, not decoded),
 ``tx_frames`` (``send`` calls). A link is a context manager; ``close`` is
 idempotent.
+
+Trust (README "Signing and source lock"):
+
+* :meth:`use_signing` (drivers/signing.py): every frame sent is signed; every
+  frame received must be signed with our key, with an acceptable timestamp,
+  else it is dropped and counted (``rejected_unsigned``,
+  ``rejected_bad_signature``, ``rejected_replay``, ``rejected_future``);
+* :meth:`lock_source`: after the first valid HEARTBEAT (or any frame) of the
+  peer's system id, the link is bound to that endpoint (UDP address and
+  port): frames claiming that system id from elsewhere are dropped and
+  counted (``rejected_source``), and a udpin link sends to the bound endpoint
+  only (before it, to the last :data:`MAX_PEERS` addresses heard). A re-bind
+  takes a fresh stream from the new endpoint for ``rebind_s`` while the bound
+  one is silent.
+
+What they find goes to ``events`` as (kind, text, is_alarm), each kind at most
+once a second (:meth:`take_events`).
 """
 
 from __future__ import annotations
@@ -32,13 +49,16 @@ import socket
 import time
 from typing import Any
 
-from drivers.frames import decode_datagram
+from drivers.frames import decode_datagram, decode_frames
 from drivers.link import Connection, LinkError, parse_connection
 from drivers.mav import mavutil, new_mav, reset_parser
 from drivers.mavlink_codec import parse_stream
 from drivers.tlog import TlogWriter, split_frames
 
 _UDP_MAX = 65536
+MAX_PEERS = 4  # udpin before the source lock binds: answer the last few addresses heard, no more
+_SIGNED = 0x01
+_HEARTBEAT = 0  # MAVLINK_MSG_ID_HEARTBEAT
 
 
 def _check_port_free(conn: Connection) -> None:
@@ -115,6 +135,119 @@ class MavLink:
         if self._sock is not None and conn.kind == "udpout":
             self._dest = (socket.gethostbyname(conn.host), conn.port)
         self._tlog: TlogWriter | None = tlog
+        # trust: signing (use_signing) and the source lock (lock_source)
+        self._signing: Any = None
+        self._lock: _SourceLock | None = None
+        self.peer = "peer"  # what the other end is called in alarms ("vessel", "autopilot")
+        self.rejected_unsigned = self.rejected_bad_signature = self.rejected_replay = 0
+        self.rejected_future = self.rejected_source = self.unbound_dropped = 0
+        self.events: list[tuple[str, str, bool]] = []
+        self.events_suppressed = 0
+        self._event_t: dict[str, float] = {}
+        self._mono = time.monotonic
+
+    # ---------------------------------------------------------------- trust
+    def use_signing(self, signing: Any, peer: str | None = None) -> None:
+        """Sign every frame sent and accept only frames signed with the same key
+        (a drivers.signing.Signing); ``peer`` names the other end in alarms."""
+        self._signing = signing
+        if peer is not None:
+            self.peer = peer
+
+    def lock_source(self, system_id: int, heartbeat: bool = True, rebind_s: float = 3.0,
+                    peer: str | None = None) -> None:
+        """Bind to the endpoint of ``system_id``'s first valid HEARTBEAT (any
+        frame with ``heartbeat=False``); see the module docstring. UDP only (a
+        serial device or TCP connection is one endpoint already)."""
+        if peer is not None:
+            self.peer = peer
+        if self._sock is not None:
+            self._lock = _SourceLock(system_id, heartbeat, rebind_s)
+
+    @property
+    def bound(self) -> Any:
+        """The endpoint the source lock is bound to (None: not yet, or no lock)."""
+        return self._lock.bound if self._lock is not None else None
+
+    def _event(self, kind: str, text: str, alarm: bool = True) -> None:
+        now = self._mono()
+        if alarm and now - self._event_t.get(kind, -1e18) < 1.0:
+            self.events_suppressed += 1
+            return
+        self._event_t[kind] = now
+        self.events.append((kind, text, alarm))
+
+    def take_events(self) -> list[tuple[str, str, bool]]:
+        """The trust events since the last call, as (kind, text, is_alarm)."""
+        out, self.events = self.events, []
+        return out
+
+    def _reject(self, reason: str, sysid: int) -> None:
+        peer = self.peer
+        if reason == "unsigned":
+            self.rejected_unsigned += 1
+            self._event("unsigned", f"unsigned frames from system {sysid} dropped ({self.rejected_unsigned} so "
+                        f"far): is signing on at the {peer}?")
+        elif reason == "bad_signature":
+            self.rejected_bad_signature += 1
+            self._event("bad_signature", f"frames from system {sysid} with a bad signature dropped "
+                        f"({self.rejected_bad_signature} so far): another key at the {peer}, or forged")
+        elif reason == "replay":
+            self.rejected_replay += 1
+            self._event("replay", f"replayed signed frames from system {sysid} dropped ({self.rejected_replay} "
+                        "so far): timestamp not newer than its stream's, or a new stream over a minute old")
+        elif reason == "future":
+            self.rejected_future += 1
+            self._event("future", f"signed frames from system {sysid} with a timestamp more than 60 s ahead of "
+                        f"our clock dropped ({self.rejected_future} so far): forged, or the {peer}'s clock is off")
+        else:
+            self.bad_frames += 1
+
+    def _verify(self, frames: list[bytes]) -> tuple[list[bytes], int]:
+        """The frames whose signature and timestamp pass; the damaged ones counted as bad."""
+        check = self._signing.check
+        keep = []
+        n_bad = 0
+        for f in frames:
+            r = check(f)
+            if r is None:
+                keep.append(f)
+            elif r == "bad_crc":
+                n_bad += 1
+            else:
+                self._reject(r, f[5] if len(f) > 5 else -1)
+        return keep, n_bad
+
+    def _guarded(self, data: bytes, addr: Any) -> tuple[list[Any], int, int, bool]:
+        """A received chunk through signing and the source lock: (messages, n_bad,
+        n_skipped, whether it split into frames)."""
+        skipped = 0
+        split = v2_frames(data) if self._datagrams else None
+        if split is not None:
+            frames = split[0]
+            wanted = self.wanted
+            if wanted is not None:
+                kept = [f for f in frames if (f[7] | f[8] << 8 | f[9] << 16) in wanted]
+                skipped = len(frames) - len(kept)
+                frames = kept
+            n_bad = 0
+            if self._signing is not None:
+                frames, n_bad = self._verify(frames)
+            msgs, nb = decode_frames(self.mav, frames, signed_ok=self._signing is not None)
+            n_bad += nb
+        else:
+            if self._datagrams:  # a datagram holds whole frames: no carry-over
+                reset_parser(self.mav)
+            msgs, n_bad = parse_stream(self.mav, data)
+            if self._signing is not None and msgs:
+                by_buf = {id(m): bytes(m.get_msgbuf()) for m in msgs}
+                ok, nb = self._verify(list(by_buf.values()))
+                good = set(ok)
+                msgs = [m for m in msgs if by_buf[id(m)] in good]
+                n_bad += nb
+        if self._lock is not None and msgs:
+            msgs = self._lock.filter(self, msgs, addr)
+        return msgs, n_bad, skipped, split is not None
 
     @classmethod
     def open(cls, spec: str, system_id: int, component_id: int, tlog: str | os.PathLike | None = None) -> "MavLink":
@@ -168,9 +301,14 @@ class MavLink:
 
     def send(self, frame: bytes) -> None:
         """Send one datagram (UDP: ``frame`` may hold several frames) or these bytes."""
+        if self._signing is not None:
+            frame = self._signing.sign_datagram(frame)
+            self._signing.maybe_save()
         sock = self._sock
         if sock is not None:
             dest = self._dest
+            if dest is None and self._lock is not None and self._lock.bound is not None:
+                dest = self._lock.bound  # udpin, bound: the vessel's endpoint only
             if dest is not None:
                 try:
                     sock.sendto(frame, dest)
@@ -218,6 +356,10 @@ class MavLink:
         if self._dest is None and addr not in self._peers:
             self._peers.append(addr)
             clients = getattr(self._t, "clients", None)
+            if len(self._peers) > MAX_PEERS:  # bounded: one datagram each from many ports must not cost
+                old = self._peers.pop(0)
+                if isinstance(clients, set):
+                    clients.discard(old)
             if isinstance(clients, set):  # mavutil's own view, kept in step
                 clients.add(addr)
 
@@ -253,6 +395,15 @@ class MavLink:
             data = self._read()
             if not data:
                 break
+            if self._signing is not None or self._lock is not None:
+                msgs, n_bad, skipped, whole = self._guarded(data, self._last_addr)
+                self.skipped_frames += skipped
+                if tlog is not None:  # a capture: what came, accepted or not
+                    tlog.frames((split_frames(data) or ()) if whole else (bytes(m.get_msgbuf()) for m in msgs))
+                self.bad_frames += n_bad
+                self.rx_frames += len(msgs)
+                out.extend(msgs)
+                continue
             split = decode_datagram(self.mav, data, self.wanted) if self._datagrams else None
             if split is not None:  # whole frames: each decoded on its own, no stream parser
                 msgs, n_bad, skipped = split
@@ -277,6 +428,11 @@ class MavLink:
                 self._t.close()
             except OSError:
                 pass
+            if self._signing is not None:
+                try:
+                    self._signing.close()  # the timestamps, for the next run
+                except Exception:
+                    pass
             if self._tlog is not None:
                 self._tlog.close()
 
@@ -287,4 +443,62 @@ class MavLink:
         self.close()
 
     def stats(self) -> dict[str, int]:
-        return {"rx_frames": self.rx_frames, "bad_frames": self.bad_frames, "tx_frames": self.tx_frames}
+        return {"rx_frames": self.rx_frames, "bad_frames": self.bad_frames, "tx_frames": self.tx_frames,
+                "rejected_unsigned": self.rejected_unsigned, "rejected_bad_signature": self.rejected_bad_signature,
+                "rejected_replay": self.rejected_replay, "rejected_future": self.rejected_future,
+                "rejected_source": self.rejected_source, "unbound_dropped": self.unbound_dropped}
+
+
+class _SourceLock:
+    """Which endpoint speaks for ``system_id`` (see MavLink.lock_source)."""
+
+    GAP_S = 2.0  # a candidate's stream broken by a longer silence starts over
+
+    def __init__(self, system_id: int, heartbeat: bool, rebind_s: float) -> None:
+        self.system_id = system_id
+        self.heartbeat = heartbeat
+        self.rebind_s = rebind_s
+        self.bound: Any = None
+        self.bound_last = 0.0
+        self.candidate: Any = None
+        self.cand_first = self.cand_last = 0.0
+        self.rebinds = 0
+
+    @staticmethod
+    def _name(addr: Any) -> str:
+        return f"{addr[0]}:{addr[1]}" if isinstance(addr, tuple) and len(addr) >= 2 else str(addr)
+
+    def filter(self, link: "MavLink", msgs: list[Any], addr: Any) -> list[Any]:
+        sysid = self.system_id
+        out = []
+        now = link._mono()
+        for m in msgs:
+            if m.get_srcSystem() != sysid:
+                out.append(m)
+                continue
+            evidence = not self.heartbeat or m.get_msgId() == _HEARTBEAT
+            if self.bound is None:
+                if not evidence:
+                    link.unbound_dropped += 1  # the peer's state before its first HEARTBEAT
+                    continue
+                self.bound, self.bound_last = addr, now
+                link._event("source", f"bound to {link.peer} system {sysid} at {self._name(addr)}", False)
+            if addr == self.bound:
+                self.bound_last = now
+                out.append(m)
+                continue
+            link.rejected_source += 1
+            link._event("source_reject", f"frames claiming {link.peer} system {sysid} from {self._name(addr)} "
+                        f"dropped ({link.rejected_source} so far): bound to {self._name(self.bound)}")
+            if evidence:
+                if self.candidate != addr or now - self.cand_last > self.GAP_S:
+                    self.candidate, self.cand_first = addr, now
+                self.cand_last = now
+                if now - self.cand_first >= self.rebind_s and now - self.bound_last >= self.rebind_s:
+                    old, self.bound, self.bound_last = self.bound, addr, now
+                    self.candidate = None
+                    self.rebinds += 1
+                    link._event("rebind", f"{link.peer} system {sysid} re-bound from {self._name(old)} to "
+                                f"{self._name(addr)}: {self.rebind_s:g} s of its stream from there while "
+                                f"{self._name(old)} was silent", True)
+        return out

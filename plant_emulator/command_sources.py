@@ -82,12 +82,31 @@ class MavlinkCommandSource:
         self._last_cmd_t = -math.inf
         self._watchdog = True  # no command yet: neutral
         self._pending: list = []
+        # commands are the autopilot's: another system id's are dropped, counted, alarmed
+        self.autopilot_sysid = hil.autopilot_system_id
+        self.foreign = 0
+        self._foreign_t = -math.inf
+        self._link_events = getattr(link, "take_events", None)
+
+    def link_events(self, t: float) -> None:
+        """The link's trust events (signing rejects, the source lock) as the vessel's events."""
+        if self._link_events is not None:
+            for kind, text, alarm in self._link_events():
+                self.event(t, text, "WARN" if alarm else "INFO")
 
     def decode(self, msg, t: float = 0.0):
         """(answered stamp or None, thrust, steer) in -1..1, or None if not a
         valid command; a message of another type goes to ``on_message``."""
         if msg.get_type() != self._type:
             self.on_message(msg, t)
+            return None
+        src = msg.get_srcSystem()
+        if src != self.autopilot_sysid:
+            self.foreign += 1
+            if t - self._foreign_t >= 1.0 or t < self._foreign_t:
+                self._foreign_t = t
+                self.event(t, f"{self._type} from system {src} dropped ({self.foreign} so far): the autopilot "
+                           f"is system {self.autopilot_sysid} (hil.autopilot_system_id)", "WARN")
             return None
         d = self._decode_fn(msg, self.sysid)
         if d is None:
@@ -117,7 +136,10 @@ class MavlinkCommandSource:
         messages of the batch still reach ``on_message``; commands after the
         answer are dropped (they answer nothing yet)."""
         answered = False
-        for msg in self.link.poll(timeout_s, spin_s=SPIN_S):
+        msgs = self.link.poll(timeout_s, spin_s=SPIN_S)
+        if self._link_events is not None and self.link.events:
+            self.link_events(t)
+        for msg in msgs:
             if answered:
                 if msg.get_type() != self._type:
                     self.on_message(msg, t)
@@ -159,6 +181,8 @@ class MavlinkCommandSource:
         out = []
         msgs = self.link.poll(timeout_s)
         t = mission_time() if msgs else 0.0
+        if self._link_events is not None and self.link.events:
+            self.link_events(mission_time())
         for msg in msgs:
             d = self.decode(msg, t)
             if d is None:
@@ -170,7 +194,7 @@ class MavlinkCommandSource:
         return out
 
     def counts(self) -> dict[str, int]:
-        return {}
+        return {"commands_foreign": self.foreign}
 
 
 _INT16_MAX = 32767  # MANUAL_CONTROL: "this axis is not used" (the channel's override released)
@@ -258,7 +282,7 @@ class RoverCommandSource(MavlinkCommandSource):
         return Demand(applied, self.actuator_command(applied), lapsed)
 
     def counts(self) -> dict[str, int]:
-        return {"manual_control_ignored": self.ignored}
+        return {"manual_control_ignored": self.ignored, "commands_foreign": self.foreign}
 
 
 class CanCommandSource:
@@ -278,6 +302,12 @@ class CanCommandSource:
         self.event = event
         self.commands_ok = self.commands_bad = self.watchdog_events = 0
         self.status_errors = 0
+
+    def _link_events(self, t: float) -> None:
+        take = getattr(self.link, "take_events", None)
+        if take is not None:
+            for kind, text, alarm in take():
+                self.event(t, text, "WARN" if alarm else "INFO")
 
     def stamp_key(self, stamp_us: int) -> int:
         return (stamp_us // 1000) & 0xFFFF  # CAN commands name the state by the low 16 bits of its ms stamp
@@ -346,6 +376,7 @@ class CanCommandSource:
                 break
         for msg in self.link.poll(0.0):  # heartbeats, a ground station's requests
             self.on_message(msg, t)
+        self._link_events(t)
         fd = self.link.fileno()
         self.port.wait([fd] if fd is not None else [], timeout_s)
         return False
@@ -370,6 +401,8 @@ class CanCommandSource:
             # a command without a stamp (DroneCAN) answers the latest state
             out.append(latest_key if c.stamp_ms is None else c.stamp_ms)
         msgs = self.link.poll(0.0)  # heartbeats, a ground station's requests
+        if getattr(self.link, "events", None):
+            self._link_events(mission_time())
         if msgs:
             t = mission_time()
             for msg in msgs:

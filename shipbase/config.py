@@ -369,6 +369,19 @@ class RoverConfig(_Model):
     sr_extra3_hz: Annotated[float, Field(ge=0, le=50)] = 1.0  # SYSTEM_TIME
 
 
+class SigningConfig(_Model):
+    """``[hil.signing]``: MAVLink 2 message signing (drivers/signing.py), on when
+    ``key_file`` is set (or ``--signing-key``): the 32-byte secret, raw, 64 hex
+    digits or base64, in a file readable by its owner only (relative paths from
+    the scenario file's directory). ``link_id``: our link id in every signature.
+    ``state_file``: where the timestamps persist across restarts (default:
+    beside the key, ``KEY.autopilot.state`` / ``KEY.vessel.state``)."""
+
+    key_file: str | None = None
+    link_id: Annotated[int, Field(ge=0, le=255)] = 0
+    state_file: str | None = None
+
+
 class VesselProfileKeys(_Model):
     """Mixed into :class:`HilConfig`: which vessel the emulator plays on the
     wire (``hil.vessel_profile``) and the rover profile's ``[hil.rover]``."""
@@ -435,6 +448,8 @@ class HilConfig(VesselProfileKeys):
     request_streams: bool = True
     # no vessel HEARTBEAT for this long: its armed state and mode are unknown, neutral command
     heartbeat_timeout_s: Positive = 3.0
+    # MAVLink 2 signing, both ways (README "Signing and source lock")
+    signing: SigningConfig = SigningConfig()
 
 
 class CanMessages(_Model):

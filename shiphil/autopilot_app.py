@@ -24,6 +24,7 @@ from autopilot.process import Autopilot
 from drivers.link import LinkError
 from drivers.mavlink_codec import rover_mode_number
 from drivers.mavlink_link import MavLink
+from drivers.signing import open_signing
 from shipbase.config import apply_cli_overrides, command_limits, load_scenario
 from shipbase.errors import EXIT_USAGE, ShiphilError, UsageError
 from shipbase.rows import AUTOPILOT_ROW
@@ -82,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tlog", metavar="PATH.tlog",
                    help="write every MAVLink frame sent and received to this telemetry log (MAVProxy's format)")
     p.add_argument("--history", metavar="PATH.npz", help="write the per-step history here")
+    p.add_argument("--signing-key", metavar="PATH",
+                   help="MAVLink 2 signing with the 32-byte key in PATH (hil.signing.key_file): sign every frame, "
+                        "drop every frame not signed with it")
     recording.add_arguments(p, peer="emulator")
     return p
 
@@ -99,6 +103,7 @@ def _main(argv: list[str] | None) -> int:
         if (args.arm or args.set_mode) and args.mode != "realtime":
             raise UsageError(f"--arm and --set-mode: realtime only (mode {args.mode!r}): a lockstep HIL vessel "
                              "is armed from the start")
+        signing = open_signing(sc.hil.signing, args.config, args.signing_key, "autopilot")
         can_out = open_can_output(sc, args.config, args) if sc.hil.command_link == "can" else None
         try:
             link = MavLink.open(args.connect, sc.hil.autopilot_system_id, sc.hil.autopilot_component_id, tlog=args.tlog)
@@ -106,6 +111,10 @@ def _main(argv: list[str] | None) -> int:
             if can_out is not None:
                 can_out.close()
             raise
+        if signing is not None:
+            link.use_signing(signing)
+        # the vessel is the endpoint of its first valid HEARTBEAT (README "Signing and source lock")
+        link.lock_source(sc.hil.vessel_system_id, heartbeat=True, peer="vessel")
     except UsageError as exc:  # config, link, bus: the user's mistake, one line
         print(f"autopilot: error: {exc}", file=sys.stderr)
         return EXIT_USAGE

@@ -89,6 +89,7 @@ def run_bridge(
     can_log: str | Path | None = None,
     can_channel: str | None = None,
     progress=False,
+    signing_key: str | Path | None = None,
 ) -> dict:
     """Run both processes; return {"autopilot": npz dict, "emulator": npz dict, "wall_s", ...}.
 
@@ -133,6 +134,9 @@ def run_bridge(
         ap_cmd += ["--sensors", sensors]
     if state_filter:
         ap_cmd += ["--filter", state_filter]
+    if signing_key is not None:  # both sign with it; each keeps its timestamps beside it
+        ap_cmd += ["--signing-key", str(signing_key)]
+        emu_cmd += ["--signing-key", str(signing_key)]
     if prog is not None:  # the autopilot's mission runs the run's duration: its time is the progress
         ap_cmd += ["--progress-file", str(progress_file)]
     if link == "can":
@@ -348,6 +352,11 @@ def summarise(run: dict, scenario, controller: str, mode: str) -> dict:
             "vessel_rx_frames": int(run["emulator"]["link_rx_frames"]),
             "vessel_bad_frames": int(run["emulator"]["link_bad_frames"]),
             "vessel_watchdog_events": int(run["emulator"]["watchdog_events"]),
+            # signing and the source lock (README "Signing and source lock"): frames dropped
+            **{f"{side}{k}": int(run[proc].get(f"link_{k}", 0)) for side, proc in (("", "autopilot"),
+               ("vessel_", "emulator")) for k in ("rejected_unsigned", "rejected_bad_signature",
+                                                   "rejected_replay", "rejected_future", "rejected_source")},
+            "vessel_commands_foreign": int(run["emulator"].get("commands_foreign", 0)),
         },
         **({"can": _can_summary(run)} if run.get("command_link") == "can" else {}),
     }

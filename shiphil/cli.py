@@ -64,6 +64,10 @@ def _cmd_run(args) -> int:
     scenario = load_scenario(path, duration_s=args.duration, actuators=args.actuators)
     if args.actuators and args.mode != "offline":
         raise ConfigError("--actuators: only with --mode offline (the processes read the scenario file)")
+    if args.signing_key is not None and args.mode != "offline":  # a bad key: one line, exit 2, nothing started
+        from drivers.signing import load_key
+
+        load_key(args.signing_key)
     controllers = [args.controller] if args.controller else [scenario.controller.kind]
     from autopilot.feasibility import check_reference
 
@@ -86,7 +90,7 @@ def _cmd_run(args) -> int:
 
             run = run_bridge(path, scenario, args.mode, kind, args.profile, args.sensors, args.duration,
                              state_filter=args.filter, rrd=rrd, viewer=args.viewer, link=args.link,
-                             progress=not args.quiet)
+                             progress=not args.quiet, signing_key=args.signing_key)
             summ = summarise(run, scenario, kind, args.mode)
         if rrd is not None:
             summ["recording"] = str(rrd)
@@ -253,6 +257,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--viewer", metavar="URL", help="stream to a running Rerun viewer (e.g. rerun+http://127.0.0.1:9876/proxy)")
     r.add_argument("--no-record", action="store_true", help="do not record")
     r.add_argument("--quiet", action="store_true", help="no progress line on stderr")
+    r.add_argument("--signing-key", metavar="PATH",
+                   help="bridge modes: MAVLink 2 signing with the 32-byte key in PATH, passed to both processes")
     r.set_defaults(func=_cmd_run)
 
     pp = sub.add_parser("paper", help="reproduce the paper's comparison (figures and table)")

@@ -17,6 +17,7 @@ import numpy as np
 
 from drivers.link import LinkError
 from drivers.mavlink_link import MavLink
+from drivers.signing import open_signing
 from plant_emulator.emulator import Emulator
 from plant_emulator.vessel_profiles import VESSEL_PROFILES, check_vessel_profile
 from shipbase.config import apply_cli_overrides, check_mode, load_scenario
@@ -69,6 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tlog", metavar="PATH.tlog",
                    help="write every MAVLink frame sent and received to this telemetry log (MAVProxy's format)")
     p.add_argument("--history", metavar="PATH.npz", help="write the ground truth per step here")
+    p.add_argument("--signing-key", metavar="PATH",
+                   help="MAVLink 2 signing with the 32-byte key in PATH (hil.signing.key_file): sign every frame, "
+                        "drop every frame not signed with it")
     recording.add_arguments(p, peer="autopilot")
     return p
 
@@ -88,6 +92,7 @@ def _main(argv: list[str] | None) -> int:
                                  vessel_profile=args.vessel_profile)
         check_mode(sc, args.mode, args.config)
         check_vessel_profile(sc.hil.vessel_profile, args.mode, f"{args.config}: hil.vessel_profile")
+        signing = open_signing(sc.hil.signing, args.config, args.signing_key, "vessel")
         can = open_can_nodes(sc, args.config, args) if sc.hil.command_link == "can" else None
         try:
             link = MavLink.open(args.connect, sc.hil.vessel_system_id, sc.hil.vessel_component_id, tlog=args.tlog)
@@ -95,6 +100,10 @@ def _main(argv: list[str] | None) -> int:
             if can is not None:
                 can[0].close()
             raise
+        if signing is not None:
+            link.use_signing(signing)
+        # commands are the autopilot's: the endpoint of its first valid frame
+        link.lock_source(sc.hil.autopilot_system_id, heartbeat=False, peer="autopilot")
     except UsageError as exc:  # config, link, bus: the user's mistake, one line
         print(f"plant-emulator: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
