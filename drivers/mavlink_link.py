@@ -134,6 +134,11 @@ class MavLink:
         self._last_addr: Any = None
         if self._sock is not None and conn.kind == "udpout":
             self._dest = (socket.gethostbyname(conn.host), conn.port)
+            if self._dest[0].startswith("127.") and self._sock.getsockname()[1] == 0:
+                try:  # to loopback, from loopback: the socket hears no other interface
+                    self._sock.bind(("127.0.0.1", 0))
+                except OSError:
+                    pass
         self._tlog: TlogWriter | None = tlog
         # trust: signing (use_signing) and the source lock (lock_source)
         self._signing: Any = None
