@@ -400,7 +400,7 @@ class MavLink:
             data = self._read()
             if not data:
                 break
-            if self._signing is not None or self._lock is not None:
+            if self._signing is not None:
                 msgs, n_bad, skipped, whole = self._guarded(data, self._last_addr)
                 self.skipped_frames += skipped
                 if tlog is not None:  # a capture: what came, accepted or not
@@ -421,6 +421,8 @@ class MavLink:
                 msgs, n_bad = parse_stream(self.mav, data)
                 if tlog is not None and msgs:
                     tlog.frames(bytes(m.get_msgbuf()) for m in msgs)
+            if self._lock is not None and msgs:
+                msgs = self._lock.filter(self, msgs, self._last_addr)
             self.bad_frames += n_bad
             self.rx_frames += len(msgs)
             out.extend(msgs)
@@ -474,9 +476,12 @@ class _SourceLock:
         return f"{addr[0]}:{addr[1]}" if isinstance(addr, tuple) and len(addr) >= 2 else str(addr)
 
     def filter(self, link: "MavLink", msgs: list[Any], addr: Any) -> list[Any]:
+        now = link._mono()
+        if addr == self.bound:  # the bound endpoint: all of it (the hot path)
+            self.bound_last = now
+            return msgs
         sysid = self.system_id
         out = []
-        now = link._mono()
         for m in msgs:
             if m.get_srcSystem() != sysid:
                 out.append(m)
