@@ -377,9 +377,9 @@ class SigningConfig(_Model):
     ``state_file``: where the timestamps persist across restarts (default:
     beside the key, ``KEY.autopilot.state`` / ``KEY.vessel.state``)."""
 
-    key_file: str | None = None
+    key_file: str = ""  # "" : no signing
     link_id: Annotated[int, Field(ge=0, le=255)] = 0
-    state_file: str | None = None
+    state_file: str = ""  # "" : beside the key
 
 
 class VesselProfileKeys(_Model):

@@ -225,7 +225,7 @@ def test_open_signing_paths(tmp_path):
 def test_config_signing_keys_are_checked():
     from shipbase.config import HilConfig
 
-    assert HilConfig().signing.key_file is None
+    assert HilConfig().signing.key_file == ""
     with pytest.raises(Exception):
         HilConfig.model_validate({"signing": {"link_id": 300}})
     with pytest.raises(Exception):
