@@ -153,3 +153,47 @@ def test_signed_lockstep_run_with_spoofers_uses_nothing_of_theirs(tmp_path):
     assert "is signing on at the autopilot?" in emu_err
     # the timestamps persisted beside the key, one state file per process
     assert (tmp_path / "hil.key.autopilot.state").exists() and (tmp_path / "hil.key.vessel.state").exists()
+    # the run summary's "link" has the counters of both sides
+    from shipbase.config import load_scenario
+    from shiphil.bridge import summarise
+
+    run = {"autopilot": a, "emulator": e, "duration_s": 10.0, "wall_s": 1.0, "command_profile": "hil",
+           "sensors": "none", "state_filter": "none"}
+    link = summarise(run, load_scenario(scenario_path("paper_line")), "nftsmc", "lockstep")["link"]
+    assert link["rejected_unsigned"] == int(a["link_rejected_unsigned"]) > 0
+    assert link["vessel_rejected_source"] == int(e["link_rejected_source"]) > 0
+    assert link["vessel_commands_foreign"] == int(e["commands_foreign"]) > 0
+
+
+def _shiphil(*args, cwd):
+    return subprocess.run([sys.executable, "-m", "shiphil.cli", *args], capture_output=True, text=True, cwd=cwd,
+                          timeout=120)
+
+
+def test_shiphil_run_with_a_signing_key_and_the_bad_keys(tmp_path):
+    key = tmp_path / "hil.key"
+    key.write_text(KEY.hex() + "\n")
+    os.chmod(key, 0o600)
+    summ = tmp_path / "s.json"
+    r = _shiphil("run", str(scenario_path("paper_line")), "--mode", "lockstep", "--duration", "2", "--no-record",
+                 "--quiet", "--signing-key", str(key), "--summary", str(summ), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    import json
+
+    link = json.loads(summ.read_text())["link"]
+    assert link["tx_commands"] >= 100 and link["bad_frames"] == 0
+    assert all(link[k] == 0 for k in link if "rejected_" in k and k != "rejected_fields"), link
+    assert "ALARM" not in r.stderr
+    # a key readable by others, and a short one: one line, exit 2, nothing started
+    os.chmod(key, 0o644)
+    r = _shiphil("run", str(scenario_path("paper_line")), "--mode", "lockstep", "--signing-key", str(key),
+                 cwd=tmp_path)
+    assert r.returncode == 2 and "mode 0644" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    short = tmp_path / "short.key"
+    short.write_bytes(KEY[:31])
+    os.chmod(short, 0o600)
+    r = subprocess.run([sys.executable, "-m", "shiphil.autopilot_app", "--config", str(scenario_path("paper_line")),
+                        "--connect", "udpin:127.0.0.1:0", "--signing-key", str(short)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "not a 32-byte signing key" in r.stderr and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
