@@ -146,6 +146,7 @@ class MavLink:
         self.peer = "peer"  # what the other end is called in alarms ("vessel", "autopilot")
         self.rejected_unsigned = self.rejected_bad_signature = self.rejected_replay = 0
         self.rejected_future = self.rejected_source = self.unbound_dropped = 0
+        self.peer_signs = 0  # signed datagrams received while we do not sign
         self.events: list[tuple[str, str, bool]] = []
         self.events_suppressed = 0
         self._event_t: dict[str, float] = {}
@@ -409,6 +410,11 @@ class MavLink:
                 self.rx_frames += len(msgs)
                 out.extend(msgs)
                 continue
+            if data[0] == 0xFD and len(data) > 5 and data[2] & _SIGNED:  # the peer signs, we do not
+                self.peer_signs += 1
+                self._event("peer_signs", f"signed frames from system {data[5]} ({self.peer_signs} so far): the "
+                            f"{self.peer} signs and we do not, so it drops what we send: give this process the "
+                            "same key (hil.signing.key_file or --signing-key)")
             split = decode_datagram(self.mav, data, self.wanted) if self._datagrams else None
             if split is not None:  # whole frames: each decoded on its own, no stream parser
                 msgs, n_bad, skipped = split

@@ -315,6 +315,10 @@ def test_unsigned_side_accepts_signed_frames_as_a_mavlink_peer_does():
         ap.send(encode_hil_actuator_controls(ap.mav, HilCommand(1000, 0.5, -0.25)))
         msgs = _drain(vessel)
         assert [m.get_type() for m in msgs] == ["HIL_ACTUATOR_CONTROLS"] and msgs[0].controls[0] == 0.5
+        # and the unsigned side is told: the peer signs, so what it sends is dropped
+        ev = {kind: (text, alarm) for kind, text, alarm in vessel.take_events()}
+        text, alarm = ev["peer_signs"]
+        assert alarm and "system 245" in text and "--signing-key" in text
     finally:
         ap.close()
         vessel.close()
