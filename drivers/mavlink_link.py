@@ -459,7 +459,8 @@ class MavLink:
         return {"rx_frames": self.rx_frames, "bad_frames": self.bad_frames, "tx_frames": self.tx_frames,
                 "rejected_unsigned": self.rejected_unsigned, "rejected_bad_signature": self.rejected_bad_signature,
                 "rejected_replay": self.rejected_replay, "rejected_future": self.rejected_future,
-                "rejected_source": self.rejected_source, "unbound_dropped": self.unbound_dropped}
+                "rejected_source": self.rejected_source, "unbound_dropped": self.unbound_dropped,
+                "peer_signs": self.peer_signs}
 
 
 class _SourceLock:
