@@ -442,3 +442,22 @@ def test_emulator_drops_commands_of_another_system_id():
     assert len(events) == 1 and "from system 77 dropped" in events[0]
     link.msgs = cmds(sc.hil.autopilot_system_id, 1)
     assert src.answer(0.0, 1000, 0.0) and src.commands_ok == 1
+
+
+def test_a_datagram_that_does_not_split_is_checked_too():
+    """Garbage before the frames sends a datagram through the stream parser: the
+    signatures are checked on that path as well."""
+    port, ap, vessel = _pair(lock=False)
+    spoof = _spoofer()
+    try:
+        good = vessel._signing.sign(attitude(vessel.mav, roll=0.5))
+        vessel._sock.sendto(b"\x00junk" + good, (LOOP, port))
+        spoof.sendto(b"\x00junk" + attitude(new_mav(1, 1), roll=9.0), (LOOP, port))
+        spoof.sendto(b"\x00junk" + Signing(OTHER).sign(attitude(new_mav(1, 1), roll=9.0)), (LOOP, port))
+        msgs = _drain(ap)
+        assert [round(m.roll, 3) for m in msgs] == [0.5]
+        assert ap.rejected_unsigned == 1 and ap.rejected_bad_signature == 1
+    finally:
+        spoof.close()
+        ap.close()
+        vessel.close()
