@@ -13,6 +13,10 @@ frames, fault flags appearing, a feedback counter that stops moving and
 feedback silence beyond ``feedback_timeout_s`` raise alarms (returned as
 text for the autopilot to report). Rejected frames and unknown ids are
 counted and ignored.
+
+SecOC (``[can.secoc]``, drivers/can_secoc.py): each AP_COMMAND is followed
+by its authenticator frame (freshness and truncated MAC); the command counts
+as delivered only if both frames were.
 """
 
 from __future__ import annotations
@@ -135,9 +139,17 @@ class DbcCommandOutput(_CommandOutput):
         self.rudder_lim = (max(rudder_lim[0], rlo if rlo is not None else -math.inf),
                            min(rudder_lim[1], rhi if rhi is not None else math.inf))
         self.counter = 0
+        self.auth = codec.auth  # SecOC ([can.secoc]): each command is followed by its authenticator
         self._last = {k: None for k in FEEDBACK}  # (counter, repeats)
         self._frozen = {k: False for k in FEEDBACK}
         self._flags = {k: 0 for k in FEEDBACK}
+
+    def describe(self) -> str:
+        a = self.auth
+        if a is None:
+            return super().describe() + "\nSecOC: off"
+        return (f"{super().describe()}\nSecOC: each command followed by {a.msg.name} 0x{a.frame_id:03X}, "
+                f"HMAC-SHA256 truncated to {a.secoc.mac_bits} bits, {a.secoc.freshness_bits}-bit freshness")
 
     # ---------------------------------------------------------------- commands
     def send(self, stamp_us: int, thrust_N: float, rudder_rad: float) -> tuple[float, float]:
@@ -158,7 +170,11 @@ class DbcCommandOutput(_CommandOutput):
         # raises on NaN before anything is sent (and before the counter moves)
         fid, data = self.codec.encode_command(thrust_N, rudder_rad, mode, int(stamp_us) // 1000, counter)
         self.counter = counter
-        self._sent(self.port.send(fid, data, timeout_s=timeout_s))
+        ok = self.port.send(fid, data, timeout_s=timeout_s)
+        if self.auth is not None:  # SecOC: the authenticator follows its command
+            afid, adata = self.auth.encode(fid, data)
+            ok = self.port.send(afid, adata, timeout_s=timeout_s) and ok
+        self._sent(ok)
         self.tx_commands += 1
 
     # ---------------------------------------------------------------- feedback
@@ -168,6 +184,10 @@ class DbcCommandOutput(_CommandOutput):
         self._now = t
         alarms, self._pending_alarms = self._pending_alarms, []
         for msg in self.port.receive(0.0, POLL_LIMIT):
+            if self.auth is not None and msg.arbitration_id == self.auth.frame_id and not msg.is_extended_id:
+                self.rejects["foreign_command"] += 1  # only this node authenticates commands
+                alarms.append(("foreign", "another node is sending command authenticators on the bus"))
+                continue
             res = self.codec.decode_message(msg)
             if isinstance(res, Reject):
                 if res.reason.name in ("UNKNOWN_ID", "EXTENDED_ID"):

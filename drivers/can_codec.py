@@ -273,6 +273,9 @@ class CommandCodec:
         self._role_by_id = {m.frame_id: role for role, m in self._msgs.items()}
         self.ids = {m.name: m.frame_id for m in self._msgs.values()}
         self.role_ids = {role: m.frame_id for role, m in self._msgs.items()}
+        # SecOC (drivers/can_secoc.py AuthCodec), set by shiphil/can_setup.py from [can.secoc]:
+        # the command frames are then followed by their authenticator; None: off
+        self.auth = None
         self.has_stamp = bool(self.signals["stamp"])
         self.has_checksum = bool(self.signals["checksum"])
         s = self.signals

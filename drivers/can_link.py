@@ -2,7 +2,7 @@
 log of every frame, and counters.
 
     port = CanPort.open(can_cfg, channel=None, log_path="runs/x.asc")
-    port.send(0x100, data)          # never blocks; a frame no peer could take is counted
+    port.send(0x100, data)          # never blocks; a frame the bus refused is counted
     for msg in port.receive(0.0):   # everything queued now (or within the timeout)
         ...
     port.close()
@@ -63,7 +63,10 @@ class CanPort:
             # are seconds since the run's start
             self.log.log_event(f"shiphil {description}: frames stamped by this process", self.start_s)
         self.tx_frames = 0
-        self.tx_dropped = 0  # frames some peer could not take (its queue full) or the bus refused
+        # frames the bus refused (bus off, a full transmit queue); on the local bus a
+        # peer whose receive queue is full loses the frame alone, as on a CAN bus
+        # (stats(): peer_drops here, rx_overflow on its side), and the send succeeds
+        self.tx_dropped = 0
         self.rx_frames = 0
         try:
             self._fd = bus.fileno()
@@ -161,4 +164,9 @@ class CanPort:
                 self.log = None
 
     def stats(self) -> dict[str, int]:
-        return {"tx_frames": self.tx_frames, "tx_dropped": self.tx_dropped, "rx_frames": self.rx_frames}
+        out = {"tx_frames": self.tx_frames, "tx_dropped": self.tx_dropped, "rx_frames": self.rx_frames}
+        for key, attr in (("rx_overflow", "overflow_count"), ("peer_drops", "peer_drops")):  # the local bus's
+            v = getattr(self.bus, attr, None)
+            if isinstance(v, int):
+                out[key] = v
+        return out

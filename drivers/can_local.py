@@ -10,15 +10,26 @@ frames only with ``receive_own_messages=True`` (served from memory, marked
 
 Delivery and ordering
 ---------------------
-Linux never silently drops a Unix datagram: when a receiver's queue is full
-(``net.unix.max_dgram_qlen`` datagrams, or the sender's ``SO_SNDBUF``) the
-sender is back-pressured.  ``send(msg, timeout=None)`` therefore blocks until
-every live peer has the frame queued; with a finite ``timeout`` the frame is
-still handed to every peer that has room, and :class:`can.CanOperationError`
-is raised if some peer could not take it before the deadline (that peer lost
-the frame).  Frames from one sender arrive in the order they were sent.  A
-socket file with no process behind it (ECONNREFUSED) is a crashed node and is
-removed; one that vanishes mid-send (ENOENT) is skipped.
+As on a CAN bus, a frame sent reaches every other node whatever the others'
+receive queues hold, and the sender sees success: one node that does not
+read must not make the frames of the others fail.  Linux never drops a
+Unix datagram by itself (a receiver's queue holds ``net.unix.max_dgram_qlen``
+datagrams, 10 by default, and a sender to a full queue is back-pressured),
+so the bus decides: every peer with room gets the frame at once; a peer
+whose queue is full is waited for up to ``timeout`` (``None``: up to
+:data:`PEER_WAIT_S`; 0, what shiphil's ports use: not at all), and if it
+still has no room the frame is lost for that peer alone, as a CAN
+controller or a SocketCAN socket whose receive queue is full loses the frame
+that does not fit (the newest: a sender cannot take the oldest out of
+another process's queue).  Such a peer is marked stalled and is not waited
+for again until it takes a frame.  The loss is counted for the slow node:
+the next frame that reaches it carries the number it lost
+(:attr:`LocalCanBus.overflow_count` on its side; the sender keeps
+:attr:`LocalCanBus.peer_drops`).  ``send`` raises only for the sender's own
+trouble (shut down, a socket error).  Frames from one sender arrive in the
+order they were sent.  A socket file with no process behind it
+(ECONNREFUSED) is a crashed node and is removed; one that vanishes mid-send
+(ENOENT) is skipped.
 
 Wire format (little-endian, fixed :data:`FRAME_SIZE` bytes)
 -----------------------------------------------------------
@@ -26,7 +37,9 @@ Wire format (little-endian, fixed :data:`FRAME_SIZE` bytes)
 3 FD, 4 bitrate switch, 5 error state indicator), timestamp f64 (the
 sender's ``time.time()`` at send: one host, one clock, so this is the bus
 time of the frame), arbitration_id u32, dlc u8, length u8, sender node id u64,
-data (64 bytes, the first ``length`` meaningful).  Frames are carried as they
+lost u32 (frames this sender could not hand to this receiver since the last
+one it did: the receiver's queue was full), data (64 bytes, the first
+``length`` meaningful).  Frames are carried as they
 were sent (no CAN validity checks: receivers validate); only what cannot be
 represented (more than 64 data bytes, id or dlc outside the field) is refused
 at send with ValueError.  A received datagram that is not a well-formed frame
@@ -73,9 +86,10 @@ INTERFACE = "shiphil-local"  # the name python-can knows this bus by (pyproject.
 LOCAL_NAMES = ("local", INTERFACE)  # what a scenario's can.interface may call it
 
 _MAGIC = b"LC"
-_VERSION = 1
-_FRAME = struct.Struct("<2sBBdIBBQ64s")
-FRAME_SIZE = _FRAME.size  # 88 bytes
+_VERSION = 2
+_FRAME = struct.Struct("<2sBBdIBBQI64s")
+FRAME_SIZE = _FRAME.size  # 92 bytes
+PEER_WAIT_S = 1.0  # send(timeout=None) waits this long at most for a peer whose queue is full
 _MAX_DATA = 64
 _F_EXT, _F_RTR, _F_ERR, _F_FD, _F_BRS, _F_ESI = (1 << i for i in range(6))
 _SUN_PATH_MAX = 107  # sizeof(sockaddr_un.sun_path) - 1 on Linux
@@ -86,7 +100,7 @@ def default_socket_dir() -> str:
     return os.path.join(tempfile.gettempdir(), f"shiphil-can-local-{os.getuid()}")
 
 
-def pack_frame(msg: can.Message, sender: int = 0, timestamp: float | None = None) -> bytes:
+def pack_frame(msg: can.Message, sender: int = 0, timestamp: float | None = None, lost: int = 0) -> bytes:
     """One datagram for ``msg``; ValueError if it cannot be represented."""
     data = bytes(msg.data or b"")
     if len(data) > _MAX_DATA:
@@ -104,14 +118,21 @@ def pack_frame(msg: can.Message, sender: int = 0, timestamp: float | None = None
         | (_F_ESI if msg.error_state_indicator else 0)
     )
     ts = time.time() if timestamp is None else timestamp
-    return _FRAME.pack(_MAGIC, _VERSION, flags, ts, msg.arbitration_id, msg.dlc, len(data), sender, data)
+    return _FRAME.pack(_MAGIC, _VERSION, flags, ts, msg.arbitration_id, msg.dlc, len(data), sender,
+                       min(int(lost), 0xFFFFFFFF), data)
 
 
 def unpack_frame(datagram: bytes, channel: Any = None) -> tuple[can.Message, int] | None:
     """``(message, sender node id)``, or None if ``datagram`` is not a frame of ours."""
+    frame = _unpack(datagram, channel)
+    return None if frame is None else frame[:2]
+
+
+def _unpack(datagram: bytes, channel: Any = None) -> tuple[can.Message, int, int] | None:
+    """``(message, sender node id, frames lost before it)`` or None."""
     if len(datagram) != FRAME_SIZE:
         return None
-    magic, version, flags, ts, arb, dlc, length, sender, data = _FRAME.unpack(datagram)
+    magic, version, flags, ts, arb, dlc, length, sender, lost, data = _FRAME.unpack(datagram)
     if magic != _MAGIC or version != _VERSION or length > _MAX_DATA or flags >> 6:
         return None
     # check=False: deliver the frame as it was sent, the receivers validate.
@@ -130,7 +151,7 @@ def unpack_frame(datagram: bytes, channel: Any = None) -> tuple[can.Message, int
         is_rx=True,
         check=False,
     )
-    return msg, sender
+    return msg, sender, lost
 
 
 def _private_dir(path: str) -> None:
@@ -174,6 +195,10 @@ class LocalCanBus(can.BusABC):
         self.channel_info = f"Unix-socket local CAN channel {channel!r}"
         self.receive_own_messages = bool(receive_own_messages)
         self.malformed_count = 0
+        self.overflow_count = 0  # frames lost for this node: its queue was full (told by their senders)
+        self.peer_drops = 0  # frames this node could not hand to a peer whose queue was full
+        self._lost: dict[str, int] = {}  # peer -> frames it lost since the last it took
+        self._stalled: set[str] = set()  # peers not waited for (full at the last deadline)
         base = os.fspath(socket_dir) if socket_dir is not None else default_socket_dir()
         _private_dir(base)
         self.directory = os.path.join(base, channel)
@@ -217,37 +242,48 @@ class LocalCanBus(can.BusABC):
     # -- python-can API ----------------------------------------------------
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Hand ``msg`` to every other node (see the module docstring): a peer
+        whose queue is full is waited for up to ``timeout`` (None: up to
+        :data:`PEER_WAIT_S`) unless it is stalled, then it loses the frame
+        (counted for it); the send itself succeeds."""
         if self._is_shutdown:
             raise can.CanOperationError("LocalCanBus is shut down")
         now = time.time()
         datagram = pack_frame(msg, self.node_id, now)
-        deadline = None if timeout is None else time.monotonic() + max(timeout, 0.0)
-        failed: list[str] = []
+        wait = PEER_WAIT_S if timeout is None else max(timeout, 0.0)
+        deadline = time.monotonic() + wait
         with self._send_lock:
             full: list[str] = []
             for peer in self._peers():  # first pass: every peer with room gets it now
-                if self._send_one(datagram, peer, socket.MSG_DONTWAIT) == "full":
+                if self._deliver(msg, datagram, now, peer, socket.MSG_DONTWAIT) == "full":
                     full.append(peer)
             for peer in full:  # then wait (up to the deadline) for the back-pressured ones
-                left = None if deadline is None else max(deadline - time.monotonic(), 0.0)
-                if left == 0.0:
-                    failed.append(peer)
-                    continue
-                self._tx.settimeout(left)
-                try:
-                    if self._send_one(datagram, peer, 0) == "full":
-                        failed.append(peer)
-                finally:
-                    self._tx.settimeout(None)
+                left = max(deadline - time.monotonic(), 0.0)
+                if left > 0.0 and peer not in self._stalled:
+                    self._tx.settimeout(left)
+                    try:
+                        if self._deliver(msg, datagram, now, peer, 0) != "full":
+                            continue
+                    finally:
+                        self._tx.settimeout(None)
+                # lost for this peer alone: its queue is full (a node that does not read)
+                self._lost[peer] = self._lost.get(peer, 0) + 1
+                self._stalled.add(peer)
+                self.peer_drops += 1
         if self.receive_own_messages:
             echo = unpack_frame(datagram, self.channel)[0]
             echo.is_rx = False
             self._own.append(echo)
-        if failed:
-            raise can.CanOperationError(
-                f"frame {msg.arbitration_id:#x} not delivered within {timeout} s to {len(failed)} "
-                f"node(s) with a full receive queue: {', '.join(os.path.basename(p) for p in failed)}"
-            )
+
+    def _deliver(self, msg: can.Message, datagram: bytes, now: float, peer: str, flags: int) -> str:
+        lost = self._lost.get(peer, 0)
+        if lost:  # tell the peer what it missed
+            datagram = pack_frame(msg, self.node_id, now, lost)
+        r = self._send_one(datagram, peer, flags)
+        if r != "full":
+            self._lost.pop(peer, None)
+            self._stalled.discard(peer)
+        return r
 
     def _send_one(self, datagram: bytes, peer: str, flags: int) -> str:
         try:
@@ -280,8 +316,9 @@ class LocalCanBus(can.BusABC):
             except OSError as exc:
                 raise can.CanOperationError(f"receiving on {self.path}: {exc}", exc.errno) from exc
             if datagram is not None:
-                frame = unpack_frame(datagram, self.channel)
+                frame = _unpack(datagram, self.channel)
                 if frame is not None:
+                    self.overflow_count += frame[2]
                     return frame[0], False
                 self.malformed_count += 1
                 continue
@@ -346,9 +383,16 @@ def open_bus(interface: str, channel: str, **options: Any) -> can.BusABC:
     directly, installed or not; any other python-can interface goes through
     ``can.Bus(..., ignore_config=True)`` so the
     ``CAN_INTERFACE``/``CAN_CHANNEL``/``CAN_CONFIG`` environment variables and
-    ``~/.canrc`` have no say.  An unknown interface raises ValueError.
+    ``~/.canrc`` have no say.  An unknown interface, or an option the
+    interface does not take (shipbase.config.CAN_INTERFACE_OPTIONS: python-can's
+    buses swallow unknown keywords silently), raises ValueError.
     """
+    from shipbase.config import check_can_options  # here: python-can's tools load this module without pydantic
+
     check_interface(interface)
+    bad = check_can_options(interface, options)
+    if bad is not None:
+        raise ValueError(f"can.options.{bad[0]}: {options[bad[0]]!r}: {bad[1]}")
     if interface in LOCAL_NAMES:
         return LocalCanBus(channel=channel, **options)
     return can.Bus(interface=interface, channel=channel, ignore_config=True, **options)

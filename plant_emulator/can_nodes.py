@@ -10,7 +10,13 @@ by config) when the stream cannot be trusted:
   a repeated, old (replayed, delayed) or out-of-sequence frame is not news
   and is not applied; ``frozen_frames`` such frames in a row is a frozen
   sender: safe state, NODE_FAULT;
-* no accepted command for ``command_timeout_s``: safe state, NODE_FAULT.
+* no accepted command for ``command_timeout_s``: safe state, NODE_FAULT;
+* with SecOC (``[can.secoc]``, drivers/can_secoc.py) a command is held until
+  the authenticator frame that follows it verifies it; one whose MAC fails
+  or whose freshness is stale is counted (``rejected_mac``,
+  ``rejected_freshness``), reported at most once a second per kind and never
+  applied, nor checked further: an unauthenticated frame has no say at all,
+  so the node goes to its safe state only by its own timeout.
 
 A node leaves the safe state after ``recover_frames`` good frames in a row,
 each within ``command_timeout_s`` of the one before; after three entries into
@@ -223,6 +229,15 @@ class DbcNodes:
 
     def __init__(self, can_cfg, codec: CommandCodec, vessel) -> None:
         self.codec = codec
+        # SecOC ([can.secoc], drivers/can_secoc.py): a command is held until its
+        # authenticator verifies it, never applied otherwise
+        self.auth = codec.auth
+        self.auth_pending = can_cfg.secoc.pending if can_cfg.secoc is not None else 0
+        self._unauth: list = []  # commands waiting for their authenticator, oldest first
+        self.rejected_mac = 0
+        self.rejected_freshness = 0
+        self.resyncs = 0
+        self._last_auth_alarm: dict[str, float] = {}
         self.has_stamp = codec.has_stamp
         self.sup = {"rudder": Supervision.from_config(can_cfg, "rudder"),
                     "propulsion": Supervision.from_config(can_cfg, "propulsion")}
@@ -270,9 +285,73 @@ class DbcNodes:
     def handle(self, msg, t: float) -> NodeCommand | None:
         self.rx_frames += 1
         fid = getattr(msg, "arbitration_id", None)
-        if fid != self.command_id or getattr(msg, "is_extended_id", False):
+        ext = getattr(msg, "is_extended_id", False)
+        if self.auth is not None and fid == self.auth.frame_id and not ext:
+            return self._authenticate(msg, t)
+        if fid != self.command_id or ext:
             self.unknown_ids += 1
             return None
+        if self.auth is not None:
+            # SecOC first, then the frame's own checks (as AUTOSAR orders SecOC
+            # before E2E): an unauthenticated frame has no say at all
+            if getattr(msg, "is_remote_frame", False) or getattr(msg, "is_error_frame", False):
+                self.unknown_ids += 1
+                return None
+            self._unauth.append(msg)
+            if len(self._unauth) > self.auth_pending:  # its authenticator never came
+                self._unauth.pop(0)
+                self._auth_reject("mac", t, "a command without a valid authenticator")
+            return None
+        return self._command(msg, t)
+
+    def _auth_reject(self, kind: str, t: float, why: str, n: int = 1) -> None:
+        """Counted; reported at most once a second per kind."""
+        if kind == "mac":
+            self.rejected_mac += n
+        else:
+            self.rejected_freshness += n
+        if t - self._last_auth_alarm.get(kind, -math.inf) >= 1.0:
+            self._last_auth_alarm[kind] = t
+            total = self.rejected_mac if kind == "mac" else self.rejected_freshness
+            self.events.append((t, f"nodes: SecOC {'MAC' if kind == 'mac' else 'freshness'} check failed: {why} "
+                                   f"(id 0x{self.command_id:03X}; {total} so far); not applied", "WARN"))
+
+    def _authenticate(self, msg, t: float) -> NodeCommand | None:
+        """An authenticator frame: the newest waiting command it verifies is
+        checked and applied; the others waiting are dropped, unauthenticated."""
+        parsed = None
+        if not (getattr(msg, "is_remote_frame", False) or getattr(msg, "is_error_frame", False)):
+            parsed = self.auth.decode(getattr(msg, "data", b""))
+        if parsed is None:
+            self._auth_reject("mac", t, "a malformed authenticator")
+            return None
+        fv, tag = parsed
+        secoc = self.auth.secoc
+        stale = None
+        for i in range(len(self._unauth) - 1, -1, -1):
+            cand = self._unauth[i]
+            v = secoc.check(self.command_id, bytes(cand.data), fv, tag)
+            if v:
+                secoc.accept(self.command_id, v)
+                dropped = len(self._unauth) - 1
+                self._unauth.clear()
+                if dropped:
+                    self._auth_reject("mac", t, "a command without a valid authenticator", dropped)
+                if v.resynced:
+                    self.resyncs += 1
+                    self.events.append((t, f"nodes: SecOC freshness resynchronised on the clock at {v.freshness} "
+                                           f"(id 0x{self.command_id:03X}: first frame, or a long gap)", "INFO"))
+                return self._command(cand, t)
+            if v.status == "stale" and stale is None:
+                stale = i
+        if stale is not None:
+            del self._unauth[stale]
+            self._auth_reject("freshness", t, "a replayed or delayed frame")
+        else:
+            self._auth_reject("mac", t, "an authenticator that verifies no command")
+        return None
+
+    def _command(self, msg, t: float) -> NodeCommand | None:
         res = self.codec.decode_message(msg)
         if isinstance(res, Reject):
             code = REJECT_FAULT.get(res.reason)
@@ -344,12 +423,14 @@ class DbcNodes:
         ]
 
     def counts(self) -> dict[str, int]:
+        secoc = {} if self.auth is None else {"can_rejected_mac": self.rejected_mac,
+                                              "can_rejected_freshness": self.rejected_freshness,
+                                              "can_secoc_resyncs": self.resyncs}
         return {"can_rx_frames": self.rx_frames, "can_accepted": self.accepted,
                 "can_unknown_ids": self.unknown_ids, "can_faults_suppressed": self.faults_suppressed,
+                **secoc,
                 **{f"can_reject_{k}": v for k, v in self.rejects.items()},
                 **{f"can_fault_{k}": v for k, v in self.faults_sent.items()}}
-
-
 
 
 class DroneCanNodes:

@@ -515,6 +515,56 @@ class DroneCanConfig(_Model):
         return self
 
 
+#: The ``can.options`` each interface takes: its python-can bus constructor's
+#: keyword parameters (python-can 4.6: SocketcanBus, VirtualBus, SlcanBus;
+#: drivers/can_local.py LocalCanBus), plus ``can_filters`` (every bus's,
+#: BusABC) and ``bitrate`` (always passed: can.bitrate; ignored where the bus
+#: has none, as SocketCAN's, set by ``ip link``). These constructors swallow
+#: any other keyword without a word, so a misspelt option would be ignored;
+#: tests/unit/test_can_secoc.py checks the table against the constructors.
+#: Other interfaces (pcan, kvaser, ...) read backend keywords through
+#: ``**kwargs`` that python-can does not list: their options are not checked.
+CAN_INTERFACE_OPTIONS: Mapping[str, frozenset[str]] = {
+    "local": frozenset({"can_filters", "bitrate", "receive_own_messages", "socket_dir", "rcvbuf"}),
+    "socketcan": frozenset({"can_filters", "bitrate", "receive_own_messages", "local_loopback", "fd",
+                            "ignore_rx_error_frames"}),
+    "virtual": frozenset({"can_filters", "bitrate", "receive_own_messages", "rx_queue_size",
+                          "preserve_timestamps", "protocol"}),
+    "slcan": frozenset({"can_filters", "bitrate", "tty_baudrate", "timing", "sleep_after_open", "rtscts",
+                        "listen_only", "timeout", "btr"}),
+}
+
+
+def check_can_options(interface: str, options: Mapping[str, Any]) -> tuple[str, str] | None:
+    """(the first key ``interface`` does not take, why), or None."""
+    known = CAN_INTERFACE_OPTIONS.get("local" if interface in ("local", "shiphil-local") else interface)
+    if known is None:
+        return None
+    for key in options:
+        if key not in known:
+            return key, f"not an option of the {interface!r} interface (it takes {', '.join(sorted(known))})"
+    return None
+
+
+class SecocConfig(_Model):
+    """AUTOSAR SecOC-style authentication of the command frames (off unless
+    ``[can.secoc]`` is given; DBC profile only). Each AP_COMMAND is followed
+    by an authenticator frame (``message`` in ``dbc``, by default
+    configs/can/shiphil_secoc.dbc's AP_COMMAND_AUTH 0x101) carrying the low
+    ``freshness_bits`` of a 64-bit freshness value and ``mac_bits`` of
+    HMAC-SHA256 over (CAN id, the command's 8 bytes, the full freshness);
+    drivers/can_secoc.py. ``key_file``: 16 to 64 bytes, raw, hex or base64,
+    relative to the scenario, readable by its owner only."""
+
+    key_file: str
+    mac_bits: Literal[24, 32, 40, 48] = 48
+    freshness_bits: Annotated[int, Field(ge=8, le=16)] = 16
+    dbc: str = ""
+    message: str = "AP_COMMAND_AUTH"
+    # commands kept waiting for their authenticator (a forger's commands between ours)
+    pending: Annotated[int, Field(ge=1, le=16)] = 4
+
+
 class CanConfig(_Model):
     """Thrust and rudder commands over CAN (``--link can``); state stays on MAVLink.
 
@@ -534,6 +584,7 @@ class CanConfig(_Model):
     messages: CanMessages = CanMessages()
     signals: CanSignals = CanSignals()
     dronecan: DroneCanConfig = DroneCanConfig()
+    secoc: SecocConfig | None = None  # command authentication (off when absent)
     # the actuator nodes' supervision of the command stream
     command_timeout_s: Positive = 0.25  # silence beyond this: safe state
     frozen_frames: Annotated[int, Field(ge=2, le=100)] = 3  # this many frames with one alive counter: frozen
@@ -541,6 +592,15 @@ class CanConfig(_Model):
     rudder_safe: Literal["amidships", "hold"] = "amidships"
     # the autopilot's supervision of the nodes' feedback
     feedback_timeout_s: Positive = 0.5
+
+    @model_validator(mode="after")
+    def _check_can(self) -> "CanConfig":
+        bad = check_can_options(self.interface, self.options)
+        if bad is not None:
+            raise _FieldError(f"options.{bad[0]}", self.options[bad[0]], bad[1])
+        if self.secoc is not None and self.profile != "dbc":
+            raise _FieldError("secoc", "[can.secoc]", f"SecOC authenticates the DBC profile's frames, not {self.profile!r}'s")
+        return self
 
 
 class MetricsConfig(_Model):
@@ -805,6 +865,10 @@ def load_scenario_dotted(path: str | Path, dotted: Mapping[str, Any], **override
     can = data.get("can")
     if isinstance(can, dict) and isinstance(can.get("dbc"), str) and can["dbc"]:
         can["dbc"] = str((path.parent / can["dbc"]).resolve())
+    secoc = can.get("secoc") if isinstance(can, dict) else None
+    for key in ("key_file", "dbc"):  # relative to the scenario, as can.dbc
+        if isinstance(secoc, dict) and isinstance(secoc.get(key), str) and secoc[key]:
+            secoc[key] = str((path.parent / secoc[key]).resolve())
     data.update({k: v for k, v in overrides.items() if v is not None})
     scenario = _validate_at(Scenario, data, str(path))
     if scenario.duration_s < scenario.control_period_s:

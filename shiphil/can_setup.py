@@ -51,6 +51,25 @@ def make_codec(sc, config_path: str) -> CommandCodec:
 
     cfg = sc.can
     try:
-        return CommandCodec(cfg.dbc or DEFAULT_DBC, cfg.messages.model_dump(), cfg.signals.model_dump())
+        codec = CommandCodec(cfg.dbc or DEFAULT_DBC, cfg.messages.model_dump(), cfg.signals.model_dump())
     except ValueError as exc:
         raise ConfigError(f"{config_path}: {exc}") from None  # exc names the DBC file and the field
+    if cfg.secoc is not None:
+        codec.auth = make_auth(cfg.secoc, codec, config_path)
+    return codec
+
+
+def make_auth(sec, codec: CommandCodec, config_path: str):
+    """The SecOC authenticator codec of ``[can.secoc]`` (drivers/can_secoc.py):
+    the key file checked (owner-only, 16..64 bytes) and the DBC's frame."""
+    from drivers.can_secoc import SECOC_DBC, AuthCodec, Secoc, load_key
+
+    try:
+        key = load_key(sec.key_file)
+    except ValueError as exc:
+        raise ConfigError(f"{config_path}: can.secoc.key_file: {exc}") from None
+    try:
+        return AuthCodec(Secoc(key, sec.mac_bits, sec.freshness_bits), sec.dbc or SECOC_DBC, sec.message,
+                         taken_ids=codec.role_ids)
+    except ValueError as exc:
+        raise ConfigError(f"{config_path}: can.secoc: {exc}") from None

@@ -135,13 +135,20 @@ def test_second_process_receives_1000_frames_in_order(sock_dir):
     assert out.split() == [str(n), "ordered"]
 
 
-def test_full_peer_with_finite_timeout_raises_but_others_get_it(buses):
+def test_full_peer_loses_frames_alone_and_the_sender_succeeds(buses):
+    """As on a CAN bus: a node that does not read overflows its own queue
+    (counted for it); the sender and the other nodes never notice."""
     a, stalled, live = buses(), buses(), buses()
-    with pytest.raises(can.CanOperationError, match="full receive queue"):
-        for i in range(10_000):  # stalled never reads: its queue fills up
-            a.send(can.Message(arbitration_id=1, data=i.to_bytes(2, "little")), timeout=0.01)
-            assert live.recv(1.0) is not None  # the live node keeps getting every frame
-    assert stalled.recv(0.1) is not None
+    n = 200
+    for i in range(n):  # stalled never reads: its queue fills up; no send raises
+        a.send(can.Message(arbitration_id=1, data=i.to_bytes(2, "little")), timeout=0.01)
+        assert live.recv(1.0) is not None  # the live node keeps getting every frame
+    got = 0
+    while stalled.recv(0.0) is not None:
+        got += 1
+    assert 0 < got < n and a.peer_drops == n - got
+    a.send(can.Message(arbitration_id=1, data=b"\xff\xff"))  # the first frame that reaches it again
+    assert stalled.recv(1.0) is not None and stalled.overflow_count == n - got and live.overflow_count == 0
 
 
 def test_malformed_datagram_is_dropped_and_counted(buses):
