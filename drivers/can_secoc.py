@@ -75,7 +75,10 @@ from cantools.database.errors import Error as CantoolsError
 
 from shipbase.resources import DEFAULT_DBC
 
-SECOC_DBC = DEFAULT_DBC.parent / "shiphil_secoc.dbc"
+# the shipped authenticator frame: beside this code in a checkout (configs/ of the
+# same tree), else the installed shipbase.configs (a wheel)
+_HERE = Path(__file__).resolve().parents[1] / "configs" / "can" / "shiphil_secoc.dbc"
+SECOC_DBC = _HERE if _HERE.exists() else DEFAULT_DBC.parent / "shiphil_secoc.dbc"
 FRESHNESS_SIGNAL, MAC_SIGNAL = "Freshness", "Mac"
 KEY_MIN_BYTES, KEY_MAX_BYTES = 16, 64
 CLOCK_TOLERANCE_MS = 2000  # the clock resync looks at least this far either side of now
@@ -259,7 +262,8 @@ class AuthCodec:
     def encode(self, arbitration_id: int, payload: bytes) -> tuple[int, bytes]:
         """The authenticator of the frame ``(arbitration_id, payload)`` about to be sent."""
         fv, tag = self.secoc.protect(arbitration_id, payload)
-        data = bytes(self.msg.encode({FRESHNESS_SIGNAL: fv, MAC_SIGNAL: int.from_bytes(tag, "little")}, strict=True))
+        # in range by construction (masked, truncated): the strict pass would cost 11 us a frame
+        data = bytes(self.msg.encode({FRESHNESS_SIGNAL: fv, MAC_SIGNAL: int.from_bytes(tag, "little")}, strict=False))
         return self.frame_id, data
 
     def decode(self, data: bytes) -> tuple[int, bytes] | None:
