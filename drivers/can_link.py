@@ -84,7 +84,9 @@ class CanPort:
         try:
             bus = open_bus(iface, chan, **opts)
         except ValueError as exc:
-            raise CanPortError(str(exc)) from None
+            flag = f" (--can-interface {iface}; the config's is {can_cfg.interface!r})" \
+                if interface and interface != can_cfg.interface else ""
+            raise CanPortError(f"{exc}{flag}") from None
         except (can.CanError, OSError, ImportError, TypeError) as exc:
             first = (str(exc).splitlines() or [type(exc).__name__])[0]
             raise CanPortError(f"can.interface {iface!r}, channel {chan!r}: cannot open: {first}") from None
