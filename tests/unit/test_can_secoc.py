@@ -416,3 +416,25 @@ def test_the_local_buses_options_are_its_constructors():
 
     params = set(inspect.signature(LocalCanBus.__init__).parameters) - {"self", "channel", "kwargs"}
     assert CAN_INTERFACE_OPTIONS["local"] == params | {"bitrate"}
+
+
+def test_random_frames_never_authenticate(secured):
+    """Random frames on the command and authenticator ids (checksums made
+    right half the time; 4,000 in the suite, SHIPHIL_FUZZ_SCALE): nothing
+    raises, nothing is applied."""
+    import random
+
+    from tests.conftest import fuzz_frames
+
+    nodes, codec, clk = secured
+    rng = random.Random(20261220)
+    n = fuzz_frames(20_000)
+    for k in range(n):
+        fid = rng.choice((0x100, 0x101, 0x100, 0x101, 0x200))
+        data = bytearray(rng.getrandbits(8) for _ in range(8 if rng.random() < 0.9 else rng.randrange(9)))
+        if fid == 0x100 and len(data) == 8 and rng.random() < 0.5:
+            data[7] = ((sum(data[:7]) + 0x00) & 0xFF) ^ 0xFF
+        clk.ms += 1
+        assert nodes.handle(can.Message(arbitration_id=fid, data=bytes(data), is_extended_id=False), k * 1e-3) is None
+    assert nodes.accepted == 0 and nodes.demands() == (0.0, 0.0) and nodes.rejected_mac > n // 2
+    assert len(nodes._unauth) <= 4
