@@ -22,7 +22,10 @@ still has no room the frame is lost for that peer alone, as a CAN
 controller or a SocketCAN socket whose receive queue is full loses the frame
 that does not fit (the newest: a sender cannot take the oldest out of
 another process's queue).  Such a peer is marked stalled and is not waited
-for again until it takes a frame.  The loss is counted for the slow node:
+for again until it takes a frame.  Each peer has a sending socket of its own:
+a datagram queued at a peer is charged to its sender's ``SO_SNDBUF`` until
+read, and a stalled peer must not use up the buffer the others need.  The
+loss is counted for the slow node:
 the next frame that reaches it carries the number it lost
 (:attr:`LocalCanBus.overflow_count` on its side; the sender keeps
 :attr:`LocalCanBus.peer_drops`).  ``send`` raises only for the sender's own
@@ -212,7 +215,7 @@ class LocalCanBus(can.BusABC):
         self._own: collections.deque[can.Message] = collections.deque()
         self._send_lock = threading.Lock()
         self._rx = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self._tx = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self._txs: dict[str, socket.socket] = {}  # peer -> its sending socket (_tx_for)
         try:
             if rcvbuf:
                 self._rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, int(rcvbuf))
@@ -223,7 +226,6 @@ class LocalCanBus(can.BusABC):
                 self._rx.bind(self.path)
         except OSError as exc:
             self._rx.close()
-            self._tx.close()
             raise can.CanInitializationError(f"cannot bind {self.path}: {exc}") from exc
         self._poll = select.poll()
         self._poll.register(self._rx.fileno(), select.POLLIN)
@@ -260,12 +262,13 @@ class LocalCanBus(can.BusABC):
             for peer in full:  # then wait (up to the deadline) for the back-pressured ones
                 left = max(deadline - time.monotonic(), 0.0)
                 if left > 0.0 and peer not in self._stalled:
-                    self._tx.settimeout(left)
+                    tx = self._tx_for(peer)
+                    tx.settimeout(left)
                     try:
                         if self._deliver(msg, datagram, now, peer, 0) != "full":
                             continue
                     finally:
-                        self._tx.settimeout(None)
+                        tx.settimeout(None)
                 # lost for this peer alone: its queue is full (a node that does not read)
                 self._lost[peer] = self._lost.get(peer, 0) + 1
                 self._stalled.add(peer)
@@ -285,9 +288,24 @@ class LocalCanBus(can.BusABC):
             self._stalled.discard(peer)
         return r
 
+    def _tx_for(self, peer: str) -> socket.socket:
+        """The sending socket for ``peer``: one each, because a datagram queued
+        at a peer is charged to its sender's SO_SNDBUF until read, and a peer
+        that never reads must not use up what the others need."""
+        tx = self._txs.get(peer)
+        if tx is None:
+            tx = self._txs[peer] = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        return tx
+
+    def _gone(self, peer: str) -> str:
+        tx = self._txs.pop(peer, None)
+        if tx is not None:
+            tx.close()
+        return "gone"
+
     def _send_one(self, datagram: bytes, peer: str, flags: int) -> str:
         try:
-            self._tx.sendto(datagram, flags, peer)
+            self._tx_for(peer).sendto(datagram, flags, peer)
         except (BlockingIOError, TimeoutError):
             return "full"
         except ConnectionRefusedError:  # socket file left behind by a dead node
@@ -295,9 +313,9 @@ class LocalCanBus(can.BusABC):
                 os.unlink(peer)
             except OSError:
                 pass
-            return "gone"
+            return self._gone(peer)
         except FileNotFoundError:  # node shut down between listdir and sendto
-            return "gone"
+            return self._gone(peer)
         except OSError as exc:
             raise can.CanOperationError(f"sending to {peer}: {exc}", exc.errno) from exc
         return "sent"
@@ -355,7 +373,9 @@ class LocalCanBus(can.BusABC):
         except OSError:
             pass
         self._rx.close()
-        self._tx.close()
+        for tx in self._txs.values():
+            tx.close()
+        self._txs.clear()
 
     @staticmethod
     def _detect_available_configs() -> list[dict[str, Any]]:
