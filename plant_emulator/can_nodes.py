@@ -232,7 +232,7 @@ class DbcNodes:
         # SecOC ([can.secoc], drivers/can_secoc.py): a command is held until its
         # authenticator verifies it, never applied otherwise
         self.auth = codec.auth
-        self.auth_pending = can_cfg.secoc.pending if can_cfg.secoc is not None else 0
+        self.auth_pending = can_cfg.secoc.pending
         self._unauth: list = []  # commands waiting for their authenticator, oldest first
         self.rejected_mac = 0
         self.rejected_freshness = 0

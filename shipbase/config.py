@@ -548,7 +548,7 @@ def check_can_options(interface: str, options: Mapping[str, Any]) -> tuple[str, 
 
 class SecocConfig(_Model):
     """AUTOSAR SecOC-style authentication of the command frames (off unless
-    ``[can.secoc]`` is given; DBC profile only). Each AP_COMMAND is followed
+    ``[can.secoc] key_file`` is set; DBC profile only). Each AP_COMMAND is followed
     by an authenticator frame (``message`` in ``dbc``, by default
     configs/can/shiphil_secoc.dbc's AP_COMMAND_AUTH 0x101) carrying the low
     ``freshness_bits`` of a 64-bit freshness value and ``mac_bits`` of
@@ -556,13 +556,23 @@ class SecocConfig(_Model):
     drivers/can_secoc.py. ``key_file``: 16 to 64 bytes, raw, hex or base64,
     relative to the scenario, readable by its owner only."""
 
-    key_file: str
+    key_file: str = ""  # "" (the default): off
     mac_bits: Literal[24, 32, 40, 48] = 48
     freshness_bits: Annotated[int, Field(ge=8, le=16)] = 16
     dbc: str = ""
     message: str = "AP_COMMAND_AUTH"
     # commands kept waiting for their authenticator (a forger's commands between ours)
     pending: Annotated[int, Field(ge=1, le=16)] = 4
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.key_file)
+
+    @model_validator(mode="after")
+    def _check(self) -> "SecocConfig":
+        if self.model_fields_set and "key_file" not in self.model_fields_set:
+            raise _FieldError("key_file", "", 'required: [can.secoc] turns SecOC on (key_file = "" keeps it off)')
+        return self
 
 
 class CanConfig(_Model):
@@ -584,7 +594,7 @@ class CanConfig(_Model):
     messages: CanMessages = CanMessages()
     signals: CanSignals = CanSignals()
     dronecan: DroneCanConfig = DroneCanConfig()
-    secoc: SecocConfig | None = None  # command authentication (off when absent)
+    secoc: SecocConfig = SecocConfig()  # command authentication (off without a key_file)
     # the actuator nodes' supervision of the command stream
     command_timeout_s: Positive = 0.25  # silence beyond this: safe state
     frozen_frames: Annotated[int, Field(ge=2, le=100)] = 3  # this many frames with one alive counter: frozen
@@ -598,7 +608,7 @@ class CanConfig(_Model):
         bad = check_can_options(self.interface, self.options)
         if bad is not None:
             raise _FieldError(f"options.{bad[0]}", self.options[bad[0]], bad[1])
-        if self.secoc is not None and self.profile != "dbc":
+        if self.secoc.enabled and self.profile != "dbc":
             raise _FieldError("secoc", "[can.secoc]", f"SecOC authenticates the DBC profile's frames, not {self.profile!r}'s")
         return self
 

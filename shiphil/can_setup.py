@@ -54,7 +54,7 @@ def make_codec(sc, config_path: str) -> CommandCodec:
         codec = CommandCodec(cfg.dbc or DEFAULT_DBC, cfg.messages.model_dump(), cfg.signals.model_dump())
     except ValueError as exc:
         raise ConfigError(f"{config_path}: {exc}") from None  # exc names the DBC file and the field
-    if cfg.secoc is not None:
+    if cfg.secoc.enabled:
         codec.auth = make_auth(cfg.secoc, codec, config_path)
     return codec
 

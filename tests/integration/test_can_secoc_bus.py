@@ -34,7 +34,7 @@ def sock_dir():
 
 def _setup(sock_dir, secoc: bool):
     s = load_scenario(CAN_LINE)
-    cfg = s.can.model_copy(update={"secoc": SecocConfig(key_file="k") if secoc else None})
+    cfg = s.can.model_copy(update={"secoc": SecocConfig(key_file="k") if secoc else SecocConfig()})
     ap_codec, node_codec = CommandCodec(), CommandCodec()
     if secoc:
         ap_codec.auth, node_codec.auth = AuthCodec(Secoc(KEY)), AuthCodec(Secoc(KEY))

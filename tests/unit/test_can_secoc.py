@@ -334,13 +334,13 @@ def test_config_section_and_relative_key_file(tmp_path):
     s = load_scenario(_scenario(tmp_path, '[can.secoc]\nkey_file = "key"\nmac_bits = 32\n'))
     assert s.can.secoc.key_file == str(tmp_path / "key") and s.can.secoc.mac_bits == 32
     assert s.can.secoc.freshness_bits == 16
-    assert load_scenario(scenario_path("can_line")).can.secoc is None  # off by default
+    assert not load_scenario(scenario_path("can_line")).can.secoc.enabled  # off by default
 
 
 @pytest.mark.parametrize("extra,needle", [
     ('[can.secoc]\nkey_file = "key"\nmac_bits = 20\n', "can.secoc.mac_bits: 20"),
     ('[can.secoc]\nkey_file = "key"\nfreshness_bits = 20\n', "can.secoc.freshness_bits: 20"),
-    ('[can.secoc]\nmac_bits = 32\n', "can.secoc.key_file: missing"),
+    ('[can.secoc]\nmac_bits = 32\n', "can.secoc.key_file: '': required"),
     ('[can.secoc]\nkey_file = "key"\nkey = "x"\n', "can.secoc.key: unknown field"),
 ])  # fmt: skip
 def test_bad_secoc_sections(tmp_path, extra, needle):
@@ -438,3 +438,14 @@ def test_random_frames_never_authenticate(secured):
         assert nodes.handle(can.Message(arbitration_id=fid, data=bytes(data), is_extended_id=False), k * 1e-3) is None
     assert nodes.accepted == 0 and nodes.demands() == (0.0, 0.0) and nodes.rejected_mac > n // 2
     assert len(nodes._unauth) <= 4
+
+
+def test_a_campaigns_case_files_carry_the_secoc_section(tmp_path):
+    """Off (the default) and on, a case file written out loads back the same."""
+    from shiphil.campaign import write_case_files
+
+    _key(tmp_path, KEY)
+    for extra in ("", '[can.secoc]\nkey_file = "key"\nmac_bits = 32\n'):
+        s = load_scenario(_scenario(tmp_path, extra))
+        back = load_scenario(write_case_files(s, tmp_path / f"case{len(extra)}"))
+        assert back.can == s.can and back.can.secoc.enabled == bool(extra)
