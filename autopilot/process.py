@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import gc
 import math
+import os
 import select
 import sys
 import time
@@ -42,7 +43,9 @@ from shipbase.errors import RunError, UsageError
 from shipbase.numeric import normalise
 from shipbase.rows import AUTOPILOT_ROW
 
-SPIN_S = 0.001  # lockstep: busy-wait this long for the next sample before sleeping
+# lockstep: busy-wait this long for the next sample before sleeping; SHIPHIL_SPIN_S overrides
+# it (the test suite sets 0: on a machine busier than its cores a spin only takes CPU)
+SPIN_S = float(os.environ.get("SHIPHIL_SPIN_S", "0.001"))
 
 A_COLUMNS = AUTOPILOT_ROW.names  # one row per control step (shipbase/rows.py)
 

@@ -81,7 +81,7 @@ EMULATOR_HOOKS = [
     ("plant_emulator.command_sources:MavlinkCommandSource.decode", "command decode (checks)", "MAVLink parse"),
     ("plant_emulator.command_sources:MavlinkCommandSource.lockstep_demand", "demand (denormalise)", "plant step"),
     ("plant_emulator.plant:Plant.transition", "Plant.transition (own code: loads closure)", "plant step"),
-    ("plant_emulator.plant:rk4_step", "rk4_step (x2 per step at 100 Hz physics)", "plant step"),
+    ("plant_emulator.plant:rk4_step_loads", "rk4_step_loads (x2 per step at 100 Hz physics)", "plant step"),
     ("plant_emulator.environment:EnvironmentModel.gm_step", "Gauss-Markov forces step", "plant step"),
     ("plant_emulator.emulator:Emulator._record", "Emulator._record (row append)", "row appends"),
     ("plant_emulator.emulator:Emulator._publish", "Emulator._publish (own code)", "sensor model"),

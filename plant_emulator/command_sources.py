@@ -27,6 +27,7 @@ and ``lockstep_demand`` (lockstep), ``tick`` and ``take`` (realtime).
 from __future__ import annotations
 
 import math
+import os
 import time
 from typing import Callable, NamedTuple
 
@@ -34,7 +35,9 @@ from drivers.mavlink_codec import decode_hil_actuator_controls, decode_manual_co
 from plant_emulator.actuators import ActuatorCommand
 from shipbase.numeric import denormalise, normalise
 
-SPIN_S = 0.001  # lockstep: busy-wait this long for the answer before sleeping
+# lockstep: busy-wait this long for the answer before sleeping; SHIPHIL_SPIN_S overrides
+# it (the test suite sets 0: on a machine busier than its cores a spin only takes CPU)
+SPIN_S = float(os.environ.get("SHIPHIL_SPIN_S", "0.001"))
 NO_CAN = (math.nan, math.nan, 0.0, 0.0, 0, 0)
 
 

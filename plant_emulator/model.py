@@ -118,6 +118,63 @@ def rk4_step(p: ShipParams, s: tuple, h: float, loads_at) -> ShipState:
     )
 
 
+def rk4_step_loads(p: ShipParams, s: tuple, h: float, l0: tuple, lm: tuple, l1: tuple) -> ShipState:
+    """:func:`rk4_step` with the loads at 0, h/2 and h given, the derivatives
+    written out (the plant's hot path: two calls a control step). The same
+    operations in the same order as ``rk4_step`` over :func:`derivatives`, so
+    the same bits (tests/unit/test_speed_paths.py)."""
+    m11, m22, m33, d11, d22, d33 = p.m11, p.m22, p.m33, p.d11, p.d22, p.d33
+    dm = m11 - m22
+    cos, sin = math.cos, math.sin
+    x0, y0, q0, u0, v0, r0 = s
+    hh = 0.5 * h
+    # k1 at the start
+    tu, tr, rg, wu, wv, wr, cx, cy = l0
+    c, sn = cos(q0), sin(q0)
+    a1 = u0 * c - v0 * sn
+    b1 = u0 * sn + v0 * c
+    e1 = (m22 * v0 * r0 - d11 * (u0 - (cx * c + cy * sn)) + tu + wu) / m11
+    f1 = (-m11 * u0 * r0 - d22 * (v0 - (-cx * sn + cy * c)) + wv) / m22
+    g1 = (dm * u0 * v0 - d33 * r0 + (tr + rg * u0 * abs(u0)) + wr) / m33
+    # k2 at the midpoint, from k1
+    tu, tr, rg, wu, wv, wr, cx, cy = lm
+    q, u, v, r = q0 + hh * r0, u0 + hh * e1, v0 + hh * f1, r0 + hh * g1
+    c, sn = cos(q), sin(q)
+    a2 = u * c - v * sn
+    b2 = u * sn + v * c
+    q2 = r
+    e2 = (m22 * v * r - d11 * (u - (cx * c + cy * sn)) + tu + wu) / m11
+    f2 = (-m11 * u * r - d22 * (v - (-cx * sn + cy * c)) + wv) / m22
+    g2 = (dm * u * v - d33 * r + (tr + rg * u * abs(u)) + wr) / m33
+    # k3 at the midpoint, from k2 (the same loads)
+    q, u, v, r = q0 + hh * q2, u0 + hh * e2, v0 + hh * f2, r0 + hh * g2
+    c, sn = cos(q), sin(q)
+    a3 = u * c - v * sn
+    b3 = u * sn + v * c
+    q3 = r
+    e3 = (m22 * v * r - d11 * (u - (cx * c + cy * sn)) + tu + wu) / m11
+    f3 = (-m11 * u * r - d22 * (v - (-cx * sn + cy * c)) + wv) / m22
+    g3 = (dm * u * v - d33 * r + (tr + rg * u * abs(u)) + wr) / m33
+    # k4 at the end, from k3
+    tu, tr, rg, wu, wv, wr, cx, cy = l1
+    q, u, v, r = q0 + h * q3, u0 + h * e3, v0 + h * f3, r0 + h * g3
+    c, sn = cos(q), sin(q)
+    a4 = u * c - v * sn
+    b4 = u * sn + v * c
+    e4 = (m22 * v * r - d11 * (u - (cx * c + cy * sn)) + tu + wu) / m11
+    f4 = (-m11 * u * r - d22 * (v - (-cx * sn + cy * c)) + wv) / m22
+    g4 = (dm * u * v - d33 * r + (tr + rg * u * abs(u)) + wr) / m33
+    h6 = h / 6.0
+    return ShipState(
+        x0 + h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4),
+        y0 + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4),
+        ssa(q0 + h6 * (r0 + 2.0 * q2 + 2.0 * q3 + r)),
+        u0 + h6 * (e1 + 2.0 * e2 + 2.0 * e3 + e4),
+        v0 + h6 * (f1 + 2.0 * f2 + 2.0 * f3 + f4),
+        r0 + h6 * (g1 + 2.0 * g2 + 2.0 * g3 + g4),
+    )
+
+
 def kinetic_energy(p: ShipParams, s: tuple) -> float:
     """0.5 (m11 u^2 + m22 v^2 + m33 r^2), J: non-increasing without inputs."""
     return 0.5 * (p.m11 * s[3] ** 2 + p.m22 * s[4] ** 2 + p.m33 * s[5] ** 2)

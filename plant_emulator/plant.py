@@ -20,7 +20,7 @@ import numpy as np
 
 from plant_emulator.actuators import ActuatorCommand, ActuatorState, make_actuators
 from plant_emulator.environment import EnvironmentModel, GaussMarkovState
-from plant_emulator.model import Loads, ShipParams, ShipState, rk4_step
+from plant_emulator.model import ShipParams, ShipState, rk4_step_loads
 
 
 class PlantState(NamedTuple):
@@ -102,7 +102,6 @@ class Plant:
         else:
             table = self._environment(st.steps, n)
         gm_on = env.has_gauss_markov  # without it gm_step returns its state and draws nothing
-        hh = 0.5 * h
         info = None
         for j in range(n):
             ast = act.step(ast, cmd, h)
@@ -111,12 +110,10 @@ class Plant:
                 info = StepInfo(ast.thrust_N, act.yaw_moment(ast, ship.u), a0 + gm.wu, a1 + gm.wv, a2 + gm.wr)
             tu, tr, rg = act.loads(ast)
             gmu, gmv, gmr = gm
-            stage = {
-                0.0: Loads(tu, tr, rg, a0 + gmu, a1 + gmv, a2 + gmr, a3, a4),
-                hh: Loads(tu, tr, rg, m0 + gmu, m1 + gmv, m2 + gmr, m3, m4),
-                h: Loads(tu, tr, rg, b0 + gmu, b1 + gmv, b2 + gmr, b3, b4),
-            }
-            ship = rk4_step(p, ship, h, stage.__getitem__)  # rk4_step asks for 0, h/2, h
+            # the loads (Loads' fields) at 0, h/2 and h: rk4_step over derivatives, written out
+            ship = rk4_step_loads(p, ship, h, (tu, tr, rg, a0 + gmu, a1 + gmv, a2 + gmr, a3, a4),
+                                  (tu, tr, rg, m0 + gmu, m1 + gmv, m2 + gmr, m3, m4),
+                                  (tu, tr, rg, b0 + gmu, b1 + gmv, b2 + gmr, b3, b4))
             if gm_on:
                 gm = env.gm_step(gm, h, rng)
         return PlantState(st.steps + n, ship, ast, gm), info

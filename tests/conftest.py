@@ -15,6 +15,17 @@ os.environ["XDG_DATA_HOME"] = str(_XDG / "data")
 os.environ["XDG_CACHE_HOME"] = str(_XDG / "cache")
 subprocess.run([sys.executable, "-m", "rerun", "analytics", "disable"], capture_output=True, timeout=60)
 
+# The suite runs more processes than the machine has cores (three workers on two,
+# each starting lockstep pairs): a lockstep process that busy-waits for its peer
+# only takes CPU from another test's process, so the children sleep in select
+# instead (SHIPHIL_SPIN_S, autopilot/process.py; lockstep results do not depend on
+# it). And with PYTHONDONTWRITEBYTECODE set, every child would compile the
+# project's modules again (~0.1 s CPU a process): the session caches bytecode
+# (__pycache__, ignored by git), as Python does by default.
+os.environ.setdefault("SHIPHIL_SPIN_S", "0")
+os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
+sys.dont_write_bytecode = False
+
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "configs" / "scenarios"
 

@@ -52,7 +52,7 @@ def test_lockstep_reproduces_offline(sc):
 @pytest.mark.parametrize(("sc", "profile"), [("paper_line", "ardupilot"), ("paper_curve", "hil")])
 def test_both_profiles_close_the_loop_with_rtk_ins_noise(sc, profile):
     p = scenario_path(sc)
-    s = load_scenario(p)
+    s = load_scenario(p, duration_s=60.0)  # converged by ~22 s (offline, rtk-ins): 38 s within 1 m after
     run = run_bridge(p, s, "lockstep", "nftsmc", profile=profile)
     summ = summarise(run, s, "nftsmc", "lockstep")
     m = summ["metrics"]

@@ -244,7 +244,7 @@ def test_lockstep_campaign(tmp_path, ray_local):
     f.write_text(f"""name = "ls"
 scenario = "{BASE}"
 mode = "lockstep"
-duration_s = 10.0
+duration_s = 4.0
 controllers = ["nftsmc", "smc"]
 [[case]]
 "hil.sensors" = "none"
@@ -252,7 +252,7 @@ controllers = ["nftsmc", "smc"]
 "hil.sensors" = "none"
 "initial_state.u_m_s" = 1e200
 [success]
-final_error_m = {{ max = 30.0 }}
+final_error_m = {{ max = 30.0 }}            # offline: 22 m at 4 s
 """)
     spec = load_campaign(f)
     o = run_campaign(spec, tmp_path / "out", workers=2, record="failures", report=False, tty=False)

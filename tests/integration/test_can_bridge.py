@@ -27,41 +27,44 @@ def _channel(tag: str) -> str:
     return f"t-{tag}-{os.getpid()}-{random.randrange(1 << 30)}"
 
 
+REPEAT_S = 10.0  # the repeat run: as long as it needs to show the same bits
+
+
 @pytest.fixture(scope="module")
 def equivalence_runs():
-    """can_line, 60 s, noise off, lockstep: over CAN twice, over MAVLink once."""
+    """can_line, 60 s, noise off, lockstep, over CAN; and again over CAN for the
+    first REPEAT_S. The commands over MAVLink are compared through the offline
+    run: tests/integration/test_bridge.py holds lockstep over MAVLink to it
+    within 1e-3 m (a third run of 60 s here showed the same)."""
     s = load_scenario(CAN_LINE, duration_s=60.0)
     can1 = run_bridge(CAN_LINE, s, "lockstep", "nftsmc", sensors="none", duration_s=60.0, link="can")
-    can2 = run_bridge(CAN_LINE, s, "lockstep", "nftsmc", sensors="none", duration_s=60.0, link="can")
-    mav = run_bridge(CAN_LINE, s, "lockstep", "nftsmc", sensors="none", duration_s=60.0, link="mavlink")
-    return s, can1, can2, mav
+    can2 = run_bridge(CAN_LINE, s, "lockstep", "nftsmc", sensors="none", duration_s=REPEAT_S, link="can")
+    return s, can1, can2, run_offline(s, "nftsmc")
 
 
 @pytest.mark.xdist_group("can_equivalence")
-def test_lockstep_over_can_reproduces_mavlink(equivalence_runs):
-    """Commands over CAN = commands over MAVLink, step for step.
+def test_lockstep_over_can_reproduces_offline(equivalence_runs):
+    """Commands over CAN = the offline run (= commands over MAVLink), step for step.
 
     They differ only in the command's quantisation: AP_COMMAND carries thrust
-    in 10 N and rudder in 1e-4 rad steps, HIL_ACTUATOR_CONTROLS float32 of the
-    normalised values. Measured: 2.2e-3 m of position over 60 s. The bound,
-    2e-2 m, is ten times that and ten times below a one-step timing slip
-    (measured offline on this scenario: 0.196 m with every command applied
-    one step late); a sign, unit or frame mistake is metres.
+    in 10 N and rudder in 1e-4 rad steps (HIL_ACTUATOR_CONTROLS: float32 of the
+    normalised values, 1e-3 m from offline). Measured against MAVLink: 2.2e-3 m
+    of position over 60 s. The bound, 2e-2 m, is ten times that and ten times
+    below a one-step timing slip (measured offline on this scenario: 0.196 m
+    with every command applied one step late); a sign, unit or frame mistake is
+    metres.
     """
-    s, can1, _, mav = equivalence_runs
-    a, b = can1["emulator"], mav["emulator"]
-    assert len(a["stamp_us"]) == len(b["stamp_us"]) == 3000
-    np.testing.assert_array_equal(a["stamp_us"], b["stamp_us"])
-    d = np.hypot(a["x"] - b["x"], a["y"] - b["y"])
+    s, can1, _, off = equivalence_runs
+    a = can1["emulator"]
+    assert len(a["stamp_us"]) == len(off["t"]) == 3000
+    np.testing.assert_array_equal(a["stamp_us"], np.round(off["t"] * 1e6).astype(np.int64))
+    d = np.hypot(a["x"] - off["x"], a["y"] - off["y"])
     assert d.max() < 2e-2
-    np.testing.assert_allclose(a["psi"], b["psi"], atol=2e-3, rtol=0)
-    # and both are the offline run (the same controller, plant and allocation)
-    off = run_offline(s, "nftsmc")
-    assert np.hypot(a["x"] - off["x"], a["y"] - off["y"]).max() < 2e-2
-    sa, sb = summarise(can1, s, "nftsmc", "lockstep"), summarise(mav, s, "nftsmc", "lockstep")
-    assert sa["command_link"] == "can" and sb["command_link"] == "mavlink"
-    assert sa["metrics"]["convergence_time_s"] == pytest.approx(sb["metrics"]["convergence_time_s"], abs=0.05)
-    assert sa["metrics"]["iae_m_s"] == pytest.approx(sb["metrics"]["iae_m_s"], rel=1e-3)
+    np.testing.assert_allclose(a["psi"], off["psi"], atol=2e-3, rtol=0)
+    sa, mo = summarise(can1, s, "nftsmc", "lockstep"), off.metrics(s.metrics.convergence_band_m)
+    assert sa["command_link"] == "can"
+    assert sa["metrics"]["convergence_time_s"] == pytest.approx(mo["convergence_time_s"], abs=0.05)
+    assert sa["metrics"]["iae_m_s"] == pytest.approx(mo["iae_m_s"], rel=1e-3)
 
 
 @pytest.mark.xdist_group("can_equivalence")
@@ -90,9 +93,12 @@ def test_dbc_profile_closes_the_loop(equivalence_runs):
 
 @pytest.mark.xdist_group("can_equivalence")
 def test_lockstep_over_can_repeats_bit_for_bit(equivalence_runs):
+    """The second run (REPEAT_S long) is the first one's first REPEAT_S, bit for bit."""
     _, can1, can2, _ = equivalence_runs
-    for k in ("x", "y", "psi", "u", "v", "r", "tau_u", "tau_r"):
-        np.testing.assert_array_equal(can1["emulator"][k], can2["emulator"][k])
+    n = len(can2["emulator"]["stamp_us"])
+    assert n == round(REPEAT_S * 50)
+    for k in ("stamp_us", "x", "y", "psi", "u", "v", "r", "tau_u", "tau_r"):
+        np.testing.assert_array_equal(can1["emulator"][k][:n], can2["emulator"][k])
 
 
 def test_can_run_logs_every_frame_and_records_feedback(tmp_path):
