@@ -33,10 +33,10 @@ def test_rk4_step_loads_is_rk4_step_bit_for_bit():
 
 def test_rk4_step_loads_moves_the_state():
     """Not a copy of its input: one step of a ship at 10 m/s on heading 0 moves
-    it 0.2 m north in 0.02 s, and the derivatives' surge damping slows it."""
+    it 0.2 m north in 0.02 s (less 1e-4 m of deceleration), and the derivatives' surge damping slows it."""
     p = ShipParams(3.98e5, 3.83e5, 3.76e8, 2.0e4, 2.0e5, 5.0e7)
     s = (0.0, 0.0, 0.0, 10.0, 0.0, 0.0)
     z = (0.0,) * 8
     got = rk4_step_loads(p, s, 0.02, z, z, z)
-    assert abs(got[0] - 0.2) < 1e-5 and abs(got[1]) < 1e-12
+    assert abs(got[0] - 0.2) < 2e-4 and abs(got[1]) < 1e-12
     assert got[3] < 10.0 and abs((got[3] - 10.0) / 0.02 - derivatives(p, s, Loads())[3]) < 1e-3  # -0.50 m/s^2
