@@ -14,6 +14,7 @@ import pytest
 from drivers import dronecan_codec as dc
 from plant_emulator.can_nodes import DroneCanNodes
 from shiphil.bridge import merged, run_bridge, summarise
+from shiphil.offline import run_offline
 from shipbase.config import load_scenario
 from tests.conftest import fuzz_frames, scenario_path
 from tests.integration.test_can_nodes_live import _Vessel
@@ -25,25 +26,27 @@ DC_LINE = scenario_path("can_line_dronecan")
 def runs():
     s = load_scenario(DC_LINE, duration_s=40.0)
     d = run_bridge(DC_LINE, s, "lockstep", "nftsmc", sensors="none", duration_s=40.0)
-    m = run_bridge(DC_LINE, s, "lockstep", "nftsmc", sensors="none", duration_s=40.0, link="mavlink")
-    return s, d, m
+    # the commands over MAVLink through the offline run: lockstep over MAVLink is the
+    # offline run to 1e-3 m (test_bridge.py; test_can_bridge.py with this plant)
+    return s, d, run_offline(s, "nftsmc")
 
 
 @pytest.mark.xdist_group("dronecan_runs")
 def test_dronecan_closes_the_loop_and_matches_mavlink(runs):
     """DroneCAN quantises harder than the DBC: the rudder as float16 (2.4e-4
     rad steps below 1 rad), thrust in 1/8191 of the limit (37 N ahead).
-    Measured against MAVLink: 3.7e-3 m of position over 40 s. The bound,
+    Measured against MAVLink: 3.7e-3 m of position over 40 s; compared here
+    with the offline run, which MAVLink lockstep is to 1e-3 m. The bound,
     0.05 m, is four times below a one-step slip (0.196 m, see test_can_bridge)."""
-    s, d, m = runs
+    s, d, off = runs
     summ = summarise(d, s, "nftsmc", "lockstep")
     assert summ["command_link"] == "can"
     met = summ["metrics"]
     assert met["convergence_time_s"] is not None and met["convergence_time_s"] < 30.0
     assert met["max_error_after_convergence_m"] < 1.0
-    a, b = d["emulator"], m["emulator"]
-    assert len(a["x"]) == len(b["x"]) == 2000
-    assert np.hypot(a["x"] - b["x"], a["y"] - b["y"]).max() < 0.05
+    a = d["emulator"]
+    assert len(a["x"]) == len(off["x"]) == 2000
+    assert np.hypot(a["x"] - off["x"], a["y"] - off["y"]).max() < 0.05
     c = summ["can"]
     n = 2000
     assert c["tx_commands"] == n + 3 and c["node_accepted"] >= n  # and three neutral pairs at the end
