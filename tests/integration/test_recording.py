@@ -219,16 +219,24 @@ def test_inspect_reports_the_summary_metrics_of_a_bridge_run(tmp_path):
 
 
 @pytest.mark.parametrize("cmd", [["inspect"], ["compare"], ["report", "--out", "OUT"]])
-def test_missing_or_corrupt_recording_is_one_line_exit_2(tmp_path, cmd):
+def test_missing_or_corrupt_recording_is_one_line_exit_2(tmp_path, cmd, capsys):
+    """The CLI's main in this process (an exception would fail the test); one
+    case as a real process, where a traceback would show on stderr."""
+    from shiphil import cli
+
     bad = tmp_path / "bad.rrd"
     bad.write_bytes(os.urandom(100))
     for path in (tmp_path / "missing.rrd", bad):
         args = [str(tmp_path / "out") if a == "OUT" else a for a in cmd]
-        r = subprocess.run([sys.executable, "-m", "shiphil.cli", args[0], str(path), *args[1:]],
-                           capture_output=True, text=True, env=ENV, timeout=60)
-        assert r.returncode == 2
-        lines = r.stderr.strip().splitlines()
-        assert len(lines) == 1 and str(path) in lines[0] and "Traceback" not in r.stderr
+        if cmd == ["inspect"] and path == bad:
+            r = subprocess.run([sys.executable, "-m", "shiphil.cli", args[0], str(path), *args[1:]],
+                               capture_output=True, text=True, env=ENV, timeout=60)
+            rc, err = r.returncode, r.stderr
+        else:
+            rc, err = cli.main([args[0], str(path), *args[1:]]), capsys.readouterr().err
+        assert rc == 2
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and str(path) in lines[0] and "Traceback" not in err
 
 
 def test_a_child_killed_hard_still_leaves_its_recording(tmp_path):
