@@ -118,7 +118,9 @@ def test_make_paper_one_controller_and_actuators(tmp_path):
         controllers=("nftsmc",),
         actuators="propeller_rudder",
         duration_s=2.0,
+        variants=("paper",),  # both variants: test_make_paper_short
     )
-    assert list(res) == ["paper_line"] and list(res["paper_line"]["paper"]) == ["nftsmc"]
+    assert list(res) == ["paper_line"] and list(res["paper_line"]) == ["paper"]
+    assert list(res["paper_line"]["paper"]) == ["nftsmc"]
     md = (tmp_path / "results.md").read_text(encoding="utf-8")
     assert "propeller_rudder" in md and "| metric | NFTSMC |" in md
