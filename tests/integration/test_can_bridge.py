@@ -34,12 +34,25 @@ REPEAT_S = 10.0  # the repeat run: as long as it needs to show the same bits
 def equivalence_runs():
     """can_line, 60 s, noise off, lockstep, over CAN; and again over CAN for the
     first REPEAT_S. The commands over MAVLink are compared through the offline
-    run: tests/integration/test_bridge.py holds lockstep over MAVLink to it
-    within 1e-3 m (a third run of 60 s here showed the same)."""
+    run (test_lockstep_over_mavlink_with_a_rudder_reproduces_offline, and
+    test_bridge.py with ideal actuators), instead of a third run of 60 s."""
     s = load_scenario(CAN_LINE, duration_s=60.0)
     can1 = run_bridge(CAN_LINE, s, "lockstep", "nftsmc", sensors="none", duration_s=60.0, link="can")
     can2 = run_bridge(CAN_LINE, s, "lockstep", "nftsmc", sensors="none", duration_s=REPEAT_S, link="can")
     return s, can1, can2, run_offline(s, "nftsmc")
+
+
+@pytest.mark.xdist_group("can_equivalence")
+def test_lockstep_over_mavlink_with_a_rudder_reproduces_offline():
+    """The same plant (propeller and rudder) with the commands over MAVLink, for
+    REPEAT_S: the offline run step for step (test_bridge.py holds the ideal
+    actuators to 1e-3 m over 60 s; here the bound of this file, 2e-2 m)."""
+    s = load_scenario(CAN_LINE, duration_s=REPEAT_S)
+    e = run_bridge(CAN_LINE, s, "lockstep", "nftsmc", sensors="none", duration_s=REPEAT_S, link="mavlink")["emulator"]
+    off = run_offline(s, "nftsmc")
+    assert len(e["stamp_us"]) == len(off["t"]) == round(REPEAT_S * 50)
+    assert np.hypot(e["x"] - off["x"], e["y"] - off["y"]).max() < 2e-2
+    np.testing.assert_allclose(e["psi"], off["psi"], atol=2e-3, rtol=0)
 
 
 @pytest.mark.xdist_group("can_equivalence")
