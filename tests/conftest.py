@@ -9,11 +9,29 @@ import pytest
 # Rerun's CLI (rrd merge, verify) keeps its analytics config and data under the
 # XDG directories: give the test session private ones, with analytics disabled,
 # so tests and CI never write into the user's home or send anything.
-_XDG = Path(tempfile.mkdtemp(prefix="shiphil-xdg-"))
+# The xdist workers inherit the controller's (the CLI call costs ~1 s of CPU a process).
+_XDG_VAR = "SHIPHIL_TEST_XDG"
+_XDG_NEW = not (os.environ.get(_XDG_VAR) and (Path(os.environ[_XDG_VAR]) / "config").is_dir())
+if _XDG_NEW:
+    os.environ[_XDG_VAR] = tempfile.mkdtemp(prefix="shiphil-xdg-")
+    (Path(os.environ[_XDG_VAR]) / "config").mkdir()
+_XDG = Path(os.environ[_XDG_VAR])
 os.environ["XDG_CONFIG_HOME"] = str(_XDG / "config")
 os.environ["XDG_DATA_HOME"] = str(_XDG / "data")
 os.environ["XDG_CACHE_HOME"] = str(_XDG / "cache")
-subprocess.run([sys.executable, "-m", "rerun", "analytics", "disable"], capture_output=True, timeout=60)
+if _XDG_NEW:
+    subprocess.run([sys.executable, "-m", "rerun", "analytics", "disable"], capture_output=True, timeout=60)
+
+# The suite runs more processes than the machine has cores (three workers on two,
+# each starting lockstep pairs): a lockstep process that busy-waits for its peer
+# only takes CPU from another test's process, so the children sleep in select
+# instead (SHIPHIL_SPIN_S, autopilot/process.py; lockstep results do not depend on
+# it). And with PYTHONDONTWRITEBYTECODE set, every child would compile the
+# project's modules again (~0.1 s CPU a process): the session caches bytecode
+# (__pycache__, ignored by git), as Python does by default.
+os.environ.setdefault("SHIPHIL_SPIN_S", "0")
+os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
+sys.dont_write_bytecode = False
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "configs" / "scenarios"
