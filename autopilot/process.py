@@ -40,7 +40,7 @@ from shipbase.clock import WALL, Clock
 from shipbase.config import command_limits
 from shipbase.errors import RunError, UsageError
 from shipbase.numeric import normalise
-from shipbase.rows import AUTOPILOT_ROW
+from shipbase.rows import AUTOPILOT_ROW, RowLog
 
 SPIN_S = 0.001  # lockstep: busy-wait this long for the next sample before sleeping
 
@@ -84,7 +84,9 @@ class Autopilot:
         self.thrust_lim, self.steer_lim = command_limits(scenario)
         self.sup = VesselSupervisor(self.hil)
         self.Ts = scenario.control_period_s
-        self.rows: list[tuple] = []
+        # one row per step, handed over about once a second to the sinks the app attaches
+        # (history file, recorder) and dropped: nothing per step is kept for the whole run
+        self.rows = RowLog(AUTOPILOT_ROW, chunk_rows=round(scenario.control_rate_hz))
         self.alarms: list[str] = []
         self.cstate = self.core.initial()
         self.last_est_wall = -math.inf
@@ -411,6 +413,7 @@ class Autopilot:
                 last_hb = wake
 
     def history(self) -> dict[str, np.ndarray]:
+        """The rows still held (all of them when no sink was attached: tests)."""
         return AUTOPILOT_ROW.arrays(self.rows)
 
     def counters(self) -> dict[str, int]:

@@ -55,7 +55,8 @@ from plant_emulator.vessel_profiles import check_vessel_profile, make_vessel
 from shipbase.clock import WALL, Clock
 from shipbase.config import command_limits
 from shipbase.errors import RunError
-from shipbase.rows import EMULATOR_ROW
+from shipbase.rows import EMULATOR_ROW, RowLog
+from shipbase.stats import LogHistogram
 
 H_COLUMNS = EMULATOR_ROW.names  # one row per vessel step (shipbase/rows.py)
 
@@ -107,10 +108,14 @@ class Emulator:
         else:
             self.commands = MavlinkCommandSource(link, self.hil, thrust_lim, steer_lim, self._event, on_message)
         self.can_nodes = self.commands.nodes
-        self.rows: list[tuple] = []
+        # one row per vessel step, handed over about once a second (RowLog) to the sinks
+        # the app attaches (history file, recorder): nothing per step kept for the whole run
+        rate = scenario.control_rate_hz if mode == "lockstep" else self.hil.ins_rate_hz
+        self.rows = RowLog(EMULATOR_ROW, chunk_rows=round(rate))
         self._sent = (math.nan,) * 6
         self.recorder = None
-        self.latency_ms: list[float] = []  # state sent -> its command received
+        self.latency_ms: list[float] = []  # state sent -> its command received: the latest few,
+        self.latency_hist = LogHistogram()  # then counted here (bounded)
 
     commands_ok = property(lambda self: self.commands.commands_ok)
     commands_bad = property(lambda self: self.commands.commands_bad)
@@ -226,7 +231,7 @@ class Emulator:
             self.plant.prepare(pst, Ts)  # what the step needs of time alone, while the autopilot computes
             self._await_answer(t, k, lambda timeout: src.answer(t, stamp, timeout), src.what)
             d = src.lockstep_demand(t)
-            self.latency_ms.append((self.clock.now() - t_pub) * 1e3)
+            self._latency((self.clock.now() - t_pub) * 1e3)
             if self.first_answer_wall is None:
                 self.first_answer_wall = self.clock.now()
             prev = pst.ship
@@ -306,7 +311,21 @@ class Emulator:
                 for key in src.take(mission_time, t_next - now, stamp_key):
                     sent = published.pop(key, None)
                     if sent is not None:
-                        self.latency_ms.append((self.clock.now() - sent) * 1e3)
+                        self._latency((self.clock.now() - sent) * 1e3)
+
+    def _latency(self, ms: float) -> None:
+        lat = self.latency_ms
+        lat.append(ms)
+        if len(lat) >= 4096:
+            self.latency_hist.add(lat)
+            del lat[:]
+
+    def latency_histogram(self) -> LogHistogram:
+        """Every sensor-to-command latency of the run (ms), counted."""
+        self.latency_hist.add(self.latency_ms)
+        del self.latency_ms[:]
+        return self.latency_hist
 
     def history(self) -> dict[str, np.ndarray]:
+        """The rows still held (all of them when no sink was attached: tests)."""
         return EMULATOR_ROW.arrays(self.rows)

@@ -120,3 +120,51 @@ OFFLINE_ROW = RowSchema("offline", [
     *_state("est_", "/estimate"), *_CORE,
     Field("nav_current_n", "m/s"), Field("nav_current_e", "m/s"), Field("nav_nis_pos", "-"),
 ])  # fmt: skip
+
+
+class RowLog(list):
+    """The rows of a run as the loop appends them, handed over in chunks.
+
+    Without sinks it is a plain list keeping every row (unit tests, short runs
+    read ``rows`` directly). With sinks (:meth:`add_sink`: the history file,
+    the recorder), every ``chunk_rows`` rows are turned into one (n, fields)
+    float64 array, given to each sink and dropped: memory stays one chunk
+    whatever the run's length. :meth:`flush` hands over the rest (at the end).
+    ``count`` is every row appended, ``last`` the latest row (kept after a
+    hand-over: progress lines, the final state).
+    """
+
+    def __init__(self, schema: RowSchema, chunk_rows: int = 50) -> None:
+        super().__init__()
+        self.schema = schema
+        self.chunk_rows = max(1, int(chunk_rows))
+        self.sinks: list = []
+        self.handed_over = 0
+        self._last = None
+
+    def append(self, row) -> None:  # the loop's only call: one list append and a length check
+        list.append(self, row)
+        if self.sinks and len(self) >= self.chunk_rows:
+            self.flush()
+
+    def add_sink(self, sink) -> None:
+        """``sink(arr)`` is called with each chunk (an (n, len(schema)) float64 array)."""
+        self.sinks.append(sink)
+
+    @property
+    def count(self) -> int:
+        return self.handed_over + len(self)
+
+    @property
+    def last(self):
+        return self[-1] if len(self) else self._last
+
+    def flush(self) -> None:
+        if not len(self) or not self.sinks:
+            return
+        arr = np.array(self, dtype=np.float64).reshape(-1, len(self.schema))
+        self._last = self[-1]
+        self.handed_over += len(self)
+        del self[:]
+        for sink in self.sinks:
+            sink(arr)

@@ -18,8 +18,6 @@ from __future__ import annotations
 import argparse
 import sys
 
-import numpy as np
-
 from autopilot.process import Autopilot
 from drivers.link import LinkError
 from drivers.mavlink_codec import rover_mode_number
@@ -28,6 +26,7 @@ from shipbase.config import apply_cli_overrides, command_limits, load_scenario
 from shipbase.errors import EXIT_USAGE, ShiphilError, UsageError
 from shipbase.rows import AUTOPILOT_ROW
 from shiphil import can_setup, recording, stopping
+from shiphil.history import HistoryOutput
 
 
 #: Rover modes that drive from MANUAL_CONTROL (what --set-mode offers)
@@ -81,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, metavar="S")
     p.add_argument("--tlog", metavar="PATH.tlog",
                    help="write every MAVLink frame sent and received to this telemetry log (MAVProxy's format)")
-    p.add_argument("--history", metavar="PATH.npz", help="write the per-step history here")
+    p.add_argument("--history", metavar="PATH.npz", help="write the per-step history here as it goes (.hist: a stream of .npy chunks; .npz: the old npz, assembled at the end)")
     recording.add_arguments(p, peer="emulator")
     return p
 
@@ -117,6 +116,9 @@ def _main(argv: list[str] | None) -> int:
     recorder = recording.from_arguments(args)
     if recorder is not None:
         record_to(ap, recorder)
+    hist = HistoryOutput(args.history, ap.rows) if args.history else None
+    if not ap.rows.sinks:  # neither recorded nor written: nothing is kept either
+        ap.rows.add_sink(lambda arr: None)
     rc = 0
     try:
         ap.run(sc.duration_s)
@@ -136,10 +138,11 @@ def _main(argv: list[str] | None) -> int:
         link.close()
         if can_out is not None:
             can_out.close()
+        ap.rows.flush()  # the last rows to the history and the recorder
         if recorder is not None:
             recorder.close()  # every row up to the stop, and the footer
-        if args.history:
-            np.savez(args.history, **ap.history(), **ap.counters(), **{f"link_{k}": v for k, v in link.stats().items()})
+        if hist is not None:
+            hist.close({**ap.counters(), **{f"link_{k}": v for k, v in link.stats().items()}})
     return rc
 
 

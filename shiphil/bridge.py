@@ -13,7 +13,10 @@ line on stderr (shiphil.progress).
 
 from __future__ import annotations
 
+import math
 import os
+import shutil
+import weakref
 import signal
 import socket
 import subprocess
@@ -25,7 +28,9 @@ from pathlib import Path
 import numpy as np
 
 from shipbase.errors import RunError
-from shiphil.metrics import tracking_metrics
+from shipbase.stats import LogHistogram
+from shiphil.history import History
+from shiphil.metrics import ErrorStats, TrackingAccumulator
 from shiphil.progress import make as make_progress
 from shiphil import stopping
 from shiphil.recording import read_progress
@@ -90,7 +95,12 @@ def run_bridge(
     can_channel: str | None = None,
     progress=False,
 ) -> dict:
-    """Run both processes; return {"autopilot": npz dict, "emulator": npz dict, "wall_s", ...}.
+    """Run both processes; return {"autopilot": History, "emulator": History, "wall_s", ...}.
+
+    The histories (shiphil/history.py) are the children's files, read lazily:
+    ``run["autopilot"]["t"]`` is a whole column, a counter is a number, and
+    :func:`summarise` reads them a chunk at a time. The files (in a temporary
+    directory) go when both histories are no longer referenced.
 
     With ``rrd``, both record with one recording id to their own .rrd, merged
     into ``rrd`` when they have stopped, whatever the reason; with ``viewer``,
@@ -113,7 +123,7 @@ def run_bridge(
     port = free_udp_port()
     duration = duration_s or scenario.duration_s
     tmp = Path(tempfile.mkdtemp(prefix="shiphil-"))
-    ap_hist, emu_hist = tmp / "autopilot.npz", tmp / "emulator.npz"
+    ap_hist, emu_hist = tmp / "autopilot.hist", tmp / "emulator.hist"
     prog = make_progress(progress, duration, f"{scenario.name} {controller} {mode}")
     progress_file = tmp / "progress"
     common = ["--config", str(scenario_path), "--mode", mode]
@@ -254,7 +264,8 @@ def run_bridge(
             lines = [ln for ln in errs[name].strip().splitlines() if ln.strip()]
             last = lines[-1] if lines else f"exit code {p.returncode}"
             raise BridgeError(f"{name} failed (exit {p.returncode}): {last}")
-    out = {"autopilot": dict(np.load(ap_hist)), "emulator": dict(np.load(emu_hist)), "wall_s": wall,
+    keep = _TempDir(tmp)
+    out = {"autopilot": History(ap_hist, keep), "emulator": History(emu_hist, keep), "wall_s": wall,
            "stderr": errs, "duration_s": duration,
            "command_profile": profile or scenario.hil.command_profile,
            "sensors": sensors or scenario.hil.sensors,
@@ -262,10 +273,15 @@ def run_bridge(
            "command_link": link, "can_log": str(can_log) if link == "can" and can_log is not None else None}  # fmt: skip
     out["rrd"] = str(rrd) if rrd is not None else None
     out["tlogs"] = tlogs
-    for f in (ap_hist, emu_hist):
-        f.unlink(missing_ok=True)
-    tmp.rmdir()
     return out
+
+
+class _TempDir:
+    """A run's temporary directory, removed with its last History."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        weakref.finalize(self, shutil.rmtree, str(path), True)
 
 
 # a state stamp pairs with the vessel step it was measured at: the same stamp (our
@@ -299,16 +315,133 @@ def _percentiles(x) -> dict | None:
     return {"p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99)), "max": float(np.max(x))}
 
 
+def _chunks(h, names, rows: int = 20_000):
+    """Column chunks of a history: a :class:`shiphil.history.History` (read
+    from its file a chunk at a time) or a dict of arrays (sliced)."""
+    if hasattr(h, "chunks"):
+        yield from h.chunks(rows, names)
+        return
+    n = len(h[names[0]])
+    for i in range(0, n, rows):
+        yield {k: np.asarray(h[k], dtype=np.float64)[i:i + rows] for k in names}
+
+
+def _last(h, name: str):
+    if hasattr(h, "last"):
+        return h.last(name)
+    v = h[name]
+    return float(v[-1]) if len(v) else None
+
+
+def _first(h, name: str):
+    if hasattr(h, "first"):
+        return h.first(name)
+    v = h[name]
+    return float(v[0]) if len(v) else None
+
+
+def _reference(traj, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    ref = [traj.sample(float(ti)) for ti in t]
+    return np.array([r.x for r in ref]), np.array([r.y for r in ref])
+
+
+def honest_tracking(run: dict, traj, band_m: float, chunk_rows: int = 20_000) -> dict:
+    """The tracking metrics of a run, in one streaming pass over both histories.
+
+    ``state``: each state sample the autopilot used, at its own stamp: the
+    reference at the stamp's mission time ((stamp - first stamp) / 1e6, the
+    trajectory evaluated there, not at the step's loop time), the truth of the
+    vessel step of that stamp (``PAIR_TOLERANCE_US``); a row whose stamp is
+    not newer than every earlier row's (a sample held through an outage, a
+    failsafe's neutral steps on the last sample) is not counted again.
+    ``truth``: the emulator's true position against the reference at the
+    emulator's own mission time, every vessel step from the autopilot's first
+    stamp to its last: what actually happened, held samples or not.
+    Memory: one chunk of each history and the accumulators.
+    """
+    a, e = run["autopilot"], run["emulator"]
+    first = _first(a, "stamp_us")
+    last = _last(a, "stamp_us")
+    state = TrackingAccumulator(band_m)
+    truth = TrackingAccumulator(band_m)
+    state_stats, truth_stats = ErrorStats(), ErrorStats()
+    late, comp = LogHistogram(), LogHistogram()
+    counts = {"steps": 0, "states": 0, "held": 0, "unpaired": 0}
+    if first is None:
+        return {"state": state, "truth": truth, "counts": counts, "lateness": late, "compute": comp}
+    emu_names = ("stamp_us", "x", "y", "tau_u", "tau_r")
+    emu_iter = _chunks(e, emu_names, chunk_rows)
+    buf = {k: np.zeros(0) for k in emu_names}
+    emu_done = False
+    newest = -math.inf  # the newest stamp counted so far
+
+    def more_truth() -> bool:
+        nonlocal buf, emu_done
+        try:
+            ch = next(emu_iter)
+        except StopIteration:
+            emu_done = True
+            return False
+        st = ch["stamp_us"]
+        sel = (st >= first) & (st <= last)
+        if sel.any():
+            tt = (st[sel] - first) / 1e6
+            xd, yd = _reference(traj, tt)
+            err = np.hypot(ch["x"][sel] - xd, ch["y"][sel] - yd)
+            truth.add(tt, err, ch["tau_u"][sel], ch["tau_r"][sel], np.zeros(len(tt), bool))
+            truth_stats.add(tt, err)
+        buf = {k: np.concatenate([buf[k], ch[k]]) for k in emu_names}
+        return True
+
+    for ch in _chunks(a, ("stamp_us", "saturated", "lateness_ms", "compute_us"), chunk_rows):
+        st = ch["stamp_us"]
+        counts["steps"] += len(st)
+        late.add(ch["lateness_ms"])
+        comp.add(ch["compute_us"])
+        prev_max = np.maximum.accumulate(np.concatenate([[newest], st]))[:-1]
+        fresh = st > prev_max
+        counts["held"] += int(np.count_nonzero(~fresh))
+        if len(st):
+            newest = max(newest, float(st.max()))
+        st_f, sat = st[fresh], ch["saturated"][fresh] > 0.5
+        if not len(st_f):
+            continue
+        top = st_f.max()
+        while not emu_done and (len(buf["stamp_us"]) == 0 or buf["stamp_us"][-1] <= top):
+            more_truth()
+        es = buf["stamp_us"]
+        j = np.searchsorted(es, st_f, side="right") - 1
+        ok = j >= 0
+        ok[ok] &= (st_f[ok] - es[j[ok]]) <= PAIR_TOLERANCE_US
+        counts["unpaired"] += int(np.count_nonzero(~ok))
+        if ok.any():
+            jj = j[ok]
+            tt = (st_f[ok] - first) / 1e6
+            xd, yd = _reference(traj, tt)
+            err = np.hypot(buf["x"][jj] - xd, buf["y"][jj] - yd)
+            state.add(tt, err, buf["tau_u"][jj], buf["tau_r"][jj], sat[ok])
+            state_stats.add(tt, err)
+            counts["states"] += len(tt)
+            keep = int(jj.max())  # later states pair at or after this vessel step
+            buf = {k: v[keep:] for k, v in buf.items()}
+    while not emu_done:
+        more_truth()
+    return {"state": state, "truth": truth, "counts": counts, "lateness": late, "compute": comp,
+            "state_stats": state_stats, "truth_stats": truth_stats}
+
+
 def summarise(run: dict, scenario, controller: str, mode: str) -> dict:
-    m = merged(run)
+    """The run's summary: tracking metrics (``metrics``: at the states the
+    autopilot used, paired honestly; ``truth_metrics``: every vessel step),
+    timing and link counters. Computed in one streaming pass
+    (:func:`honest_tracking`): memory independent of the run's length."""
     a = run["autopilot"]
-    t = m["ap_t"]
-    err = np.hypot(m["true_x"] - m["ap_x_d"], m["true_y"] - m["ap_y_d"])
-    metrics = tracking_metrics(
-        t, err, m["true_tau_u"], m["true_tau_r"], m["ap_saturated"] > 0.5, scenario.metrics.convergence_band_m
-    )
-    late = a["lateness_ms"]
-    comp = a["compute_us"]
+    band = scenario.metrics.convergence_band_m
+    h = honest_tracking(run, scenario.make_trajectory(), band)
+    metrics = h["state"].result()
+    truth = h["truth"].result()
+    truth.pop("saturation_fraction")
+    late, comp = h["lateness"], h["compute"]
     sim = float(run["duration_s"])
     return {
         "scenario": scenario.name,
@@ -322,20 +455,22 @@ def summarise(run: dict, scenario, controller: str, mode: str) -> dict:
         "state_filter": run["state_filter"],
         "command_link": run.get("command_link", "mavlink"),
         "metrics": metrics,
+        # the ship's own error every vessel step (held samples or not): a summary at the
+        # states can miss an excursion between them, never report one that did not happen
+        "truth_metrics": truth,
+        "errors": {"state": h["state_stats"].result(), "truth": h["truth_stats"].result()},
+        "pairing": h["counts"],
         "timing": {
             # simulated time over the wall time of the emulator's loop (from the
             # first command on); "end_to_end_factor" includes process start-up
             "realtime_factor": sim / float(run["emulator"]["loop_wall_s"]),
             "end_to_end_factor": sim / run["wall_s"],
-            "lateness_ms": {
-                "p50": float(np.percentile(late, 50)),
-                "p99": float(np.percentile(late, 99)),
-                "max": float(late.max()),
-            },
-            "compute_us": {"p50": float(np.percentile(comp, 50)), "p99": float(np.percentile(comp, 99))},
+            # percentiles from log-binned histograms (shipbase/stats.py): within 1.2 %; max exact
+            "lateness_ms": {"p50": late.percentile(50), "p99": late.percentile(99), "max": late.max},
+            "compute_us": {"p50": comp.percentile(50), "p99": comp.percentile(99)},
             "overruns": int(a["overruns"]),
             # vessel side: a state sample sent -> the command answering it received
-            "sensor_to_command_ms": _percentiles(run["emulator"].get("latency_ms")),
+            "sensor_to_command_ms": _latency(run["emulator"]),
         },
         "link": {
             "rx_frames": int(a["link_rx_frames"]),
@@ -351,6 +486,16 @@ def summarise(run: dict, scenario, controller: str, mode: str) -> dict:
         },
         **({"can": _can_summary(run)} if run.get("command_link") == "can" else {}),
     }
+
+
+def _latency(e) -> dict | None:
+    d = e.get("latency_hist") if hasattr(e, "get") else None
+    if isinstance(d, dict):
+        hist = LogHistogram.from_dict(d)
+        if hist.n == 0:
+            return None
+        return {"p50": hist.percentile(50), "p99": hist.percentile(99), "max": hist.max}
+    return _percentiles(e.get("latency_ms"))
 
 
 def _can_summary(run: dict) -> dict:

@@ -13,8 +13,6 @@ from __future__ import annotations
 import argparse
 import sys
 
-import numpy as np
-
 from drivers.link import LinkError
 from drivers.mavlink_link import MavLink
 from plant_emulator.emulator import Emulator
@@ -23,6 +21,7 @@ from shipbase.config import apply_cli_overrides, check_mode, load_scenario
 from shipbase.errors import EXIT_USAGE, ShiphilError, UsageError
 from shipbase.rows import EMULATOR_ROW
 from shiphil import can_setup, recording, stopping
+from shiphil.history import HistoryOutput
 
 
 def open_can_nodes(sc, config_path: str, args):
@@ -68,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
     can_setup.add_arguments(p)
     p.add_argument("--tlog", metavar="PATH.tlog",
                    help="write every MAVLink frame sent and received to this telemetry log (MAVProxy's format)")
-    p.add_argument("--history", metavar="PATH.npz", help="write the ground truth per step here")
+    p.add_argument("--history", metavar="PATH.npz", help="write the ground truth per step here as it goes (.hist, or .npz assembled at the end)")
     recording.add_arguments(p, peer="autopilot")
     return p
 
@@ -102,6 +101,9 @@ def _main(argv: list[str] | None) -> int:
     recorder = recording.from_arguments(args)
     if recorder is not None:
         record_to(emu, recorder)
+    hist = HistoryOutput(args.history, emu.rows) if args.history else None
+    if not emu.rows.sinks:  # neither recorded nor written: nothing is kept either
+        emu.rows.add_sink(lambda arr: None)
     rc = 0
     try:
         emu.run(sc.duration_s)
@@ -114,21 +116,20 @@ def _main(argv: list[str] | None) -> int:
         link.close()
         if can is not None:
             can[0].close()
+        emu.rows.flush()  # the last rows to the history and the recorder
         if recorder is not None:
             recorder.close()  # every row up to the stop, and the footer
-        if args.history:
-            np.savez(
-                args.history,
-                **emu.history(),
-                latency_ms=np.array(emu.latency_ms, dtype=np.float64),
-                watchdog_events=emu.watchdog_events,
-                loop_wall_s=emu.loop_wall_s,
-                commands_ok=emu.commands_ok,
-                commands_bad=emu.commands_bad,
+        if hist is not None:
+            hist.close({
+                "latency_hist": emu.latency_histogram().to_dict(),
+                "watchdog_events": emu.watchdog_events,
+                "loop_wall_s": emu.loop_wall_s,
+                "commands_ok": emu.commands_ok,
+                "commands_bad": emu.commands_bad,
                 **emu.commands.counts(),
                 **{f"services_{k}": v for k, v in emu.services.counts.items()},
                 **{f"link_{k}": v for k, v in link.stats().items()},
-            )
+            })
     return rc
 
 

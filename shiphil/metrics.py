@@ -338,3 +338,160 @@ def metrics_markdown_table(rows: list[tuple[str, dict]]) -> str:
     ]
     lines += ["| " + " | ".join(r) + " |" for r in body]
     return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------
+# streaming
+# --------------------------------------------------------------------------
+
+class TrackingAccumulator:
+    """:func:`tracking_metrics` fed in chunks: the same numbers (to rounding:
+    the integrals are the same trapezoid sums, added in a different order)
+    with memory independent of the run's length.
+
+    Kept: the last sample (for the trapezoid between chunks and the total
+    variation), the running integrals, and for convergence only the last
+    sample at or above the band: the time of the sample after it, the ISE
+    integral up to that sample and the max of the error since then.
+    """
+
+    def __init__(self, convergence_band_m: float = 1.0) -> None:
+        if isinstance(convergence_band_m, (bool, np.bool_)):
+            raise ValueError(f"convergence_band_m must be a number > 0, got {convergence_band_m!r}")
+        try:
+            band = float(convergence_band_m)
+        except (TypeError, ValueError):
+            raise ValueError(f"convergence_band_m must be a number > 0, got {convergence_band_m!r}") from None
+        if not math.isfinite(band) or band <= 0.0:
+            raise ValueError(f"convergence_band_m must be finite and > 0, got {convergence_band_m!r}")
+        self.band = band
+        self.n = 0
+        self.t0 = self.last = None  # last: (t, e, tau_u, tau_r)
+        self.iae = self.ise = self.itae = self.eu = self.er = self.tvu = self.tvr = 0.0
+        self.n_sat = 0
+        self.outside_last = False  # the latest sample is at or above the band
+        self.ever_outside = False
+        self.t_conv = None  # the time of the first sample of the final stay inside
+        self.ise_at_conv = 0.0
+        self.max_since = -math.inf  # max error since t_conv
+
+    def add(self, t_s, err_m, tau_u_N, tau_r_Nm, saturated) -> None:
+        t = _as_float_1d("t_s", t_s)
+        e = _as_float_1d("err_m", err_m)
+        tu = _as_float_1d("tau_u_N", tau_u_N)
+        tr = _as_float_1d("tau_r_Nm", tau_r_Nm)
+        sat = _as_bool_1d("saturated", saturated)
+        n = t.shape[0]
+        for name, arr in (("err_m", e), ("tau_u_N", tu), ("tau_r_Nm", tr), ("saturated", sat)):
+            if arr.shape[0] != n:
+                raise ValueError(f"{name} has length {arr.shape[0]}, expected {n} (length of t_s)")
+        if n == 0:
+            return
+        for name, arr in (("t_s", t), ("err_m", e), ("tau_u_N", tu), ("tau_r_Nm", tr)):
+            bad = ~np.isfinite(arr)
+            if bad.any():
+                k = int(np.argmax(bad))
+                raise ValueError(f"{name} must be finite, got {arr[k]} at sample {self.n + k}")
+        if np.any(e < 0):
+            k = int(np.argmax(e < 0))
+            raise ValueError(f"err_m must be >= 0 (an error norm), got {e[k]} at sample {self.n + k}")
+        if self.last is not None:  # the trapezoid across the chunks' seam
+            t = np.concatenate([[self.last[0]], t])
+            e = np.concatenate([[self.last[1]], e])
+            tu = np.concatenate([[self.last[2]], tu])
+            tr = np.concatenate([[self.last[3]], tr])
+            fresh = slice(1, None)
+        else:
+            self.t0 = float(t[0])
+            fresh = slice(0, None)
+        dt = np.diff(t)
+        if np.any(dt <= 0):
+            k = int(np.argmax(dt <= 0))
+            raise ValueError(f"t_s must be strictly increasing, got {t[k + 1]!r} after {t[k]!r}")
+        t0 = self.t0
+        ae = np.abs(e)
+        # cumulative ISE at each sample of this chunk (index 0: the carried sample)
+        ise_steps = 0.5 * (e[1:] ** 2 + e[:-1] ** 2) * dt
+        ise_cum = self.ise + np.concatenate([[0.0], np.cumsum(ise_steps)])
+        self.iae += float(0.5 * np.sum((ae[1:] + ae[:-1]) * dt))
+        self.ise = float(ise_cum[-1])
+        w = (t - t0) * ae
+        self.itae += float(0.5 * np.sum((w[1:] + w[:-1]) * dt))
+        self.eu += float(0.5 * np.sum((tu[1:] ** 2 + tu[:-1] ** 2) * dt))
+        self.er += float(0.5 * np.sum((tr[1:] ** 2 + tr[:-1] ** 2) * dt))
+        self.tvu += float(np.sum(np.abs(np.diff(tu))))
+        self.tvr += float(np.sum(np.abs(np.diff(tr))))
+        self.n_sat += int(np.count_nonzero(sat))
+        # convergence: the last sample of the new ones at or above the band
+        new_e, new_t, new_ise = e[fresh], t[fresh], ise_cum[fresh]
+        out = np.flatnonzero(new_e >= self.band)
+        if out.size:
+            j = int(out[-1])
+            self.ever_outside = True
+            if j == len(new_e) - 1:
+                self.outside_last, self.t_conv, self.max_since = True, None, -math.inf
+            else:
+                self.outside_last = False
+                self.t_conv, self.ise_at_conv = float(new_t[j + 1]), float(new_ise[j + 1])
+                self.max_since = float(np.max(new_e[j + 1:]))
+        else:
+            if self.t_conv is None and not self.outside_last:  # inside from the start
+                self.t_conv, self.ise_at_conv = t0, 0.0
+            elif self.t_conv is None:  # entered the band at this chunk's first sample
+                self.t_conv, self.ise_at_conv = float(new_t[0]), float(new_ise[0])
+                self.max_since = -math.inf
+            self.outside_last = False
+            self.max_since = max(self.max_since, float(np.max(new_e)))
+        self.n += len(new_e)
+        self.last = (float(t[-1]), float(e[-1]), float(tu[-1]), float(tr[-1]))
+
+    def result(self) -> dict:
+        """The dict of :func:`tracking_metrics` (keys :data:`METRIC_KEYS`)."""
+        if self.n < 2:
+            raise ValueError(f"t_s must have at least 2 samples, got {self.n}")
+        t_end, e_end = self.last[0], self.last[1]
+        if self.outside_last:
+            conv, rms, max_after = None, math.sqrt(self.ise / (t_end - self.t0)), None
+        elif self.t_conv == t_end:
+            conv, rms, max_after = self.t_conv - self.t0, abs(e_end), e_end
+        else:
+            conv = self.t_conv - self.t0
+            rms = math.sqrt((self.ise - self.ise_at_conv) / (t_end - self.t_conv))
+            max_after = self.max_since
+        return {
+            "convergence_time_s": None if conv is None else float(conv),
+            "convergence_band_m": self.band,
+            "iae_m_s": self.iae,
+            "ise_m2_s": self.ise,
+            "itae_m_s2": self.itae,
+            "rms_error_m": float(rms),
+            "max_error_after_convergence_m": None if max_after is None else float(max_after),
+            "final_error_m": float(e_end),
+            "tv_tau_u_N": self.tvu,
+            "tv_tau_r_Nm": self.tvr,
+            "energy_tau_u_N2s": self.eu,
+            "energy_tau_r_N2m2s": self.er,
+            "saturation_fraction": self.n_sat / self.n,
+        }
+
+
+class ErrorStats:
+    """Time-free statistics of an error series fed in chunks: samples, RMS
+    over samples, max (and the time of the max)."""
+
+    def __init__(self) -> None:
+        self.n, self.sq, self.max, self.t_max = 0, 0.0, -math.inf, None
+
+    def add(self, t_s, err_m) -> None:
+        e = np.asarray(err_m, dtype=np.float64)
+        if e.size == 0:
+            return
+        self.n += e.size
+        self.sq += float(np.sum(e * e))
+        k = int(np.argmax(e))
+        if e[k] > self.max:
+            self.max, self.t_max = float(e[k]), float(np.asarray(t_s)[k])
+
+    def result(self) -> dict:
+        return {"samples": self.n, "rms_m": math.sqrt(self.sq / self.n) if self.n else None,
+                "max_m": self.max if self.n else None, "t_max_s": self.t_max}

@@ -57,6 +57,7 @@ turns them off); tests and CI run with XDG directories of their own with analyti
 from __future__ import annotations
 
 import os
+import queue
 import threading
 import time
 import uuid
@@ -71,6 +72,7 @@ import numpy as np
 
 APP_ID = "shiphil"
 BATCH_S = 1.0  # the recorder process writes what it received at most this often
+QUEUE_CHUNKS = 64  # RowLog chunks (about a second each) waiting for the feeder, at most
 
 
 def new_recording_id() -> str:
@@ -268,6 +270,7 @@ class Recorder:
         if not self._conn.poll(60.0) or self._conn.recv() != "ready":
             raise RuntimeError("the Rerun recorder process did not start")
         self._sources: list[dict] = []
+        self._queue: queue.Queue = queue.Queue(maxsize=QUEUE_CHUNKS)
         self._events: list[tuple[float, str, str]] = []
         self._ev_done = 0
         self._lock = threading.Lock()
@@ -293,13 +296,22 @@ class Recorder:
         skip_nan: bool = True,
         time_scale: float = 1.0,
     ) -> None:
-        """Record ``rows`` (a list the loop appends tuples to): ``columns`` are
-        (index in the tuple, entity path); ``pose`` the (x, y, psi) indices for
-        the map. NaN values (no estimate in failsafe) are left out."""
+        """Record ``rows``: ``columns`` are (index in the row, entity path);
+        ``pose`` the (x, y, psi) indices for the map. NaN values (no estimate
+        in failsafe) are left out.
+
+        A :class:`shipbase.rows.RowLog` pushes its chunks here as it hands them
+        over (and drops them): they wait in a bounded queue (``QUEUE_CHUNKS``;
+        a loop faster than the recorder waits for it rather than the queue
+        growing) until the feeder sends them. A plain list (offline runs) is
+        read from instead: the rows added since the last pass, every flush."""
         with self._lock:
             i = len(self._sources)
-            self._sources.append({"rows": rows, "done": 0, "t": time_index, "scale": time_scale})
+            push = hasattr(rows, "add_sink")
+            self._sources.append({"rows": rows, "done": 0, "t": time_index, "scale": time_scale, "push": push})
             self._put(("attach", i, time_index, list(columns), pose, skip_nan, time_scale))
+        if push:
+            rows.add_sink(lambda arr, i=i: self._queue.put((i, arr)))
 
     def event(self, sim_time_s: float, text: str, level: str = "INFO") -> None:
         """A text log entry (mode changes, failsafe, alarms): rare."""
@@ -312,7 +324,15 @@ class Recorder:
         self._put(("map", np.asarray(reference_xy, dtype=np.float64), length_m, beam_m))
 
     def _feed(self) -> None:
+        while True:  # the chunks pushed by RowLogs
+            try:
+                i, arr = self._queue.get_nowait()
+            except queue.Empty:
+                break
+            self._put(("rows", i, arr, time.time()))
         for i, src in enumerate(self._sources):
+            if src["push"]:
+                continue
             rows = src["rows"]
             n = len(rows)  # the loop only appends: rows[:n] are complete
             if n > src["done"]:
@@ -322,7 +342,8 @@ class Recorder:
         n = len(self._events)
         if n > self._ev_done:
             self._put(("events", self._events[self._ev_done : n]))
-            self._ev_done = n
+            del self._events[:n]  # sent: not kept (the loop only appends, after these)
+            self._ev_done = 0
 
     def _writer(self) -> None:
         while not self._stop.wait(self._flush_s):
@@ -355,8 +376,9 @@ def write_progress(path: str | Path, sources: Sequence[dict]) -> None:
     t = None
     for src in sources:
         rows = src["rows"]
-        if rows:
-            v = float(rows[-1][src["t"]]) * src["scale"]
+        last = rows.last if hasattr(rows, "add_sink") else (rows[-1] if rows else None)
+        if last is not None:
+            v = float(last[src["t"]]) * src["scale"]
             if np.isfinite(v):
                 t = v if t is None else max(t, v)
     if t is None:
