@@ -282,18 +282,245 @@ MAX_ALARMS_SHOWN = 10
 
 
 def inspect_text(path: str | Path, band_m: float = 1.0) -> str:
-    """A summary of one recording: what ran, for how long, its alarms and its metrics."""
+    """A summary of one recording: what ran, for how long, its alarms and its metrics.
+
+    Read a chunk at a time (:func:`scan_recording`): memory independent of the
+    recording's length."""
+    from shiphil.metrics import format_metrics_table
+
+    p = Path(path)
+    sc = scan_recording(p, band_m)
+    lines = [
+        f"{p.stem} ({p})",
+        f"  scenario   {sc['scenario']}",
+        f"  controller {sc['controller']}",
+        f"  mode       {sc['mode']}",
+        f"  duration   {sc['duration_s']:.2f} s",
+        f"  control    {sc['steps']} steps at {sc['control_rate_hz']:.4g} Hz",
+    ]
+    alarms = sc["alarms"]
+    lines.append(f"  alarms     {sc['n_alarms']}")
+    lines += [f"    {a}" for a in alarms[:MAX_ALARMS_SHOWN]]
+    if sc["n_alarms"] > MAX_ALARMS_SHOWN:
+        lines.append(f"    ... and {sc['n_alarms'] - MAX_ALARMS_SHOWN} more")
+    return "\n".join(lines) + "\n\n" + format_metrics_table([(p.stem, sc["metrics"])])
+
+
+def _inspect_text_loaded(path: str | Path, band_m: float = 1.0) -> str:
+    """:func:`inspect_text` from the whole recording in memory (the reference it is tested against)."""
     from shiphil.metrics import format_metrics_table
 
     p = Path(path)
     h = history_from_recording(p)
     lines = _summary_lines(p.stem, p, h)
-    alarms = [e for e in load_events(p) if "ALARM" in e or "WARN" in e or "safe state" in e]
+    alarms = [e for e in load_events(p) if _is_alarm(e)]
     lines.append(f"  alarms     {len(alarms)}")
     lines += [f"    {a}" for a in alarms[:MAX_ALARMS_SHOWN]]
     if len(alarms) > MAX_ALARMS_SHOWN:
         lines.append(f"    ... and {len(alarms) - MAX_ALARMS_SHOWN} more")
     return "\n".join(lines) + "\n\n" + format_metrics_table([(p.stem, h.metrics(band_m))])
+
+
+def _is_alarm(e: str) -> bool:
+    return "ALARM" in e or "WARN" in e or "safe state" in e
+
+
+# ----------------------------------------------------------------------------- streaming
+
+
+class _Unordered(Exception):
+    """An entity's chunks are not in time order: the streaming join does not apply."""
+
+
+class _EntityReader:
+    """One entity's (sim_time ns, value) samples, pulled chunk by chunk in time order."""
+
+    def __init__(self, store, entity: str) -> None:
+        self._it = iter(store.stream().filter(content=entity, is_static=False))
+        self.t = np.zeros(0, np.int64)
+        self.v = np.zeros(0)
+        self.done = False
+        self.seen = False  # any sample at all
+        self._floor = None  # every sample at or below this time has been consumed
+
+    def _pull(self) -> None:
+        while True:
+            try:
+                ch = next(self._it)
+            except StopIteration:
+                self.done = True
+                return
+            try:
+                b = ch.to_record_batch()
+            except Exception:  # noqa: BLE001 - a chunk we cannot decode is not ours
+                continue
+            names = b.schema.names
+            if TIME_COL not in names or SCALAR_COL not in names:
+                continue
+            t = _time_ns(b.column(TIME_COL))
+            v = _scalar_values(b.column(SCALAR_COL))
+            order = np.argsort(t, kind="stable")
+            t, v = t[order], v[order]
+            if not len(t):
+                continue
+            if (len(self.t) and t[0] < self.t[-1]) or (self._floor is not None and t[0] <= self._floor):
+                raise _Unordered()
+            self.seen = True
+            self.t = np.concatenate([self.t, t])
+            self.v = np.concatenate([self.v, v])
+            return
+
+    def cover(self, t_hi: int) -> None:
+        """Pull until a sample after ``t_hi`` is held (or the entity ends)."""
+        while not self.done and (not len(self.t) or self.t[-1] <= t_hi):
+            self._pull()
+
+    def take(self, t_hi: int) -> tuple[np.ndarray, np.ndarray]:
+        """The samples up to ``t_hi`` (consumed)."""
+        k = int(np.searchsorted(self.t, t_hi, side="right"))
+        out = (self.t[:k], self.v[:k])
+        self.t, self.v = self.t[k:], self.v[k:]
+        self._floor = t_hi if self._floor is None else max(self._floor, t_hi)
+        return out
+
+
+_METRIC_COLUMNS = ("t", "x", "y", "y_d", "tau_u", "tau_r", "saturated")
+
+
+def _open_store(p: Path):
+    if not p.exists():
+        raise RecordingError(f"{p}: file not found")
+    if not p.is_file():
+        raise RecordingError(f"{p}: not a file")
+    import rerun.chunk as rc
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return rc.RrdReader(str(p)).store()
+
+
+def scan_recording(path: str | Path, band_m: float = 1.0) -> dict:
+    """What :func:`inspect_text` shows, read a chunk at a time: each scalar entity
+    the metrics need is pulled in time order and joined on the control steps
+    (the samples of ``/reference/x_d``) window by window exactly as
+    :func:`history_from_recording` joins the whole (a run of one sim_time is
+    never split between windows); the metrics go to a
+    :class:`shiphil.metrics.TrackingAccumulator`, the control rate is the
+    median step from a count of the step lengths. Static texts and events are
+    read on their own; of the alarms only the count and the first ten (in
+    sim_time order) are kept. Memory: a window of each entity (a recorder
+    chunk, about a second of steps) and the accumulators. A recording whose
+    chunks are not in time order is read whole instead."""
+    import heapq
+    from collections import Counter
+
+    from shiphil.metrics import TrackingAccumulator
+
+    p = Path(path)
+    try:
+        store = _open_store(p)
+        texts: dict[str, str] = {}
+        for ch in store.stream().filter(is_static=True):
+            b = ch.to_record_batch()
+            if TEXT_COL in b.schema.names:
+                vals = [v for v in b.column(TEXT_COL).to_pylist() if v is not None]
+                if vals:
+                    v = vals[-1]
+                    texts[str(ch.entity_path)] = v[-1] if isinstance(v, list) else str(v)
+        n_alarms, first_alarms, meta_events, seq = 0, [], [], 0
+        for ch in store.stream().filter(content="/log/events", is_static=False):
+            b = ch.to_record_batch()
+            if TIME_COL not in b.schema.names or "TextLog:text" not in b.schema.names:
+                continue
+            for ti, v in zip(_time_ns(b.column(TIME_COL)), b.column("TextLog:text").to_pylist()):
+                if v is None:
+                    continue
+                text = v[-1] if isinstance(v, list) else str(v)
+                item = (int(ti), seq, text)
+                seq += 1
+                if _is_alarm(text):
+                    n_alarms += 1
+                    heapq.heappush(first_alarms, (-item[0], -item[1], text))  # the ten earliest
+                    if len(first_alarms) > MAX_ALARMS_SHOWN:
+                        heapq.heappop(first_alarms)
+                if text.startswith(("offline run: ", "mode: CONTROL")):
+                    meta_events.append(item)
+                    meta_events = sorted(meta_events)[:2]
+        alarms = [t for _, _, t in sorted(first_alarms, reverse=True)]
+        scenario, controller, mode = _meta(p, texts, [e[2] for e in sorted(meta_events)])
+        readers = {n: _EntityReader(store, ENTITY_OF[n]) for n in _METRIC_COLUMNS}
+        base = _EntityReader(store, BASE_ENTITY)
+        acc = TrackingAccumulator(band_m)
+        steps, dts, t_first, t_last, prev_t = 0, Counter(), None, None, None
+        base.cover(-(2**62))
+        while len(base.t):
+            base.cover(int(base.t[-1]))  # the next chunk is in: the last time's run is whole
+            hi = int(base.t[-1]) if base.done else int(base.t[base.t < base.t[-1]][-1]) \
+                if np.any(base.t < base.t[-1]) else int(base.t[-1])
+            bt, bv = base.take(hi)
+            cols = {"x_d": bv.astype(np.float64)}
+            for n, r in readers.items():
+                r.cover(hi)
+                cols[n], ok = _lookup(bt, r.take(hi))
+                if n in ("x", "y"):
+                    cols[f"ok_{n}"] = ok
+            if not readers["t"].seen:
+                cols["t"] = bt.astype(np.float64) / 1e9
+            keep = cols["ok_x"] & cols["ok_y"] & ~np.isnan(cols["t"])
+            t = cols["t"][keep]
+            if len(t):
+                e = np.hypot(cols["x"][keep] - cols["x_d"][keep], cols["y"][keep] - cols["y_d"][keep])
+                acc.add(t, e, cols["tau_u"][keep], cols["tau_r"][keep], cols["saturated"][keep] > 0.5)
+                tt = t if prev_t is None else np.concatenate([[prev_t], t])
+                d = np.diff(tt)
+                dts.update(d[d > 0].tolist())
+                steps += len(t)
+                t_first = t[0] if t_first is None else t_first
+                t_last = prev_t = float(t[-1])
+            if len(base.t) == 0 and not base.done:
+                base.cover(hi)
+    except RecordingError:
+        raise
+    except _Unordered:
+        return _scan_loaded(p, band_m)
+    except ValueError as e:
+        if "must be" in str(e) or "at least" in str(e):  # the metrics' own (e.g. a missing column: NaN)
+            raise
+        raise RecordingError(f"{p}: not a readable Rerun recording: {_one_line(e)}") from None
+    except Exception as e:  # noqa: BLE001 - rerun raises RuntimeError/ValueError/OSError
+        raise RecordingError(f"{p}: not a readable Rerun recording: {_one_line(e)}") from None
+    if not readers["x"].seen:
+        raise RecordingError(f"{p}: no /truth/x samples (not a shiphil run?)")
+    if steps == 0 and not base.seen:
+        raise RecordingError(f"{p}: no {BASE_ENTITY} samples (no control steps recorded)")
+    if steps == 0:
+        raise RecordingError(f"{p}: no control step has a /truth sample at its sim_time")
+    rate = 1.0 / _median_of_counts(dts) if dts else float("nan")
+    if steps < 2:
+        raise RecordingError(f"{p}: fewer than 2 control steps recorded")
+    return {"scenario": scenario, "controller": controller, "mode": mode, "steps": steps,
+            "control_rate_hz": rate, "duration_s": float(t_last - t_first) + 1.0 / rate,
+            "n_alarms": n_alarms, "alarms": alarms, "metrics": acc.result()}
+
+
+def _median_of_counts(c) -> float:
+    """np.median of the multiset ``c`` (value -> count)."""
+    keys = sorted(c)
+    cum = np.cumsum([c[k] for k in keys])
+    n = int(cum[-1])
+
+    def nth(i: int) -> float:
+        return keys[int(np.searchsorted(cum, i + 1))]
+
+    return nth(n // 2) if n % 2 else 0.5 * (nth(n // 2 - 1) + nth(n // 2))
+
+
+def _scan_loaded(p: Path, band_m: float) -> dict:
+    h = history_from_recording(p)
+    alarms = [e for e in load_events(p) if _is_alarm(e)]
+    return {"scenario": h.scenario, "controller": h.controller, "mode": h.mode, "steps": len(h["t"]),
+            "control_rate_hz": h.control_rate_hz, "duration_s": h.duration_s, "n_alarms": len(alarms),
+            "alarms": alarms[:MAX_ALARMS_SHOWN], "metrics": h.metrics(band_m)}
 
 
 def _labels(paths: Sequence[Path]) -> list[str]:

@@ -1,0 +1,276 @@
+"""Soak: long runs through ``shiphil run``, watching memory, fds and file sizes.
+
+    python benchmarks/soak.py [--hours 3] [--minutes 10] [--scenario paper_line]
+                              [--every 10] [--json OUT.json] [-- EXTRA shiphil run ARGS]
+
+Two phases, each one ``shiphil run`` with a recording (``--rrd`` in a
+temporary directory): ``--hours`` simulated hours of lockstep, then
+``--minutes`` minutes of real time (0 skips a phase). Every ``--every``
+seconds of wall time it samples, for both child processes (the autopilot and
+the plant emulator, found by their command lines among the run's
+descendants) and for the rest of the tree (the recorders): RSS (psutil, or
+/proc/PID/status VmRSS), open fds (/proc/PID/fd), and the sizes of the
+recording parts and the history files as they are written. It prints a table
+per phase and the RSS slope of each child in MB per hour (least squares after
+a warm-up: the first 20 % of the samples, at least 60 s), per simulated hour
+in lockstep (the sim time of a sample read from the autopilot's history file,
+which grows by one chunk a second: rows / control rate; without one the wall
+time is mapped linearly onto the run's duration) and per wall hour in real
+time. Then it checks that every step was recorded: the summary's step count
+(``pairing.steps``) is duration x control rate.
+
+Arguments after ``--`` go to ``shiphil run`` as they are (e.g. ``--impair``).
+Not part of ``make test``: ``make soak`` (SOAK_ARGS to shorten).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+ROLES = (("autopilot", "shiphil.autopilot_app"), ("emulator", "shiphil.emulator_app"))
+MB = 1024 * 1024
+
+try:
+    import psutil
+except ImportError:  # /proc instead
+    psutil = None
+
+
+def _children(pid: int) -> list[int]:
+    if psutil is not None:
+        try:
+            return [c.pid for c in psutil.Process(pid).children(recursive=True)]
+        except psutil.Error:
+            return []
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            for tid in os.listdir(f"/proc/{p}/task"):
+                kids = Path(f"/proc/{p}/task/{tid}/children").read_text().split()
+                out += [int(k) for k in kids]
+                todo += [int(k) for k in kids]
+        except OSError:
+            pass
+    return out
+
+
+def _cmdline(pid: int) -> list[str]:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace").split("\0")
+    except OSError:
+        return []
+
+
+def _rss_mb(pid: int) -> float:
+    if psutil is not None:
+        try:
+            return psutil.Process(pid).memory_info().rss / MB
+        except psutil.Error:
+            return float("nan")
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
+def _fds(pid: int) -> int:
+    try:
+        return len(os.listdir(f"/proc/{pid}/fd"))
+    except OSError:
+        return -1
+
+
+def _arg(cmd: list[str], flag: str) -> str | None:
+    return cmd[cmd.index(flag) + 1] if flag in cmd and cmd.index(flag) + 1 < len(cmd) else None
+
+
+def _size_mb(path: str | None) -> float:
+    if not path:
+        return 0.0
+    total = 0
+    for p in (path, path + ".part"):
+        try:
+            total += os.stat(p).st_size
+        except OSError:
+            pass
+    return total / MB
+
+
+def _hist_rows(path: str | None, ncols: int) -> int | None:
+    """Rows in a .hist stream so far, from its size (header ~ 1-2 kB, 128 B per chunk header)."""
+    if not path or not path.endswith(".hist"):
+        return None
+    try:
+        size = os.stat(path).st_size
+    except OSError:
+        return None
+    return max(0, int(size / (ncols * 8.0 + 128.0 / 50)))
+
+
+def sample(root: int) -> dict:
+    kids = _children(root)
+    s: dict = {"wall_s": time.monotonic()}
+    role_pids = {}
+    for pid in kids:
+        cmd = _cmdline(pid)
+        for role, mod in ROLES:
+            if mod in cmd and role not in role_pids:
+                role_pids[role] = (pid, cmd)
+    others = [p for p in kids if p not in {v[0] for v in role_pids.values()}]
+    for role, _ in ROLES:
+        pid, cmd = role_pids.get(role, (None, []))
+        s[f"{role}_rss_mb"] = _rss_mb(pid) if pid else float("nan")
+        s[f"{role}_fds"] = _fds(pid) if pid else -1
+        s[f"{role}_rrd_mb"] = _size_mb(_arg(cmd, "--rrd"))
+        s[f"{role}_hist_mb"] = _size_mb(_arg(cmd, "--history"))
+        s[f"{role}_history"] = _arg(cmd, "--history")
+    s["others_rss_mb"] = float(np.nansum([_rss_mb(p) for p in others])) if others else 0.0
+    s["others_n"] = len(others)
+    return s
+
+
+def slope_mb_per_h(hours: np.ndarray, mb: np.ndarray) -> float | None:
+    ok = np.isfinite(mb) & np.isfinite(hours)
+    if ok.sum() < 3:
+        return None
+    h, m = hours[ok], mb[ok]
+    warm = max(int(0.2 * len(h)), int(np.searchsorted(h, h[0] + 60.0 / 3600.0)))
+    h, m = h[warm:], m[warm:]
+    if len(h) < 3 or np.ptp(h) <= 0:
+        return None
+    return float(np.polyfit(h, m, 1)[0])
+
+
+def run_phase(mode: str, duration_s: float, scenario: str, every_s: float, extra: list[str]) -> dict:
+    from shipbase.config import load_scenario
+    from shipbase.rows import AUTOPILOT_ROW
+    from shipbase.resources import scenario_path
+
+    sc = load_scenario(str(scenario_path(scenario)), duration_s=duration_s)
+    tmp = Path(tempfile.mkdtemp(prefix="shiphil-soak-"))
+    summary = tmp / "summary.json"
+    shiphil = Path(sys.executable).with_name("shiphil")
+    cmd = [str(shiphil) if shiphil.exists() else sys.executable, *([] if shiphil.exists() else ["-m", "shiphil.cli"]),
+           "run", scenario, "--mode", mode, "--duration", repr(duration_s), "--rrd", str(tmp / "soak.rrd"),
+           "--summary", str(summary), "--quiet", *extra]
+    print(f"soak: {mode}, {duration_s:g} s of {scenario}: {' '.join(cmd[1:])}", file=sys.stderr, flush=True)
+    t0 = time.monotonic()
+    p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    samples = []
+    try:
+        while p.poll() is None:
+            s = sample(p.pid)
+            s["wall_s"] -= t0
+            samples.append(s)
+            try:
+                p.wait(every_s)
+            except subprocess.TimeoutExpired:
+                pass
+    finally:
+        if p.poll() is None:
+            p.terminate()
+            p.wait(30)
+    err = p.stderr.read()
+    wall = time.monotonic() - t0
+    result = {"mode": mode, "duration_s": duration_s, "wall_s": wall, "exit": p.returncode,
+              "rrd_mb": _size_mb(str(tmp / "soak.rrd"))}
+    samples = [s for s in samples if np.isfinite(s["autopilot_rss_mb"]) or np.isfinite(s["emulator_rss_mb"])]
+    # the sim time of each sample: the autopilot's history rows, else wall time mapped onto the run
+    for s in samples:
+        rows = _hist_rows(s.pop("autopilot_history"), len(AUTOPILOT_ROW))
+        s.pop("emulator_history")
+        s["sim_s"] = rows / sc.control_rate_hz if rows is not None else duration_s * s["wall_s"] / wall
+    if mode == "realtime":
+        hours = np.array([s["wall_s"] for s in samples]) / 3600.0
+        result["slope_axis"] = "MB per wall hour"
+    else:
+        hours = np.array([s["sim_s"] for s in samples]) / 3600.0
+        result["slope_axis"] = "MB per simulated hour"
+    for role in ("autopilot", "emulator", "others"):
+        result[f"{role}_slope_mb_h"] = slope_mb_per_h(hours, np.array([s[f"{role}_rss_mb"] for s in samples]))
+    for role, _ in ROLES:
+        rss = [s[f"{role}_rss_mb"] for s in samples if np.isfinite(s[f"{role}_rss_mb"])]
+        result[f"{role}_rss_first_max_mb"] = (rss[0], max(rss)) if rss else None
+        fds = [s[f"{role}_fds"] for s in samples if s[f"{role}_fds"] >= 0]
+        result[f"{role}_fds_first_max"] = (fds[0], max(fds)) if fds else None
+    expected = int(round(duration_s * sc.control_rate_hz))
+    steps = None
+    if summary.exists():
+        summ = json.loads(summary.read_text())
+        steps = (summ.get("pairing") or {}).get("steps")
+    result.update(expected_steps=expected, recorded_steps=steps, all_steps=steps == expected if steps else None)
+    if p.returncode != 0:
+        result["error"] = [ln for ln in err.strip().splitlines() if ln.strip()][-1:] or [f"exit {p.returncode}"]
+    result["samples"] = samples
+    for f in tmp.iterdir():
+        f.unlink()
+    tmp.rmdir()
+    return result
+
+
+def table(res: dict) -> str:
+    head = (f"{'wall s':>8} {'sim s':>8} {'ap MB':>7} {'emu MB':>7} {'rec MB':>7} {'ap fd':>5} {'emu fd':>6} "
+            f"{'ap rrd':>7} {'emu rrd':>7} {'ap hist':>7} {'emu hist':>8}")
+    lines = [head]
+    ss = res["samples"]
+    step = max(1, len(ss) // 20)
+    for s in ss[::step] + ([ss[-1]] if ss and (len(ss) - 1) % step else []):
+        lines.append(f"{s['wall_s']:8.0f} {s['sim_s']:8.0f} {s['autopilot_rss_mb']:7.1f} {s['emulator_rss_mb']:7.1f} "
+                     f"{s['others_rss_mb']:7.1f} {s['autopilot_fds']:5d} {s['emulator_fds']:6d} "
+                     f"{s['autopilot_rrd_mb']:7.1f} {s['emulator_rrd_mb']:7.1f} {s['autopilot_hist_mb']:7.1f} "
+                     f"{s['emulator_hist_mb']:8.1f}")
+
+    def f(v):
+        return "n/a" if v is None else f"{v:+.1f}"
+
+    lines.append(f"RSS slope ({res['slope_axis']}, after warm-up): autopilot {f(res['autopilot_slope_mb_h'])}, "
+                 f"emulator {f(res['emulator_slope_mb_h'])}, recorders {f(res['others_slope_mb_h'])}")
+    lines.append(f"steps recorded: {res['recorded_steps']} of {res['expected_steps']}; recording {res['rrd_mb']:.1f} MB; "
+                 f"wall {res['wall_s']:.0f} s; exit {res['exit']}" + (f" ({res['error'][0]})" if "error" in res else ""))
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    extra: list[str] = []
+    if "--" in argv:
+        i = argv.index("--")
+        argv, extra = argv[:i], argv[i + 1:]
+    ap = argparse.ArgumentParser(prog="soak", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--hours", type=float, default=3.0, help="simulated hours of lockstep (0: none)")
+    ap.add_argument("--minutes", type=float, default=10.0, help="minutes of real time (0: none)")
+    ap.add_argument("--scenario", default="paper_line")
+    ap.add_argument("--every", type=float, default=10.0, help="seconds between samples")
+    ap.add_argument("--json", help="write the results (with every sample) here")
+    args = ap.parse_args(argv)
+    sys.path.insert(0, str(ROOT))
+    results = []
+    if args.hours > 0:
+        results.append(run_phase("lockstep", args.hours * 3600.0, args.scenario, args.every, extra))
+        print(f"\nlockstep, {args.hours:g} simulated h\n" + table(results[-1]), flush=True)
+    if args.minutes > 0:
+        results.append(run_phase("realtime", args.minutes * 60.0, args.scenario, args.every, extra))
+        print(f"\nrealtime, {args.minutes:g} min\n" + table(results[-1]), flush=True)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(results, indent=1) + "\n")
+    bad = [r for r in results if r["exit"] != 0 or r["all_steps"] is False]
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
