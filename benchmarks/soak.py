@@ -188,7 +188,8 @@ def run_phase(mode: str, duration_s: float, scenario: str, every_s: float, extra
     wall = time.monotonic() - t0
     result = {"mode": mode, "duration_s": duration_s, "wall_s": wall, "exit": p.returncode,
               "rrd_mb": _size_mb(str(tmp / "soak.rrd"))}
-    samples = [s for s in samples if np.isfinite(s["autopilot_rss_mb"]) or np.isfinite(s["emulator_rss_mb"])]
+    # while both children run: start-up and teardown are not the run
+    samples = [s for s in samples if np.isfinite(s["autopilot_rss_mb"]) and np.isfinite(s["emulator_rss_mb"])]
     # the sim time of each sample: the autopilot's history rows, else wall time mapped onto the run
     for s in samples:
         rows = _hist_rows(s.pop("autopilot_history"), len(AUTOPILOT_ROW))
