@@ -5,7 +5,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test demo bench bench-readme paper clean
+.PHONY: install test demo bench bench-readme paper soak clean
 
 install: $(STAMP)
 
@@ -33,6 +33,11 @@ bench: $(STAMP)
 
 bench-readme: $(STAMP)
 	$(PY) benchmarks/readme_table.py
+
+# long runs watching memory, fds and file sizes (benchmarks/soak.py); not part of `make test`
+SOAK_ARGS ?=
+soak: $(STAMP)
+	$(PY) benchmarks/soak.py $(SOAK_ARGS)
 
 paper: $(STAMP)
 	$(VENV)/bin/shiphil paper --out docs/paper --runs runs/paper
