@@ -2,9 +2,10 @@
 emulator as two processes over MAVLink on loopback.
 
 Starts the autopilot (listening on a free UDP port of 127.0.0.1) and the
-emulator (sending to it), waits for both, and merges their per-step histories
-by the state stamp: the truth comes from the emulator, the reference, commands
-and timing from the autopilot. Ctrl-C or SIGTERM stops both (SIGTERM, then
+emulator (sending to it), waits for both, and summarises their per-step
+histories (written as the run goes, read back a chunk at a time) by the state
+stamp: the truth comes from the emulator, the reference at the stamp's mission
+time, the commands and timing from the autopilot. Ctrl-C or SIGTERM stops both (SIGTERM, then
 SIGKILL after a grace period); a child that fails fails the run with its
 message. No orphan: children are killed in every exit path. With ``progress``
 the sim time the autopilot reaches (its ``--progress-file``) drives a progress
@@ -263,6 +264,7 @@ def run_bridge(
         if p.returncode != 0:
             lines = [ln for ln in errs[name].strip().splitlines() if ln.strip()]
             last = lines[-1] if lines else f"exit code {p.returncode}"
+            shutil.rmtree(tmp, ignore_errors=True)  # the histories of a failed run
             raise BridgeError(f"{name} failed (exit {p.returncode}): {last}")
     keep = _TempDir(tmp)
     out = {"autopilot": History(ap_hist, keep), "emulator": History(emu_hist, keep), "wall_s": wall,
