@@ -335,8 +335,8 @@ class _Unordered(Exception):
 class _EntityReader:
     """One entity's (sim_time ns, value) samples, pulled chunk by chunk in time order."""
 
-    def __init__(self, store, entity: str) -> None:
-        self._it = iter(store.stream().filter(content=entity, is_static=False))
+    def __init__(self, stream, entity: str) -> None:
+        self._it = iter(stream().filter(content=entity, is_static=False))
         self.t = np.zeros(0, np.int64)
         self.v = np.zeros(0)
         self.done = False
@@ -387,21 +387,30 @@ class _EntityReader:
 _METRIC_COLUMNS = ("t", "x", "y", "y_d", "tau_u", "tau_r", "saturated")
 
 
-def _open_store(p: Path):
+def _opener(p: Path):
+    """A function giving a fresh sequential stream over the file's chunks. Not Rerun's
+    lazy store: its manifest is held in memory, ~1.7 kB a chunk (a recorder writes a
+    chunk per entity a second: 740 MB for a 1.5 h recording, measured); a stream per
+    entity reads the file once each but holds one chunk."""
     if not p.exists():
         raise RecordingError(f"{p}: file not found")
     if not p.is_file():
         raise RecordingError(f"{p}: not a file")
     import rerun.chunk as rc
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        return rc.RrdReader(str(p)).store()
+    def stream():
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return rc.RrdReader(str(p)).stream()
+
+    stream()  # a file that is no recording fails here, before any pass
+    return stream
 
 
 def scan_recording(path: str | Path, band_m: float = 1.0) -> dict:
     """What :func:`inspect_text` shows, read a chunk at a time: each scalar entity
-    the metrics need is pulled in time order and joined on the control steps
+    the metrics need is pulled in time order (a sequential stream of the file
+    each, filtered to that entity) and joined on the control steps
     (the samples of ``/reference/x_d``) window by window exactly as
     :func:`history_from_recording` joins the whole (a run of one sim_time is
     never split between windows); the metrics go to a
@@ -418,9 +427,9 @@ def scan_recording(path: str | Path, band_m: float = 1.0) -> dict:
 
     p = Path(path)
     try:
-        store = _open_store(p)
+        store = _opener(p)
         texts: dict[str, str] = {}
-        for ch in store.stream().filter(is_static=True):
+        for ch in store().filter(is_static=True):
             b = ch.to_record_batch()
             if TEXT_COL in b.schema.names:
                 vals = [v for v in b.column(TEXT_COL).to_pylist() if v is not None]
@@ -428,7 +437,7 @@ def scan_recording(path: str | Path, band_m: float = 1.0) -> dict:
                     v = vals[-1]
                     texts[str(ch.entity_path)] = v[-1] if isinstance(v, list) else str(v)
         n_alarms, first_alarms, meta_events, seq = 0, [], [], 0
-        for ch in store.stream().filter(content="/log/events", is_static=False):
+        for ch in store().filter(content="/log/events", is_static=False):
             b = ch.to_record_batch()
             if TIME_COL not in b.schema.names or "TextLog:text" not in b.schema.names:
                 continue
