@@ -128,7 +128,7 @@ def test_the_delay_of_the_issue_mostly_finds_the_sample_of_its_own_instant():
     most steps use the sample of their own instant: mean drift well under a period."""
     d, mc = run_loop(arrivals(4, 30.0, delay=0.02, jitter=0.01))
     assert np.mean(np.abs(d) < 1e-9) > 0.5 and d.mean() < 0.5 * TS
-    assert 0.01 < mc.lead <= 0.5 * TS + 1e-12  # ~16 ms of the 20 ms jitter band, at most half a period
+    assert mc.lead == pytest.approx(0.5 * TS)  # the quantile (~16 ms of the 20 ms band), capped at half a period
 
 
 @pytest.mark.parametrize("skew_ppm", [100.0, -100.0])
