@@ -32,6 +32,7 @@ import numpy as np
 
 from autopilot.controller import Measured
 from autopilot.core import AutopilotCore
+from autopilot.mission_clock import MissionClock
 from autopilot.ports import MavlinkCommandPort, MavlinkStateSource
 from autopilot.supervisor import VesselSupervisor
 from drivers.mav import mavlink2
@@ -99,6 +100,13 @@ class Autopilot:
         self._vessel_why: str | None = None  # why the vessel does not take commands now
         self._vessel_alarm = (None, -math.inf)  # (reason, loop time) of the last vessel alarm
         self._ages = (math.nan,) * 4  # the row's stream ages (ms)
+        # mission time (README "Mission clock and restarts"): the vessel stamp of t = 0, recovered
+        # (hil.mission_start_usec, a mission file) or the first sample's; realtime maps it onto our clock
+        self.mission_start_usec: int | None = self.hil.mission_start_usec
+        self.resumed = False
+        self.on_mission_start = None  # (start_usec, resumed) -> None, set by the app layer
+        self.mclock = MissionClock(self.Ts, self.hil.speed_factor, ahead_limit_s=self.hil.max_stamp_ahead_s)
+        self._ahead_seen = 0
 
     @classmethod
     def over_mavlink(cls, scenario, link, mode: str, controller: str | None = None, clock: Clock = WALL,
@@ -111,7 +119,11 @@ class Autopilot:
                                           *command_limits(scenario), lockstep=mode == "lockstep")
         hb = lambda: link.send(  # noqa: E731
             encode_heartbeat(link.mav, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID))
-        return cls(scenario, source, commands, mode, controller, clock, hb)
+        ap = cls(scenario, source, commands, mode, controller, clock, hb)
+        if mode == "realtime":  # the assembler refuses stamps ahead of the vessel's clock (arrivals: mission s)
+            mc, sf = ap.mclock, hil.speed_factor
+            source.asm.ahead_of = lambda stamp_us, rx_s: mc.too_far_ahead(stamp_us, rx_s / sf)
+        return ap
 
     # the supervisor's counters, as the process reports them
     failsafe = property(lambda self: self.sup.failsafe)
@@ -302,6 +314,9 @@ class Autopilot:
             est = src.poll(0.05)
             if est is not None:
                 self.pending = est
+                if self.mode == "realtime":
+                    self.last_est_wall = clock.now()
+                    self.mclock.observe(est.time_usec, self.last_est_wall)
             self._service()
             wrong = src.watch.wrong_type()
             if wrong is not None:
@@ -320,8 +335,38 @@ class Autopilot:
             f"{where} within {self.hil.connect_timeout_s:g} s"
         )
 
+    def begin_mission(self, duration_s: float) -> None:
+        """Mission t = 0: the vessel stamp ``mission_start_usec`` when one was
+        recovered (a restart: config or mission file), else the first sample's.
+        A recovered start the vessel's clock is before (it restarted) or that
+        the mission is over at: UsageError. ``on_mission_start(start_usec,
+        resumed)`` is called once it is known (the app writes the mission file)."""
+        est = self.pending
+        start = self.mission_start_usec
+        self.resumed = start is not None
+        if start is None:
+            start = est.time_usec
+        else:
+            now_s = (est.time_usec - start) / 1e6
+            if now_s < 0:
+                raise UsageError(
+                    f"the vessel's clock ({est.time_usec / 1e6:.3f} s) is before the mission's start "
+                    f"({start / 1e6:.3f} s): it restarted, the mission cannot be resumed (--new-mission)")
+            if now_s >= duration_s:
+                raise UsageError(f"the mission ({duration_s:g} s from vessel time {start / 1e6:.3f} s) is over "
+                                 f"at vessel time {est.time_usec / 1e6:.3f} s (--new-mission to start another)")
+            print(f"autopilot: mission resumed at t = {now_s:.2f} s (start at vessel time {start / 1e6:.6f} s)",
+                  file=sys.stderr, flush=True)
+            if self.recorder is not None:
+                self.recorder.event(est.time_usec / 1e6, f"mission resumed at t = {now_s:.2f} s")
+        self.mission_start_usec = start
+        self.mclock.start_usec = start
+        if self.on_mission_start is not None:
+            self.on_mission_start(start, self.resumed)
+
     def run(self, duration_s: float) -> None:
         self.wait_for_vessel()
+        self.begin_mission(duration_s)
         gc.collect()
         gc.freeze()  # start-up objects out of the collector's way (link-notes)
         gc.set_threshold(50_000, 20, 1000)
@@ -335,7 +380,9 @@ class Autopilot:
         clock = self.clock
         n_steps = int(round(duration_s / self.Ts))
         est = self.pending
-        self.first_stamp = est.time_usec
+        self.first_stamp = self.mission_start_usec if self.mission_start_usec is not None else est.time_usec
+        if self.resumed:
+            n_steps -= int(round((est.time_usec - self.first_stamp) / 1e6 / self.Ts))
         last_hb = idle_since = clock.now()
         # the navigation filter's next prior, computed while the vessel computes (same bits)
         ahead = getattr(self.core.filter, "predict_ahead", None)
@@ -361,35 +408,51 @@ class Autopilot:
                 )
 
     def run_realtime(self, duration_s: float) -> None:
-        """Fixed rate on absolute deadlines, phase-locked to the INS stream.
+        """Step k at mission time k * Ts, on the vessel's clock (autopilot/mission_clock.py).
 
-        The deadlines are t0 + k * period. t0 starts 1 ms after the first
-        sample's arrival and is pulled (half the error, at most 2 ms a cycle)
-        towards a lead of 0.5 ms whenever the sample came more than 1 ms before
-        its deadline or after it, so each step uses a sample about 1 ms old even
-        if the vessel's clock drifts against ours. A sample not there at the
-        deadline is waited for 1 ms (counted in the lateness).
+        Step k's deadline is the local time at which the vessel's sample of
+        mission time k * Ts arrives (the lower envelope of the delays) plus a
+        lead (the recent delays' 80 % quantile beyond it, at most half a
+        period); a sample of that instant not there at the deadline is waited
+        for 1 ms more (counted in the lateness). So the stamp each step uses
+        stays within about a period of its mission time under delay, jitter,
+        loss, duplication, reordering and a drift of the two clocks. A
+        resumed mission starts at the step of the vessel's time now.
         """
         clock = self.clock
-        period = self.Ts / self.hil.speed_factor
-        n_steps = int(round(duration_s / self.Ts))
+        mc = self.mclock
+        Ts = self.Ts
+        period = Ts / self.hil.speed_factor
+        grace = 0.001
+        half_us = Ts * 5e5
+        n_end = int(round(duration_s / Ts))
         latest = self.pending
-        arrival = self.last_est_wall = clock.now()
-        t0 = arrival + 0.001
-        used = None
-        last_hb = t0
-        for k in range(n_steps):
-            deadline = t0 + k * period
-            grace = deadline + 0.001
-            while True:  # until the deadline (and, for a late sample, its grace), taking samples
+        k0 = 0 if not self.resumed else max(0, math.ceil(mc.mission_now(clock.now()) / Ts - 1e-6))
+        last_hb = clock.now()
+        for k in range(k0, n_end):
+            t = k * Ts
+            target = mc.start_usec + round(t * 1e6)
+            while True:  # until the deadline (and, without this instant's sample, its grace), taking samples
                 now = clock.now()
-                end = deadline if latest is not used else grace
+                if now - last_hb >= 1.0:
+                    self._send_heartbeat()
+                    last_hb = now
+                deadline = mc.deadline(t)
+                end = deadline if latest is not None and latest.time_usec >= target - half_us else deadline + grace
                 if now >= end:
                     break
-                e = self._wait(min(deadline - now, 0.005) if now < deadline else end - now, k * self.Ts)
+                e = self._wait(min(deadline - now, 0.005) if now < deadline else end - now, t)
                 if e is not None:
-                    latest = e
-                    arrival = self.last_est_wall = clock.now()
+                    arrival = clock.now()
+                    if mc.observe(e.time_usec, arrival) == "ahead":
+                        self._alarm(f"state stamped {(e.time_usec - mc.vessel_now_usec(arrival)) / 1e6:.3f} s ahead "
+                                    f"of the vessel's clock refused at t = {t:.2f} s", t, key="stamp_ahead")
+                    else:
+                        latest = e
+                        self.last_est_wall = arrival
+                    while mc.events:
+                        self._alarm(f"{mc.events.pop(0)} (t = {t:.2f} s)", t)
+            self._check_refused(t)
             wake = clock.now()
             lateness = (wake - deadline) * 1e3
             if lateness > period * 1e3:
@@ -398,17 +461,17 @@ class Autopilot:
                 fresh = self.freshness(latest, self.source.now())
             else:
                 fresh = (wake - self.last_est_wall) * self.hil.speed_factor <= self.hil.stale_s
-            self.step(k * self.Ts, latest, fresh, lateness)
-            if latest is not used:  # phase lock: aim at a lead of 0.5 ms
-                lead = deadline - arrival
-                if lead > 0.001 or lead < 0.0:
-                    t0 -= max(-0.002, min(0.002, 0.5 * (lead - 0.0005)))
-            else:
-                t0 += 0.0005
-            used = latest
-            if wake - last_hb >= 1.0:
-                self._send_heartbeat()
-                last_hb = wake
+            self.step(t, latest, fresh, lateness)
+
+    def _check_refused(self, t: float) -> None:
+        """Alarm on the assembler's refusals of stamps ahead of the vessel's clock."""
+        asm = getattr(self.source, "asm", None)
+        n = getattr(asm, "ahead", 0)
+        if n > self._ahead_seen:
+            self._alarm(f"{n - self._ahead_seen} vessel message(s) stamped more than "
+                        f"{self.hil.max_stamp_ahead_s:g} s ahead of its clock refused at t = {t:.2f} s",
+                        t, key="stamp_ahead")
+            self._ahead_seen = n
 
     def history(self) -> dict[str, np.ndarray]:
         return AUTOPILOT_ROW.arrays(self.rows)
@@ -422,5 +485,8 @@ class Autopilot:
             "overruns": self.overruns,
             "jump_rejects": self.sup.jump_rejects,
             "alarms_suppressed": self.alarms_suppressed,
+            "mission_start_usec": self.mission_start_usec if self.mission_start_usec is not None else -1,
+            "stamps_ahead_refused": self.mclock.refused_ahead + getattr(getattr(self.source, "asm", None), "ahead", 0),
+            "clock_reanchors": self.mclock.reanchors,
             **self.source.counts(),
         }

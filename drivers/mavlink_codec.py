@@ -436,7 +436,12 @@ class StateAssembler:
     accepted, e.g. duplicates), ``ignored`` (BAD_DATA, UNKNOWN_*, other
     sources), ``time_resets`` (a stamp more than ``time_reset_ms`` older than
     its quantity's last is taken as a vessel restart: everything is
-    forgotten and the message accepted). ``feed`` and ``update`` never raise.
+    forgotten and the message accepted), ``ahead`` (a stamp the ``ahead_of``
+    check refuses: with a clock, ``ahead_of(stamp_usec, rx_s)`` says whether a
+    stamp is too far ahead of the vessel's clock as estimated, the realtime
+    loop's mission clock; such a message is ignored, so one spoofed future
+    stamp cannot make every true one after it look old). ``feed`` and
+    ``update`` never raise.
     """
 
     _FIX_OK = mavlink2.GPS_FIX_TYPE_3D_FIX
@@ -463,6 +468,8 @@ class StateAssembler:
         self.stale = 0
         self.ignored = 0
         self.time_resets = 0
+        self.ahead = 0
+        self.ahead_of = None  # (stamp_usec, rx_s) -> bool: refuse a stamp ahead of the vessel's clock
         self._handlers = dict(self._HANDLERS)
         if position_source == "global":
             self._handlers["GLOBAL_POSITION_INT"] = StateAssembler._on_global_as_position
@@ -547,9 +554,13 @@ class StateAssembler:
             self._rx = rx_s
         return rx_s
 
-    def _newer(self, last: tuple | None, t_ms: int, count: bool = True) -> bool:
+    def _newer(self, last: tuple | None, t_ms: int, count: bool = True, rx_s: float | None = None) -> bool:
         """Whether a quantity's message stamped ``t_ms`` is to be taken (a
-        vessel restart forgets everything first)."""
+        vessel restart forgets everything first; a stamp ahead of the vessel's
+        clock is refused)."""
+        if rx_s is not None and self.ahead_of is not None and self.ahead_of(t_ms * 1000, rx_s):
+            self.ahead += 1
+            return False
         if last is None or t_ms > last[0]:
             return True
         if last[0] - t_ms > self.time_reset_ms:
@@ -571,7 +582,7 @@ class StateAssembler:
             self.rejected += 1
             return False
         t_ms = int(msg.time_boot_ms)
-        if not self._newer(self._pos, t_ms):
+        if not self._newer(self._pos, t_ms, rx_s=rx_s):
             return False
         rx = self._arrival(rx_s, t_ms)
         self._pos = (t_ms, float(msg.x), float(msg.y), float(msg.vx), float(msg.vy), rx)
@@ -586,7 +597,7 @@ class StateAssembler:
             self.rejected += 1
             return False
         t_ms = int(msg.time_boot_ms)
-        if not self._newer(self._att, t_ms):
+        if not self._newer(self._att, t_ms, rx_s=rx_s):
             return False
         rx = self._arrival(rx_s, t_ms)
         self._att = (t_ms, float(msg.yaw), float(msg.yawspeed), rx)
@@ -601,7 +612,7 @@ class StateAssembler:
 
     def _on_global_position(self, msg: Any, rx_s: float | None) -> bool:
         g = self._global_fields(msg)
-        if g is not None and self._newer(self._global, g[0], count=False):
+        if g is not None and self._newer(self._global, g[0], count=False, rx_s=rx_s):
             self._arrival(rx_s, g[0])
             self._global = (g[0], g[1] / 1e7, g[2] / 1e7)
         return False
@@ -615,7 +626,7 @@ class StateAssembler:
             self.rejected += 1
             return False
         t_ms, lat, lon = g[0], g[1] / 1e7, g[2] / 1e7
-        if not self._newer(self._pos, t_ms):
+        if not self._newer(self._pos, t_ms, rx_s=rx_s):
             return False
         n, e, _ = self.plane.geodetic_to_ned(lat, lon)
         rx = self._arrival(rx_s, t_ms)

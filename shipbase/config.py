@@ -435,6 +435,12 @@ class HilConfig(VesselProfileKeys):
     request_streams: bool = True
     # no vessel HEARTBEAT for this long: its armed state and mode are unknown, neutral command
     heartbeat_timeout_s: Positive = 3.0
+    # mission time (README "Mission clock and restarts"): the vessel's time_usec of mission
+    # t = 0, to resume a mission after an autopilot restart (None: the first sample's)
+    mission_start_usec: Annotated[int, Field(ge=0, le=2**63)] | None = None
+    # realtime: a state stamped more than this ahead of the vessel's clock (as the
+    # mission clock estimates it from the least-delayed samples) is refused
+    max_stamp_ahead_s: Positive = 0.1
 
 
 class CanMessages(_Model):

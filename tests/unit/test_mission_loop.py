@@ -1,0 +1,92 @@
+"""The realtime loop on the mission clock, and a resumed mission, on a simulated
+clock with a scripted vessel (tests/unit/test_supervisor.py's helpers).
+
+Found on 127.0.0.1 (issue 13): with the state delayed 20 +- 10 ms, the former
+phase lock (slipping one way only) used stamps 1.44 s behind the step's
+mission time after 30 s; a restarted autopilot started the mission over.
+"""
+
+from __future__ import annotations
+
+import random
+
+import numpy as np
+import pytest
+
+from shipbase.errors import UsageError
+from test_supervisor import TS, _autopilot, sample
+
+
+def _delayed(t_end: float, seed: int, delay: float = 0.02, jitter: float = 0.01, t_from: float = 0.0,
+             boot_s: float = 0.0):
+    """Samples every period, delayed delay +- jitter in order (a later one never overtakes)."""
+    rng = random.Random(seed)
+    out, last = [], -1.0
+    for k in range(int(round(t_from / TS)), int(round(t_end / TS)) + 1):
+        t = k * TS
+        a = max(last + 1e-4, t - t_from + delay + rng.uniform(-jitter, jitter))
+        last = a
+        out.append((a, sample(t, stamp_t=boot_s + t)))
+    return out
+
+
+def _drift(ap):
+    """Per step: its mission time minus the mission time of the stamp it used (s)."""
+    h = ap.history()
+    return h["t"] - (h["stamp_us"] - ap.mission_start_usec) / 1e6
+
+
+def test_the_issue_s_delay_no_longer_drifts():
+    ap, _, _, _ = _autopilot(_delayed(31.0, seed=1))
+    ap.run(30.0)
+    d = _drift(ap)
+    assert len(d) == int(round(30.0 / TS))
+    assert abs(d.mean()) <= TS and np.abs(d).max() <= 0.1, (d.mean(), np.abs(d).max())
+    assert np.abs(d[-500:]).mean() <= TS  # no slow walk: the last 10 s like the rest
+    assert ap.failsafe_events == 0 and ap.overruns == 0
+
+
+def test_lateness_is_measured_from_the_deadline():
+    ap, _, _, _ = _autopilot(_delayed(6.0, seed=2))
+    ap.run(5.0)
+    late = ap.history()["lateness_ms"]
+    assert np.all(late >= -1e-6) and np.percentile(late, 50) <= 1.0 + 1e-6  # at most the 1 ms grace
+    assert ap.mclock.lead == pytest.approx(0.5 * TS)
+
+
+def test_a_resumed_mission_continues_at_the_vessel_s_time():
+    """The vessel has been running the mission for 20 s (its stamps from boot 1000 s, mission
+    start at 1000 s): the first step is at t = 20 s, the reference where the ship is."""
+    ap, _, _, _ = _autopilot(_delayed(26.0, seed=3, t_from=20.0, boot_s=1000.0))
+    ap.mission_start_usec = 1_000_000_000
+    ap.run(25.0)
+    h = ap.history()
+    t = h["t"]
+    assert ap.resumed and t[0] == pytest.approx(20.0, abs=2 * TS) and t[-1] == pytest.approx(25.0 - TS)
+    d = _drift(ap)
+    assert np.abs(d).max() <= 0.1 and abs(d.mean()) <= TS
+    # the reference at the first step is the ship's own position (the scripted ship is on the line)
+    assert abs(h["x_d"][1] - h["x"][1]) < 1.0 and abs(h["y_d"][1] - h["y"][1]) < 1.0
+
+
+def test_a_resumed_mission_before_its_start_or_after_its_end_is_refused():
+    ap, _, _, _ = _autopilot(_delayed(3.0, seed=4, boot_s=5.0))
+    ap.mission_start_usec = 9_000_000  # the vessel's clock (5 s) is before it: it rebooted
+    with pytest.raises(UsageError, match=r"vessel's clock \(5.0.. s\) is before the mission's start \(9.000 s\)"):
+        ap.run(10.0)
+    ap, _, _, _ = _autopilot(_delayed(3.0, seed=4, boot_s=50.0))
+    ap.mission_start_usec = 1_000_000
+    with pytest.raises(UsageError, match="is over at vessel time 50.0"):
+        ap.run(10.0)
+
+
+def test_a_state_stamped_far_ahead_is_refused_and_alarmed():
+    arr = _delayed(6.0, seed=5, jitter=0.002)
+    a, s = arr[150]  # at 3 s: one sample stamped 5 s ahead (a spoofed or corrupt stamp)
+    arr.insert(151, (a + 0.005, sample(s.time_usec / 1e6 + 0.01, stamp_t=s.time_usec / 1e6 + 5.0)))
+    ap, _, _, _ = _autopilot(arr)
+    ap.run(5.0)
+    stamps = ap.history()["stamp_us"]
+    assert max(stamps) < 5_100_000 and ap.mclock.refused_ahead == 1
+    assert any("ahead of the vessel's clock refused" in x for x in ap.alarms), ap.alarms
+    assert ap.failsafe_events == 0
