@@ -27,7 +27,7 @@ from drivers.mavlink_link import MavLink
 from shipbase.config import apply_cli_overrides, command_limits, load_scenario
 from shipbase.errors import EXIT_USAGE, ShiphilError, UsageError
 from shipbase.rows import AUTOPILOT_ROW
-from shiphil import can_setup, recording, stopping
+from shiphil import can_setup, mission_file, recording, stopping
 
 
 #: Rover modes that drive from MANUAL_CONTROL (what --set-mode offers)
@@ -82,6 +82,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tlog", metavar="PATH.tlog",
                    help="write every MAVLink frame sent and received to this telemetry log (MAVProxy's format)")
     p.add_argument("--history", metavar="PATH.npz", help="write the per-step history here")
+    p.add_argument("--mission-file", metavar="PATH.json",
+                   help="the mission's state (its start on the vessel's clock), written at start: a restarted "
+                        "autopilot resumes from it (README \"Mission clock and restarts\")")
+    m = p.add_mutually_exclusive_group()
+    m.add_argument("--resume-mission", action="store_true",
+                   help="continue the unfinished mission of --mission-file (or hil.mission_start_usec)")
+    m.add_argument("--new-mission", action="store_true", help="start a new mission even if one is unfinished")
     recording.add_arguments(p, peer="emulator")
     return p
 
@@ -96,6 +103,7 @@ def _main(argv: list[str] | None) -> int:
     try:
         sc = apply_cli_overrides(load_scenario(args.config, duration_s=args.duration), command_profile=args.profile,
                                  state_filter=args.filter, command_link=args.link, sensors=args.sensors)
+        mission_start = mission_file.start_rule(args.mission_file, args.resume_mission, args.new_mission, sc)
         if (args.arm or args.set_mode) and args.mode != "realtime":
             raise UsageError(f"--arm and --set-mode: realtime only (mode {args.mode!r}): a lockstep HIL vessel "
                              "is armed from the start")
@@ -110,6 +118,9 @@ def _main(argv: list[str] | None) -> int:
         print(f"autopilot: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     ap = Autopilot.over_mavlink(sc, link, args.mode, args.controller, commands=can_out)
+    ap.mission_start_usec = mission_start
+    if args.mission_file:
+        ap.on_mission_start = lambda start, resumed: mission_file.write(args.mission_file, sc, start)
     if args.set_mode:  # sent once the vessel's HEARTBEAT is seen, mode before arming
         ap.source.set_mode(rover_mode_number(args.set_mode))
     if args.arm:
@@ -120,6 +131,8 @@ def _main(argv: list[str] | None) -> int:
     rc = 0
     try:
         ap.run(sc.duration_s)
+        if args.mission_file and ap.mission_start_usec is not None:
+            mission_file.write(args.mission_file, sc, ap.mission_start_usec, finished=True)
     except UsageError as exc:
         print(f"autopilot: error: {exc}", file=sys.stderr)
         rc = exc.exit_code
