@@ -89,6 +89,7 @@ def run_bridge(
     can_log: str | Path | None = None,
     can_channel: str | None = None,
     progress=False,
+    mission: str | None = None,
 ) -> dict:
     """Run both processes; return {"autopilot": npz dict, "emulator": npz dict, "wall_s", ...}.
 
@@ -158,6 +159,9 @@ def run_bridge(
         Path(rrd).parent.mkdir(parents=True, exist_ok=True)
         ap_cmd += ["--tlog", tlogs["autopilot"]]
         emu_cmd += ["--tlog", tlogs["vessel"]]
+        ap_cmd += ["--mission-file", f"{stem}.mission.json"]  # README "Mission clock and restarts"
+    if mission in ("resume", "new"):
+        ap_cmd += [f"--{mission}-mission"]
     parts = []
     if rrd is not None or viewer is not None:
         from shiphil.recording import new_recording_id

@@ -86,7 +86,7 @@ def _cmd_run(args) -> int:
 
             run = run_bridge(path, scenario, args.mode, kind, args.profile, args.sensors, args.duration,
                              state_filter=args.filter, rrd=rrd, viewer=args.viewer, link=args.link,
-                             progress=not args.quiet)
+                             progress=not args.quiet, mission=args.mission)
             summ = summarise(run, scenario, kind, args.mode)
         if rrd is not None:
             summ["recording"] = str(rrd)
@@ -253,6 +253,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--viewer", metavar="URL", help="stream to a running Rerun viewer (e.g. rerun+http://127.0.0.1:9876/proxy)")
     r.add_argument("--no-record", action="store_true", help="do not record")
     r.add_argument("--quiet", action="store_true", help="no progress line on stderr")
+    rm = r.add_mutually_exclusive_group()  # the autopilot's mission file, RUN.mission.json (README)
+    rm.add_argument("--resume-mission", dest="mission", action="store_const", const="resume",
+                    help="resume the unfinished mission of RUN.mission.json (bridge modes)")
+    rm.add_argument("--new-mission", dest="mission", action="store_const", const="new",
+                    help="start over even if RUN.mission.json holds an unfinished mission (bridge modes)")
     r.set_defaults(func=_cmd_run)
 
     pp = sub.add_parser("paper", help="reproduce the paper's comparison (figures and table)")
