@@ -160,8 +160,8 @@ def run_bridge(
         ap_cmd += ["--tlog", tlogs["autopilot"]]
         emu_cmd += ["--tlog", tlogs["vessel"]]
         ap_cmd += ["--mission-file", f"{stem}.mission.json"]  # README "Mission clock and restarts"
-    if mission in ("resume", "new"):
-        ap_cmd += [f"--{mission}-mission"]
+    # both processes start here, the vessel's clock with them: a new mission unless told otherwise
+    ap_cmd += ["--resume-mission" if mission == "resume" else "--new-mission"]
     parts = []
     if rrd is not None or viewer is not None:
         from shiphil.recording import new_recording_id
