@@ -155,7 +155,10 @@ class Autopilot:
     def _transitions(self, t: float) -> None:
         tr = self.sup.last_transitions
         if tr.reacquired:
-            self._alarm(f"position re-acquired after a jump at t = {t:.2f} s")
+            self._alarm(f"position re-acquired after a jump at t = {t:.2f} s (after a GNSS outage, "
+                        "held and moving with its velocity)")
+        if tr.refused is not None:
+            self._alarm(f"{tr.refused} at t = {t:.2f} s: neutral command", t)
         if tr.entered is not None and tr.entered != self._vessel_why:  # the vessel's own alarm says it
             self._alarm(f"failsafe at t = {t:.2f} s: {tr.entered}; neutral command", t)
         if tr.left:
@@ -484,6 +487,8 @@ class Autopilot:
             "tx_commands": self.tx_commands,
             "overruns": self.overruns,
             "jump_rejects": self.sup.jump_rejects,
+            "jump_refusals": self.sup.jump_refusals,
+            "time_rejects": self.sup.time_rejects,
             "alarms_suppressed": self.alarms_suppressed,
             "mission_start_usec": self.mission_start_usec if self.mission_start_usec is not None else -1,
             "stamps_ahead_refused": self.mclock.refused_ahead + getattr(getattr(self.source, "asm", None), "ahead", 0),

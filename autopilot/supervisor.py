@@ -11,9 +11,17 @@ the neutral command, and why. What it watches:
   fix's GLOBAL_POSITION_INT), to within the fix's quantisation;
 * validity of each new sample: fix lost, stamps going backwards, a position
   jump beyond ``hil.position_gate_m`` from the dead-reckoned previous sample;
-* re-acquisition after a jump: the new position is believed once the samples
-  have agreed with each other for ``hil.jump_confirm_s`` (a GNSS reset that
-  stays, not a burst of bad frames);
+* re-acquisition after a jump: the new position is believed only when (1) the
+  jump came after a GNSS outage (fix lost since the last good sample: the
+  INS drifted, the fix snaps it back), (2) the jumped samples have agreed
+  with each other for ``hil.jump_confirm_s`` (it stays, not a burst of bad
+  frames) and (3) their own motion over that window agrees with the
+  velocity they report (within a quarter of the gate). A jump with the fix
+  held throughout (a spoofed or faulty position: +100 m that moves with
+  the ship) is never re-acquired: the failsafe holds, alarmed when the
+  window is over and every 5 s (``Transitions.refused``); so are jumped
+  positions that move against their velocity. The navigation filter gates
+  its own innovations besides (autopilot/navfilter.py);
 * the vessel: no command while it would not act on one (disarmed, a mode
   that ignores MANUAL_CONTROL, HEARTBEAT lost: ``VesselWatch`` below);
 * failsafe transitions: entering (an alarm), leaving (the controller state is
@@ -52,9 +60,11 @@ class Transitions(NamedTuple):
     left: bool  # control (re)engaged this step
     recovered: bool  # ... after a failsafe, not the first engagement
     reacquired: bool  # a jump's new position believed this step
+    refused: str | None = None  # a held jump not re-acquired, and why (alarm it)
 
 
 _HOLD = Transitions(None, False, False, False)
+REFUSAL_REPEAT_S = 5.0  # a refused jump is alarmed again this often (vessel time)
 
 # the local frame's offset is set once, from a global and a local position of the same
 # instant: within FRAME_PAIR_S (ArduPilot sends both in its POSITION stream, a millisecond
@@ -93,6 +103,11 @@ class VesselSupervisor:
         self.failsafe_events = 0
         self.recoveries = 0
         self.jump_rejects = 0
+        self.jump_refusals = 0  # held jumps not re-acquired (no outage before them, or moving wrong)
+        self.time_rejects = 0  # samples whose stamp went backwards
+        self._outage = False  # the fix was lost since the last good sample
+        self._refused: str | None = None  # this step's refusal text
+        self._refused_at: int | None = None  # stamp of the last refusal alarm
         self.offset: tuple[float, float] | None = None  # vessel local frame -> ours (n, e)
         self._frame_since_us: int | None = None  # stamp of the first sample that could set it
         self.plane: LocalTangentPlane | None = None
@@ -157,13 +172,36 @@ class VesselSupervisor:
         return None
 
     def _reacquired(self, est, xy) -> bool:
+        """Whether a jumped sample's track is to be believed now (see the module text)."""
         c = self._jump_track
-        if c is not None and dead_reckoning_miss(c[0], c[1], est, xy) <= self.hil.position_gate_m:
-            start = c[2]
+        gate = self.hil.position_gate_m
+        if c is not None and dead_reckoning_miss(c[0], c[1], est, xy) <= gate:
+            prev, pxy, start, sxy, pred, after_outage = c
+            dt = (_pos_stamp(est) - _pos_stamp(prev)) / 1e6
+            cs, sn = math.cos(prev.psi_rad), math.sin(prev.psi_rad)
+            pred = (pred[0] + (prev.u_m_s * cs - prev.v_m_s * sn) * dt,
+                    pred[1] + (prev.u_m_s * sn + prev.v_m_s * cs) * dt)
         else:
-            start = _pos_stamp(est)
-        self._jump_track = (est, xy, start)
-        return (_pos_stamp(est) - start) / 1e6 >= self.hil.jump_confirm_s
+            start, sxy, pred, after_outage = _pos_stamp(est), xy, (0.0, 0.0), self._outage
+        self._jump_track = (est, xy, start, sxy, pred, after_outage)
+        held_s = (_pos_stamp(est) - start) / 1e6
+        if held_s < self.hil.jump_confirm_s:
+            return False
+        miss = math.hypot(xy[0] - sxy[0] - pred[0], xy[1] - sxy[1] - pred[1])
+        if after_outage and miss <= gate / 4:
+            return True
+        if not after_outage:
+            why = (f"position jump held {held_s:.1f} s not re-acquired: the fix held throughout "
+                   "(no GNSS outage before it), so it is taken for a spoofed or faulty position")
+        else:
+            why = (f"position jump held {held_s:.1f} s not re-acquired: the jumped positions moved "
+                   f"{miss:.1f} m against their own velocity (tolerance {gate / 4:g} m)")
+        stamp = _pos_stamp(est)
+        if self._refused_at is None or (stamp - self._refused_at) / 1e6 >= REFUSAL_REPEAT_S:
+            self._refused_at = stamp
+            self._refused = why
+            self.jump_refusals += 1
+        return False
 
     # ---------------------------------------------------------------- one step
     def _neutral(self, why: str, reacquired: bool = False) -> Decision:
@@ -172,7 +210,8 @@ class VesselSupervisor:
             self.failsafe = True
             self.failsafe_events += 1
             entered = why
-        self.last_transitions = Transitions(entered, False, False, reacquired)
+        self.last_transitions = Transitions(entered, False, False, reacquired, self._refused)
+        self._refused = None
         return Decision(None, why)
 
     def decide(self, est, fresh: bool | str, vessel: str | None = None) -> Decision:
@@ -197,6 +236,10 @@ class VesselSupervisor:
             xy = self.frame(est)
             why = "no valid fix yet" if xy is None else self._invalid(est, xy)
             self._prev_stamp = _pos_stamp(est)
+            if why == "fix lost":
+                self._outage = True
+            elif why == "time went backwards":
+                self.time_rejects += 1
             if why is not None and "jump" in why:
                 self.jump_rejects += 1
                 if self._reacquired(est, xy):
@@ -208,6 +251,8 @@ class VesselSupervisor:
                     self.last = (est, xy)
                 return self._neutral(why)
             self._jump_track = None
+            self._refused_at = None
+            self._outage = False
             self.last = (est, xy)
         if vessel is not None:
             return self._neutral(vessel, reacquired)

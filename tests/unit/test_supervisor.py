@@ -133,10 +133,15 @@ def test_held_sample_is_controlled_on_without_new_checks():
 
 
 def test_jump_is_rejected_then_reacquired_after_agreeing_for_the_confirm_time():
+    """A GNSS jump after an outage (the fix lost for 0.3 s, then back 100 m off): re-acquired.
+    (The same jump with the fix held throughout is not: tests/unit/test_state_sanity.py.)"""
     sup = VesselSupervisor(HIL)
     t = 0.0
     while t < 1.0:
         assert sup.decide(sample(t), True).why is None
+        t = round(t + TS, 6)
+    while t < 1.3:
+        assert sup.decide(sample(t, fix=False), True).why == "fix lost"
         t = round(t + TS, 6)
     jumped_at = t
     reasons = []
@@ -149,6 +154,7 @@ def test_jump_is_rejected_then_reacquired_after_agreeing_for_the_confirm_time():
     assert reasons[0].startswith("position jump of 100.") and f"gate {HIL.position_gate_m:g} m" in reasons[0]
     assert t - jumped_at == pytest.approx(HIL.jump_confirm_s, abs=TS + 1e-9)
     assert sup.last_transitions.reacquired and sup.failsafe_events == 1 and sup.recoveries == 1
+    assert sup.jump_refusals == 0
     assert sup.jump_rejects == len(reasons) + 1
 
 
