@@ -131,3 +131,14 @@ def test_without_the_hook_the_assembler_is_unchanged():
     asm = StateAssembler()
     asm.feed_all([_pos(1000), _att(1000)])
     assert asm.feed_all([_pos(5000), _att(5000)])[0].time_usec == 5_000_000 and asm.ahead == 0
+
+
+def test_a_jump_under_the_gate_is_alarmed_by_the_navigation_filter():
+    """10 m (under the 20 m gate): the supervisor takes it, the EKF's innovation gate
+    (hil.state_filter auto, rtk-ins) refuses to fuse it and says so with the size."""
+    arr = [(a, sample(s.time_usec / 1e6, dx=10.0)) if s.time_usec >= 3_000_000 else (a, s) for a, s in _stream(6.0)]
+    ap, _, _, _ = _autopilot(arr)
+    ap.run(5.0)
+    assert ap.jump_rejects == 0
+    hits = [a for a in ap.alarms if "position innovation outlier (jump of 10 m" in a]
+    assert hits and "t = 3.0" in hits[0], ap.alarms
