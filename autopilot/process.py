@@ -367,12 +367,24 @@ class Autopilot:
         if self.on_mission_start is not None:
             self.on_mission_start(start, self.resumed)
 
+    def _drain(self) -> None:
+        """Realtime: take what arrived meanwhile, so the mission starts on the newest sample."""
+        for _ in range(1000):
+            est = self.source.poll(0.0)
+            if est is None:
+                return
+            self.pending = est
+            self.last_est_wall = self.clock.now()
+            self.mclock.observe(est.time_usec, self.last_est_wall)
+
     def run(self, duration_s: float) -> None:
         self.wait_for_vessel()
-        self.begin_mission(duration_s)
         gc.collect()
         gc.freeze()  # start-up objects out of the collector's way (link-notes)
         gc.set_threshold(50_000, 20, 1000)
+        if self.mode == "realtime":
+            self._drain()
+        self.begin_mission(duration_s)
         if self.mode == "lockstep":
             self.run_lockstep(duration_s)
         else:
