@@ -467,6 +467,10 @@ class Autopilot:
                         self.last_est_wall = arrival
                     while mc.events:
                         self._alarm(f"{mc.events.pop(0)} (t = {t:.2f} s)", t)
+                    if mc.start_usec != self.mission_start_usec:  # re-anchored: the mission file follows
+                        self.mission_start_usec = mc.start_usec
+                        if self.on_mission_start is not None:
+                            self.on_mission_start(mc.start_usec, True)
             self._check_refused(t)
             wake = clock.now()
             lateness = (wake - deadline) * 1e3

@@ -436,8 +436,9 @@ class HilConfig(VesselProfileKeys):
     # no vessel HEARTBEAT for this long: its armed state and mode are unknown, neutral command
     heartbeat_timeout_s: Positive = 3.0
     # mission time (README "Mission clock and restarts"): the vessel's time_usec of mission
-    # t = 0, to resume a mission after an autopilot restart (None: the first sample's)
-    mission_start_usec: Annotated[int, Field(ge=0, le=2**63)] | None = None
+    # t = 0, to resume a mission after an autopilot restart (None: the first sample's);
+    # negative after a vessel reboot mid-mission (its clock restarted, the mission went on)
+    mission_start_usec: Annotated[int, Field(ge=-2**62, le=2**62)] | None = None
     # realtime: a state stamped more than this ahead of the vessel's clock (as the
     # mission clock estimates it from the least-delayed samples) is refused
     max_stamp_ahead_s: Positive = 0.1

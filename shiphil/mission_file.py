@@ -37,7 +37,7 @@ def read(path: str | Path) -> dict | None:
         if d.get("format") != FORMAT:
             raise ValueError(f"format {d.get('format')!r}, expected {FORMAT!r}")
         start = d["mission_start_usec"]
-        if type(start) is not int or start < 0:
+        if type(start) is not int:
             raise ValueError(f"mission_start_usec {start!r} is not a stamp (us)")
         if not isinstance(d.get("finished"), bool):
             raise ValueError(f"finished {d.get('finished')!r} is not true/false")

@@ -55,8 +55,8 @@ def test_another_vessel_s_mission_or_a_broken_file_is_refused(tmp_path):
     mission_file.write(p, other, 5_000_000)
     with pytest.raises(UsageError, match="vessel system 7, not 1"):
         mission_file.start_rule(str(p), True, False, SC)
-    p.write_text(json.dumps({"format": "shiphil-mission/1", "mission_start_usec": -3, "finished": False}))
-    with pytest.raises(UsageError, match=r"m.json: not a mission file \(mission_start_usec -3"):
+    p.write_text(json.dumps({"format": "shiphil-mission/1", "mission_start_usec": 1.5, "finished": False}))
+    with pytest.raises(UsageError, match=r"m.json: not a mission file \(mission_start_usec 1.5"):
         mission_file.start_rule(str(p), False, False, SC)
     p.write_text("{")
     with pytest.raises(UsageError, match="not a mission file"):
@@ -72,7 +72,7 @@ def test_the_config_s_mission_start_resumes_without_a_file(tmp_path):
     assert sc.hil.mission_start_usec == 42_000_000
     assert mission_file.start_rule(None, False, False, sc) == 42_000_000
     assert mission_file.start_rule(None, False, True, sc) is None  # --new-mission overrides it
-    p.write_text(text + "\n[hil]\nmission_start_usec = -1\n")
+    p.write_text(text + "\n[hil]\nmission_start_usec = 1.5\n")
     with pytest.raises(ConfigError) as ei:
         load_scenario(p)
     assert "hil.mission_start_usec" in str(ei.value) and "\n" not in str(ei.value)

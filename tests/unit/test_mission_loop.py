@@ -90,3 +90,22 @@ def test_a_state_stamped_far_ahead_is_refused_and_alarmed():
     assert max(stamps) < 5_100_000 and ap.mclock.refused_ahead == 1
     assert any("ahead of the vessel's clock refused" in x for x in ap.alarms), ap.alarms
     assert ap.failsafe_events == 0
+
+
+def test_a_vessel_restart_mid_run_re_anchors_and_the_mission_start_follows():
+    """The vessel's clock goes back to 0.5 s at mission time 3 s (a reboot): the loop
+    alarms, mission time continues (no step back toward the start) and the recorded
+    mission start (the mission file's) moves with the anchor."""
+    arr = _delayed(3.0, seed=6, jitter=0.002)
+    arr += [(a + 3.02, sample(s.time_usec / 1e6 + 3.02, stamp_t=0.5 + s.time_usec / 1e6))
+            for a, s in _delayed(3.0, seed=7, jitter=0.002)]
+    ap, _, _, _ = _autopilot(arr)
+    starts = []
+    ap.on_mission_start = lambda start, resumed: starts.append((start, resumed))
+    ap.run(5.5)
+    t = ap.history()["t"]
+    assert np.all(np.diff(t) > 0) and len(t) == int(round(5.5 / TS))
+    assert any("went back" in a and "re-anchored" in a for a in ap.alarms), ap.alarms
+    assert len(starts) == 2 and starts[1][1] and starts[1][0] == ap.mission_start_usec
+    d = _drift(ap)
+    assert np.abs(d[t > 3.2]).max() <= 0.1
