@@ -14,8 +14,14 @@ shiphil/autopilot_app.py.
 Clock modes, one step body:
 * lockstep: the clock is the vessel's stamps; every state sample is answered
   with a command naming it (HIL_ACTUATOR_CONTROLS.time_usec).
-* realtime: a fixed-rate loop on absolute deadlines of the injected clock;
-  lateness, compute time and overruns are measured.
+* realtime: a fixed-rate loop on the vessel's clock mapped onto the injected
+  one (autopilot/mission_clock.py): step k at mission time k * Ts, its deadline
+  where the sample of that instant arrives; lateness, compute time and
+  overruns are measured.
+
+Mission time is anchored to the vessel's stamps (``mission_start_usec``), so
+a restarted autopilot given the start (hil.mission_start_usec, a mission
+file) resumes the mission where the vessel is.
 
 This module never imports plant_emulator nor the application layer.
 """
