@@ -437,8 +437,9 @@ class HilConfig(VesselProfileKeys):
     heartbeat_timeout_s: Positive = 3.0
     # mission time (README "Mission clock and restarts"): the vessel's time_usec of mission
     # t = 0, to resume a mission after an autopilot restart (None: the first sample's);
-    # negative after a vessel reboot mid-mission (its clock restarted, the mission went on)
-    mission_start_usec: Annotated[int, Field(ge=-2**62, le=2**62)] | None = None
+    # negative after a vessel reboot mid-mission (its clock restarted, the mission went on).
+    # Not dumped (a campaign's case files start their vessel afresh; TOML has no None)
+    mission_start_usec: Annotated[int | None, Field(ge=-2**62, le=2**62, exclude=True)] = None
     # realtime: a state stamped more than this ahead of the vessel's clock (as the
     # mission clock estimates it from the least-delayed samples) is refused
     max_stamp_ahead_s: Positive = 0.1
