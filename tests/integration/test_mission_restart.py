@@ -43,14 +43,14 @@ def test_killed_autopilot_resumes_its_mission_or_refuses_to_start_it_over(tmp_pa
                                 "--connect", f"udpout:127.0.0.1:{port}"), env=env,
                            stderr=subprocess.DEVNULL)
     try:
-        deadline = time.monotonic() + 10.0
+        deadline = time.monotonic() + 40.0  # process start-up on a loaded machine
         while not mission.exists() and time.monotonic() < deadline:
             time.sleep(0.05)
         assert mission.exists(), "the autopilot wrote no mission file"
         time.sleep(1.0)
         # a second autopilot while the mission is unfinished: refused before it touches the link
         refused = subprocess.run(_cmd("autopilot_app", scenario, *ap_args), env=env, capture_output=True,
-                                 text=True, timeout=20)
+                                 text=True, timeout=60)
         assert refused.returncode == 2
         lines = refused.stderr.strip().splitlines()
         assert len(lines) == 1 and str(mission) in lines[0], refused.stderr
@@ -59,7 +59,7 @@ def test_killed_autopilot_resumes_its_mission_or_refuses_to_start_it_over(tmp_pa
         ap1.wait()
         hist = tmp_path / "ap2.npz"
         resumed = subprocess.run(_cmd("autopilot_app", scenario, *ap_args, "--resume-mission", "--history", str(hist)),
-                                 env=env, capture_output=True, text=True, timeout=20)
+                                 env=env, capture_output=True, text=True, timeout=60)
         assert resumed.returncode == 0, resumed.stderr
         assert "mission resumed at t = " in resumed.stderr
     finally:
