@@ -96,6 +96,7 @@ def run_bridge(
     can_channel: str | None = None,
     progress=False,
     signing_key: str | Path | None = None,
+    mission: str | None = None,
 ) -> dict:
     """Run both processes; return {"autopilot": History, "emulator": History, "wall_s", ...}.
 
@@ -173,6 +174,9 @@ def run_bridge(
         Path(rrd).parent.mkdir(parents=True, exist_ok=True)
         ap_cmd += ["--tlog", tlogs["autopilot"]]
         emu_cmd += ["--tlog", tlogs["vessel"]]
+        ap_cmd += ["--mission-file", f"{stem}.mission.json"]  # README "Mission clock and restarts"
+    # both processes start here, the vessel's clock with them: a new mission unless told otherwise
+    ap_cmd += ["--resume-mission" if mission == "resume" else "--new-mission"]
     parts = []
     if rrd is not None or viewer is not None:
         from shiphil.recording import new_recording_id
