@@ -378,6 +378,34 @@ class VesselProfileKeys(_Model):
 
 
 
+class ImpairConfig(_Model):
+    """``[hil.impair]``: a seeded impairment stage on the link between the two
+    processes (drivers/impair.py; README "Impairment"). ``spec`` is the string
+    ``shiphil run --impair`` takes (which replaces this table); ``direction``
+    and ``seed`` are defaults its ``dir=`` and ``seed=`` items replace."""
+
+    spec: str = ""
+    direction: Literal["both", "up", "down"] = "both"
+    seed: Annotated[int, Field(ge=0)] = 0
+
+    @field_validator("spec")
+    @classmethod
+    def _spec_parses(cls, v: str) -> str:
+        from shipbase.impair_spec import ImpairSpecError, parse_spec
+
+        try:
+            parse_spec(v, where="hil.impair.spec")
+        except ImpairSpecError as exc:
+            raise _PrefixedError(str(exc)) from None
+        return v
+
+    def resolved(self):
+        """The shipbase.impair_spec.ImpairSpec this table asks for."""
+        from shipbase.impair_spec import parse_spec
+
+        return parse_spec(self.spec, direction=self.direction, seed=self.seed)
+
+
 class HilConfig(VesselProfileKeys):
     """The bridge: what the vessel (emulated or real) and the autopilot agree on.
 
@@ -435,6 +463,7 @@ class HilConfig(VesselProfileKeys):
     request_streams: bool = True
     # no vessel HEARTBEAT for this long: its armed state and mode are unknown, neutral command
     heartbeat_timeout_s: Positive = 3.0
+    impair: ImpairConfig = ImpairConfig()  # the link's impairment (README "Impairment"); none by default
 
 
 class CanMessages(_Model):

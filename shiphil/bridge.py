@@ -72,6 +72,11 @@ def _report_unclean_stops(procs, err_files) -> None:
             print(f"shiphil: {name} did not stop cleanly (exit {p.returncode}): {last}", file=sys.stderr)
 
 
+def _last_line(path) -> str:
+    lines = [ln for ln in Path(path).read_text(errors="replace").splitlines() if ln.strip()]
+    return lines[-1] if lines else "no output"
+
+
 def run_bridge(
     scenario_path: str,
     scenario,
@@ -89,6 +94,7 @@ def run_bridge(
     can_log: str | Path | None = None,
     can_channel: str | None = None,
     progress=False,
+    impair: str | None = None,
 ) -> dict:
     """Run both processes; return {"autopilot": npz dict, "emulator": npz dict, "wall_s", ...}.
 
@@ -101,6 +107,10 @@ def run_bridge(
     channel of its own. Every CAN frame is logged to ``can_log`` (default:
     beside the recording, ``RUN.asc``).
 
+    ``impair`` (a spec string; None: the scenario's ``[hil.impair]``) puts the
+    impairment proxy (shiphil/impair_proxy.py) between the two processes, and
+    on the CAN link the autopilot's CAN output through the same stage; realtime only.
+
     ``progress=True`` prints a progress line on stderr (shiphil.progress) from
     the sim time the autopilot reaches (its ``--progress-file``, written about
     once a second); a Progress is reported into; False (default) is silent.
@@ -111,6 +121,10 @@ def run_bridge(
 
         check_can(scenario, str(scenario_path))
     port = free_udp_port()
+    from shiphil.impair_proxy import resolve as resolve_impair  # impairment: None, or (spec, proxy port)
+
+    imp = resolve_impair(scenario, impair, mode, str(scenario_path))
+    emu_port = free_udp_port() if imp is not None else port
     duration = duration_s or scenario.duration_s
     tmp = Path(tempfile.mkdtemp(prefix="shiphil-"))
     ap_hist, emu_hist = tmp / "autopilot.npz", tmp / "emulator.npz"
@@ -127,7 +141,7 @@ def run_bridge(
     ap_cmd = [sys.executable, "-m", "shiphil.autopilot_app", *common, "--duration", repr(duration),
               "--connect", f"udpin:127.0.0.1:{port}", "--controller", controller, "--history", str(ap_hist)]  # fmt: skip
     emu_cmd = [sys.executable, "-m", "shiphil.emulator_app", *common, "--duration", repr(emu_duration),
-               "--connect", f"udpout:127.0.0.1:{port}", "--history", str(emu_hist)]  # fmt: skip
+               "--connect", f"udpout:127.0.0.1:{emu_port}", "--history", str(emu_hist)]  # fmt: skip
     if sensors:  # the emulator draws the noise, the autopilot's filter knows the profile
         emu_cmd += ["--sensors", sensors]
         ap_cmd += ["--sensors", sensors]
@@ -159,6 +173,7 @@ def run_bridge(
         ap_cmd += ["--tlog", tlogs["autopilot"]]
         emu_cmd += ["--tlog", tlogs["vessel"]]
     parts = []
+    rid = None
     if rrd is not None or viewer is not None:
         from shiphil.recording import new_recording_id
 
@@ -171,6 +186,16 @@ def run_bridge(
                 part = tmp / f"{name}.rrd"
                 parts.append(part)
                 cmd += ["--rrd", str(part)]
+    proxy_cmd = proxy = None
+    if imp is not None:
+        from shiphil.impair_proxy import command as proxy_command
+
+        if link == "can":  # the CAN commands through the same stage, in the autopilot
+            ap_cmd += ["--impair", imp.text()]
+        if rid is not None and viewer is None:
+            parts.append(tmp / "impair.rrd")
+        proxy_cmd = proxy_command(emu_port, port, imp.text(), scenario.hil.speed_factor, tmp / "impair.json",
+                                  rid, tmp / "impair.rrd" if rid is not None else None, viewer)  # fmt: skip
     env = dict(os.environ, PYTHONUNBUFFERED="1", **(extra_env or {}))
     procs: list[subprocess.Popen] = []
     held = None  # the signal handlers set aside while a stopped run cleans up
@@ -186,6 +211,9 @@ def run_bridge(
         ap = subprocess.Popen(ap_cmd, stderr=err_files[0], stdout=subprocess.DEVNULL, env=env)
         procs.append(ap)
         time.sleep(0.05)
+        if proxy_cmd is not None:
+            proxy = subprocess.Popen(proxy_cmd, stderr=open(tmp / "impair.err", "wb"), stdout=subprocess.DEVNULL, env=env)
+            time.sleep(0.05)
         emu = subprocess.Popen(emu_cmd, stderr=err_files[1], stdout=subprocess.DEVNULL, env=env)
         procs.append(emu)
         end = time.monotonic() + limit
@@ -199,6 +227,8 @@ def run_bridge(
                     prog.update(sim)
             if time.monotonic() > end:
                 raise BridgeError(f"run did not finish within {limit:.0f} s")
+            if proxy is not None and proxy.poll() is not None:
+                raise BridgeError(f"the impairment proxy stopped (exit {proxy.returncode}): {_last_line(tmp / 'impair.err')}")
             for p in procs:  # a failed child stops the other
                 if p.poll() not in (None, 0):
                     first_failed = first_failed or p  # the cause, not the child we then stop
@@ -217,6 +247,8 @@ def run_bridge(
         _report_unclean_stops(procs, err_files)
         raise
     finally:
+        if proxy is not None:  # its counters written on SIGTERM
+            _terminate([proxy])
         for p in procs:
             if p.poll() is None:
                 p.kill()
@@ -262,6 +294,10 @@ def run_bridge(
            "command_link": link, "can_log": str(can_log) if link == "can" and can_log is not None else None}  # fmt: skip
     out["rrd"] = str(rrd) if rrd is not None else None
     out["tlogs"] = tlogs
+    if imp is not None:  # the spec and the counts per direction (shiphil/impair_proxy.py)
+        from shiphil.impair_proxy import summary as impair_summary
+
+        out["impair"] = impair_summary(tmp, out["autopilot"])  # and removes its files from tmp
     for f in (ap_hist, emu_hist):
         f.unlink(missing_ok=True)
     tmp.rmdir()
@@ -350,6 +386,7 @@ def summarise(run: dict, scenario, controller: str, mode: str) -> dict:
             "vessel_watchdog_events": int(run["emulator"]["watchdog_events"]),
         },
         **({"can": _can_summary(run)} if run.get("command_link") == "can" else {}),
+        **({"impair": run["impair"]} if run.get("impair") else {}),
     }
 
 

@@ -64,6 +64,8 @@ def _cmd_run(args) -> int:
     scenario = load_scenario(path, duration_s=args.duration, actuators=args.actuators)
     if args.actuators and args.mode != "offline":
         raise ConfigError("--actuators: only with --mode offline (the processes read the scenario file)")
+    if args.impair and args.mode == "offline":  # README "Impairment"; lockstep: the bridge says
+        raise ConfigError("--impair: realtime only (mode 'offline' has no link to impair)")
     controllers = [args.controller] if args.controller else [scenario.controller.kind]
     from autopilot.feasibility import check_reference
 
@@ -86,7 +88,7 @@ def _cmd_run(args) -> int:
 
             run = run_bridge(path, scenario, args.mode, kind, args.profile, args.sensors, args.duration,
                              state_filter=args.filter, rrd=rrd, viewer=args.viewer, link=args.link,
-                             progress=not args.quiet)
+                             progress=not args.quiet, impair=args.impair)
             summ = summarise(run, scenario, kind, args.mode)
         if rrd is not None:
             summ["recording"] = str(rrd)
@@ -253,6 +255,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--viewer", metavar="URL", help="stream to a running Rerun viewer (e.g. rerun+http://127.0.0.1:9876/proxy)")
     r.add_argument("--no-record", action="store_true", help="do not record")
     r.add_argument("--quiet", action="store_true", help="no progress line on stderr")
+    r.add_argument("--impair", metavar="SPEC", help="impair the link (realtime; replaces [hil.impair]), e.g. "
+                   "'loss=5%%,delay=20ms,jitter=10ms,dup=1%%,reorder=1%%,corrupt=0.1%%,outage=35s+2s,dir=both,seed=1'")
     r.set_defaults(func=_cmd_run)
 
     pp = sub.add_parser("paper", help="reproduce the paper's comparison (figures and table)")
