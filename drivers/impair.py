@@ -96,19 +96,21 @@ class ImpairStage:
         self.rng = np.random.default_rng([seed, self.stream])
         if not self.spec.applies(self.stream):
             self.spec = replace(ImpairSpec(), direction=self.spec.direction, seed=seed)
-        self._heap: list[tuple[float, int, float, bytes]] = []  # (due, seq, pushed at, data)
+        self._heap: list[tuple] = []  # (due, seq, pushed at, data, tag)
         self._seq = 0
         self._last_due = -math.inf  # FIFO: the latest due time given out
-        self._held: tuple[float, float, bytes] | None = None  # (pushed at, due, data) waiting for the next
+        self._held: tuple | None = None  # (pushed at, due, data, tag) waiting for the next one
 
     # ------------------------------------------------------------- in
-    def push(self, now_s: float, data: bytes) -> None:
+    def push(self, now_s: float, data: bytes, tag=None) -> None:
+        """One datagram in at ``now_s``; ``tag`` (anything) leaves with it and its copies
+        (:meth:`due_tagged`): a CAN frame's id, say."""
         sp, c = self.spec, self.counters
         c.pushed += 1
         if self.origin_s is None:
             self.origin_s = now_s
         if not sp.active:  # a clean stage: no draws, straight through
-            self._queue(now_s, now_s, data)
+            self._queue(now_s, now_s, data, tag)
             return
         u = self.rng.random(6)  # loss, corrupt, bit, jitter, reorder, dup: always six
         t = now_s - self.origin_s
@@ -130,24 +132,24 @@ class ImpairStage:
         copies = 2 if u[5] < sp.dup else 1
         c.duplicated += copies - 1
         if self._held is not None:  # the next one after a held-back datagram: it goes first
-            held_at, _, held = self._held
+            held_at, _, held, held_tag = self._held
             self._held = None
             for _ in range(copies):
-                self._queue(now_s, due, data)
-            self._queue(held_at, due, held)
+                self._queue(now_s, due, data, tag)
+            self._queue(held_at, due, held, held_tag)
             c.reordered += 1  # a swap done (a held one that times out is not counted)
             return
         if u[4] < sp.reorder:
-            self._held = (now_s, due, data)
+            self._held = (now_s, due, data, tag)
             if copies == 2:
-                self._queue(now_s, due, data)  # the copy goes on; the original waits
+                self._queue(now_s, due, data, tag)  # the copy goes on; the original waits
             return
         for _ in range(copies):
-            self._queue(now_s, due, data)
+            self._queue(now_s, due, data, tag)
 
-    def _queue(self, pushed_s: float, due_s: float, data: bytes) -> None:
+    def _queue(self, pushed_s: float, due_s: float, data: bytes, tag=None) -> None:
         self._last_due = max(self._last_due, due_s)
-        heapq.heappush(self._heap, (due_s, self._seq, pushed_s, data))
+        heapq.heappush(self._heap, (due_s, self._seq, pushed_s, data, tag))
         self._seq += 1
 
     # ------------------------------------------------------------- out
@@ -161,15 +163,19 @@ class ImpairStage:
 
     def due(self, now_s: float) -> list[bytes]:
         """Every datagram whose time has come by ``now_s``, in leaving order."""
+        return [d for d, _ in self.due_tagged(now_s)]
+
+    def due_tagged(self, now_s: float) -> list[tuple[bytes, object]]:
+        """As :meth:`due`, each datagram with the tag it was pushed with."""
         if self._held is not None and self._held[1] + REORDER_HOLD_S <= now_s:  # no next one came
-            held_at, d, data = self._held
+            held_at, d, data, tag = self._held
             self._held = None
-            self._queue(held_at, d + REORDER_HOLD_S, data)
+            self._queue(held_at, d + REORDER_HOLD_S, data, tag)
         out = []
         c = self.counters
         while self._heap and self._heap[0][0] <= now_s:
-            due_s, _, pushed_s, data = heapq.heappop(self._heap)
-            out.append(data)
+            due_s, _, pushed_s, data, tag = heapq.heappop(self._heap)
+            out.append((data, tag))
             c.sent += 1
             c.delay_sum_s += due_s - pushed_s
             c.delay_max_s = max(c.delay_max_s, due_s - pushed_s)

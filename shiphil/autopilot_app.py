@@ -50,6 +50,22 @@ def open_can_output(sc, config_path: str, args):
     return DbcCommandOutput(cfg, port, codec, thrust_lim, rudder_lim)
 
 
+def impair_can(can_out, sc, args):
+    """The CAN output's bus through the impairment stage (drivers/can_impair.py) when
+    ``--impair`` or ``[hil.impair]`` asks for it; None otherwise."""
+    from shipbase.impair_spec import parse_spec
+
+    spec = parse_spec(args.impair, where="--impair") if args.impair is not None else sc.hil.impair.resolved()
+    if can_out is None or not spec.active:
+        return None
+    if args.mode != "realtime":
+        can_out.close()
+        raise UsageError(f"--impair: realtime only (mode {args.mode!r})")
+    from drivers.can_impair import impair_port
+
+    return impair_port(can_out.port, spec, sc.hil.speed_factor)
+
+
 def record_to(ap: Autopilot, recorder) -> None:
     """Attach the run's rows and events to a recorder (shiphil/recording.py)."""
     ap.recorder = recorder
@@ -82,6 +98,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tlog", metavar="PATH.tlog",
                    help="write every MAVLink frame sent and received to this telemetry log (MAVProxy's format)")
     p.add_argument("--history", metavar="PATH.npz", help="write the per-step history here")
+    p.add_argument("--impair", metavar="SPEC", help="impair the CAN commands sent (--link can, realtime; "
+                   "replaces [hil.impair]; README \"Impairment\")")
     recording.add_arguments(p, peer="emulator")
     return p
 
@@ -100,6 +118,7 @@ def _main(argv: list[str] | None) -> int:
             raise UsageError(f"--arm and --set-mode: realtime only (mode {args.mode!r}): a lockstep HIL vessel "
                              "is armed from the start")
         can_out = open_can_output(sc, args.config, args) if sc.hil.command_link == "can" else None
+        can_impair = impair_can(can_out, sc, args)  # README "Impairment": the CAN commands impaired
         try:
             link = MavLink.open(args.connect, sc.hil.autopilot_system_id, sc.hil.autopilot_component_id, tlog=args.tlog)
         except LinkError:
@@ -139,7 +158,8 @@ def _main(argv: list[str] | None) -> int:
         if recorder is not None:
             recorder.close()  # every row up to the stop, and the footer
         if args.history:
-            np.savez(args.history, **ap.history(), **ap.counters(), **{f"link_{k}": v for k, v in link.stats().items()})
+            np.savez(args.history, **ap.history(), **ap.counters(), **{f"link_{k}": v for k, v in link.stats().items()},
+                     **(can_impair.counts() if can_impair is not None else {}))
     return rc
 
 
