@@ -14,7 +14,8 @@ floor and the lockstep throughput, RUNS runs (default 3) and their median;
 ``--profile``: only where a lockstep step's time goes (lockstep_profile.py);
 ``--campaign``: only the campaign throughput (campaign_bench.py: 400 offline
 runs serial vs Ray, a 20-run lockstep campaign), which `make bench` also runs
-at the end. ``--json PATH``: write the JSON there (a full run writes
+at the end; ``--impair [--quick]``: only the impairment matrix
+(impair_matrix.py), which `make bench` also runs. ``--json PATH``: write the JSON there (a full run writes
 benchmarks/results/latest.json; a partial one only with --json).
 """
 
@@ -339,6 +340,10 @@ if __name__ == "__main__":
         campaign_bench.main()
         _finish(json_path)
         sys.exit(0)
+    if "--impair" in argv:  # only the impairment matrix
+        import impair_matrix
+
+        sys.exit(impair_matrix.main([a for a in argv if a != "--impair"]))
     if "--lockstep" in argv:  # --lockstep [RUNS]: only the floor and the lockstep throughput
         i = argv.index("--lockstep")
         n = argv[i + 1] if len(argv) > i + 1 else ""
@@ -354,7 +359,7 @@ if __name__ == "__main__":
         _finish(json_path)
         sys.exit(0)
     bridges = "--no-bridge" not in argv
-    bench.sections(7 if bridges else 2)
+    bench.sections(8 if bridges else 2)
     bench.section("micro-benchmarks: controllers, core, EKF, plant, offline runs", "micro")
     main()
     if bridges:
@@ -373,4 +378,9 @@ if __name__ == "__main__":
         can_bench.runs()
         bench.section("campaigns: offline serial vs Ray, lockstep (about 4 minutes)", "campaign")
         campaign_bench.main()
+        import impair_matrix  # the impairment matrix (README "Impairment"): also its own JSON
+
+        bench.section("impairment matrix: paper_line realtime through the proxy (about 7 minutes)", "impair")
+        impair_matrix.matrix()
+        impair_matrix.write(standalone=False)
     _finish(json_path or (bench.LATEST if bridges else None))
