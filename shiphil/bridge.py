@@ -121,7 +121,7 @@ def run_bridge(
 
         check_can(scenario, str(scenario_path))
     port = free_udp_port()
-    from shiphil.impair_proxy import resolve as resolve_impair  # impairment: None, or (spec, proxy port)
+    from shiphil.impair_proxy import resolve as resolve_impair  # the ImpairSpec asked for, or None
 
     imp = resolve_impair(scenario, impair, mode, str(scenario_path))
     emu_port = free_udp_port() if imp is not None else port
@@ -212,8 +212,10 @@ def run_bridge(
         procs.append(ap)
         time.sleep(0.05)
         if proxy_cmd is not None:
+            from shiphil.impair_proxy import wait_ready
+
             proxy = subprocess.Popen(proxy_cmd, stderr=open(tmp / "impair.err", "wb"), stdout=subprocess.DEVNULL, env=env)
-            time.sleep(0.05)
+            wait_ready(proxy, tmp / "impair.json")  # bound before the vessel sends
         emu = subprocess.Popen(emu_cmd, stderr=err_files[1], stdout=subprocess.DEVNULL, env=env)
         procs.append(emu)
         end = time.monotonic() + limit

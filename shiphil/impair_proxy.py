@@ -60,6 +60,16 @@ def command(listen_port: int, autopilot_port: int, spec_text: str, speed_factor:
     return cmd
 
 
+def wait_ready(proc, stats: str | Path, timeout_s: float = 15.0) -> bool:
+    """Wait until the proxy started with ``--stats stats`` has bound its sockets
+    (it writes ``stats.ready`` then), it exited, or the timeout."""
+    ready = Path(f"{stats}.ready")
+    end = time.monotonic() + timeout_s
+    while not ready.exists() and proc.poll() is None and time.monotonic() < end:
+        time.sleep(0.01)
+    return ready.exists()
+
+
 def read_stats(path: str | Path) -> dict | None:
     try:
         return json.loads(Path(path).read_text())
@@ -211,6 +221,8 @@ def _main(argv: list[str] | None) -> int:
         print(f"impair-proxy: error: 127.0.0.1:{args.listen}: cannot bind: {exc.strerror}", file=sys.stderr)
         return EXIT_USAGE
     recorder = _recorder(args)
+    if args.stats:  # bound and recording: the bridge may start the vessel (wait_ready)
+        Path(f"{args.stats}.ready").touch()
     if recorder is not None:
         from shiphil.recording import columns_for
 
@@ -264,6 +276,6 @@ def summary(tmp: Path, autopilot_hist: dict) -> dict:
            for k, v in autopilot_hist.items() if k.startswith("can_impair_")}  # fmt: skip
     if can:
         out["can_up"] = can
-    for name in ("impair.json", "impair.err"):
+    for name in ("impair.json", "impair.err", "impair.json.ready"):
         (tmp / name).unlink(missing_ok=True)
     return out
