@@ -31,6 +31,7 @@ from conftest import scenario_path
 
 DURATION_S = 6.0
 OUTAGE = (2.0, 2.0)
+LAG_S = 0.5  # the autopilot's mission time behind the proxy's clock, at most (start-up under load)
 
 
 def read_scalars(path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -116,12 +117,14 @@ def test_outage_longer_than_stale_fires_failsafe_and_recovers(runs):
         assert c["outage_dropped"] >= (60 if d == "down" else 1), (d, c)
         p = c["dropped"] / (c["pushed"] - c["outage_dropped"])
         assert abs(p - 0.20) < 0.08, (d, c)  # 4.5 sigma of a binomial over >= 150 datagrams
-    # the failsafe is on from the outage's first 0.5 s to after its end (autopilot rows)
+    # the failsafe is on from stale_s (0.5 s) into the outage to its end (autopilot rows). The
+    # autopilot's mission time starts at its first state, up to LAG_S after the proxy's clock
+    # (the vessel's first datagram) on a loaded machine: each edge is given that much slack
     a = run["autopilot"]
     t, fs = a["t"], a["failsafe"] > 0.5
-    assert fs[(t > OUTAGE[0] + 0.7) & (t < OUTAGE[0] + OUTAGE[1] - 0.1)].all()
+    assert fs[(t > OUTAGE[0] + 0.5 + 0.5) & (t < sum(OUTAGE) - LAG_S)].all()
     assert not fs[(t > OUTAGE[0] - 1.0) & (t < OUTAGE[0])].any()
-    assert not fs[t > OUTAGE[0] + OUTAGE[1] + 1.0].any()  # recovered
+    assert not fs[t > sum(OUTAGE) + 1.0].any()  # recovered
 
 
 def test_recording_has_the_impairment_counters(runs):
