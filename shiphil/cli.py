@@ -68,6 +68,8 @@ def _cmd_run(args) -> int:
         from drivers.signing import load_key
 
         load_key(args.signing_key)
+    if args.impair and args.mode == "offline":  # README "Impairment"; lockstep: the bridge says
+        raise ConfigError("--impair: realtime only (mode 'offline' has no link to impair)")
     controllers = [args.controller] if args.controller else [scenario.controller.kind]
     from autopilot.feasibility import check_reference
 
@@ -90,7 +92,8 @@ def _cmd_run(args) -> int:
 
             run = run_bridge(path, scenario, args.mode, kind, args.profile, args.sensors, args.duration,
                              state_filter=args.filter, rrd=rrd, viewer=args.viewer, link=args.link,
-                             progress=not args.quiet, signing_key=args.signing_key, mission=args.mission)
+                             progress=not args.quiet, signing_key=args.signing_key, mission=args.mission,
+                             impair=args.impair)
             summ = summarise(run, scenario, kind, args.mode)
         if rrd is not None:
             summ["recording"] = str(rrd)
@@ -264,6 +267,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="resume the unfinished mission of RUN.mission.json (bridge modes)")
     rm.add_argument("--new-mission", dest="mission", action="store_const", const="new",
                     help="start over even if RUN.mission.json holds an unfinished mission (bridge modes)")
+    r.add_argument("--impair", metavar="SPEC", help="impair the link (realtime; replaces [hil.impair]), e.g. "
+                   "'loss=5%%,delay=20ms,jitter=10ms,dup=1%%,reorder=1%%,corrupt=0.1%%,outage=35s+2s,dir=both,seed=1'")
     r.set_defaults(func=_cmd_run)
 
     pp = sub.add_parser("paper", help="reproduce the paper's comparison (figures and table)")
