@@ -91,8 +91,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str] | None) -> int:
-    args = build_parser().parse_args(argv)
-    stopping.stop_once()
+    args = build_parser().parse_args(argv)  # SIGINT/SIGTERM: stopping.run_main, from the first line
     try:
         sc = apply_cli_overrides(load_scenario(args.config, duration_s=args.duration), command_profile=args.profile,
                                  state_filter=args.filter, command_link=args.link, sensors=args.sensors)

@@ -47,6 +47,7 @@ def free_udp_port() -> int:
 
 
 def _terminate(procs, grace_s: float = 5.0) -> None:
+    """SIGTERM to each child still running, SIGKILL to one still running ``grace_s`` later."""
     for p in procs:
         if p.poll() is None:
             p.send_signal(signal.SIGTERM)
@@ -55,21 +56,42 @@ def _terminate(procs, grace_s: float = 5.0) -> None:
         try:
             p.wait(max(0.0, end - time.monotonic()))
         except subprocess.TimeoutExpired:
+            p.killed_after_grace = True
             p.kill()
             p.wait()
 
 
+def _last_line(text: str, default: str) -> str:
+    lines = [ln for ln in text.strip().splitlines() if ln.strip()]
+    return lines[-1] if lines else default
+
+
+def _child_end(name: str, p, text: str) -> str | None:
+    """How a child ended, when not cleanly: killed by a signal (said as such: its last
+    line is about its run, not its end), a non-zero exit or a traceback with its last line;
+    None for a clean end (exit 0, no traceback)."""
+    killed = p.describe_end(name)
+    if killed is not None:
+        return killed
+    if p.returncode not in (0, None) or "Traceback" in text:
+        return f"{name} did not stop cleanly (exit {p.returncode}): {_last_line(text, 'no output')}"
+    return None
+
+
+def _read(f) -> str:
+    f.seek(0)
+    text = f.read().decode("utf-8", "replace")
+    f.seek(0, 2)
+    return text
+
+
 def _report_unclean_stops(procs, err_files) -> None:
-    """A run stopped by the user: say which child did not stop cleanly (a non-zero exit,
-    a traceback out of its cleanup) with its last line; a clean stop says nothing."""
+    """A run stopped by the user: say which child did not stop cleanly (killed by a signal,
+    a non-zero exit, a traceback out of its cleanup); a clean stop says nothing."""
     for name, p, f in zip(("autopilot", "plant-emulator"), procs, err_files):
-        f.seek(0)
-        text = f.read().decode("utf-8", "replace")
-        f.seek(0, 2)
-        if p.returncode not in (0, None) or "Traceback" in text:
-            lines = [ln for ln in text.strip().splitlines() if ln.strip()]
-            last = lines[-1] if lines else "no output"
-            print(f"shiphil: {name} did not stop cleanly (exit {p.returncode}): {last}", file=sys.stderr)
+        line = _child_end(name, p, _read(f))
+        if line is not None:
+            print(f"shiphil: {line}", file=sys.stderr)
 
 
 def run_bridge(
@@ -183,10 +205,11 @@ def run_bridge(
     try:
         # stderr to files, not pipes: a child reporting a flood of alarms must
         # never block on a full pipe that is only read at the end
-        ap = subprocess.Popen(ap_cmd, stderr=err_files[0], stdout=subprocess.DEVNULL, env=env)
+        # (stopping.spawn: SIGINT/SIGTERM wait in the child until its handler is in place)
+        ap = stopping.spawn(ap_cmd, stderr=err_files[0], stdout=subprocess.DEVNULL, env=env)
         procs.append(ap)
         time.sleep(0.05)
-        emu = subprocess.Popen(emu_cmd, stderr=err_files[1], stdout=subprocess.DEVNULL, env=env)
+        emu = stopping.spawn(emu_cmd, stderr=err_files[1], stdout=subprocess.DEVNULL, env=env)
         procs.append(emu)
         end = time.monotonic() + limit
         stopped_vessel = False
@@ -251,9 +274,17 @@ def run_bridge(
     named.sort(key=lambda np_: np_[1] is not first_failed)  # the child that failed first is the news
     for name, p in named:
         if p.returncode != 0:
-            lines = [ln for ln in errs[name].strip().splitlines() if ln.strip()]
-            last = lines[-1] if lines else f"exit code {p.returncode}"
-            raise BridgeError(f"{name} failed (exit {p.returncode}): {last}")
+            killed = p.describe_end(name)
+            if killed is not None:  # "plant-emulator failed: killed by SIGKILL (exit -9) at t = ..."
+                msg = killed.replace(f"{name} was killed", f"{name} failed: killed", 1)
+            else:
+                msg = f"{name} failed (exit {p.returncode}): {_last_line(errs[name], f'exit code {p.returncode}')}"
+            others = []  # how the other child ended: stopped cleanly, or not
+            for other, q in named:
+                if q is not p:
+                    end = _child_end(other, q, errs[other])
+                    others.append(end if end is not None else f"{other} stopped cleanly")
+            raise BridgeError("; ".join([msg, *others]))
     out = {"autopilot": dict(np.load(ap_hist)), "emulator": dict(np.load(emu_hist)), "wall_s": wall,
            "stderr": errs, "duration_s": duration,
            "command_profile": profile or scenario.hil.command_profile,

@@ -78,8 +78,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str] | None) -> int:
-    args = build_parser().parse_args(argv)
-    stopping.stop_once()
+    args = build_parser().parse_args(argv)  # SIGINT/SIGTERM: stopping.run_main, from the first line
     try:
         if args.vessel_profile is not None:  # checked here: a flag's mistake names the flag
             check_vessel_profile(args.vessel_profile, args.mode, "--vessel-profile")

@@ -435,23 +435,23 @@ def _recorder_context():
 
 
 def _start_forkserver_deaf() -> None:
-    """Start the forkserver with SIGINT and SIGTERM ignored (an ignored signal stays
-    ignored across exec, and Python then installs no KeyboardInterrupt): a Ctrl-C on
-    the terminal reaches the whole process group, and the forkserver printed a
-    KeyboardInterrupt traceback into the run's output. It ends with its parent."""
+    """Start the forkserver with SIGINT and SIGTERM blocked (the mask is inherited across
+    exec, and the forkserver and the recorders it forks never take them): a Ctrl-C on the
+    terminal reaches the whole process group, and the forkserver printed a KeyboardInterrupt
+    traceback into the run's output. Blocked in this thread only while it starts, not
+    ignored: a stop signal sent to this process meanwhile is taken once it is unblocked,
+    not lost (it was, and the run then went on until it was killed). It ends with its parent."""
     import signal as _signal
-    from multiprocessing import forkserver
+    from multiprocessing import forkserver, resource_tracker
 
-    try:
-        held = {s: _signal.signal(s, _signal.SIG_IGN) for s in (_signal.SIGINT, _signal.SIGTERM)}
-    except ValueError:  # not the main thread: leave the signals as they are
-        forkserver.ensure_running()
-        return
+    # the forkserver starts the resource tracker first, which unblocks both signals after
+    # its own start (SIG_UNBLOCK, not the mask it found): started before, it is not again
+    resource_tracker.ensure_running()
+    old = _signal.pthread_sigmask(_signal.SIG_BLOCK, (_signal.SIGINT, _signal.SIGTERM))
     try:
         forkserver.ensure_running()
     finally:
-        for s, h in held.items():
-            _signal.signal(s, h)
+        _signal.pthread_sigmask(_signal.SIG_SETMASK, old)
 
 
 def _recorder_main(conn, application_id, recording_id, path, connect_url, with_blueprint) -> None:

@@ -4,18 +4,36 @@ The first signal stops a run (it raises KeyboardInterrupt where the process is);
 cleanup that follows (the neutral command, the recording's last rows and footer, the
 children stopped and the recordings merged) is not cut short by a second one: a
 terminal's Ctrl-C reaches every process of the group, and ``shiphil run`` then sends
-its children SIGTERM. Later signals are taken by a handler that does nothing; SIG_IGN
-would not do, since CPython raises "Signal 15 ignored due to race condition" for a
-signal already pending when its handler becomes SIG_IGN.
+its children SIGTERM. A signal at any other moment is harmless too:
+
+* during the cleanup, later signals are taken by a handler that does nothing (SIG_IGN
+  would not do there: CPython reports "Signal 15 ignored due to race condition" for a
+  signal already pending when its handler becomes SIG_IGN);
+* while the interpreter finishes, CPython puts every signal with a Python handler back
+  to SIG_DFL (``_PySignal_Fini``, before the modules are torn down), and a SIGTERM then
+  killed a process that had stopped cleanly (exit -15): once ``main`` has returned, and
+  at exit, SIGINT and SIGTERM are ignored (:func:`quiet`), which CPython leaves alone;
+* before a child's handler is installed (interpreter start-up, imports), a signal
+  would kill it (SIGTERM) or raise KeyboardInterrupt out of an import (SIGINT):
+  ``shiphil run`` starts its children with both signals blocked (:func:`spawn`; the
+  mask is inherited across exec), and :func:`stop_once` unblocks them once its handler
+  is in place, so a signal sent meanwhile is taken then and stops the process with
+  one line.
 """
 
 from __future__ import annotations
 
+import atexit
 import signal
+import subprocess
 import sys
 import threading
+import time
 
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+_signalled = False  # a stop signal was taken: the handlers are not armed again
+_atexit = False
 
 
 def _drop(signum, frame) -> None:
@@ -23,15 +41,41 @@ def _drop(signum, frame) -> None:
 
 
 def _stop(signum, frame):
+    global _signalled
+    _signalled = True
     for s in SIGNALS:
         signal.signal(s, _drop)
     raise KeyboardInterrupt
 
 
 def stop_once() -> None:
-    """The process's SIGINT and SIGTERM: the first raises KeyboardInterrupt, the rest are dropped."""
+    """The process's SIGINT and SIGTERM: the first raises KeyboardInterrupt, the rest are dropped.
+    Signals blocked by the parent (:func:`spawn`) are unblocked here, once the handler is in
+    place (one sent meanwhile is taken now). At exit both are ignored (:func:`quiet`)."""
+    global _atexit
+    if not _signalled:  # never re-armed after a stop
+        for s in SIGNALS:
+            signal.signal(s, _stop)
+    if not _atexit:
+        atexit.register(quiet)
+        _atexit = True
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, SIGNALS)
+
+
+def quiet() -> None:
+    """Ignore SIGINT and SIGTERM from now on (the process is finishing). A stop signal
+    still pending is taken first, by the handler it came for (``signal.signal`` runs the
+    pending handlers before it changes one); a first one raises KeyboardInterrupt there,
+    which is dropped: the process is stopping anyway."""
+    if threading.current_thread() is not threading.main_thread():
+        return
     for s in SIGNALS:
-        signal.signal(s, _stop)
+        for _ in range(3):  # at most two pending stop signals, then it is set
+            try:
+                signal.signal(s, signal.SIG_IGN)
+                break
+            except KeyboardInterrupt:
+                continue
 
 
 def hold() -> dict | None:
@@ -47,11 +91,67 @@ def release(held: dict | None) -> None:
         signal.signal(s, h)
 
 
-def run_main(prog: str, main, argv) -> int:
-    """A process's ``main(argv)``; a signal before its run started (links and recorders
-    still opening) stops it with one line, exit 0, instead of a traceback."""
+class Child(subprocess.Popen):
+    """A child process that notes when it started and when its end was first seen
+    (``poll``/``wait``, monotonic seconds): a child killed mid-run is reported with the time."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        self.started_at = time.monotonic()
+        self.ended_at: float | None = None
+        self.killed_after_grace = False  # did not stop within the grace after SIGTERM
+        super().__init__(*args, **kwargs)
+
+    def _seen(self, rc):
+        if rc is not None and self.ended_at is None:
+            self.ended_at = time.monotonic()
+        return rc
+
+    def poll(self):
+        return self._seen(super().poll())
+
+    def wait(self, timeout=None):
+        return self._seen(super().wait(timeout))
+
+    def describe_end(self, name: str) -> str | None:
+        """``"NAME was killed by SIGKILL (exit -9) at t = 8.1 s after its start"`` for a child
+        ended by a signal; None for one that exited (or still runs)."""
+        rc = self.returncode
+        if rc is None or rc >= 0:
+            return None
+        try:
+            sig = signal.Signals(-rc).name
+        except ValueError:
+            sig = f"signal {-rc}"
+        t = (self.ended_at if self.ended_at is not None else time.monotonic()) - self.started_at
+        why = " (it had not stopped within the grace after SIGTERM)" if self.killed_after_grace else ""
+        return f"{name} was killed by {sig} (exit {rc}) at t = {t:.1f} s after its start{why}"
+
+
+def spawn(cmd, **kwargs) -> Child:
+    """``subprocess.Popen(cmd, **kwargs)`` (a :class:`Child`) with SIGINT and SIGTERM blocked
+    in the child until its :func:`stop_once` (the mask is per thread: the caller's is
+    restored at once, and another thread of the caller keeps taking them)."""
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, SIGNALS)
     try:
-        return main(argv)
+        return Child(cmd, **kwargs)
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def run_main(prog: str, main, argv) -> int:
+    """A process's ``main(argv)`` with :func:`stop_once` in place from its first line; a
+    signal before its run started (links and recorders still opening) stops it with one
+    line, exit 0, instead of a traceback. Once ``main`` has returned, SIGINT and SIGTERM
+    are ignored (:func:`quiet`): the interpreter's own finish must not be killed."""
+    rc = None
+    try:
+        try:
+            stop_once()
+            rc = main(argv)
+        finally:
+            quiet()
     except KeyboardInterrupt:
-        print(f"{prog}: stopped by signal before the run started", file=sys.stderr)
-        return 0
+        if rc is None:
+            print(f"{prog}: stopped by signal before the run started", file=sys.stderr)
+            rc = 0
+    return rc
