@@ -98,18 +98,19 @@ def test_emulator_killed_autopilot_goes_neutral_within_stale_s_and_runs_on(tmp_p
     assert ap.returncode == 0 and "Traceback" not in err, err
     assert "failsafe at t = " in err and "neutral command" in err, err
     h = np.load(tmp_path / "ap.npz")
-    t, late, age, fs = h["t"], h["lateness_ms"] / 1e3, h["age_position_ms"] / 1e3, h["failsafe"] > 0.5
-    tx = h["thrust_n"], h["steer_n"]
-    assert len(t) == round(duration / Ts)
-    wake = t + late  # when each step ran (its deadline plus its lateness), on the loop's clock
-    arrival = wake - age  # when the state that step used arrived
-    last = arrival[-1]  # the last state before the kill: no state came after it
-    assert np.all(fs[arrival >= last - 1e-6][-1:]) and wake[-1] - last > 1.0  # the rest of the run in failsafe
-    k = int(np.argmax(fs & (arrival >= last - 1e-6)))  # the first neutral step after the last state
-    assert not fs[k - 1] and wake[k - 1] - last <= stale_s + 1e-3  # the step before still controlled
-    # the neutral at most stale_s + one period (plus that step's own lateness) after the last state
-    assert stale_s < wake[k] - last <= stale_s + Ts + max(late[k], 0.0) + 1e-3, (wake[k] - last, late[k])
-    assert np.all(tx[0][k:] == 0.0) and np.all(tx[1][k:] == 0.0)  # neutral from then on, never NaN
+    # the age of the state each step used, on the loop's wall clock when the step ran (the
+    # mission time is not that clock: the phase lock moves the deadlines)
+    late, age, fs = h["lateness_ms"] / 1e3, h["age_position_ms"] / 1e3, h["failsafe"] > 0.5
+    stamp, tx = h["stamp_us"], (h["thrust_n"], h["steer_n"])
+    assert len(stamp) == round(duration / Ts)
+    after = np.flatnonzero(stamp == stamp[-1])  # the steps on the last state before the kill
+    assert h["t"][-1] - h["t"][after[0]] > 1.0  # ... and the run went on for seconds without one
+    k = int(after[np.argmax(fs[after])])  # the first neutral step on it
+    assert fs[after[-1]] and np.all(fs[k:])  # failsafe from then on, to the end of the mission
+    assert k > after[0] and not fs[k - 1] and age[k - 1] <= stale_s  # the step before still controlled
+    # the neutral at most stale_s + one period (and that step's own lateness) after the last state
+    assert stale_s < age[k] <= stale_s + Ts + 1e-3 + max(late[k], 0.0), (age[k], late[k])
+    assert np.all(tx[0][k:] == 0.0) and np.all(tx[1][k:] == 0.0)  # neutral, never NaN
     assert np.all(np.isfinite(tx[0])) and np.all(np.isfinite(tx[1]))
 
 
