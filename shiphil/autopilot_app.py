@@ -15,6 +15,13 @@ boat) are the state source's (autopilot/ports.py).
 
 from __future__ import annotations
 
+if __name__ == "__main__":  # python -m shiphil.autopilot_app (shiphil run): stop signals handled before the imports
+    import sys
+
+    from shiphil import stopping
+
+    sys.exit(stopping.run_module("autopilot", "shiphil.autopilot_app"))
+
 import argparse
 import sys
 

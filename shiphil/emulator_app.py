@@ -10,6 +10,13 @@ vessel itself is plant_emulator/emulator.py.
 
 from __future__ import annotations
 
+if __name__ == "__main__":  # python -m shiphil.emulator_app (shiphil run): stop signals handled before the imports
+    import sys
+
+    from shiphil import stopping
+
+    sys.exit(stopping.run_module("plant-emulator", "shiphil.emulator_app"))
+
 import argparse
 import sys
 

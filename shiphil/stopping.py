@@ -155,3 +155,13 @@ def run_main(prog: str, main, argv) -> int:
             print(f"{prog}: stopped by signal before the run started", file=sys.stderr)
             rc = 0
     return rc
+
+
+def run_module(prog: str, module: str, argv=None) -> int:
+    """``python -m MODULE`` (how ``shiphil run`` starts its children): :func:`run_main` around
+    the module's imports too (numpy, pymavlink, the configuration: seconds on a loaded
+    machine) and its ``_main``, so a stop signal then is taken at once, with one line, and
+    not left waiting, blocked, until the imports are done (the bridge's grace is 5 s)."""
+    import importlib
+
+    return run_main(prog, lambda a: importlib.import_module(module)._main(a), argv)

@@ -215,8 +215,10 @@ def test_group_ctrl_c_then_sigterm_stops_every_child_cleanly(tmp_path, i):
     proc = _bridge(out)
     seen: list = []
     try:
-        if delay is None:
-            time.sleep(0.3)  # the children still starting: interpreter, imports
+        if delay is None:  # the children still starting (interpreter, imports): once both exist
+            end = time.monotonic() + 60
+            while None in _children(proc).values() and proc.poll() is None and time.monotonic() < end:
+                time.sleep(0.01)
         else:
             _wait_progress(proc, seen)
             time.sleep(delay)
