@@ -184,7 +184,10 @@ class Autopilot:
         when it changes and every 5 s while it lasts."""
         why = self.source.watch.why_not(now)
         last, when = self._vessel_alarm
-        if why is not None and (why != last or now - when >= 5.0):
+        # "changes": another reason, not the same one with its seconds counted up ("no vessel
+        # HEARTBEAT for 3.1 s" was alarmed every 0.1 s once the vessel had gone)
+        kind = lambda w: None if w is None else "".join(c for c in w if not c.isdigit())  # noqa: E731
+        if why is not None and (kind(why) != kind(last) or now - when >= 5.0):
             self._alarm(f"{why} at t = {t:.2f} s: neutral command", t)
             self._vessel_alarm = (why, now)
         elif why is None and last is not None:

@@ -97,6 +97,8 @@ def test_emulator_killed_autopilot_goes_neutral_within_stale_s_and_runs_on(tmp_p
     # the autopilot keeps to its mission without a vessel (neutral, alarmed), then exits 0
     assert ap.returncode == 0 and "Traceback" not in err, err
     assert "failsafe at t = " in err and "neutral command" in err, err
+    # the vessel's silence alarmed when it starts and every 5 s while it lasts, not 10 times a second
+    assert err.count("no vessel HEARTBEAT for") <= 2, err
     h = np.load(tmp_path / "ap.npz")
     # the age of the state each step used, on the loop's wall clock when the step ran (the
     # mission time is not that clock: the phase lock moves the deadlines)
@@ -142,6 +144,37 @@ def test_autopilot_killed_vessel_watchdog_applies_neutral_within_1_s_and_runs_on
     changed = np.flatnonzero(np.any(np.diff(cmd[:k], axis=0) != 0.0, axis=1)) + 1
     last_cmd_tick = t[changed[-1]]
     assert wd < t[k] - (last_cmd_tick - dt) and t[k] - last_cmd_tick <= wd + dt + 1e-9, (t[k], last_cmd_tick)
+
+
+@pytest.mark.parametrize("killed", ["emulator", "autopilot"])
+def test_lockstep_peer_killed_survivor_exits_with_one_line_after_the_lockstep_timeout(tmp_path, killed):
+    """Lockstep: each side waits for the other's next message; a killed peer leaves the
+    survivor waiting hil.lockstep_timeout_s (5 s), then exiting 1 with one line."""
+    sc = load_scenario(scenario_path(SCENARIO))
+    limit = sc.hil.lockstep_timeout_s
+    port = free_udp_port()
+    common = ["--config", str(scenario_path(SCENARIO)), "--mode", "lockstep", "--duration", "150"]
+    ap = stopping.spawn([PY, "-m", "shiphil.autopilot_app", *common, "--connect", f"udpin:127.0.0.1:{port}",
+                         "--progress-file", str(tmp_path / "progress")],
+                        stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=ENV)
+    emu = stopping.spawn([PY, "-m", "shiphil.emulator_app", *common, "--connect", f"udpout:127.0.0.1:{port}"],
+                         stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=ENV)
+    victim, survivor = (emu, ap) if killed == "emulator" else (ap, emu)
+    try:
+        _wait_mission_time(tmp_path, 1.0, (ap, emu))
+        os.kill(victim.pid, signal.SIGKILL)
+        t_kill = time.monotonic()
+        _, err = survivor.communicate(timeout=60)
+        waited = time.monotonic() - t_kill
+    finally:
+        _stop_all((ap, emu))
+    assert survivor.returncode == 1 and "Traceback" not in err, err
+    last = err.strip().splitlines()[-1]
+    if killed == "emulator":
+        assert last.startswith("autopilot: lockstep: vessel silent for 5 s after "), err
+    else:
+        assert last.startswith("plant-emulator: lockstep: no ") and last.endswith(f"within {limit:g} s"), err
+    assert limit <= waited < limit + 10.0  # the timeout, then the cleanup (a loaded machine)
 
 
 def _bridge(out, duration_s: float = 30.0, mode: str = "realtime"):
