@@ -5,13 +5,18 @@ of a running realtime bridge, over real UDP on 127.0.0.1; not part of ``make tes
                                         [--scenario paper_line] [--seed 13] [--json PATH]
 
 Two realtime runs of the same scenario and seed, the two apps started as ``shiphil run``
-starts them: a clean one, then one where, once the mission is going (2 s), this process
-sends ``--datagrams`` datagrams to the autopilot's port and as many to the emulator's
-(its udpout socket's port, found with psutil), each at ``--rate`` a second, paced in 10 ms
-bursts. The datagrams are drawn from ``--distinct`` distinct ones per side (generated and
-classified before the run, so the sender costs the machine only its ``sendto`` calls):
+starts them. First the fuzz run: once the mission is going (2 s), this process sends
+``--datagrams`` datagrams to the autopilot's port and as many to the emulator's (its
+udpout socket's port, found with psutil), at up to ``--rate`` a second each in 10 ms
+bursts, holding back while a receiver has more than 32 KB queued (/proc/net/udp: a full
+receive buffer would drop datagrams before any counter sees them; the kernel's drop count
+is checked to be 0); 8 s after the last one the autopilot is stopped with SIGTERM, then the
+vessel (as `shiphil run` stops it). Then a clean
+run as long. The datagrams are drawn from ``--distinct`` distinct ones per side
+(generated and classified before the run, so the sender costs the machine only its
+``sendto`` calls):
 
-- 40 % random bytes (0-300 long);
+- 40 % random bytes (1-300 long);
 - 40 % frames of the types the receiver acts on (states for the autopilot, commands for
   the vessel), from the sender it trusts, mutated 1-3 bytes (changed, inserted,
   deleted) without re-sealing the CRC: bad frames, or a framing that falls back to the
@@ -25,11 +30,12 @@ Each datagram is classified before the run with the receivers' own decoders
 (drivers.frames.decode_datagram, then the stream parser, with the autopilot's ``wanted``
 ids), so the expected counters are exact. Checked: both processes alive to the end,
 exit 0; no NaN in any command (the autopilot's sent ones, the emulator's applied ones);
-the tracking (RMS error to the reference after 20 s) within 0.1 m or 20 % of the clean run's;
-no failsafe in either run; the link counters: bad frames = the expected bad ones exactly
-(the clean run has none), good frames = the clean traffic plus the expected good ones
-(the clean traffic is what the peer sent, every frame of it received), the vessel's
-rejected commands = the expected ones. Prints a summary and writes it as JSON.
+the tracking (RMS error to the reference after 20 s) within 0.1 m or 20 % of the clean run's
+(realtime runs on a loaded machine differ by themselves); no failsafe in either run; the
+link counters: bad frames = the expected bad ones exactly (the clean run has none), the
+vessel's rejected commands = the expected ones exactly, good frames = the expected good
+ones plus the peer's own traffic (within 5 % of the clean run's: the runs differ in
+timing). Prints a summary and writes it as JSON (default benchmarks/results/fuzz_live.json).
 """
 
 from __future__ import annotations
@@ -41,7 +47,6 @@ import os
 import random
 import signal
 import socket
-import struct
 import subprocess
 import sys
 import tempfile
@@ -215,9 +220,15 @@ def run(sc_path: Path, duration: float, tmp: Path, fuzz=None) -> dict:
             drops0 = {k: udp_queues(ports.values())[p][1] for k, p in ports.items()}
             waits = 0
             i = 0
+            next_note = time.monotonic() + 30.0
             while i < n:
+                if ap.poll() is not None or emu.poll() is not None:
+                    break  # a process ended (its mission's end, or a crash): said by the checks
+                if time.monotonic() >= next_note:
+                    next_note += 30.0
+                    print(f"  sent {i} to each, mission t = {read_progress(tmp / 'progress')} s", flush=True)
                 q = udp_queues(ports.values())
-                if any(q[p][0] > QUEUE_HIGH_B for p in ports.values()):  # a receiver is behind: let it read
+                if any(q.get(p, (0, 0))[0] > QUEUE_HIGH_B for p in ports.values()):  # a receiver is behind
                     waits += 1
                     time.sleep(0.002)
                     t_next = max(t_next, time.monotonic())
@@ -239,11 +250,11 @@ def run(sc_path: Path, duration: float, tmp: Path, fuzz=None) -> dict:
                     time.sleep(delay)
             time.sleep(1.0)  # the last ones read
             q = udp_queues(ports.values())
-            out["kernel_drops"] = {k: q[p][1] - drops0[k] for k, p in ports.items()}
+            out["kernel_drops"] = {k: q[p][1] - drops0[k] if p in q else None for k, p in ports.items()}
             out["sender_waits"] = waits
             out["sender_cpu_s"] = time.process_time() - t0
             out["send_wall_s"] = time.monotonic() - w0
-            out["sent"] = {k: n for k in targets}
+            out["sent"] = {k: i for k in targets}
             out["expected"] = {k: {"good": v[0], "bad": v[1], "rejected": v[2]} for k, v in exp.items()}
             out["mission_t_after_fuzz"] = read_progress(tmp / "progress")
             alive_after_fuzz = ap.poll() is None and emu.poll() is None
@@ -305,7 +316,8 @@ def main(argv=None) -> int:
     sc = load_scenario(sc_path)
     # the fuzz run's mission: long enough for a sender held back by a loaded receiver; it is
     # stopped QUIET_S after the last datagram, and the clean run is as long as it got
-    long = math.ceil(3 * args.datagrams / args.rate + 2.0 + QUIET_S + 10.0)
+    # (a receiver on this loaded 2-core machine takes 2-4 thousand a second, not 10: measured)
+    long = math.ceil(max(3 * args.datagrams / args.rate, args.datagrams / 1500) + 2.0 + QUIET_S + 10.0)
     t0 = time.process_time()
     pools = {side: make_pool(side, sc, args.distinct, args.seed + k) for k, side in enumerate(("autopilot", "emulator"))}
     print(f"pools: {args.distinct} distinct datagrams a side, {time.process_time() - t0:.1f} s CPU", flush=True)
@@ -321,6 +333,7 @@ def main(argv=None) -> int:
     tc, tf = tracking(clean, t_from), tracking(fz, t_from)
     cc, cf = counters(clean), counters(fz)
     checks = {
+        "all sent": fz["sent"] == {"autopilot": args.datagrams, "emulator": args.datagrams},
         "both alive through the fuzz": bool(fz["alive_after_fuzz"]),
         "both exit 0": fz["exit"] == {"autopilot": 0, "emulator": 0} and clean["exit"] == fz["exit"],
         "no traceback": not any("Traceback" in s for s in (*fz["stderr"].values(), *clean["stderr"].values())),
@@ -344,7 +357,7 @@ def main(argv=None) -> int:
         cf["emulator"]["commands_bad"] - cc["emulator"]["commands_bad"] == fz["expected"]["emulator"]["rejected"]
     )
     summary = {
-        "datagrams_per_process": args.datagrams, "rate_per_s": args.rate, "distinct_per_side": args.distinct,
+        "datagrams_per_process": args.datagrams, "sent": fz["sent"], "rate_per_s": args.rate, "distinct_per_side": args.distinct,
         "duration_s": duration, "scenario": args.scenario, "sender_cpu_s": fz["sender_cpu_s"],
         "send_wall_s": fz["send_wall_s"], "sender_waits": fz["sender_waits"], "kernel_drops": fz["kernel_drops"],
         "mission_t_after_fuzz": fz["mission_t_after_fuzz"], "expected": fz["expected"],
