@@ -215,7 +215,7 @@ def test_bridge_reports_a_child_killed_by_sigkill_as_such(tmp_path):
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
-    lines = [ln for ln in err.strip().splitlines() if ln.strip()]
+    lines = [ln for ln in err.strip().splitlines() if ln.strip() and " s sim (" not in ln]  # not the progress
     assert proc.returncode == 1 and "Traceback" not in err, err
     assert len(lines) == 1, err  # one line: the killed child as such, and how the other ended
     msg = lines[0]
