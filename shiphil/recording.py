@@ -472,7 +472,11 @@ def _recorder_main(conn, application_id, recording_id, path, connect_url, with_b
         rec.save(path, default_blueprint=bp)
     else:
         rec.connect_grpc(connect_url, default_blueprint=bp)
-    conn.send("ready")
+    try:
+        conn.send("ready")
+        gone = False
+    except OSError:  # the control process stopped (a signal) while we started: no traceback
+        gone = True
     sources: dict[int, dict] = {}
     pending: dict[int, list] = {}  # rows received, written in batches of BATCH_S
     last_write = time.monotonic()
@@ -486,7 +490,7 @@ def _recorder_main(conn, application_id, recording_id, path, connect_url, with_b
                 parts.clear()
 
     try:
-        while True:
+        while not gone:
             if time.monotonic() - last_write >= BATCH_S:
                 write_pending()
                 last_write = time.monotonic()
