@@ -15,6 +15,13 @@ boat) are the state source's (autopilot/ports.py).
 
 from __future__ import annotations
 
+if __name__ == "__main__":  # python -m shiphil.autopilot_app (shiphil run): stop signals handled before the imports
+    import sys
+
+    from shiphil import stopping
+
+    sys.exit(stopping.run_module("autopilot", "shiphil.autopilot_app"))
+
 import argparse
 import sys
 
@@ -119,8 +126,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str] | None) -> int:
-    args = build_parser().parse_args(argv)
-    stopping.stop_once()
+    args = build_parser().parse_args(argv)  # SIGINT/SIGTERM: stopping.run_main, from the first line
     try:
         sc = apply_cli_overrides(load_scenario(args.config, duration_s=args.duration), command_profile=args.profile,
                                  state_filter=args.filter, command_link=args.link, sensors=args.sensors)

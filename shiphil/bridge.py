@@ -53,6 +53,7 @@ def free_udp_port() -> int:
 
 
 def _terminate(procs, grace_s: float = 5.0) -> None:
+    """SIGTERM to each child still running, SIGKILL to one still running ``grace_s`` later."""
     for p in procs:
         if p.poll() is None:
             p.send_signal(signal.SIGTERM)
@@ -61,24 +62,45 @@ def _terminate(procs, grace_s: float = 5.0) -> None:
         try:
             p.wait(max(0.0, end - time.monotonic()))
         except subprocess.TimeoutExpired:
+            p.killed_after_grace = True
             p.kill()
             p.wait()
 
 
+def _last_line(text: str, default: str) -> str:
+    lines = [ln for ln in text.strip().splitlines() if ln.strip()]
+    return lines[-1] if lines else default
+
+
+def _child_end(name: str, p, text: str) -> str | None:
+    """How a child ended, when not cleanly: killed by a signal (said as such: its last
+    line is about its run, not its end), a non-zero exit or a traceback with its last line;
+    None for a clean end (exit 0, no traceback)."""
+    killed = p.describe_end(name)
+    if killed is not None:
+        return killed
+    if p.returncode not in (0, None) or "Traceback" in text:
+        return f"{name} did not stop cleanly (exit {p.returncode}): {_last_line(text, 'no output')}"
+    return None
+
+
+def _read(f) -> str:
+    f.seek(0)
+    text = f.read().decode("utf-8", "replace")
+    f.seek(0, 2)
+    return text
+
+
 def _report_unclean_stops(procs, err_files) -> None:
-    """A run stopped by the user: say which child did not stop cleanly (a non-zero exit,
-    a traceback out of its cleanup) with its last line; a clean stop says nothing."""
+    """A run stopped by the user: say which child did not stop cleanly (killed by a signal,
+    a non-zero exit, a traceback out of its cleanup); a clean stop says nothing."""
     for name, p, f in zip(("autopilot", "plant-emulator"), procs, err_files):
-        f.seek(0)
-        text = f.read().decode("utf-8", "replace")
-        f.seek(0, 2)
-        if p.returncode not in (0, None) or "Traceback" in text:
-            lines = [ln for ln in text.strip().splitlines() if ln.strip()]
-            last = lines[-1] if lines else "no output"
-            print(f"shiphil: {name} did not stop cleanly (exit {p.returncode}): {last}", file=sys.stderr)
+        line = _child_end(name, p, _read(f))
+        if line is not None:
+            print(f"shiphil: {line}", file=sys.stderr)
 
 
-def _last_line(path) -> str:
+def _last_file_line(path) -> str:
     lines = [ln for ln in Path(path).read_text(errors="replace").splitlines() if ln.strip()]
     return lines[-1] if lines else "no output"
 
@@ -227,7 +249,8 @@ def run_bridge(
     try:
         # stderr to files, not pipes: a child reporting a flood of alarms must
         # never block on a full pipe that is only read at the end
-        ap = subprocess.Popen(ap_cmd, stderr=err_files[0], stdout=subprocess.DEVNULL, env=env)
+        # (stopping.spawn: SIGINT/SIGTERM wait in the child until its handler is in place)
+        ap = stopping.spawn(ap_cmd, stderr=err_files[0], stdout=subprocess.DEVNULL, env=env)
         procs.append(ap)
         time.sleep(0.05)
         if proxy_cmd is not None:
@@ -235,7 +258,7 @@ def run_bridge(
 
             proxy = subprocess.Popen(proxy_cmd, stderr=open(tmp / "impair.err", "wb"), stdout=subprocess.DEVNULL, env=env)
             wait_ready(proxy, tmp / "impair.json")  # bound before the vessel sends
-        emu = subprocess.Popen(emu_cmd, stderr=err_files[1], stdout=subprocess.DEVNULL, env=env)
+        emu = stopping.spawn(emu_cmd, stderr=err_files[1], stdout=subprocess.DEVNULL, env=env)
         procs.append(emu)
         end = time.monotonic() + limit
         stopped_vessel = False
@@ -249,7 +272,7 @@ def run_bridge(
             if time.monotonic() > end:
                 raise BridgeError(f"run did not finish within {limit:.0f} s")
             if proxy is not None and proxy.poll() is not None:
-                raise BridgeError(f"the impairment proxy stopped (exit {proxy.returncode}): {_last_line(tmp / 'impair.err')}")
+                raise BridgeError(f"the impairment proxy stopped (exit {proxy.returncode}): {_last_file_line(tmp / 'impair.err')}")
             for p in procs:  # a failed child stops the other
                 if p.poll() not in (None, 0):
                     first_failed = first_failed or p  # the cause, not the child we then stop
@@ -304,10 +327,18 @@ def run_bridge(
     named.sort(key=lambda np_: np_[1] is not first_failed)  # the child that failed first is the news
     for name, p in named:
         if p.returncode != 0:
-            lines = [ln for ln in errs[name].strip().splitlines() if ln.strip()]
-            last = lines[-1] if lines else f"exit code {p.returncode}"
+            killed = p.describe_end(name)
+            if killed is not None:  # "plant-emulator failed: killed by SIGKILL (exit -9) at t = ..."
+                msg = killed.replace(f"{name} was killed", f"{name} failed: killed", 1)
+            else:
+                msg = f"{name} failed (exit {p.returncode}): {_last_line(errs[name], f'exit code {p.returncode}')}"
+            others = []  # how the other child ended: stopped cleanly, or not
+            for other, q in named:
+                if q is not p:
+                    end = _child_end(other, q, errs[other])
+                    others.append(end if end is not None else f"{other} stopped cleanly")
             shutil.rmtree(tmp, ignore_errors=True)  # the histories of a failed run
-            raise BridgeError(f"{name} failed (exit {p.returncode}): {last}")
+            raise BridgeError("; ".join([msg, *others]))
     keep = _TempDir(tmp)
     out = {"autopilot": History(ap_hist, keep), "emulator": History(emu_hist, keep), "wall_s": wall,
            "stderr": errs, "duration_s": duration,

@@ -10,6 +10,13 @@ vessel itself is plant_emulator/emulator.py.
 
 from __future__ import annotations
 
+if __name__ == "__main__":  # python -m shiphil.emulator_app (shiphil run): stop signals handled before the imports
+    import sys
+
+    from shiphil import stopping
+
+    sys.exit(stopping.run_module("plant-emulator", "shiphil.emulator_app"))
+
 import argparse
 import sys
 
@@ -81,8 +88,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str] | None) -> int:
-    args = build_parser().parse_args(argv)
-    stopping.stop_once()
+    args = build_parser().parse_args(argv)  # SIGINT/SIGTERM: stopping.run_main, from the first line
     try:
         if args.vessel_profile is not None:  # checked here: a flag's mistake names the flag
             check_vessel_profile(args.vessel_profile, args.mode, "--vessel-profile")
