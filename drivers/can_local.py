@@ -93,6 +93,11 @@ _VERSION = 2
 _FRAME = struct.Struct("<2sBBdIBBQI64s")
 FRAME_SIZE = _FRAME.size  # 92 bytes
 PEER_WAIT_S = 1.0  # send(timeout=None) waits this long at most for a peer whose queue is full
+# even a send that must not block (timeout 0) waits this long for a full peer that is not
+# stalled: a receive queue here holds only net.unix.max_dgram_qlen datagrams (10 by default),
+# where a SocketCAN socket holds hundreds, so a node's multi-frame burst (a GetNodeInfo
+# answer is 10 frames) would otherwise be cut for a peer that reads, just not at that instant
+MIN_PEER_WAIT_S = 0.005
 _MAX_DATA = 64
 _F_EXT, _F_RTR, _F_ERR, _F_FD, _F_BRS, _F_ESI = (1 << i for i in range(6))
 _SUN_PATH_MAX = 107  # sizeof(sockaddr_un.sun_path) - 1 on Linux
@@ -252,7 +257,7 @@ class LocalCanBus(can.BusABC):
             raise can.CanOperationError("LocalCanBus is shut down")
         now = time.time()
         datagram = pack_frame(msg, self.node_id, now)
-        wait = PEER_WAIT_S if timeout is None else max(timeout, 0.0)
+        wait = PEER_WAIT_S if timeout is None else max(timeout, MIN_PEER_WAIT_S)
         deadline = time.monotonic() + wait
         with self._send_lock:
             full: list[str] = []

@@ -428,7 +428,7 @@ def honest_tracking(run: dict, traj, band_m: float, chunk_rows: int = 20_000) ->
     """The tracking metrics of a run, in one streaming pass over both histories.
 
     ``state``: each state sample the autopilot used, at its own stamp: the
-    reference at the stamp's mission time ((stamp - first stamp) / 1e6, the
+    reference at the stamp's mission time ((stamp - mission start) / 1e6, the
     trajectory evaluated there, not at the step's loop time), the truth of the
     vessel step of that stamp (``PAIR_TOLERANCE_US``); a row whose stamp is
     not newer than every earlier row's (a sample held through an outage, a
@@ -441,6 +441,10 @@ def honest_tracking(run: dict, traj, band_m: float, chunk_rows: int = 20_000) ->
     a, e = run["autopilot"], run["emulator"]
     first = _first(a, "stamp_us")
     last = _last(a, "stamp_us")
+    # mission t = 0 on the vessel's clock: the autopilot's own (a resumed mission's starts
+    # before its first row), else the first row's stamp (histories from before it was kept)
+    start = a.get("mission_start_usec", -1) if hasattr(a, "get") else -1
+    origin = int(start) if start is not None and np.ndim(start) == 0 and int(start) >= 0 else first
     state = TrackingAccumulator(band_m)
     truth = TrackingAccumulator(band_m)
     state_stats, truth_stats = ErrorStats(), ErrorStats()
@@ -464,7 +468,7 @@ def honest_tracking(run: dict, traj, band_m: float, chunk_rows: int = 20_000) ->
         st = ch["stamp_us"]
         sel = (st >= first) & (st <= last)
         if sel.any():
-            tt = (st[sel] - first) / 1e6
+            tt = (st[sel] - origin) / 1e6
             xd, yd = _reference(traj, tt)
             err = np.hypot(ch["x"][sel] - xd, ch["y"][sel] - yd)
             truth.add(tt, err, ch["tau_u"][sel], ch["tau_r"][sel], np.zeros(len(tt), bool))
@@ -495,7 +499,7 @@ def honest_tracking(run: dict, traj, band_m: float, chunk_rows: int = 20_000) ->
         counts["unpaired"] += int(np.count_nonzero(~ok))
         if ok.any():
             jj = j[ok]
-            tt = (st_f[ok] - first) / 1e6
+            tt = (st_f[ok] - origin) / 1e6
             xd, yd = _reference(traj, tt)
             err = np.hypot(buf["x"][jj] - xd, buf["y"][jj] - yd)
             state.add(tt, err, buf["tau_u"][jj], buf["tau_r"][jj], sat[ok])

@@ -97,9 +97,22 @@ class _DcVessel(_Vessel):
 
 
 def _node_info(v, node_ids) -> dict[int, str]:
-    """Ask each node for its GetNodeInfo (the test is node 10); the names answered."""
+    """Ask each node for its GetNodeInfo (the test is node 10), one after the other as
+    a client does; the names answered."""
+    names: dict[int, str] = {}
+    for nid in node_ids:
+        names.update(_one_node_info(v, nid))
+    return names
+
+
+def _one_node_info(v, nid) -> dict[int, str]:
+    # the host-local bus holds 10 frames a receiver (net.unix.max_dgram_qlen) and an
+    # answer is 10: what queued while the test was not reading goes first
+    while v.bus.recv(0.0) is not None:
+        pass
     from dronecan import transport
 
+    node_ids = (nid,)
     for nid in node_ids:
         q = transport.Transfer(transfer_id=nid & 31, source_node_id=10, dest_node_id=nid, transfer_priority=30,
                                payload=dc.DT_GET_NODE_INFO.Request(), request_not_response=True,
