@@ -248,19 +248,25 @@ def test_a_child_killed_hard_still_leaves_its_recording(tmp_path):
          "--duration", "60", "--rrd", str(out)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, start_new_session=True,
     )
-    time.sleep(8.0)
+    seen = []
+    for line in p.stderr:  # killed once the run is going: its first progress line (3 s sim), then 1 s more
+        seen.append(line)
+        if " s sim (" in line:
+            break
+    time.sleep(1.0)
     kids = subprocess.run(["pgrep", "-g", str(p.pid), "-f", "shiphil.emulator_app"], capture_output=True, text=True)
     pids = [int(x) for x in kids.stdout.split()]
     assert pids
     os.kill(min(pids), signal.SIGKILL)  # the emulator itself (its recorder has a larger pid)
     _, err = p.communicate(timeout=60)
+    err = "".join(seen) + err
     assert p.returncode == 1 and "plant-emulator failed" in err
     verify(out)
     rec = read_scalars(out)
     t, _ = rec["/truth/x"]
-    # the truth up to the last flush before the kill (0.5 s batches); the start-up takes 3-7 s
-    # of the 8 on a loaded machine (CI saw 2.9 s of run), so the run need only have got going
-    assert t[-1] > 1.0
+    # the truth up to the last flush before the kill (0.5 s batches): past the 3 s of the
+    # first progress line
+    assert t[-1] > 2.5
     np.testing.assert_allclose(np.diff(t), 0.02, atol=1e-6)
 
 
