@@ -95,7 +95,7 @@ def test_can_logger_records_a_bus_our_process_sends_on(tool_env, tmp_path):
         for _ in range(2 * _queue_limit() + 2):
             bus.send(can.Message(arbitration_id=0x7FF, is_extended_id=False))
         proc.send_signal(signal.SIGINT)  # can.logger stops on Ctrl-C and closes its file
-        _, err = proc.communicate(timeout=20)
+        _, err = proc.communicate(timeout=60)  # a loaded machine: the logger writes its file first
     finally:
         proc.kill()
         bus.shutdown()

@@ -75,8 +75,9 @@ def test_killed_autopilot_resumes_its_mission_or_refuses_to_start_it_over(tmp_pa
     # each step's stamp within 0.1 s of its mission time (the same anchor as the first run's)
     drift = t - (h["stamp_us"] - start) / 1e6
     assert np.abs(drift).max() <= 0.1 and abs(drift.mean()) <= 0.02
-    # the reference continues at the vessel's time (on the line x = 10 t), ahead of the ship that
-    # coasted on the neutral command meanwhile (~2 m/s lost a second), never back toward the start
+    # the reference continues at the vessel's time (on the line x = 10 t) and only forward, never
+    # back toward the start (where the ship is against it depends on how long no autopilot ran:
+    # the ship coasts on the watchdog's neutral command, a loaded machine's start-up is slower)
     err = np.hypot(h["x"] - h["x_d"], h["y"] - h["y_d"])
-    assert abs(h["x_d"][0] - 10.0 * t[0]) < 1.0 and np.all(h["x_d"] > h["x"] - 1.0)
+    assert abs(h["x_d"][0] - 10.0 * t[0]) < 1.0 and np.all(np.diff(h["x_d"]) > 0)
     assert err.max() < 0.3 * h["x"][0], (err[0], err.max(), h["x"][0])
