@@ -142,19 +142,36 @@ def run_main(prog: str, main, argv) -> int:
     """A process's ``main(argv)`` with :func:`stop_once` in place from its first line; a
     signal before its run started (links and recorders still opening) stops it with one
     line, exit 0, instead of a traceback. Once ``main`` has returned, SIGINT and SIGTERM
-    are ignored (:func:`quiet`): the interpreter's own finish must not be killed."""
+    are dropped, and ignored at exit (:func:`quiet`): the interpreter's own finish must not
+    be killed."""
     rc = None
     try:
         try:
             stop_once()
             rc = main(argv)
         finally:
-            quiet()
+            _settle()
     except KeyboardInterrupt:
         if rc is None:
             print(f"{prog}: stopped by signal before the run started", file=sys.stderr)
             rc = 0
     return rc
+
+
+def _settle() -> None:
+    """``main`` has returned: later signals are dropped by a Python handler until
+    :func:`quiet` ignores them at exit. Not SIG_IGN here: an ignored signal is inherited
+    across exec, and a caller that runs ``main`` in its own process (a test, a script)
+    would start every later child deaf to Ctrl-C (can.logger then never stopped)."""
+    if threading.current_thread() is not threading.main_thread():
+        return
+    for s in SIGNALS:
+        for _ in range(3):  # a pending first signal is taken (and dropped) first
+            try:
+                signal.signal(s, _drop)
+                break
+            except KeyboardInterrupt:
+                continue
 
 
 def run_module(prog: str, module: str, argv=None) -> int:

@@ -94,3 +94,18 @@ def test_a_clean_stop_says_nothing_and_an_unclean_one_its_last_line():
     assert bridge._child_end("plant-emulator", ok, "Traceback (most recent call last):\n  boom\n").startswith(
         "plant-emulator did not stop cleanly (exit 0): "
     )
+
+
+def test_run_main_in_process_leaves_no_signal_ignored_for_later_children(restore_signals):
+    """An ignored signal is inherited across exec: main() run in a test's (or a script's)
+    own process must not leave SIGINT ignored, or every child started afterwards (can.logger
+    in the suite) never stops on Ctrl-C. Dropped by a Python handler instead (reset in a child)."""
+    assert stopping.run_main("t", lambda argv: 5, []) == 5
+    for s in stopping.SIGNALS:
+        assert signal.getsignal(s) is stopping._drop
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-c", "import signal; print(signal.getsignal(signal.SIGINT))"],
+                       capture_output=True, text=True, timeout=30)
+    assert "default_int_handler" in r.stdout, r.stdout
