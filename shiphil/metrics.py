@@ -94,6 +94,33 @@ def _as_bool_1d(name: str, value: Any) -> np.ndarray:
 # metrics
 # --------------------------------------------------------------------------
 
+def _checked_samples(t_s, err_m, tau_u_N, tau_r_Nm, saturated, min_n: int = 0, first: int | None = None):
+    """The metric inputs as 1-D arrays of one length, finite, the error >= 0 (the checks of
+    :func:`tracking_metrics` and :class:`TrackingAccumulator`); a one-line ValueError naming
+    the argument otherwise, the bad value's index (``first``: its sample number in a stream)."""
+    t = _as_float_1d("t_s", t_s)
+    e = _as_float_1d("err_m", err_m)
+    tu = _as_float_1d("tau_u_N", tau_u_N)
+    tr = _as_float_1d("tau_r_Nm", tau_r_Nm)
+    sat = _as_bool_1d("saturated", saturated)
+    n = t.shape[0]
+    for name, arr in (("err_m", e), ("tau_u_N", tu), ("tau_r_Nm", tr), ("saturated", sat)):
+        if arr.shape[0] != n:
+            raise ValueError(f"{name} has length {arr.shape[0]}, expected {n} (length of t_s)")
+    if n < min_n:
+        raise ValueError(f"t_s must have at least {min_n} samples, got {n}")
+    at = (lambda k: f"at index {k}") if first is None else (lambda k: f"at sample {first + k}")
+    for name, arr in (("t_s", t), ("err_m", e), ("tau_u_N", tu), ("tau_r_Nm", tr)):
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise ValueError(f"{name} must be finite, got {arr[k]} {at(k)}")
+    if np.any(e < 0):
+        k = int(np.argmax(e < 0))
+        raise ValueError(f"err_m must be >= 0 (an error norm), got {e[k]} {at(k)}")
+    return t, e, tu, tr, sat
+
+
 def tracking_metrics(
     t_s,
     err_m,
@@ -171,32 +198,14 @@ def tracking_metrics(
         negative, ``t_s`` is not strictly increasing, or the band is not a
         finite number > 0.
     """
-    t = _as_float_1d("t_s", t_s)
-    e = _as_float_1d("err_m", err_m)
-    tu = _as_float_1d("tau_u_N", tau_u_N)
-    tr = _as_float_1d("tau_r_Nm", tau_r_Nm)
-    sat = _as_bool_1d("saturated", saturated)
-
+    t, e, tu, tr, sat = _checked_samples(t_s, err_m, tau_u_N, tau_r_Nm, saturated, min_n=2)
     n = t.shape[0]
-    for name, arr in (("err_m", e), ("tau_u_N", tu), ("tau_r_Nm", tr), ("saturated", sat)):
-        if arr.shape[0] != n:
-            raise ValueError(f"{name} has length {arr.shape[0]}, expected {n} (length of t_s)")
-    if n < 2:
-        raise ValueError(f"t_s must have at least 2 samples, got {n}")
-    for name, arr in (("t_s", t), ("err_m", e), ("tau_u_N", tu), ("tau_r_Nm", tr)):
-        bad = ~np.isfinite(arr)
-        if bad.any():
-            k = int(np.argmax(bad))
-            raise ValueError(f"{name} must be finite, got {arr[k]} at index {k}")
     dt = np.diff(t)
     if np.any(dt <= 0):
         k = int(np.argmax(dt <= 0))
         raise ValueError(
             f"t_s must be strictly increasing, got t_s[{k + 1}]={t[k + 1]!r} <= t_s[{k}]={t[k]!r}"
         )
-    if np.any(e < 0):
-        k = int(np.argmax(e < 0))
-        raise ValueError(f"err_m must be >= 0 (an error norm), got {e[k]} at index {k}")
 
     if isinstance(convergence_band_m, (bool, np.bool_)):
         raise ValueError(f"convergence_band_m must be a number > 0, got {convergence_band_m!r}")
@@ -376,25 +385,10 @@ class TrackingAccumulator:
         self.max_since = -math.inf  # max error since t_conv
 
     def add(self, t_s, err_m, tau_u_N, tau_r_Nm, saturated) -> None:
-        t = _as_float_1d("t_s", t_s)
-        e = _as_float_1d("err_m", err_m)
-        tu = _as_float_1d("tau_u_N", tau_u_N)
-        tr = _as_float_1d("tau_r_Nm", tau_r_Nm)
-        sat = _as_bool_1d("saturated", saturated)
+        t, e, tu, tr, sat = _checked_samples(t_s, err_m, tau_u_N, tau_r_Nm, saturated, first=self.n)
         n = t.shape[0]
-        for name, arr in (("err_m", e), ("tau_u_N", tu), ("tau_r_Nm", tr), ("saturated", sat)):
-            if arr.shape[0] != n:
-                raise ValueError(f"{name} has length {arr.shape[0]}, expected {n} (length of t_s)")
         if n == 0:
             return
-        for name, arr in (("t_s", t), ("err_m", e), ("tau_u_N", tu), ("tau_r_Nm", tr)):
-            bad = ~np.isfinite(arr)
-            if bad.any():
-                k = int(np.argmax(bad))
-                raise ValueError(f"{name} must be finite, got {arr[k]} at sample {self.n + k}")
-        if np.any(e < 0):
-            k = int(np.argmax(e < 0))
-            raise ValueError(f"err_m must be >= 0 (an error norm), got {e[k]} at sample {self.n + k}")
         if self.last is not None:  # the trapezoid across the chunks' seam
             t = np.concatenate([[self.last[0]], t])
             e = np.concatenate([[self.last[1]], e])
