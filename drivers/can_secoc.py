@@ -73,12 +73,10 @@ from typing import Callable
 import cantools
 from cantools.database.errors import Error as CantoolsError
 
-from shipbase.resources import DEFAULT_DBC
+from shipbase.resources import config_file
 
-# the shipped authenticator frame: beside this code in a checkout (configs/ of the
-# same tree), else the installed shipbase.configs (a wheel)
-_HERE = Path(__file__).resolve().parents[1] / "configs" / "can" / "shiphil_secoc.dbc"
-SECOC_DBC = _HERE if _HERE.exists() else DEFAULT_DBC.parent / "shiphil_secoc.dbc"
+# the shipped authenticator frame, found as every shipped file is (a checkout or a wheel)
+SECOC_DBC = config_file("can/shiphil_secoc.dbc")
 FRESHNESS_SIGNAL, MAC_SIGNAL = "Freshness", "Mac"
 KEY_MIN_BYTES, KEY_MAX_BYTES = 16, 64
 CLOCK_TOLERANCE_MS = 2000  # the clock resync looks at least this far either side of now
