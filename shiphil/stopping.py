@@ -24,6 +24,7 @@ its children SIGTERM. A signal at any other moment is harmless too:
 from __future__ import annotations
 
 import atexit
+import os
 import signal
 import subprocess
 import sys
@@ -181,4 +182,16 @@ def run_module(prog: str, module: str, argv=None) -> int:
     not left waiting, blocked, until the imports are done (the bridge's grace is 5 s)."""
     import importlib
 
-    return run_main(prog, lambda a: importlib.import_module(module)._main(a), argv)
+    def before_run(signum, frame) -> None:  # nothing is open yet: say so and go at once
+        os.write(2, f"{prog}: stopped by signal before the run started\n".encode())
+        os._exit(0)
+
+    # during the imports a stop signal ends the process from its handler: raised as
+    # KeyboardInterrupt there, it came out of numpy's import as an ImportError traceback
+    # (exit 1); left blocked, a loaded machine's slow imports outlived the bridge's grace
+    if threading.current_thread() is threading.main_thread():
+        for s in SIGNALS:
+            signal.signal(s, before_run)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, SIGNALS)
+    mod = importlib.import_module(module)
+    return run_main(prog, mod._main, argv)
