@@ -59,13 +59,12 @@ Pure: no bus; the clock is a parameter (ms), for tests.
 
 from __future__ import annotations
 
-import base64
-import binascii
 import hmac
+import json
 import os
-import re
-import stat
+import threading
 import time
+import weakref
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -73,15 +72,15 @@ from typing import Callable
 import cantools
 from cantools.database.errors import Error as CantoolsError
 
+from drivers.keyfile import SECOC_KEY, read_key
+from shipbase.errors import UsageError
 from shipbase.resources import config_file
 
 # the shipped authenticator frame, found as every shipped file is (a checkout or a wheel)
 SECOC_DBC = config_file("can/shiphil_secoc.dbc")
 FRESHNESS_SIGNAL, MAC_SIGNAL = "Freshness", "Mac"
-KEY_MIN_BYTES, KEY_MAX_BYTES = 16, 64
+KEY_MIN_BYTES, KEY_MAX_BYTES = SECOC_KEY.min_bytes, SECOC_KEY.max_bytes
 CLOCK_TOLERANCE_MS = 2000  # the clock resync looks at least this far either side of now
-_HEX = re.compile(rb"[0-9a-fA-F]+")
-_B64 = re.compile(rb"[A-Za-z0-9+/]+={0,2}")
 
 
 def wall_ms() -> int:
@@ -89,36 +88,13 @@ def wall_ms() -> int:
 
 
 def load_key(path: str | Path) -> bytes:
-    """The key in ``path``: 16 to 64 bytes, raw or written as hex or base64.
+    """The key in ``path``: 16 to 64 bytes, raw or written as hex or base64
+    (drivers/keyfile.py, the one reader of key files).
 
-    ValueError (one line naming the file) if it is missing, not a regular
-    file, readable or writable by group or others (as ssh refuses a private
+    UsageError, a ValueError (one line naming the file), if it is missing, not
+    a regular file, accessible by group or others (as ssh refuses a private
     key: ``chmod 600``), or of the wrong length."""
-    path = Path(path)
-    try:
-        st = os.stat(path)
-    except OSError as exc:
-        raise ValueError(f"{path}: cannot read the key: {exc.strerror}") from None
-    if not stat.S_ISREG(st.st_mode):
-        raise ValueError(f"{path}: not a regular file")
-    if st.st_mode & 0o077:
-        raise ValueError(f"{path}: mode {stat.S_IMODE(st.st_mode):04o}: a key must be readable by its owner only "
-                         f"(chmod 600 {path})")
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise ValueError(f"{path}: cannot read the key: {exc.strerror}") from None
-    text = data.strip()
-    if _HEX.fullmatch(text) and len(text) % 2 == 0 and len(text) // 2 >= KEY_MIN_BYTES:
-        key = binascii.unhexlify(text)
-    elif _B64.fullmatch(text) and len(text) % 4 == 0 and len(text) >= 4 * KEY_MIN_BYTES // 3:
-        key = base64.b64decode(text, validate=True)
-    else:
-        key = data
-    if not KEY_MIN_BYTES <= len(key) <= KEY_MAX_BYTES:
-        raise ValueError(f"{path}: the key is {len(key)} bytes; {KEY_MIN_BYTES} to {KEY_MAX_BYTES} needed "
-                         "(32 random bytes, e.g. `head -c 32 /dev/urandom > KEY`)")
-    return key
+    return read_key(path, SECOC_KEY)
 
 
 def mac(key: bytes, arbitration_id: int, payload: bytes, freshness: int, mac_bits: int) -> bytes:

@@ -28,18 +28,16 @@ real sender out) and its stream table grows without bound. Here:
 
 from __future__ import annotations
 
-import base64
-import binascii
 import hashlib
 import json
 import os
-import stat
 import struct
 import time
 from collections import OrderedDict
 from pathlib import Path
 from typing import Callable
 
+from drivers.keyfile import SIGNING_KEY, read_key
 from drivers.mav import crc16_mcrf4xx, mavlink2
 from shipbase.errors import UsageError
 
@@ -70,38 +68,11 @@ def passphrase_key(passphrase: str) -> bytes:
 
 
 def load_key(path: str | os.PathLike) -> bytes:
-    """The 32-byte secret in ``path``: raw (32 bytes), 64 hex digits or base64.
-    UsageError (one line naming the file) when it is missing, readable by group
-    or others (as ssh refuses such a key), or not a 32-byte key."""
-    p = Path(path)
-    try:
-        st = p.stat()
-        if stat.S_ISDIR(st.st_mode):
-            raise UsageError(f"{p}: signing key file is a directory")
-        if st.st_mode & 0o077:
-            raise UsageError(f"{p}: signing key file is accessible by group or others (mode "
-                             f"{stat.S_IMODE(st.st_mode):04o}): chmod 600 {p}")
-        data = p.read_bytes()
-    except FileNotFoundError:
-        raise UsageError(f"{p}: signing key file not found") from None
-    except PermissionError:
-        raise UsageError(f"{p}: signing key file cannot be read (permission denied)") from None
-    if len(data) == 32:
-        return data
-    text = data.strip()
-    if len(text) == 64:
-        try:
-            return bytes.fromhex(text.decode("ascii"))
-        except (ValueError, UnicodeDecodeError):
-            raise UsageError(f"{p}: signing key of 64 characters is not hex") from None
-    try:
-        key = base64.b64decode(text, validate=True)
-    except (binascii.Error, ValueError):
-        key = b""
-    if len(key) != 32:
-        raise UsageError(f"{p}: not a 32-byte signing key ({len(data)} bytes; want 32 raw bytes, "
-                         "64 hex digits or the base64 of 32 bytes)")
-    return key
+    """The 32-byte secret in ``path``: raw (32 bytes), 64 hex digits or base64
+    (drivers/keyfile.py, the one reader of key files). UsageError (one line
+    naming the file) when it is missing, accessible by group or others (as ssh
+    refuses such a key), or not a 32-byte key."""
+    return read_key(path, SIGNING_KEY)
 
 
 def crc_ok(frame: bytes) -> bool:
