@@ -49,12 +49,24 @@ rebuilds the full value from the truncated one:
   of each other: one host, or GNSS/NTP time on a vessel.
 
 Only a value above the last accepted one is ever accepted: a replayed frame
-(its MAC verifies with a value at or below the last) is ``stale``. After a
-receiver's restart it has no last value, so a frame recorded within the
-clock tolerance could be accepted once; a real node keeps its last value in
-non-volatile memory.
+(its MAC verifies with a value at or below the last) is ``stale``.
 
-Pure: no bus; the clock is a parameter (ms), for tests.
+Persisted freshness (``[can.secoc] state_file``)
+------------------------------------------------
+A receiver that forgot its last values at a restart would take a frame
+recorded in the run before, within the clock tolerance, once; a sender
+whose clock went back, or that ran ahead of it (more than 1,000 frames/s,
+as lockstep does), would repeat values. As a real node keeps them in
+non-volatile memory, :class:`Secoc` keeps its values per id (the last sent,
+the last accepted) in a state file, JSON, mode 600, by default beside the
+key (``KEY.secoc.state``), as MAVLink signing keeps its timestamps
+(drivers/signing.py): loaded at start, written at most once a second while
+they change (atomically), and at :meth:`Secoc.close` or the process's exit.
+The sender and the receiver may share one file (one host: the autopilot
+and the emulator): a write merges with what is there under a lock, each
+value the larger of the two, so neither side's values are lost.
+
+Pure but for that file: no bus; the clock is a parameter (ms), for tests.
 """
 
 from __future__ import annotations
@@ -69,6 +81,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+try:
+    import fcntl
+except ImportError:  # not POSIX: the state file's writes are not locked
+    fcntl = None  # type: ignore[assignment]
+
 import cantools
 from cantools.database.errors import Error as CantoolsError
 
@@ -81,6 +98,10 @@ SECOC_DBC = config_file("can/shiphil_secoc.dbc")
 FRESHNESS_SIGNAL, MAC_SIGNAL = "Freshness", "Mac"
 KEY_MIN_BYTES, KEY_MAX_BYTES = SECOC_KEY.min_bytes, SECOC_KEY.max_bytes
 CLOCK_TOLERANCE_MS = 2000  # the clock resync looks at least this far either side of now
+
+
+PERSIST_EVERY_S = 1.0  # the state file is written at most this often while values change
+STATE_VERSION = 1
 
 
 def wall_ms() -> int:
@@ -123,7 +144,8 @@ class Secoc:
     :meth:`verify` (receiver) keep their freshness per id."""
 
     def __init__(self, key: bytes, mac_bits: int = 48, freshness_bits: int = 16,
-                 clock_ms: Callable[[], int] = wall_ms) -> None:
+                 clock_ms: Callable[[], int] = wall_ms, state_file: str | os.PathLike | None = None,
+                 monotonic: Callable[[], float] = time.monotonic) -> None:
         if mac_bits % 8 or not 24 <= mac_bits <= 48:
             raise ValueError(f"mac_bits {mac_bits}: 24, 32, 40 or 48")
         if not 8 <= freshness_bits <= 16:
@@ -131,13 +153,24 @@ class Secoc:
         self.key = bytes(key)
         self.mac_bits, self.freshness_bits = mac_bits, freshness_bits
         self.clock_ms = clock_ms
-        self._tx: dict[int, int] = {}  # id -> last freshness sent
-        self._rx: dict[int, int] = {}  # id -> last freshness accepted
+        # the persisted values (FreshnessState), or none: the dicts are the state's own
+        self.state = FreshnessState(state_file, monotonic) if state_file is not None else None
+        self._tx: dict[int, int] = self.state.tx if self.state else {}  # id -> last freshness sent
+        self._rx: dict[int, int] = self.state.rx if self.state else {}  # id -> last freshness accepted
+        if self.state is not None:  # written at exit too (a finalizer holds the state, not this object)
+            weakref.finalize(self, self.state.flush)
+
+    def close(self) -> None:
+        """Write the freshness values now if they changed (the state file)."""
+        if self.state is not None:
+            self.state.save()
 
     # ---------------------------------------------------------------- sender
     def next_freshness(self, arbitration_id: int) -> int:
         fv = max(self._tx.get(arbitration_id, -1) + 1, int(self.clock_ms()))
         self._tx[arbitration_id] = fv
+        if self.state is not None:
+            self.state.changed()
         return fv
 
     def protect(self, arbitration_id: int, payload: bytes) -> tuple[int, bytes]:
@@ -193,12 +226,129 @@ class Secoc:
     def accept(self, arbitration_id: int, verdict: Verdict) -> None:
         if verdict:
             self._rx[arbitration_id] = verdict.freshness
+            if self.state is not None:
+                self.state.changed()
 
     def verify(self, arbitration_id: int, payload: bytes, truncated: int, tag: bytes) -> Verdict:
         """:meth:`check`, and an accepted value becomes the last one."""
         v = self.check(arbitration_id, payload, truncated, tag)
         self.accept(arbitration_id, v)
         return v
+
+
+class FreshnessState:
+    """A :class:`Secoc`'s freshness values in ``path`` (see the module
+    docstring): ``tx`` and ``rx``, id -> value, loaded now; :meth:`changed`
+    after each new value writes them at most once every
+    :data:`PERSIST_EVERY_S`; :meth:`save` writes now. A write takes the
+    larger of each value here and in the file (another process, or another
+    Secoc of this one, may share it), under a lock (``PATH.lock``).
+    UsageError, one line, when the file is not a state file or cannot be
+    read, or its directory cannot be written."""
+
+    def __init__(self, path: str | os.PathLike, monotonic: Callable[[], float] = time.monotonic) -> None:
+        self.path = Path(path)
+        self._mono = monotonic
+        self.tx: dict[int, int] = {}
+        self.rx: dict[int, int] = {}
+        self.dirty = False
+        self.save_errors = 0
+        self._next = 0.0
+        self._guard = threading.Lock()
+        loaded = self._read()
+        if loaded is not None:
+            self.tx.update(loaded[0])
+            self.rx.update(loaded[1])
+        parent = self.path.parent
+        if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+            raise UsageError(f"{self.path}: SecOC state file cannot be written (its directory {parent} "
+                             "is missing or not writable)")
+
+    def _read(self) -> tuple[dict[int, int], dict[int, int]] | None:
+        try:
+            raw = self.path.read_text()
+        except FileNotFoundError:
+            return None
+        except (OSError, UnicodeDecodeError) as exc:
+            why = exc.strerror if isinstance(exc, OSError) else "not text"
+            raise UsageError(f"{self.path}: SecOC state file cannot be read: {why}") from None
+        try:
+            d = json.loads(raw)
+            out = tuple({int(k): int(v) for k, v in d[side].items()} for side in ("tx", "rx"))
+            if any(v < 0 for side in out for v in side.values()):
+                raise ValueError
+        except (ValueError, KeyError, TypeError, AttributeError):
+            raise UsageError(f"{self.path}: SecOC state file is not shiphil's (JSON with tx and rx freshness "
+                             "values): remove it to start afresh (a replay of older frames may then pass once)") from None
+        return out
+
+    def changed(self) -> None:
+        self.dirty = True
+        if self._mono() >= self._next:
+            try:
+                self.save()
+            except UsageError:
+                self.save_errors += 1  # a run in progress keeps going; the next second tries again
+
+    def save(self) -> None:
+        """Merge with the file and write it now (mode 600, atomically)."""
+        if not self.dirty:
+            return
+        with self._guard:
+            self._next = self._mono() + PERSIST_EVERY_S
+            try:
+                with _locked(self.path.with_name(self.path.name + ".lock")):
+                    try:
+                        there = self._read()
+                    except UsageError:
+                        there = None  # not ours any more: ours replaces it
+                    tx, rx = dict(self.tx), dict(self.rx)
+                    for mine, theirs in zip((tx, rx), there or ({}, {})):
+                        for k, v in theirs.items():
+                            if v > mine.get(k, -1):
+                                mine[k] = v
+                    body = json.dumps({"version": STATE_VERSION, "tx": {str(k): v for k, v in sorted(tx.items())},
+                                       "rx": {str(k): v for k, v in sorted(rx.items())}})
+                    tmp = self.path.with_name(f"{self.path.name}.{os.getpid()}.tmp")
+                    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+                    with os.fdopen(fd, "w") as fh:
+                        fh.write(body)
+                    os.replace(tmp, self.path)
+            except OSError as exc:
+                raise UsageError(f"{self.path}: SecOC state file cannot be written: {exc.strerror}") from None
+            self.dirty = False
+
+    def flush(self) -> None:
+        """:meth:`save`, quietly (at exit: nothing to report to)."""
+        try:
+            self.save()
+        except Exception:
+            pass
+
+
+class _locked:
+    """An exclusive lock on ``path`` (created, mode 600) for a with-block; none where fcntl is missing."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.fd = -1
+
+    def __enter__(self) -> "_locked":
+        self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o600)
+        if fcntl is not None:
+            fcntl.flock(self.fd, fcntl.LOCK_EX)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        os.close(self.fd)  # closing drops the lock
+
+
+def state_path(key_file: str | os.PathLike, state_file: str = "") -> Path:
+    """The SecOC state file: ``state_file`` (as resolved by the config loader), or ``KEY.secoc.state`` beside the key."""
+    if state_file:
+        return Path(state_file)
+    k = Path(key_file)
+    return k.with_name(f"{k.name}.secoc.state")
 
 
 class AuthCodec:

@@ -606,9 +606,12 @@ class SecocConfig(_Model):
     ``freshness_bits`` of a 64-bit freshness value and ``mac_bits`` of
     HMAC-SHA256 over (CAN id, the command's 8 bytes, the full freshness);
     drivers/can_secoc.py. ``key_file``: 16 to 64 bytes, raw, hex or base64,
-    relative to the scenario, readable by its owner only."""
+    relative to the scenario, readable by its owner only. ``state_file``: where
+    the sender's and the receiver's freshness values persist across restarts
+    (default: beside the key, ``KEY.secoc.state``; relative to the scenario)."""
 
     key_file: str = ""  # "" (the default): off
+    state_file: str = ""  # "" : beside the key
     mac_bits: Literal[24, 32, 40, 48] = 48
     freshness_bits: Annotated[int, Field(ge=8, le=16)] = 16
     dbc: str = ""
@@ -894,6 +897,51 @@ def _check_cross_fields(scenario: Scenario, path: Path) -> None:
             raise OverrideError(f"{path}: {field}: {reason or msg}", field, reason or msg) from None
 
 
+#: the scenario's file paths of secrets and their state, each relative to the file
+#: that names it (README "Signing and source lock", "CAN authentication")
+KEY_FILE_FIELDS = ("hil.signing.key_file", "hil.signing.state_file", "can.secoc.key_file", "can.secoc.state_file")
+
+
+def resolve_key_files(data: dict, path: Path, fields: tuple[str, ...] = KEY_FILE_FIELDS) -> None:
+    """``data``'s key files (and their state files), in place, made absolute from
+    ``path``'s directory, as a user reads a config file (the processes, a
+    campaign's workers, run from other directories)."""
+    for dotted in fields:
+        *parents, leaf = dotted.split(".")
+        table = data
+        for part in parents:
+            table = table.get(part) if isinstance(table, dict) else None
+        if isinstance(table, dict) and isinstance(table.get(leaf), str) and table[leaf]:
+            table[leaf] = str((path.parent / Path(table[leaf]).expanduser()).resolve())
+
+
+def check_key_files(scenario: "Scenario", path: str | Path, given: Mapping[str, str] | None = None,
+                    base: str | Path | None = None) -> None:
+    """A key file the scenario names that is not there: one line naming the
+    config file ``path``, the field and the file (``given``: the text as
+    written, by field; ``base``: the directory relative paths are from)."""
+    for dotted, value in (("hil.signing.key_file", scenario.hil.signing.key_file),
+                          ("can.secoc.key_file", scenario.can.secoc.key_file)):
+        if value and not Path(value).exists():
+            text = (given or {}).get(dotted, value)
+            shown = repr(text) if text == value else f"{text!r} ({value})"
+            where = Path(base) if base is not None else Path(path).parent
+            reason = f"{shown}: key file not found" + ("" if Path(text).is_absolute() else
+                                                       f" (relative paths are from {where})")
+            raise OverrideError(f"{path}: {dotted}: {reason}", dotted, reason)
+
+
+def _given(data: dict, fields: tuple[str, ...] = KEY_FILE_FIELDS) -> dict[str, str]:
+    out = {}
+    for dotted in fields:
+        v: Any = data
+        for part in dotted.split("."):
+            v = v.get(part) if isinstance(v, dict) else None
+        if isinstance(v, str):
+            out[dotted] = v
+    return out
+
+
 def load_scenario_dotted(path: str | Path, dotted: Mapping[str, Any], **overrides: Any) -> Scenario:
     """:func:`load_scenario` with nested overrides applied to the file's data
     before validation: ``{"environment.current.speed_m_s": 0.5,
@@ -927,12 +975,11 @@ def load_scenario_dotted(path: str | Path, dotted: Mapping[str, Any], **override
     can = data.get("can")
     if isinstance(can, dict) and isinstance(can.get("dbc"), str) and can["dbc"]:
         can["dbc"] = str((path.parent / can["dbc"]).resolve())
-    secoc = can.get("secoc") if isinstance(can, dict) else None
-    for key in ("key_file", "dbc"):  # relative to the scenario, as can.dbc
-        if isinstance(secoc, dict) and isinstance(secoc.get(key), str) and secoc[key]:
-            secoc[key] = str((path.parent / secoc[key]).resolve())
+    given = _given(data)
+    resolve_key_files(data, path, KEY_FILE_FIELDS + ("can.secoc.dbc",))  # relative to the scenario, as can.dbc
     data.update({k: v for k, v in overrides.items() if v is not None})
     scenario = _validate_at(Scenario, data, str(path))
+    check_key_files(scenario, path, given)
     if scenario.duration_s < scenario.control_period_s:
         reason = (f"{scenario.duration_s!r}: shorter than one control period "
                   f"({scenario.control_period_s:g} s at {scenario.control_rate_hz:g} Hz)")

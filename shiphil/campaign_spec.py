@@ -60,6 +60,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from shipbase.config import (
+    KEY_FILE_FIELDS,
     ConfigError,
     ControllerConfig,
     OverrideError,
@@ -388,6 +389,23 @@ def _digest(data: CampaignFile, cases: Sequence[Case], scenarios: Sequence[Scena
     return h.hexdigest()[:16]
 
 
+def _key_files_from(dotted: dict[str, Any], path: Path) -> None:
+    """The key files (and state files) among a case's overrides, in place, made
+    absolute from the campaign file's directory (shipbase.config.KEY_FILE_FIELDS);
+    a key file that is not there is an OverrideError naming the field."""
+    for key in KEY_FILE_FIELDS:
+        given = dotted.get(key)
+        if not isinstance(given, str) or not given:
+            continue
+        full = (path.parent / Path(given).expanduser()).resolve()
+        dotted[key] = str(full)
+        if key.endswith(".key_file") and not full.exists():
+            shown = repr(given) if given == str(full) else f"{given!r} ({full})"
+            reason = f"{shown}: key file not found" + ("" if Path(given).is_absolute() else
+                                                       f" (relative paths are from {path.parent.resolve()})")
+            raise OverrideError(f"{path}: {key}: {reason}", key, reason)
+
+
 def load_campaign(path: str | Path) -> CampaignSpec:
     """Read and validate a campaign file and build every case's scenario
     (a wrong path or value anywhere is a :class:`CampaignError` before anything runs)."""
@@ -421,6 +439,7 @@ def load_campaign(path: str | Path) -> CampaignSpec:
                 dotted[key] = value
         dotted["seed"] = case.seed
         try:
+            _key_files_from(dotted, path)  # a key file the campaign names: relative to the campaign
             scenarios.append(load_scenario_dotted(base, dotted))
         except OverrideError as exc:
             raise CampaignError(_override_message(file, exc, case, labels, data)) from None

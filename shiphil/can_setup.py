@@ -62,14 +62,17 @@ def make_codec(sc, config_path: str) -> CommandCodec:
 def make_auth(sec, codec: CommandCodec, config_path: str):
     """The SecOC authenticator codec of ``[can.secoc]`` (drivers/can_secoc.py):
     the key file checked (owner-only, 16..64 bytes) and the DBC's frame."""
-    from drivers.can_secoc import SECOC_DBC, AuthCodec, Secoc, load_key
+    from drivers.can_secoc import SECOC_DBC, AuthCodec, Secoc, load_key, state_path
 
     try:
         key = load_key(sec.key_file)
     except ValueError as exc:
         raise ConfigError(f"{config_path}: can.secoc.key_file: {exc}") from None
+    try:  # the freshness values persist across restarts (README "CAN authentication")
+        secoc = Secoc(key, sec.mac_bits, sec.freshness_bits, state_file=state_path(sec.key_file, sec.state_file))
+    except ValueError as exc:
+        raise ConfigError(f"{config_path}: can.secoc.state_file: {exc}") from None
     try:
-        return AuthCodec(Secoc(key, sec.mac_bits, sec.freshness_bits), sec.dbc or SECOC_DBC, sec.message,
-                         taken_ids=codec.role_ids)
+        return AuthCodec(secoc, sec.dbc or SECOC_DBC, sec.message, taken_ids=codec.role_ids)
     except ValueError as exc:
         raise ConfigError(f"{config_path}: can.secoc: {exc}") from None
