@@ -240,19 +240,24 @@ def open_signing(cfg, config_path: str | os.PathLike | None, key_path: str | os.
     """The process's Signing from ``[hil.signing]`` (``cfg``, a SigningConfig)
     and ``--signing-key`` (``key_path``, which wins), or None when neither
     names a key. A relative ``key_file`` / ``state_file`` in the config is from
-    the config file's directory; ``role`` ("autopilot", "vessel") names the
-    default state file beside the key. UsageError, one line, on a bad key or
-    an unwritable state file."""
+    the config file's directory (shipbase.config resolves them as it loads);
+    ``role`` ("autopilot", "vessel") names the default state file beside the
+    key. UsageError, one line, on a bad key or an unwritable state file; for
+    the config's key, naming the config file and the field."""
     base = Path(config_path).parent if config_path is not None else Path(".")
     if key_path is not None:
         key_file = Path(key_path)
+        key = load_key(key_file)
     elif cfg.key_file:
         key_file = Path(cfg.key_file)
         if not key_file.is_absolute():
             key_file = base / key_file
+        try:
+            key = load_key(key_file)
+        except UsageError as exc:
+            raise UsageError(f"{config_path}: hil.signing.key_file: {exc}") from None
     else:
         return None
-    key = load_key(key_file)
     if cfg.state_file:
         state = Path(cfg.state_file)
         if not state.is_absolute():

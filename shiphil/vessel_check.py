@@ -1,6 +1,7 @@
 """``shiphil vessel-check``: a preflight of a vessel before the autopilot drives it.
 
     shiphil vessel-check --connect URL [--profile ardupilot|hil] [--seconds S] [--config FILE]
+                         [--signing-key PATH]
 
 Listens for a few seconds as the autopilot would (its HEARTBEAT at 1 Hz, the
 stream-rate requests, SYSID_MYGCS with the ``ardupilot`` profile: the same
@@ -8,6 +9,15 @@ code, autopilot/ports.py MavlinkStateSource) and prints what it found and
 what is wrong: the vessel's type and autopilot, armed and mode, each stream's
 measured rate against what the autopilot needs, the fix, SYSID_MYGCS against
 our system id, and the ArduPilot parameters to set. Sends no command.
+
+Signing (``--signing-key PATH`` or the scenario's ``[hil.signing]``, as
+``shiphil run`` takes them): every frame it sends is signed and every frame
+it receives must be signed with the same key, by the autopilot's own
+machinery (drivers/signing.py through drivers/mavlink_link.py, its link id,
+its timestamps in ``KEY.autopilot.state``: the check speaks for the
+autopilot); the report's "signing" line counts what was dropped (unsigned,
+bad signature, replayed, timestamps from the future). Without a key, a
+vessel that signs is a BAD line too: it drops what the autopilot would send.
 
 Exit 0 when the vessel is usable as it is, 1 when it is not, 2 on bad input
 (unknown profile, bad connection string, bad config: one line).
@@ -104,11 +114,37 @@ def _param_lines(hil, profile: str, ours: int) -> list[str]:
     return out
 
 
+def signing_line(stats: dict, signed: bool) -> tuple[str, bool] | None:
+    """The report's "signing" line from the link's counters (drivers/mavlink_link.py
+    ``stats()``): (what was found, ok), or None when there is nothing to say
+    (signing off on both ends)."""
+    peer_signs = stats.get("peer_signs", 0)
+    if not signed:
+        if peer_signs:
+            return (f"the vessel signs its frames ({peer_signs} datagrams) and we do not: it drops what the "
+                    "autopilot sends; give the same key (--signing-key or hil.signing.key_file)", False)
+        return None
+    kinds = (("rejected_unsigned", "unsigned"), ("rejected_bad_signature", "with a bad signature (another key, "
+             "or forged)"), ("rejected_replay", "replayed"), ("rejected_future", "stamped more than 60 s ahead"))
+    dropped = [f"{stats.get(k, 0)} {what}" for k, what in kinds if stats.get(k, 0)]
+    accepted = stats.get("rx_frames", 0)
+    bad = any(stats.get(k, 0) for k in ("rejected_unsigned", "rejected_bad_signature", "rejected_future"))
+    text = f"on: {accepted} signed frames accepted"
+    text += f"; dropped {', '.join(dropped)}" if dropped else ", none dropped"
+    if stats.get("rejected_unsigned", 0) and not accepted:
+        text += ": is signing on at the vessel?"
+    return text, accepted > 0 and not bad
+
+
 def judge(source, hil, est, lines, seconds: float) -> Report:
     """The report of what ``source`` saw (pure: no I/O)."""
     profile = source.profile
     ours = source.link.mav.srcSystem
     r = Report(source.describe().strip("'"), profile)
+    link = source.link
+    sig = signing_line(link.stats() if hasattr(link, "stats") else {}, getattr(link, "_signing", None) is not None)
+    if sig is not None:
+        r.add("signing", *sig)
     w = source.watch
     hb = w.last
     if hb is None:
@@ -160,7 +196,11 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--profile", default="ardupilot", help="command profile: ardupilot (default) or hil")
     p.add_argument("--seconds", default="5", help=f"how long to listen (>= {MIN_SECONDS:g}, default 5)")
     p.add_argument("--config", default="paper_line",
-                   help="scenario whose [hil] settings (system ids, rates, position source) apply (default paper_line)")
+                   help="scenario whose [hil] settings (system ids, rates, position source, signing) apply "
+                        "(default paper_line)")
+    p.add_argument("--signing-key", metavar="PATH",
+                   help="MAVLink 2 signing with the 32-byte key in PATH (as shiphil run; replaces hil.signing.key_file): "
+                        "sign what is sent, drop and count what is not signed with it")
     return p
 
 
@@ -183,13 +223,25 @@ def main(args) -> int:
     from autopilot.ports import MavlinkStateSource
     from drivers.link import parse_connection
     from drivers.mavlink_link import MavLink
+    from drivers.signing import open_signing
     from shipbase.config import apply_cli_overrides, load_scenario
+    from shipbase.resources import scenario_path
 
     profile, seconds = parse(args)
     parse_connection(args.connect)  # a bad string is one line before anything is loaded
-    sc = apply_cli_overrides(load_scenario(args.config), command_profile=profile)
+    config = scenario_path(args.config)
+    sc = apply_cli_overrides(load_scenario(config), command_profile=profile)
     hil = sc.hil
-    link = MavLink.open(args.connect, hil.autopilot_system_id, hil.autopilot_component_id)
+    # the autopilot's signing: its key, link id and timestamps (the check speaks for it)
+    signing = open_signing(hil.signing, config, getattr(args, "signing_key", None), "autopilot")
+    try:
+        link = MavLink.open(args.connect, hil.autopilot_system_id, hil.autopilot_component_id)
+    except BaseException:
+        if signing is not None:
+            signing.close()
+        raise
+    if signing is not None:
+        link.use_signing(signing, peer="vessel")
     try:
         source = MavlinkStateSource(link, hil, WALL, profile)
         report = run_check(source, link, hil, seconds)

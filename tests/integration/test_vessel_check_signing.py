@@ -1,0 +1,125 @@
+"""``shiphil vessel-check`` against a vessel that requires signing: the real
+plant emulator in realtime with ``--signing-key`` on 127.0.0.1, the check as
+a user runs it (a subprocess). With the key (here from the scenario's
+``[hil.signing] key_file``, relative to the scenario, run from another
+directory) the vessel is usable, and the emulator binds to the check (it
+took the check's signed HEARTBEATs); with an unsigned vessel the frames are
+dropped, counted and reported. About 5 s each."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+
+from shiphil.bridge import free_udp_port
+
+from conftest import scenario_path
+
+KEY = bytes(range(7, 39))
+LOOP = "127.0.0.1"
+
+
+def _key(path, key=KEY):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(key)
+    os.chmod(path, 0o600)
+    return path
+
+
+def _scenario_with_key(tmp_path, key_file: str):
+    """paper_line with ``[hil.signing] key_file`` set, in tmp_path/scen/."""
+    text = scenario_path("paper_line").read_text()
+    vessels = scenario_path("paper_line").parent.parent / "vessels"
+    text = text.replace('vessel = "../vessels/', f'vessel = "{vessels}/')
+    assert "[hil.signing]" not in text
+    p = tmp_path / "scen" / "signed.toml"
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(text + f'\n[hil.signing]\nkey_file = "{key_file}"\n')
+    return p
+
+
+def _check_against_emulator(tmp_path, check_args, emu_key):
+    """(vessel-check's CompletedProcess-like (rc, out, err), the emulator's stderr)."""
+    port = free_udp_port()
+    cwd = tmp_path / "elsewhere"
+    cwd.mkdir(exist_ok=True)
+    check = subprocess.Popen([sys.executable, "-m", "shiphil.cli", "vessel-check", "--connect",
+                              f"udpin:{LOOP}:{port}", "--profile", "hil", "--seconds", "3", *check_args],
+                             cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(0.5)  # the check binds its port first
+    emu_cmd = [sys.executable, "-m", "shiphil.emulator_app", "--config", str(scenario_path("paper_line")),
+               "--connect", f"udpout:{LOOP}:{port}", "--mode", "realtime", "--duration", "4.5"]
+    if emu_key is not None:
+        emu_cmd += ["--signing-key", str(emu_key)]
+    emu = subprocess.Popen(emu_cmd, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        out, err = check.communicate(timeout=60)
+        _, emu_err = emu.communicate(timeout=60)
+    finally:
+        for p in (check, emu):
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    return (check.returncode, out, err), emu_err
+
+
+def _line(out: str, what: str) -> str:
+    (line,) = [ln for ln in out.splitlines() if ln.split()[1:2] == [what]]
+    return line
+
+
+def test_signed_vessel_with_the_key_from_the_scenario_is_usable(tmp_path):
+    key = _key(tmp_path / "scen" / "keys" / "boat.key")
+    scen = _scenario_with_key(tmp_path, "keys/boat.key")  # relative to the scenario, not to the cwd
+    (rc, out, err), emu_err = _check_against_emulator(tmp_path, ["--config", str(scen)], key)
+    assert rc == 0, out + err + emu_err
+    sig = _line(out, "signing")
+    assert sig.split()[0] == "ok" and "none dropped" in sig, out
+    accepted = int(sig.split("on: ")[1].split()[0])
+    assert accepted >= 3 * 100, out  # 3 s of 50 Hz state, every frame signed and checked
+    assert "usable: yes" in out and "Traceback" not in err
+    # the vessel took our signed HEARTBEATs (it binds to the first valid one) and dropped nothing of ours
+    assert "bound to autopilot system 245" in emu_err and "unsigned" not in emu_err, emu_err
+    assert "bad signature" not in emu_err
+    # the check's timestamps persisted beside the key, as the autopilot's are
+    assert (key.parent / "boat.key.autopilot.state").exists()
+
+
+def test_an_unsigned_vessel_is_counted_and_reported(tmp_path):
+    key = _key(tmp_path / "k.key")
+    (rc, out, err), emu_err = _check_against_emulator(tmp_path, ["--signing-key", str(key)], None)
+    assert rc == 1, out + err
+    sig = _line(out, "signing")
+    assert sig.split()[0] == "BAD" and "0 signed frames accepted" in sig and "is signing on at the vessel?" in sig
+    unsigned = int(sig.split("dropped ")[1].split()[0])
+    assert unsigned >= 3 * 100, out  # every state frame of 3 s dropped, none used
+    assert _line(out, "HEARTBEAT").split()[0] == "BAD"
+    assert "usable: NO" in out and "Traceback" not in err
+    # the unsigned vessel took our signed frames (a vessel without a key accepts them), so it bound to us
+    assert "bound to autopilot system 245" in emu_err
+
+
+def test_a_vessel_with_another_key_and_a_check_without_one(tmp_path):
+    """Two checks at once (5 s in all): a vessel signing with another key (bad
+    signatures), and a signed vessel checked without a key (the vessel drops us)."""
+    ours, theirs = _key(tmp_path / "ours.key"), _key(tmp_path / "theirs.key", bytes(range(100, 132)))
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir()
+    b.mkdir()
+    import concurrent.futures as cf
+
+    with cf.ThreadPoolExecutor(2) as ex:
+        fa = ex.submit(_check_against_emulator, a, ["--signing-key", str(ours)], theirs)
+        fb = ex.submit(_check_against_emulator, b, [], ours)
+        (rc_a, out_a, err_a), emu_a = fa.result()
+        (rc_b, out_b, err_b), emu_b = fb.result()
+    assert rc_a == 1, out_a + err_a
+    sig = _line(out_a, "signing")
+    assert sig.split()[0] == "BAD" and "with a bad signature" in sig and "0 signed frames accepted" in sig, out_a
+    assert "bad signature" in emu_a and "bound to autopilot" not in emu_a  # nothing of ours taken either
+    assert rc_b == 1, out_b + err_b
+    sig = _line(out_b, "signing")
+    assert sig.split()[0] == "BAD" and "the vessel signs its frames" in sig, out_b
+    assert "unsigned" in emu_b and "bound to autopilot" not in emu_b, emu_b
