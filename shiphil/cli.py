@@ -9,22 +9,50 @@
     shiphil campaign-report DIR
 
 A user mistake (bad file, bad field, bad option) prints one line on stderr and
-exits with code 2; nothing runs.
+exits with code 2; nothing runs. A stop signal (Ctrl-C, SIGTERM) before the
+run started, while shiphil is still importing (numpy, pydantic, the command's
+modules: most of its first second), prints one line, "shiphil: stopped by
+signal before the run started", and exits 130 (as an interrupted run does).
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
+import signal
 import sys
-import time
-from pathlib import Path
+import threading
 
-from shipbase.config import ConfigError
-from shipbase.errors import EXIT_INTERRUPTED, EXIT_USAGE, ShiphilError
-from shipbase.resources import campaign_path, scenario_path
-from shiphil import stopping
+
+def _stopped_before_the_run(signum, frame) -> None:
+    """A stop signal while shiphil is importing: nothing is open yet, so say so and go at
+    once (raised as KeyboardInterrupt instead, it came out of an import as a traceback, or as
+    an ImportError of numpy's). 130, shipbase.errors.EXIT_INTERRUPTED: not imported yet."""
+    os.write(2, b"shiphil: stopped by signal before the run started\n")
+    os._exit(130)
+
+
+def _hold_stop_signals() -> None:
+    """SIGINT and SIGTERM end the process with one line until :func:`main` hands them to
+    shiphil.stopping, once the command's modules are imported."""
+    if threading.current_thread() is threading.main_thread():
+        for s in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(s, _stopped_before_the_run)
+
+
+# Run as the command (the ``shiphil`` script, ``python -m shiphil.cli``): from here, before
+# the heavy imports below. Imported by anything else (tests, scripts): left alone.
+if __name__ == "__main__" or os.path.basename(sys.argv[0] if sys.argv else "") in ("shiphil", "shiphil.exe"):
+    _hold_stop_signals()
+
+import argparse  # noqa: E402  (after the handler: these imports are most of the start-up)
+import json  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from shipbase.config import ConfigError  # noqa: E402
+from shipbase.errors import EXIT_INTERRUPTED, EXIT_USAGE, ShiphilError  # noqa: E402
+from shipbase.resources import campaign_path, scenario_path  # noqa: E402
+from shiphil import stopping  # noqa: E402
 
 
 class _Parser(argparse.ArgumentParser):
@@ -326,8 +354,37 @@ def _cmd_vessel_check(args) -> int:
     return vessel_check.main(args)
 
 
+#: what each command imports when it starts (its own lazy imports): imported before
+#: the stop signals go to shiphil.stopping, so a signal during them is "before the run
+#: started" (one line), never a KeyboardInterrupt out of an import
+_COMMAND_MODULES = {
+    "run": ("numpy", "shipbase.config", "shiphil.metrics", "shiphil.offline", "autopilot.feasibility",
+            "shiphil.recording"),
+    "paper": ("shiphil.paper",),
+    "inspect": ("shiphil.inspect",),
+    "compare": ("shiphil.inspect",),
+    "report": ("shiphil.paper",),
+    "demo": ("shiphil.bridge", "shipbase.config", "shiphil.metrics"),
+    "campaign": ("shiphil.campaign", "shiphil.campaign_spec"),
+    "campaign-report": ("shiphil.campaign_report",),
+    "vessel-check": ("autopilot.ports", "drivers.link", "drivers.mavlink_link", "drivers.signing",
+                     "shipbase.config"),
+}
+
+
+def _import_command(args) -> None:
+    import importlib
+
+    mods = _COMMAND_MODULES.get(args.cmd, ())
+    if args.cmd == "run" and getattr(args, "mode", "offline") != "offline":
+        mods += ("shiphil.bridge",)
+    for m in mods:
+        importlib.import_module(m)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    _import_command(args)  # run as the command: a stop signal until here is one line, exit 130
     # SIGTERM stops a run like Ctrl-C, once: the bridge then stops both children
     stopping.stop_once()
     try:

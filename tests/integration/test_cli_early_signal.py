@@ -1,0 +1,93 @@
+"""A stop signal while ``shiphil run`` is still importing (its first second:
+numpy, pydantic, the command's modules) gives one line and exit 130, never a
+KeyboardInterrupt traceback: real processes, the ``shiphil`` command as a
+user runs it (``python -m shiphil.cli``, the console script's code path),
+SIGINT (and SIGTERM) sent at several delays.
+
+The delays count from the moment shiphil's own first lines run (its handler
+shows in /proc/PID/status as SIGTERM caught): before that the interpreter is
+still starting (site, .pth files), which no code of shiphil's can reach."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import scenario_path
+
+BEFORE = "shiphil: stopped by signal before the run started"
+DURING = "shiphil: interrupted"
+pytestmark = pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads /proc/PID/status")
+
+
+def _caught(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("SigCgt:"):
+            return int(line.split()[1], 16)
+    return 0
+
+
+def _signal_at(delay_s: float, args: list[str], sig=signal.SIGINT, cwd=None) -> tuple[int, str, float]:
+    """(exit code, stderr, seconds from start to shiphil's handler)."""
+    p = subprocess.Popen([sys.executable, "-m", "shiphil.cli", *args], cwd=cwd,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    t0 = time.monotonic()
+    try:
+        while not _caught(p.pid) & (1 << (signal.SIGTERM - 1)):
+            assert p.poll() is None and time.monotonic() - t0 < 30, "shiphil never installed its handler"
+            time.sleep(0.001)
+        t_handler = time.monotonic() - t0
+        time.sleep(delay_s)
+        p.send_signal(sig)
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    return p.returncode, err, t_handler
+
+
+def _one_clean_line(rc: int, err: str, delay: float) -> str:
+    lines = err.strip().splitlines()
+    assert "Traceback" not in err and "Fatal Python error" not in err and "KeyboardInterrupt" not in err, (delay, err)
+    assert rc == 130 and len(lines) == 1 and lines[0] in (BEFORE, DURING), (delay, rc, err)
+    return lines[0]
+
+
+def test_sigint_during_the_imports_of_an_offline_run(tmp_path):
+    args = ["run", str(scenario_path("paper_line")), "--mode", "offline", "--duration", "600", "--no-record",
+            "--quiet"]
+    seen = []
+    for delay in (0.0, 0.01, 0.03, 0.06, 0.1, 0.15, 0.25, 0.4, 0.6, 0.9):
+        rc, err, _ = _signal_at(delay, args, cwd=tmp_path)
+        seen.append(_one_clean_line(rc, err, delay))
+    # the first delays land in the imports (they take a few hundred ms), the last ones in the run
+    assert seen[:3] == [BEFORE] * 3, seen
+    assert not list(tmp_path.iterdir())  # nothing written
+
+
+def test_sigint_and_sigterm_during_the_imports_of_a_lockstep_run(tmp_path):
+    """The bridge modes import more (the bridge, the recorder's reader); SIGTERM is a stop too."""
+    args = ["run", str(scenario_path("paper_line")), "--mode", "lockstep", "--duration", "600", "--no-record",
+            "--quiet"]
+    for delay, sig in ((0.0, signal.SIGINT), (0.05, signal.SIGTERM), (0.2, signal.SIGINT)):
+        rc, err, _ = _signal_at(delay, args, sig, cwd=tmp_path)
+        line = _one_clean_line(rc, err, delay)
+        if delay == 0.0:
+            assert line == BEFORE
+
+
+def test_imported_as_a_module_it_leaves_the_signals_alone():
+    """Only the command takes the signals early: a program (or pytest) that imports shiphil.cli keeps its own."""
+    code = ("import signal, shiphil.cli; "
+            "print(signal.getsignal(signal.SIGINT) is signal.default_int_handler, "
+            "signal.getsignal(signal.SIGTERM) == signal.SIG_DFL)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                       env=dict(os.environ))
+    assert r.stdout.split() == ["True", "True"], r.stdout + r.stderr
