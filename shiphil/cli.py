@@ -44,15 +44,15 @@ def _hold_stop_signals() -> None:
 if __name__ == "__main__" or os.path.basename(sys.argv[0] if sys.argv else "") in ("shiphil", "shiphil.exe"):
     _hold_stop_signals()
 
-import argparse  # noqa: E402  (after the handler: these imports are most of the start-up)
-import json  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
+import argparse  # after the handler: these imports are most of the start-up
+import json
+import time
+from pathlib import Path
 
-from shipbase.config import ConfigError  # noqa: E402
-from shipbase.errors import EXIT_INTERRUPTED, EXIT_USAGE, ShiphilError  # noqa: E402
-from shipbase.resources import campaign_path, scenario_path  # noqa: E402
-from shiphil import stopping  # noqa: E402
+from shipbase.config import ConfigError
+from shipbase.errors import EXIT_INTERRUPTED, EXIT_USAGE, ShiphilError
+from shipbase.resources import campaign_path, scenario_path
+from shiphil import stopping
 
 
 class _Parser(argparse.ArgumentParser):
