@@ -83,6 +83,20 @@ def _rrd_path(args, scenario, kind: str) -> str | None:
     return str(Path("runs") / f"{scenario.name}-{kind}-{args.mode}-{stamp}.rrd")
 
 
+def _check_signing_key(args, scenario, path: str) -> None:
+    """The bridge modes' ``[hil.signing] key_file`` read now, as ``--signing-key`` is (which
+    replaces it): a bad key is one line naming the scenario and the field, before any child
+    starts (each child would say it and the run fail, exit 1)."""
+    if args.mode == "offline" or args.signing_key is not None or not scenario.hil.signing.key_file:
+        return
+    from drivers.signing import load_key
+
+    try:
+        load_key(scenario.hil.signing.key_file)
+    except ShiphilError as exc:
+        raise ConfigError(f"{path}: hil.signing.key_file: {exc}") from None
+
+
 def _cmd_run(args) -> int:
     from shipbase.config import load_scenario
     from shiphil.metrics import format_metrics_table
@@ -90,6 +104,7 @@ def _cmd_run(args) -> int:
 
     path = str(scenario_path(args.scenario))  # a file, or a shipped scenario's name
     scenario = load_scenario(path, duration_s=args.duration, actuators=args.actuators)
+    _check_signing_key(args, scenario, path)  # the scenario's key: one line, exit 2, nothing started
     if args.actuators and args.mode != "offline":
         raise ConfigError("--actuators: only with --mode offline (the processes read the scenario file)")
     if args.signing_key is not None and args.mode != "offline":  # a bad key: one line, exit 2, nothing started

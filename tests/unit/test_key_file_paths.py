@@ -163,3 +163,15 @@ def test_vessel_check_signing_line():
     text, ok = signing_line({"rx_frames": 200, "rejected_future": 1}, True)
     assert not ok and "1 stamped more than 60 s ahead" in text
     assert not signing_line({"rx_frames": 0}, True)[1]  # nothing heard at all is not a working link
+
+
+def test_shiphil_run_reads_the_scenarios_key_before_starting_anything(tmp_path, elsewhere, capsys):
+    from shiphil import cli
+
+    sdir = tmp_path / "scen"
+    key = _key(sdir / "k.key", 0o644)
+    p = _scenario(sdir, '[hil.signing]\nkey_file = "k.key"\n')
+    assert cli.main(["run", str(p), "--mode", "lockstep", "--no-record", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"shiphil: error: {p}: hil.signing.key_file: {key}: mode 0644: ") and "\n" not in err
+    assert not list(elsewhere.iterdir())  # nothing started, nothing written
