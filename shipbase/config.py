@@ -915,19 +915,17 @@ def resolve_key_files(data: dict, path: Path, fields: tuple[str, ...] = KEY_FILE
             table[leaf] = str((path.parent / Path(table[leaf]).expanduser()).resolve())
 
 
-def check_key_files(scenario: "Scenario", path: str | Path, given: Mapping[str, str] | None = None,
-                    base: str | Path | None = None) -> None:
+def check_key_files(scenario: "Scenario", path: str | Path, given: Mapping[str, str] | None = None) -> None:
     """A key file the scenario names that is not there: one line naming the
     config file ``path``, the field and the file (``given``: the text as
-    written, by field; ``base``: the directory relative paths are from)."""
+    written, by field)."""
     for dotted, value in (("hil.signing.key_file", scenario.hil.signing.key_file),
                           ("can.secoc.key_file", scenario.can.secoc.key_file)):
         if value and not Path(value).exists():
             text = (given or {}).get(dotted, value)
             shown = repr(text) if text == value else f"{text!r} ({value})"
-            where = Path(base) if base is not None else Path(path).parent
             reason = f"{shown}: key file not found" + ("" if Path(text).is_absolute() else
-                                                       f" (relative paths are from {where})")
+                                                       f" (relative paths are from {Path(path).resolve().parent})")
             raise OverrideError(f"{path}: {dotted}: {reason}", dotted, reason)
 
 
