@@ -175,3 +175,19 @@ def test_shiphil_run_reads_the_scenarios_key_before_starting_anything(tmp_path, 
     err = capsys.readouterr().err.strip()
     assert err.startswith(f"shiphil: error: {p}: hil.signing.key_file: {key}: mode 0644: ") and "\n" not in err
     assert not list(elsewhere.iterdir())  # nothing started, nothing written
+
+
+def test_vessel_check_bad_keys_are_one_line_exit_2(tmp_path, capsys):
+    """Before any socket opens: --signing-key's file, and the scenario's key named with its field."""
+    from shiphil import cli
+
+    sdir = tmp_path / "scen"
+    key = _key(sdir / "k.key", 0o640)
+    p = _scenario(sdir, '[hil.signing]\nkey_file = "k.key"\n')
+    for extra, start in ((["--signing-key", str(key)], f"shiphil: error: {key}: mode 0640: "),
+                         (["--config", str(p)], f"shiphil: error: {p}: hil.signing.key_file: {key}: mode 0640: "),
+                         (["--signing-key", str(tmp_path / "nope.key")],
+                          f"shiphil: error: {tmp_path / 'nope.key'}: cannot read the key: signing key file not found")):
+        assert cli.main(["vessel-check", "--connect", "udpin:127.0.0.1:14999", *extra]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith(start) and "\n" not in err, err
