@@ -76,7 +76,7 @@ def test_sigint_and_sigterm_during_the_imports_of_a_lockstep_run(tmp_path):
     """The bridge modes import more (the bridge, the recorder's reader); SIGTERM is a stop too."""
     args = ["run", str(scenario_path("paper_line")), "--mode", "lockstep", "--duration", "600", "--no-record",
             "--quiet"]
-    for delay, sig in ((0.0, signal.SIGINT), (0.05, signal.SIGTERM), (0.2, signal.SIGINT)):
+    for delay, sig in ((0.0, signal.SIGINT), (0.05, signal.SIGTERM), (0.1, signal.SIGINT)):
         rc, err, _ = _signal_at(delay, args, sig, cwd=tmp_path)
         line = _one_clean_line(rc, err, delay)
         if delay == 0.0:
