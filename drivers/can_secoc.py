@@ -141,7 +141,10 @@ class Verdict:
 
 class Secoc:
     """Sender and receiver of one node: :meth:`protect` (sender) and
-    :meth:`verify` (receiver) keep their freshness per id."""
+    :meth:`verify` (receiver) keep their freshness per id; with ``state_file``
+    those values persist across restarts (:class:`FreshnessState`; written at
+    most once a second, at :meth:`close` and when the object goes or the
+    process exits). ``monotonic`` paces the writes (tests pass a simulated one)."""
 
     def __init__(self, key: bytes, mac_bits: int = 48, freshness_bits: int = 16,
                  clock_ms: Callable[[], int] = wall_ms, state_file: str | os.PathLike | None = None,
