@@ -4,7 +4,7 @@ a user runs it (a subprocess). With the key (here from the scenario's
 ``[hil.signing] key_file``, relative to the scenario, run from another
 directory) the vessel is usable, and the emulator binds to the check (it
 took the check's signed HEARTBEATs); with an unsigned vessel the frames are
-dropped, counted and reported. About 5 s each."""
+dropped, counted and reported. About 7 s each (mostly waiting)."""
 
 from __future__ import annotations
 
@@ -87,39 +87,35 @@ def test_signed_vessel_with_the_key_from_the_scenario_is_usable(tmp_path):
     assert (key.parent / "boat.key.autopilot.state").exists()
 
 
-def test_an_unsigned_vessel_is_counted_and_reported(tmp_path):
-    key = _key(tmp_path / "k.key")
-    (rc, out, err), emu_err = _check_against_emulator(tmp_path, ["--signing-key", str(key)], None)
-    assert rc == 1, out + err
-    sig = _line(out, "signing")
-    assert sig.split()[0] == "BAD" and "0 signed frames accepted" in sig and "is signing on at the vessel?" in sig
-    unsigned = int(sig.split("dropped ")[1].split()[0])
-    assert unsigned >= 3 * 100, out  # every state frame of 3 s dropped, none used
-    assert _line(out, "HEARTBEAT").split()[0] == "BAD"
-    assert "usable: NO" in out and "Traceback" not in err
-    # the unsigned vessel took our signed frames (a vessel without a key accepts them), so it bound to us
-    assert "bound to autopilot system 245" in emu_err
-
-
-def test_a_vessel_with_another_key_and_a_check_without_one(tmp_path):
-    """Two checks at once (5 s in all): a vessel signing with another key (bad
+def test_unsigned_vessel_other_key_and_no_key_are_counted_and_reported(tmp_path):
+    """Three checks at once (about 7 s in all): an unsigned vessel checked with a key
+    (every frame dropped, counted), a vessel signing with another key (bad
     signatures), and a signed vessel checked without a key (the vessel drops us)."""
-    ours, theirs = _key(tmp_path / "ours.key"), _key(tmp_path / "theirs.key", bytes(range(100, 132)))
-    a, b = tmp_path / "a", tmp_path / "b"
-    a.mkdir()
-    b.mkdir()
     import concurrent.futures as cf
 
-    with cf.ThreadPoolExecutor(2) as ex:
-        fa = ex.submit(_check_against_emulator, a, ["--signing-key", str(ours)], theirs)
-        fb = ex.submit(_check_against_emulator, b, [], ours)
-        (rc_a, out_a, err_a), emu_a = fa.result()
-        (rc_b, out_b, err_b), emu_b = fb.result()
-    assert rc_a == 1, out_a + err_a
-    sig = _line(out_a, "signing")
-    assert sig.split()[0] == "BAD" and "with a bad signature" in sig and "0 signed frames accepted" in sig, out_a
-    assert "bad signature" in emu_a and "bound to autopilot" not in emu_a  # nothing of ours taken either
-    assert rc_b == 1, out_b + err_b
-    sig = _line(out_b, "signing")
-    assert sig.split()[0] == "BAD" and "the vessel signs its frames" in sig, out_b
-    assert "unsigned" in emu_b and "bound to autopilot" not in emu_b, emu_b
+    ours, theirs = _key(tmp_path / "ours.key"), _key(tmp_path / "theirs.key", bytes(range(100, 132)))
+    dirs = [tmp_path / n for n in ("unsigned", "other", "nokey")]
+    for d in dirs:
+        d.mkdir()
+    with cf.ThreadPoolExecutor(3) as ex:
+        futures = [ex.submit(_check_against_emulator, dirs[0], ["--signing-key", str(ours)], None),
+                   ex.submit(_check_against_emulator, dirs[1], ["--signing-key", str(ours)], theirs),
+                   ex.submit(_check_against_emulator, dirs[2], [], ours)]
+        (unsigned, emu_u), (other, emu_o), (nokey, emu_n) = [f.result() for f in futures]
+    for rc, out, err in (unsigned, other, nokey):
+        assert rc == 1 and "usable: NO" in out and "Traceback" not in err, out + err
+    # an unsigned vessel: every frame dropped and counted, none used
+    out = unsigned[1]
+    sig = _line(out, "signing")
+    assert sig.split()[0] == "BAD" and "0 signed frames accepted" in sig and "is signing on at the vessel?" in sig
+    assert int(sig.split("dropped ")[1].split()[0]) >= 3 * 100, out  # 3 s of 50 Hz state at least
+    assert _line(out, "HEARTBEAT").split()[0] == "BAD"
+    assert "bound to autopilot system 245" in emu_u  # a vessel without a key takes signed frames
+    # another key: bad signatures, and the vessel takes nothing of ours either
+    sig = _line(other[1], "signing")
+    assert sig.split()[0] == "BAD" and "with a bad signature" in sig and "0 signed frames accepted" in sig, other[1]
+    assert "bad signature" in emu_o and "bound to autopilot" not in emu_o
+    # no key, a vessel that signs: said, and the vessel drops what we send
+    sig = _line(nokey[1], "signing")
+    assert sig.split()[0] == "BAD" and "the vessel signs its frames" in sig, nokey[1]
+    assert "unsigned" in emu_n and "bound to autopilot" not in emu_n, emu_n
