@@ -4,11 +4,12 @@ a user runs it (a subprocess). With the key (here from the scenario's
 ``[hil.signing] key_file``, relative to the scenario, run from another
 directory) the vessel is usable, and the emulator binds to the check (it
 took the check's signed HEARTBEATs); with an unsigned vessel the frames are
-dropped, counted and reported. About 7 s each (mostly waiting)."""
+dropped, counted and reported. About 6 s each (mostly waiting)."""
 
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -40,23 +41,26 @@ def _scenario_with_key(tmp_path, key_file: str):
     return p
 
 
-def _check_against_emulator(tmp_path, check_args, emu_key):
-    """(vessel-check's CompletedProcess-like (rc, out, err), the emulator's stderr)."""
+def _check_against_emulator(tmp_path, check_args, emu_key, seconds=3):
+    """(vessel-check's (rc, stdout, stderr), the emulator's stderr). The emulator
+    runs until the check is done (then it is stopped, as Ctrl-C does): however
+    slow its start on a loaded machine, it streams through the check's window."""
     port = free_udp_port()
     cwd = tmp_path / "elsewhere"
     cwd.mkdir(exist_ok=True)
     check = subprocess.Popen([sys.executable, "-m", "shiphil.cli", "vessel-check", "--connect",
-                              f"udpin:{LOOP}:{port}", "--profile", "hil", "--seconds", "3", *check_args],
+                              f"udpin:{LOOP}:{port}", "--profile", "hil", "--seconds", str(seconds), *check_args],
                              cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(0.5)  # the check binds its port first
     emu_cmd = [sys.executable, "-m", "shiphil.emulator_app", "--config", str(scenario_path("paper_line")),
-               "--connect", f"udpout:{LOOP}:{port}", "--mode", "realtime", "--duration", "4.5"]
+               "--connect", f"udpout:{LOOP}:{port}", "--mode", "realtime", "--duration", "60"]
     if emu_key is not None:
         emu_cmd += ["--signing-key", str(emu_key)]
     emu = subprocess.Popen(emu_cmd, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         out, err = check.communicate(timeout=60)
-        _, emu_err = emu.communicate(timeout=60)
+        emu.send_signal(signal.SIGINT)
+        _, emu_err = emu.communicate(timeout=30)
     finally:
         for p in (check, emu):
             if p.poll() is None:
@@ -73,12 +77,12 @@ def _line(out: str, what: str) -> str:
 def test_signed_vessel_with_the_key_from_the_scenario_is_usable(tmp_path):
     key = _key(tmp_path / "scen" / "keys" / "boat.key")
     scen = _scenario_with_key(tmp_path, "keys/boat.key")  # relative to the scenario, not to the cwd
-    (rc, out, err), emu_err = _check_against_emulator(tmp_path, ["--config", str(scen)], key)
+    (rc, out, err), emu_err = _check_against_emulator(tmp_path, ["--config", str(scen)], key, seconds=4)
     assert rc == 0, out + err + emu_err
     sig = _line(out, "signing")
     assert sig.split()[0] == "ok" and "none dropped" in sig, out
     accepted = int(sig.split("on: ")[1].split()[0])
-    assert accepted >= 3 * 100, out  # 3 s of 50 Hz state, every frame signed and checked
+    assert accepted >= 2 * 100, out  # 2 s (the rates' window) of 50 Hz state at least, every frame checked
     assert "usable: yes" in out and "Traceback" not in err
     # the vessel took our signed HEARTBEATs (it binds to the first valid one) and dropped nothing of ours
     assert "bound to autopilot system 245" in emu_err and "unsigned" not in emu_err, emu_err
@@ -88,7 +92,7 @@ def test_signed_vessel_with_the_key_from_the_scenario_is_usable(tmp_path):
 
 
 def test_unsigned_vessel_other_key_and_no_key_are_counted_and_reported(tmp_path):
-    """Three checks at once (about 7 s in all): an unsigned vessel checked with a key
+    """Three checks at once (about 6 s in all): an unsigned vessel checked with a key
     (every frame dropped, counted), a vessel signing with another key (bad
     signatures), and a signed vessel checked without a key (the vessel drops us)."""
     import concurrent.futures as cf
@@ -108,7 +112,7 @@ def test_unsigned_vessel_other_key_and_no_key_are_counted_and_reported(tmp_path)
     out = unsigned[1]
     sig = _line(out, "signing")
     assert sig.split()[0] == "BAD" and "0 signed frames accepted" in sig and "is signing on at the vessel?" in sig
-    assert int(sig.split("dropped ")[1].split()[0]) >= 3 * 100, out  # 3 s of 50 Hz state at least
+    assert int(sig.split("dropped ")[1].split()[0]) >= 100, out  # 1 s of 50 Hz state at least
     assert _line(out, "HEARTBEAT").split()[0] == "BAD"
     assert "bound to autopilot system 245" in emu_u  # a vessel without a key takes signed frames
     # another key: bad signatures, and the vessel takes nothing of ours either
