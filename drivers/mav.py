@@ -203,7 +203,21 @@ def reset_parser(mav: MAVLink) -> None:
 
 def __getattr__(name: str) -> Any:  # PEP 562: lazy ``drivers.mav.mavutil``
     if name == "mavutil":
-        from pymavlink import mavutil as _mavutil
+        import sys
+
+        # mavutil imports the whole MAVLink 1 "all" dialect at import time, inside a
+        # try/except, only so that PyInstaller bundles it (~70 ms of CPU in every
+        # process; we never use MAVLink 1 dialects): a None in sys.modules makes that
+        # import fail, which mavutil catches; then the entry goes, for anyone who wants it
+        v10_all = "pymavlink.dialects.v10.all"
+        blocked = v10_all not in sys.modules
+        if blocked:
+            sys.modules[v10_all] = None
+        try:
+            from pymavlink import mavutil as _mavutil
+        finally:
+            if blocked and v10_all in sys.modules and sys.modules[v10_all] is None:
+                del sys.modules[v10_all]
 
         if getattr(_mavutil, "current_dialect", None) != DIALECT or _mavutil.mavlink is not mavlink2:
             _mavutil.set_dialect(DIALECT)

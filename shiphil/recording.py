@@ -669,7 +669,7 @@ def merge(parts: Iterable[str | Path], out: str | Path) -> None:
 
     parts = [str(p) for p in parts]
     Path(out).parent.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, "-m", "rerun", "rrd", "merge", *parts, "-o", str(out)]
+    cmd = [sys.executable, "-m", "rerun_cli", "rrd", "merge", *parts, "-o", str(out)]
     # a session of its own: the merge is a stopped run's cleanup, and a terminal's Ctrl-C (the
     # whole process group) again during it killed the merge (exit -2) and lost the recording
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=120, start_new_session=True)

@@ -9,7 +9,7 @@ import pytest
 # Rerun's CLI (rrd merge, verify) keeps its analytics config and data under the
 # XDG directories: give the test session private ones, with analytics disabled,
 # so tests and CI never write into the user's home or send anything.
-# The xdist workers inherit the controller's (the CLI call costs ~1 s of CPU a process).
+# The xdist workers inherit the controller's.
 _XDG_VAR = "SHIPHIL_TEST_XDG"
 _XDG_NEW = not (os.environ.get(_XDG_VAR) and (Path(os.environ[_XDG_VAR]) / "config").is_dir())
 if _XDG_NEW:
@@ -20,7 +20,7 @@ os.environ["XDG_CONFIG_HOME"] = str(_XDG / "config")
 os.environ["XDG_DATA_HOME"] = str(_XDG / "data")
 os.environ["XDG_CACHE_HOME"] = str(_XDG / "cache")
 if _XDG_NEW:
-    subprocess.run([sys.executable, "-m", "rerun", "analytics", "disable"], capture_output=True, timeout=60)
+    subprocess.run([sys.executable, "-m", "rerun_cli", "analytics", "disable"], capture_output=True, timeout=60)
 
 # The suite runs more processes than the machine has cores (three workers on two,
 # each starting lockstep pairs): a lockstep process that busy-waits for its peer

@@ -139,7 +139,7 @@ def test_recording_has_the_impairment_counters(runs):
     t, n = series["/link/impair/down/outage_dropped"]
     assert n[-1] == summ["impair"]["down"]["outage_dropped"] and np.all(np.diff(n) >= 0)
     assert "/control/mission_time" in series  # one recording with the processes' own parts
-    r = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(run["rrd"])], capture_output=True,
+    r = subprocess.run([sys.executable, "-m", "rerun_cli", "rrd", "verify", str(run["rrd"])], capture_output=True,
                        text=True, env=dict(os.environ), timeout=120)  # fmt: skip
     assert r.returncode == 0, r.stderr
 

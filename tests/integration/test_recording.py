@@ -63,7 +63,7 @@ def read_map(path):
 
 
 def verify(path):
-    r = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(path)], capture_output=True,
+    r = subprocess.run([sys.executable, "-m", "rerun_cli", "rrd", "verify", str(path)], capture_output=True,
                        text=True, env=ENV, timeout=120)
     assert r.returncode == 0, r.stderr
 
