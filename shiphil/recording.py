@@ -71,7 +71,15 @@ import numpy as np
 # the control processes never load it.
 
 APP_ID = "shiphil"
-BATCH_S = 1.0  # the recorder process writes what it received at most this often
+# The recorder process writes what it received at most this often: every write is one
+# Rerun chunk per entity, and the SDK's file sink holds an index entry per chunk until it
+# writes the footer at the end. Measured with rerun-sdk 0.41 (40 scalar entities at 50 Hz,
+# paced like a realtime run): RSS +47 MB per recorded hour with 1 s batches, +7 MB with
+# 10 s ones. A live viewer wants its data within a second; a file can wait (a stopped or
+# killed control process still has every row it sent written: the recorder writes them
+# when the pipe closes).
+BATCH_S = 1.0  # a live viewer (connect_grpc)
+FILE_BATCH_S = 10.0  # a file sink
 QUEUE_CHUNKS = 64  # RowLog chunks (about a second each) waiting for the feeder, at most
 
 
@@ -500,7 +508,8 @@ def _recorder_main(conn, application_id, recording_id, path, connect_url, with_b
     except OSError:  # the control process stopped (a signal) while we started: no traceback
         gone = True
     sources: dict[int, dict] = {}
-    pending: dict[int, list] = {}  # rows received, written in batches of BATCH_S
+    pending: dict[int, list] = {}  # rows received, written in batches of batch_s
+    batch_s = FILE_BATCH_S if path is not None else BATCH_S
     last_write = time.monotonic()
 
     def write_pending() -> None:
@@ -513,10 +522,10 @@ def _recorder_main(conn, application_id, recording_id, path, connect_url, with_b
 
     try:
         while not gone:
-            if time.monotonic() - last_write >= BATCH_S:
+            if time.monotonic() - last_write >= batch_s:
                 write_pending()
                 last_write = time.monotonic()
-            if not conn.poll(BATCH_S):
+            if not conn.poll(min(batch_s, 1.0)):
                 continue
             try:
                 msg = conn.recv()

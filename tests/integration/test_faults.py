@@ -149,11 +149,16 @@ def test_autopilot_killed_vessel_watchdog_applies_neutral_within_1_s_and_runs_on
 @pytest.mark.parametrize("killed", ["emulator", "autopilot"])
 def test_lockstep_peer_killed_survivor_exits_with_one_line_after_the_lockstep_timeout(tmp_path, killed):
     """Lockstep: each side waits for the other's next message; a killed peer leaves the
-    survivor waiting hil.lockstep_timeout_s (5 s), then exiting 1 with one line."""
-    sc = load_scenario(scenario_path(SCENARIO))
-    limit = sc.hil.lockstep_timeout_s
+    survivor waiting hil.lockstep_timeout_s, then exiting 1 with one line."""
+    # the default 5 s timeout, shortened to 2 s (the rule is the same; the suite waits less)
+    cfg = tmp_path / f"{SCENARIO}.toml"
+    base = scenario_path(SCENARIO)
+    text = base.read_text().replace('"../vessels/', f'"{base.parent.parent / "vessels"}/')  # relative to it
+    cfg.write_text(text + "\n[hil]\nlockstep_timeout_s = 2.0\n")
+    limit = load_scenario(cfg).hil.lockstep_timeout_s
+    assert limit == 2.0
     port = free_udp_port()
-    common = ["--config", str(scenario_path(SCENARIO)), "--mode", "lockstep", "--duration", "150"]
+    common = ["--config", str(cfg), "--mode", "lockstep", "--duration", "150"]
     ap = stopping.spawn([PY, "-m", "shiphil.autopilot_app", *common, "--connect", f"udpin:127.0.0.1:{port}",
                          "--progress-file", str(tmp_path / "progress")],
                         stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=ENV)
@@ -171,7 +176,7 @@ def test_lockstep_peer_killed_survivor_exits_with_one_line_after_the_lockstep_ti
     assert survivor.returncode == 1 and "Traceback" not in err, err
     last = err.strip().splitlines()[-1]
     if killed == "emulator":
-        assert last.startswith("autopilot: lockstep: vessel silent for 5 s after "), err
+        assert last.startswith(f"autopilot: lockstep: vessel silent for {limit:g} s after "), err
     else:
         assert last.startswith("plant-emulator: lockstep: no ") and last.endswith(f"within {limit:g} s"), err
     assert limit <= waited < limit + 10.0  # the timeout, then the cleanup (a loaded machine)
