@@ -273,7 +273,8 @@ class LocalCanBus(can.BusABC):
                         if self._deliver(msg, datagram, now, peer, 0) != "full":
                             continue
                     finally:
-                        tx.settimeout(None)
+                        if tx.fileno() != -1:  # not closed by _gone: the peer went while we waited
+                            tx.settimeout(None)
                 # lost for this peer alone: its queue is full (a node that does not read)
                 self._lost[peer] = self._lost.get(peer, 0) + 1
                 self._stalled.add(peer)

@@ -151,6 +151,26 @@ def test_full_peer_loses_frames_alone_and_the_sender_succeeds(buses):
     assert stalled.recv(1.0) is not None and stalled.overflow_count == n - got and live.overflow_count == 0
 
 
+def test_a_full_peer_that_shuts_down_while_waited_for_is_forgotten(buses):
+    """A sender waiting on a back-pressured peer that then shuts down (the end of a
+    run): the send succeeds and the peer is forgotten. The wait's socket was closed
+    under it, and resetting its timeout raised EBADF out of send (a live fuzz test's
+    end, on a loaded machine)."""
+    import threading
+
+    a, stalled = buses(), buses()
+    for i in range(200):  # fill the stalled node's queue
+        a.send(can.Message(arbitration_id=1, data=i.to_bytes(2, "little")), timeout=0.001)
+    assert a.peer_drops > 0
+    a._stalled.clear()  # waited for again, as after it read once
+    threading.Timer(0.1, stalled.shutdown).start()
+    t0 = time.monotonic()
+    a.send(can.Message(arbitration_id=1, data=b"\x01"), timeout=2.0)  # no exception
+    assert time.monotonic() - t0 < 1.5  # the wait ended when the peer went, not at its timeout
+    assert a._peers() == [] and a._txs == {}
+    a.send(can.Message(arbitration_id=1, data=b"\x02"))  # nobody left: still fine
+
+
 def test_malformed_datagram_is_dropped_and_counted(buses):
     b = buses()
     raw = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
