@@ -25,6 +25,14 @@ Signed frames, frames with an incompatibility flag, and every type not in
 (:func:`decode_frames`); UNKNOWN_<id> and BAD_DATA are discarded and counted.
 tests/unit/test_frames.py holds this path equal to pymavlink's on every field
 and on every accept/reject.
+
+A datagram that does not split cleanly into frames (garbage, a damaged
+header, a MAVLink 1 frame) goes to :func:`parse_datagram`: pymavlink's robust
+stream parser's outcome on a fresh parser (the same frames found, the same
+BAD_DATA count), without its byte-by-byte Python walk: the next magic byte is
+found with ``re``, a frame of an unknown id or with a bad CRC is refused
+before any message object is made, the hot-path types are records.
+tests/unit/test_frames_resync.py holds it equal to pymavlink's parser.
 """
 
 from __future__ import annotations
@@ -50,9 +58,12 @@ __all__ = [
     "UNPACKERS",
     "decode_datagram",
     "decode_frames",
+    "parse_datagram",
 ]
 
 _MAGIC_V2 = 0xFD
+_MAGIC_V1 = 0xFE
+_MAGIC = re.compile(b"[\xfd\xfe]")  # where pymavlink's parser resynchronises
 _SIGNED = mavlink2.MAVLINK_IFLAG_SIGNED
 _HEADER = 4  # the record's leading items: seq, srcSystem, srcComponent, frame
 
@@ -278,3 +289,86 @@ def decode_datagram(mav: MAVLink, data: bytes, wanted: frozenset[int] | None = N
         else:
             msgs.append(m)
     return msgs, n_bad, skipped
+
+
+_MAP = mavlink2.mavlink_map
+
+
+def _checked(mav: MAVLink, frame: bytes, msgid: int) -> Any | None:
+    """A whole v1 or v2 frame (v2 without incompatibility flags but signing) of a
+    known id: pymavlink's message, or None when its CRC fails or pymavlink refuses it.
+    The CRC is checked here first: most damaged frames never reach ``decode``."""
+    cls = _MAP[msgid]
+    end = len(frame) - (13 if frame[0] == _MAGIC_V2 and frame[2] & _SIGNED else 0)
+    if crc16_mcrf4xx(frame[1:end - 2] + bytes((cls.crc_extra,))) != frame[end - 2] | frame[end - 1] << 8:
+        return None
+    try:
+        m = mav.decode(bytearray(frame))
+    except Exception:  # MAVError: payload, length
+        return None
+    mtype = m.get_type()
+    if mtype == "BAD_DATA" or mtype.startswith("UNKNOWN"):
+        return None
+    return m
+
+
+def parse_datagram(mav: MAVLink, data: bytes) -> tuple[list[Any], int]:
+    """One datagram as pymavlink's robust stream parser reads it from a fresh
+    start (``reset_parser`` then ``parse_stream``): ``(good_messages, n_bad)``.
+
+    Its rules: bytes up to the next magic (0xFD or 0xFE) are one BAD_DATA; at
+    a magic the frame's length is read from its header (v2: + 13 when the
+    signed flag is set) and the frame taken whole; a v2 frame with another
+    incompatibility flag, an unknown id (UNKNOWN_<id>) or a bad CRC is one bad;
+    a frame cut short by the end of the datagram (or fewer than 3 bytes after
+    a magic) is dropped uncounted, as pymavlink keeps it waiting for bytes that
+    never come. Unsigned v2 frames of :data:`FAST_TYPES` come back as records,
+    the others as pymavlink's messages. Never raises; ``mav`` is used only to
+    decode (its stream buffer is untouched)."""
+    n = len(data)
+    msgs: list[Any] = []
+    n_bad = 0
+    fast = UNPACKERS
+    find = _MAGIC.search
+    i = 0
+    while i < n:
+        c = data[i]
+        if c != _MAGIC_V2 and c != _MAGIC_V1:  # a bad prefix: one BAD_DATA up to the next magic
+            n_bad += 1
+            m = find(data, i + 1)
+            if m is None:
+                break
+            i = m.start()
+            continue
+        if n - i < 3:
+            break
+        ln = data[i + 1]
+        if c == _MAGIC_V2:
+            flags = data[i + 2]
+            size = 12 + ln + (13 if flags & _SIGNED else 0)
+            if n - i < size:
+                break
+            j, i = i, i + size
+            if flags & ~_SIGNED:
+                n_bad += 1
+                continue
+            msgid = data[j + 7] | data[j + 8] << 8 | data[j + 9] << 16
+            u = fast.get(msgid) if flags == 0 else None
+            if u is not None:
+                r = u.at(data, j, ln)
+            elif msgid in _MAP:
+                r = _checked(mav, data[j:i], msgid)
+            else:
+                r = None
+        else:
+            size = 8 + ln
+            if n - i < size:
+                break
+            j, i = i, i + size
+            msgid = data[j + 5]
+            r = _checked(mav, data[j:i], msgid) if msgid in _MAP else None
+        if r is None:
+            n_bad += 1
+        else:
+            msgs.append(r)
+    return msgs, n_bad
