@@ -8,8 +8,9 @@ mavutil's addressing: ``udpout`` sends to its address, ``udpin`` to every
 address it has heard from. A datagram of whole MAVLink 2 frames is decoded
 frame by frame (:func:`drivers.frames.decode_datagram`: the hot-path types
 without pymavlink's message objects); anything else, and TCP and serial, goes
-through the stream parser (:func:`drivers.mavlink_codec.parse_stream`). Bad
-bytes are counted and never raise.
+through pymavlink's stream parser's rules (a datagram: :func:`drivers.frames.parse_datagram`,
+the same outcome without its byte-by-byte walk; TCP and serial:
+:func:`drivers.mavlink_codec.parse_stream`). Bad bytes are counted and never raise.
 
     link = MavLink.open("udpin:127.0.0.1:14550", system_id=245, component_id=191,
                         tlog="run.tlog")     # optional telemetry log, both directions
@@ -34,7 +35,16 @@ Trust (README "Signing and source lock"):
   counted (``rejected_source``), and a udpin link sends to the bound endpoint
   only (before it, to the last :data:`MAX_PEERS` addresses heard). A re-bind
   takes a fresh stream from the new endpoint for ``rebind_s`` while the bound
-  one is silent.
+  one is silent. While bound and the bound endpoint is live (a datagram from
+  it within ``live_s``, 1 s), a datagram from any other endpoint is dropped
+  before it is parsed (a ``recvfrom`` and a compare: a flood from elsewhere
+  costs no decoding), counted (``foreign_datagrams``) and alarmed once a
+  second with the endpoints it came from; ``read_per_s`` of them a second (50,
+  bursts of 100) are still read (``foreign_read``), so a spoofer's frames are
+  told apart as before (unsigned, another key, a claimed id) and a moved
+  vessel's heartbeats reach the re-bind rule; when the bound endpoint goes
+  silent, every endpoint is read again. A poll that read nothing but such
+  datagrams waits on for the rest of its timeout.
 
 What they find goes to ``events`` as (kind, text, is_alarm), each kind at most
 once a second (:meth:`take_events`).
@@ -43,19 +53,22 @@ once a second (:meth:`take_events`).
 from __future__ import annotations
 
 import errno
+import math
 import os
 import select
 import socket
 import time
 from typing import Any
 
-from drivers.frames import decode_datagram, decode_frames
+from drivers.frames import decode_datagram, decode_frames, parse_datagram
 from drivers.link import Connection, LinkError, parse_connection
-from drivers.mav import mavutil, new_mav, reset_parser
+from drivers.mav import mavutil, new_mav
 from drivers.mavlink_codec import parse_stream
 from drivers.tlog import TlogWriter, split_frames
 
 _UDP_MAX = 65536
+DRAIN_MAX = 256  # datagrams read in one poll, at most (the loop gets the core back)
+DROP_MAX = 8192  # foreign datagrams dropped unread in one poll, at most (about 1 us each)
 MAX_PEERS = 4  # udpin before the source lock binds: answer the last few addresses heard, no more
 _SIGNED = 0x01
 _HEARTBEAT = 0  # MAVLINK_MSG_ID_HEARTBEAT
@@ -146,6 +159,7 @@ class MavLink:
         self.peer = "peer"  # what the other end is called in alarms ("vessel", "autopilot")
         self.rejected_unsigned = self.rejected_bad_signature = self.rejected_replay = 0
         self.rejected_future = self.rejected_source = self.unbound_dropped = 0
+        self.foreign_datagrams = self.foreign_read = 0  # from other endpoints while the bound one is live
         self.peer_signs = 0  # signed datagrams received while we do not sign
         self.events: list[tuple[str, str, bool]] = []
         self.events_suppressed = 0
@@ -161,22 +175,28 @@ class MavLink:
             self.peer = peer
 
     def lock_source(self, system_id: int, heartbeat: bool = True, rebind_s: float = 3.0,
-                    peer: str | None = None) -> None:
+                    peer: str | None = None, live_s: float = 1.0, read_per_s: float = 50.0,
+                    read_burst: float = 100.0) -> None:
         """Bind to the endpoint of ``system_id``'s first valid HEARTBEAT (any
         frame with ``heartbeat=False``); see the module docstring. UDP only (a
-        serial device or TCP connection is one endpoint already)."""
+        serial device or TCP connection is one endpoint already). ``live_s``:
+        how recently the bound endpoint must have sent for other endpoints'
+        datagrams to be dropped unread (0: never, every datagram is read);
+        ``read_per_s`` / ``read_burst``: how many of those are read all the same
+        (a token bucket; 0: none)."""
         if peer is not None:
             self.peer = peer
         if self._sock is not None:
-            self._lock = _SourceLock(system_id, heartbeat, rebind_s)
+            self._lock = _SourceLock(system_id, heartbeat, rebind_s, live_s, read_per_s, read_burst)
 
     @property
     def bound(self) -> Any:
         """The endpoint the source lock is bound to (None: not yet, or no lock)."""
         return self._lock.bound if self._lock is not None else None
 
-    def _event(self, kind: str, text: str, alarm: bool = True) -> None:
-        now = self._mono()
+    def _event(self, kind: str, text: str, alarm: bool = True, now: float | None = None) -> None:
+        if now is None:
+            now = self._mono()
         if alarm and now - self._event_t.get(kind, -1e18) < 1.0:
             self.events_suppressed += 1
             return
@@ -242,9 +262,8 @@ class MavLink:
             msgs, nb = decode_frames(self.mav, frames, signed_ok=self._signing is not None)
             n_bad += nb
         else:
-            if self._datagrams:  # a datagram holds whole frames: no carry-over
-                reset_parser(self.mav)
-            msgs, n_bad = parse_stream(self.mav, data)
+            # a datagram holds whole frames: no carry-over
+            msgs, n_bad = parse_datagram(self.mav, data) if self._datagrams else parse_stream(self.mav, data)
             if self._signing is not None and msgs:
                 by_buf = {id(m): bytes(m.get_msgbuf()) for m in msgs}
                 ok, nb = self._verify(list(by_buf.values()))
@@ -339,15 +358,7 @@ class MavLink:
             self._log_out(frame)
 
     def _read(self) -> bytes:
-        sock = self._sock
-        if sock is not None:
-            try:
-                data, addr = sock.recvfrom(_UDP_MAX)
-            except OSError:
-                return b""
-            if addr != self._last_addr:
-                self._heard(addr)
-            return data
+        """The next chunk of a stream transport (TCP, serial): b"" when none."""
         try:
             data = self._t.recv()
         except OSError:
@@ -377,6 +388,8 @@ class MavLink:
         pays the scheduler's wake-up at every hand-over), yielding the core
         between polls (benchmarks/README.md: not yielding, or sleeping in
         ``select`` when yields lose the core, were both measured slower).
+        Datagrams from a foreign endpoint dropped unread (the source lock) are
+        no data: the wait goes on for the rest of ``timeout_s``.
         """
         fd = self._fd
         out: list[Any] = []
@@ -384,23 +397,64 @@ class MavLink:
         if poller is None and fd is not None:
             poller = self._poller = select.poll()
             poller.register(fd, select.POLLIN)
-        if timeout_s > 0.0 and fd is not None:
+        if timeout_s <= 0.0 or fd is None:
+            self._drain(out, poller)
+            return out
+        clock = time.perf_counter
+        start = clock()
+        spin_end = start + min(spin_s, timeout_s)
+        deadline = spin_end + timeout_s  # as ever: the spin, then up to timeout_s in select
+        while True:
             ready = False
             if spin_s > 0.0:
-                clock = time.perf_counter
-                end = clock() + min(spin_s, timeout_s)
                 check = poller.poll
-                while not (ready := bool(check(0))) and clock() < end:
+                while not (ready := bool(check(0))) and clock() < spin_end:
                     os.sched_yield()  # let background work (the recorder) have the core
-            if not ready and not select.select([fd], [], [], timeout_s)[0]:
+            if not ready:
+                left = deadline - clock()
+                if left <= 0.0 or not select.select([fd], [], [], left)[0]:
+                    return out
+            if self._drain(out, poller) or out:
                 return out
+            # only foreign datagrams, dropped unread: no data, the wait goes on
+
+    def _drain(self, out: list[Any], poller: Any) -> int:
+        """Read what is queued (bounded) into ``out``: the number of chunks read
+        (datagrams dropped unread by the source lock not counted)."""
         tlog = self._tlog
-        for i in range(256):  # drain what is queued, bounded
-            if i and self._datagrams and poller is not None and not poller.poll(0):
+        sock = self._sock
+        lock = self._lock
+        bound = lock.bound if lock is not None else None
+        now = self._mono() if bound is not None else None
+        kept = dropped = 0
+        datagrams = self._datagrams
+        check = poller is not None and datagrams
+        after_drop = False
+        while kept < DRAIN_MAX:
+            if check and (kept or dropped) and not after_drop and not poller.poll(0):
                 break  # nothing more queued: spare the read that fails
-            data = self._read()
+            if sock is not None:
+                try:
+                    data, addr = sock.recvfrom(_UDP_MAX)
+                except OSError:
+                    break
+                if bound is not None:
+                    if addr == bound:
+                        lock.heard = now  # type: ignore[union-attr]
+                    elif lock.unread(self, addr, now):  # type: ignore[union-attr]
+                        dropped += 1  # a recvfrom and a compare: never parsed
+                        if dropped >= DROP_MAX:
+                            break
+                        after_drop = True
+                        continue
+                after_drop = False
+                if addr != self._last_addr:
+                    self._heard(addr)
+            else:
+                data = self._read()
             if not data:
                 break
+            kept += 1
             if self._signing is not None:
                 msgs, n_bad, skipped, whole = self._guarded(data, self._last_addr)
                 self.skipped_frames += skipped
@@ -409,30 +463,37 @@ class MavLink:
                 self.bad_frames += n_bad
                 self.rx_frames += len(msgs)
                 out.extend(msgs)
+                if lock is not None:
+                    bound = lock.bound
+                    if bound is not None and now is None:
+                        now = self._mono()
                 continue
             if data[0] == 0xFD and len(data) > 5 and data[2] & _SIGNED:  # the peer signs, we do not
                 self.peer_signs += 1
                 self._event("peer_signs", f"signed frames from system {data[5]} ({self.peer_signs} so far): the "
                             f"{self.peer} signs and we do not, so it drops what we send: give this process the "
                             "same key (hil.signing.key_file or --signing-key)")
-            split = decode_datagram(self.mav, data, self.wanted) if self._datagrams else None
+            split = decode_datagram(self.mav, data, self.wanted) if datagrams else None
             if split is not None:  # whole frames: each decoded on its own, no stream parser
                 msgs, n_bad, skipped = split
                 self.skipped_frames += skipped
                 if tlog is not None:
                     tlog.frames(split_frames(data) or ())
             else:
-                if self._datagrams:  # a datagram holds whole frames: no carry-over
-                    reset_parser(self.mav)
-                msgs, n_bad = parse_stream(self.mav, data)
+                # a datagram holds whole frames: no carry-over
+                msgs, n_bad = parse_datagram(self.mav, data) if datagrams else parse_stream(self.mav, data)
                 if tlog is not None and msgs:
                     tlog.frames(bytes(m.get_msgbuf()) for m in msgs)
-            if self._lock is not None and msgs:
-                msgs = self._lock.filter(self, msgs, self._last_addr)
+            if lock is not None:
+                if msgs:
+                    msgs = lock.filter(self, msgs, self._last_addr)
+                bound = lock.bound
+                if bound is not None and now is None:
+                    now = self._mono()
             self.bad_frames += n_bad
             self.rx_frames += len(msgs)
             out.extend(msgs)
-        return out
+        return kept
 
     def close(self) -> None:
         if not self._closed:
@@ -460,15 +521,18 @@ class MavLink:
                 "rejected_unsigned": self.rejected_unsigned, "rejected_bad_signature": self.rejected_bad_signature,
                 "rejected_replay": self.rejected_replay, "rejected_future": self.rejected_future,
                 "rejected_source": self.rejected_source, "unbound_dropped": self.unbound_dropped,
-                "peer_signs": self.peer_signs}
+                "peer_signs": self.peer_signs, "foreign_datagrams": self.foreign_datagrams,
+                "foreign_read": self.foreign_read}
 
 
 class _SourceLock:
     """Which endpoint speaks for ``system_id`` (see MavLink.lock_source)."""
 
     GAP_S = 2.0  # a candidate's stream broken by a longer silence starts over
+    TALLY_MAX = 16  # endpoints named in one alarm's count; the others summed
 
-    def __init__(self, system_id: int, heartbeat: bool, rebind_s: float) -> None:
+    def __init__(self, system_id: int, heartbeat: bool, rebind_s: float, live_s: float = 1.0,
+                 read_per_s: float = 50.0, read_burst: float = 100.0) -> None:
         self.system_id = system_id
         self.heartbeat = heartbeat
         self.rebind_s = rebind_s
@@ -477,10 +541,58 @@ class _SourceLock:
         self.candidate: Any = None
         self.cand_first = self.cand_last = 0.0
         self.rebinds = 0
+        # dropping other endpoints' datagrams unread while the bound one is live
+        self.live_s = live_s
+        self.heard = -math.inf  # the bound endpoint's last datagram (any bytes), link._mono time
+        self.read_per_s, self.read_burst = read_per_s, read_burst
+        self.tokens, self.tokens_t = read_burst, -math.inf
+        self.tally: dict[Any, int] = {}  # endpoint -> datagrams dropped unread since the last alarm
+        self.tally_others = 0
+        self.alarm_t = -math.inf
 
     @staticmethod
     def _name(addr: Any) -> str:
         return f"{addr[0]}:{addr[1]}" if isinstance(addr, tuple) and len(addr) >= 2 else str(addr)
+
+    def unread(self, link: "MavLink", addr: Any, now: float) -> bool:
+        """A datagram from ``addr``, not the bound endpoint: True to drop it unread
+        (counted, alarmed), False to read it (the bound endpoint silent for
+        ``live_s``, or one of the ``read_per_s`` read all the same)."""
+        if now - self.heard >= self.live_s:
+            return False  # the bound endpoint is silent: everyone is heard (a re-bind can happen)
+        if self.read_per_s > 0.0:
+            tokens = min(self.read_burst, self.tokens + (now - self.tokens_t) * self.read_per_s)
+            self.tokens_t = now
+            if tokens >= 1.0:
+                self.tokens = tokens - 1.0
+                link.foreign_read += 1
+                return False
+            self.tokens = tokens
+        link.foreign_datagrams += 1
+        tally = self.tally
+        n = tally.get(addr)
+        if n is not None:
+            tally[addr] = n + 1
+        elif len(tally) < self.TALLY_MAX:
+            tally[addr] = 1
+        else:
+            self.tally_others += 1
+        if now - self.alarm_t >= 1.0:
+            self._alarm(link, now)
+        return True
+
+    def _alarm(self, link: "MavLink", now: float) -> None:
+        tally, others = sorted(self.tally.items(), key=lambda kv: -kv[1]), self.tally_others
+        n = sum(v for _, v in tally) + others
+        named = ", ".join(f"{self._name(a)} ({v})" for a, v in tally[:3])
+        more = len(tally) - 3 + (1 if others else 0)
+        since = "" if self.alarm_t == -math.inf else f" in the last {now - self.alarm_t:.1f} s"
+        link._event("foreign", f"{n} datagram{'s' if n != 1 else ''} from {named}"
+                    f"{f' and {more} more endpoint' + ('s' if more > 1 else '') if more > 0 else ''} dropped unread"
+                    f"{since} ({link.foreign_datagrams} so far): bound to the {link.peer} at "
+                    f"{self._name(self.bound)}, which is live", now=now)
+        self.alarm_t = now
+        self.tally, self.tally_others = {}, 0
 
     def filter(self, link: "MavLink", msgs: list[Any], addr: Any) -> list[Any]:
         now = link._mono()
@@ -499,6 +611,7 @@ class _SourceLock:
                     link.unbound_dropped += 1  # the peer's state before its first HEARTBEAT
                     continue
                 self.bound, self.bound_last = addr, now
+                self.heard = now
                 link._event("source", f"bound to {link.peer} system {sysid} at {self._name(addr)}", False)
             if addr == self.bound:
                 self.bound_last = now
@@ -513,6 +626,7 @@ class _SourceLock:
                 self.cand_last = now
                 if now - self.cand_first >= self.rebind_s and now - self.bound_last >= self.rebind_s:
                     old, self.bound, self.bound_last = self.bound, addr, now
+                    self.heard = now
                     self.candidate = None
                     self.rebinds += 1
                     link._event("rebind", f"{link.peer} system {sysid} re-bound from {self._name(old)} to "

@@ -569,7 +569,8 @@ def summarise(run: dict, scenario, controller: str, mode: str) -> dict:
             # signing and the source lock (README "Signing and source lock"): frames dropped
             **{f"{side}{k}": int(run[proc].get(f"link_{k}", 0)) for side, proc in (("", "autopilot"),
                ("vessel_", "emulator")) for k in ("rejected_unsigned", "rejected_bad_signature",
-                                                   "rejected_replay", "rejected_future", "rejected_source")},
+                                                   "rejected_replay", "rejected_future", "rejected_source",
+                                                   "foreign_datagrams")},
             "vessel_commands_foreign": int(run["emulator"].get("commands_foreign", 0)),
         },
         **({"can": _can_summary(run)} if run.get("command_link") == "can" else {}),
