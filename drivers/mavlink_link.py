@@ -142,6 +142,8 @@ class MavLink:
         # UDP: mavutil's socket, used directly (see the module docstring)
         sock = getattr(transport, "port", None) if self._datagrams else None
         self._sock: socket.socket | None = sock if isinstance(sock, socket.socket) else None
+        self._buf = bytearray(_UDP_MAX)  # UDP: every datagram is read into it (no 64 KB bytes made per read)
+        self._view = memoryview(self._buf)
         self._dest: tuple[str, int] | None = None  # udpout: where every datagram goes
         self._peers: list[tuple[str, int]] = []  # udpin: every address heard from (mavutil's clients)
         self._last_addr: Any = None
@@ -427,6 +429,8 @@ class MavLink:
         bound = lock.bound if lock is not None else None
         now = self._mono() if bound is not None else None
         kept = dropped = 0
+        if sock is not None:
+            recv_into, buf, view = sock.recvfrom_into, self._buf, self._view
         datagrams = self._datagrams
         check = poller is not None and datagrams
         after_drop = False
@@ -435,7 +439,7 @@ class MavLink:
                 break  # nothing more queued: spare the read that fails
             if sock is not None:
                 try:
-                    data, addr = sock.recvfrom(_UDP_MAX)
+                    nb, addr = recv_into(buf)
                 except OSError:
                     break
                 if bound is not None:
@@ -448,6 +452,7 @@ class MavLink:
                         after_drop = True
                         continue
                 after_drop = False
+                data = bytes(view[:nb])
                 if addr != self._last_addr:
                     self._heard(addr)
             else:
@@ -560,7 +565,7 @@ class _SourceLock:
         ``live_s``, or one of the ``read_per_s`` read all the same)."""
         if now - self.heard >= self.live_s:
             return False  # the bound endpoint is silent: everyone is heard (a re-bind can happen)
-        if self.read_per_s > 0.0:
+        if self.read_per_s > 0.0 and (now != self.tokens_t or self.tokens >= 1.0):  # else: none left
             tokens = min(self.read_burst, self.tokens + (now - self.tokens_t) * self.read_per_s)
             self.tokens_t = now
             if tokens >= 1.0:
@@ -570,9 +575,8 @@ class _SourceLock:
             self.tokens = tokens
         link.foreign_datagrams += 1
         tally = self.tally
-        n = tally.get(addr)
-        if n is not None:
-            tally[addr] = n + 1
+        if addr in tally:
+            tally[addr] += 1
         elif len(tally) < self.TALLY_MAX:
             tally[addr] = 1
         else:
