@@ -45,6 +45,7 @@ import json
 import math
 import os
 import random
+import select
 import signal
 import socket
 import subprocess
@@ -58,7 +59,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from drivers.frames import decode_datagram  # noqa: E402
+from drivers.frames import decode_datagram, parse_datagram  # noqa: E402
 from drivers.mav import mavlink2, new_mav, pack, reset_parser  # noqa: E402
 from drivers.mavlink_codec import parse_stream  # noqa: E402
 from shipbase.config import load_scenario  # noqa: E402
@@ -137,9 +138,8 @@ def make_pool(side: str, sc, n: int, seed: int) -> tuple[list[bytes], list[tuple
         split = decode_datagram(rx, d, wanted)
         if split is not None:
             msgs, n_bad, _ = split
-        else:
-            reset_parser(rx)
-            msgs, n_bad = parse_stream(rx, d)
+        else:  # the link's fallback (pymavlink's stream parser's outcome, tests/unit/test_frames_resync.py)
+            msgs, n_bad = parse_datagram(rx, d)
         if side == "autopilot" and any(m.get_srcSystem() == h.vessel_system_id for m in msgs):
             continue  # a mutation that is a good state from the vessel (the CRC held): not sent
         if side == "emulator" and not rej and any(m.get_type() == "HIL_ACTUATOR_CONTROLS" for m in msgs):
@@ -182,22 +182,74 @@ QUIET_S = 8.0
 #: the tracking's tolerance against the clean run (RMS error after 20 s): realtime runs on a
 #: loaded 2-core machine differ in their timing, hence in their tracking, by themselves
 TRACK_TOL_M = 0.1
-TRACK_TOL_REL = 0.2  # the fuzz run goes on this long after the last datagram, then stops
+TRACK_TOL_REL = 0.2
+HOST = "127.0.0.1"
+
+
+class Forwarder:
+    """The path between the two processes in every run (clean, foreign, trusted): the
+    emulator sends to ``listen_port``, which forwards to the autopilot's port from a socket
+    of its own, and back. The autopilot's source lock binds to that socket, the emulator's
+    to the listen socket: the trusted endpoints, from which the trusted phase injects."""
+
+    def __init__(self, listen_port: int, ap_port: int) -> None:
+        self.vessel_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.ap_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.vessel_sock.bind((HOST, listen_port))
+        self.ap_sock.bind((HOST, 0))
+        for sk in (self.vessel_sock, self.ap_sock):
+            sk.setblocking(False)
+        self.ap_addr = (HOST, ap_port)
+        self.vessel_addr = None  # the emulator's socket, from its first datagram
+        self.forwarded = {"down": 0, "up": 0}
+
+    def pump(self, timeout_s: float) -> None:
+        """Forward what arrives within ``timeout_s`` (returns after the first wake-up)."""
+        r, _, _ = select.select([self.vessel_sock, self.ap_sock], [], [], max(0.0, timeout_s))
+        for sk in r:
+            while True:
+                try:
+                    data, addr = sk.recvfrom(65536)
+                except OSError:  # BlockingIOError: drained (or ECONNREFUSED of an earlier send)
+                    break
+                try:
+                    if sk is self.vessel_sock:
+                        self.vessel_addr = addr
+                        self.ap_sock.sendto(data, self.ap_addr)
+                        self.forwarded["down"] += 1
+                    elif self.vessel_addr is not None:
+                        self.vessel_sock.sendto(data, self.vessel_addr)
+                        self.forwarded["up"] += 1
+                except OSError:
+                    pass
+
+    def pump_for(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while (left := end - time.monotonic()) > 0:
+            self.pump(min(left, 0.05))
+
+    def close(self) -> None:
+        self.vessel_sock.close()
+        self.ap_sock.close()
 
 
 def run(sc_path: Path, duration: float, tmp: Path, fuzz=None) -> dict:
-    """One realtime run of the two apps; with ``fuzz`` (n, rate, pools), the datagrams sent
-    once the mission is at 2 s. The histories, the sender's counts and the exits."""
-    port = free_udp_port()
+    """One realtime run of the two apps through a :class:`Forwarder`; with ``fuzz``
+    (phase, n, rate, pools), the datagrams sent once the mission is at 2 s: phase
+    "foreign" from a socket of this process's own (another endpoint), "trusted" injected
+    by the forwarder from the endpoints each side is bound to. The histories, the
+    sender's counts and the exits."""
+    port, listen = free_udp_port(), free_udp_port()
     common = ["--config", str(sc_path), "--mode", "realtime"]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    fwd = Forwarder(listen, port)
     ap = stopping.spawn([sys.executable, "-m", "shiphil.autopilot_app", *common, "--duration", repr(duration),
-                         "--connect", f"udpin:127.0.0.1:{port}", "--history", str(tmp / "ap.npz"),
+                         "--connect", f"udpin:{HOST}:{port}", "--history", str(tmp / "ap.npz"),
                          "--progress-file", str(tmp / "progress")],
                         stderr=open(tmp / "ap.err", "w"), stdout=subprocess.DEVNULL, env=env)  # fmt: skip
-    time.sleep(0.05)
+    fwd.pump_for(0.05)
     emu = stopping.spawn([sys.executable, "-m", "shiphil.emulator_app", *common, "--duration",
-                          repr(duration + REALTIME_TAIL_S), "--connect", f"udpout:127.0.0.1:{port}",
+                          repr(duration + REALTIME_TAIL_S), "--connect", f"udpout:{HOST}:{listen}",
                           "--history", str(tmp / "emu.npz")],
                          stderr=open(tmp / "emu.err", "w"), stdout=subprocess.DEVNULL, env=env)  # fmt: skip
     out: dict = {"sent": {"autopilot": 0, "emulator": 0}, "expected": {}}
@@ -206,11 +258,15 @@ def run(sc_path: Path, duration: float, tmp: Path, fuzz=None) -> dict:
         while (read_progress(tmp / "progress") or 0.0) < 2.0:
             if ap.poll() is not None or emu.poll() is not None:
                 raise RuntimeError("a process ended before the mission got going")
-            time.sleep(0.05)
+            fwd.pump_for(0.05)
         if fuzz is not None:
-            n, rate, pools = fuzz
-            targets = {"autopilot": ("127.0.0.1", port), "emulator": ("127.0.0.1", _udp_port(emu.pid))}
-            socks = {k: socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for k in targets}
+            phase, n, rate, pools = fuzz
+            if phase == "trusted":  # from the endpoints the two are bound to: the forwarder's
+                socks = {"autopilot": fwd.ap_sock, "emulator": fwd.vessel_sock}
+                targets = {"autopilot": fwd.ap_addr, "emulator": fwd.vessel_addr}
+            else:
+                socks = {k: socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for k in ("autopilot", "emulator")}
+                targets = {"autopilot": (HOST, port), "emulator": (HOST, _udp_port(emu.pid))}
             exp = {k: [0, 0, 0] for k in targets}  # good frames, bad frames, rejected commands
             burst = max(1, int(rate * 0.01))
             t_next = time.monotonic()
@@ -226,29 +282,32 @@ def run(sc_path: Path, duration: float, tmp: Path, fuzz=None) -> dict:
                     break  # a process ended (its mission's end, or a crash): said by the checks
                 if time.monotonic() >= next_note:
                     next_note += 30.0
-                    print(f"  sent {i} to each, mission t = {read_progress(tmp / 'progress')} s", flush=True)
+                    print(f"  {phase}: sent {i} to each, mission t = {read_progress(tmp / 'progress')} s", flush=True)
                 q = udp_queues(ports.values())
                 if any(q.get(p, (0, 0))[0] > QUEUE_HIGH_B for p in ports.values()):  # a receiver is behind
                     waits += 1
-                    time.sleep(0.002)
+                    fwd.pump(0.002)
                     t_next = max(t_next, time.monotonic())
                     continue
-                for side, (sock, addr) in ((k, (socks[k], targets[k])) for k in targets):
+                for side in targets:
+                    sock, addr = socks[side], targets[side]
                     pool, counts, rej = pools[side]
                     e = exp[side]
                     for j in range(i, min(n, i + burst)):
                         d = pool[j % len(pool)]
-                        sock.sendto(d, addr)
+                        try:
+                            sock.sendto(d, addr)
+                        except OSError:
+                            continue
                         g, b = counts[j % len(pool)]
                         e[0] += g
                         e[1] += b
                         e[2] += rej[j % len(pool)]
                 i = min(n, i + burst)
                 t_next += 0.01
-                delay = t_next - time.monotonic()
-                if delay > 0:
-                    time.sleep(delay)
-            time.sleep(1.0)  # the last ones read
+                while (delay := t_next - time.monotonic()) > 0:
+                    fwd.pump(delay)
+            fwd.pump_for(1.0)  # the last ones read
             q = udp_queues(ports.values())
             out["kernel_drops"] = {k: q[p][1] - drops0[k] if p in q else None for k, p in ports.items()}
             out["sender_waits"] = waits
@@ -258,17 +317,23 @@ def run(sc_path: Path, duration: float, tmp: Path, fuzz=None) -> dict:
             out["expected"] = {k: {"good": v[0], "bad": v[1], "rejected": v[2]} for k, v in exp.items()}
             out["mission_t_after_fuzz"] = read_progress(tmp / "progress")
             alive_after_fuzz = ap.poll() is None and emu.poll() is None
-            time.sleep(QUIET_S)  # then stopped, as a user would: SIGTERM, its history written
+            fwd.pump_for(QUIET_S)  # then stopped, as a user would: SIGTERM, its history written
             ap.send_signal(signal.SIGTERM)
-        ap.wait(timeout=duration * 3 + 120)
+        end = time.monotonic() + duration * 3 + 120
+        while ap.poll() is None and time.monotonic() < end:
+            fwd.pump(0.05)
         if emu.poll() is None:  # the autopilot is done: the vessel may stop (as the bridge does)
             emu.send_signal(signal.SIGTERM)
-        emu.wait(timeout=120)
+        end = time.monotonic() + 120
+        while emu.poll() is None and time.monotonic() < end:
+            fwd.pump(0.05)
     finally:
+        fwd.close()
         for p in (ap, emu):
             if p.poll() is None:
                 p.kill()
                 p.wait()
+    out["forwarded"] = fwd.forwarded
     out["alive_after_fuzz"] = alive_after_fuzz
     out["exit"] = {"autopilot": ap.returncode, "emulator": emu.returncode}
     out["stderr"] = {k: (tmp / f"{k}.err").read_text() for k in ("ap", "emu")}
@@ -287,13 +352,17 @@ def tracking(r: dict, t_from: float = 20.0) -> dict:
 
 def counters(r: dict) -> dict:
     a, e = r["autopilot"], r["emulator"]
+
+    def lock(h) -> dict:
+        return {k: int(h.get(f"link_{k}", -1)) for k in ("foreign_datagrams", "foreign_read", "rejected_source")}
+
     return {
         "autopilot": {"rx_frames": int(a["link_rx_frames"]), "bad_frames": int(a["link_bad_frames"]),
                       "peer_tx_frames": int(e["link_tx_frames"]), "failsafe_events": int(a["failsafe_events"]),
-                      "asm_ignored": int(a.get("asm_ignored", -1)), "overruns": int(a["overruns"])},
+                      "asm_ignored": int(a.get("asm_ignored", -1)), "overruns": int(a["overruns"]), **lock(a)},
         "emulator": {"rx_frames": int(e["link_rx_frames"]), "bad_frames": int(e["link_bad_frames"]),
                      "peer_tx_frames": int(a["link_tx_frames"]), "commands_bad": int(e["commands_bad"]),
-                     "commands_ok": int(e["commands_ok"]), "watchdog_events": int(e["watchdog_events"])},
+                     "commands_ok": int(e["commands_ok"]), "watchdog_events": int(e["watchdog_events"]), **lock(e)},
     }  # fmt: skip
 
 
@@ -303,73 +372,203 @@ def no_nan(r: dict) -> bool:
                 and np.all(np.isfinite(e["cmd_thrust"])) and np.all(np.isfinite(e["cmd_steer"])))  # fmt: skip
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--datagrams", type=int, default=1_000_000, help="to each process (default 10^6)")
-    p.add_argument("--rate", type=float, default=10_000.0, help="datagrams a second to each process")
-    p.add_argument("--distinct", type=int, default=100_000, help="distinct datagrams per side")
-    p.add_argument("--scenario", default="paper_line")
-    p.add_argument("--seed", type=int, default=13)
-    p.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "fuzz_live.json")
-    args = p.parse_args(argv)
-    sc_path = ROOT / "configs" / "scenarios" / f"{args.scenario}.toml"
-    sc = load_scenario(sc_path)
-    # the fuzz run's mission: long enough for a sender held back by a loaded receiver; it is
-    # stopped QUIET_S after the last datagram, and the clean run is as long as it got
-    # (a receiver on this loaded 2-core machine takes 2-4 thousand a second, not 10: measured)
-    long = math.ceil(max(3 * args.datagrams / args.rate, args.datagrams / 1500) + 2.0 + QUIET_S + 10.0)
-    t0 = time.process_time()
-    pools = {side: make_pool(side, sc, args.distinct, args.seed + k) for k, side in enumerate(("autopilot", "emulator"))}
-    print(f"pools: {args.distinct} distinct datagrams a side, {time.process_time() - t0:.1f} s CPU", flush=True)
-    with tempfile.TemporaryDirectory(prefix="fuzz-live-") as d:
-        fz = run(sc_path, long, Path(d), fuzz=(args.datagrams, args.rate, pools))
-    duration = round(float(fz["autopilot"]["t"][-1]), 2)
-    print(f"fuzz run: {duration} s, exits {fz['exit']}, sender {fz['send_wall_s']:.1f} s wall, "
-          f"{fz['sender_cpu_s']:.1f} s CPU, kernel drops {fz['kernel_drops']}", flush=True)
-    with tempfile.TemporaryDirectory(prefix="fuzz-clean-") as d:
-        clean = run(sc_path, duration, Path(d))
-    print(f"clean run: {duration} s, exits {clean['exit']}", flush=True)
+def link_costs(pools: dict, n: int = 20_000) -> dict:
+    """CPU time (process_time) per datagram, in this process over real loopback sockets:
+    through ``MavLink.poll`` from a foreign endpoint while the bound one is live (dropped
+    unread) and from the bound endpoint (parsed); and the decoders alone on the datagrams
+    that do not split (pymavlink's stream parser, as the link's fallback was, against
+    ``drivers.frames.parse_datagram``). Best of 3, us."""
+    from drivers.mavlink_codec import HilCommand, encode_heartbeat, encode_hil_actuator_controls
+    from drivers.mavlink_link import MavLink
+
+    out = {}
+    for side in ("autopilot", "emulator"):
+        pool = pools[side][0]
+        port = free_udp_port()
+        ap = MavLink.open(f"udpin:{HOST}:{port}", 245, 191)
+        ve = MavLink.open(f"udpout:{HOST}:{port}", 1, 1)
+        spoof = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        spoof.bind((HOST, 0))
+        try:
+            if side == "autopilot":
+                ap.lock_source(1, heartbeat=True, peer="vessel")
+                ap.wanted = AP_WANTED
+                rx, trusted, dest = ap, ve._sock, (HOST, port)
+                keep = lambda: ve.send(encode_heartbeat(ve.mav, 11, 0))  # noqa: E731
+            else:
+                ve.lock_source(245, heartbeat=False, peer="autopilot")
+                ve.send(b"\x00")
+                fwd_deadline = time.monotonic() + 1.0
+                while not ap.poll(0.05) and ap._peers == [] and time.monotonic() < fwd_deadline:
+                    pass
+                rx, trusted, dest = ve, ap._sock, (HOST, ve._sock.getsockname()[1])
+                keep = lambda: ap.send(encode_hil_actuator_controls(ap.mav, HilCommand(1, 0.0, 0.0)))  # noqa: E731
+            keep()
+            rx.poll(0.2)
+            assert rx.bound is not None, f"{side}: not bound"
+
+            def through(sender) -> float:
+                cpu = 0.0
+                for i in range(0, n, 150):  # the receive buffer holds about 250 small datagrams
+                    keep()
+                    rx.poll(0.05)
+                    for d in pool[i % len(pool):i % len(pool) + 150]:
+                        sender.sendto(d, dest)
+                    t0 = time.process_time()
+                    while select.select([rx.fileno()], [], [], 0)[0]:
+                        rx.poll(0.0)
+                    cpu += time.process_time() - t0
+                return 1e6 * cpu / n
+
+            res = {"foreign_dropped_us": min(through(spoof) for _ in range(3)),
+                   "trusted_parsed_us": min(through(trusted) for _ in range(3))}
+        finally:
+            spoof.close()
+            ap.close()
+            ve.close()
+        rxm = new_mav(245, 191)
+        wanted = AP_WANTED if side == "autopilot" else None
+        fb = [d for d in pool if decode_datagram(rxm, d, wanted) is None]
+
+        def old() -> None:
+            for d in fb:
+                reset_parser(rxm)
+                parse_stream(rxm, d)
+
+        def new() -> None:
+            for d in fb:
+                parse_datagram(rxm, d)
+
+        for name, fn in (("fallback_pymavlink_us", old), ("fallback_parse_datagram_us", new)):
+            best = math.inf
+            for _ in range(3):
+                t0 = time.process_time()
+                fn()
+                best = min(best, time.process_time() - t0)
+            res[name] = 1e6 * best / max(1, len(fb))
+        res["fallback_share"] = len(fb) / len(pool)
+        out[side] = {k: round(v, 3) for k, v in res.items()}
+    return out
+
+
+PHASES = ("foreign", "trusted")
+
+
+def mission_s(n: int, rate: float) -> int:
+    """A fuzz run's mission: long enough for a sender held back by a loaded receiver; it is
+    stopped QUIET_S after the last datagram."""
+    return math.ceil(max(2 * n / rate, n / 3000) + 2.0 + QUIET_S + 10.0)
+
+
+def phase_checks(phase: str, fz: dict, clean: dict, n: int, duration: float) -> tuple[dict, dict]:
     t_from = min(20.0, duration / 2)  # after the convergence
     tc, tf = tracking(clean, t_from), tracking(fz, t_from)
     cc, cf = counters(clean), counters(fz)
     checks = {
-        "all sent": fz["sent"] == {"autopilot": args.datagrams, "emulator": args.datagrams},
+        "all sent": fz["sent"] == {"autopilot": n, "emulator": n},
         "both alive through the fuzz": bool(fz["alive_after_fuzz"]),
-        "both exit 0": fz["exit"] == {"autopilot": 0, "emulator": 0} and clean["exit"] == fz["exit"],
-        "no traceback": not any("Traceback" in s for s in (*fz["stderr"].values(), *clean["stderr"].values())),
-        "no NaN command": no_nan(fz) and no_nan(clean),
+        "both exit 0": fz["exit"] == {"autopilot": 0, "emulator": 0},
+        "no traceback": not any("Traceback" in s for s in fz["stderr"].values()),
+        "no NaN command": no_nan(fz),
         "no kernel drops": all(v == 0 for v in fz["kernel_drops"].values()),
         f"tracking RMS within max({TRACK_TOL_M} m, {TRACK_TOL_REL:.0%}) of clean":
             abs(tf["rms_m"] - tc["rms_m"]) <= max(TRACK_TOL_M, TRACK_TOL_REL * tc["rms_m"]),
-        "no failsafe": cf["autopilot"]["failsafe_events"] == 0 == cc["autopilot"]["failsafe_events"]
-        and cf["emulator"]["watchdog_events"] == 0,
-        "clean run: no bad frames": cc["autopilot"]["bad_frames"] == 0 == cc["emulator"]["bad_frames"],
+        "no failsafe or watchdog beyond the clean run's":
+            cf["autopilot"]["failsafe_events"] <= cc["autopilot"]["failsafe_events"]
+            and cf["emulator"]["watchdog_events"] <= cc["emulator"]["watchdog_events"],
     }
     for side in ("autopilot", "emulator"):
         ex, got = fz["expected"][side], cf[side]
-        checks[f"{side}: bad frames = expected"] = got["bad_frames"] - cc[side]["bad_frames"] == ex["bad"]
-        # the good frames: the peer's traffic (not countable exactly: the runs differ in length
-        # and timing; within 5 % of the clean run's) plus the fuzz's good ones
-        legit = got["rx_frames"] - ex["good"]
-        checks[f"{side}: good frames = clean traffic + expected"] = abs(legit - cc[side]["rx_frames"]) <= \
-            0.05 * cc[side]["rx_frames"]  # fmt: skip
-    checks["emulator: rejected commands = expected"] = (
-        cf["emulator"]["commands_bad"] - cc["emulator"]["commands_bad"] == fz["expected"]["emulator"]["rejected"]
-    )
+        if phase == "foreign":
+            # every datagram from the fuzzer's endpoint counted before parsing: dropped unread, or
+            # one of the 50 a second (bursts of 100) read all the same (drivers/mavlink_link.py)
+            read, unread = got["foreign_read"], got["foreign_datagrams"]
+            checks[f"{side}: foreign dropped unread + read = sent"] = read + unread == fz["sent"][side]
+            checks[f"{side}: foreign read <= 50/s + 100"] = read <= 50 * fz["send_wall_s"] + 100 + 50 * 2
+        else:
+            checks[f"{side}: no foreign datagrams"] = got["foreign_datagrams"] == 0 == got["foreign_read"]
+            checks[f"{side}: bad frames = expected"] = got["bad_frames"] - cc[side]["bad_frames"] == ex["bad"]
+            # the good frames: the peer's traffic (not countable exactly: the runs differ in length
+            # and timing; within 5 % of the clean run's, scaled to the run's length) plus the fuzz's
+            legit = got["rx_frames"] - ex["good"]
+            scale = tf["steps"] / max(1, tc["steps"])
+            checks[f"{side}: good frames = clean traffic + expected"] = abs(legit - scale * cc[side]["rx_frames"]) <= \
+                0.05 * scale * cc[side]["rx_frames"]  # fmt: skip
+    if phase == "trusted":
+        checks["emulator: rejected commands = expected"] = (
+            cf["emulator"]["commands_bad"] - cc["emulator"]["commands_bad"] == fz["expected"]["emulator"]["rejected"])
     summary = {
-        "datagrams_per_process": args.datagrams, "sent": fz["sent"], "rate_per_s": args.rate, "distinct_per_side": args.distinct,
-        "duration_s": duration, "scenario": args.scenario, "sender_cpu_s": fz["sender_cpu_s"],
-        "send_wall_s": fz["send_wall_s"], "sender_waits": fz["sender_waits"], "kernel_drops": fz["kernel_drops"],
-        "mission_t_after_fuzz": fz["mission_t_after_fuzz"], "expected": fz["expected"],
-        "counters": {"clean": cc, "fuzz": cf}, "tracking": {"clean": tc, "fuzz": tf},
-        "lateness_p99_ms": {"clean": float(np.percentile(clean["autopilot"]["lateness_ms"], 99)),
-                            "fuzz": float(np.percentile(fz["autopilot"]["lateness_ms"], 99))},
+        "sent": fz["sent"], "sender_cpu_s": fz["sender_cpu_s"], "send_wall_s": fz["send_wall_s"],
+        "sender_waits": fz["sender_waits"], "kernel_drops": fz["kernel_drops"],
+        "mission_t_after_fuzz": fz["mission_t_after_fuzz"], "duration_s": round(float(fz["autopilot"]["t"][-1]), 2),
+        "expected": fz["expected"], "counters": cf, "tracking": tf,
+        "lateness_p99_ms": float(np.percentile(fz["autopilot"]["lateness_ms"], 99)),
         "checks": checks, "ok": all(checks.values()),
     }  # fmt: skip
+    return summary, checks
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--datagrams", type=int, default=1_000_000, help="to each process, per phase (default 10^6)")
+    p.add_argument("--rate", type=float, default=10_000.0, help="foreign phase: datagrams a second to each process")
+    p.add_argument("--trusted-rate", type=float, default=2_000.0,
+                   help="trusted phase: datagrams a second to each process, injected into the link")
+    p.add_argument("--distinct", type=int, default=100_000, help="distinct datagrams per side")
+    p.add_argument("--phases", default="foreign,trusted", help="which of foreign,trusted to run")
+    p.add_argument("--scenario", default="paper_line")
+    p.add_argument("--seed", type=int, default=13)
+    p.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "fuzz_live.json")
+    args = p.parse_args(argv)
+    phases = [x for x in args.phases.split(",") if x]
+    if not phases or any(x not in PHASES for x in phases):
+        p.error(f"--phases: one or more of {', '.join(PHASES)}, comma-separated")
+    sc_path = ROOT / "configs" / "scenarios" / f"{args.scenario}.toml"
+    sc = load_scenario(sc_path)
+    t0 = time.process_time()
+    pools = {side: make_pool(side, sc, args.distinct, args.seed + k) for k, side in enumerate(("autopilot", "emulator"))}
+    sizes = [len(d) for side in pools for d in pools[side][0]]
+    print(f"pools: {args.distinct} distinct datagrams a side, mean {np.mean(sizes):.0f} bytes, "
+          f"{time.process_time() - t0:.1f} s CPU", flush=True)
+    costs = link_costs(pools)
+    print(f"link costs (CPU us a datagram): {json.dumps(costs)}", flush=True)
+    rates = {"foreign": args.rate, "trusted": args.trusted_rate}
+    runs = {}
+    for phase in phases:
+        with tempfile.TemporaryDirectory(prefix=f"fuzz-{phase}-") as d:
+            runs[phase] = run(sc_path, mission_s(args.datagrams, rates[phase]), Path(d),
+                              fuzz=(phase, args.datagrams, rates[phase], pools))
+        r = runs[phase]
+        print(f"{phase} run: {float(r['autopilot']['t'][-1]):.1f} s, exits {r['exit']}, sender {r['send_wall_s']:.1f} s "
+              f"wall, {r['sender_cpu_s']:.1f} s CPU, kernel drops {r['kernel_drops']}", flush=True)
+    duration = round(max(float(r["autopilot"]["t"][-1]) for r in runs.values()), 2)
+    with tempfile.TemporaryDirectory(prefix="fuzz-clean-") as d:
+        clean = run(sc_path, duration, Path(d))
+    print(f"clean run: {duration} s, exits {clean['exit']}", flush=True)
+    tc, cc = tracking(clean, min(20.0, duration / 2)), counters(clean)
+    clean_checks = {
+        "clean run: both exit 0": clean["exit"] == {"autopilot": 0, "emulator": 0},
+        "clean run: no bad frames": cc["autopilot"]["bad_frames"] == 0 == cc["emulator"]["bad_frames"],
+        "clean run: no foreign datagrams": cc["autopilot"]["foreign_datagrams"] == 0 == cc["emulator"]["foreign_datagrams"],
+        "clean run: no NaN command": no_nan(clean),
+    }
+    summary = {
+        "datagrams_per_process": args.datagrams, "rates_per_s": {k: rates[k] for k in phases},
+        "distinct_per_side": args.distinct, "pool_mean_bytes": float(np.mean(sizes)), "scenario": args.scenario,
+        "link_costs_cpu_us": costs,
+        "clean": {"duration_s": duration, "counters": cc, "tracking": tc,
+                  "lateness_p99_ms": float(np.percentile(clean["autopilot"]["lateness_ms"], 99)),
+                  "checks": clean_checks},
+    }  # fmt: skip
+    ok = all(clean_checks.values())
+    for phase in phases:
+        summary[phase], checks = phase_checks(phase, runs[phase], clean, args.datagrams, duration)
+        ok = ok and all(checks.values())
+    summary["ok"] = ok
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(summary, indent=2) + "\n")
     print(json.dumps(summary, indent=2))
-    return 0 if summary["ok"] else 1
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":

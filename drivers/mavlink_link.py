@@ -399,106 +399,106 @@ class MavLink:
         if poller is None and fd is not None:
             poller = self._poller = select.poll()
             poller.register(fd, select.POLLIN)
-        if timeout_s <= 0.0 or fd is None:
-            self._drain(out, poller)
-            return out
-        clock = time.perf_counter
-        start = clock()
-        spin_end = start + min(spin_s, timeout_s)
-        deadline = spin_end + timeout_s  # as ever: the spin, then up to timeout_s in select
-        while True:
-            ready = False
-            if spin_s > 0.0:
-                check = poller.poll
-                while not (ready := bool(check(0))) and clock() < spin_end:
-                    os.sched_yield()  # let background work (the recorder) have the core
-            if not ready:
-                left = deadline - clock()
-                if left <= 0.0 or not select.select([fd], [], [], left)[0]:
-                    return out
-            if self._drain(out, poller) or out:
-                return out
-            # only foreign datagrams, dropped unread: no data, the wait goes on
-
-    def _drain(self, out: list[Any], poller: Any) -> int:
-        """Read what is queued (bounded) into ``out``: the number of chunks read
-        (datagrams dropped unread by the source lock not counted)."""
+        wait = timeout_s > 0.0 and fd is not None
+        if wait:
+            clock = time.perf_counter
+            spin_end = clock() + min(spin_s, timeout_s)
+            deadline = spin_end + timeout_s  # as ever: the spin, then up to timeout_s in select
+        # the drain's state (one drain a wake-up; inline: this is every step's hot path)
         tlog = self._tlog
         sock = self._sock
         lock = self._lock
-        bound = lock.bound if lock is not None else None
-        now = self._mono() if bound is not None else None
-        kept = dropped = 0
-        if sock is not None:
-            recv_into, buf, view = sock.recvfrom_into, self._buf, self._view
         datagrams = self._datagrams
         check = poller is not None and datagrams
-        after_drop = False
-        while kept < DRAIN_MAX:
-            if check and (kept or dropped) and not after_drop and not poller.poll(0):
-                break  # nothing more queued: spare the read that fails
-            if sock is not None:
-                try:
-                    nb, addr = recv_into(buf)
-                except OSError:
+        if sock is not None:
+            recv, recv_into, buf, view = sock.recvfrom, sock.recvfrom_into, self._buf, self._view
+        while True:
+            if wait:
+                ready = False
+                if spin_s > 0.0:
+                    check_ready = poller.poll
+                    while not (ready := bool(check_ready(0))) and clock() < spin_end:
+                        os.sched_yield()  # let background work (the recorder) have the core
+                if not ready:
+                    left = deadline - clock()
+                    if left <= 0.0 or not select.select([fd], [], [], left)[0]:
+                        return out
+            bound = lock.bound if lock is not None else None
+            now = self._mono() if bound is not None else None
+            kept = dropped = 0
+            after_drop = False
+            while kept < DRAIN_MAX:
+                if check and (kept or dropped) and not after_drop and not poller.poll(0):
+                    break  # nothing more queued: spare the read that fails
+                if sock is not None:
+                    try:
+                        if after_drop:  # in a flood: into the link's buffer, no 64 KB bytes made per read
+                            nb, addr = recv_into(buf)
+                            data = None
+                        else:  # the clean path: recvfrom (measured cheaper than recvfrom_into + a copy)
+                            data, addr = recv(_UDP_MAX)
+                    except OSError:
+                        break
+                    if bound is not None:
+                        if addr == bound:
+                            lock.heard = now  # type: ignore[union-attr]
+                        elif lock.unread(self, addr, now):  # type: ignore[union-attr]
+                            dropped += 1  # a recvfrom and a compare: never parsed
+                            if dropped >= DROP_MAX:
+                                break
+                            after_drop = True
+                            continue
+                    if after_drop:
+                        after_drop = False
+                        data = bytes(view[:nb])
+                    if addr != self._last_addr:
+                        self._heard(addr)
+                else:
+                    data = self._read()
+                if not data:
                     break
-                if bound is not None:
-                    if addr == bound:
-                        lock.heard = now  # type: ignore[union-attr]
-                    elif lock.unread(self, addr, now):  # type: ignore[union-attr]
-                        dropped += 1  # a recvfrom and a compare: never parsed
-                        if dropped >= DROP_MAX:
-                            break
-                        after_drop = True
-                        continue
-                after_drop = False
-                data = bytes(view[:nb])
-                if addr != self._last_addr:
-                    self._heard(addr)
-            else:
-                data = self._read()
-            if not data:
-                break
-            kept += 1
-            if self._signing is not None:
-                msgs, n_bad, skipped, whole = self._guarded(data, self._last_addr)
-                self.skipped_frames += skipped
-                if tlog is not None:  # a capture: what came, accepted or not
-                    tlog.frames((split_frames(data) or ()) if whole else (bytes(m.get_msgbuf()) for m in msgs))
-                self.bad_frames += n_bad
-                self.rx_frames += len(msgs)
-                out.extend(msgs)
+                kept += 1
+                if self._signing is not None:
+                    msgs, n_bad, skipped, whole = self._guarded(data, self._last_addr)
+                    self.skipped_frames += skipped
+                    if tlog is not None:  # a capture: what came, accepted or not
+                        tlog.frames((split_frames(data) or ()) if whole else (bytes(m.get_msgbuf()) for m in msgs))
+                    self.bad_frames += n_bad
+                    self.rx_frames += len(msgs)
+                    out.extend(msgs)
+                    if lock is not None:
+                        bound = lock.bound
+                        if bound is not None and now is None:
+                            now = self._mono()
+                    continue
+                if data[0] == 0xFD and len(data) > 5 and data[2] & _SIGNED:  # the peer signs, we do not
+                    self.peer_signs += 1
+                    self._event("peer_signs", f"signed frames from system {data[5]} ({self.peer_signs} so far): the "
+                                f"{self.peer} signs and we do not, so it drops what we send: give this process the "
+                                "same key (hil.signing.key_file or --signing-key)")
+                split = decode_datagram(self.mav, data, self.wanted) if datagrams else None
+                if split is not None:  # whole frames: each decoded on its own, no stream parser
+                    msgs, n_bad, skipped = split
+                    self.skipped_frames += skipped
+                    if tlog is not None:
+                        tlog.frames(split_frames(data) or ())
+                else:
+                    # a datagram holds whole frames: no carry-over
+                    msgs, n_bad = parse_datagram(self.mav, data) if datagrams else parse_stream(self.mav, data)
+                    if tlog is not None and msgs:
+                        tlog.frames(bytes(m.get_msgbuf()) for m in msgs)
                 if lock is not None:
+                    if msgs:
+                        msgs = lock.filter(self, msgs, self._last_addr)
                     bound = lock.bound
                     if bound is not None and now is None:
                         now = self._mono()
-                continue
-            if data[0] == 0xFD and len(data) > 5 and data[2] & _SIGNED:  # the peer signs, we do not
-                self.peer_signs += 1
-                self._event("peer_signs", f"signed frames from system {data[5]} ({self.peer_signs} so far): the "
-                            f"{self.peer} signs and we do not, so it drops what we send: give this process the "
-                            "same key (hil.signing.key_file or --signing-key)")
-            split = decode_datagram(self.mav, data, self.wanted) if datagrams else None
-            if split is not None:  # whole frames: each decoded on its own, no stream parser
-                msgs, n_bad, skipped = split
-                self.skipped_frames += skipped
-                if tlog is not None:
-                    tlog.frames(split_frames(data) or ())
-            else:
-                # a datagram holds whole frames: no carry-over
-                msgs, n_bad = parse_datagram(self.mav, data) if datagrams else parse_stream(self.mav, data)
-                if tlog is not None and msgs:
-                    tlog.frames(bytes(m.get_msgbuf()) for m in msgs)
-            if lock is not None:
-                if msgs:
-                    msgs = lock.filter(self, msgs, self._last_addr)
-                bound = lock.bound
-                if bound is not None and now is None:
-                    now = self._mono()
-            self.bad_frames += n_bad
-            self.rx_frames += len(msgs)
-            out.extend(msgs)
-        return kept
+                self.bad_frames += n_bad
+                self.rx_frames += len(msgs)
+                out.extend(msgs)
+            if kept or out or not wait:
+                return out
+            # only foreign datagrams, dropped unread: no data, the wait goes on
 
     def close(self) -> None:
         if not self._closed:
