@@ -342,10 +342,11 @@ def run(sc_path: Path, duration: float, tmp: Path, fuzz=None) -> dict:
     return out
 
 
-def tracking(r: dict, t_from: float = 20.0) -> dict:
+def tracking(r: dict, t_from: float = 20.0, t_to: float = math.inf) -> dict:
+    """RMS and max error to the reference over the steps at mission times in [t_from, t_to]."""
     m = merged(r)
     err = np.hypot(m["true_x"] - m["ap_x_d"], m["true_y"] - m["ap_y_d"])
-    keep = m["ap_t"] >= t_from
+    keep = (m["ap_t"] >= t_from) & (m["ap_t"] <= t_to)
     return {"rms_m": float(np.sqrt(np.mean(err[keep] ** 2))), "max_m": float(np.max(err[keep])),
             "steps": int(len(m["ap_t"]))}
 
@@ -461,8 +462,9 @@ def mission_s(n: int, rate: float) -> int:
 
 
 def phase_checks(phase: str, fz: dict, clean: dict, n: int, duration: float) -> tuple[dict, dict]:
-    t_from = min(20.0, duration / 2)  # after the convergence
-    tc, tf = tracking(clean, t_from), tracking(fz, t_from)
+    t_end = float(fz["autopilot"]["t"][-1])
+    t_from = min(20.0, t_end / 2)  # after the convergence; the clean run over the same mission times
+    tc, tf = tracking(clean, t_from, t_end), tracking(fz, t_from, t_end)
     cc, cf = counters(clean), counters(fz)
     checks = {
         "all sent": fz["sent"] == {"autopilot": n, "emulator": n},
@@ -501,7 +503,7 @@ def phase_checks(phase: str, fz: dict, clean: dict, n: int, duration: float) -> 
         "sent": fz["sent"], "sender_cpu_s": fz["sender_cpu_s"], "send_wall_s": fz["send_wall_s"],
         "sender_waits": fz["sender_waits"], "kernel_drops": fz["kernel_drops"],
         "mission_t_after_fuzz": fz["mission_t_after_fuzz"], "duration_s": round(float(fz["autopilot"]["t"][-1]), 2),
-        "expected": fz["expected"], "counters": cf, "tracking": tf,
+        "expected": fz["expected"], "counters": cf, "tracking": tf, "tracking_clean_same_window": tc,
         "lateness_p99_ms": float(np.percentile(fz["autopilot"]["lateness_ms"], 99)),
         "checks": checks, "ok": all(checks.values()),
     }  # fmt: skip
