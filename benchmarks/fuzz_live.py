@@ -1,41 +1,57 @@
 """Live fuzz (issue 13): a million mutated and random MAVLink datagrams into each process
-of a running realtime bridge, over real UDP on 127.0.0.1; not part of ``make test``.
+of a running realtime bridge, over real UDP on 127.0.0.1, in two phases; not part of ``make test``.
 
-    nice python benchmarks/fuzz_live.py [--datagrams 1000000] [--rate 10000] [--distinct 100000]
+    nice python benchmarks/fuzz_live.py [--datagrams 1000000] [--rate 10000] [--trusted-rate 2000]
+                                        [--phases foreign,trusted] [--distinct 100000]
                                         [--scenario paper_line] [--seed 13] [--json PATH]
 
-Two realtime runs of the same scenario and seed, the two apps started as ``shiphil run``
-starts them. First the fuzz run: once the mission is going (2 s), this process sends
-``--datagrams`` datagrams to the autopilot's port and as many to the emulator's (its
-udpout socket's port, found with psutil), at up to ``--rate`` a second each in 10 ms
-bursts, holding back while a receiver has more than 32 KB queued (/proc/net/udp: a full
+Every run (the two fuzz runs and a clean one) has the two apps started as ``shiphil run``
+starts them, with a forwarder of this process between them (:class:`Forwarder`: the
+emulator sends to its listen port, it forwards to the autopilot's from a socket of its
+own, and back), so the source lock of each side is bound to a forwarder socket.
+
+- **foreign**: once the mission is going (2 s), ``--datagrams`` datagrams from a socket of
+  this process's own, another endpoint, to the autopilot's port and as many to the
+  emulator's (its udpout socket's port, found with psutil), at up to ``--rate`` a second
+  each (10 k/s) in 10 ms bursts. While the bound endpoint is live the links drop them
+  before parsing (drivers/mavlink_link.py): checked that every one is counted
+  (``foreign_datagrams`` + the few read all the same, ``foreign_read``, = sent), at most
+  50 a second + 100 read.
+- **trusted**: the forwarder injects them into the real stream, from the very endpoints
+  the two are bound to, at ``--trusted-rate`` a second each (2 k/s: about 190 kB/s of these
+  datagrams, 97 bytes on average, a Wi-Fi or Ethernet link's rate, 1.6 Mbit/s; a 57600 baud
+  SiK radio carries about 5 kB/s, 50 of them a second, and an RFD900 at 250 kbit/s air
+  rate about 25 kB/s). Every one is parsed: checked that the counters are exact (bad
+  frames, rejected commands), good frames = the clean traffic + the expected ones.
+
+Both phases hold back while a receiver has more than 32 KB queued (/proc/net/udp: a full
 receive buffer would drop datagrams before any counter sees them; the kernel's drop count
 is checked to be 0); 8 s after the last one the autopilot is stopped with SIGTERM, then the
-vessel (as `shiphil run` stops it). Then a clean
-run as long. The datagrams are drawn from ``--distinct`` distinct ones per side
-(generated and classified before the run, so the sender costs the machine only its
-``sendto`` calls):
+vessel (as `shiphil run` stops it); the clean run is as long as the longest fuzz run. The
+datagrams are drawn from ``--distinct`` distinct ones per side (generated and classified
+before the runs, so the sender costs the machine only its ``sendto`` calls):
 
 - 40 % random bytes (1-300 long);
 - 40 % frames of the types the receiver acts on (states for the autopilot, commands for
   the vessel), from the sender it trusts, mutated 1-3 bytes (changed, inserted,
   deleted) without re-sealing the CRC: bad frames, or a framing that falls back to the
-  stream parser;
+  stream parser's rules (drivers.frames.parse_datagram);
 - 10 % whole frames from another system (the autopilot ignores them; the vessel gets
   states, which it ignores): good frames, counted;
 - 10 % commands to the vessel with NaN, inf or out-of-range controls (the vessel rejects
   them: ``commands_bad``), or for the autopilot, heartbeats of another system.
 
-Each datagram is classified before the run with the receivers' own decoders
-(drivers.frames.decode_datagram, then the stream parser, with the autopilot's ``wanted``
-ids), so the expected counters are exact. Checked: both processes alive to the end,
-exit 0; no NaN in any command (the autopilot's sent ones, the emulator's applied ones);
-the tracking (RMS error to the reference after 20 s) within 0.1 m or 20 % of the clean run's
-(realtime runs on a loaded machine differ by themselves); no failsafe in either run; the
-link counters: bad frames = the expected bad ones exactly (the clean run has none), the
-vessel's rejected commands = the expected ones exactly, good frames = the expected good
-ones plus the peer's own traffic (within 5 % of the clean run's: the runs differ in
-timing). Prints a summary and writes it as JSON (default benchmarks/results/fuzz_live.json).
+Each datagram is classified before the runs with the receivers' own decoders
+(drivers.frames.decode_datagram, then parse_datagram, with the autopilot's ``wanted``
+ids), so the expected counters are exact. Checked in each phase: both processes alive to
+the end, exit 0; no NaN in any command (the autopilot's sent ones, the emulator's
+applied ones); the tracking (RMS error to the reference after 20 s, the clean run over
+the same mission times) within 0.1 m or 20 % of the clean run's (realtime runs on a
+loaded machine differ by themselves); no more failsafe or watchdog events than the clean
+run. Before the runs, :func:`link_costs` measures the CPU time per datagram through the
+link (dropped unread, parsed from the bound endpoint) and of the fallback decoders
+(pymavlink's stream parser, as it was, against parse_datagram). Prints a summary and
+writes it as JSON (default benchmarks/results/fuzz_live.json).
 """
 
 from __future__ import annotations
@@ -179,6 +195,7 @@ def udp_queues(ports) -> dict[int, tuple[int, int]]:
 #: skbs): datagrams the kernel drops for a full buffer would never reach the counters
 QUEUE_HIGH_B = 32_000
 QUIET_S = 8.0
+MIN_MISSION_S = 45.0  # a fuzz run goes on at least this long (mission time) before it is stopped
 #: the tracking's tolerance against the clean run (RMS error after 20 s): realtime runs on a
 #: loaded 2-core machine differ in their timing, hence in their tracking, by themselves
 TRACK_TOL_M = 0.1
@@ -318,6 +335,8 @@ def run(sc_path: Path, duration: float, tmp: Path, fuzz=None) -> dict:
             out["mission_t_after_fuzz"] = read_progress(tmp / "progress")
             alive_after_fuzz = ap.poll() is None and emu.poll() is None
             fwd.pump_for(QUIET_S)  # then stopped, as a user would: SIGTERM, its history written
+            while (read_progress(tmp / "progress") or 0.0) < MIN_MISSION_S and ap.poll() is None:
+                fwd.pump(0.05)  # a short fuzz: the tracking is compared after the convergence (20 s)
             ap.send_signal(signal.SIGTERM)
         end = time.monotonic() + duration * 3 + 120
         while ap.poll() is None and time.monotonic() < end:
@@ -334,6 +353,7 @@ def run(sc_path: Path, duration: float, tmp: Path, fuzz=None) -> dict:
                 p.kill()
                 p.wait()
     out["forwarded"] = fwd.forwarded
+    out["loadavg_1min_end"] = os.getloadavg()[0]
     out["alive_after_fuzz"] = alive_after_fuzz
     out["exit"] = {"autopilot": ap.returncode, "emulator": emu.returncode}
     out["stderr"] = {k: (tmp / f"{k}.err").read_text() for k in ("ap", "emu")}
@@ -458,7 +478,7 @@ PHASES = ("foreign", "trusted")
 def mission_s(n: int, rate: float) -> int:
     """A fuzz run's mission: long enough for a sender held back by a loaded receiver; it is
     stopped QUIET_S after the last datagram."""
-    return math.ceil(max(2 * n / rate, n / 3000) + 2.0 + QUIET_S + 10.0)
+    return math.ceil(max(2 * n / rate, n / 3000, MIN_MISSION_S) + 2.0 + QUIET_S + 10.0)
 
 
 def phase_checks(phase: str, fz: dict, clean: dict, n: int, duration: float) -> tuple[dict, dict]:
@@ -473,8 +493,10 @@ def phase_checks(phase: str, fz: dict, clean: dict, n: int, duration: float) -> 
         "no traceback": not any("Traceback" in s for s in fz["stderr"].values()),
         "no NaN command": no_nan(fz),
         "no kernel drops": all(v == 0 for v in fz["kernel_drops"].values()),
-        f"tracking RMS within max({TRACK_TOL_M} m, {TRACK_TOL_REL:.0%}) of clean":
-            abs(tf["rms_m"] - tc["rms_m"]) <= max(TRACK_TOL_M, TRACK_TOL_REL * tc["rms_m"]),
+        # unaffected: no worse than the clean run's (better happens: the clean run has its own
+        # share of a loaded machine's hiccups)
+        f"tracking RMS at most clean's + max({TRACK_TOL_M} m, {TRACK_TOL_REL:.0%})":
+            tf["rms_m"] - tc["rms_m"] <= max(TRACK_TOL_M, TRACK_TOL_REL * tc["rms_m"]),
         "no failsafe or watchdog beyond the clean run's":
             cf["autopilot"]["failsafe_events"] <= cc["autopilot"]["failsafe_events"]
             and cf["emulator"]["watchdog_events"] <= cc["emulator"]["watchdog_events"],
@@ -505,7 +527,7 @@ def phase_checks(phase: str, fz: dict, clean: dict, n: int, duration: float) -> 
         "mission_t_after_fuzz": fz["mission_t_after_fuzz"], "duration_s": round(float(fz["autopilot"]["t"][-1]), 2),
         "expected": fz["expected"], "counters": cf, "tracking": tf, "tracking_clean_same_window": tc,
         "lateness_p99_ms": float(np.percentile(fz["autopilot"]["lateness_ms"], 99)),
-        "checks": checks, "ok": all(checks.values()),
+        "loadavg_1min_end": fz["loadavg_1min_end"], "checks": checks, "ok": all(checks.values()),
     }  # fmt: skip
     return summary, checks
 
@@ -560,7 +582,7 @@ def main(argv=None) -> int:
         "link_costs_cpu_us": costs,
         "clean": {"duration_s": duration, "counters": cc, "tracking": tc,
                   "lateness_p99_ms": float(np.percentile(clean["autopilot"]["lateness_ms"], 99)),
-                  "checks": clean_checks},
+                  "loadavg_1min_end": clean["loadavg_1min_end"], "checks": clean_checks},
     }  # fmt: skip
     ok = all(clean_checks.values())
     for phase in phases:
