@@ -68,7 +68,7 @@ from drivers.tlog import TlogWriter, split_frames
 
 _UDP_MAX = 65536
 DRAIN_MAX = 256  # datagrams read in one poll, at most (the loop gets the core back)
-DROP_MAX = 8192  # foreign datagrams dropped unread in one poll, at most (about 1 us each)
+DROP_MAX = 8192  # foreign datagrams dropped unread in one poll, at most (about 3 us each)
 MAX_PEERS = 4  # udpin before the source lock binds: answer the last few addresses heard, no more
 _SIGNED = 0x01
 _HEARTBEAT = 0  # MAVLINK_MSG_ID_HEARTBEAT
