@@ -411,7 +411,7 @@ class MavLink:
         datagrams = self._datagrams
         check = poller is not None and datagrams
         if sock is not None:
-            recv, recv_into, buf, view = sock.recvfrom, sock.recvfrom_into, self._buf, self._view
+            recv = sock.recvfrom
         while True:
             if wait:
                 ready = False
@@ -433,7 +433,7 @@ class MavLink:
                 if sock is not None:
                     try:
                         if after_drop:  # in a flood: into the link's buffer, no 64 KB bytes made per read
-                            nb, addr = recv_into(buf)
+                            nb, addr = sock.recvfrom_into(self._buf)
                             data = None
                         else:  # the clean path: recvfrom (measured cheaper than recvfrom_into + a copy)
                             data, addr = recv(_UDP_MAX)
@@ -450,7 +450,7 @@ class MavLink:
                             continue
                     if after_drop:
                         after_drop = False
-                        data = bytes(view[:nb])
+                        data = bytes(self._view[:nb])
                     if addr != self._last_addr:
                         self._heard(addr)
                 else:
