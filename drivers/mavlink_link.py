@@ -44,7 +44,8 @@ Trust (README "Signing and source lock"):
   told apart as before (unsigned, another key, a claimed id) and a moved
   vessel's heartbeats reach the re-bind rule; when the bound endpoint goes
   silent, every endpoint is read again. A poll that read nothing but such
-  datagrams waits on for the rest of its timeout.
+  datagrams waits on for the rest of its timeout, after a 1 ms nap (a flood
+  wakes the loop at most a thousand times a second).
 
 What they find goes to ``events`` as (kind, text, is_alarm), each kind at most
 once a second (:meth:`take_events`).
@@ -68,6 +69,7 @@ from drivers.tlog import TlogWriter, split_frames
 
 _UDP_MAX = 65536
 DRAIN_MAX = 256  # datagrams read in one poll, at most (the loop gets the core back)
+FLOOD_NAP_S = 0.001  # a poll woken by foreign datagrams only waits this long before it looks again
 DROP_MAX = 8192  # foreign datagrams dropped unread in one poll, at most (about 3 us each)
 MAX_PEERS = 4  # udpin before the source lock binds: answer the last few addresses heard, no more
 _SIGNED = 0x01
@@ -498,7 +500,12 @@ class MavLink:
                 out.extend(msgs)
             if kept or out or not wait:
                 return out
-            # only foreign datagrams, dropped unread: no data, the wait goes on
+            # only foreign datagrams, dropped unread: no data, the wait goes on, after a nap that
+            # lets a flood queue up (one wake-up a millisecond at most, not one per datagram)
+            left = deadline - clock()
+            if left <= 0.0:
+                return out
+            time.sleep(min(FLOOD_NAP_S, left))
 
     def close(self) -> None:
         if not self._closed:
