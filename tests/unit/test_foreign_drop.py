@@ -286,3 +286,43 @@ def test_live_s_zero_reads_everything_as_before(pair):
         assert ap.rejected_source == 150 and ap.foreign_datagrams == 0
     finally:
         spoof.close()
+
+
+def test_a_flood_wakes_the_poll_at_most_once_a_millisecond(pair, monkeypatch):
+    """Woken by foreign datagrams only, the poll naps 1 ms before it looks again:
+    a flood of 8 a millisecond costs at most a wake-up a millisecond, not one a datagram."""
+    port, ap, vessel, clock = pair
+    ap.lock_source(1, heartbeat=True, peer="vessel", read_per_s=0.0)
+    _bind(ap, vessel)
+    spoof = _sock()
+    stop = threading.Event()
+
+    def flood():
+        while not stop.is_set():
+            for _ in range(4):
+                spoof.sendto(b"\x00" * 40, (LOOP, port))
+            time.sleep(0.0005)
+
+    calls = {"n": 0}
+    real = ml.select.select
+
+    def counting(*a):
+        calls["n"] += 1
+        return real(*a)
+
+    th = threading.Thread(target=flood, daemon=True)
+    th.start()
+    try:
+        time.sleep(0.01)
+        monkeypatch.setattr(ml.select, "select", counting)
+        t0 = time.monotonic()
+        assert ap.poll(0.2) == []
+        waited = time.monotonic() - t0
+        monkeypatch.setattr(ml.select, "select", real)
+        assert 0.195 <= waited < 0.5
+        assert ap.foreign_datagrams >= 400  # the flood was on: more datagrams than wake-ups allowed
+        assert calls["n"] <= waited / 0.001 + 5, calls
+    finally:
+        stop.set()
+        th.join(1)
+        spoof.close()
