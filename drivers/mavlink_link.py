@@ -362,7 +362,18 @@ class MavLink:
             self._log_out(frame)
 
     def _read(self) -> bytes:
-        """The next chunk of a stream transport (TCP, serial): b"" when none."""
+        """The next datagram (UDP; its address becomes ``_last_addr``) or chunk of a
+        stream transport (TCP, serial): b"" when none. (benchmarks/lockstep_profile.py
+        times the reads here.)"""
+        sock = self._sock
+        if sock is not None:
+            try:
+                data, addr = sock.recvfrom(_UDP_MAX)
+            except OSError:
+                return b""
+            if addr != self._last_addr:
+                self._heard(addr)
+            return data
         try:
             data = self._t.recv()
         except OSError:
@@ -412,8 +423,6 @@ class MavLink:
         lock = self._lock
         datagrams = self._datagrams
         check = poller is not None and datagrams
-        if sock is not None:
-            recv = sock.recvfrom
         while True:
             if wait:
                 ready = False
@@ -432,31 +441,33 @@ class MavLink:
             while kept < DRAIN_MAX:
                 if check and (kept or dropped) and not after_drop and not poller.poll(0):
                     break  # nothing more queued: spare the read that fails
-                if sock is not None:
+                if after_drop:  # in a flood: into the link's buffer, no 64 KB bytes made per read
                     try:
-                        if after_drop:  # in a flood: into the link's buffer, no 64 KB bytes made per read
-                            nb, addr = sock.recvfrom_into(self._buf)
-                            data = None
-                        else:  # the clean path: recvfrom (measured cheaper than recvfrom_into + a copy)
-                            data, addr = recv(_UDP_MAX)
+                        nb, addr = sock.recvfrom_into(self._buf)  # type: ignore[union-attr]
                     except OSError:
                         break
-                    if bound is not None:
-                        if addr == bound:
+                    if addr != bound and lock.unread(self, addr, now):  # type: ignore[union-attr]
+                        dropped += 1
+                        if dropped >= DROP_MAX:
+                            break
+                        continue
+                    after_drop = False
+                    if addr == bound:
+                        lock.heard = now  # type: ignore[union-attr]
+                    data = bytes(self._view[:nb])
+                    if addr != self._last_addr:
+                        self._heard(addr)
+                else:  # the clean path as ever: _read's recvfrom
+                    data = self._read()
+                    if bound is not None and data:
+                        if self._last_addr == bound:
                             lock.heard = now  # type: ignore[union-attr]
-                        elif lock.unread(self, addr, now):  # type: ignore[union-attr]
+                        elif lock.unread(self, self._last_addr, now):  # type: ignore[union-attr]
                             dropped += 1  # a recvfrom and a compare: never parsed
                             if dropped >= DROP_MAX:
                                 break
                             after_drop = True
                             continue
-                    if after_drop:
-                        after_drop = False
-                        data = bytes(self._view[:nb])
-                    if addr != self._last_addr:
-                        self._heard(addr)
-                else:
-                    data = self._read()
                 if not data:
                     break
                 kept += 1
