@@ -44,6 +44,7 @@ from autopilot.ports import MavlinkCommandPort, MavlinkStateSource
 from autopilot.supervisor import VesselSupervisor
 from drivers.mav import mavlink2
 from drivers.mavlink_codec import encode_heartbeat
+from drivers.mavlink_link import trust_hint
 from shipbase.clock import WALL, Clock
 from shipbase.config import command_limits
 from shipbase.errors import RunError, UsageError
@@ -349,7 +350,7 @@ class Autopilot:
             what = what[3:] if what.startswith("no ") else what
         raise VesselTimeout(
             f"no {what} from vessel system {self.hil.vessel_system_id} on "
-            f"{where} within {self.hil.connect_timeout_s:g} s"
+            f"{where} within {self.hil.connect_timeout_s:g} s{trust_hint(getattr(src, 'link', None))}"
         )
 
     def begin_mission(self, duration_s: float) -> None:

@@ -548,6 +548,25 @@ class MavLink:
                 "foreign_read": self.foreign_read}
 
 
+def trust_hint(link) -> str:
+    """Why a peer that talks may still go unheard, from the link's trust counters
+    (MavLink.stats), as the end of a "no HEARTBEAT / no answer" line; "" when
+    nothing was dropped for trust."""
+    stats = getattr(link, "stats", None)
+    s = stats() if callable(stats) else {}
+    peer = getattr(link, "peer", "peer")
+    if s.get("rejected_unsigned"):
+        return (f"; {s['rejected_unsigned']} unsigned frames were dropped: signing is on here "
+                f"(hil.signing or --signing-key), is it on at the {peer} with the same key?")
+    if s.get("rejected_bad_signature"):
+        return (f"; {s['rejected_bad_signature']} frames signed with another key were dropped: "
+                f"the {peer}'s key is not this one")
+    if s.get("rejected_source"):
+        return (f"; {s['rejected_source']} frames claiming the {peer}'s system id from another endpoint "
+                "were dropped (the source lock)")
+    return ""
+
+
 class _SourceLock:
     """Which endpoint speaks for ``system_id`` (see MavLink.lock_source)."""
 
