@@ -13,7 +13,14 @@ shiphil/autopilot_app.py.
 
 Clock modes, one step body:
 * lockstep: the clock is the vessel's stamps; every state sample is answered
-  with a command naming it (HIL_ACTUATOR_CONTROLS.time_usec).
+  with a command naming it (HIL_ACTUATOR_CONTROLS.time_usec). Over a lossy
+  link (README "Impairment") the vessel re-sends a state it got no answer
+  for: a repeat of the state just answered is answered again with the same
+  command (no controller step, no row: ``lockstep_reanswers``), an older one
+  ignored (``lockstep_stale_ignored``), one beyond the next step refused and
+  alarmed, half a state (its position or attitude frame lost) waited for
+  the rest, never stepped on; after the last step the loop stays until the vessel's next state
+  says the last answer came (or LINGER_S of quiet).
 * realtime: a fixed-rate loop on the vessel's clock mapped onto the injected
   one (autopilot/mission_clock.py): step k at mission time k * Ts, its deadline
   where the sample of that instant arrives; lateness, compute time and
@@ -55,6 +62,13 @@ from shipbase.rows import AUTOPILOT_ROW, RowLog
 SPIN_S = float(os.environ.get("SHIPHIL_SPIN_S", "0.001"))
 
 A_COLUMNS = AUTOPILOT_ROW.names  # one row per control step (shipbase/rows.py)
+
+# lockstep: after the last answer, wait this long without a repeat of it for the vessel's next
+# state (the sign the answer arrived) before ending: the vessel re-sends every 0.2 s at most
+LINGER_S = 1.0
+# command profiles whose commands name the state they answer (a re-answer cannot be mistaken
+# for the answer to the next state): only these re-answer a repeated state
+STAMPED_PROFILES = frozenset({"hil", "dbc"})
 
 _NO_CORE = (math.nan, math.nan, math.nan, math.nan)
 
@@ -118,6 +132,15 @@ class Autopilot:
         self.on_mission_start = None  # (start_usec, resumed) -> None, set by the app layer
         self.mclock = MissionClock(self.Ts, self.hil.speed_factor, ahead_limit_s=self.hil.max_stamp_ahead_s)
         self._ahead_seen = 0
+        # lockstep: the stamp last answered and its command (thrust None: neutral), for re-answers
+        self._ans_stamp: int | None = None
+        self._ans_thrust: float | None = None
+        self._ans_steer = 0.0
+        self.reanswers = 0
+        self.stale_ignored = 0
+        self._next_step_us = round(self.Ts * 1e6) + 1000  # lockstep: a stamp beyond the next step (+1 ms)
+        self.stamped = getattr(commands, "profile", "") in STAMPED_PROFILES and bool(
+            getattr(getattr(commands, "codec", None), "has_stamp", True))  # a DBC may lack the stamp signal
 
     @classmethod
     def over_mavlink(cls, scenario, link, mode: str, controller: str | None = None, clock: Clock = WALL,
@@ -134,7 +157,15 @@ class Autopilot:
         if mode == "realtime":  # the assembler refuses stamps ahead of the vessel's clock (arrivals: mission s)
             mc, sf = ap.mclock, hil.speed_factor
             source.asm.ahead_of = lambda stamp_us, rx_s: mc.too_far_ahead(stamp_us, rx_s / sf)
+        else:  # lockstep: the vessel's clock is the step answered; a stamp beyond the next one is refused
+            source.asm.ahead_of = ap.beyond_next_step
         return ap
+
+    def beyond_next_step(self, stamp_us: int, rx_s=None) -> bool:
+        """Lockstep: whether a vessel stamp is beyond the step after the one
+        answered (the vessel waits for each answer: it cannot be there)."""
+        ans = self._ans_stamp
+        return ans is not None and stamp_us - ans > self._next_step_us
 
     # the supervisor's counters, as the process reports them
     failsafe = property(lambda self: self.sup.failsafe)
@@ -188,11 +219,23 @@ class Autopilot:
         sn = normalise(steer, *self.steer_lim)
         self.commands.send(stamp_us, thrust, steer)
         self.tx_commands += 1
+        self._ans_stamp, self._ans_thrust, self._ans_steer = stamp_us, thrust, steer
         return tn, sn
 
     def send_neutral(self, stamp_us: int, final: bool = False) -> None:
         self.commands.send_neutral(stamp_us, final)
         self.tx_commands += 1
+        if not final:
+            self._ans_stamp, self._ans_thrust = stamp_us, None
+
+    def _reanswer(self) -> None:
+        """Lockstep: the command of the state answered, sent again (the same values, the same
+        stamp; not a step: no row, not in ``tx_commands``)."""
+        if self._ans_thrust is None:
+            self.commands.send_neutral(self._ans_stamp)
+        else:
+            self.commands.send(self._ans_stamp, self._ans_thrust, self._ans_steer)
+        self.reanswers += 1
 
     # ---------------------------------------------------------------- the vessel
     def _service(self, t: float | None = None) -> None:
@@ -405,7 +448,8 @@ class Autopilot:
             self.run_realtime(duration_s)
 
     def run_lockstep(self, duration_s: float) -> None:
-        """One step per state sample, at the sample's own stamp."""
+        """One step per state sample, at the sample's own stamp; a repeat of
+        the state answered is answered again (:meth:`_lockstep_repeat`)."""
         clock = self.clock
         n_steps = int(round(duration_s / self.Ts))
         est = self.pending
@@ -415,9 +459,13 @@ class Autopilot:
         last_hb = idle_since = clock.now()
         # the navigation filter's next prior, computed while the vessel computes (same bits)
         ahead = getattr(self.core.filter, "predict_ahead", None)
+        asm = getattr(self.source, "asm", None)
+        seen = 0 if asm is None else asm.stale  # the assembler's repeats taken into account
         k = 0
         while k < n_steps:
             if est is not None:
+                if asm is not None:
+                    seen = asm.stale  # a repeat in the batch of a new state answers itself
                 self.step((est.time_usec - self.first_stamp) / 1e6, est, True, 0.0)
                 if ahead is not None and self.cstate.filt is not None:
                     ahead(self.cstate.filt, *self.cstate.applied)
@@ -431,10 +479,53 @@ class Autopilot:
                 self._send_heartbeat()
                 last_hb = now
             est = self.source.poll(0.05, spin_s=SPIN_S)
-            if est is None and clock.now() - idle_since > self.hil.lockstep_timeout_s:
-                raise LockstepStall(
-                    f"lockstep: vessel silent for {self.hil.lockstep_timeout_s:g} s after {k} steps"
-                )
+            if est is not None and est.pos_time_usec != est.att_time_usec:
+                est = None  # half a state (a frame of its datagram corrupted): the rest comes re-sent
+            if est is None:
+                if asm is not None and (asm.stale != seen or asm.ahead != self._ahead_seen):
+                    seen = self._lockstep_repeat(asm, seen)
+                if clock.now() - idle_since > self.hil.lockstep_timeout_s:
+                    raise LockstepStall(
+                        f"lockstep: vessel silent for {self.hil.lockstep_timeout_s:g} s after {k} steps"
+                    )
+        if k > 0 and asm is not None and self.stamped:
+            self._linger(asm, seen)
+
+    def _lockstep_repeat(self, asm, seen: int) -> int:
+        """A poll that brought no new state but a repeated or refused one:
+        a repeat of the state answered is answered again (a profile whose
+        commands name the state they answer: STAMPED_PROFILES), an older one
+        counted and ignored, one beyond the next step alarmed (at most once a
+        second). Returns the assembler's repeat count now taken into account."""
+        if asm.ahead != self._ahead_seen:
+            n = asm.ahead - self._ahead_seen
+            self._ahead_seen = asm.ahead
+            t = (self._ans_stamp - self.first_stamp) / 1e6 if self._ans_stamp is not None else 0.0
+            self._alarm(f"{n} vessel message(s) stamped beyond the next lockstep step (after t = {t:.2f} s) "
+                        "refused", t, key="stamp_ahead")
+        if asm.stale != seen:
+            rep, ans = asm.last_stale_ms * 1000, self._ans_stamp
+            if ans is not None and rep == ans:
+                if self.stamped:
+                    self._reanswer()
+            elif ans is not None and rep < ans:
+                self.stale_ignored += 1
+        return asm.stale
+
+    def _linger(self, asm, seen: int) -> None:
+        """After the last answer: until the vessel's next state (it got the
+        answer and stepped) or LINGER_S without a repeat, answering repeats."""
+        clock = self.clock
+        quiet_end = clock.now() + LINGER_S
+        while True:
+            now = clock.now()
+            if now >= quiet_end:
+                return
+            if self.source.poll(min(0.05, quiet_end - now)) is not None:
+                return
+            if asm.stale != seen or asm.ahead != self._ahead_seen:
+                seen = self._lockstep_repeat(asm, seen)
+                quiet_end = clock.now() + LINGER_S
 
     def run_realtime(self, duration_s: float) -> None:
         """Step k at mission time k * Ts, on the vessel's clock (autopilot/mission_clock.py).
@@ -523,6 +614,8 @@ class Autopilot:
             "alarms_suppressed": self.alarms_suppressed,
             "mission_start_usec": self.mission_start_usec if self.mission_start_usec is not None else -1,
             "stamps_ahead_refused": self.mclock.refused_ahead + getattr(getattr(self.source, "asm", None), "ahead", 0),
+            "lockstep_reanswers": self.reanswers,
+            "lockstep_stale_ignored": self.stale_ignored,
             "clock_reanchors": self.mclock.reanchors,
             **self.source.counts(),
         }

@@ -440,8 +440,14 @@ class StateAssembler:
     check refuses: with a clock, ``ahead_of(stamp_usec, rx_s)`` says whether a
     stamp is too far ahead of the vessel's clock as estimated, the realtime
     loop's mission clock; such a message is ignored, so one spoofed future
-    stamp cannot make every true one after it look old). ``feed`` and
-    ``update`` never raise.
+    stamp cannot make every true one after it look old; without a clock, the
+    check is called with ``rx_s`` None: lockstep's "beyond the next step").
+    ``last_stale_ms`` is the stamp of the last ``stale`` message (lockstep
+    answers a repeat of the state it answered again). Without a clock a
+    GPS_RAW_INT older than the last one, or the same frame again (time_usec
+    and sequence number), is a repeat (a re-sent, duplicated or reordered
+    datagram) and does not refresh the fix.
+    ``feed`` and ``update`` never raise.
     """
 
     _FIX_OK = mavlink2.GPS_FIX_TYPE_3D_FIX
@@ -470,6 +476,7 @@ class StateAssembler:
         self.time_resets = 0
         self.ahead = 0
         self.ahead_of = None  # (stamp_usec, rx_s) -> bool: refuse a stamp ahead of the vessel's clock
+        self.last_stale_ms = -1  # the stamp of the last message counted ``stale`` (lockstep re-answers)
         self._handlers = dict(self._HANDLERS)
         if position_source == "global":
             self._handlers["GLOBAL_POSITION_INT"] = StateAssembler._on_global_as_position
@@ -481,7 +488,7 @@ class StateAssembler:
         self._pos: tuple | None = None  # (t_ms, x, y, vn, ve, rx_s)
         self._att: tuple | None = None  # (t_ms, yaw, yawspeed, rx_s)
         self._global: tuple | None = None  # (t_ms, lat, lon)
-        self._gps: tuple | None = None  # (rx_s or None, fix, lat, lon)
+        self._gps: tuple | None = None  # (rx_s or None, fix, lat, lon, time_usec, seq)
         self._boot_ms: int | None = None  # newest time_boot_ms accepted (the vessel's clock)
         self._rx: float = 0.0  # newest arrival
 
@@ -558,7 +565,7 @@ class StateAssembler:
         """Whether a quantity's message stamped ``t_ms`` is to be taken (a
         vessel restart forgets everything first; a stamp ahead of the vessel's
         clock is refused)."""
-        if rx_s is not None and self.ahead_of is not None and self.ahead_of(t_ms * 1000, rx_s):
+        if self.ahead_of is not None and self.ahead_of(t_ms * 1000, rx_s):
             self.ahead += 1
             return False
         if last is None or t_ms > last[0]:
@@ -568,6 +575,7 @@ class StateAssembler:
             self.reset()
             return True
         self.stale += count
+        self.last_stale_ms = t_ms
         return False
 
     # -- per-type handlers
@@ -639,7 +647,12 @@ class StateAssembler:
         if not 0 <= fix <= _GPS_FIX_MAX or abs(lat) > 900_000_000 or abs(lon) > 1_800_000_000:
             self.rejected += 1
             return False
-        self._gps = (self._arrival(rx_s), fix, lat / 1e7, lon / 1e7)
+        t_us, seq = int(msg.time_usec), msg.get_seq()
+        gps = self._gps
+        if rx_s is None and gps is not None and (
+                (t_us == gps[4] and seq == gps[5]) or 0 < gps[4] - t_us <= self.time_reset_ms * 1000 and t_us > 0):
+            return False  # on the vessel's clock, a repeated (same frame) or older fix is not a fresh one
+        self._gps = (self._arrival(rx_s), fix, lat / 1e7, lon / 1e7, t_us, seq)
         return False
 
     def _on_unused(self, msg: Any, rx_s: float | None) -> bool:

@@ -90,6 +90,11 @@ class MavlinkCommandSource:
         self.foreign = 0
         self._foreign_t = -math.inf
         self._link_events = getattr(link, "take_events", None)
+        # lockstep over a lossy link: commands naming the state they answer (profile "hil") can be
+        # told from a late or repeated one, so a lost one is recovered by re-sending the state
+        self.stamped = hil.command_profile == "hil"
+        self.retransmits = 0  # the emulator's re-sent states (counted here for the history's counts)
+        self.answers_other = 0  # lockstep: commands naming another state (late, repeated): ignored
 
     def link_events(self, t: float) -> None:
         """The link's trust events (signing rejects, the source lock) as the vessel's events."""
@@ -148,10 +153,13 @@ class MavlinkCommandSource:
                     self.on_message(msg, t)
                 continue
             d = self.decode(msg, t)
-            if d is not None and (d[0] is None or d[0] == stamp_us):
-                self.commands_ok += 1
-                self._answer = (d[1], d[2])
-                answered = True
+            if d is not None:
+                if d[0] is None or d[0] == stamp_us:
+                    self.commands_ok += 1
+                    self._answer = (d[1], d[2])
+                    answered = True
+                else:  # an answer to an earlier state, repeated or late: it answers nothing now
+                    self.answers_other += 1
         return answered
 
     def lockstep_demand(self, t: float) -> Demand:
@@ -197,7 +205,10 @@ class MavlinkCommandSource:
         return out
 
     def counts(self) -> dict[str, int]:
-        return {"commands_foreign": self.foreign}
+        return {"commands_foreign": self.foreign, **self.lockstep_counts()}
+
+    def lockstep_counts(self) -> dict[str, int]:
+        return {"lockstep_retransmits": self.retransmits, "lockstep_answers_other": self.answers_other}
 
 
 _INT16_MAX = 32767  # MANUAL_CONTROL: "this axis is not used" (the channel's override released)
@@ -285,7 +296,7 @@ class RoverCommandSource(MavlinkCommandSource):
         return Demand(applied, self.actuator_command(applied), lapsed)
 
     def counts(self) -> dict[str, int]:
-        return {"manual_control_ignored": self.ignored, "commands_foreign": self.foreign}
+        return {"manual_control_ignored": self.ignored, "commands_foreign": self.foreign, **self.lockstep_counts()}
 
 
 class CanCommandSource:
@@ -305,6 +316,9 @@ class CanCommandSource:
         self.event = event
         self.commands_ok = self.commands_bad = self.watchdog_events = 0
         self.status_errors = 0
+        self.stamped = bool(getattr(nodes, "has_stamp", False))  # StampMs names the state answered
+        self.retransmits = 0
+        self.answers_other = 0
 
     def _link_events(self, t: float) -> None:
         take = getattr(self.link, "take_events", None)
@@ -375,6 +389,7 @@ class CanCommandSource:
             for c in self._take(t, limit=1):
                 if c.stamp_ms is None or c.stamp_ms == want_ms:
                     return True
+                self.answers_other += 1
             if time.perf_counter() >= spin_end:
                 break
         for msg in self.link.poll(0.0):  # heartbeats, a ground station's requests
@@ -414,4 +429,5 @@ class CanCommandSource:
 
     def counts(self) -> dict[str, int]:
         return {**self.nodes.counts(), "can_status_errors": self.status_errors,
+                "lockstep_retransmits": self.retransmits, "lockstep_answers_other": self.answers_other,
                 **{f"can_port_{k}": v for k, v in self.port.stats().items()}}

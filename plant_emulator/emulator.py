@@ -29,6 +29,13 @@ the application layer's: shiphil/emulator_app.py.
 
 * lockstep: publish the state of step k stamped with simulation time, wait for
   the command that answers it, then advance one control period. Repeatable.
+  Reliable over a lossy link (README "Impairment"): the state of step k is
+  re-sent, the same bytes, after a retransmit timeout that follows the
+  measured answer latency (4 x the median of the last answers not re-sent,
+  5 ms to 0.2 s, doubling at each re-send of one step, as TCP backs off);
+  answers naming another stamp are ignored; the autopilot answers a repeated
+  state again with the same command. The heartbeat of a step goes in its
+  state's datagram, so it is re-sent with it.
 * realtime: on the wall clock (times ``speed_factor``), publishing from the
   start whether or not an autopilot listens, the latest valid command applied.
 """
@@ -63,6 +70,25 @@ H_COLUMNS = EMULATOR_ROW.names  # one row per vessel step (shipbase/rows.py)
 
 class LockstepStall(RunError):
     """The autopilot did not answer a state in lockstep."""
+
+
+# lockstep's retransmit timeout (s): clamp(RTO_FACTOR x median answer latency, RTO_MIN_S, RTO_MAX_S),
+# the median over the last RTO_WINDOW answers that needed no re-send (Karn's rule); doubled at each
+# re-send of the same state, up to RTO_MAX_S (the old fixed re-send period)
+RTO_MIN_S = 0.005
+RTO_MAX_S = 0.2
+RTO_FACTOR = 4.0
+RTO_WINDOW = 32
+
+
+def retransmit_timeout(latencies_s) -> float:
+    """The retransmit timeout for answer latencies (s) measured lately."""
+    lat = sorted(latencies_s)
+    n = len(lat)
+    if n == 0:
+        return RTO_MAX_S
+    med = lat[n // 2] if n % 2 else 0.5 * (lat[n // 2 - 1] + lat[n // 2])
+    return min(RTO_MAX_S, max(RTO_MIN_S, RTO_FACTOR * med))
 
 
 class Emulator:
@@ -113,9 +139,17 @@ class Emulator:
         rate = scenario.control_rate_hz if mode == "lockstep" else self.hil.ins_rate_hz
         self.rows = RowLog(EMULATOR_ROW, chunk_rows=round(rate))
         self._sent = (math.nan,) * 6
+        self._hb_frames = None  # lockstep: the step's heartbeat frames, to lead its state datagram
         self.recorder = None
         self.latency_ms: list[float] = []  # state sent -> its command received: the latest few,
         self.latency_hist = LogHistogram()  # then counted here (bounded)
+        # lockstep's retransmits: the timeout (s), the latencies (s) it follows (a ring), the counts
+        self.rto_s = RTO_MAX_S
+        self._rtt = [0.0] * RTO_WINDOW
+        self._rtt_i = 0
+        self._rtt_full = False
+        self.retransmits = 0  # state datagrams re-sent (also on the command source: its counts)
+        self._last_hb_wall = -math.inf
 
     commands_ok = property(lambda self: self.commands.commands_ok)
     commands_bad = property(lambda self: self.commands.commands_bad)
@@ -152,23 +186,35 @@ class Emulator:
         frames = encode_state(mav, vs)
         if gps is not None:
             frames.insert(0, gps)
+        hb = self._hb_frames
+        if hb is not None:  # lockstep: this step's heartbeat leads its state (re-sent with it)
+            frames[0:0] = hb
+            self._hb_frames = None
         # one datagram per INS sample: several MAVLink frames in one UDP
         # packet is ordinary (MAVLink routers do it) and saves syscalls
         self._last_datagram = b"".join(frames)
         self.link.send(self._last_datagram)
 
-    def _heartbeat(self, t_s: float) -> None:
+    def _heartbeat(self, t_s: float, bundle: bool = False) -> None:
         """HEARTBEAT (with the profile's autopilot, mode and state) and, under
         "hil", SYSTEM_TIME (the rover streams it in EXTRA3). In lockstep the
-        ground station's extras and answers go out here too, and only here."""
+        ground station's extras and answers go out here too, and only here
+        (before the heartbeat); ``bundle``: the two frames wait in
+        ``_hb_frames`` to lead the step's state datagram (re-sent with it)."""
         mav = self.link.mav
-        ap, base, custom, status = self.vessel.heartbeat()
-        self.link.send(encode_heartbeat(mav, mavlink2.MAV_TYPE_SURFACE_BOAT, ap, base, custom, status))
-        if not self.rover:
-            self.link.send(encode_system_time(mav, int(time.time() * 1e6), int(t_s * 1000)))
         if self.mode == "lockstep":
             self._mission_now = lambda: t_s
             self.services.tick(t_s)
+            self._last_hb_wall = self.clock.now()
+        ap, base, custom, status = self.vessel.heartbeat()
+        frames = [encode_heartbeat(mav, mavlink2.MAV_TYPE_SURFACE_BOAT, ap, base, custom, status)]
+        if not self.rover:
+            frames.append(encode_system_time(mav, int(time.time() * 1e6), int(t_s * 1000)))
+        if bundle:
+            self._hb_frames = frames
+            return
+        for f in frames:
+            self.link.send(f)
 
     def _record(self, stamp_us, pst, info, cmd_n, watchdog) -> None:
         s = pst.ship
@@ -198,6 +244,7 @@ class Emulator:
         gc.collect()
         gc.freeze()
         gc.set_threshold(50_000, 20, 1000)
+        self._hb_frames = None
         self.loop_start = self.clock.now()
         self.loop_wall_s = 0.0
         self.first_answer_wall = None
@@ -223,40 +270,72 @@ class Emulator:
             t = k * Ts
             stamp = int(round(t * 1e6))
             if t - last_hb >= 1.0:
-                self._heartbeat(t)
+                self._heartbeat(t, bundle=True)
                 last_hb = t
             self._publish(pst, t, k, prev)
             src.after_publish(pst)
             t_pub = self.clock.now()  # the state (and the CAN nodes' feedback) are out
             self.plant.prepare(pst, Ts)  # what the step needs of time alone, while the autopilot computes
+            resent = self.retransmits
             self._await_answer(t, k, lambda timeout: src.answer(t, stamp, timeout), src.what)
             d = src.lockstep_demand(t)
-            self._latency((self.clock.now() - t_pub) * 1e3)
+            now = self.clock.now()
+            self._latency((now - t_pub) * 1e3)
+            if resent == self.retransmits:  # Karn: a re-sent state's answer times nothing
+                self._rtt_sample(now - t_pub)
             if self.first_answer_wall is None:
-                self.first_answer_wall = self.clock.now()
+                self.first_answer_wall = now
             prev = pst.ship
             pst2, info = self.plant.transition(pst, d.act, Ts, self.rng)
             self._record(stamp, pst, info, d.applied_n, d.watchdog)
             pst = pst2
+        if n_steps > 0:  # the state after the last step: tells the autopilot its last answer came
+            self._publish(pst, n_steps * Ts, n_steps, prev)
+
+    def _rtt_sample(self, lat_s: float) -> None:
+        """One answer latency (s); every RTO_WINDOW of them the timeout follows their median."""
+        i = self._rtt_i
+        self._rtt[i] = lat_s
+        i += 1
+        if i == RTO_WINDOW:
+            i = 0
+            self._rtt_full = True
+        self._rtt_i = i
+        if i == 0 or not self._rtt_full and i in (1, 8):  # soon after the start, then every window
+            self.rto_s = retransmit_timeout(self._rtt if self._rtt_full else self._rtt[:i])
 
     def _await_answer(self, t: float, k: int, try_answer, what: str) -> None:
         """Lockstep: call ``try_answer(timeout)`` until it answers the state of
         step ``k``, re-sending that state (the same bytes: the sensor noise is
-        drawn once) every 0.2 s in case the autopilot was not listening yet;
+        drawn once) when no answer came within the retransmit timeout
+        (``rto_s``, doubled at each re-send of the step, at most RTO_MAX_S; a
+        command source whose commands do not name the state they answer
+        (``stamped`` False) is re-sent every RTO_MAX_S, as its answer could not
+        be told from a late one). After a second without a heartbeat (an
+        outage, or an autopilot restarting) the heartbeat and the last fix go
+        out before the state, so a restarted autopilot finds the vessel.
         LockstepStall after the connect (first step) or lockstep timeout."""
         limit = self.hil.connect_timeout_s if k == 0 else self.hil.lockstep_timeout_s
         now = self.clock.now()
-        deadline, resend = now + limit, now + 0.2
+        rto = self.rto_s if self.commands.stamped else RTO_MAX_S
+        deadline, resend = now + limit, now + rto
         while True:
-            if try_answer(min(0.05, max(0.0, deadline - now))):
+            if try_answer(min(0.05, max(0.0, (resend if resend < deadline else deadline) - now))):
                 return
             now = self.clock.now()
             if now > deadline:
                 raise LockstepStall(f"lockstep: no {what} answering t = {t:.3f} s within {limit:g} s")
-            if now > resend:
-                self._heartbeat(t)
+            if now >= resend:
+                if now - self._last_hb_wall >= 1.0:
+                    self._heartbeat(t)
+                    fix = self.services.latest_fix
+                    if fix is not None:
+                        self.link.send(encode_gps(self.link.mav, fix, **self._gps_quality))
                 self.link.send(self._last_datagram)
-                resend = now + 0.2
+                self.retransmits += 1
+                self.commands.retransmits += 1
+                rto = min(RTO_MAX_S, 2.0 * rto)
+                resend = now + rto
 
     def _run_realtime(self, duration_s: float) -> None:
         """One tick per INS sample on the wall clock (times ``speed_factor``):

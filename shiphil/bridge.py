@@ -144,7 +144,8 @@ def run_bridge(
 
     ``impair`` (a spec string; None: the scenario's ``[hil.impair]``) puts the
     impairment proxy (shiphil/impair_proxy.py) between the two processes, and
-    on the CAN link the autopilot's CAN output through the same stage; realtime only.
+    on the CAN link the autopilot's CAN output through the same stage; in
+    lockstep the re-sends make the run the clean run's, only slower.
 
     ``progress=True`` prints a progress line on stderr (shiphil.progress) from
     the sim time the autopilot reaches (its ``--progress-file``, written about
@@ -158,7 +159,7 @@ def run_bridge(
     port = free_udp_port()
     from shiphil.impair_proxy import resolve as resolve_impair  # the ImpairSpec asked for, or None
 
-    imp = resolve_impair(scenario, impair, mode, str(scenario_path))
+    imp = resolve_impair(scenario, impair, mode, str(scenario_path), profile, link)
     emu_port = free_udp_port() if imp is not None else port
     duration = duration_s or scenario.duration_s
     tmp = Path(tempfile.mkdtemp(prefix="shiphil-"))
@@ -571,6 +572,13 @@ def summarise(run: dict, scenario, controller: str, mode: str) -> dict:
                ("vessel_", "emulator")) for k in ("rejected_unsigned", "rejected_bad_signature",
                                                    "rejected_replay", "rejected_future", "rejected_source")},
             "vessel_commands_foreign": int(run["emulator"].get("commands_foreign", 0)),
+            # lockstep over a lossy link (README "Impairment"): states re-sent by the vessel, answered
+            # again by the autopilot, older repeats it ignored, answers to other states the vessel ignored
+            **({"lockstep_retransmits": int(run["emulator"].get("lockstep_retransmits", 0)),
+                "lockstep_reanswers": int(a.get("lockstep_reanswers", 0)),
+                "lockstep_stale_ignored": int(a.get("lockstep_stale_ignored", 0)),
+                "lockstep_answers_other": int(run["emulator"].get("lockstep_answers_other", 0))}
+               if mode == "lockstep" else {}),
         },
         **({"can": _can_summary(run)} if run.get("command_link") == "can" else {}),
         **({"impair": run["impair"]} if run.get("impair") else {}),

@@ -68,8 +68,8 @@ def _cmd_run(args) -> int:
         from drivers.signing import load_key
 
         load_key(args.signing_key)
-    if args.impair and args.mode == "offline":  # README "Impairment"; lockstep: the bridge says
-        raise ConfigError("--impair: realtime only (mode 'offline' has no link to impair)")
+    if args.impair and args.mode == "offline":  # README "Impairment"; a profile lockstep cannot: the bridge says
+        raise ConfigError("--impair: realtime or lockstep only (mode 'offline' has no link to impair)")
     controllers = [args.controller] if args.controller else [scenario.controller.kind]
     from autopilot.feasibility import check_reference
 

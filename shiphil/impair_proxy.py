@@ -7,8 +7,8 @@
     emulator --udpout--> 127.0.0.1:LISTEN [proxy] --> 127.0.0.1:AUTOPILOT (udpin)
     emulator <---------- (its source address) [proxy] <-- autopilot
 
-``shiphil run --mode realtime --impair SPEC`` (or a ``[hil.impair]`` table)
-starts it between the two processes (shiphil/bridge.py). Everything is on
+``shiphil run --mode realtime|lockstep --impair SPEC`` (or a ``[hil.impair]``
+table) starts it between the two processes (shiphil/bridge.py). Everything is on
 127.0.0.1. Down (vessel -> autopilot) and up (autopilot -> vessel) datagrams
 each go through a seeded :class:`drivers.impair.ImpairStage` of the spec (its
 ``dir=`` leaves the other direction clean), on mission time: the monotonic
@@ -249,21 +249,39 @@ if __name__ == "__main__":
 
 
 # ---------------------------------------------------------------- the bridge's side
-def resolve(scenario, impair: str | None, mode: str, config_path: str):
+def resolve(scenario, impair: str | None, mode: str, config_path: str, profile: str | None = None,
+            link: str | None = None):
     """The impairment a run asks for: ``impair`` (``--impair``; "" is none)
     replaces the scenario's ``[hil.impair]``. None when nothing is impaired.
-    Realtime only (ImpairSpecError, exit 2): lockstep answers every state
-    sample with its command and waits for it, so a lost or held datagram would
-    stall it into its timeout rather than test anything."""
+
+    Realtime and lockstep. Lockstep is a request and its answer over the
+    lossy link, made reliable by re-sending (plant_emulator/emulator.py,
+    autopilot/process.py): that needs commands naming the state they answer,
+    so in lockstep a command profile without (``ardupilot``'s MANUAL_CONTROL,
+    DroneCAN) is refused (ImpairSpecError, exit 2); so is offline, which has
+    no link. ``profile``/``link``: the run's command profile and link (None:
+    the scenario's)."""
     if impair is not None:
         spec, where = parse_spec(impair, where="--impair"), "--impair"
     else:
         spec, where = scenario.hil.impair.resolved(), f"{config_path}: hil.impair"
     if not spec.active:
         return None
-    if mode != "realtime":
-        raise ImpairSpecError(f"{where}: realtime only (mode {mode!r}): lockstep waits for every sample and its "
-                              "command, an impaired link would only stall it (--impair '' runs without)")  # fmt: skip
+    if mode not in ("realtime", "lockstep"):
+        raise ImpairSpecError(f"{where}: realtime or lockstep only (mode {mode!r} has no link to impair)")
+    if mode == "lockstep":
+        link = link or scenario.hil.command_link
+        unstamped = None
+        if link == "can":
+            if scenario.can.profile == "dronecan":
+                unstamped = "can.profile 'dronecan' (its commands do not name the state they answer)"
+        elif (profile or scenario.hil.command_profile) != "hil":
+            unstamped = (f"command profile {profile or scenario.hil.command_profile!r} (MANUAL_CONTROL does not "
+                         "name the state it answers)")
+        if unstamped is not None:
+            raise ImpairSpecError(f"{where}: lockstep through an impaired link re-sends a state until its answer "
+                                  f"comes, which needs commands stamped with it: not with {unstamped}; use "
+                                  "--mode realtime, or the 'hil' profile")  # fmt: skip
     return spec
 
 
