@@ -47,16 +47,22 @@ def test_bad_table_names_file_field_value(tmp_path, table, message):
     assert str(exc.value).startswith(f"{path}: {message}"), str(exc.value)
 
 
-def test_resolve_flag_replaces_table_and_lockstep_is_refused(tmp_path):
+def test_resolve_flag_replaces_table_and_lockstep_takes_it_with_stamped_commands(tmp_path):
     path = _scenario(tmp_path, 'spec = "loss=5%"\n')
     sc = load_scenario(path)
     assert resolve(sc, None, "realtime", path).loss == 0.05
     assert resolve(sc, "delay=20ms", "realtime", path).loss == 0.0  # the flag replaces the table
-    assert resolve(sc, "", "lockstep", path) is None  # --impair "": none, lockstep fine
-    with pytest.raises(ImpairSpecError, match=rf"^{path}: hil.impair: realtime only \(mode 'lockstep'\)"):
-        resolve(sc, None, "lockstep", path)
-    with pytest.raises(ImpairSpecError, match=r"^--impair: realtime only \(mode 'lockstep'\)"):
-        resolve(sc, "loss=1%", "lockstep", path)
+    assert resolve(sc, "", "lockstep", path) is None  # --impair "": none
+    # lockstep re-sends until the answer naming the state comes (README "Impairment")
+    assert resolve(sc, None, "lockstep", path).loss == 0.05
+    assert resolve(sc, "loss=1%", "lockstep", path).loss == 0.01
+    with pytest.raises(ImpairSpecError, match=rf"^{path}: hil.impair: lockstep through an impaired link .*"
+                                              r"command profile 'ardupilot'"):
+        resolve(sc, None, "lockstep", path, profile="ardupilot")
+    dc = sc.model_copy(update={"can": sc.can.model_copy(update={"profile": "dronecan"})})
+    with pytest.raises(ImpairSpecError, match=r"^--impair: lockstep .*can.profile 'dronecan'"):
+        resolve(dc, "loss=1%", "lockstep", path, link="can")
+    assert resolve(sc, "loss=1%", "lockstep", path, link="can").loss == 0.01  # the DBC's StampMs names it
 
 
 @pytest.mark.parametrize(
@@ -65,8 +71,10 @@ def test_resolve_flag_replaces_table_and_lockstep_is_refused(tmp_path):
         (["--mode", "realtime", "--impair", "loss=5"], "shiphil: error: --impair 'loss=5': expected a percentage like 5%"),
         (["--mode", "realtime", "--impair", "outage=35s"],
          "shiphil: error: --impair 'outage=35s': expected START+LENGTH in seconds like 35s+2s"),
-        (["--mode", "lockstep", "--impair", "loss=5%"], "shiphil: error: --impair: realtime only (mode 'lockstep')"),
-        (["--mode", "offline", "--impair", "loss=5%"], "shiphil: error: --impair: realtime only (mode 'offline'"),
+        (["--mode", "lockstep", "--profile", "ardupilot", "--impair", "loss=5%"],
+         "shiphil: error: --impair: lockstep through an impaired link re-sends a state until its answer comes"),
+        (["--mode", "offline", "--impair", "loss=5%"],
+         "shiphil: error: --impair: realtime or lockstep only (mode 'offline'"),
     ],
 )
 def test_cli_bad_impair_one_line_exit_2(capsys, args, message):

@@ -305,7 +305,7 @@ def _forged_ahead(k: int, ahead_s: float) -> bytes:
 
 # the link's counters (more frames came), the step's CPU time, and the heartbeat's age: a repeated
 # datagram's heartbeat is one more heartbeat heard (no stamp tells it from a new one)
-LINK_COLUMNS = {"rx_frames", "bad_frames", "compute_us", "age_heartbeat_ms"}
+LINK_COLUMNS = {"n_rx_frames", "n_bad_frames", "compute_us", "age_heartbeat_ms"}
 
 
 def _same_rows(a, b):
