@@ -36,6 +36,7 @@ from pathlib import Path
 from drivers.impair import DOWN, UP, ImpairStage
 from shipbase.errors import EXIT_USAGE
 from shipbase.impair_spec import ImpairSpecError, parse_spec
+from shipbase.rows import Field, RowLog, RowSchema
 from shiphil import stopping
 
 HOST = "127.0.0.1"
@@ -44,6 +45,7 @@ IDLE_WAIT_S = 0.05  # the longest select when nothing is due (wall time)
 COUNTERS = ("pushed", "sent", "dropped", "outage_dropped", "duplicated", "reordered", "corrupted")
 # a recorded row: t, then per direction the counters, the mean delay (ms) and "in an outage" (0/1)
 ROW = ("t", *(f"{d}_{k}" for d in ("down", "up") for k in (*COUNTERS, "delay_mean_ms", "outage")))
+ROW_SCHEMA = RowSchema("impair", [Field(n, "") for n in ROW])
 
 
 def command(listen_port: int, autopilot_port: int, spec_text: str, speed_factor: float, stats: str | Path,
@@ -98,7 +100,9 @@ class Proxy:
         self.t0: float | None = None  # monotonic time of the first vessel datagram
         self.stages = {"down": ImpairStage(spec, stream=DOWN, origin_s=0.0),
                        "up": ImpairStage(spec, stream=UP, origin_s=0.0)}  # fmt: skip
-        self.rows: list[tuple] = []
+        # the counter rows, handed to the recorder a chunk at a time (or dropped): a soak of hours
+        # through the proxy kept every row before (+21 MB per hour, measured)
+        self.rows = RowLog(ROW_SCHEMA, chunk_rows=round(1.0 / ROW_EVERY_S))
         self._next_row = 0.0
         self.send_errors = 0
 
@@ -227,6 +231,8 @@ def _main(argv: list[str] | None) -> int:
         from shiphil.recording import columns_for
 
         recorder.attach(proxy.rows, 0, columns_for(ROW, {n: f"/link/impair/{n.replace('_', '/', 1)}" for n in ROW[1:]}))
+    else:
+        proxy.rows.add_sink(lambda arr: None)  # nothing records them: nothing kept either
     try:
         while True:
             proxy.step()
@@ -236,6 +242,7 @@ def _main(argv: list[str] | None) -> int:
         stopping.hold()
         if proxy.t0 is not None:
             proxy.rows.append(proxy.row(proxy.now()))
+        proxy.rows.flush()
         if args.stats:
             _write_stats(args.stats, proxy.stats())
         proxy.close()
