@@ -65,9 +65,9 @@ def impair_can(can_out, sc, args):
     spec = parse_spec(args.impair, where="--impair") if args.impair is not None else sc.hil.impair.resolved()
     if can_out is None or not spec.active:
         return None
-    if args.mode != "realtime":
-        can_out.close()
-        raise UsageError(f"--impair: realtime only (mode {args.mode!r})")
+    if args.mode != "realtime" and (args.mode != "lockstep" or can_out.profile != "dbc"):  # lockstep re-answers
+        can_out.close()  # a re-sent state: it needs the DBC's stamped commands (README "Impairment")
+        raise UsageError(f"--impair: realtime, or lockstep with the DBC profile, only (mode {args.mode!r})")
     from drivers.can_impair import impair_port
 
     return impair_port(can_out.port, spec, sc.hil.speed_factor)

@@ -59,3 +59,29 @@ def test_impaired_lockstep_is_the_clean_run_bit_for_bit():
     # state that reached the autopilot after it had answered
     assert link["lockstep_retransmits"] >= 0.5 * lost and link["lockstep_reanswers"] > 0
     assert cs["link"]["lockstep_retransmits"] <= 0.02 * n  # clean: only a late answer (a loaded machine)
+
+
+def _run_can(impair):
+    path = str(scenario_path("can_line"))
+    sc = load_scenario(path, duration_s=DURATION_S)
+    return run_bridge(path, sc, "lockstep", "nftsmc", duration_s=DURATION_S, impair=impair)
+
+
+def test_impaired_can_lockstep_is_the_clean_run_but_for_corruption():
+    """The commands over CAN (the DBC's StampMs names the state), lost, duplicated or reordered by
+    the autopilot's CAN stage and the state by the proxy: the same re-answers recover them, the
+    vessel's history is the clean run's but for its nodes' frame count. (A corrupted CAN frame is
+    another matter: the nodes' checksum check takes it as a fault and holds their safe state, as a
+    real node does, so corruption changes the run.)"""
+    from shipbase.rows import EMULATOR_ROW
+
+    with ThreadPoolExecutor(2) as pool:
+        clean_f, imp_f = pool.submit(_run_can, None), pool.submit(_run_can, "loss=5%,dup=2%,reorder=2%,seed=4")
+        clean, imp = clean_f.result(), imp_f.result()
+    ce, ie = clean["emulator"], imp["emulator"]
+    assert len(ce["stamp_us"]) == len(ie["stamp_us"]) == int(round(DURATION_S * 50))
+    for col in EMULATOR_ROW.names:
+        if col != "can_node_rx":  # more frames came (the re-answers)
+            np.testing.assert_array_equal(ce[col], ie[col], err_msg=f"emulator {col}")
+    assert int(ie["lockstep_retransmits"]) > 10 and int(imp["autopilot"]["lockstep_reanswers"]) > 5
+    assert int(imp["autopilot"]["can_impair_dropped"]) > 5  # the CAN commands were impaired
