@@ -650,7 +650,7 @@ class StateAssembler:
         t_us, seq = int(msg.time_usec), msg.get_seq()
         gps = self._gps
         if rx_s is None and gps is not None and (
-                (t_us == gps[4] and seq == gps[5]) or 0 < gps[4] - t_us <= self.time_reset_ms * 1000 and t_us > 0):
+                (t_us == gps[4] and seq == gps[5]) or 0 < gps[4] - t_us <= self.time_reset_ms * 1000):
             return False  # on the vessel's clock, a repeated (same frame) or older fix is not a fresh one
         self._gps = (self._arrival(rx_s), fix, lat / 1e7, lon / 1e7, t_us, seq)
         return False

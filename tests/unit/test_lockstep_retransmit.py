@@ -19,7 +19,8 @@ import pytest
 
 from autopilot.process import Autopilot
 from drivers.mav import new_mav
-from drivers.mavlink_codec import HilCommand, encode_hil_actuator_controls, parse_stream
+from drivers.mavlink_codec import HilCommand, StateAssembler, encode_gps, encode_hil_actuator_controls, parse_stream
+from drivers.tlog import split_frames
 from plant_emulator.emulator import RTO_MAX_S, RTO_MIN_S, Emulator, LockstepStall, retransmit_timeout
 from shipbase.clock import SimClock
 from shipbase.config import load_scenario
@@ -234,13 +235,13 @@ class VesselScript:
     k's answer and before step k+1's state (repeats, old ones, forgeries);
     ``drop(k)``: step k's first answer is lost (the vessel re-sends the state)."""
 
-    def __init__(self, clock, after=lambda k: (), drop=lambda k: False):
+    def __init__(self, clock, after=lambda k: (), drop=lambda k: False, half=lambda k: False):
         self.clock = clock
         self.mav = _ap_mav()
         self.wanted = None
         self.rx_frames = self.bad_frames = 0
         self.dg = _datagrams()
-        self.after, self.drop = after, drop
+        self.after, self.drop, self.half = after, drop, half
         self.queue: list[bytes] = [self.dg[0]]
         self.answers: list[tuple[int, float, float]] = []  # (stamp, thrust, steer) of every command
         self.k = 0
@@ -263,6 +264,8 @@ class VesselScript:
             self.queue += list(self.after(k))
             self.k = k + 1
             if self.k in self.dg:
+                if self.half(self.k):  # its position frame corrupted: half a state, then the re-send
+                    self.queue.append(_without(self.dg[self.k], "LOCAL_POSITION_NED"))
                 self.queue.append(self.dg[self.k])
 
     def fileno(self):
@@ -279,6 +282,14 @@ class VesselScript:
 
     def take_events(self):
         return []
+
+
+def _without(datagram: bytes, mtype: str) -> bytes:
+    """The datagram without its frame of type ``mtype``."""
+    frames = split_frames(datagram)
+    keep = [f for f in frames if parse_stream(new_mav(255, 0), f)[0][0].get_type() != mtype]
+    assert len(keep) == len(frames) - 1
+    return b"".join(keep)
 
 
 def _pilot(**script):
@@ -368,3 +379,39 @@ def test_the_last_answer_lost_is_answered_again_before_the_autopilot_ends():
     ap, link = _pilot(drop=lambda k: k == N - 1)
     _same_rows(clean, ap)
     assert ap.reanswers == 1 and link.k == N  # the vessel got the last answer
+
+
+def test_half_a_state_is_never_stepped_on():
+    """A corrupted frame drops out of its datagram (MAVLink's CRC): the attitude of step k
+    with the position of step k - 1 is no state; the autopilot waits for the re-send."""
+    clean, clink = _pilot()
+    ap, link = _pilot(half=lambda k: k % 8 == 4)
+    _same_rows(clean, ap)
+    assert _first_answers(link) == _first_answers(clink)
+    assert ap.tx_commands == N and ap.reanswers == 0
+
+
+def test_a_repeated_fix_does_not_refresh_it_on_the_vessel_s_clock():
+    """Lockstep's assembler (no clock: the vessel's stamps): GPS_RAW_INT again, the same frame
+    (a duplicated or re-sent datagram) or an older one, leaves the fix's arrival where it was;
+    a new frame of the same time (another sequence number) is a new fix."""
+    est0 = _datagrams()
+    asm = StateAssembler(source_system=SC.hil.vessel_system_id)
+    parser = new_mav(255, 0)
+    for k in (0, 1, 2, 3, 4, 5):
+        for m in parse_stream(parser, est0[k])[0]:
+            asm.update(m)
+    fix_rx = asm.estimate().fix_rx_s
+    assert fix_rx == pytest.approx(5 * TS)  # step 5's fix (GNSS every 5th step)
+    for m in parse_stream(parser, est0[5])[0] + parse_stream(parser, est0[0])[0]:  # step 5 again, step 0's
+        asm.update(m)
+    for m in parse_stream(parser, est0[6])[0]:
+        asm.update(m)
+    assert asm.estimate().fix_rx_s == pytest.approx(fix_rx)  # still step 5's arrival
+    vessel = new_mav(SC.hil.vessel_system_id, SC.hil.vessel_component_id)
+    gps = [m for m in parse_stream(parser, est0[5])[0] if m.get_type() == "GPS_RAW_INT"][0]
+    again = vessel.gps_raw_int_encode(gps.time_usec, gps.fix_type, gps.lat, gps.lon, gps.alt, gps.eph, gps.epv,
+                                      gps.vel, gps.cog, gps.satellites_visible).pack(vessel)
+    for m in parse_stream(parser, again)[0] + parse_stream(parser, est0[7])[0]:
+        asm.update(m)
+    assert asm.estimate().fix_rx_s == pytest.approx(7 * TS)  # a new frame: a fix taken at the next stamp
