@@ -255,8 +255,8 @@ def test_lockstep_keeps_the_extras_with_the_heartbeat():
     extras = set()
     for _, msgs in link.datagrams():
         types = {m.get_type() for m in msgs}
-        if types & state:
-            assert types <= state
+        if types & state:  # the step's heartbeat leads its state: re-sent with it (README "Impairment")
+            assert types <= state | {"HEARTBEAT", "SYSTEM_TIME"}
         else:
             extras |= types
     assert {"SYS_STATUS", "VFR_HUD", "HOME_POSITION", "PARAM_VALUE"} <= extras
