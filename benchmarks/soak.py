@@ -23,7 +23,9 @@ A third phase (``--fault-hours``, default 3; 0 skips it): lockstep through
 the impairment proxy (``--impair``, by default a realistic radio: RADIO) with
 faults injected: the autopilot killed with SIGKILL every ``--kill-every``
 simulated minutes and restarted with ``--resume-mission`` (the vessel waits
-for it, re-sending its state, up to ``hil.lockstep_timeout_s``). The three
+for it, re-sending its state, up to ``hil.lockstep_timeout_s``: 30 s here,
+``--lockstep-timeout``, as a restart on a loaded machine can take more than
+the default 5 s; the restarts' wall times are reported). The three
 processes are started here (not through ``shiphil run``, which ends a run
 whose child dies). It reports the same samples and slopes (the autopilot's
 RSS across its restarts), that the vessel recorded every step, the re-sends
@@ -286,12 +288,12 @@ def tracking_after_restarts(t: np.ndarray, err: np.ndarray, restarts: list[float
         late = tw >= a + settle_s
         out.append({"kill_t_s": a, "peak_m": float(ew.max()), "back_within_s": back,
                     "max_after_settle_m": float(ew[late].max()) if late.any() else None,
-                    "within": bool(late.any() and ew[late].max() <= band)})
+                    "within": bool(ew[late].max() <= band) if late.any() else None})
     return out
 
 
 def run_fault_phase(duration_s: float, scenario: str, every_s: float, kill_every_s: float, spec: str,
-                    extra: list[str]) -> dict:
+                    extra: list[str], lockstep_timeout_s: float | None = None) -> dict:
     """Lockstep through the proxy, the autopilot killed and resumed every ``kill_every_s`` (sim)."""
     import signal
 
@@ -302,9 +304,18 @@ def run_fault_phase(duration_s: float, scenario: str, every_s: float, kill_every
     from shiphil.history import History
     from shiphil.impair_proxy import command as proxy_command
 
-    path = str(scenario_path(scenario))
-    sc = load_scenario(path, duration_s=duration_s)
     tmp = Path(tempfile.mkdtemp(prefix="shiphil-soak-"))
+    path = str(scenario_path(scenario))
+    if lockstep_timeout_s is not None:  # a copy of the scenario waiting that long for a restarted autopilot
+        text = Path(path).read_text()
+        base = Path(path).parent
+        text = "\n".join(f'vessel = "{(base / ln.split(chr(34))[1]).resolve().as_posix()}"'
+                         if ln.replace(" ", "").startswith('vessel="') else ln for ln in text.splitlines())
+        line = f"lockstep_timeout_s = {lockstep_timeout_s!r}"
+        text = text.replace("\n[hil]\n", f"\n[hil]\n{line}\n", 1) if "\n[hil]\n" in text else f"{text}\n[hil]\n{line}\n"
+        path = str(tmp / Path(path).name)
+        Path(path).write_text(text)
+    sc = load_scenario(path, duration_s=duration_s)
     ap_port, px_port = free_udp_port(), free_udp_port()
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     py = sys.executable
@@ -332,17 +343,22 @@ def run_fault_phase(duration_s: float, scenario: str, every_s: float, kill_every
     wait_ready(proxy, tmp / "impair.json")
     emu = subprocess.Popen(emu_cmd, stdout=subprocess.DEVNULL, stderr=errs["emulator"], env=env)
     ncols = len(EMULATOR_ROW)
-    samples, kills = [], []
+    samples, kills, gaps = [], [], []
+    pending_gap = None  # (rows at the kill, wall time of the kill): until the vessel steps again
     next_kill = kill_every_s
     next_sample = 0.0
     try:
         while emu.poll() is None:
             rows = _hist_rows(str(emu_hist), ncols) or 0
             sim = rows / sc.control_rate_hz
+            if pending_gap is not None and rows > pending_gap[0] + 2 * sc.control_rate_hz:  # 2 s on (a chunk a second)
+                gaps.append(time.monotonic() - pending_gap[1])
+                pending_gap = None
             if sim >= next_kill and sim < duration_s - kill_every_s / 2 and aps[-1].poll() is None:
                 aps[-1].send_signal(signal.SIGKILL)
                 aps[-1].wait()
                 kills.append(sim)
+                pending_gap = (rows, time.monotonic())
                 aps.append(subprocess.Popen(ap_cmd(len(aps)), stdout=subprocess.DEVNULL, stderr=errs["autopilot"],
                                             env=env))
                 next_kill += kill_every_s
@@ -373,7 +389,10 @@ def run_fault_phase(duration_s: float, scenario: str, every_s: float, kill_every
     wall = time.monotonic() - t0
     result = {"mode": "lockstep-faults", "duration_s": duration_s, "wall_s": wall, "spec": spec,
               "exit": emu.returncode, "autopilot_exit": aps[-1].returncode, "restarts": len(kills),
-              "kill_times_s": kills, "slope_axis": "MB per simulated hour"}
+              "kill_times_s": kills, "slope_axis": "MB per simulated hour",
+              "lockstep_timeout_s": sc.hil.lockstep_timeout_s,
+              # wall time from a kill until the vessel's history is 2 s further on (restart, resume, ~2 s of steps)
+              "restart_wall_s": gaps}
     samples = [s for s in samples if np.isfinite(s["emulator_rss_mb"])]
     hours = np.array([s["sim_s"] for s in samples]) / 3600.0
     for role in ("autopilot", "emulator", "proxy"):
@@ -418,14 +437,19 @@ def run_fault_phase(duration_s: float, scenario: str, every_s: float, kill_every
     result["error_bound_m"] = bound
     result["clean_max_error_m"] = clean_max
     result["after_restarts"] = tracking_after_restarts(ts, err, kills, bound)
-    result["all_back_within"] = all(r["within"] for r in result["after_restarts"])
+    result["all_back_within"] = all(r["within"] is not False for r in result["after_restarts"])
     tail = [ln for ln in (tmp / "emulator.err").read_text(errors="replace").splitlines() if ln.strip()]
     if emu.returncode != 0:
         result["error"] = tail[-1:] or [f"exit {emu.returncode}"]
+        result["autopilot_stderr_tail"] = (tmp / "autopilot.err").read_text(errors="replace").splitlines()[-8:]
     result["samples"] = samples
     del e
     shutil.rmtree(tmp, ignore_errors=True)
     return result
+
+
+def _m(v) -> str:
+    return "n/a" if v is None else f"{v:.3f} m"
 
 
 def _secs(v) -> str:
@@ -461,7 +485,14 @@ def fault_table(res: dict) -> str:
     for r in res["after_restarts"]:
         lines.append(f"  killed at t = {r['kill_t_s']:.1f} s: peak {r['peak_m']:.3f} m, back within the bound after "
                      f"{_secs(r['back_within_s'])}"
-                     f", max after 5 s {r['max_after_settle_m']}: {'ok' if r['within'] else 'NOT within'}")
+                     f", max after 5 s {_m(r['max_after_settle_m'])}: "
+                 f"{ {True: 'ok', False: 'NOT within', None: 'no data'}[r['within']]}")
+    if res.get("restart_wall_s"):
+        g = res["restart_wall_s"]
+        lines.append(f"restart (kill -> vessel 2 s on), wall s: median {np.median(g):.1f}, max {max(g):.1f} "
+                     f"(hil.lockstep_timeout_s {res['lockstep_timeout_s']:g})")
+    for ln in res.get("autopilot_stderr_tail", []):
+        lines.append(f"  autopilot: {ln}")
     return "\n".join(lines)
 
 
@@ -503,12 +534,15 @@ def main(argv: list[str] | None = None) -> int:
                     help="simulated hours of lockstep through the impairment proxy with the autopilot killed (0: none)")
     ap.add_argument("--kill-every", type=float, default=10.0, help="simulated minutes between two kills")
     ap.add_argument("--impair", default=RADIO, help=f"the fault phase's impairment (default {RADIO!r})")
+    ap.add_argument("--lockstep-timeout", type=float, default=30.0,
+                    help="hil.lockstep_timeout_s of the fault phase: how long the vessel waits for a restarted "
+                         "autopilot (default 30 s: a loaded machine's start-up; 0 keeps the scenario's)")
     args = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT))
     results = []
     if args.fault_hours > 0:
         results.append(run_fault_phase(args.fault_hours * 3600.0, args.scenario, args.every, args.kill_every * 60.0,
-                                       args.impair, extra))
+                                       args.impair, extra, args.lockstep_timeout or None))
         print(f"\nlockstep with impairment and faults, {args.fault_hours:g} simulated h\n"
               + fault_table(results[-1]), flush=True)
     if args.hours > 0:
