@@ -382,6 +382,10 @@ class Autopilot:
             if wrong is not None:
                 raise VesselTimeout(wrong)
             est = self.pending
+            if est is not None and not est.fix_ok and self.mode == "lockstep" and hasattr(src, "asm"):
+                # a paused lockstep vessel re-sends one state: its fix may come after it (lost,
+                # reordered), and a repeated state is no new sample: the sample as it stands now
+                est = self.pending = src.asm.estimate() or est
             if est is not None and src.heartbeat_seen() and est.fix_ok and est.lat_deg is not None:
                 return
         where = src.describe() if hasattr(src, "describe") else "the link"

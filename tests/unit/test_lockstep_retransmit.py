@@ -235,14 +235,14 @@ class VesselScript:
     k's answer and before step k+1's state (repeats, old ones, forgeries);
     ``drop(k)``: step k's first answer is lost (the vessel re-sends the state)."""
 
-    def __init__(self, clock, after=lambda k: (), drop=lambda k: False, half=lambda k: False):
+    def __init__(self, clock, after=lambda k: (), drop=lambda k: False, half=lambda k: False, first=None):
         self.clock = clock
         self.mav = _ap_mav()
         self.wanted = None
         self.rx_frames = self.bad_frames = 0
         self.dg = _datagrams()
         self.after, self.drop, self.half = after, drop, half
-        self.queue: list[bytes] = [self.dg[0]]
+        self.queue: list[bytes] = list(first) if first is not None else [self.dg[0]]
         self.answers: list[tuple[int, float, float]] = []  # (stamp, thrust, steer) of every command
         self.k = 0
         self.dropped: set[int] = set()
@@ -415,3 +415,16 @@ def test_a_repeated_fix_does_not_refresh_it_on_the_vessel_s_clock():
     for m in parse_stream(parser, again)[0] + parse_stream(parser, est0[7])[0]:
         asm.update(m)
     assert asm.estimate().fix_rx_s == pytest.approx(7 * TS)  # a new frame: a fix taken at the next stamp
+
+
+def test_a_fix_after_the_state_it_belongs_to_still_starts_the_autopilot():
+    """A paused vessel (waiting for a restarted autopilot) re-sends one state and, each second,
+    its heartbeat and last fix: when the fix comes after the state (the first lost, or
+    reordered), no new sample follows (the re-sends repeat the state), yet the autopilot
+    starts on the state as it stands with the fix."""
+    dg0 = _datagrams()[0]
+    gps = [f for f in split_frames(dg0) if parse_stream(new_mav(255, 0), f)[0][0].get_type() == "GPS_RAW_INT"]
+    clean, clink = _pilot()
+    ap, link = _pilot(first=[_without(dg0, "GPS_RAW_INT"), gps[0], dg0, dg0])
+    assert len(ap.history()["t"]) == N and ap.tx_commands == N
+    assert _first_answers(link) == _first_answers(clink)
