@@ -473,7 +473,8 @@ def fault_table(res: dict) -> str:
     lines.append(f"RSS slope ({res['slope_axis']}, after warm-up): autopilot {f(res['autopilot_slope_mb_h'])} "
                  f"(each life its own offset), emulator {f(res['emulator_slope_mb_h'])}, proxy {f(res['proxy_slope_mb_h'])}")
     lines.append(f"steps recorded by the vessel: {res['recorded_steps']} of {res['expected_steps']}; restarts "
-                 f"{res['restarts']}; re-sent states {res['lockstep_retransmits']}; answers to other states ignored "
+                 f"{res['restarts']}; re-sent states {res['lockstep_retransmits']}; re-answers (the last autopilot's: a killed "
+                 f"one leaves no counters) {res['lockstep_reanswers_last_autopilot']}; answers to other states ignored "
                  f"{res['lockstep_answers_other']}; wall {res['wall_s']:.0f} s; exit {res['exit']}"
                  + (f" ({res['error'][0]})" if "error" in res else ""))
     if res.get("impair"):
