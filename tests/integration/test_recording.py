@@ -147,10 +147,13 @@ def test_lockstep_recording_has_every_step_of_both_processes(tmp_path):
         lines = [ln for ln in dump.stdout.splitlines() if sent in ln]
         stamps = [int(ln.split("time_usec : " if sent == "HIL_ACTUATOR_CONTROLS" else "time_boot_ms : ")[1]
                       .split(",")[0]) for ln in lines]
-        if side == "autopilot":  # one command a step, answering each state in turn, then the neutral at exit
-            assert stamps[:-1] == [k * 20_000 for k in range(n)] and "controls : [0.0, 0.0," in lines[-1]
-        else:  # one state a step in order (the first may be resent while the autopilot starts)
-            assert sorted(set(stamps)) == stamps[-n:] == [k * 20 for k in range(n)]
+        if side == "autopilot":  # one command a step, answering each state in turn (again for a re-sent
+            # state: README "Impairment"), then the neutral at exit
+            steps = [st for i, st in enumerate(stamps[:-1]) if i == 0 or st != stamps[i - 1]]
+            assert steps == [k * 20_000 for k in range(n)] and "controls : [0.0, 0.0," in lines[-1]
+        else:  # one state a step in order, re-sent when an answer is late (README "Impairment"), then the
+            # state after the last step (it tells the autopilot its last answer came)
+            assert sorted(set(stamps)) == [k * 20 for k in range(n + 1)] and stamps == sorted(stamps)
 
 
 def test_sigterm_half_way_leaves_a_complete_readable_recording(tmp_path):
