@@ -7,8 +7,8 @@
     emulator --udpout--> 127.0.0.1:LISTEN [proxy] --> 127.0.0.1:AUTOPILOT (udpin)
     emulator <---------- (its source address) [proxy] <-- autopilot
 
-``shiphil run --mode realtime --impair SPEC`` (or a ``[hil.impair]`` table)
-starts it between the two processes (shiphil/bridge.py). Everything is on
+``shiphil run --mode realtime|lockstep --impair SPEC`` (or a ``[hil.impair]``
+table) starts it between the two processes (shiphil/bridge.py). Everything is on
 127.0.0.1. Down (vessel -> autopilot) and up (autopilot -> vessel) datagrams
 each go through a seeded :class:`drivers.impair.ImpairStage` of the spec (its
 ``dir=`` leaves the other direction clean), on mission time: the monotonic
@@ -36,6 +36,7 @@ from pathlib import Path
 from drivers.impair import DOWN, UP, ImpairStage
 from shipbase.errors import EXIT_USAGE
 from shipbase.impair_spec import ImpairSpecError, parse_spec
+from shipbase.rows import Field, RowLog, RowSchema
 from shiphil import stopping
 
 HOST = "127.0.0.1"
@@ -44,6 +45,7 @@ IDLE_WAIT_S = 0.05  # the longest select when nothing is due (wall time)
 COUNTERS = ("pushed", "sent", "dropped", "outage_dropped", "duplicated", "reordered", "corrupted")
 # a recorded row: t, then per direction the counters, the mean delay (ms) and "in an outage" (0/1)
 ROW = ("t", *(f"{d}_{k}" for d in ("down", "up") for k in (*COUNTERS, "delay_mean_ms", "outage")))
+ROW_SCHEMA = RowSchema("impair", [Field(n, "") for n in ROW])
 
 
 def command(listen_port: int, autopilot_port: int, spec_text: str, speed_factor: float, stats: str | Path,
@@ -98,7 +100,9 @@ class Proxy:
         self.t0: float | None = None  # monotonic time of the first vessel datagram
         self.stages = {"down": ImpairStage(spec, stream=DOWN, origin_s=0.0),
                        "up": ImpairStage(spec, stream=UP, origin_s=0.0)}  # fmt: skip
-        self.rows: list[tuple] = []
+        # the counter rows, handed to the recorder a chunk at a time (or dropped): a soak of hours
+        # through the proxy kept every row before (+21 MB per hour, measured)
+        self.rows = RowLog(ROW_SCHEMA, chunk_rows=round(1.0 / ROW_EVERY_S))
         self._next_row = 0.0
         self.send_errors = 0
 
@@ -227,6 +231,8 @@ def _main(argv: list[str] | None) -> int:
         from shiphil.recording import columns_for
 
         recorder.attach(proxy.rows, 0, columns_for(ROW, {n: f"/link/impair/{n.replace('_', '/', 1)}" for n in ROW[1:]}))
+    else:
+        proxy.rows.add_sink(lambda arr: None)  # nothing records them: nothing kept either
     try:
         while True:
             proxy.step()
@@ -236,6 +242,7 @@ def _main(argv: list[str] | None) -> int:
         stopping.hold()
         if proxy.t0 is not None:
             proxy.rows.append(proxy.row(proxy.now()))
+        proxy.rows.flush()
         if args.stats:
             _write_stats(args.stats, proxy.stats())
         proxy.close()
@@ -249,21 +256,39 @@ if __name__ == "__main__":
 
 
 # ---------------------------------------------------------------- the bridge's side
-def resolve(scenario, impair: str | None, mode: str, config_path: str):
+def resolve(scenario, impair: str | None, mode: str, config_path: str, profile: str | None = None,
+            link: str | None = None):
     """The impairment a run asks for: ``impair`` (``--impair``; "" is none)
     replaces the scenario's ``[hil.impair]``. None when nothing is impaired.
-    Realtime only (ImpairSpecError, exit 2): lockstep answers every state
-    sample with its command and waits for it, so a lost or held datagram would
-    stall it into its timeout rather than test anything."""
+
+    Realtime and lockstep. Lockstep is a request and its answer over the
+    lossy link, made reliable by re-sending (plant_emulator/emulator.py,
+    autopilot/process.py): that needs commands naming the state they answer,
+    so in lockstep a command profile without (``ardupilot``'s MANUAL_CONTROL,
+    DroneCAN) is refused (ImpairSpecError, exit 2); so is offline, which has
+    no link. ``profile``/``link``: the run's command profile and link (None:
+    the scenario's)."""
     if impair is not None:
         spec, where = parse_spec(impair, where="--impair"), "--impair"
     else:
         spec, where = scenario.hil.impair.resolved(), f"{config_path}: hil.impair"
     if not spec.active:
         return None
-    if mode != "realtime":
-        raise ImpairSpecError(f"{where}: realtime only (mode {mode!r}): lockstep waits for every sample and its "
-                              "command, an impaired link would only stall it (--impair '' runs without)")  # fmt: skip
+    if mode not in ("realtime", "lockstep"):
+        raise ImpairSpecError(f"{where}: realtime or lockstep only (mode {mode!r} has no link to impair)")
+    if mode == "lockstep":
+        link = link or scenario.hil.command_link
+        unstamped = None
+        if link == "can":
+            if scenario.can.profile == "dronecan":
+                unstamped = "can.profile 'dronecan' (its commands do not name the state they answer)"
+        elif (profile or scenario.hil.command_profile) != "hil":
+            unstamped = (f"command profile {profile or scenario.hil.command_profile!r} (MANUAL_CONTROL does not "
+                         "name the state it answers)")
+        if unstamped is not None:
+            raise ImpairSpecError(f"{where}: lockstep through an impaired link re-sends a state until its answer "
+                                  f"comes, which needs commands stamped with it: not with {unstamped}; use "
+                                  "--mode realtime, or the 'hil' profile")  # fmt: skip
     return spec
 
 
