@@ -52,7 +52,7 @@ import numpy as np
 
 from drivers.mav import mavlink2
 from drivers.mavlink_codec import encode_gps, encode_heartbeat, encode_state, encode_system_time
-from drivers.mavlink_link import MavLink
+from drivers.mavlink_link import MavLink, trust_hint
 from plant_emulator.command_sources import CanCommandSource, MavlinkCommandSource, RoverCommandSource
 from plant_emulator.gnss_report import gnss_report
 from plant_emulator.plant import Plant
@@ -324,7 +324,8 @@ class Emulator:
                 return
             now = self.clock.now()
             if now > deadline:
-                raise LockstepStall(f"lockstep: no {what} answering t = {t:.3f} s within {limit:g} s")
+                hint = trust_hint(self.link) if k == 0 else ""  # never answered: signing or the source lock?
+                raise LockstepStall(f"lockstep: no {what} answering t = {t:.3f} s within {limit:g} s{hint}")
             if now >= resend:
                 if now - self._last_hb_wall >= 1.0:
                     self._heartbeat(t)

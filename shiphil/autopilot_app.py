@@ -115,8 +115,8 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--resume-mission", action="store_true",
                    help="continue the unfinished mission of --mission-file (or hil.mission_start_usec)")
     m.add_argument("--new-mission", action="store_true", help="start a new mission even if one is unfinished")
-    p.add_argument("--impair", metavar="SPEC", help="impair the CAN commands sent (--link can, realtime; "
-                   "replaces [hil.impair]; README \"Impairment\")")
+    p.add_argument("--impair", metavar="SPEC", help="impair the CAN commands sent (--link can; realtime, or lockstep "
+                   "with the DBC profile; replaces [hil.impair]; README \"Impairment\")")
     recording.add_arguments(p, peer="emulator")
     return p
 

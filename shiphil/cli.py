@@ -310,7 +310,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="resume the unfinished mission of RUN.mission.json (bridge modes)")
     rm.add_argument("--new-mission", dest="mission", action="store_const", const="new",
                     help="start over even if RUN.mission.json holds an unfinished mission (bridge modes)")
-    r.add_argument("--impair", metavar="SPEC", help="impair the link (realtime; replaces [hil.impair]), e.g. "
+    r.add_argument("--impair", metavar="SPEC", help="impair the link (realtime or lockstep; replaces [hil.impair]), e.g. "
                    "'loss=5%%,delay=20ms,jitter=10ms,dup=1%%,reorder=1%%,corrupt=0.1%%,outage=35s+2s,dir=both,seed=1'")
     r.set_defaults(func=_cmd_run)
 

@@ -79,3 +79,24 @@ def test_a_signing_vessel_and_an_unsigned_autopilot_is_an_alarm_naming_the_key(t
               "give this process the same key (hil.signing.key_file or --signing-key)" in ln]
     assert ap.returncode == 0 and len(alarms) >= 2, ap.stderr  # about once a second
     assert "commands engaged" not in emu_err and "unsigned" in emu_err, emu_err
+
+
+def test_a_lockstep_vessel_that_signs_names_the_unsigned_autopilot(tmp_path):
+    """Lockstep, the vessel signs and the autopilot does not: the vessel never gets an
+    answer it accepts, and its one line at the connect timeout says why."""
+    cfg = str(_scenario(tmp_path))
+    port = free_udp_port()
+    common = ["--config", cfg, "--mode", "lockstep", "--duration", "5"]
+    ap = subprocess.Popen([PY, "-m", "shiphil.autopilot_app", *common, "--connect", f"udpin:127.0.0.1:{port}"],
+                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        emu = subprocess.run([PY, "-m", "shiphil.emulator_app", *common, "--connect", f"udpout:127.0.0.1:{port}",
+                              "--signing-key", _key(tmp_path, "a.key")], capture_output=True, text=True, timeout=60)
+    finally:
+        ap.kill()
+        ap.wait()
+    last = emu.stderr.strip().splitlines()[-1]
+    assert emu.returncode == 1 and "Traceback" not in emu.stderr, emu.stderr
+    assert last.startswith("plant-emulator: lockstep: no ") and " answering t = 0.000 s within 2 s; " in last, last
+    assert last.endswith("unsigned frames were dropped: signing is on here (hil.signing or --signing-key), "
+                         "is it on at the autopilot with the same key?"), last
