@@ -88,8 +88,11 @@ def test_dbc_profile_closes_the_loop(equivalence_runs):
     assert m["convergence_time_s"] is not None and m["convergence_time_s"] < 30.0
     assert m["max_error_after_convergence_m"] < 1.0
     n = int(60.0 * s.control_rate_hz)
-    # one command per step (and three neutral ones at the end), every one accepted by both nodes
-    assert c["tx_commands"] == n + 3 and c["node_accepted"] >= n
+    # one command per step (and three neutral ones at the end), every one accepted by both nodes;
+    # plus the answers sent again to states the vessel re-sent (an answer later than its
+    # retransmit timeout on a loaded machine: README "Impairment")
+    again = summ["link"]["lockstep_reanswers"]
+    assert c["tx_commands"] == n + 3 + again and c["node_accepted"] >= n
     assert c["rejected"] == 0 and c["node_faults"] == 0 and c["unknown_ids"] == 0
     # two feedback frames per step (rudder and propulsion status), all decoded; the bus and the
     # MAVLink socket are two paths with no common order, so on a loaded machine the last few
@@ -126,7 +129,8 @@ def test_can_run_logs_every_frame_and_records_feedback(tmp_path):
     tx = [m for m in frames if m.arbitration_id == 0x100]
     rx = [m for m in frames if m.arbitration_id in (0x200, 0x201)]
     n = int(4.0 * s.control_rate_hz)
-    assert len(tx) == n + 3 and len(rx) >= 2 * (n - 1)
+    again = summarise(run, s, "nftsmc", "lockstep")["link"]["lockstep_reanswers"]  # re-sent states answered again
+    assert len(tx) == n + 3 + again and len(rx) >= 2 * (n - 1)
     codec = CommandCodec()
     cmds = [codec.decode(m.arbitration_id, m.data) for m in tx]
     assert all(c and c.mode in (Mode.ACTIVE, Mode.NEUTRAL) for c in cmds)

@@ -44,10 +44,11 @@ def test_lockstep_with_secoc_is_the_plain_can_run(tmp_path):
     np.testing.assert_allclose(a["psi"], b["psi"], atol=2e-3, rtol=0)
     for k in ("x", "y", "psi", "tau_u", "tau_r"):  # and in fact bit for bit: the same commands
         np.testing.assert_array_equal(a[k], b[k])
-    c = summarise(sec, s, "nftsmc", "lockstep")["can"]
-    assert c["tx_commands"] == n + 3 and c["node_accepted"] >= n
+    summ = summarise(sec, s, "nftsmc", "lockstep")
+    c, again = summ["can"], summ["link"]["lockstep_reanswers"]  # re-sent states answered again (a loaded machine)
+    assert c["tx_commands"] == n + 3 + again and c["node_accepted"] >= n
     assert c["node_rejected_mac"] == 0 and c["node_rejected_freshness"] == 0 and c["node_faults"] == 0
-    assert c["port_tx_frames"] == 2 * (n + 3)  # each command and its authenticator
+    assert c["port_tx_frames"] == 2 * (n + 3 + again)  # each command and its authenticator
 
 
 def test_a_key_readable_by_others_is_exit_2(tmp_path):
