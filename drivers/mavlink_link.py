@@ -180,18 +180,22 @@ class MavLink:
 
     def lock_source(self, system_id: int, heartbeat: bool = True, rebind_s: float = 3.0,
                     peer: str | None = None, live_s: float = 1.0, read_per_s: float = 50.0,
-                    read_burst: float = 100.0) -> None:
+                    read_burst: float = 100.0, pinned: tuple[str, int] | None = None) -> None:
         """Bind to the endpoint of ``system_id``'s first valid HEARTBEAT (any
         frame with ``heartbeat=False``); see the module docstring. UDP only (a
         serial device or TCP connection is one endpoint already). ``live_s``:
         how recently the bound endpoint must have sent for other endpoints'
         datagrams to be dropped unread (0: never, every datagram is read);
         ``read_per_s`` / ``read_burst``: how many of those are read all the same
-        (a token bucket; 0: none)."""
+        (a token bucket; 0: none). ``pinned``: the endpoint (address, port) known
+        to be the peer's: bound from the start, never re-bound."""
         if peer is not None:
             self.peer = peer
         if self._sock is not None:
-            self._lock = _SourceLock(system_id, heartbeat, rebind_s, live_s, read_per_s, read_burst)
+            self._lock = _SourceLock(system_id, heartbeat, rebind_s, live_s, read_per_s, read_burst, pinned)
+            if pinned is not None:
+                self._event("source", f"pinned to {self.peer} system {system_id} at "
+                            f"{_SourceLock._name(pinned)} (hil.vessel_endpoint)", False)
 
     @property
     def bound(self) -> Any:
@@ -574,11 +578,12 @@ class _SourceLock:
     TALLY_MAX = 16  # endpoints named in one alarm's count; the others summed
 
     def __init__(self, system_id: int, heartbeat: bool, rebind_s: float, live_s: float = 1.0,
-                 read_per_s: float = 50.0, read_burst: float = 100.0) -> None:
+                 read_per_s: float = 50.0, read_burst: float = 100.0, pinned: Any = None) -> None:
         self.system_id = system_id
         self.heartbeat = heartbeat
         self.rebind_s = rebind_s
-        self.bound: Any = None
+        self.pinned = pinned  # bound from the start and for good (a known endpoint)
+        self.bound: Any = pinned
         self.bound_last = 0.0
         self.candidate: Any = None
         self.cand_first = self.cand_last = 0.0
@@ -661,7 +666,7 @@ class _SourceLock:
             link.rejected_source += 1
             link._event("source_reject", f"frames claiming {link.peer} system {sysid} from {self._name(addr)} "
                         f"dropped ({link.rejected_source} so far): bound to {self._name(self.bound)}")
-            if evidence:
+            if evidence and self.pinned is None:
                 if self.candidate != addr or now - self.cand_last > self.GAP_S:
                     self.candidate, self.cand_first = addr, now
                 self.cand_last = now

@@ -419,6 +419,24 @@ class ImpairConfig(_Model):
         return parse_spec(self.spec, direction=self.direction, seed=self.seed)
 
 
+def parse_endpoint(text: str) -> tuple[str, int]:
+    """ "A.B.C.D:PORT" -> (address, port), as a UDP socket names its peers."""
+    import ipaddress
+
+    host, sep, port = text.rpartition(":")
+    try:
+        if not sep:
+            raise ValueError
+        addr = str(ipaddress.IPv4Address(host))
+        num = int(port)
+    except ValueError:
+        raise _PrefixedError(f"hil.vessel_endpoint: {text!r}: not an endpoint A.B.C.D:PORT "
+                             "(an IPv4 address and a port)") from None
+    if not 1 <= num <= 65535:
+        raise _PrefixedError(f"hil.vessel_endpoint: {text!r}: port {num} out of 1..65535")
+    return addr, num
+
+
 class HilConfig(VesselProfileKeys):
     """The bridge: what the vessel (emulated or real) and the autopilot agree on.
 
@@ -476,6 +494,11 @@ class HilConfig(VesselProfileKeys):
     request_streams: bool = True
     # no vessel HEARTBEAT for this long: its armed state and mode are unknown, neutral command
     heartbeat_timeout_s: Positive = 3.0
+    # the vessel's UDP endpoint "A.B.C.D:PORT", when it is known (a radio modem's or a
+    # router's address): the source lock is pinned to it from the start, nothing claiming
+    # the vessel from elsewhere is ever taken, and it never re-binds. "" (the default):
+    # the endpoint of the vessel's first valid HEARTBEAT (README "Signing and source lock")
+    vessel_endpoint: str = ""
     # MAVLink 2 signing, both ways (README "Signing and source lock")
     signing: SigningConfig = SigningConfig()
     # mission time (README "Mission clock and restarts"): the vessel's time_usec of mission
@@ -487,6 +510,13 @@ class HilConfig(VesselProfileKeys):
     # mission clock estimates it from the least-delayed samples) is refused
     max_stamp_ahead_s: Positive = 0.1
     impair: ImpairConfig = ImpairConfig()  # the link's impairment (README "Impairment"); none by default
+
+    @field_validator("vessel_endpoint")
+    @classmethod
+    def _endpoint_parses(cls, v: str) -> str:
+        if v:
+            parse_endpoint(v)
+        return v
 
 
 class CanMessages(_Model):

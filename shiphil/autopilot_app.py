@@ -30,7 +30,7 @@ from drivers.link import LinkError
 from drivers.mavlink_codec import rover_mode_number
 from drivers.mavlink_link import MavLink
 from drivers.signing import open_signing
-from shipbase.config import apply_cli_overrides, command_limits, load_scenario
+from shipbase.config import apply_cli_overrides, command_limits, load_scenario, parse_endpoint
 from shipbase.errors import EXIT_USAGE, ShiphilError, UsageError
 from shipbase.rows import AUTOPILOT_ROW
 from shiphil import can_setup, mission_file, recording, stopping
@@ -146,7 +146,8 @@ def _main(argv: list[str] | None) -> int:
         if signing is not None:
             link.use_signing(signing)
         # the vessel is the endpoint of its first valid HEARTBEAT (README "Signing and source lock")
-        link.lock_source(sc.hil.vessel_system_id, heartbeat=True, peer="vessel")
+        pin = parse_endpoint(sc.hil.vessel_endpoint) if sc.hil.vessel_endpoint else None  # or the first one
+        link.lock_source(sc.hil.vessel_system_id, heartbeat=True, peer="vessel", pinned=pin)
     except UsageError as exc:  # config, link, bus: the user's mistake, one line
         print(f"autopilot: error: {exc}", file=sys.stderr)
         return EXIT_USAGE

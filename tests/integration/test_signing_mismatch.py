@@ -1,6 +1,6 @@
-"""Signing on one side only (issue 13, bad input): the autopilot's one line says why it
-heard no vessel, naming signing, not only "no HEARTBEAT". Real processes on 127.0.0.1,
-a 2 s connect timeout."""
+"""Signing on one side only, or a source lock pinned elsewhere (issue 13, bad input):
+the one line says why nothing was heard, naming signing or the lock, not only "no
+HEARTBEAT". Real processes on 127.0.0.1, a 2 s connect timeout."""
 
 import os
 import subprocess
@@ -100,3 +100,26 @@ def test_a_lockstep_vessel_that_signs_names_the_unsigned_autopilot(tmp_path):
     assert last.startswith("plant-emulator: lockstep: no ") and " answering t = 0.000 s within 2 s; " in last, last
     assert last.endswith("unsigned frames were dropped: signing is on here (hil.signing or --signing-key), "
                          "is it on at the autopilot with the same key?"), last
+
+
+def test_a_vessel_endpoint_pinned_elsewhere_is_named_in_the_line(tmp_path):
+    """hil.vessel_endpoint names another endpoint than the vessel's: nothing of the
+    vessel is taken, and the autopilot's line says the source lock dropped it."""
+    cfg = _scenario(tmp_path)
+    cfg.write_text(cfg.read_text().replace("connect_timeout_s = 2.0\n",
+                                           'connect_timeout_s = 2.0\nvessel_endpoint = "127.0.0.1:9"\n'))
+    port = free_udp_port()
+    common = ["--config", str(cfg), "--mode", "realtime"]
+    emu = subprocess.Popen([PY, "-m", "shiphil.emulator_app", *common, "--duration", "8", "--connect",
+                            f"udpout:127.0.0.1:{port}"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        ap = subprocess.run([PY, "-m", "shiphil.autopilot_app", *common, "--duration", "5", "--connect",
+                             f"udpin:127.0.0.1:{port}"], capture_output=True, text=True, timeout=60)
+    finally:
+        emu.kill()
+        emu.wait()
+    last = ap.stderr.strip().splitlines()[-1]
+    assert ap.returncode == 2 and "Traceback" not in ap.stderr, ap.stderr
+    assert last.startswith("autopilot: error: no HEARTBEAT from vessel system 1 on "), last
+    assert last.endswith("frames claiming the vessel's system id from another endpoint were dropped "
+                         "(the source lock)"), last
