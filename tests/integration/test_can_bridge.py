@@ -134,7 +134,9 @@ def test_can_run_logs_every_frame_and_records_feedback(tmp_path):
     codec = CommandCodec()
     cmds = [codec.decode(m.arbitration_id, m.data) for m in tx]
     assert all(c and c.mode in (Mode.ACTIVE, Mode.NEUTRAL) for c in cmds)
-    assert [c.stamp_ms for c in cmds[:-3]] == [20 * k for k in range(n)]
+    stamps = [c.stamp_ms for c in cmds[:-3]]
+    steps = [st for i, st in enumerate(stamps) if i == 0 or st != stamps[i - 1]]  # a re-answer repeats its step's
+    assert steps == [20 * k for k in range(n)] and len(stamps) - len(steps) == again
     assert all(c.mode == Mode.NEUTRAL and c.thrust_N == 0.0 for c in cmds[-3:])  # the last words
     assert len({m.timestamp for m in tx}) == len(tx) and all(m.timestamp > 0 for m in tx)
     series = load_series(rrd)
