@@ -111,6 +111,9 @@ class VesselSupervisor:
         self.offset: tuple[float, float] | None = None  # vessel local frame -> ours (n, e)
         self._frame_since_us: int | None = None  # stamp of the first sample that could set it
         self.plane: LocalTangentPlane | None = None
+        # called once the frame is known, with (offset, plane origin (lat, lon, alt)): the app
+        # keeps them in the mission file, so a restarted autopilot resumes the same frame
+        self.on_frame = None
         self.last: tuple | None = None  # (last good sample, its xy)
         self._last_bad = None
         self._prev_stamp: int | None = None  # stamp of the previous new sample, valid or not
@@ -151,7 +154,18 @@ class VesselSupervisor:
             if math.hypot(*off) < 0.05:
                 off = (0.0, 0.0)  # same origin to within the fix's quantisation (1e-7 deg ~ 1 cm)
             self.offset = off
+            if self.on_frame is not None:
+                p = self.plane
+                self.on_frame(off, (p.lat0_deg, p.lon0_deg, p.alt0_m))
         return est.x_m + self.offset[0], est.y_m + self.offset[1]
+
+    def resume_frame(self, offset: tuple[float, float], origin: tuple[float, float, float]) -> None:
+        """Take the frame of the mission resumed (its offset and plane origin), not one
+        derived again from the fix now: far from the origin the vessel's flat local frame
+        and our tangent plane part (d^3 / 2R^2: 1.4 m at 48 km, 13 m at 100 km), and a
+        restart there re-derived an offset off by that much (the lockstep soak)."""
+        self.plane = LocalTangentPlane(*origin)
+        self.offset = (float(offset[0]), float(offset[1]))
 
     def _invalid(self, est, xy) -> str | None:
         """Why this new sample cannot be used, or None."""

@@ -154,7 +154,20 @@ def _main(argv: list[str] | None) -> int:
     ap = Autopilot.over_mavlink(sc, link, args.mode, args.controller, commands=can_out)
     ap.mission_start_usec = mission_start
     if args.mission_file:
-        ap.on_mission_start = lambda start, resumed: mission_file.write(args.mission_file, sc, start)
+        frame = mission_file.frame_of(args.mission_file, mission_start)  # a resumed mission keeps its frame
+        if frame is not None:
+            ap.sup.resume_frame(*frame)
+            ap.source.origin_known()
+        kept = {"frame": frame}
+
+        def _frame_known(offset, origin):
+            kept["frame"] = (offset, origin)
+            if ap.mission_start_usec is not None:
+                mission_file.write(args.mission_file, sc, ap.mission_start_usec, frame=kept["frame"])
+
+        ap.sup.on_frame = _frame_known
+        ap.on_mission_start = lambda start, resumed: mission_file.write(args.mission_file, sc, start,
+                                                                        frame=kept["frame"])
     if args.set_mode:  # sent once the vessel's HEARTBEAT is seen, mode before arming
         ap.source.set_mode(rover_mode_number(args.set_mode))
     if args.arm:
@@ -169,7 +182,7 @@ def _main(argv: list[str] | None) -> int:
     try:
         ap.run(sc.duration_s)
         if args.mission_file and ap.mission_start_usec is not None:
-            mission_file.write(args.mission_file, sc, ap.mission_start_usec, finished=True)
+            mission_file.write(args.mission_file, sc, ap.mission_start_usec, finished=True, frame=kept["frame"])
     except UsageError as exc:
         print(f"autopilot: error: {exc}", file=sys.stderr)
         rc = exc.exit_code

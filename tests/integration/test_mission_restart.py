@@ -12,6 +12,7 @@ and the ship, on the line at its speed, is tracked to within a few metres
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -48,6 +49,9 @@ def test_killed_autopilot_resumes_its_mission_or_refuses_to_start_it_over(tmp_pa
             time.sleep(0.05)
         assert mission.exists(), "the autopilot wrote no mission file"
         time.sleep(1.0)
+        # the frame (offset, origin) is in it: the resumed autopilot takes it, not a new one
+        frame = json.loads(mission.read_text())["frame"]
+        assert len(frame["offset_m"]) == 2 and frame["origin"][:2] == [24.588, 118.097], frame
         # a second autopilot while the mission is unfinished: refused before it touches the link
         refused = subprocess.run(_cmd("autopilot_app", scenario, *ap_args), env=env, capture_output=True,
                                  text=True, timeout=60)
