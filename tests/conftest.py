@@ -46,6 +46,17 @@ def scenario_path(name: str) -> Path:
     return SCENARIOS / f"{name}.toml"
 
 
+def scenario_copy(tmp_path: Path, name: str, extra_toml: str = "") -> Path:
+    """A shipped scenario copied to ``tmp_path`` with ``extra_toml`` appended (a table it
+    does not have, e.g. "[hil]\nconnect_timeout_s = 2.0\n"); its vessel file, relative to
+    the shipped one, made absolute."""
+    base = scenario_path(name)
+    text = base.read_text().replace('"../vessels/', f'"{(SCENARIOS.parent / "vessels").as_posix()}/')
+    out = tmp_path / f"{name}.toml"
+    out.write_text(text + "\n" + extra_toml)
+    return out
+
+
 def fuzz_frames(n: int) -> int:
     """How many frames a fuzz test sends: ``n`` times SHIPHIL_FUZZ_SCALE (0.2 in
     the suite, to keep it fast; 1 or 10 for a long run), at least 1000."""

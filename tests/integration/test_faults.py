@@ -30,7 +30,7 @@ import pytest
 from shipbase.config import load_scenario
 from shiphil import stopping
 from shiphil.bridge import free_udp_port
-from tests.conftest import scenario_path
+from tests.conftest import scenario_copy, scenario_path
 from tests.integration.test_recording import read_scalars, verify
 
 ENV = dict(os.environ)
@@ -151,10 +151,7 @@ def test_lockstep_peer_killed_survivor_exits_with_one_line_after_the_lockstep_ti
     """Lockstep: each side waits for the other's next message; a killed peer leaves the
     survivor waiting hil.lockstep_timeout_s, then exiting 1 with one line."""
     # the default 5 s timeout, shortened to 2 s (the rule is the same; the suite waits less)
-    cfg = tmp_path / f"{SCENARIO}.toml"
-    base = scenario_path(SCENARIO)
-    text = base.read_text().replace('"../vessels/', f'"{base.parent.parent / "vessels"}/')  # relative to it
-    cfg.write_text(text + "\n[hil]\nlockstep_timeout_s = 2.0\n")
+    cfg = scenario_copy(tmp_path, SCENARIO, "[hil]\nlockstep_timeout_s = 2.0\n")
     limit = load_scenario(cfg).hil.lockstep_timeout_s
     assert limit == 2.0
     port = free_udp_port()

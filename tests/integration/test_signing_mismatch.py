@@ -9,17 +9,10 @@ import sys
 import pytest
 
 from shiphil.bridge import free_udp_port
-from tests.conftest import scenario_path
+from tests.conftest import scenario_copy
 
 PY = sys.executable
-
-
-def _scenario(tmp_path):
-    base = scenario_path("paper_line")
-    text = base.read_text().replace('"../vessels/', f'"{base.parent.parent / "vessels"}/')
-    cfg = tmp_path / "paper_line.toml"
-    cfg.write_text(text + "\n[hil]\nconnect_timeout_s = 2.0\n")
-    return cfg
+HIL = "[hil]\nconnect_timeout_s = 2.0\n"
 
 
 def _key(tmp_path, name: str) -> str:
@@ -27,6 +20,34 @@ def _key(tmp_path, name: str) -> str:
     p.write_bytes(os.urandom(32))
     p.chmod(0o600)
     return str(p)
+
+
+def _pair(cfg, mode: str, ap_s: float, emu_s: float, ap_extra=(), emu_extra=(), foreground: str = "autopilot"):
+    """Both processes on one port: ``foreground`` runs to its end, the other in the
+    background (killed after). Returns the foreground's CompletedProcess."""
+    port = free_udp_port()
+    common = ["--config", str(cfg), "--mode", mode]
+    ap = [PY, "-m", "shiphil.autopilot_app", *common, "--duration", repr(ap_s),
+          "--connect", f"udpin:127.0.0.1:{port}", *ap_extra]
+    emu = [PY, "-m", "shiphil.emulator_app", *common, "--duration", repr(emu_s),
+           "--connect", f"udpout:127.0.0.1:{port}", *emu_extra]
+    fg, bg = (ap, emu) if foreground == "autopilot" else (emu, ap)
+    other = subprocess.Popen(bg, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        out = subprocess.run(fg, capture_output=True, text=True, timeout=60)
+    finally:
+        other.kill()
+        _, other_stderr = other.communicate()
+    out.other_stderr = other_stderr
+    return out
+
+
+def _no_heartbeat_line(ap) -> str:
+    last = ap.stderr.strip().splitlines()[-1]
+    assert ap.returncode == 2 and "Traceback" not in ap.stderr, ap.stderr
+    assert last.startswith("autopilot: error: no HEARTBEAT from vessel system 1 on "), last
+    assert " within 2 s; " in last, last
+    return last
 
 
 @pytest.mark.parametrize(
@@ -38,63 +59,31 @@ def _key(tmp_path, name: str) -> str:
     ],
 )
 def test_the_autopilots_line_names_signing_when_only_one_side_has_the_key(tmp_path, ap_key, emu_key, expect):
-    cfg = str(_scenario(tmp_path))
-    port = free_udp_port()
-    common = ["--config", cfg, "--mode", "realtime"]
-    emu_cmd = [PY, "-m", "shiphil.emulator_app", *common, "--duration", "8", "--connect", f"udpout:127.0.0.1:{port}"]
-    ap_cmd = [PY, "-m", "shiphil.autopilot_app", *common, "--duration", "5", "--connect", f"udpin:127.0.0.1:{port}"]
-    if emu_key:
-        emu_cmd += ["--signing-key", _key(tmp_path, emu_key)]
-    if ap_key:
-        ap_cmd += ["--signing-key", _key(tmp_path, ap_key)]
-    emu = subprocess.Popen(emu_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        ap = subprocess.run(ap_cmd, capture_output=True, text=True, timeout=60)
-    finally:
-        emu.kill()
-        emu.wait()
-    last = ap.stderr.strip().splitlines()[-1]
-    assert ap.returncode == 2 and "Traceback" not in ap.stderr, ap.stderr
-    assert last.startswith("autopilot: error: no HEARTBEAT from vessel system 1 on "), last
-    assert " within 2 s; " in last and last.endswith(expect), last
+    ap = _pair(scenario_copy(tmp_path, "paper_line", HIL), "realtime", 5, 8,
+               ap_extra=["--signing-key", _key(tmp_path, ap_key)],
+               emu_extra=["--signing-key", _key(tmp_path, emu_key)] if emu_key else [])
+    last = _no_heartbeat_line(ap)
+    assert last.endswith(expect), last
 
 
 def test_a_signing_vessel_and_an_unsigned_autopilot_is_an_alarm_naming_the_key(tmp_path):
     """The other way round the autopilot hears the vessel (a side that does not sign
     takes signed frames, as MAVLink's spec has it) while the vessel drops its commands:
     the autopilot runs, saying so once a second; the vessel never applies a command."""
-    cfg = str(_scenario(tmp_path))
-    port = free_udp_port()
-    common = ["--config", cfg, "--mode", "realtime"]
-    emu = subprocess.Popen([PY, "-m", "shiphil.emulator_app", *common, "--duration", "6", "--connect",
-                            f"udpout:127.0.0.1:{port}", "--signing-key", _key(tmp_path, "a.key")],
-                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    try:
-        ap = subprocess.run([PY, "-m", "shiphil.autopilot_app", *common, "--duration", "3", "--connect",
-                             f"udpin:127.0.0.1:{port}"], capture_output=True, text=True, timeout=60)
-        _, emu_err = emu.communicate(timeout=60)
-    finally:
-        emu.kill()
+    ap = _pair(scenario_copy(tmp_path, "paper_line", HIL), "realtime", 3, 6,
+               emu_extra=["--signing-key", _key(tmp_path, "a.key")])
     alarms = [ln for ln in ap.stderr.splitlines() if "the vessel signs and we do not, so it drops what we send: "
               "give this process the same key (hil.signing.key_file or --signing-key)" in ln]
     assert ap.returncode == 0 and len(alarms) >= 2, ap.stderr  # about once a second
+    emu_err = ap.other_stderr
     assert "commands engaged" not in emu_err and "unsigned" in emu_err, emu_err
 
 
 def test_a_lockstep_vessel_that_signs_names_the_unsigned_autopilot(tmp_path):
     """Lockstep, the vessel signs and the autopilot does not: the vessel never gets an
     answer it accepts, and its one line at the connect timeout says why."""
-    cfg = str(_scenario(tmp_path))
-    port = free_udp_port()
-    common = ["--config", cfg, "--mode", "lockstep", "--duration", "5"]
-    ap = subprocess.Popen([PY, "-m", "shiphil.autopilot_app", *common, "--connect", f"udpin:127.0.0.1:{port}"],
-                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        emu = subprocess.run([PY, "-m", "shiphil.emulator_app", *common, "--connect", f"udpout:127.0.0.1:{port}",
-                              "--signing-key", _key(tmp_path, "a.key")], capture_output=True, text=True, timeout=60)
-    finally:
-        ap.kill()
-        ap.wait()
+    emu = _pair(scenario_copy(tmp_path, "paper_line", HIL), "lockstep", 5, 5,
+                emu_extra=["--signing-key", _key(tmp_path, "a.key")], foreground="emulator")
     last = emu.stderr.strip().splitlines()[-1]
     assert emu.returncode == 1 and "Traceback" not in emu.stderr, emu.stderr
     assert last.startswith("plant-emulator: lockstep: no ") and " answering t = 0.000 s within 2 s; " in last, last
@@ -105,21 +94,7 @@ def test_a_lockstep_vessel_that_signs_names_the_unsigned_autopilot(tmp_path):
 def test_a_vessel_endpoint_pinned_elsewhere_is_named_in_the_line(tmp_path):
     """hil.vessel_endpoint names another endpoint than the vessel's: nothing of the
     vessel is taken, and the autopilot's line says the source lock dropped it."""
-    cfg = _scenario(tmp_path)
-    cfg.write_text(cfg.read_text().replace("connect_timeout_s = 2.0\n",
-                                           'connect_timeout_s = 2.0\nvessel_endpoint = "127.0.0.1:9"\n'))
-    port = free_udp_port()
-    common = ["--config", str(cfg), "--mode", "realtime"]
-    emu = subprocess.Popen([PY, "-m", "shiphil.emulator_app", *common, "--duration", "8", "--connect",
-                            f"udpout:127.0.0.1:{port}"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        ap = subprocess.run([PY, "-m", "shiphil.autopilot_app", *common, "--duration", "5", "--connect",
-                             f"udpin:127.0.0.1:{port}"], capture_output=True, text=True, timeout=60)
-    finally:
-        emu.kill()
-        emu.wait()
-    last = ap.stderr.strip().splitlines()[-1]
-    assert ap.returncode == 2 and "Traceback" not in ap.stderr, ap.stderr
-    assert last.startswith("autopilot: error: no HEARTBEAT from vessel system 1 on "), last
+    cfg = scenario_copy(tmp_path, "paper_line", HIL + 'vessel_endpoint = "127.0.0.1:9"\n')
+    last = _no_heartbeat_line(_pair(cfg, "realtime", 5, 8))
     assert last.endswith("frames claiming the vessel's system id from another endpoint were dropped "
                          "(the source lock)"), last

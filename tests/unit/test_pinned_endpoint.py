@@ -6,13 +6,13 @@ lock's clock simulated; and the config's one-line errors."""
 
 from __future__ import annotations
 
-import socket
-import time
-
 import pytest
+from test_foreign_drop import Clock, _drain
+from test_foreign_drop import _sock as _plain_sock
+from test_foreign_drop import attitude as _attitude
+from test_foreign_drop import heartbeat as _heartbeat
 
-from drivers.mav import mavlink2, new_mav, pack
-from drivers.mavlink_codec import encode_heartbeat
+from drivers.mav import new_mav
 from drivers.mavlink_link import MavLink
 from shipbase.config import ConfigError, load_scenario_dotted, parse_endpoint
 from shiphil.bridge import free_udp_port
@@ -21,35 +21,10 @@ from tests.conftest import scenario_path
 LOOP = "127.0.0.1"
 
 
-class Clock:
-    def __init__(self, t=1000.0):
-        self.t = t
-
-    def __call__(self):
-        return self.t
-
-
 def _sock():
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind((LOOP, 0))
-    s.settimeout(0.5)
+    s = _plain_sock()
+    s.settimeout(0.5)  # a datagram that does not come is a TimeoutError, not a hang
     return s
-
-
-def _heartbeat(mav):
-    return encode_heartbeat(mav, mavlink2.MAV_TYPE_SURFACE_BOAT, mavlink2.MAV_AUTOPILOT_GENERIC)
-
-
-def _attitude(mav, roll):
-    return bytes(pack(mav, mavlink2.MAVLink_attitude_message(1, roll, 0.2, 0.3, 0.0, 0.0, 0.0)))
-
-
-def _drain(link, t=0.05):
-    out = []
-    end = time.monotonic() + t
-    while time.monotonic() < end:
-        out += link.poll(0.02)
-    return out
 
 
 def test_a_pinned_lock_never_takes_a_spoofer_whose_heartbeat_came_first():
