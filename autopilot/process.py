@@ -18,8 +18,8 @@ Clock modes, one step body:
   for: a repeat of the state just answered is answered again with the same
   command (no controller step, no row: ``lockstep_reanswers``), an older one
   ignored (``lockstep_stale_ignored``), one beyond the next step refused and
-  alarmed, half a state (its position or attitude frame lost) waited for
-  the rest, never stepped on; after the last step the loop stays until the vessel's next state
+  alarmed, half a state (its position, attitude or due fix frame lost) waited
+  for the rest, never stepped on; after the last step the loop stays until the vessel's next state
   says the last answer came (or LINGER_S of quiet).
 * realtime: a fixed-rate loop on the vessel's clock mapped onto the injected
   one (autopilot/mission_clock.py): step k at mission time k * Ts, its deadline
@@ -484,7 +484,8 @@ class Autopilot:
                 self._send_heartbeat()
                 last_hb = now
             est = self.source.poll(0.05, spin_s=SPIN_S)
-            if est is not None and est.pos_time_usec != est.att_time_usec:
+            if est is not None and (est.pos_time_usec != est.att_time_usec
+                                    or (asm is not None and self._fix_missing(est))):
                 est = None  # half a state (a frame of its datagram corrupted): the rest comes re-sent
             if est is None:
                 if asm is not None and (asm.stale != seen or asm.ahead != self._ahead_seen):
@@ -495,6 +496,15 @@ class Autopilot:
                     )
         if k > 0 and asm is not None and self.stamped:
             self._linger(asm, seen)
+
+    def _fix_missing(self, est) -> bool:
+        """Lockstep: the sample of a step the vessel sends its fix with (GPS_RAW_INT leads
+        every ``ins_rate / gnss_rate``-th step's datagram) taken without that fix (its
+        frame lost): stepped on, the filter would miss a fix the clean run fuses."""
+        every = max(1, round(self.hil.ins_rate_hz / self.hil.gnss_rate_hz))
+        if round(est.time_usec / (self.Ts * 1e6)) % every or not math.isfinite(est.fix_rx_s):
+            return False  # no fix due at this step (or none ever: nothing to wait for)
+        return round(est.fix_rx_s * 1e3) * 1000 != est.time_usec
 
     def _lockstep_repeat(self, asm, seen: int) -> int:
         """A poll that brought no new state but a repeated or refused one:

@@ -652,8 +652,11 @@ class StateAssembler:
         if rx_s is None and gps is not None and (
                 (t_us == gps[4] and seq == gps[5]) or 0 < gps[4] - t_us <= self.time_reset_ms * 1000):
             return False  # on the vessel's clock, a repeated (same frame) or older fix is not a fresh one
-        self._gps = (self._arrival(rx_s), fix, lat / 1e7, lon / 1e7, t_us, seq)
-        return False
+        late = rx_s is None and self._boot_ms is not None and t_us == self._boot_ms * 1000
+        # on the vessel's clock, the fix of the sample already taken (its own frame lost, come re-sent
+        # after the sample's): it arrived with that sample, and completes it (lockstep waits for it)
+        self._gps = (t_us / 1e6 if late else self._arrival(rx_s), fix, lat / 1e7, lon / 1e7, t_us, seq)
+        return late
 
     def _on_unused(self, msg: Any, rx_s: float | None) -> bool:
         return False

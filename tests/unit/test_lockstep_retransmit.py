@@ -235,13 +235,14 @@ class VesselScript:
     k's answer and before step k+1's state (repeats, old ones, forgeries);
     ``drop(k)``: step k's first answer is lost (the vessel re-sends the state)."""
 
-    def __init__(self, clock, after=lambda k: (), drop=lambda k: False, half=lambda k: False, first=None):
+    def __init__(self, clock, after=lambda k: (), drop=lambda k: False, half=lambda k: False, first=None,
+                 half_type="LOCAL_POSITION_NED"):
         self.clock = clock
         self.mav = _ap_mav()
         self.wanted = None
         self.rx_frames = self.bad_frames = 0
         self.dg = _datagrams()
-        self.after, self.drop, self.half = after, drop, half
+        self.after, self.drop, self.half, self.half_type = after, drop, half, half_type
         self.queue: list[bytes] = list(first) if first is not None else [self.dg[0]]
         self.answers: list[tuple[int, float, float]] = []  # (stamp, thrust, steer) of every command
         self.k = 0
@@ -264,8 +265,8 @@ class VesselScript:
             self.queue += list(self.after(k))
             self.k = k + 1
             if self.k in self.dg:
-                if self.half(self.k):  # its position frame corrupted: half a state, then the re-send
-                    self.queue.append(_without(self.dg[self.k], "LOCAL_POSITION_NED"))
+                if self.half(self.k):  # a frame of it corrupted (its position): half a state, then the re-send
+                    self.queue.append(_without(self.dg[self.k], self.half_type))
                 self.queue.append(self.dg[self.k])
 
     def fileno(self):
@@ -386,6 +387,18 @@ def test_half_a_state_is_never_stepped_on():
     with the position of step k - 1 is no state; the autopilot waits for the re-send."""
     clean, clink = _pilot()
     ap, link = _pilot(half=lambda k: k % 8 == 4)
+    _same_rows(clean, ap)
+    assert _first_answers(link) == _first_answers(clink)
+    assert ap.tx_commands == N and ap.reanswers == 0
+
+
+def test_a_state_without_its_fix_is_never_stepped_on():
+    """Every 5th step's datagram leads with GPS_RAW_INT: that frame alone corrupted leaves
+    a whole position and attitude, but stepped on, the filter misses a fix the clean run
+    fuses (a live impaired run differed so in age_fix_ms); the autopilot waits for the
+    re-send, whose fix completes the state."""
+    clean, clink = _pilot()
+    ap, link = _pilot(half=lambda k: k % 10 == 5, half_type="GPS_RAW_INT")
     _same_rows(clean, ap)
     assert _first_answers(link) == _first_answers(clink)
     assert ap.tx_commands == N and ap.reanswers == 0
