@@ -22,6 +22,11 @@ if __name__ == "__main__":  # python -m shiphil.autopilot_app (shiphil run): sto
 
     sys.exit(stopping.run_module("autopilot", "shiphil.autopilot_app"))
 
+from shiphil import stopping  # noqa: E402 (stdlib only: before numpy, for the console script)
+
+if stopping.entry_script("autopilot"):
+    stopping.single_threaded_blas()
+
 import argparse
 import sys
 
@@ -33,7 +38,7 @@ from drivers.signing import open_signing
 from shipbase.config import apply_cli_overrides, command_limits, load_scenario, parse_endpoint
 from shipbase.errors import EXIT_USAGE, ShiphilError, UsageError
 from shipbase.rows import AUTOPILOT_ROW
-from shiphil import can_setup, mission_file, recording, stopping
+from shiphil import can_setup, mission_file, recording
 from shiphil.history import HistoryOutput
 
 
@@ -122,6 +127,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    if stopping.entry_script("autopilot"):  # the console script: this process is ours
+        stopping.imports_done()
     return stopping.run_main("autopilot", _main, argv)
 
 

@@ -43,6 +43,9 @@ def _hold_stop_signals() -> None:
 # the heavy imports below. Imported by anything else (tests, scripts): left alone.
 if __name__ == "__main__" or os.path.basename(sys.argv[0] if sys.argv else "") in ("shiphil", "shiphil.exe"):
     _hold_stop_signals()
+    # OpenBLAS's thread pool off before numpy loads (shiphil.stopping.single_threaded_blas):
+    # this process and the children it starts inherit it
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse  # after the handler: these imports are most of the start-up
 import json
@@ -400,6 +403,8 @@ def _import_command(args) -> None:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     _import_command(args)  # run as the command: a stop signal until here is one line, exit 130
+    if stopping.entry_script("shiphil", "shiphil.exe") or __name__ == "__main__":
+        stopping.imports_done()
     # SIGTERM stops a run like Ctrl-C, once: the bridge then stops both children
     stopping.stop_once()
     try:

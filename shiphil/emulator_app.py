@@ -17,6 +17,11 @@ if __name__ == "__main__":  # python -m shiphil.emulator_app (shiphil run): stop
 
     sys.exit(stopping.run_module("plant-emulator", "shiphil.emulator_app"))
 
+from shiphil import stopping  # noqa: E402 (stdlib only: before numpy, for the console script)
+
+if stopping.entry_script("plant-emulator"):
+    stopping.single_threaded_blas()
+
 import argparse
 import sys
 
@@ -28,7 +33,7 @@ from plant_emulator.vessel_profiles import VESSEL_PROFILES, check_vessel_profile
 from shipbase.config import apply_cli_overrides, check_mode, load_scenario
 from shipbase.errors import EXIT_USAGE, ShiphilError, UsageError
 from shipbase.rows import EMULATOR_ROW
-from shiphil import can_setup, recording, stopping
+from shiphil import can_setup, recording
 from shiphil.history import HistoryOutput
 
 
@@ -84,6 +89,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    if stopping.entry_script("plant-emulator"):  # the console script: this process is ours
+        stopping.imports_done()
     return stopping.run_main("plant-emulator", _main, argv)
 
 

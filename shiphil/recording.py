@@ -494,8 +494,11 @@ def _recorder_main(conn, application_id, recording_id, path, connect_url, with_b
         os.nice(10)  # background work: the control loops come first
     except OSError:
         pass
+    import gc
+
     import rerun as rr
 
+    gc.freeze()  # rerun's modules live as long as this process: the collector stops walking them
     rec = rr.RecordingStream(application_id, recording_id=recording_id)
     bp = blueprint() if with_blueprint else None
     if path is not None:

@@ -24,6 +24,7 @@ its children SIGTERM. A signal at any other moment is harmless too:
 from __future__ import annotations
 
 import atexit
+import gc
 import os
 import signal
 import subprocess
@@ -175,6 +176,32 @@ def _settle() -> None:
                 continue
 
 
+def single_threaded_blas() -> None:
+    """Before numpy is imported in a process of ours: OpenBLAS's own thread pool off
+    (``OPENBLAS_NUM_THREADS=1`` unless the user set it). The loops' matrices are 6x6 at
+    most, never worth a second thread, and starting the pool cost each process about
+    0.1 s of CPU (numpy's import: 0.27 s against 0.14 s here), a quarter of a
+    lockstep child's start-up; children inherit it."""
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+
+def imports_done() -> None:
+    """A process of ours has imported what it runs with: those objects (modules,
+    pymavlink's dialect, the configuration schema, numpy) live as long as the process,
+    so the cyclic collector stops walking them (``gc.freeze``). Its full collections in
+    the loop then walk only the run's own objects, and the interpreter's finish no
+    longer walks them either: about 0.2 s of CPU at each process's exit here
+    (autopilot: 0.66 s start to exit against 0.45 s). Only for a process's own entry
+    point (``python -m``, the console scripts): a test that calls ``main`` in its own
+    process keeps its collector as it was."""
+    gc.freeze()
+
+
+def entry_script(*names: str) -> bool:
+    """Whether this process was started as one of the console scripts ``names``."""
+    return os.path.basename(sys.argv[0] if sys.argv else "") in names
+
+
 def run_module(prog: str, module: str, argv=None) -> int:
     """``python -m MODULE`` (how ``shiphil run`` starts its children): :func:`run_main` around
     the module's imports too (numpy, pymavlink, the configuration: seconds on a loaded
@@ -193,5 +220,7 @@ def run_module(prog: str, module: str, argv=None) -> int:
         for s in SIGNALS:
             signal.signal(s, before_run)
         signal.pthread_sigmask(signal.SIG_UNBLOCK, SIGNALS)
+    single_threaded_blas()
     mod = importlib.import_module(module)
+    imports_done()
     return run_main(prog, mod._main, argv)

@@ -30,6 +30,7 @@ if _XDG_NEW:
 # project's modules again (~0.1 s CPU a process): the session caches bytecode
 # (__pycache__, ignored by git), as Python does by default.
 os.environ.setdefault("SHIPHIL_SPIN_S", "0")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as shiphil's own processes (shiphil.stopping)
 os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
 sys.dont_write_bytecode = False
 
