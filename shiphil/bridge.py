@@ -105,6 +105,16 @@ def _last_file_line(path) -> str:
     return lines[-1] if lines else "no output"
 
 
+def _fds(served: dict, name: str) -> tuple[int, ...]:
+    """The recorder fd a child takes with it (``pass_fds``), if it records."""
+    return (served[name].fd,) if name in served else ()
+
+
+def _handed_over(served: dict, name: str) -> None:
+    if name in served:
+        served[name].handed_over()
+
+
 def run_bridge(
     scenario_path: str,
     scenario,
@@ -216,28 +226,30 @@ def run_bridge(
     ap_cmd += ["--resume-mission" if mission == "resume" else "--new-mission"]
     parts = []
     rid = None
-    if rrd is not None or viewer is not None:
-        from shiphil.recording import new_recording_id
-
-        rid = new_recording_id()
-        for cmd, name in ((ap_cmd, "autopilot"), (emu_cmd, "emulator")):
-            cmd += ["--recording-id", rid]
-            if viewer is not None:
-                cmd += ["--viewer", viewer]
-            else:
-                part = tmp / f"{name}.rrd"
-                parts.append(part)
-                cmd += ["--rrd", str(part)]
     proxy_cmd = proxy = None
     if imp is not None:
         from shiphil.impair_proxy import command as proxy_command
 
         if link == "can":  # the CAN commands through the same stage, in the autopilot
             ap_cmd += ["--impair", imp.text()]
-        if rid is not None and viewer is None:
-            parts.append(tmp / "impair.rrd")
-        proxy_cmd = proxy_command(emu_port, port, imp.text(), scenario.hil.speed_factor, tmp / "impair.json",
-                                  rid, tmp / "impair.rrd" if rid is not None else None, viewer)  # fmt: skip
+        proxy_cmd = proxy_command(emu_port, port, imp.text(), scenario.hil.speed_factor, tmp / "impair.json")
+    # the recorders: this process's forkserver forks one per child (recording.serve), so
+    # a run pays for one `import rerun` (none after this process's first run), not one a child
+    served: dict[str, object] = {}
+    if rrd is not None or viewer is not None:
+        from shiphil.recording import new_recording_id, serve
+
+        rid = new_recording_id()
+        for cmd, name in ((ap_cmd, "autopilot"), (emu_cmd, "emulator"), (proxy_cmd, "impair")):
+            if cmd is None:
+                continue
+            part = None if viewer is not None else tmp / f"{name}.rrd"
+            if part is not None:
+                parts.append(part)
+            # the proxy's part is merged with the two processes': their blueprint, not a second one
+            served[name] = rec = serve(rid, path=part, connect_url=viewer, with_blueprint=name != "impair")
+            cmd += ["--recording-id", rid, "--recorder-fd", str(rec.fd)]
+            cmd += ["--viewer", viewer] if viewer is not None else ["--rrd", str(part)]
     env = dict(os.environ, PYTHONUNBUFFERED="1", **(extra_env or {}))
     procs: list[subprocess.Popen] = []
     held = None  # the signal handlers set aside while a stopped run cleans up
@@ -251,16 +263,20 @@ def run_bridge(
         # stderr to files, not pipes: a child reporting a flood of alarms must
         # never block on a full pipe that is only read at the end
         # (stopping.spawn: SIGINT/SIGTERM wait in the child until its handler is in place)
-        ap = stopping.spawn(ap_cmd, stderr=err_files[0], stdout=subprocess.DEVNULL, env=env)
+        ap = stopping.spawn(ap_cmd, stderr=err_files[0], stdout=subprocess.DEVNULL, env=env, pass_fds=_fds(served, "autopilot"))
         procs.append(ap)
+        _handed_over(served, "autopilot")
         time.sleep(0.05)
         if proxy_cmd is not None:
             from shiphil.impair_proxy import wait_ready
 
-            proxy = subprocess.Popen(proxy_cmd, stderr=open(tmp / "impair.err", "wb"), stdout=subprocess.DEVNULL, env=env)
+            proxy = subprocess.Popen(proxy_cmd, stderr=open(tmp / "impair.err", "wb"), stdout=subprocess.DEVNULL, env=env,
+                                     pass_fds=_fds(served, "impair"))  # fmt: skip
+            _handed_over(served, "impair")
             wait_ready(proxy, tmp / "impair.json")  # bound before the vessel sends
-        emu = stopping.spawn(emu_cmd, stderr=err_files[1], stdout=subprocess.DEVNULL, env=env)
+        emu = stopping.spawn(emu_cmd, stderr=err_files[1], stdout=subprocess.DEVNULL, env=env, pass_fds=_fds(served, "emulator"))
         procs.append(emu)
+        _handed_over(served, "emulator")
         end = time.monotonic() + limit
         stopped_vessel = False
         next_progress = 0.0
@@ -307,6 +323,8 @@ def run_bridge(
             prog.done()
             for f in (progress_file, Path(f"{progress_file}.tmp")):
                 f.unlink(missing_ok=True)
+        for rec in served.values():  # every child has stopped: its recorder writes its footer and ends
+            rec.join()
         if parts:  # merged even when the run failed or was stopped: the evidence
             from shiphil.recording import merge, wait_complete
 

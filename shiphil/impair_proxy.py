@@ -182,13 +182,13 @@ def _write_stats(path: str, stats: dict) -> None:
 
 
 def _recorder(args):
-    if not (args.rrd or args.viewer):
+    if not (args.rrd or args.viewer or args.recorder_fd is not None):
         return None
     from shiphil import recording
 
     # a part merged with the two processes' own: their blueprint, not a second one
     rec = recording.Recorder(args.recording_id or recording.new_recording_id(), path=args.rrd,
-                             connect_url=args.viewer, with_blueprint=False)  # fmt: skip
+                             connect_url=args.viewer, with_blueprint=False, fd=args.recorder_fd)  # fmt: skip
     return rec
 
 
@@ -203,6 +203,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rrd", metavar="PATH.rrd", help="record the counters to this Rerun file")
     p.add_argument("--viewer", metavar="URL", help="stream them to a Rerun viewer")
     p.add_argument("--recording-id", help="Rerun recording id (the run's)")
+    p.add_argument("--recorder-fd", type=int, help=argparse.SUPPRESS)  # shiphil run's (recording.serve)
     return p
 
 

@@ -56,6 +56,7 @@ turns them off); tests and CI run with XDG directories of their own with analyti
 
 from __future__ import annotations
 
+import argparse
 import os
 import queue
 import threading
@@ -256,26 +257,38 @@ class Recorder:
         application_id: str = APP_ID,
         with_blueprint: bool = True,
         progress_file: str | Path | None = None,
+        fd: int | None = None,
     ) -> None:
 
-        if path is None and connect_url is None:
+        if path is None and connect_url is None and fd is None:
             raise ValueError("Recorder: a path or a connect URL is needed")
-        if path is not None:
+        if path is not None and fd is None:
             Path(path).parent.mkdir(parents=True, exist_ok=True)
         self.path = Path(path) if path is not None else None
-        ctx = _recorder_context()
-        self._conn, child = ctx.Pipe(duplex=True)
-        self._proc = ctx.Process(
-            target=_recorder_main,
-            args=(child, application_id, recording_id, str(path) if path else None, connect_url, with_blueprint),
-            daemon=False,
-            name="shiphil-recorder",
-        )
-        self._proc.start()
-        child.close()
+        if fd is not None:  # a recorder started for us (serve(), by shiphil run): open it
+            from multiprocessing.connection import Connection
+
+            self._conn = Connection(fd)
+            self._proc = None
+            self._put(("open",))
+        else:
+            ctx = _recorder_context()
+            self._conn, child = ctx.Pipe(duplex=True)
+            self._proc = ctx.Process(
+                target=_recorder_main,
+                args=(child, application_id, recording_id, str(path) if path else None, connect_url, with_blueprint),
+                daemon=False,
+                name="shiphil-recorder",
+            )
+            self._proc.start()
+            child.close()
         # wait until the recorder has imported rerun and opened its sink, so its
         # start-up does not run beside the control loop
-        if not self._conn.poll(60.0) or self._conn.recv() != "ready":
+        try:
+            ready = self._conn.poll(60.0) and self._conn.recv() == "ready"
+        except (EOFError, OSError):
+            ready = False
+        if not ready:
             raise RuntimeError("the Rerun recorder process did not start")
         self._sources: list[dict] = []
         self._queue: queue.Queue = queue.Queue(maxsize=QUEUE_CHUNKS)
@@ -372,10 +385,70 @@ class Recorder:
         if self._progress_file is not None:
             write_progress(self._progress_file, self._sources)
         self._put(("close",))
+        if self._proc is None:  # not our child: its end of the pipe closing is its footer written
+            end = time.monotonic() + timeout_s
+            try:
+                while self._conn.poll(max(0.0, end - time.monotonic())):
+                    self._conn.recv()
+            except (EOFError, OSError):
+                pass
+            self._conn.close()
+            return
         self._conn.close()
         self._proc.join(timeout_s)
         if self._proc.is_alive():
             self._proc.kill()
+
+
+class Served:
+    """A recorder process started by one process for another (:func:`serve`):
+    ``fd`` goes to that process (``pass_fds``, ``--recorder-fd``), which opens it
+    with ``Recorder(..., fd=fd)``; :meth:`handed_over` once it is started, :meth:`join`
+    once it has stopped."""
+
+    def __init__(self, conn, proc) -> None:
+        self._conn, self._proc = conn, proc
+        self.fd = conn.fileno()
+
+    def handed_over(self) -> None:
+        """The other process holds its end now: ours goes, so the recorder sees the
+        pipe close when that process stops, however it stops."""
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
+
+    def join(self, timeout_s: float = 30.0) -> None:
+        self.handed_over()
+        self._proc.join(timeout_s)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join(5.0)
+
+
+def serve(recording_id: str, path: str | Path | None = None, connect_url: str | None = None,
+          application_id: str = APP_ID, with_blueprint: bool = True) -> Served:
+    """A recorder process for another process of this run (``shiphil run``'s children):
+    forked from this process's forkserver, which imported rerun once, so a run's two
+    or three recorders, and every later run's from the same process (a test session,
+    a campaign's Ray worker), cost a fork each instead of a forkserver of their own
+    (about 1.2 s of CPU each: ``import rerun`` is 1.0 s). It opens its sink (``path``
+    or ``connect_url``) only when that process opens it: a process that fails before
+    it records leaves no part, as a process that never started its recorder did."""
+    if path is None and connect_url is None:
+        raise ValueError("serve: a path or a connect URL is needed")
+    if path is not None:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+    ctx = _recorder_context()
+    conn, child = ctx.Pipe(duplex=True)
+    proc = ctx.Process(
+        target=_recorder_main,
+        args=(child, application_id, recording_id, str(path) if path else None, connect_url, with_blueprint, True),
+        daemon=False,
+        name="shiphil-recorder",
+    )
+    proc.start()
+    child.close()
+    return Served(conn, proc)
 
 
 def write_progress(path: str | Path, sources: Sequence[dict]) -> None:
@@ -484,8 +557,10 @@ def _start_forkserver_deaf() -> None:
         _signal.pthread_sigmask(_signal.SIG_SETMASK, old)
 
 
-def _recorder_main(conn, application_id, recording_id, path, connect_url, with_blueprint) -> None:
-    """The recorder process: receives rows and writes them with send_columns."""
+def _recorder_main(conn, application_id, recording_id, path, connect_url, with_blueprint, wait_open=False) -> None:
+    """The recorder process: receives rows and writes them with send_columns.
+    ``wait_open`` (:func:`serve`): the sink is opened on the first message, ("open",);
+    the pipe closing before it ends the recorder with nothing written."""
     import signal as _signal
 
     _signal.signal(_signal.SIGINT, _signal.SIG_IGN)  # the parent decides when we stop
@@ -499,6 +574,12 @@ def _recorder_main(conn, application_id, recording_id, path, connect_url, with_b
     import rerun as rr
 
     gc.freeze()  # rerun's modules live as long as this process: the collector stops walking them
+    if wait_open:
+        try:
+            if conn.recv()[0] != "open":
+                return
+        except (EOFError, OSError):
+            return  # the process it was for stopped before it recorded: no part
     rec = rr.RecordingStream(application_id, recording_id=recording_id)
     bp = blueprint() if with_blueprint else None
     if path is not None:
@@ -629,16 +710,19 @@ def add_arguments(parser, peer: str) -> None:
     parser.add_argument("--recording-id", help=f"Rerun recording id (shared with the {peer})")
     parser.add_argument("--progress-file", metavar="PATH",
                         help="write the sim time reached here about every second (shiphil run's progress line)")
+    # shiphil run's: a recorder it started for this process (recording.serve), on this fd
+    parser.add_argument("--recorder-fd", type=int, help=argparse.SUPPRESS)
 
 
 def from_arguments(args) -> "Recorder | ProgressFeed | None":
     """The recorder the options ask for, started; a :class:`ProgressFeed` when
     only ``--progress-file`` is given; None when neither."""
     progress_file = getattr(args, "progress_file", None)
-    if not (args.rrd or args.viewer):
+    fd = getattr(args, "recorder_fd", None)
+    if not (args.rrd or args.viewer or fd is not None):
         return ProgressFeed(progress_file) if progress_file else None
     return Recorder(args.recording_id or new_recording_id(), path=args.rrd, connect_url=args.viewer,
-                    progress_file=progress_file)
+                    progress_file=progress_file, fd=fd)
 
 
 def versions() -> str:
