@@ -604,7 +604,9 @@ def test_pure_no_bus_socket_or_clock(monkeypatch):
 
 # ------------------------------------------------------------------------ fuzz
 FUZZ_FRAMES = max(60_000, fuzz_frames(100_000))  # enough to fill the partial-transfer cap
-MEMORY_SLACK = 200_000       # bytes
+# bytes over the traced window, the last quarter of the frames: 100 kB over 15 000 frames
+# catches a leak of 7 B a frame, as 200 kB over the last half of them did
+MEMORY_SLACK = 100_000 * FUZZ_FRAMES // 60_000
 
 
 def _valid_pool(rng: random.Random) -> list[list[can.Message]]:
@@ -732,12 +734,15 @@ def test_fuzz_never_raises_no_nan_memory_flat():
     decoded_types: set[type] = set()
     max_partials = 0
     mem = []
-    gc.collect()
-    tracemalloc.start()
+    # Traced over the last quarter only (the rest fills the codec's tables, untraced, at 1/5
+    # of the cost): what the last quarter allocated and still holds at the end is the growth.
+    # Stricter than a traced whole run's end-minus-middle, where earlier objects freed in the
+    # traced window would offset a leak.
     try:
         for i in range(FUZZ_FRAMES):
-            if i == FUZZ_FRAMES // 2:
+            if i == FUZZ_FRAMES - FUZZ_FRAMES // 4:
                 gc.collect()
+                tracemalloc.start()
                 mem.append(tracemalloc.get_traced_memory()[0])
             out = rx.feed(frames[i], clock[i])
             frames[i] = None                                   # drop our reference as we go
