@@ -25,6 +25,7 @@ from shiphil.campaign_spec import (
 )
 from shipbase.config import load_scenario
 from tests.conftest import ROOT, SCENARIOS
+from tests.unit.cli_inproc import run_cli
 
 BASE = SCENARIOS / "paper_line.toml"
 
@@ -233,7 +234,7 @@ def test_cli_bad_file_exits_2_with_one_line(tmp_path, capsys):
     assert err.count("\n") == 1 and err.startswith(f"shiphil: error: {p}: success.\"final_eror_m\"")
 
 
-def test_cli_subprocess_bad_path_exit_2_no_traceback(tmp_path):
+def test_cli_subprocess_bad_path_exit_2_no_traceback(tmp_path, capsys, monkeypatch):
     p = write(tmp_path, campaign_text(GRID_RANDOM.replace('"environment.current.speed_m_s"',
                                                           '"environment.curent.speed_m_s"')))
     r = subprocess.run([sys.executable, "-m", "shiphil.cli", "campaign", str(p)], capture_output=True, text=True,
@@ -242,9 +243,11 @@ def test_cli_subprocess_bad_path_exit_2_no_traceback(tmp_path):
     assert r.stderr.strip().count("\n") == 0 and "Traceback" not in r.stderr
     assert f'{p}: grid."environment.curent.speed_m_s": unknown field' in r.stderr
     assert not (tmp_path / "runs").exists()  # nothing ran, nothing written
-    r = subprocess.run([sys.executable, "-m", "shiphil.cli", "campaign", str(p), "--workers", "0"],
-                       capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and "--workers: 0: must be >= 1" in r.stderr
+    # the bad option in this process (the real one above shows there is no traceback)
+    monkeypatch.chdir(tmp_path)
+    rc, _, err = run_cli(["campaign", p, "--workers", "0"], capsys, monkeypatch)
+    assert rc == 2 and "--workers: 0: must be >= 1" in err and err.strip().count("\n") == 0
+    assert not (tmp_path / "runs").exists()
 
 
 def test_schema_is_fixed_by_the_campaign_not_the_rows(tmp_path):

@@ -7,6 +7,7 @@ import pytest
 
 from shipbase.config import ConfigError, load_scenario
 from tests.conftest import SCENARIOS, scenario_path
+from tests.unit.cli_inproc import run_cli
 
 BASE = (SCENARIOS / "paper_line.toml").read_text()
 
@@ -90,7 +91,11 @@ def test_cli_bad_config_exit_2_one_line(tmp_path):
      ["run", str(scenario_path("paper_line")), "--mode", "lockstep", "--duration", "1e-9"],
      ["run", str(scenario_path("paper_line")), "--mode", "sideways"]],
 )
-def test_cli_bad_options_exit_2(args):
-    r = subprocess.run([sys.executable, "-m", "shiphil.cli", *args], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2
-    assert "Traceback" not in r.stderr and r.stderr.strip()
+def test_cli_bad_options_exit_2(args, tmp_path, capsys, monkeypatch):
+    # in this process (test_cli_bad_config_exit_2_one_line is the real one), from an empty
+    # directory: a run that went ahead would write there
+    monkeypatch.chdir(tmp_path)
+    rc, out, err = run_cli(args, capsys, monkeypatch)
+    assert rc == 2
+    assert "Traceback" not in err and err.strip()
+    assert list(tmp_path.iterdir()) == []
