@@ -1,6 +1,7 @@
 """The controllers: the derivation (reaching law step by step), singular
 points, limits, and closed-loop behaviour on the paper's scenarios."""
 
+import functools
 import math
 
 import numpy as np
@@ -46,6 +47,14 @@ def nominal_scenario(rate: float, duration: float = 30.0, variant: str = "paper"
     )
 
 
+@functools.cache
+def _nominal_run(rate: float, variant: str, controller: str):
+    """The nominal run at ``rate``, once for both surfaces (offline runs are deterministic,
+    test_offline.py::test_offline_run_repeats_bit_for_bit); read only."""
+    s = nominal_scenario(rate, variant=variant)
+    return s, run_offline(s, controller)
+
+
 def reaching_residual(hist, name: str, mu: float, zeta: float, Ts: float, phi: float = 0.0) -> tuple[float, float]:
     S = hist[name]
     sw = np.sign(S[:-1]) if phi == 0.0 else np.clip(S[:-1] / phi, -1.0, 1.0)
@@ -72,8 +81,7 @@ def test_surfaces_obey_the_reaching_law_step_by_step(controller, surface, varian
     """
     out = {}
     for rate in (50.0, 100.0):
-        s = nominal_scenario(rate, variant=variant)
-        h = run_offline(s, controller)
+        s, h = _nominal_run(rate, variant, controller)
         assert h["guard"].max() == 0.0 and h["saturated"].max() == 0.0
         assert h["mode"].max() == 0.0  # tracking all along, never turning first
         g = s.controller.nftsmc if controller == "nftsmc" else s.controller.smc

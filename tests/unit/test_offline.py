@@ -42,6 +42,18 @@ def test_nftsmc_is_smoother_than_smc(paper_runs, sc):
     assert n["tv_tau_u_N"] < 0.2 * s["tv_tau_u_N"]
 
 
+@pytest.mark.parametrize("scenario", ["paper_line", "paper_curve"])
+def test_nftsmc_ahead_of_smc_on_the_papers_scenarios(paper_runs, scenario):
+    """The paper's claim, with SMC tuned by the same procedure
+    (docs/controller.md 11.6): NFTSMC lower on IAE and on the total variation
+    of both surge force and yaw moment. (Moved from test_tracking.py, which
+    made these four runs again.)"""
+    n, c = (paper_runs[scenario, k].metrics() for k in ("nftsmc", "smc"))
+    for key in ("iae_m_s", "tv_tau_u_N", "tv_tau_r_Nm"):
+        assert n[key] < c[key], (key, n[key], c[key])
+    assert n["convergence_time_s"] is not None and n["convergence_time_s"] < 40.0
+
+
 def test_offline_run_repeats_bit_for_bit():
     s = load_scenario(scenario_path("paper_line"), duration_s=20.0)
     s = s.model_copy(

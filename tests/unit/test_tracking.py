@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from shipbase.config import load_scenario, load_scenario_dotted
+from shipbase.config import load_scenario_dotted
 from shiphil.offline import run_offline
 from tests.conftest import scenario_path
 
@@ -62,16 +62,9 @@ def test_reversed_start_turns_toward_the_path_and_says_so():
     assert any("tracking error growing" in text for _, text in hp.events)
 
 
-@pytest.mark.parametrize("scenario", ["paper_line", "paper_curve"])
-def test_nftsmc_ahead_of_smc_on_the_papers_scenarios(scenario):
-    """The paper's claim, with SMC tuned by the same procedure
-    (docs/controller.md 11.6): NFTSMC lower on IAE and on the total variation
-    of both surge force and yaw moment."""
-    s = load_scenario(scenario_path(scenario))
-    n, c = (run_offline(s, k).metrics() for k in ("nftsmc", "smc"))
-    for key in ("iae_m_s", "tv_tau_u_N", "tv_tau_r_Nm"):
-        assert n[key] < c[key], (key, n[key], c[key])
-    assert n["convergence_time_s"] is not None and n["convergence_time_s"] < 40.0
+# NFTSMC ahead of SMC on the paper's scenarios (IAE, total variation of both channels):
+# test_offline.py::test_nftsmc_ahead_of_smc_on_the_papers_scenarios, on the runs that file
+# already makes of both controllers on both scenarios.
 
 
 @pytest.mark.parametrize("rate_hz", [20.0, 100.0])
