@@ -11,6 +11,7 @@ u' - r v, v' + r u. Fixed seeds; each tolerance is stated where it is used.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Callable
@@ -108,12 +109,14 @@ def simulate(
     u0: float = 8.0,
     physics_step_s: float = 0.01,
     keep_states: bool = False,
+    noise_scale: float = 1.0,
     **tuning,
 ) -> Run:
     """Open-loop run: row k is the sample at t_k and the filter's output after fusing it.
 
     ``hold_heading_s``: until then the yaw moment holds the true heading at psi0
-    (a straight line) instead of ``moment``."""
+    (a straight line) instead of ``moment``. ``noise_scale``: every sensor sigma the
+    filter is told, times this (a mistuned filter; the sensors themselves unchanged)."""
     env = env if env is not None else EnvironmentModel()
     dt = 1.0 / rate_hz
     h = min(physics_step_s, dt)
@@ -122,7 +125,10 @@ def simulate(
     sens = SensorModel(prof, ORIGIN)
     rng = np.random.default_rng(seed)
     srng = np.random.default_rng(seed + 1000)
-    ekf = NavEkf.from_vessel(VESSEL, NavNoise.from_profile(prof), dt, **tuning)
+    noise = NavNoise.from_profile(prof)
+    if noise_scale != 1.0:
+        noise = NavNoise(*(getattr(noise, f.name) * noise_scale for f in dataclasses.fields(noise)))
+    ekf = NavEkf.from_vessel(VESSEL, noise, dt, **tuning)
     pst = plant.initial(rng)
     sst = sens.initial(srng)
     n = int(round(T / dt)) + 1
@@ -415,8 +421,9 @@ class RandomWalkEnv:
             return self._last[1]
         i = min(int(t / self.h), len(self._rows) - 2)
         f = t / self.h - i
+        g = 1.0 - f
         a, b = self._rows[i], self._rows[i + 1]
-        p = [x * (1.0 - f) + y * f for x, y in zip(a, b)]
+        p = (a[0] * g + b[0] * f, a[1] * g + b[1] * f, a[2] * g + b[2] * f, a[3] * g + b[3] * f)
         self._last = (t, p)
         return p
 
@@ -433,6 +440,63 @@ class RandomWalkEnv:
 
     def gm_step(self, st, dt, rng):
         return st
+
+
+def _monte_carlo(profile: str, seeds, T: float = 12.0, t0: float = 4.0, noise_scale: float = 1.0) -> dict:
+    """N = len(seeds) runs of T s (seeds 100 + s, truths 500 + s), from t0 on: the per-step
+    N-run mean NIS of
+    each group, the per-step mean NEES of (psi, u, v, r) and of the current, and the
+    adaptation's largest factor at every step."""
+    tn = NavTuning()
+    nis = {g: [] for g in ("position", "heading", "velocity", "yaw_rate", "accel")}
+    nees, nees_c, lam = [], [], []
+    N = len(seeds)
+    for seed in seeds:
+        env = RandomWalkEnv(tn, 500 + seed, T)
+        run = simulate(profile, T=T, seed=100 + seed, physics_step_s=0.02, keep_states=True, env=env,
+                       noise_scale=noise_scale)
+        keep = np.flatnonzero(run.t >= t0)
+        for g in nis:
+            nis[g].append([getattr(run.outs[k].nis, g) for k in keep])
+        sts = [run.states[k] for k in keep]
+        xs = np.array([st.xs for st in sts])
+        P = np.array([st.P for st in sts])
+        e = xs[:, 2:6] - run.truth[keep, 2:6]
+        e[:, 0] = (e[:, 0] + math.pi) % (2 * math.pi) - math.pi
+        ne = np.einsum("ki,ki->k", e, np.linalg.solve(P[:, 2:6, 2:6], e[:, :, None])[:, :, 0])
+        ec = xs[:, 8:10] - run.cur_true[keep]
+        nc = np.einsum("ki,ki->k", ec, np.linalg.solve(P[:, 8:10, 8:10], ec[:, :, None])[:, :, 0])
+        lam.extend(max(st.adapt[:3]) for st in sts)
+        nees.append(ne)
+        nees_c.append(nc)
+    return {"N": N, "nis": {g: np.mean(np.array(r), axis=0) for g, r in nis.items()},
+            "nees": np.mean(np.array(nees), axis=0), "nees_c": np.mean(np.array(nees_c), axis=0),
+            "lam": np.array(lam)}
+
+
+def _mc_failures(mc: dict) -> list[str]:
+    """Every acceptance criterion of the test below that ``mc`` fails (empty: consistent).
+    The per-step intervals are chi2(N m) / N at 95 % for the N that ran."""
+    N, bad = mc["N"], []
+    for g, avg in mc["nis"].items():
+        m = 1 if g in ("heading", "yaw_rate") else 2
+        lo, hi = _chi2_interval(N * m)
+        inside = float(np.mean((avg >= lo / N) & (avg <= hi / N)))
+        if inside < 0.85:
+            bad.append(f"NIS {g}: {inside:.2f} of the steps inside")
+        if abs(np.mean(avg) - m) > 0.2 * m:
+            bad.append(f"NIS {g}: grand mean {np.mean(avg):.3f}")
+    for key, m, (lo_m, hi_m) in (("nees", 4, (2.0, 4.4)), ("nees_c", 2, (0.5, 2.2))):
+        avg = mc[key]
+        lo, hi = _chi2_interval(N * m)
+        below = float(np.mean(avg <= hi / N))
+        if below < 0.95:
+            bad.append(f"{key}: {below:.2f} of the steps below the upper bound")
+        if not lo_m <= np.mean(avg) <= hi_m:
+            bad.append(f"{key}: grand mean {np.mean(avg):.3f}")
+    if np.quantile(mc["lam"], 0.99) > 10.0:
+        bad.append(f"adaptation: 99 % quantile {np.quantile(mc['lam'], 0.99):.1f}")
+    return bad
 
 
 @pytest.mark.parametrize("profile", ["standalone-gnss", "rtk-ins"])
@@ -460,42 +524,7 @@ def test_nis_and_nees_consistent_over_monte_carlo(profile):
     filter is conservative on v), current NEES 1.26 (standalone) and 1.79
     (rtk-ins); the adaptation's factor 1.0 on 99 % of the steps (max 5.7
     standalone, 16 rtk-ins: false detections under the filter's own model)."""
-    N, T, t0 = 40, 12.0, 4.0
-    tn = NavTuning()
-    nis = {g: [] for g in ("position", "heading", "velocity", "yaw_rate", "accel")}
-    nees, nees_c, lam = [], [], []
-    for seed in range(N):
-        env = RandomWalkEnv(tn, 500 + seed, T)
-        run = simulate(profile, T=T, seed=100 + seed, physics_step_s=0.02, keep_states=True, env=env)
-        keep = run.t >= t0
-        for g in nis:
-            nis[g].append([getattr(o.nis, g) for o, kk in zip(run.outs, keep) if kk])
-        ne, nc = [], []
-        for st, tr, cur, kk in zip(run.states, run.truth, run.cur_true, keep):
-            if not kk:
-                continue
-            e = np.array(st.xs[2:6]) - tr[2:6]
-            e[0] = ssa(e[0])
-            Pk = np.asarray(st.P)
-            ne.append(float(e @ np.linalg.solve(Pk[2:6, 2:6], e)))
-            ec = np.array(st.xs[8:10]) - cur
-            nc.append(float(ec @ np.linalg.solve(Pk[8:10, 8:10], ec)))
-            lam.append(max(st.adapt[:3]))
-        nees.append(ne)
-        nees_c.append(nc)
-    for g, rows in nis.items():
-        m = 1 if g in ("heading", "yaw_rate") else 2
-        avg = np.mean(np.array(rows), axis=0)
-        lo, hi = _chi2_interval(N * m)
-        inside = np.mean((avg >= lo / N) & (avg <= hi / N))
-        assert inside >= 0.85, (g, inside, float(np.mean(avg)))
-        assert abs(np.mean(avg) - m) <= 0.2 * m, (g, float(np.mean(avg)))
-    for rows, m, (lo_m, hi_m) in ((nees, 4, (2.0, 4.4)), (nees_c, 2, (0.5, 2.2))):
-        avg = np.mean(np.array(rows), axis=0)
-        lo, hi = _chi2_interval(N * m)
-        assert np.mean(avg <= hi / N) >= 0.95, (m, float(np.mean(avg)))
-        assert lo_m <= np.mean(avg) <= hi_m, (m, float(np.mean(avg)))
-    assert np.quantile(lam, 0.99) <= 10.0, np.quantile(lam, 0.99)
+    assert _mc_failures(_monte_carlo(profile, range(40))) == []
 
 
 # ------------------------------------------------------------------ (5) outliers
