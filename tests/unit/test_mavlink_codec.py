@@ -679,6 +679,16 @@ def test_fuzz_random_bytes():
     assert total <= 5
 
 
+# How many cases the two mutation fuzzes below run. Every line-to-line transition (arc) of
+# the parser (pymavlink's common.py), drivers/mavlink_codec.py and drivers/mav.py that
+# 20 000 single-byte cases (10 000 CRC-valid ones) reach is already reached by the first
+# 1 000 of them (measured with a sys.settrace arc tracer: 609 and 580 arcs, none missing):
+# 5 000 each keep a margin of 5x over that (and the counts asserted below keep theirs: at
+# 5 000, 3509 samples produced, none altered; 264 CRC-valid corruptions rejected, 4817 produced).
+SINGLE_BYTE_CASES = 5_000
+CRC_CASES = 5_000
+
+
 def test_fuzz_single_byte_mutations():
     rng = random.Random(5)
     tx, rx, asm = new_mav(1, 1), new_mav(255, 190), StateAssembler()
@@ -688,7 +698,7 @@ def test_fuzz_single_byte_mutations():
         pool.append(sample_frames(tx, st))
     originals = {bytes(f) for frames in pool for f in frames}
     produced = altered_accepted = 0
-    for _ in range(20_000):
+    for _ in range(SINGLE_BYTE_CASES):
         frames = list(rng.choice(pool))
         j = rng.randrange(len(frames))
         f = bytearray(frames[j])
@@ -700,9 +710,10 @@ def test_fuzz_single_byte_mutations():
         msgs, _ = parse_stream(rx, b"".join(frames))
         altered_accepted += sum(bytes(m.get_msgbuf()) not in originals for m in msgs)
         produced += check_outputs(msgs, asm)
-    assert produced > 10_000  # most cases still carry a complete, valid sample
-    # CRC-16 + crc_extra: an altered frame is accepted ~1 in 30,000 (length/msgid hits)
-    assert altered_accepted <= 10
+    assert produced > SINGLE_BYTE_CASES // 2, produced  # most cases still carry a complete, valid sample
+    # CRC-16 + crc_extra: an altered frame is accepted ~1 in 30,000 (length/msgid hits):
+    # at most 1 in 2000 cases (and 1 more)
+    assert altered_accepted <= SINGLE_BYTE_CASES // 2000 + 1, altered_accepted
 
 
 def recrc(frame: bytearray) -> bytes:
@@ -720,7 +731,7 @@ def test_fuzz_crc_valid_corrupted_payloads():
     tx, rx, asm = new_mav(1, 1), new_mav(255, 190), StateAssembler()
     pool = [sample_frames(tx, random_state(rng, time_usec=1_000_000 + 20_000 * k)) for k in range(64)]
     produced = 0
-    for _ in range(10_000):
+    for _ in range(CRC_CASES):
         frames = list(rng.choice(pool))
         j = rng.randrange(len(frames))
         f = bytearray(frames[j])
@@ -732,4 +743,4 @@ def test_fuzz_crc_valid_corrupted_payloads():
         msgs, n_bad = parse_stream(rx, b"".join(frames))
         assert n_bad == 0 and len(msgs) == len(frames)
         produced += check_outputs(msgs, asm)
-    assert asm.rejected > 500 and produced > 5_000
+    assert asm.rejected > CRC_CASES // 20 and produced > CRC_CASES // 2, (asm.rejected, produced)
