@@ -742,6 +742,7 @@ def test_fuzz_never_raises_no_nan_memory_flat():
         for i in range(FUZZ_FRAMES):
             if i == FUZZ_FRAMES - FUZZ_FRAMES // 4:
                 gc.collect()
+                before_stats, before = rx.stats.copy(), (rx.expired_count, rx.evicted_count)
                 tracemalloc.start()
                 mem.append(tracemalloc.get_traced_memory()[0])
             out = rx.feed(frames[i], clock[i])
@@ -769,6 +770,11 @@ def test_fuzz_never_raises_no_nan_memory_flat():
     assert sum(rx.stats.values()) == FUZZ_FRAMES             # one outcome per frame
     assert rx.stats["decoded"] > FUZZ_FRAMES // 50 and rx.echo_count > FUZZ_FRAMES // 200
     assert rx.expired_count > 0 and rx.evicted_count > 0
+    # the traced window had every kind of outcome the whole fuzz had (measured: all 18, 341
+    # expiries, all 17 evictions), so a leak on any path shows in the traced memory
+    window = {k for k, v in (rx.stats - before_stats).items() if v}
+    assert window == {k for k, v in rx.stats.items() if v}, window
+    assert rx.expired_count > before[0] and rx.evicted_count > before[1], before
     # the fuzz reached every reject reason except the caller-clock one
     assert {r for r in RejectReason if rx.stats[r]} == set(RejectReason) - {RejectReason.INVALID_NOW}, rx.stats
 
