@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import itertools
 import math
 from dataclasses import dataclass
 from typing import Callable
@@ -180,10 +181,13 @@ def simulate(
         tau = (min(max(thrust(t), -1.5e5), 3e5), min(max(m_r, -2e6), 2e6))
         prev = ship
         pst, _ = plant.transition(pst, ActuatorCommand(*tau), dt, rng)
-    A = np.array
+    def A(rows):  # np.array(rows), the same float64 values, without numpy's per-row sequence probing
+        return np.fromiter(itertools.chain.from_iterable(rows), float, count=len(rows) * len(rows[0])).reshape(
+            len(rows), len(rows[0]))
+
     t_a = np.arange(n) * dt
     return Run(t_a, A(tru), A(raw), A(est), A(d_t), A(d_e), A(c_t), A(c_e), outs, states,
-               A([sst.bias_n_m, sst.bias_e_m]), ekf)
+               np.array([sst.bias_n_m, sst.bias_e_m]), ekf)
 
 
 def rms(a) -> float:
