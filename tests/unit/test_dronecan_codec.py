@@ -604,7 +604,9 @@ def test_pure_no_bus_socket_or_clock(monkeypatch):
 
 # ------------------------------------------------------------------------ fuzz
 FUZZ_FRAMES = max(60_000, fuzz_frames(100_000))  # enough to fill the partial-transfer cap
-MEMORY_SLACK = 200_000       # bytes
+# bytes over the traced window, the last quarter of the frames: 100 kB over 15 000 frames
+# catches a leak of 7 B a frame, as 200 kB over the last half of them did
+MEMORY_SLACK = 100_000 * FUZZ_FRAMES // 60_000
 
 
 def _valid_pool(rng: random.Random) -> list[list[can.Message]]:
@@ -732,12 +734,16 @@ def test_fuzz_never_raises_no_nan_memory_flat():
     decoded_types: set[type] = set()
     max_partials = 0
     mem = []
-    gc.collect()
-    tracemalloc.start()
+    # Traced over the last quarter only (the rest fills the codec's tables, untraced, at 1/5
+    # of the cost): what the last quarter allocated and still holds at the end is the growth.
+    # Stricter than a traced whole run's end-minus-middle, where earlier objects freed in the
+    # traced window would offset a leak.
     try:
         for i in range(FUZZ_FRAMES):
-            if i == FUZZ_FRAMES // 2:
+            if i == FUZZ_FRAMES - FUZZ_FRAMES // 4:
                 gc.collect()
+                before_stats, before = rx.stats.copy(), (rx.expired_count, rx.evicted_count)
+                tracemalloc.start()
                 mem.append(tracemalloc.get_traced_memory()[0])
             out = rx.feed(frames[i], clock[i])
             frames[i] = None                                   # drop our reference as we go
@@ -764,6 +770,11 @@ def test_fuzz_never_raises_no_nan_memory_flat():
     assert sum(rx.stats.values()) == FUZZ_FRAMES             # one outcome per frame
     assert rx.stats["decoded"] > FUZZ_FRAMES // 50 and rx.echo_count > FUZZ_FRAMES // 200
     assert rx.expired_count > 0 and rx.evicted_count > 0
+    # the traced window had every kind of outcome the whole fuzz had (measured: all 18, 341
+    # expiries, all 17 evictions), so a leak on any path shows in the traced memory
+    window = {k for k, v in (rx.stats - before_stats).items() if v}
+    assert window == {k for k, v in rx.stats.items() if v}, window
+    assert rx.expired_count > before[0] and rx.evicted_count > before[1], before
     # the fuzz reached every reject reason except the caller-clock one
     assert {r for r in RejectReason if rx.stats[r]} == set(RejectReason) - {RejectReason.INVALID_NOW}, rx.stats
 
