@@ -9,22 +9,23 @@ import pytest
 
 from shipbase.config import load_scenario
 from shipbase.resources import config_file
-from shiphil.bridge import run_bridge
 from shiphil.inspect import RecordingError, _inspect_text_loaded, inspect_text, scan_recording
 from shiphil.offline import run_offline
+
+from liveruns import RECORDED_S, recorded_lockstep
 
 SCENARIO = config_file("scenarios/paper_line.toml")
 
 
 @pytest.fixture(scope="module")
 def recordings(tmp_path_factory):
+    """An offline recording, and the bridge recording test_recording reads (liveruns.py:
+    30 s of paper_line in lockstep, NFTSMC, rtk-ins), made once for both files."""
     d = tmp_path_factory.mktemp("rec")
     s = load_scenario(SCENARIO, duration_s=20.0)
     off = d / "offline.rrd"
     run_offline(s, "smc", rrd=str(off))
-    br = d / "bridge.rrd"
-    run_bridge(str(SCENARIO), s, "lockstep", "nftsmc", rrd=br)
-    return {"offline": off, "bridge": br}
+    return {"offline": off, "bridge": recorded_lockstep(tmp_path_factory)["rrd"]}
 
 
 @pytest.mark.parametrize("kind", ["offline", "bridge"])
@@ -39,7 +40,7 @@ def test_streaming_inspect_text_is_the_whole_file_one(recordings, kind, band, mo
 
 
 def test_bridge_recording_reads_back_every_step(recordings):
-    assert scan_recording(recordings["bridge"])["steps"] == 1000
+    assert scan_recording(recordings["bridge"])["steps"] == int(round(RECORDED_S * 50.0))
 
 
 def _synthetic(path, cut_base, cut_truth):

@@ -9,8 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from shiphil.bridge import run_bridge
-from shipbase.config import load_scenario
+from liveruns import RECORDED_S, recorded_lockstep
 from tests.conftest import scenario_path
 
 ENV = dict(os.environ)  # conftest points XDG at a private dir with rerun analytics disabled
@@ -99,27 +98,27 @@ def test_map_draws_north_up_and_east_right(tmp_path):
     assert m["/map/north:labels"] == ["N"] and m["/map/north:vectors"][0][1] < 0
 
 
-def test_lockstep_recording_has_every_step_of_both_processes(tmp_path):
-    import io
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """One recorded lockstep bridge run (liveruns.py: 30 s of paper_line, shared with
+    test_inspect_streaming) read by the tests below."""
+    return recorded_lockstep(tmp_path_factory)
 
-    from shiphil.progress import Progress
+
+def test_lockstep_recording_has_every_step_of_both_processes(recorded):
     from shiphil.recording import ned_to_map
 
-    p = scenario_path("paper_line")
-    s = load_scenario(p, duration_s=20.0)
-    out = tmp_path / "run.rrd"
-    prog = Progress(20.0, "run", io.StringIO(), delay_s=0.0, interval_s=0.0, tty=False)
-    run = run_bridge(p, s, "lockstep", "nftsmc", duration_s=20.0, rrd=out, progress=prog)
+    run, s, out = recorded, recorded["scenario"], recorded["rrd"]
     verify(out)
     # the progress line followed the autopilot's sim time to the end
-    sims = [float(line.split(": ")[1].split(" /")[0]) for line in prog.lines]
-    assert sims and sims == sorted(sims) and sims[-1] == 20.0, prog.lines
+    sims = [float(line.split(": ")[1].split(" /")[0]) for line in run["progress_lines"]]
+    assert sims and sims == sorted(sims) and sims[-1] == RECORDED_S, run["progress_lines"]
     # the merged map: the truth as the track, north up and east right
     track = read_map(out)["/map/track:positions"]
     np.testing.assert_allclose(track, ned_to_map(run["emulator"]["x"], run["emulator"]["y"]), atol=1e-3)
     rec = read_scalars(out)
     e, a = run["emulator"], run["autopilot"]
-    n = int(round(20.0 * s.control_rate_hz))
+    n = int(round(RECORDED_S * s.control_rate_hz))
     # the emulator's truth: every step, in order, no gap, no duplicate, equal values
     t, x = rec["/truth/x"]
     assert len(t) == len(e["stamp_us"]) == n
@@ -138,8 +137,8 @@ def test_lockstep_recording_has_every_step_of_both_processes(tmp_path):
         np.testing.assert_array_equal(v, a[col])
     # both telemetry logs beside the recording, read by pymavlink's own mavlogdump: every
     # command the autopilot sent and every state the vessel published, in order
-    assert run["tlogs"] == {"autopilot": str(tmp_path / "run.autopilot.tlog"),
-                            "vessel": str(tmp_path / "run.vessel.tlog")}
+    assert run["tlogs"] == {"autopilot": str(out.parent / "run.autopilot.tlog"),
+                            "vessel": str(out.parent / "run.vessel.tlog")}
     for side, sent in (("autopilot", "HIL_ACTUATOR_CONTROLS"), ("vessel", "LOCAL_POSITION_NED")):
         dump = subprocess.run([sys.executable, "-m", "pymavlink.tools.mavlogdump", "--types", sent,
                                run["tlogs"][side]], capture_output=True, text=True, timeout=60)
@@ -156,27 +155,152 @@ def test_lockstep_recording_has_every_step_of_both_processes(tmp_path):
             assert sorted(set(stamps)) == [k * 20 for k in range(n + 1)] and stamps == sorted(stamps)
 
 
-def test_sigterm_half_way_leaves_a_complete_readable_recording(tmp_path):
-    """SIGTERM to shiphil run once it is going: both children stop cleanly and the
-    recording is whole up to the stop. (A Ctrl-C to the whole group followed by SIGTERM
-    still ends with a child killed by SIGTERM now and then: issue 13's signal work.)"""
-    out = tmp_path / "stopped.rrd"
+def test_inspect_reports_the_summary_metrics_of_a_bridge_run(recorded, tmp_path):
+    """``shiphil inspect --json`` of the recording gives the run's summary metrics (the
+    summary ``shiphil run --summary`` writes: shiphil.bridge.summarise of the run)."""
+    import json
+
+    ins = tmp_path / "i.json"
+    r = subprocess.run([sys.executable, "-m", "shiphil.cli", "inspect", str(recorded["rrd"]), "--json", str(ins)],
+                       capture_output=True, text=True, env=ENV, timeout=120)
+    assert r.returncode == 0, r.stderr
+    a = recorded["summary"]["metrics"]
+    b = json.loads(ins.read_text())
+    assert set(a) == set(b)
+    assert a["convergence_time_s"] is not None  # 30 s: converged, every metric has a value
+    for k in a:
+        if a[k] is None:
+            assert b[k] is None, k
+        else:
+            assert b[k] == pytest.approx(a[k], rel=1e-9, abs=1e-12), k
+
+
+def _group_gone(pgid: int, within_s: float = 3.0) -> bool:
+    """Nobody left in the process group (the run's children and their recorders) within
+    ``within_s`` of the run's own exit."""
+    end = time.monotonic() + within_s
+    while True:
+        try:
+            os.killpg(pgid, 0)
+        except ProcessLookupError:
+            return True
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.1)
+
+
+def _until_first_progress(proc) -> list[str]:
+    seen = []
+    for line in proc.stderr:  # the run is going: its first progress line (10 %, 3 s sim)
+        seen.append(line)
+        if " s sim (" in line:
+            break
+    return seen
+
+
+def _sigterm_run(d):
+    """SIGTERM to shiphil run once it is going."""
+    out = d / "stopped.rrd"
     proc = subprocess.Popen(
         [sys.executable, "-m", "shiphil.cli", "run", str(scenario_path("paper_line")), "--mode", "realtime",
          "--duration", "30", "--rrd", str(out)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, start_new_session=True,
     )
-    seen = []
-    for line in proc.stderr:  # stopped once the run is going: its first progress line (10 %, 3 s sim)
-        seen.append(line)
-        if " s sim (" in line:
-            break
-    proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=60)
-    err = "".join(seen) + err
-    assert "Traceback" not in err and "did not stop cleanly" not in err, err
+    try:
+        seen = _until_first_progress(proc)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    return {"rc": proc.returncode, "err": "".join(seen) + err, "rrd": out, "group_gone": _group_gone(proc.pid)}
+
+
+def _sigkill_emulator_run(d):
+    """SIGKILL of the emulator 1 s after shiphil run's first progress line."""
+    out = d / "killed.rrd"
+    p = subprocess.Popen(
+        [sys.executable, "-m", "shiphil.cli", "run", str(scenario_path("paper_line")), "--mode", "realtime",
+         "--duration", "60", "--rrd", str(out)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, start_new_session=True,
+    )
+    try:
+        seen = _until_first_progress(p)
+        time.sleep(1.0)
+        kids = subprocess.run(["pgrep", "-g", str(p.pid), "-f", "shiphil.emulator_app"], capture_output=True,
+                              text=True)
+        pids = [int(x) for x in kids.stdout.split()]
+        if pids:
+            os.kill(min(pids), signal.SIGKILL)  # the emulator itself (its recorder has a larger pid)
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+    return {"rc": p.returncode, "err": "".join(seen) + err, "rrd": out, "found": bool(pids),
+            "group_gone": _group_gone(p.pid)}
+
+
+def _second_signal_run(d):
+    """The two apps by hand: SIGINT once both run (the autopilot's progress file past
+    1 s of sim time), SIGTERM 20 ms later, while each process cleans up."""
+    from shiphil.bridge import free_udp_port
+    from shiphil.recording import read_progress
+
+    port = free_udp_port()
+    cfg = str(scenario_path("paper_line"))
+    common = ["--config", cfg, "--mode", "realtime", "--duration", "30"]
+    emu = subprocess.Popen([sys.executable, "-m", "shiphil.emulator_app", *common, "--connect",
+                            f"udpout:127.0.0.1:{port}", "--rrd", str(d / "e.rrd")],
+                           stderr=subprocess.PIPE, text=True, env=ENV)
+    ap = subprocess.Popen([sys.executable, "-m", "shiphil.autopilot_app", *common, "--connect",
+                           f"udpin:127.0.0.1:{port}", "--rrd", str(d / "a.rrd"),
+                           "--progress-file", str(d / "progress")],
+                          stderr=subprocess.PIPE, text=True, env=ENV)
+    procs = {"autopilot": ap, "plant-emulator": emu}
+    try:
+        deadline = time.monotonic() + 60.0
+        while (read_progress(d / "progress") or 0.0) < 1.0 and time.monotonic() < deadline:
+            assert all(p.poll() is None for p in procs.values())
+            time.sleep(0.05)
+        for p in procs.values():
+            p.send_signal(signal.SIGINT)
+        time.sleep(0.02)
+        for p in procs.values():
+            p.send_signal(signal.SIGTERM)
+        errs = {name: p.communicate(timeout=60)[1] for name, p in procs.items()}
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    return {"rc": {n: p.returncode for n, p in procs.items()}, "err": errs, "parts": [d / "a.rrd", d / "e.rrd"]}
+
+
+@pytest.fixture(scope="module")
+def stopped(tmp_path_factory):
+    """The three realtime runs stopped by a signal, at the same time (each waits for its
+    run to get going, mostly sleeping): {"sigterm", "sigkill", "second"}."""
+    import concurrent.futures as cf
+
+    runs = {"sigterm": _sigterm_run, "sigkill": _sigkill_emulator_run, "second": _second_signal_run}
+    with cf.ThreadPoolExecutor(len(runs)) as ex:
+        futs = {k: ex.submit(f, tmp_path_factory.mktemp(k)) for k, f in runs.items()}
+        return {k: f.result() for k, f in futs.items()}
+
+
+def test_sigterm_half_way_leaves_a_complete_readable_recording(stopped):
+    """SIGTERM to shiphil run once it is going: both children stop cleanly, nobody is
+    left in the run's process group, and the recording is whole up to the stop. (A
+    Ctrl-C to the whole group followed by SIGTERM still ends with a child killed by
+    SIGTERM now and then: issue 13's signal work.)"""
+    r = stopped["sigterm"]
+    err, out = r["err"], r["rrd"]
+    assert r["rc"] != 0 and "Traceback" not in err and "did not stop cleanly" not in err, err
     assert err.strip().splitlines()[-1] == "shiphil: interrupted", err
     assert "(100%)" not in err, err  # a stopped run's progress does not claim the end
+    assert r["group_gone"], "children left in the run's process group"
     assert out.exists()
     verify(out)
     rec = read_scalars(out)
@@ -196,29 +320,6 @@ def test_sigterm_half_way_leaves_a_complete_readable_recording(tmp_path):
         assert len(rec[ent][0]) == len(mt), ent
     # the processes stopped at about the same moment: their last samples are close
     assert abs(rec["/truth/x"][0][-1] - rec["/estimate/x"][0][-1]) < 1.0
-
-
-def test_inspect_reports_the_summary_metrics_of_a_bridge_run(tmp_path):
-    rrd, summ, ins = tmp_path / "r.rrd", tmp_path / "s.json", tmp_path / "i.json"
-    r = subprocess.run(
-        [sys.executable, "-m", "shiphil.cli", "run", str(scenario_path("paper_line")), "--mode", "lockstep",
-         "--duration", "30", "--rrd", str(rrd), "--summary", str(summ)],
-        capture_output=True, text=True, env=ENV, timeout=180,
-    )
-    assert r.returncode == 0, r.stderr
-    r = subprocess.run([sys.executable, "-m", "shiphil.cli", "inspect", str(rrd), "--json", str(ins)],
-                       capture_output=True, text=True, env=ENV, timeout=120)
-    assert r.returncode == 0, r.stderr
-    import json
-
-    a = json.loads(summ.read_text())["metrics"]
-    b = json.loads(ins.read_text())
-    assert set(a) == set(b)
-    for k in a:
-        if a[k] is None:
-            assert b[k] is None, k
-        else:
-            assert b[k] == pytest.approx(a[k], rel=1e-9, abs=1e-12), k
 
 
 @pytest.mark.parametrize("cmd", [["inspect"], ["compare"], ["report", "--out", "OUT"]])
@@ -242,28 +343,15 @@ def test_missing_or_corrupt_recording_is_one_line_exit_2(tmp_path, cmd, capsys):
         assert len(lines) == 1 and str(path) in lines[0] and "Traceback" not in err
 
 
-def test_a_child_killed_hard_still_leaves_its_recording(tmp_path):
-    """SIGKILL of the emulator mid-run: its recorder process sees the pipe close
-    and writes what it had and its footer; the merged file verifies."""
-    out = tmp_path / "killed.rrd"
-    p = subprocess.Popen(
-        [sys.executable, "-m", "shiphil.cli", "run", str(scenario_path("paper_line")), "--mode", "realtime",
-         "--duration", "60", "--rrd", str(out)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, start_new_session=True,
-    )
-    seen = []
-    for line in p.stderr:  # killed once the run is going: its first progress line (3 s sim), then 1 s more
-        seen.append(line)
-        if " s sim (" in line:
-            break
-    time.sleep(1.0)
-    kids = subprocess.run(["pgrep", "-g", str(p.pid), "-f", "shiphil.emulator_app"], capture_output=True, text=True)
-    pids = [int(x) for x in kids.stdout.split()]
-    assert pids
-    os.kill(min(pids), signal.SIGKILL)  # the emulator itself (its recorder has a larger pid)
-    _, err = p.communicate(timeout=60)
-    err = "".join(seen) + err
-    assert p.returncode == 1 and "plant-emulator failed" in err
+def test_a_child_killed_hard_still_leaves_its_recording(stopped):
+    """SIGKILL of the emulator mid-run: the run fails naming it (no traceback) and stops
+    the autopilot, nobody is left in its process group; the emulator's recorder process
+    sees the pipe close and writes what it had and its footer; the merged file verifies."""
+    r = stopped["sigkill"]
+    err, out = r["err"], r["rrd"]
+    assert r["found"], "emulator process not found"
+    assert r["rc"] == 1 and "plant-emulator failed" in err and "Traceback" not in err, err
+    assert r["group_gone"], "children left in the run's process group"
     verify(out)
     rec = read_scalars(out)
     t, _ = rec["/truth/x"]
@@ -273,36 +361,13 @@ def test_a_child_killed_hard_still_leaves_its_recording(tmp_path):
     np.testing.assert_allclose(np.diff(t), 0.02, atol=1e-6)
 
 
-def test_a_second_signal_during_cleanup_does_not_crash_either_process(tmp_path):
+def test_a_second_signal_during_cleanup_does_not_crash_either_process(stopped):
     """SIGINT, then SIGTERM 20 ms later while the process cleans up (its neutral command,
     its recording's footer): a clean stop, exit 0, the recording whole. It used to be a
     traceback out of the cleanup and exit 1 in both processes."""
-    from shiphil.bridge import free_udp_port
-
-    port = free_udp_port()
-    cfg = str(scenario_path("paper_line"))
-    common = ["--config", cfg, "--mode", "realtime", "--duration", "30"]
-    emu = subprocess.Popen([sys.executable, "-m", "shiphil.emulator_app", *common, "--connect",
-                            f"udpout:127.0.0.1:{port}", "--rrd", str(tmp_path / "e.rrd")],
-                           stderr=subprocess.PIPE, text=True, env=ENV)
-    ap = subprocess.Popen([sys.executable, "-m", "shiphil.autopilot_app", *common, "--connect",
-                           f"udpin:127.0.0.1:{port}", "--rrd", str(tmp_path / "a.rrd")],
-                          stderr=subprocess.PIPE, text=True, env=ENV)
-    procs = {"autopilot": ap, "plant-emulator": emu}
-    try:
-        time.sleep(6.0)
-        for p in procs.values():
-            p.send_signal(signal.SIGINT)
-        time.sleep(0.02)
-        for p in procs.values():
-            p.send_signal(signal.SIGTERM)
-        errs = {name: p.communicate(timeout=60)[1] for name, p in procs.items()}
-    finally:
-        for p in procs.values():
-            if p.poll() is None:
-                p.kill()
-    for name, p in procs.items():
-        assert p.returncode == 0 and "Traceback" not in errs[name], (name, errs[name])
-        assert "stopped by signal" in errs[name]
-    for part in ("a.rrd", "e.rrd"):
-        verify(tmp_path / part)
+    r = stopped["second"]
+    for name, rc in r["rc"].items():
+        assert rc == 0 and "Traceback" not in r["err"][name], (name, r["err"][name])
+        assert "stopped by signal" in r["err"][name]
+    for part in r["parts"]:
+        verify(part)
