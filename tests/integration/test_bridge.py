@@ -1,7 +1,5 @@
 """The HIL bridge with real processes over real UDP sockets on 127.0.0.1."""
 
-import os
-import signal
 import subprocess
 import sys
 import time
@@ -108,45 +106,25 @@ def test_no_heartbeat_within_timeout(tmp_path):
 
 
 @pytest.mark.parametrize("bad", [["--profile", "px4"], ["--controller", "pid"], ["--mode", "warp"]])
-def test_unknown_profile_controller_or_mode(bad):
-    r = _cli(sys.executable, "-m", "shiphil.cli", "run", str(scenario_path("paper_line")), "--mode", "lockstep", *bad)
-    assert r.returncode == 2 and "Traceback" not in r.stderr and "invalid choice" in r.stderr
+def test_unknown_profile_controller_or_mode(bad, capsys):
+    """The first case as a real process (where a traceback would show on stderr), the
+    others through the CLI's main in this process (argparse's exit 2 and message)."""
+    args = ["run", str(scenario_path("paper_line")), "--mode", "lockstep", *bad]
+    if bad[0] == "--profile":
+        r = _cli(sys.executable, "-m", "shiphil.cli", *args)
+        rc, err = r.returncode, r.stderr
+    else:
+        from shiphil import cli
+
+        with pytest.raises(SystemExit) as ei:
+            cli.main(args)
+        rc, err = ei.value.code, capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err and "invalid choice" in err
 
 
-def test_sigterm_stops_both_children_no_orphans():
-    p = subprocess.Popen(
-        [sys.executable, "-m", "shiphil.cli", "run", str(scenario_path("paper_line")), "--mode", "realtime",
-         "--duration", "60", "--no-record"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
-    )
-    time.sleep(4.0)
-    p.send_signal(signal.SIGTERM)
-    out, err = p.communicate(timeout=30)
-    assert p.returncode != 0
-    time.sleep(0.5)
-    with pytest.raises(ProcessLookupError):  # nobody left in the run's process group
-        os.killpg(p.pid, 0)
-
-
-def test_dead_child_fails_the_run_with_its_message():
-    # the emulator is killed mid-run: the run fails naming it, and stops the autopilot
-
-    p = subprocess.Popen(
-        [sys.executable, "-m", "shiphil.cli", "run", str(scenario_path("paper_line")), "--mode", "realtime",
-         "--duration", "60", "--no-record"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
-    )
-    time.sleep(4.0)
-    kids = subprocess.run(["pgrep", "-g", str(p.pid), "-f", "shiphil.emulator_app"], capture_output=True, text=True)
-    pids = [int(x) for x in kids.stdout.split()]
-    assert pids, "emulator process not found"
-    os.kill(pids[0], signal.SIGKILL)
-    out, err = p.communicate(timeout=30)
-    assert p.returncode == 1
-    assert "plant-emulator failed" in err and "Traceback" not in err
-    time.sleep(0.5)
-    with pytest.raises(ProcessLookupError):
-        os.killpg(p.pid, 0)
+# SIGTERM to shiphil run (both children stop, nobody left in its process group) and a
+# child killed mid-run (the run fails naming it, the other stopped, nobody left): the
+# realtime runs of test_recording.py, which also read their recordings back
 
 
 def test_standalone_gnss_needs_the_state_filter():

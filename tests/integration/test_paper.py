@@ -8,19 +8,15 @@ from __future__ import annotations
 
 import io
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from shipbase.config import load_scenario
 from shipbase.resources import config_file
 from shiphil.metrics import METRIC_KEYS
-from shiphil.offline import run_offline
 from shiphil.paper import _robust_range, make_paper, plot_comparison
 from shiphil.progress import Progress
-
-# one xdist worker runs this module: its tests share a module-scoped fixture
-pytestmark = pytest.mark.xdist_group("paper")
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 LINE = config_file("scenarios/paper_line.toml")
@@ -32,28 +28,6 @@ def assert_png(path, min_bytes=5_000):
     data = path.read_bytes()
     assert data[:8] == PNG_MAGIC, f"{path.name} is not a PNG"
     assert len(data) > min_bytes, f"{path.name} is only {len(data)} bytes"
-
-
-@pytest.fixture(scope="module")
-def short_runs():
-    scenario = load_scenario(LINE, duration_s=5.0)
-    return {"NFTSMC": run_offline(scenario, "nftsmc"), "SMC": run_offline(scenario, "smc")}
-
-
-def test_plot_comparison_writes_five_pngs(short_runs, tmp_path):
-    out = tmp_path / "figs"  # does not exist yet
-    paths = plot_comparison(short_runs, "paper_line (short)", out, "line")
-    assert [p.name for p in paths] == [f"line_{s}.png" for s in SUFFIXES]
-    for p in paths:
-        assert p.parent == out
-        assert_png(p)
-
-
-def test_plot_comparison_single_run_and_unknown_label(short_runs, tmp_path):
-    paths = plot_comparison({"other": short_runs["SMC"]}, "one run", tmp_path, "one")
-    assert len(paths) == 5
-    for p in paths:
-        assert_png(p)
 
 
 def test_plot_comparison_needs_a_run(tmp_path):
@@ -71,10 +45,28 @@ def test_robust_range_clips_short_spikes():
 
 def test_make_paper_short(tmp_path, monkeypatch):
     # The default scenarios are the shipped ones, found from any CWD.
+    # make_paper draws through plot_comparison: each call's paths are checked (the five
+    # figures of a scenario and variant, named by stem and figure, in the directory
+    # make_paper creates: it does not exist yet), the PNGs themselves below
+    import shiphil.paper as paper
+
+    calls = []
+
+    def spy(runs, title, out_dir, stem):
+        paths = plot_comparison(runs, title, out_dir, stem)
+        calls.append((sorted(runs), Path(out_dir), stem, paths))
+        return paths
+
+    monkeypatch.setattr(paper, "plot_comparison", spy)
     monkeypatch.chdir(tmp_path)
     out = tmp_path / "paper" / "out"
     prog = Progress(32.0, "paper", io.StringIO(), delay_s=0.0, interval_s=0.0, tty=False)
     res = make_paper(out, duration_s=4.0, progress=prog)
+    assert [c[2] for c in calls] == ["paper_line", "paper_line_robust", "paper_curve", "paper_curve_robust"]
+    for labels, out_dir, stem, paths in calls:
+        assert labels == ["NFTSMC", "SMC"] and out_dir == out
+        assert [p.name for p in paths] == [f"{stem}_{s}.png" for s in SUFFIXES]
+        assert all(p.parent == out for p in paths)
     # one line over the batch: 2 scenarios x 2 variants x 2 controllers x 4 s
     assert prog.lines[-1].startswith("paper: run 8/8 paper_curve_robust smc: 32.0 / 32 s sim (100%)")
     assert len(prog.lines) == 10
@@ -111,7 +103,21 @@ def test_make_paper_short(tmp_path, monkeypatch):
         assert loaded[name]["paper"]["nftsmc"] != loaded[name]["robust"]["nftsmc"]
 
 
-def test_make_paper_one_controller_and_actuators(tmp_path):
+def test_make_paper_one_controller_and_actuators(tmp_path, monkeypatch):
+    """One controller: make_paper draws a single run; drawn here under a label of no known
+    controller (the fallback style): the five figures are real PNGs. (Drawing costs 0.5 s
+    of CPU a figure: one single-run set, not a second one in a test of its own.)"""
+    import shiphil.paper as paper
+
+    drawn = []
+
+    def relabelled(runs, title, out_dir, stem):
+        assert list(runs) == ["NFTSMC"]
+        paths = plot_comparison({"other": runs["NFTSMC"]}, title, out_dir, stem)
+        drawn.extend(paths)
+        return paths
+
+    monkeypatch.setattr(paper, "plot_comparison", relabelled)
     res = make_paper(
         tmp_path,
         scenarios=(str(LINE),),
@@ -124,3 +130,6 @@ def test_make_paper_one_controller_and_actuators(tmp_path):
     assert list(res["paper_line"]["paper"]) == ["nftsmc"]
     md = (tmp_path / "results.md").read_text(encoding="utf-8")
     assert "propeller_rudder" in md and "| metric | NFTSMC |" in md
+    assert [p.name for p in drawn] == [f"paper_line_{s}.png" for s in SUFFIXES]
+    for p in drawn:
+        assert_png(p)

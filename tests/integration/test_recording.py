@@ -155,15 +155,18 @@ def test_lockstep_recording_has_every_step_of_both_processes(recorded):
             assert sorted(set(stamps)) == [k * 20 for k in range(n + 1)] and stamps == sorted(stamps)
 
 
-def test_inspect_reports_the_summary_metrics_of_a_bridge_run(recorded, tmp_path):
+def test_inspect_reports_the_summary_metrics_of_a_bridge_run(recorded, tmp_path, capsys):
     """``shiphil inspect --json`` of the recording gives the run's summary metrics (the
-    summary ``shiphil run --summary`` writes: shiphil.bridge.summarise of the run)."""
+    summary ``shiphil run --summary`` writes: shiphil.bridge.summarise of the run). The
+    CLI's main in this process: the command as a process (its exit code, no traceback)
+    is test_missing_or_corrupt_recording_is_one_line_exit_2's."""
     import json
 
+    from shiphil import cli
+
     ins = tmp_path / "i.json"
-    r = subprocess.run([sys.executable, "-m", "shiphil.cli", "inspect", str(recorded["rrd"]), "--json", str(ins)],
-                       capture_output=True, text=True, env=ENV, timeout=120)
-    assert r.returncode == 0, r.stderr
+    assert cli.main(["inspect", str(recorded["rrd"]), "--json", str(ins)]) == 0
+    assert "paper_line" in capsys.readouterr().out
     a = recorded["summary"]["metrics"]
     b = json.loads(ins.read_text())
     assert set(a) == set(b)

@@ -13,11 +13,14 @@ from tests.conftest import scenario_path
 def test_can_line_with_rtk_ins_converges_and_rarely_saturates(link):
     """can_line (paper_line through a propeller and a rudder) in lockstep with
     the default sensors: inside 1 m within 60 s and at most 15% of the steps
-    with a demand at its limit, rudder rate included (measured 24.0 s and 4.3%
-    over both links; before: never converged, 87% saturated)."""
+    with a demand at its limit, rudder rate included (measured over 60 s: 24.0 s
+    and 10.7% over both links, the share of the transient larger than over 90 s,
+    7.1%; before: never converged, 87% saturated). 60 s: the convergence time
+    counts only if the error then stays inside the band to the end, here 36 s.
+    The CAN link costs about 3 ms of CPU a step, the run 7 s at 60 s, 12 s at 90 s."""
     p = scenario_path("can_line")
-    s = load_scenario(p, duration_s=90.0)
-    summ = summarise(run_bridge(p, s, "lockstep", "nftsmc", duration_s=90.0, link=link), s, "nftsmc", "lockstep")
+    s = load_scenario(p, duration_s=60.0)
+    summ = summarise(run_bridge(p, s, "lockstep", "nftsmc", duration_s=60.0, link=link), s, "nftsmc", "lockstep")
     m = summ["metrics"]
     assert summ["sensors"] == "rtk-ins" and summ["command_link"] == link
     assert m["convergence_time_s"] is not None and m["convergence_time_s"] <= 60.0
