@@ -64,15 +64,46 @@ def ray_local():
     ray.shutdown()
 
 
+def _interrupted_then_resumed(spec, f, out):
+    """``shiphil campaign`` (a process, one worker) stopped by SIGINT once 30% is done,
+    what it left read, then --resume twice: {"rc", "err", "part", "summary", "resumed",
+    "again", "resumed_rows", "again_rows"}."""
+    p = subprocess.Popen([sys.executable, "-m", "shiphil.cli", "campaign", str(f), "--out", str(out),
+                          "--workers", "1", "--record", "none"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    seen = []
+    try:
+        for line in p.stderr:
+            seen.append(line)
+            m = re.search(r"\((\d+)%\)", line)
+            if m and int(m.group(1)) >= 30:  # one plain line every 10% (stderr is not a terminal)
+                p.send_signal(signal.SIGINT)
+                break
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    got = {"rc": p.returncode, "err": "".join(seen) + err, "part": read_rows(out),
+           "summary": json.loads((out / "summary.json").read_text())}
+    got["resumed"] = run_campaign(spec, out, resume=True, workers=2, record="none", report=False, tty=False)
+    got["resumed_rows"] = read_rows(out)
+    got["again"] = run_campaign(spec, out, resume=True, workers=2, record="none", report=False, tty=False)
+    got["again_rows"] = read_rows(out)
+    return got
+
+
 @pytest.fixture(scope="module")
 def small(tmp_path_factory, ray_local):
+    """The small campaign run twice: "a" at once; "b" stopped by Ctrl-C at 30% and
+    resumed (every row of "b" computed again, the first ones in another process)."""
     d = tmp_path_factory.mktemp("campaign")
     f = d / "small.toml"
     f.write_text(SMALL)
     spec = load_campaign(f)
     a = run_campaign(spec, d / "a", workers=2, record="none", report=False, tty=False)
-    b = run_campaign(spec, d / "b", workers=2, record="none", report=False, tty=False)
-    return {"dir": d, "file": f, "spec": spec, "a": a, "b": b}
+    stopped = _interrupted_then_resumed(spec, f, d / "interrupted")
+    return {"dir": d, "file": f, "spec": spec, "a": a, "b": stopped["resumed"], "stopped": stopped}
 
 
 def test_rows_columns_and_statuses(small):
@@ -126,7 +157,9 @@ def test_a_case_is_what_a_single_run_gives(small):
 
 
 def test_same_file_twice_gives_identical_rows(small):
+    """"b" is the same file run again (stopped and resumed: each of its rows computed anew)."""
     a, b = read_rows(small["a"].out), read_rows(small["b"].out)
+    assert len(a) == len(b) == PLANNED
     assert without_wall(a) == without_wall(b)
     assert [r["wall_s"] for r in a] != [r["wall_s"] for r in b]  # the wall times are real measurements
 
@@ -176,42 +209,28 @@ final_error_m = {{ max = 0.5 }}
     assert without_wall(read_rows(o.out)) == without_wall(rows)  # recording changes nothing in the table
 
 
-def test_ctrl_c_keeps_finished_rows_and_resume_gives_the_same_table(small, ray_local):
-    out = small["dir"] / "interrupted"
-    p = subprocess.Popen([sys.executable, "-m", "shiphil.cli", "campaign", str(small["file"]), "--out", str(out),
-                          "--workers", "1", "--record", "none"],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    seen = []
-    try:
-        for line in p.stderr:
-            seen.append(line)
-            m = re.search(r"\((\d+)%\)", line)
-            if m and int(m.group(1)) >= 30:  # one plain line every 10% (stderr is not a terminal)
-                p.send_signal(signal.SIGINT)
-                break
-        _, err = p.communicate(timeout=60)
-    finally:
-        if p.poll() is None:
-            p.kill()
-    assert p.returncode == 130, "".join(seen) + err
-    last = err.strip().splitlines()[-1]
+def test_ctrl_c_keeps_finished_rows_and_resume_gives_the_same_table(small):
+    st, out = small["stopped"], small["dir"] / "interrupted"
+    assert st["rc"] == 130, st["err"]
+    last = st["err"].strip().splitlines()[-1]
     assert last.startswith("shiphil: interrupted: ") and f"--out {out} --resume" in last
-    part = read_rows(out)
+    part = st["part"]
     assert 0.3 * PLANNED <= len(part) < PLANNED
     full = {(r["case_id"], r["controller"]): r for r in without_wall(read_rows(small["a"].out))}
     assert all(full[(r["case_id"], r["controller"])] == r for r in without_wall(part))  # finished rows are whole
-    s = json.loads((out / "summary.json").read_text())
+    s = st["summary"]
     assert s["interrupted"] and not s["complete"] and s["cases"] == len(part)
     # --resume runs the rest only, and the table equals the uninterrupted one
-    res = run_campaign(small["spec"], out, resume=True, workers=2, record="none", report=False, tty=False)
+    res = st["resumed"]
+    assert res.out == out
     assert res.summary["ran_this_time"] == PLANNED - len(part) and res.summary["complete"]
-    assert without_wall(read_rows(out)) == without_wall(read_rows(small["a"].out))
+    assert without_wall(st["resumed_rows"]) == without_wall(read_rows(small["a"].out))
     import pyarrow.parquet as pq
 
     assert pq.read_schema(out / "results.parquet").equals(pq.read_schema(small["a"].out / "results.parquet"))
     # nothing left to run: a second resume runs nothing and changes nothing
-    again = run_campaign(small["spec"], out, resume=True, workers=2, record="none", report=False, tty=False)
-    assert again.summary["ran_this_time"] == 0 and without_wall(read_rows(out)) == without_wall(read_rows(small["a"].out))
+    again = st["again"]
+    assert again.summary["ran_this_time"] == 0 and without_wall(st["again_rows"]) == without_wall(read_rows(small["a"].out))
 
 
 def test_existing_results_need_resume_and_the_same_campaign(small, tmp_path):

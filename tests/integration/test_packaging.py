@@ -2,10 +2,11 @@
 virtual environment, run from an empty directory.
 
 No network: the wheel is built from a copy of the sources with this
-environment's setuptools (no build isolation, so nothing is fetched), and the
-fresh environment gets only the wheel; its dependencies come from this
-environment's site-packages through a .pth line (read as a path, so the
-editable install's finder there is never loaded). About 15 s.
+environment's setuptools (its PEP 517 hook, no build isolation, so nothing is
+fetched), and pip installs it, alone, into the fresh environment; its
+dependencies come from this environment's site-packages through a .pth line
+(read as a path, so the editable install's finder there is never loaded).
+About 15 s.
 """
 
 from __future__ import annotations
@@ -52,8 +53,11 @@ def installed(tmp_path_factory):
     ])
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME", "VIRTUAL_ENV")}
     env["MPLBACKEND"] = "Agg"
-    _run([sys.executable, "-m", "pip", "wheel", ".", "--no-deps", "--no-build-isolation", "--no-index",
-          "-q", "-w", tmp / "dist"], cwd=src, env=env)
+    # the PEP 517 build hook pip's `pip wheel --no-build-isolation` calls, called as pip
+    # would (in a process of its own, in the source tree), without pip's own start-up
+    # (1.5 s of CPU of the 2.1 s); the same wheel, file for file
+    _run([sys.executable, "-c", "import sys, setuptools.build_meta as b; b.build_wheel(sys.argv[1])",
+          tmp / "dist"], cwd=src, env=env)
     (wheel,) = (tmp / "dist").glob("shiphil-*.whl")
 
     target = tmp / "venv"

@@ -4,7 +4,8 @@ a user runs it (a subprocess). With the key (here from the scenario's
 ``[hil.signing] key_file``, relative to the scenario, run from another
 directory) the vessel is usable, and the emulator binds to the check (it
 took the check's signed HEARTBEATs); with an unsigned vessel the frames are
-dropped, counted and reported. About 6 s each (mostly waiting)."""
+dropped, counted and reported. The four checks run at once, about 6 s (mostly
+waiting)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,8 @@ import signal
 import subprocess
 import sys
 import time
+
+import pytest
 
 from shiphil.bridge import free_udp_port
 
@@ -74,10 +77,36 @@ def _line(out: str, what: str) -> str:
     return line
 
 
-def test_signed_vessel_with_the_key_from_the_scenario_is_usable(tmp_path):
-    key = _key(tmp_path / "scen" / "keys" / "boat.key")
-    scen = _scenario_with_key(tmp_path, "keys/boat.key")  # relative to the scenario, not to the cwd
-    (rc, out, err), emu_err = _check_against_emulator(tmp_path, ["--config", str(scen)], key, seconds=4)
+@pytest.fixture(scope="module")
+def checks(tmp_path_factory):
+    """The four checks at once (about 6 s in all, mostly waiting): a signed vessel with
+    the key from the scenario; an unsigned vessel checked with a key (every frame
+    dropped, counted), a vessel signing with another key (bad signatures), and a signed
+    vessel checked without a key (the vessel drops us). Each: ((rc, stdout, stderr),
+    the emulator's stderr)."""
+    import concurrent.futures as cf
+
+    tmp = tmp_path_factory.mktemp("checks")
+    signed = tmp / "signed"
+    key = _key(signed / "scen" / "keys" / "boat.key")
+    scen = _scenario_with_key(signed, "keys/boat.key")  # relative to the scenario, not to the cwd
+    ours, theirs = _key(tmp / "ours.key"), _key(tmp / "theirs.key", bytes(range(100, 132)))
+    dirs = [tmp / n for n in ("unsigned", "other", "nokey")]
+    for d in dirs:
+        d.mkdir()
+    with cf.ThreadPoolExecutor(4) as ex:
+        futures = {"signed": ex.submit(_check_against_emulator, signed, ["--config", str(scen)], key, 4),
+                   "unsigned": ex.submit(_check_against_emulator, dirs[0], ["--signing-key", str(ours)], None),
+                   "other": ex.submit(_check_against_emulator, dirs[1], ["--signing-key", str(ours)], theirs),
+                   "nokey": ex.submit(_check_against_emulator, dirs[2], [], ours)}
+        out = {k: f.result() for k, f in futures.items()}
+    out["key"] = key
+    return out
+
+
+def test_signed_vessel_with_the_key_from_the_scenario_is_usable(checks):
+    key = checks["key"]
+    (rc, out, err), emu_err = checks["signed"]
     assert rc == 0, out + err + emu_err
     sig = _line(out, "signing")
     assert sig.split()[0] == "ok" and "none dropped" in sig, out
@@ -91,21 +120,11 @@ def test_signed_vessel_with_the_key_from_the_scenario_is_usable(tmp_path):
     assert (key.parent / "boat.key.autopilot.state").exists()
 
 
-def test_unsigned_vessel_other_key_and_no_key_are_counted_and_reported(tmp_path):
-    """Three checks at once (about 6 s in all): an unsigned vessel checked with a key
-    (every frame dropped, counted), a vessel signing with another key (bad
-    signatures), and a signed vessel checked without a key (the vessel drops us)."""
-    import concurrent.futures as cf
-
-    ours, theirs = _key(tmp_path / "ours.key"), _key(tmp_path / "theirs.key", bytes(range(100, 132)))
-    dirs = [tmp_path / n for n in ("unsigned", "other", "nokey")]
-    for d in dirs:
-        d.mkdir()
-    with cf.ThreadPoolExecutor(3) as ex:
-        futures = [ex.submit(_check_against_emulator, dirs[0], ["--signing-key", str(ours)], None),
-                   ex.submit(_check_against_emulator, dirs[1], ["--signing-key", str(ours)], theirs),
-                   ex.submit(_check_against_emulator, dirs[2], [], ours)]
-        (unsigned, emu_u), (other, emu_o), (nokey, emu_n) = [f.result() for f in futures]
+def test_unsigned_vessel_other_key_and_no_key_are_counted_and_reported(checks):
+    """An unsigned vessel checked with a key (every frame dropped, counted), a vessel
+    signing with another key (bad signatures), and a signed vessel checked without a key
+    (the vessel drops us)."""
+    (unsigned, emu_u), (other, emu_o), (nokey, emu_n) = checks["unsigned"], checks["other"], checks["nokey"]
     for rc, out, err in (unsigned, other, nokey):
         assert rc == 1 and "usable: NO" in out and "Traceback" not in err, out + err
     # an unsigned vessel: every frame dropped and counted, none used
