@@ -18,9 +18,11 @@ from shipbase.config import load_scenario
 from shiphil.history import History
 from tests.conftest import scenario_path
 
-# the shared recorded lockstep run: paper_line, NFTSMC, the default sensors (rtk-ins);
-# 30 s: past the convergence (about 22 s), so every summary metric has a value
-RECORDED_S = 30.0
+# the shared recorded lockstep run: paper_line, NFTSMC, sensor noise off (so that it is
+# also test_bridge's lockstep = offline run of paper_line), 60 s: the equivalence's
+# length, well past the convergence, so every summary metric has a value
+RECORDED_S = 60.0
+RECORDED_SENSORS = "none"
 
 
 def shared_dir(tmp_path_factory, name: str) -> Path:
@@ -35,7 +37,7 @@ def shared_dir(tmp_path_factory, name: str) -> Path:
 
 
 def recorded_lockstep(tmp_path_factory) -> dict:
-    """The run of ``run_bridge(paper_line, lockstep, nftsmc, rrd=..., progress=...)``:
+    """The run of ``run_bridge(paper_line, lockstep, nftsmc, sensors="none", rrd=..., progress=...)``:
     {"autopilot", "emulator" (Histories), "rrd", "tlogs", "progress_lines" (the
     Progress lines reported into), "summary" (shiphil.bridge.summarise's, as
     ``shiphil run --summary`` writes it), "scenario", "dir"}."""
@@ -49,7 +51,8 @@ def recorded_lockstep(tmp_path_factory) -> dict:
             p = scenario_path("paper_line")
             s = load_scenario(p, duration_s=RECORDED_S)
             prog = Progress(RECORDED_S, "run", io.StringIO(), delay_s=0.0, interval_s=0.0, tty=False)
-            run = run_bridge(p, s, "lockstep", "nftsmc", duration_s=RECORDED_S, rrd=d / "run.rrd", progress=prog)
+            run = run_bridge(p, s, "lockstep", "nftsmc", sensors=RECORDED_SENSORS, duration_s=RECORDED_S,
+                             rrd=d / "run.rrd", progress=prog)
             for side in ("autopilot", "emulator"):
                 shutil.copyfile(run[side].path, d / f"{side}.hist")
             summ = summarise(run, s, "nftsmc", "lockstep")

@@ -12,9 +12,11 @@ from shipbase.config import load_scenario
 from shiphil.offline import run_offline
 from tests.conftest import SCENARIOS, scenario_path
 
+from liveruns import RECORDED_S, RECORDED_SENSORS, recorded_lockstep
+
 
 @pytest.mark.parametrize("sc", ["paper_line", "paper_curve"])
-def test_lockstep_reproduces_offline(sc):
+def test_lockstep_reproduces_offline(sc, tmp_path_factory):
     """With sensor noise off, lockstep over MAVLink = offline, step for step.
 
     What differs is only the float32 of LOCAL_POSITION_NED/ATTITUDE and
@@ -30,7 +32,13 @@ def test_lockstep_reproduces_offline(sc):
     p = scenario_path(sc)
     s = load_scenario(p, duration_s=60.0)
     off = run_offline(s, "nftsmc")
-    run = run_bridge(p, s, "lockstep", "nftsmc", sensors="none", duration_s=60.0)
+    if sc == "paper_line":  # this very run, recorded, is the one test_recording reads (liveruns.py)
+        run = recorded_lockstep(tmp_path_factory)
+        assert (RECORDED_S, RECORDED_SENSORS) == (60.0, "none") and run["summary"]["sensors"] == "none"
+        mb = run["summary"]["metrics"]
+    else:
+        run = run_bridge(p, s, "lockstep", "nftsmc", sensors="none", duration_s=60.0)
+        mb = summarise(run, s, "nftsmc", "lockstep")["metrics"]
     m = merged(run)
     assert len(m["ap_t"]) == len(off["t"]) == 3000
     np.testing.assert_allclose(m["ap_t"], off["t"], atol=1e-9)
@@ -38,7 +46,7 @@ def test_lockstep_reproduces_offline(sc):
         np.testing.assert_allclose(m["true_" + k], off[k], atol=1e-3, rtol=0)
     np.testing.assert_allclose(m["true_psi"], off["psi"], atol=1e-4, rtol=0)
     np.testing.assert_allclose(m["true_u"], off["u"], atol=1e-3, rtol=0)
-    mo, mb = off.metrics(), summarise(run, s, "nftsmc", "lockstep")["metrics"]
+    mo = off.metrics()
     assert mb["convergence_time_s"] == pytest.approx(mo["convergence_time_s"], abs=1e-6)
     assert mb["iae_m_s"] == pytest.approx(mo["iae_m_s"], rel=1e-5)
     assert mb["tv_tau_u_N"] == pytest.approx(mo["tv_tau_u_N"], rel=1e-4)
@@ -131,12 +139,15 @@ def test_standalone_gnss_needs_the_state_filter():
     """Standalone GNSS (1.5 m white noise, a constant bias drawn with 1 m per
     axis): with the navigation EKF (the default "auto" for noisy sensors) the
     error settles at the bias, which no filter can see, plus a few cm of
-    filtered noise, and the yaw moment is rarely saturated (unfiltered: 43%)."""
+    filtered noise, and the yaw moment is rarely saturated (unfiltered: 43%).
+    100 s: 40 s after the filter has settled (t > 60 s); measured over 100 s, saturated
+    3.3% of the steps (over the scenario's 150 s: 2.2%), rms at the bias - 0.01 m,
+    max at the bias + 0.10 m."""
     from plant_emulator.sensors import Origin, SensorModel, get_profile
 
     p = scenario_path("paper_line")
-    s = load_scenario(p)
-    run = run_bridge(p, s, "lockstep", "nftsmc", sensors="standalone-gnss")
+    s = load_scenario(p, duration_s=100.0)
+    run = run_bridge(p, s, "lockstep", "nftsmc", sensors="standalone-gnss", duration_s=100.0)
     summ = summarise(run, s, "nftsmc", "lockstep")
     m = merged(run)
     err = np.hypot(m["true_x"] - m["ap_x_d"], m["true_y"] - m["ap_y_d"])

@@ -20,7 +20,7 @@ SCENARIO = config_file("scenarios/paper_line.toml")
 @pytest.fixture(scope="module")
 def recordings(tmp_path_factory):
     """An offline recording, and the bridge recording test_recording reads (liveruns.py:
-    30 s of paper_line in lockstep, NFTSMC, rtk-ins), made once for both files."""
+    60 s of paper_line in lockstep, NFTSMC, sensor noise off), made once for the session."""
     d = tmp_path_factory.mktemp("rec")
     s = load_scenario(SCENARIO, duration_s=20.0)
     off = d / "offline.rrd"

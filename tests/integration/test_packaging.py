@@ -104,14 +104,15 @@ def test_installed_shiphil_runs_a_scenario_by_name_from_an_empty_directory(insta
     # the installed distribution's version, the one pyproject.toml declares
     declared = re.search(r'^version = "([^"]+)"', (ROOT / "pyproject.toml").read_text(), re.M).group(1)
     assert _run([bindir / "shiphil", "--version"], empty, env).stdout.strip() == f"shiphil {declared}"
-    # lockstep: the autopilot and the emulator processes are handed the shipped file
-    r = _run([bindir / "shiphil", "run", "paper_line", "--mode", "lockstep", "--duration", "5",
+    # a shipped scenario by name, its summary and its recording in the current directory (offline:
+    # the two processes handed the shipped file, in lockstep, are the demo's, below)
+    r = _run([bindir / "shiphil", "run", "paper_line", "--mode", "offline", "--duration", "5",
               "--controller", "nftsmc", "--summary", "s.json"], empty, env)
-    assert r.stdout.startswith("recording: runs/paper_line-nftsmc-lockstep-")
+    assert r.stdout.startswith("recording: runs/paper_line-nftsmc-offline-")
     summary = json.loads((empty / "s.json").read_text())
     assert summary["scenario"] == "paper_line" and summary["duration_s"] == pytest.approx(5.0)
-    assert summary["link"]["tx_commands"] > 200 and summary["link"]["failsafe_events"] == 0
-    assert list((empty / "runs").glob("paper_line-nftsmc-lockstep-*.rrd"))  # outputs in the current directory
+    assert summary["mode"] == "offline" and summary["metrics"]["final_error_m"] > 0.0
+    assert list((empty / "runs").glob("paper_line-nftsmc-offline-*.rrd"))  # outputs in the current directory
     # a name that is no shipped scenario: one line, exit 2, the shipped ones listed
     r = subprocess.run([bindir / "shiphil", "run", "paper_lin", "--no-record"], cwd=empty, env=env,
                        capture_output=True, text=True, timeout=60)
@@ -124,6 +125,13 @@ def test_installed_demo_from_an_empty_directory(installed):
     cwd.mkdir()
     r = _run([py.parent / "shiphil", "demo", "--duration", "4"], cwd, env)  # the whole demo: make demo
     assert "paper_line" in r.stdout and "NFTSMC" in r.stdout and "SMC" in r.stdout
+    # the autopilot and emulator processes, handed the shipped file, ran in lockstep: a command
+    # every step of the 4 s at 50 Hz, none lost to a failsafe
+    notes = {ln.split(":")[0]: ln for ln in r.stdout.splitlines() if "over MAVLink/UDP" in ln}
+    assert set(notes) == {"nftsmc", "smc"}, r.stdout
+    for ln in notes.values():
+        tx = int(re.search(r"(\d+) commands out", ln).group(1))
+        assert tx >= 200 and " 0 failsafe events" in ln, ln
     assert sorted(p.name for p in (cwd / "runs").iterdir()) == [  # each run's recording and telemetry logs
         f"demo-paper_line-{c}.{kind}" for c in ("nftsmc", "smc")
         for kind in ("autopilot.tlog", "mission.json", "rrd", "vessel.tlog")]

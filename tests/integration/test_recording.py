@@ -100,8 +100,9 @@ def test_map_draws_north_up_and_east_right(tmp_path):
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
-    """One recorded lockstep bridge run (liveruns.py: 30 s of paper_line, shared with
-    test_inspect_streaming) read by the tests below."""
+    """One recorded lockstep bridge run (liveruns.py: 60 s of paper_line, sensor noise
+    off, shared with test_inspect_streaming and test_bridge's lockstep = offline) read by
+    the tests below."""
     return recorded_lockstep(tmp_path_factory)
 
 
@@ -170,7 +171,7 @@ def test_inspect_reports_the_summary_metrics_of_a_bridge_run(recorded, tmp_path,
     a = recorded["summary"]["metrics"]
     b = json.loads(ins.read_text())
     assert set(a) == set(b)
-    assert a["convergence_time_s"] is not None  # 30 s: converged, every metric has a value
+    assert a["convergence_time_s"] is not None  # 60 s: converged, every metric has a value
     for k in a:
         if a[k] is None:
             assert b[k] is None, k
