@@ -15,8 +15,35 @@ from tests.conftest import SCENARIOS, scenario_path
 from liveruns import RECORDED_S, RECORDED_SENSORS, recorded_lockstep
 
 
+@pytest.fixture(scope="module")
+def lockstep_runs(tmp_path_factory):
+    """The file's lockstep runs, side by side (a lockstep pair mostly waits for its peer's
+    datagram: on a loaded machine its wall time is the scheduler's latency, which runs
+    side by side share): {(scenario, what): (run, summary)}."""
+    import concurrent.futures as cf
+
+    def one(sc, duration, kw):
+        p = scenario_path(sc)
+        s = load_scenario(p, duration_s=duration)
+        run = run_bridge(p, s, "lockstep", "nftsmc", duration_s=duration, **kw)
+        return run, summarise(run, s, "nftsmc", "lockstep")
+
+    jobs = {("paper_curve", "none"): ("paper_curve", 60.0, dict(sensors="none")),
+            ("paper_line", "ardupilot"): ("paper_line", 60.0, dict(profile="ardupilot")),
+            ("paper_curve", "hil"): ("paper_curve", 60.0, dict(profile="hil")),
+            ("paper_line", "standalone-gnss"): ("paper_line", 100.0, dict(sensors="standalone-gnss"))}
+    with cf.ThreadPoolExecutor(3) as ex:
+        shared = ex.submit(recorded_lockstep, tmp_path_factory)
+        futs = {k: ex.submit(one, *v) for k, v in jobs.items()}
+        out = {k: f.result() for k, f in futs.items()}
+        rec = shared.result()
+    out[("paper_line", "none")] = (rec, rec["summary"])  # the recorded run test_recording reads (liveruns.py)
+    assert (RECORDED_S, RECORDED_SENSORS) == (60.0, "none") and rec["summary"]["sensors"] == "none"
+    return out
+
+
 @pytest.mark.parametrize("sc", ["paper_line", "paper_curve"])
-def test_lockstep_reproduces_offline(sc, tmp_path_factory):
+def test_lockstep_reproduces_offline(sc, lockstep_runs):
     """With sensor noise off, lockstep over MAVLink = offline, step for step.
 
     What differs is only the float32 of LOCAL_POSITION_NED/ATTITUDE and
@@ -32,13 +59,8 @@ def test_lockstep_reproduces_offline(sc, tmp_path_factory):
     p = scenario_path(sc)
     s = load_scenario(p, duration_s=60.0)
     off = run_offline(s, "nftsmc")
-    if sc == "paper_line":  # this very run, recorded, is the one test_recording reads (liveruns.py)
-        run = recorded_lockstep(tmp_path_factory)
-        assert (RECORDED_S, RECORDED_SENSORS) == (60.0, "none") and run["summary"]["sensors"] == "none"
-        mb = run["summary"]["metrics"]
-    else:
-        run = run_bridge(p, s, "lockstep", "nftsmc", sensors="none", duration_s=60.0)
-        mb = summarise(run, s, "nftsmc", "lockstep")["metrics"]
+    run, summ = lockstep_runs[(sc, "none")]
+    mb = summ["metrics"]
     m = merged(run)
     assert len(m["ap_t"]) == len(off["t"]) == 3000
     np.testing.assert_allclose(m["ap_t"], off["t"], atol=1e-9)
@@ -56,11 +78,9 @@ def test_lockstep_reproduces_offline(sc, tmp_path_factory):
 # each profile on one scenario and each scenario with one profile (the profiles' wire
 # formats, round trips and watchdogs are tests/conformance/test_ports.py's)
 @pytest.mark.parametrize(("sc", "profile"), [("paper_line", "ardupilot"), ("paper_curve", "hil")])
-def test_both_profiles_close_the_loop_with_rtk_ins_noise(sc, profile):
-    p = scenario_path(sc)
-    s = load_scenario(p, duration_s=60.0)  # converged by ~22 s (offline, rtk-ins): 38 s within 1 m after
-    run = run_bridge(p, s, "lockstep", "nftsmc", profile=profile)
-    summ = summarise(run, s, "nftsmc", "lockstep")
+def test_both_profiles_close_the_loop_with_rtk_ins_noise(sc, profile, lockstep_runs):
+    s = load_scenario(scenario_path(sc), duration_s=60.0)  # converged by ~22 s (rtk-ins): 38 s within 1 m after
+    _, summ = lockstep_runs[(sc, profile)]
     m = summ["metrics"]
     assert summ["sensors"] == "rtk-ins" and summ["command_profile"] == profile
     assert m["convergence_time_s"] is not None and m["convergence_time_s"] < 60.0
@@ -135,7 +155,7 @@ def test_unknown_profile_controller_or_mode(bad, capsys):
 # realtime runs of test_recording.py, which also read their recordings back
 
 
-def test_standalone_gnss_needs_the_state_filter():
+def test_standalone_gnss_needs_the_state_filter(lockstep_runs):
     """Standalone GNSS (1.5 m white noise, a constant bias drawn with 1 m per
     axis): with the navigation EKF (the default "auto" for noisy sensors) the
     error settles at the bias, which no filter can see, plus a few cm of
@@ -145,10 +165,8 @@ def test_standalone_gnss_needs_the_state_filter():
     max at the bias + 0.10 m."""
     from plant_emulator.sensors import Origin, SensorModel, get_profile
 
-    p = scenario_path("paper_line")
-    s = load_scenario(p, duration_s=100.0)
-    run = run_bridge(p, s, "lockstep", "nftsmc", sensors="standalone-gnss", duration_s=100.0)
-    summ = summarise(run, s, "nftsmc", "lockstep")
+    s = load_scenario(scenario_path("paper_line"), duration_s=100.0)
+    run, summ = lockstep_runs[("paper_line", "standalone-gnss")]
     m = merged(run)
     err = np.hypot(m["true_x"] - m["ap_x_d"], m["true_y"] - m["ap_y_d"])
     late = m["ap_t"] > 60.0
