@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from drivers.mav import mavlink2, new_mav, pack
 from drivers.mavlink_codec import HilCommand, encode_heartbeat, encode_hil_actuator_controls
@@ -62,7 +63,8 @@ def _spoof_command(mav, signer=None):
     return signer.sign_datagram(data) if signer is not None else data
 
 
-def test_signed_lockstep_run_with_spoofers_uses_nothing_of_theirs(tmp_path):
+def _spoofed_run(tmp_path):
+    """The signed lockstep run with the spoofers: (ap, emu, sent, ap_log, emu_log, ap_hist, emu_hist)."""
     key = tmp_path / "hil.key"
     key.write_bytes(KEY)
     os.chmod(key, 0o600)
@@ -127,6 +129,59 @@ def test_signed_lockstep_run_with_spoofers_uses_nothing_of_theirs(tmp_path):
             if p.poll() is None:
                 p.kill()
                 p.wait()
+    return ap, emu, sent, ap_log, emu_log, ap_hist, emu_hist
+
+
+@pytest.fixture(scope="module", autouse=True)
+def spoofed(tmp_path_factory):
+    """The spoofed run starts with the module, in a thread: it mostly waits (lockstep over
+    loopback, the spoofer's sleeps), and test_shiphil_run_with_a_signing_key_and_the_bad_keys
+    runs meanwhile. (tmp dir, the run's outputs) when done."""
+    import concurrent.futures as cf
+
+    tmp = tmp_path_factory.mktemp("spoofed")
+    ex = cf.ThreadPoolExecutor(1)
+    fut = ex.submit(_spoofed_run, tmp)
+    yield lambda: (tmp, fut.result())
+    ex.shutdown(wait=True)
+
+
+def _shiphil(*args, cwd):
+    return subprocess.run([sys.executable, "-m", "shiphil.cli", *args], capture_output=True, text=True, cwd=cwd,
+                          timeout=120)
+
+
+def test_shiphil_run_with_a_signing_key_and_the_bad_keys(tmp_path):
+    key = tmp_path / "hil.key"
+    key.write_text(KEY.hex() + "\n")
+    os.chmod(key, 0o600)
+    summ = tmp_path / "s.json"
+    r = _shiphil("run", str(scenario_path("paper_line")), "--mode", "lockstep", "--duration", "2", "--no-record",
+                 "--quiet", "--signing-key", str(key), "--summary", str(summ), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    import json
+
+    link = json.loads(summ.read_text())["link"]
+    assert link["tx_commands"] >= 100 and link["bad_frames"] == 0
+    assert all(link[k] == 0 for k in link if "rejected_" in k and k != "rejected_fields"), link
+    assert "ALARM" not in r.stderr
+    # a key readable by others, and a short one: one line, exit 2, nothing started
+    os.chmod(key, 0o644)
+    r = _shiphil("run", str(scenario_path("paper_line")), "--mode", "lockstep", "--signing-key", str(key),
+                 cwd=tmp_path)
+    assert r.returncode == 2 and "mode 0644" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    short = tmp_path / "short.key"
+    short.write_bytes(KEY[:31])
+    os.chmod(short, 0o600)
+    r = subprocess.run([sys.executable, "-m", "shiphil.autopilot_app", "--config", str(scenario_path("paper_line")),
+                        "--connect", "udpin:127.0.0.1:0", "--signing-key", str(short)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "not a 32-byte signing key" in r.stderr and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_signed_lockstep_run_with_spoofers_uses_nothing_of_theirs(spoofed):
+    tmp_path, (ap, emu, sent, ap_log, emu_log, ap_hist, emu_hist) = spoofed()
     ap_err, emu_err = ap_log.read_text(), emu_log.read_text()
     assert ap.returncode == 0, ap_err[-1500:] + emu_err[-1500:]
     assert emu.returncode == 0, emu_err[-2000:]
@@ -163,37 +218,3 @@ def test_signed_lockstep_run_with_spoofers_uses_nothing_of_theirs(tmp_path):
     assert link["rejected_unsigned"] == int(a["link_rejected_unsigned"]) > 0
     assert link["vessel_rejected_source"] == int(e["link_rejected_source"]) > 0
     assert link["vessel_commands_foreign"] == int(e["commands_foreign"]) > 0
-
-
-def _shiphil(*args, cwd):
-    return subprocess.run([sys.executable, "-m", "shiphil.cli", *args], capture_output=True, text=True, cwd=cwd,
-                          timeout=120)
-
-
-def test_shiphil_run_with_a_signing_key_and_the_bad_keys(tmp_path):
-    key = tmp_path / "hil.key"
-    key.write_text(KEY.hex() + "\n")
-    os.chmod(key, 0o600)
-    summ = tmp_path / "s.json"
-    r = _shiphil("run", str(scenario_path("paper_line")), "--mode", "lockstep", "--duration", "2", "--no-record",
-                 "--quiet", "--signing-key", str(key), "--summary", str(summ), cwd=tmp_path)
-    assert r.returncode == 0, r.stderr
-    import json
-
-    link = json.loads(summ.read_text())["link"]
-    assert link["tx_commands"] >= 100 and link["bad_frames"] == 0
-    assert all(link[k] == 0 for k in link if "rejected_" in k and k != "rejected_fields"), link
-    assert "ALARM" not in r.stderr
-    # a key readable by others, and a short one: one line, exit 2, nothing started
-    os.chmod(key, 0o644)
-    r = _shiphil("run", str(scenario_path("paper_line")), "--mode", "lockstep", "--signing-key", str(key),
-                 cwd=tmp_path)
-    assert r.returncode == 2 and "mode 0644" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
-    short = tmp_path / "short.key"
-    short.write_bytes(KEY[:31])
-    os.chmod(short, 0o600)
-    r = subprocess.run([sys.executable, "-m", "shiphil.autopilot_app", "--config", str(scenario_path("paper_line")),
-                        "--connect", "udpin:127.0.0.1:0", "--signing-key", str(short)],
-                       capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and "not a 32-byte signing key" in r.stderr and "Traceback" not in r.stderr
-    assert len(r.stderr.strip().splitlines()) == 1
