@@ -51,7 +51,10 @@ def _udp_sockets_of_this_process() -> list[tuple[str, int, bool]]:
                 continue
             hexaddr, hexport = f[1].split(":")
             addr = socket.inet_ntoa(bytes.fromhex(hexaddr)[::-1]) if len(hexaddr) == 8 else hexaddr
-            s = socket.socket(fileno=os.dup(inodes[f[9]]))
+            try:  # another thread (the MAVProxy session's) may have closed it meanwhile
+                s = socket.socket(fileno=os.dup(inodes[f[9]]))
+            except OSError:
+                continue
             try:
                 bcast = bool(s.getsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST))
             finally:
@@ -110,7 +113,10 @@ def test_mavsdk_sees_a_rover_it_can_arm():
         m.destroy()
 
 
-def test_mavproxy_and_pymavlink_lose_nothing_and_read_the_parameters(tmp_path):
+def _mavproxy_session(tmp_path):
+    """MAVProxy between the emulator and a pymavlink ground station: (the parameters read
+    {index: (id, value, count)}, pymavlink's message and loss counts after 1 s more,
+    MAVProxy's output, its telemetry log)."""
     import MAVProxy  # noqa: F401  (installed by make install; a missing client fails the test)
     from drivers.mav import mavutil
 
@@ -133,13 +139,10 @@ def test_mavproxy_and_pymavlink_lose_nothing_and_read_the_parameters(tmp_path):
                 params[msg.param_index] = (msg.param_id, msg.param_value, msg.param_count)
                 if len(params) == msg.param_count:
                     break
-        count = next(iter(params.values()))[2]
-        assert sorted(params) == list(range(count)) and {c for _, _, c in params.values()} == {count}
-        assert dict((n, v) for n, v, _ in params.values())["SYSID_THISMAV"] == 1
         t_end = time.monotonic() + 1.0
         while time.monotonic() < t_end:
             gcs.recv_match(blocking=True, timeout=0.1)
-        assert gcs.mav_count > 100 and gcs.mav_loss == 0  # pymavlink's count from the sequence numbers
+        counts = (gcs.mav_count, gcs.mav_loss)
         mp.stdin.write("link\n")
         mp.stdin.flush()
         time.sleep(0.5)
@@ -152,6 +155,28 @@ def test_mavproxy_and_pymavlink_lose_nothing_and_read_the_parameters(tmp_path):
                 p.kill()
                 p.communicate()
         gcs.close()
+    return params, counts, out, tlog
+
+
+@pytest.fixture(scope="module", autouse=True)
+def mavproxy(tmp_path_factory):
+    """The MAVProxy session starts with the module, in a thread (it mostly waits), while the
+    MAVSDK test runs; its ground station's socket is loopback too (the MAVSDK test's check
+    of this process's new sockets sees it)."""
+    import concurrent.futures as cf
+
+    ex = cf.ThreadPoolExecutor(1)
+    fut = ex.submit(_mavproxy_session, tmp_path_factory.mktemp("mavproxy"))
+    yield fut.result
+    ex.shutdown(wait=True)
+
+
+def test_mavproxy_and_pymavlink_lose_nothing_and_read_the_parameters(mavproxy):
+    params, (mav_count, mav_loss), out, tlog = mavproxy()
+    count = next(iter(params.values()))[2]
+    assert sorted(params) == list(range(count)) and {c for _, _, c in params.values()} == {count}
+    assert dict((n, v) for n, v, _ in params.values())["SYSID_THISMAV"] == 1
+    assert mav_count > 100 and mav_loss == 0  # pymavlink's count from the sequence numbers
     line = next(ln for ln in out.splitlines() if "link 1" in ln)
     assert " 0 lost" in line and "0.0% loss" in line, line
     assert "Mode MANUAL" in out  # custom_mode 0 read as ArduPilot's name for it
