@@ -1,7 +1,5 @@
 """The HIL bridge with real processes over real UDP sockets on 127.0.0.1."""
 
-import os
-import signal
 import subprocess
 import sys
 import time
@@ -14,9 +12,38 @@ from shipbase.config import load_scenario
 from shiphil.offline import run_offline
 from tests.conftest import SCENARIOS, scenario_path
 
+from liveruns import RECORDED_S, RECORDED_SENSORS, recorded_lockstep
+
+
+@pytest.fixture(scope="module")
+def lockstep_runs(tmp_path_factory):
+    """The file's lockstep runs, side by side (a lockstep pair mostly waits for its peer's
+    datagram: on a loaded machine its wall time is the scheduler's latency, which runs
+    side by side share): {(scenario, what): (run, summary)}."""
+    import concurrent.futures as cf
+
+    def one(sc, duration, kw):
+        p = scenario_path(sc)
+        s = load_scenario(p, duration_s=duration)
+        run = run_bridge(p, s, "lockstep", "nftsmc", duration_s=duration, **kw)
+        return run, summarise(run, s, "nftsmc", "lockstep")
+
+    jobs = {("paper_curve", "none"): ("paper_curve", 60.0, dict(sensors="none")),
+            ("paper_line", "ardupilot"): ("paper_line", 60.0, dict(profile="ardupilot")),
+            ("paper_curve", "hil"): ("paper_curve", 60.0, dict(profile="hil")),
+            ("paper_line", "standalone-gnss"): ("paper_line", 100.0, dict(sensors="standalone-gnss"))}
+    with cf.ThreadPoolExecutor(3) as ex:
+        shared = ex.submit(recorded_lockstep, tmp_path_factory)
+        futs = {k: ex.submit(one, *v) for k, v in jobs.items()}
+        out = {k: f.result() for k, f in futs.items()}
+        rec = shared.result()
+    out[("paper_line", "none")] = (rec, rec["summary"])  # the recorded run test_recording reads (liveruns.py)
+    assert (RECORDED_S, RECORDED_SENSORS) == (60.0, "none") and rec["summary"]["sensors"] == "none"
+    return out
+
 
 @pytest.mark.parametrize("sc", ["paper_line", "paper_curve"])
-def test_lockstep_reproduces_offline(sc):
+def test_lockstep_reproduces_offline(sc, lockstep_runs):
     """With sensor noise off, lockstep over MAVLink = offline, step for step.
 
     What differs is only the float32 of LOCAL_POSITION_NED/ATTITUDE and
@@ -32,7 +59,8 @@ def test_lockstep_reproduces_offline(sc):
     p = scenario_path(sc)
     s = load_scenario(p, duration_s=60.0)
     off = run_offline(s, "nftsmc")
-    run = run_bridge(p, s, "lockstep", "nftsmc", sensors="none", duration_s=60.0)
+    run, summ = lockstep_runs[(sc, "none")]
+    mb = summ["metrics"]
     m = merged(run)
     assert len(m["ap_t"]) == len(off["t"]) == 3000
     np.testing.assert_allclose(m["ap_t"], off["t"], atol=1e-9)
@@ -40,7 +68,7 @@ def test_lockstep_reproduces_offline(sc):
         np.testing.assert_allclose(m["true_" + k], off[k], atol=1e-3, rtol=0)
     np.testing.assert_allclose(m["true_psi"], off["psi"], atol=1e-4, rtol=0)
     np.testing.assert_allclose(m["true_u"], off["u"], atol=1e-3, rtol=0)
-    mo, mb = off.metrics(), summarise(run, s, "nftsmc", "lockstep")["metrics"]
+    mo = off.metrics()
     assert mb["convergence_time_s"] == pytest.approx(mo["convergence_time_s"], abs=1e-6)
     assert mb["iae_m_s"] == pytest.approx(mo["iae_m_s"], rel=1e-5)
     assert mb["tv_tau_u_N"] == pytest.approx(mo["tv_tau_u_N"], rel=1e-4)
@@ -50,11 +78,9 @@ def test_lockstep_reproduces_offline(sc):
 # each profile on one scenario and each scenario with one profile (the profiles' wire
 # formats, round trips and watchdogs are tests/conformance/test_ports.py's)
 @pytest.mark.parametrize(("sc", "profile"), [("paper_line", "ardupilot"), ("paper_curve", "hil")])
-def test_both_profiles_close_the_loop_with_rtk_ins_noise(sc, profile):
-    p = scenario_path(sc)
-    s = load_scenario(p, duration_s=60.0)  # converged by ~22 s (offline, rtk-ins): 38 s within 1 m after
-    run = run_bridge(p, s, "lockstep", "nftsmc", profile=profile)
-    summ = summarise(run, s, "nftsmc", "lockstep")
+def test_both_profiles_close_the_loop_with_rtk_ins_noise(sc, profile, lockstep_runs):
+    s = load_scenario(scenario_path(sc), duration_s=60.0)  # converged by ~22 s (rtk-ins): 38 s within 1 m after
+    _, summ = lockstep_runs[(sc, profile)]
     m = summ["metrics"]
     assert summ["sensors"] == "rtk-ins" and summ["command_profile"] == profile
     assert m["convergence_time_s"] is not None and m["convergence_time_s"] < 60.0
@@ -108,58 +134,39 @@ def test_no_heartbeat_within_timeout(tmp_path):
 
 
 @pytest.mark.parametrize("bad", [["--profile", "px4"], ["--controller", "pid"], ["--mode", "warp"]])
-def test_unknown_profile_controller_or_mode(bad):
-    r = _cli(sys.executable, "-m", "shiphil.cli", "run", str(scenario_path("paper_line")), "--mode", "lockstep", *bad)
-    assert r.returncode == 2 and "Traceback" not in r.stderr and "invalid choice" in r.stderr
+def test_unknown_profile_controller_or_mode(bad, capsys):
+    """The first case as a real process (where a traceback would show on stderr), the
+    others through the CLI's main in this process (argparse's exit 2 and message)."""
+    args = ["run", str(scenario_path("paper_line")), "--mode", "lockstep", *bad]
+    if bad[0] == "--profile":
+        r = _cli(sys.executable, "-m", "shiphil.cli", *args)
+        rc, err = r.returncode, r.stderr
+    else:
+        from shiphil import cli
+
+        with pytest.raises(SystemExit) as ei:
+            cli.main(args)
+        rc, err = ei.value.code, capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err and "invalid choice" in err
 
 
-def test_sigterm_stops_both_children_no_orphans():
-    p = subprocess.Popen(
-        [sys.executable, "-m", "shiphil.cli", "run", str(scenario_path("paper_line")), "--mode", "realtime",
-         "--duration", "60", "--no-record"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
-    )
-    time.sleep(4.0)
-    p.send_signal(signal.SIGTERM)
-    out, err = p.communicate(timeout=30)
-    assert p.returncode != 0
-    time.sleep(0.5)
-    with pytest.raises(ProcessLookupError):  # nobody left in the run's process group
-        os.killpg(p.pid, 0)
+# SIGTERM to shiphil run (both children stop, nobody left in its process group) and a
+# child killed mid-run (the run fails naming it, the other stopped, nobody left): the
+# realtime runs of test_recording.py, which also read their recordings back
 
 
-def test_dead_child_fails_the_run_with_its_message():
-    # the emulator is killed mid-run: the run fails naming it, and stops the autopilot
-
-    p = subprocess.Popen(
-        [sys.executable, "-m", "shiphil.cli", "run", str(scenario_path("paper_line")), "--mode", "realtime",
-         "--duration", "60", "--no-record"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
-    )
-    time.sleep(4.0)
-    kids = subprocess.run(["pgrep", "-g", str(p.pid), "-f", "shiphil.emulator_app"], capture_output=True, text=True)
-    pids = [int(x) for x in kids.stdout.split()]
-    assert pids, "emulator process not found"
-    os.kill(pids[0], signal.SIGKILL)
-    out, err = p.communicate(timeout=30)
-    assert p.returncode == 1
-    assert "plant-emulator failed" in err and "Traceback" not in err
-    time.sleep(0.5)
-    with pytest.raises(ProcessLookupError):
-        os.killpg(p.pid, 0)
-
-
-def test_standalone_gnss_needs_the_state_filter():
+def test_standalone_gnss_needs_the_state_filter(lockstep_runs):
     """Standalone GNSS (1.5 m white noise, a constant bias drawn with 1 m per
     axis): with the navigation EKF (the default "auto" for noisy sensors) the
     error settles at the bias, which no filter can see, plus a few cm of
-    filtered noise, and the yaw moment is rarely saturated (unfiltered: 43%)."""
+    filtered noise, and the yaw moment is rarely saturated (unfiltered: 43%).
+    100 s: 40 s after the filter has settled (t > 60 s); measured over 100 s, saturated
+    3.3% of the steps (over the scenario's 150 s: 2.2%), rms at the bias - 0.01 m,
+    max at the bias + 0.10 m."""
     from plant_emulator.sensors import Origin, SensorModel, get_profile
 
-    p = scenario_path("paper_line")
-    s = load_scenario(p)
-    run = run_bridge(p, s, "lockstep", "nftsmc", sensors="standalone-gnss")
-    summ = summarise(run, s, "nftsmc", "lockstep")
+    s = load_scenario(scenario_path("paper_line"), duration_s=100.0)
+    run, summ = lockstep_runs[("paper_line", "standalone-gnss")]
     m = merged(run)
     err = np.hypot(m["true_x"] - m["ap_x_d"], m["true_y"] - m["ap_y_d"])
     late = m["ap_t"] > 60.0
