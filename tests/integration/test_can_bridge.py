@@ -19,6 +19,7 @@ from shiphil.bridge import merged, run_bridge, summarise
 from shipbase.config import load_scenario
 from shiphil.offline import run_offline
 from tests.conftest import fuzz_frames, scenario_path
+from tests.integration.liveruns_b import main_in_process, one_line_exit_2, secoc_scenario
 
 CAN_LINE = scenario_path("can_line")
 
@@ -27,30 +28,39 @@ def _channel(tag: str) -> str:
     return f"t-{tag}-{os.getpid()}-{random.randrange(1 << 30)}"
 
 
-REPEAT_S = 10.0  # the repeat run: as long as it needs to show the same bits
+REPEAT_S = 4.0  # the repeat run: 200 steps, each a function of every step before it (see below)
+IMPAIR_S = 10.0  # the impaired run: enough datagrams and frames lost to count the re-sends
 
 
 @pytest.fixture(scope="module")
-def equivalence_runs():
-    """can_line, 60 s, noise off, lockstep, over CAN; and again over CAN for the
-    first REPEAT_S. The commands over MAVLink are compared through the offline
-    run (test_lockstep_over_mavlink_with_a_rudder_reproduces_offline, and
-    test_bridge.py with ideal actuators), instead of a third run of 60 s."""
+def equivalence_runs(tmp_path_factory):
+    """can_line, 60 s, noise off, lockstep, over CAN; again over CAN for the first
+    REPEAT_S, recorded (the frame log and the recording are read by
+    test_can_run_logs_every_frame_and_records_feedback, and the bits compared by
+    test_lockstep_over_can_repeats_bit_for_bit); and the offline run. The commands over
+    MAVLink are compared through the offline run
+    (test_lockstep_over_mavlink_with_a_rudder_reproduces_offline, and test_bridge.py with
+    ideal actuators), instead of a third run of 60 s. The first 60 s run is also the
+    clean run the SecOC run and the impaired run are compared with: its first 10 s are a
+    10 s run's, bit for bit (the repeat test shows it for its first REPEAT_S)."""
     s = load_scenario(CAN_LINE, duration_s=60.0)
     can1 = run_bridge(CAN_LINE, s, "lockstep", "nftsmc", sensors="none", duration_s=60.0, link="can")
-    can2 = run_bridge(CAN_LINE, s, "lockstep", "nftsmc", sensors="none", duration_s=REPEAT_S, link="can")
-    return s, can1, can2, run_offline(s, "nftsmc")
+    rrd = tmp_path_factory.mktemp("can_rec") / "can.rrd"
+    s4 = load_scenario(CAN_LINE, duration_s=REPEAT_S)
+    rec = run_bridge(CAN_LINE, s4, "lockstep", "nftsmc", sensors="none", duration_s=REPEAT_S, link="can", rrd=rrd)
+    return s, can1, (s4, rec, rrd), run_offline(s, "nftsmc")
 
 
 @pytest.mark.xdist_group("can_equivalence")
 def test_lockstep_over_mavlink_with_a_rudder_reproduces_offline():
     """The same plant (propeller and rudder) with the commands over MAVLink, for
-    REPEAT_S: the offline run step for step (test_bridge.py holds the ideal
+    10 s: the offline run step for step (test_bridge.py holds the ideal
     actuators to 1e-3 m over 60 s; here the bound of this file, 2e-2 m)."""
-    s = load_scenario(CAN_LINE, duration_s=REPEAT_S)
-    e = run_bridge(CAN_LINE, s, "lockstep", "nftsmc", sensors="none", duration_s=REPEAT_S, link="mavlink")["emulator"]
+    d = 10.0
+    s = load_scenario(CAN_LINE, duration_s=d)
+    e = run_bridge(CAN_LINE, s, "lockstep", "nftsmc", sensors="none", duration_s=d, link="mavlink")["emulator"]
     off = run_offline(s, "nftsmc")
-    assert len(e["stamp_us"]) == len(off["t"]) == round(REPEAT_S * 50)
+    assert len(e["stamp_us"]) == len(off["t"]) == round(d * 50)
     assert np.hypot(e["x"] - off["x"], e["y"] - off["y"]).max() < 2e-2
     np.testing.assert_allclose(e["psi"], off["psi"], atol=2e-3, rtol=0)
 
@@ -109,26 +119,28 @@ def test_dbc_profile_closes_the_loop(equivalence_runs):
 
 @pytest.mark.xdist_group("can_equivalence")
 def test_lockstep_over_can_repeats_bit_for_bit(equivalence_runs):
-    """The second run (REPEAT_S long) is the first one's first REPEAT_S, bit for bit."""
-    _, can1, can2, _ = equivalence_runs
-    n = len(can2["emulator"]["stamp_us"])
+    """The second run (REPEAT_S long, and recorded) is the first one's first REPEAT_S,
+    bit for bit. 200 steps show it: each step's state is a function of every command
+    before it, and a difference in one (a lost or reordered frame, a timing-dependent
+    value) changes every later bit of x, y, psi; the recording changes none."""
+    _, can1, (_, rec, _), _ = equivalence_runs
+    n = len(rec["emulator"]["stamp_us"])
     assert n == round(REPEAT_S * 50)
     for k in ("stamp_us", "x", "y", "psi", "u", "v", "r", "tau_u", "tau_r"):
-        np.testing.assert_array_equal(can1["emulator"][k][:n], can2["emulator"][k])
+        np.testing.assert_array_equal(can1["emulator"][k][:n], rec["emulator"][k])
 
 
-def test_can_run_logs_every_frame_and_records_feedback(tmp_path):
+@pytest.mark.xdist_group("can_equivalence")
+def test_can_run_logs_every_frame_and_records_feedback(equivalence_runs):
     from shiphil.inspect import load_series
 
-    s = load_scenario(CAN_LINE, duration_s=4.0)
-    rrd = tmp_path / "can.rrd"
-    run = run_bridge(CAN_LINE, s, "lockstep", "nftsmc", duration_s=4.0, link="can", rrd=rrd)
-    log = tmp_path / "can.asc"
+    _, _, (s, run, rrd), _ = equivalence_runs
+    log = rrd.with_suffix(".asc")
     assert run["can_log"] == str(log) and log.exists()
     frames = list(can.LogReader(str(log)))
     tx = [m for m in frames if m.arbitration_id == 0x100]
     rx = [m for m in frames if m.arbitration_id in (0x200, 0x201)]
-    n = int(4.0 * s.control_rate_hz)
+    n = int(REPEAT_S * s.control_rate_hz)
     again = summarise(run, s, "nftsmc", "lockstep")["link"]["lockstep_reanswers"]  # re-sent states answered again
     assert len(tx) == n + 3 + again and len(rx) >= 2 * (n - 1)
     codec = CommandCodec()
@@ -146,6 +158,57 @@ def test_can_run_logs_every_frame_and_records_feedback(tmp_path):
         assert len(series[ent][1]) >= n - 2
     t, thrust = series["/can/feedback/thrust"]
     assert np.all(np.isfinite(thrust)) and thrust.max() > 1e4
+
+
+@pytest.mark.xdist_group("can_equivalence")
+def test_lockstep_with_secoc_is_the_plain_can_run(tmp_path, equivalence_runs):
+    """SecOC adds a frame per command and changes no value: the trajectory is
+    the plain CAN run's (bound: the CAN equivalence tolerance, 2e-2 m; measured:
+    identical, so bit for bit), every command authenticated. The plain run is the
+    60 s one's first 10 s (moved here from test_can_secoc_live.py, which ran a plain
+    10 s run of its own)."""
+    path = secoc_scenario(tmp_path)
+    d = 10.0
+    s = load_scenario(path, duration_s=d)
+    sec = run_bridge(path, s, "lockstep", "nftsmc", sensors="none", duration_s=d, link="can")
+    _, plain, _, _ = equivalence_runs
+    a, b = sec["emulator"], plain["emulator"]
+    n = int(d * s.control_rate_hz)
+    assert len(a["stamp_us"]) == n and len(b["stamp_us"]) > n
+    d = np.hypot(a["x"] - b["x"][:n], a["y"] - b["y"][:n])
+    assert d.max() < 2e-2
+    np.testing.assert_allclose(a["psi"], b["psi"][:n], atol=2e-3, rtol=0)
+    for k in ("stamp_us", "x", "y", "psi", "tau_u", "tau_r"):  # and in fact bit for bit: the same commands
+        np.testing.assert_array_equal(a[k], b[k][:n])
+    summ = summarise(sec, s, "nftsmc", "lockstep")
+    c, again = summ["can"], summ["link"]["lockstep_reanswers"]  # re-sent states answered again (a loaded machine)
+    assert c["tx_commands"] == n + 3 + again and c["node_accepted"] >= n
+    assert c["node_rejected_mac"] == 0 and c["node_rejected_freshness"] == 0 and c["node_faults"] == 0
+    assert c["port_tx_frames"] == 2 * (n + 3 + again)  # each command and its authenticator
+
+
+@pytest.mark.xdist_group("can_equivalence")
+def test_impaired_can_lockstep_is_the_clean_run_but_for_corruption(equivalence_runs):
+    """The commands over CAN (the DBC's StampMs names the state), lost, duplicated or reordered by
+    the autopilot's CAN stage and the state by the proxy: the same re-answers recover them, the
+    vessel's history is the clean run's but for its nodes' frame count. (A corrupted CAN frame is
+    another matter: the nodes' checksum check takes it as a fault and holds their safe state, as a
+    real node does, so corruption changes the run.) The clean run is the 60 s one's first
+    IMPAIR_S (moved here from test_lockstep_impair.py, which ran a clean one of its own)."""
+    from shipbase.rows import EMULATOR_ROW
+
+    sc = load_scenario(CAN_LINE, duration_s=IMPAIR_S)
+    imp = run_bridge(CAN_LINE, sc, "lockstep", "nftsmc", sensors="none", duration_s=IMPAIR_S,
+                     impair="loss=5%,dup=2%,reorder=2%,seed=4")
+    _, clean, _, _ = equivalence_runs
+    n = int(round(IMPAIR_S * 50))
+    ce, ie = clean["emulator"], imp["emulator"]
+    assert len(ie["stamp_us"]) == n
+    for col in EMULATOR_ROW.names:
+        if col != "can_node_rx":  # more frames came (the re-answers)
+            np.testing.assert_array_equal(ce[col][:n], ie[col], err_msg=f"emulator {col}")
+    assert int(ie["lockstep_retransmits"]) > 10 and int(imp["autopilot"]["lockstep_reanswers"]) > 5
+    assert int(imp["autopilot"]["can_impair_dropped"]) > 5  # the CAN commands were impaired
 
 
 # ------------------------------------------------------------------ faults
@@ -234,22 +297,29 @@ def _scenario_with(tmp_path, old: str, new: str) -> str:
     return str(p)
 
 
+RUN_ARGS = ("--mode", "lockstep", "--duration", "1", "--no-record")
+
+
 def _shiphil(*args) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "shiphil.cli", "run", *args, "--mode", "lockstep",
-                           "--duration", "1", "--no-record"], capture_output=True, text=True, timeout=60)
+    """``shiphil run`` as a process (exit code, stderr, no traceback: the real thing)."""
+    return subprocess.run([sys.executable, "-m", "shiphil.cli", "run", *args, *RUN_ARGS],
+                          capture_output=True, text=True, timeout=60)
 
 
-def _one_line_exit_2(r: subprocess.CompletedProcess, *needles: str) -> None:
-    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
-    assert r.returncode == 2, (r.returncode, r.stderr)
-    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
-    for n in needles:
-        assert n in lines[0], (n, lines[0])
+def _shiphil_in_process(*args) -> subprocess.CompletedProcess:
+    """``shiphil run`` through the same main, in this process (liveruns_b.py: the process's
+    own exit 2 and one line are test_unknown_interface_is_exit_2's)."""
+    return main_in_process("shiphil.cli", ["run", *map(str, args), *RUN_ARGS])
+
+
+_one_line_exit_2 = one_line_exit_2
 
 
 def test_unknown_interface_is_exit_2(tmp_path):
+    """As a process: exit 2, one line, no traceback (and the same in process)."""
     p = _scenario_with(tmp_path, 'interface = "local"', 'interface = "nosuchbus"')
     _one_line_exit_2(_shiphil(p), "bad.toml", "can.interface", "nosuchbus")
+    _one_line_exit_2(_shiphil_in_process(p), "bad.toml", "can.interface", "nosuchbus")
 
 
 def test_dbc_without_a_required_signal_is_exit_2(tmp_path):
@@ -257,23 +327,23 @@ def test_dbc_without_a_required_signal_is_exit_2(tmp_path):
     text = CommandCodec().path.read_text()
     dbc.write_text("\n".join(ln for ln in text.splitlines() if "SG_ RudderDemand" not in ln) + "\n")
     p = _scenario_with(tmp_path, 'profile = "dbc"', f'profile = "dbc"\ndbc = "{dbc}"')
-    _one_line_exit_2(_shiphil(p), "bad.toml", "vessel.dbc", "AP_COMMAND", "RudderDemand")
+    _one_line_exit_2(_shiphil_in_process(p), "bad.toml", "vessel.dbc", "AP_COMMAND", "RudderDemand")
 
 
 def test_mapping_to_a_missing_message_is_exit_2(tmp_path):
     p = _scenario_with(tmp_path, 'rudder_safe = "amidships"',
                        'rudder_safe = "amidships"\n\n[can.messages]\ncommand = "AUTOPILOT_CMD"')
-    _one_line_exit_2(_shiphil(p), "bad.toml", "can.messages.command", "AUTOPILOT_CMD")
+    _one_line_exit_2(_shiphil_in_process(p), "bad.toml", "can.messages.command", "AUTOPILOT_CMD")
 
 
 def test_mapping_to_a_missing_signal_is_exit_2(tmp_path):
     p = _scenario_with(tmp_path, 'rudder_safe = "amidships"',
                        'rudder_safe = "amidships"\n\n[can.signals]\nrudder_demand = "RudderCmd"')
-    _one_line_exit_2(_shiphil(p), "bad.toml", "RudderCmd", "can.signals.rudder_demand")
+    _one_line_exit_2(_shiphil_in_process(p), "bad.toml", "RudderCmd", "can.signals.rudder_demand")
 
 
 def test_can_with_ideal_actuators_is_exit_2():
-    _one_line_exit_2(_shiphil(scenario_path("paper_line"), "--link", "can"), "paper_line.toml", "actuators")
+    _one_line_exit_2(_shiphil_in_process(scenario_path("paper_line"), "--link", "can"), "paper_line.toml", "actuators")
 
 
 @pytest.mark.parametrize("prog", ["shiphil.autopilot_app", "shiphil.emulator_app"])

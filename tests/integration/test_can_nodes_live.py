@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import random
+import signal
 import socket
 import subprocess
 import sys
@@ -21,7 +22,7 @@ from drivers.can_local import LocalCanBus
 from plant_emulator.can_nodes import FLAG_REJECTED, FLAG_TIMEOUT
 from shiphil.bridge import run_bridge
 from shipbase.config import load_scenario
-from tests.conftest import fuzz_frames
+from tests.conftest import fuzz_frames, scenario_copy
 from tests.integration.test_can_bridge import CAN_LINE, _channel, _random_frame
 
 class _Vessel:
@@ -81,8 +82,13 @@ class _Vessel:
         return [(t, f) for t, f in self.frames if t >= t0 and isinstance(f, kind)]
 
     def close(self):
+        """Stops the emulator (SIGTERM: it stops as at its duration, history written, exit 0)
+        once the test is done with it, instead of waiting out a duration set long enough
+        for a loaded machine."""
         self.bus.shutdown()
         self.sink.close()
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
         try:
             self.proc.wait(20)
         finally:
@@ -105,7 +111,7 @@ def test_every_safety_rule_with_a_real_emulator(tmp_path):
     NODE_FAULT naming it, flag it in their status, go to the safe state (zero
     thrust, rudder amidships) and come back after good frames (latched, so
     after 1 s of them, from the third fault within 5 s on)."""
-    v = _Vessel(tmp_path, duration_s=20.0)
+    v = _Vessel(tmp_path, duration_s=60.0)  # stopped by close() when done (~9 s)
     try:
         v.wait_started()
         faults = {
@@ -116,10 +122,11 @@ def test_every_safety_rule_with_a_real_emulator(tmp_path):
             "timeout": FaultCode.COMMAND_TIMEOUT,
         }
         seen = {}
-        for name, code in faults.items():
-            # engaged (recovered from the previous rule): from the third fault
-            # within 5 s on, the node is latched and needs 50 good frames (1 s)
-            v.command(seconds=1.3)
+        for i, (name, code) in enumerate(faults.items()):
+            # engaged (recovered from the previous rule): 5 good frames (0.1 s) before the
+            # first two; from the third fault within 5 s on, the node is latched and needs
+            # 50 good frames (1 s)
+            v.command(seconds=0.4 if i < 2 else 1.3)
             t_good = time.monotonic()
             st = v.since(t_good - 0.1, PropulsionStatus)
             assert st and st[-1][1].fault == 0, f"{name}: not engaged before the fault"
@@ -172,41 +179,53 @@ def test_every_safety_rule_with_a_real_emulator(tmp_path):
 
 
 def test_rudder_hold_by_config(tmp_path):
-    """rudder_safe = "hold": after a fault the rudder keeps its last demand; thrust still goes to zero."""
-    text = open(CAN_LINE).read().replace('rudder_safe = "amidships"', 'rudder_safe = "hold"')
-    text = text.replace('vessel = "../vessels/', f'vessel = "{os.path.abspath("configs/vessels")}/')
-    cfg = tmp_path / "hold.toml"
-    cfg.write_text(text)
-    v = _Vessel(tmp_path, duration_s=5.0, config=str(cfg))
-    try:
-        v.wait_started()
-        v.command(thrust=1e5, rudder=0.3, seconds=0.5)
-        fid, data = v.codec.encode_command(1e5, 0.3, Mode.ACTIVE, 0, (v.counter + 1) % 16)
-        v.send_raw(fid, data[:7] + bytes([data[7] ^ 0xFF]))
-        v.pump(0.5)
-    finally:
-        rc, err = v.close()
-    assert rc == 0, err
-    h = np.load(v.hist)
-    safe = h["can_safe_rudder"] > 0.5
-    after = np.flatnonzero(np.diff(safe.astype(int)) == 1)
-    assert len(after) >= 1
-    i = after[-1] + 1
-    assert h["can_rudder_demand"][i] == pytest.approx(0.3, abs=1e-4)
-    assert h["can_thrust_demand"][i] == 0.0
+    """rudder_safe = "hold": after a fault the rudder keeps its last demand; thrust still goes
+    to zero. The scenario's key through to the nodes the emulator builds from it (DbcNodes),
+    on a simulated clock: the rule is the nodes' logic (tests/unit/test_can_nodes.py), and
+    the emulator process's nodes on a real bus are test_every_safety_rule_with_a_real_emulator's
+    (it ran a 5 s emulator of its own for this)."""
+    from plant_emulator.can_nodes import DbcNodes
+
+    cfg = scenario_copy(tmp_path, "can_line")
+    text = cfg.read_text()
+    assert 'rudder_safe = "amidships"' in text
+    cfg.write_text(text.replace('rudder_safe = "amidships"', 'rudder_safe = "hold"'))
+    s = load_scenario(cfg)
+    assert s.can.rudder_safe == "hold"
+    codec = CommandCodec()
+    nodes = DbcNodes(s.can, codec, s.vessel)
+    t = 0.0
+    for k in range(25):  # 0.5 s of good commands at 50 Hz
+        t = 0.02 * k
+        fid, data = codec.encode_command(1e5, 0.3, Mode.ACTIVE, 0, (k + 1) % 16)
+        nodes.handle(can.Message(arbitration_id=fid, data=data, is_extended_id=False), t)
+        nodes.tick(t)
+    thrust, rudder = nodes.demands()
+    assert thrust == pytest.approx(1e5, abs=10) and rudder == pytest.approx(0.3, abs=1e-4)
+    fid, data = codec.encode_command(1e5, 0.3, Mode.ACTIVE, 0, 26 % 16)
+    nodes.handle(can.Message(arbitration_id=fid, data=data[:7] + bytes([data[7] ^ 0xFF]), is_extended_id=False),
+                 t + 0.02)
+    for k in range(1, 26):  # and 0.5 s on, through the command timeout: still held
+        nodes.tick(t + 0.02 * k)
+        thrust, rudder = nodes.demands()
+        assert thrust == 0.0 and rudder == pytest.approx(0.3, abs=1e-4), k
+    assert nodes.counts()["can_fault_checksum_bad"] >= 1
 
 
 # ------------------------------------------------------------------ fuzz
 
 
 def test_fuzz_into_real_processes(tmp_path):
-    """Random frames (100,000 x SHIPHIL_FUZZ_SCALE) onto the bus of a running
-    realtime bridge, at 8,000 frames/s (a saturated 1 Mbit/s bus; both
+    """Random frames (40,000 x SHIPHIL_FUZZ_SCALE: 8,000 in the suite) onto the bus of a
+    running realtime bridge, at 8,000 frames/s (a saturated 1 Mbit/s bus; both
     processes receive every one): neither crashes, both count them, and the
-    commands sent stay finite and in range."""
+    commands sent stay finite and in range. 8,000 frames are a second of saturation:
+    50 control steps, twice hil.stale_s, so a receive path that starved the loop would
+    fail safe; what the frames' contents reach is the in-process fuzz's (20,000 frames of
+    the same generator into both sides, test_can_bridge.py; 10^6 in the long runs)."""
     import threading
 
-    n = fuzz_frames(100_000)
+    n = fuzz_frames(40_000)
     # start-up, then the frames at up to 8,000/s: the window allows 2,000/s, what one sender
     # thread on a loaded 2-core machine keeps up with (at 1.5x slack it fell 3% short)
     duration = 4.0 + n / 2000
@@ -263,6 +282,16 @@ def test_fuzz_into_real_processes(tmp_path):
 # ------------------------------------------------------------------ bad input
 
 
+def _wait_commanding(bus, timeout_s: float = 20.0) -> None:
+    """Until the autopilot's commands (AP_COMMAND, 0x100) are on the bus: the run is going."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        m = bus.recv(0.05)
+        if m is not None and m.arbitration_id == 0x100:
+            return
+    raise AssertionError(f"no command on the bus within {timeout_s} s")
+
+
 def test_autopilot_reports_node_faults_in_a_real_run(tmp_path):
     """A realtime bridge over CAN; a third node injects a NODE_FAULT, a bad
     feedback frame and unknown ids: the autopilot alarms, counts, records the
@@ -271,14 +300,15 @@ def test_autopilot_reports_node_faults_in_a_real_run(tmp_path):
 
     from shiphil.inspect import load_series  # noqa: F401  (the recording must read back)
 
-    s = load_scenario(CAN_LINE, duration_s=6.0)
+    d = 4.0  # the frames at about 1 s, then 2 s or more of control to show it goes on
+    s = load_scenario(CAN_LINE, duration_s=d)
     ch = _channel("ap")
     result = {}
     rrd = tmp_path / "ap.rrd"
 
     def bridge():
         try:
-            result["run"] = run_bridge(CAN_LINE, s, "realtime", "nftsmc", duration_s=6.0, link="can",
+            result["run"] = run_bridge(CAN_LINE, s, "realtime", "nftsmc", duration_s=d, link="can",
                                        can_channel=ch, rrd=rrd)
         except Exception as exc:
             result["error"] = exc
@@ -291,7 +321,8 @@ def test_autopilot_reports_node_faults_in_a_real_run(tmp_path):
         end = time.monotonic() + 15
         while len(os.listdir(bus.directory)) < 3 and time.monotonic() < end:
             time.sleep(0.05)
-        time.sleep(2.0)
+        _wait_commanding(bus)
+        time.sleep(0.3)
         bus.send(can.Message(arbitration_id=0x210, is_extended_id=False,
                              data=codec.encode_node_fault(3, FaultCode.WRONG_LENGTH, 0x100, 1)[1]))
         fid, data = codec.encode_rudder_status(0.1, 0, 1)

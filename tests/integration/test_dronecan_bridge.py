@@ -143,7 +143,7 @@ def _one_node_info(v, nid) -> dict[int, str]:
 def test_dronecan_nodes_safety_rules_with_a_real_emulator(tmp_path):
     """Range, a frozen transfer id, a malformed transfer and the timeout, each
     answered by the right node's NodeStatus (health ERROR, the fault code)."""
-    v = _DcVessel(tmp_path, duration_s=10.0)
+    v = _DcVessel(tmp_path, duration_s=60.0)  # stopped by close() when done (~5 s)
     try:
         v.wait_started()
         # both nodes of the running emulator answer GetNodeInfo

@@ -1,14 +1,17 @@
 """Failsafe and robustness of the two processes against an impaired link.
 
 Both processes run in realtime on 127.0.0.1 with the impairment proxy of
-``tests/impair.py`` between them (vessel -> autopilot traffic impaired). All
-cases are independent, so one module-scoped fixture runs them concurrently
-(~12 s wall for the module) and each test asserts on its own run.
+``tests/impair.py`` between them (vessel -> autopilot traffic impaired). The
+cases run concurrently from one module-scoped fixture, four runs: the NaN frames
+and the stream drop are independent in time and share one run (the NaNs at 1.0,
+1.5, 2.0 s, control checked up to the drop at 3.5 s, the drop to 5.0 s, control
+checked after its recovery); the SIGSTOP, the reordering and the baseline have a
+run each.
 
-Scenario: ``paper_line`` (9 s), except the "control unaffected" cases
-(duplicates, reordering) which use paper_line with the ship starting on the
+Scenario: ``paper_line`` (6.5 s), except the "control unaffected" cases
+(reordering, the baseline) which use paper_line with the ship starting on the
 line at the line's speed, so that "final error within 1 m" is meaningful in a
-9 s run (from the paper's start at (40, 20) m the error is still ~10 m).
+short run (from the paper's start at (40, 20) m the error is still ~10 m).
 
 The supervisor's rules alone (position jump and re-acquisition, time going
 backwards, duplicated stamps, hold until the stale limit) are unit tests on a
@@ -43,16 +46,16 @@ from conftest import scenario_path
 # one xdist worker runs this module: its tests share a module-scoped fixture
 pytestmark = pytest.mark.xdist_group("failsafe")
 
-DURATION_S = 9.0
+DURATION_S = 6.5
 TS = 0.02  # control period of paper_line (50 Hz)
 STALE_S = 0.5  # HilConfig.stale_s
 SLACK_S = 0.05  # scheduling slack on a loaded 2-CPU machine (all runs are concurrent)
-DROP = (4.0, 5.5)
-STOP_AT, STOP_FOR = 3.5, 2.0  # SIGSTOP of the autopilot, s after the emulator started
-NAN_AT = (3.5, 5.0, 6.5)  # one NaN LOCAL_POSITION_NED at each (vessel stamps)
+DROP = (3.5, 5.0)
+STOP_AT, STOP_FOR = 1.5, 2.0  # SIGSTOP of the autopilot, s after the emulator started
+NAN_AT = (1.0, 1.5, 2.0)  # one NaN LOCAL_POSITION_NED at each (vessel stamps), before the drop
 
-# concurrent runs per batch: all five at once (ten processes at 50 Hz, a few per cent of a core each)
-BATCHES = (("drop", "sigstop", "nan", "baseline", "reorder"),)
+# concurrent runs per batch: all four at once (eight processes at 50 Hz, a few per cent of a core each)
+BATCHES = (("drop", "sigstop", "baseline", "reorder"),)
 
 
 
@@ -94,9 +97,9 @@ def runs(tmp_path_factory):
     on_line = _on_line_scenario(tmp_path_factory)
     cases = {
         "baseline": (on_line, _proxy(), ()),
-        "drop": (line, _proxy(drop=[DROP]), ()),
+        # the NaN frames, then the drop: one run ("nan" below is the same run)
+        "drop": (line, _proxy(drop=[DROP], mutate=impair.nan_local_x_once_at(NAN_AT)), ()),
         "sigstop": (line, _proxy(), ((STOP_AT, _sigstop), (STOP_AT + STOP_FOR, _sigcont))),
-        "nan": (line, _proxy(mutate=impair.nan_local_x_once_at(NAN_AT)), ()),
         "reorder": (on_line, _proxy(reorder=True), ()),
     }
     started: dict[str, Run] = {}
@@ -108,6 +111,7 @@ def runs(tmp_path_factory):
                 started[name] = Run(sc, DURATION_S, proxy, actions).start()
             for name in batch:
                 out[name] = started[name].finish()
+        out["nan"] = out["drop"]
     finally:
         for run in started.values():
             run.kill()  # idempotent; also stops the proxy
@@ -132,10 +136,10 @@ def _count(r, key) -> int:
     return int(r["autopilot"][key])
 
 
-def _after_ok(a, t_from: float) -> None:
-    """Control from ``t_from`` on: no failsafe at all (a late or missing sample
-    is held until stale_s; it does not fail safe)."""
-    sel = a["t"] >= t_from
+def _after_ok(a, t_from: float, t_to: float = np.inf) -> None:
+    """Control from ``t_from`` on (to ``t_to``): no failsafe at all (a late or missing
+    sample is held until stale_s; it does not fail safe)."""
+    sel = (a["t"] >= t_from) & (a["t"] < t_to)
     fs = a["failsafe"][sel] > 0.5
     assert sel.sum() > 50
     assert not fs.any(), f"failsafe at t = {a['t'][sel][fs][:5]} after t = {t_from}"
@@ -217,7 +221,7 @@ def test_nan_field_rejected(runs):
     r = runs["nan"]
     _ok(r)
     assert _count(r, "asm_rejected") >= len(NAN_AT)
-    _after_ok(r["autopilot"], NAN_AT[-1] + 0.1)
+    _after_ok(r["autopilot"], NAN_AT[-1] + 0.1, DROP[0])  # up to the drop of the same run
 
 
 def test_single_nan_frame_needs_no_failsafe(runs):

@@ -1,7 +1,7 @@
 """Lockstep through the impairment proxy on real sockets (127.0.0.1): the run is
 the clean run, bit for bit, only slower (README "Impairment").
 
-paper_line, 10 s (500 steps), clean and through loss 10 %, duplication 2 %,
+paper_line, 6 s (300 steps), clean and through loss 10 %, duplication 2 %,
 reordering 2 %, corruption 1 % (both directions; the proxy runs on the wall
 clock): the vessel's whole history (truth, commands applied, sensor samples
 sent) is equal to the clean run's to the last bit, and so is every column of
@@ -22,7 +22,7 @@ from shiphil.bridge import run_bridge, summarise
 
 from conftest import scenario_path
 
-DURATION_S = 10.0
+DURATION_S = 6.0  # 300 steps: ~130 datagrams lost or corrupted of ~600 each way (the test needs > 50)
 SPEC = "loss=10%,dup=2%,reorder=2%,corrupt=1%,seed=3"
 AP_VARYING = {"n_rx_frames", "n_bad_frames", "compute_us", "age_heartbeat_ms"}
 
@@ -61,27 +61,6 @@ def test_impaired_lockstep_is_the_clean_run_bit_for_bit():
     assert cs["link"]["lockstep_retransmits"] <= 0.02 * n  # clean: only a late answer (a loaded machine)
 
 
-def _run_can(impair):
-    path = str(scenario_path("can_line"))
-    sc = load_scenario(path, duration_s=DURATION_S)
-    return run_bridge(path, sc, "lockstep", "nftsmc", duration_s=DURATION_S, impair=impair)
-
-
-def test_impaired_can_lockstep_is_the_clean_run_but_for_corruption():
-    """The commands over CAN (the DBC's StampMs names the state), lost, duplicated or reordered by
-    the autopilot's CAN stage and the state by the proxy: the same re-answers recover them, the
-    vessel's history is the clean run's but for its nodes' frame count. (A corrupted CAN frame is
-    another matter: the nodes' checksum check takes it as a fault and holds their safe state, as a
-    real node does, so corruption changes the run.)"""
-    from shipbase.rows import EMULATOR_ROW
-
-    with ThreadPoolExecutor(2) as pool:
-        clean_f, imp_f = pool.submit(_run_can, None), pool.submit(_run_can, "loss=5%,dup=2%,reorder=2%,seed=4")
-        clean, imp = clean_f.result(), imp_f.result()
-    ce, ie = clean["emulator"], imp["emulator"]
-    assert len(ce["stamp_us"]) == len(ie["stamp_us"]) == int(round(DURATION_S * 50))
-    for col in EMULATOR_ROW.names:
-        if col != "can_node_rx":  # more frames came (the re-answers)
-            np.testing.assert_array_equal(ce[col], ie[col], err_msg=f"emulator {col}")
-    assert int(ie["lockstep_retransmits"]) > 10 and int(imp["autopilot"]["lockstep_reanswers"]) > 5
-    assert int(imp["autopilot"]["can_impair_dropped"]) > 5  # the CAN commands were impaired
+# The commands over CAN through the same impairment: test_can_bridge.py's
+# test_impaired_can_lockstep_is_the_clean_run_but_for_corruption, against that file's clean
+# 60 s CAN run (its first 10 s) instead of a clean run of its own.
