@@ -259,7 +259,8 @@ def test_fuzz_both_sides_in_process():
     port = Port()
     out = DbcCommandOutput(s.can, port, codec, (-1.5e5, 3e5), (-0.61, 0.61))
     rng = random.Random(20261213)
-    tracemalloc.start()
+    # the memory is compared between the half-way frame and the last; tracing (a few times
+    # slower) starts at the half-way frame: the same growth measured, at half the cost
     mem = []
     n = fuzz_frames(100_000)
     for k in range(n):
@@ -278,6 +279,8 @@ def test_fuzz_both_sides_in_process():
             out.poll(t)
             for v in (out.fb_rudder, out.fb_thrust, out.fb_rpm):
                 assert math.isnan(v) or math.isfinite(v)
+        if k == n // 2:
+            tracemalloc.start()
         if k in (n // 2, n - 1):
             mem.append(tracemalloc.get_traced_memory()[0])
     tracemalloc.stop()

@@ -106,6 +106,19 @@ def _out_of_range_command(codec, counter: int) -> bytes:
     return bytes(raw)
 
 
+def _engage(v, name: str, timeout_s: float = 5.0) -> None:
+    """Good commands until both nodes' status says engaged (fault flags 0), then 0.1 s more."""
+    end = time.monotonic() + timeout_s
+    while True:
+        v.command(seconds=0.1)
+        now = time.monotonic()
+        st, rs = v.since(now - 0.05, PropulsionStatus), v.since(now - 0.05, RudderStatus)
+        if st and rs and st[-1][1].fault == 0 and rs[-1][1].fault == 0:
+            break
+        assert now < end, f"{name}: not engaged before the fault: {st[-1:]} {rs[-1:]}"
+    v.command(seconds=0.1)
+
+
 def test_every_safety_rule_with_a_real_emulator(tmp_path):
     """Each rule: good commands, then the fault; both nodes must answer with a
     NODE_FAULT naming it, flag it in their status, go to the safe state (zero
@@ -122,14 +135,11 @@ def test_every_safety_rule_with_a_real_emulator(tmp_path):
             "timeout": FaultCode.COMMAND_TIMEOUT,
         }
         seen = {}
-        for i, (name, code) in enumerate(faults.items()):
-            # engaged (recovered from the previous rule): 5 good frames (0.1 s) before the
-            # first two; from the third fault within 5 s on, the node is latched and needs
-            # 50 good frames (1 s)
-            v.command(seconds=0.4 if i < 2 else 1.3)
-            t_good = time.monotonic()
-            st = v.since(t_good - 0.1, PropulsionStatus)
-            assert st and st[-1][1].fault == 0, f"{name}: not engaged before the fault"
+        for name, code in faults.items():
+            # engaged (recovered from the previous rule): good commands until both nodes' status
+            # says so: 5 good frames (0.1 s) after the first two faults; from the third fault
+            # within 5 s on, the node is latched and needs 50 good frames (1 s)
+            _engage(v, name)
             t0 = time.monotonic()
             if name == "frozen":
                 for _ in range(3):
@@ -160,9 +170,7 @@ def test_every_safety_rule_with_a_real_emulator(tmp_path):
         # unknown ids are counted and ignored
         for i in range(10):
             v.send_raw(0x555, bytes(8))
-        v.command(seconds=1.3)
-        st = v.since(time.monotonic() - 0.1, RudderStatus)
-        assert st and st[-1][1].fault == 0
+        _engage(v, "unknown ids")  # after the fifth fault: latched, 50 good frames (1 s)
     finally:
         rc, err = v.close()
     assert rc == 0, err

@@ -247,7 +247,8 @@ def test_dronecan_fuzz_both_sides():
             fid = rng.randrange(1 << 29)
             data = bytearray(rng.getrandbits(8) for _ in range(rng.randrange(0, 9)))
         frames.append(can.Message(arbitration_id=fid, data=bytes(data), is_extended_id=rng.random() < 0.95))
-    tracemalloc.start()
+    # the memory is compared between the half-way frame and the last; tracing (a few times
+    # slower) starts at the half-way frame: the same growth measured, at half the cost
     mem = []
     for k, msg in enumerate(frames):
         t = k * 0.001
@@ -262,6 +263,8 @@ def test_dronecan_fuzz_both_sides():
         if k % 10 == 0:
             out.poll(t)
             assert math.isnan(out.fb_rudder) or math.isfinite(out.fb_rudder)
+        if k == n // 2:
+            tracemalloc.start()
         if k in (n // 2, n - 1):
             mem.append(tracemalloc.get_traced_memory()[0])
     tracemalloc.stop()

@@ -3,12 +3,12 @@
 Both processes run in realtime on 127.0.0.1 with the impairment proxy of
 ``tests/impair.py`` between them (vessel -> autopilot traffic impaired). The
 cases run concurrently from one module-scoped fixture, four runs: the NaN frames
-and the stream drop are independent in time and share one run (the NaNs at 1.0,
-1.5, 2.0 s, control checked up to the drop at 3.5 s, the drop to 5.0 s, control
-checked after its recovery); the SIGSTOP, the reordering and the baseline have a
-run each.
+and the stream drop are independent in time and share one run (the NaNs at 1.5,
+2.0, 2.5 s, control checked from 2.6 s to 0.5 s before the drop at 4.0 s, the drop
+to 5.5 s, control checked after its recovery); the SIGSTOP (at 2.5 s for 2 s), the
+reordering and the baseline have a run each.
 
-Scenario: ``paper_line`` (6.5 s), except the "control unaffected" cases
+Scenario: ``paper_line`` (7.5 s), except the "control unaffected" cases (9 s)
 (reordering, the baseline) which use paper_line with the ship starting on the
 line at the line's speed, so that "final error within 1 m" is meaningful in a
 short run (from the paper's start at (40, 20) m the error is still ~10 m).
@@ -46,13 +46,15 @@ from conftest import scenario_path
 # one xdist worker runs this module: its tests share a module-scoped fixture
 pytestmark = pytest.mark.xdist_group("failsafe")
 
-DURATION_S = 6.5
+DURATION_S = 7.5  # the drop (and NaN) run and the SIGSTOP run: 2 s after the fault ends
+LONG_S = 9.0  # the baseline and the reordering: the final error within 1 m; > 200 pairs reordered
 TS = 0.02  # control period of paper_line (50 Hz)
 STALE_S = 0.5  # HilConfig.stale_s
 SLACK_S = 0.05  # scheduling slack on a loaded 2-CPU machine (all runs are concurrent)
-DROP = (3.5, 5.0)
-STOP_AT, STOP_FOR = 1.5, 2.0  # SIGSTOP of the autopilot, s after the emulator started
-NAN_AT = (1.0, 1.5, 2.0)  # one NaN LOCAL_POSITION_NED at each (vessel stamps), before the drop
+DROP = (4.0, 5.5)
+STOP_AT, STOP_FOR = 2.5, 2.0  # SIGSTOP of the autopilot, s after the emulator's process started
+NAN_AT = (1.5, 2.0, 2.5)  # one NaN LOCAL_POSITION_NED at each (vessel stamps), before the drop
+LAG_S = 0.7  # the autopilot's mission time behind the proxy's clock, at most (0.54 s seen under load)
 
 # concurrent runs per batch: all four at once (eight processes at 50 Hz, a few per cent of a core each)
 BATCHES = (("drop", "sigstop", "baseline", "reorder"),)
@@ -96,26 +98,27 @@ def runs(tmp_path_factory):
     line = str(scenario_path("paper_line"))
     on_line = _on_line_scenario(tmp_path_factory)
     cases = {
-        "baseline": (on_line, _proxy(), ()),
+        "baseline": (on_line, _proxy(), (), LONG_S),
         # the NaN frames, then the drop: one run ("nan" below is the same run)
-        "drop": (line, _proxy(drop=[DROP], mutate=impair.nan_local_x_once_at(NAN_AT)), ()),
-        "sigstop": (line, _proxy(), ((STOP_AT, _sigstop), (STOP_AT + STOP_FOR, _sigcont))),
-        "reorder": (on_line, _proxy(reorder=True), ()),
+        "drop": (line, _proxy(drop=[DROP], mutate=impair.nan_local_x_once_at(NAN_AT)), (), DURATION_S),
+        "sigstop": (line, _proxy(), ((STOP_AT, _sigstop), (STOP_AT + STOP_FOR, _sigcont)), DURATION_S),
+        "reorder": (on_line, _proxy(reorder=True), (), LONG_S),
     }
     started: dict[str, Run] = {}
     out = {}
     try:
         for batch in BATCHES:
             for name in batch:
-                sc, proxy, actions = cases[name]
-                started[name] = Run(sc, DURATION_S, proxy, actions).start()
+                sc, proxy, actions, duration = cases[name]
+                started[name] = Run(sc, duration, proxy, actions).start()
             for name in batch:
                 out[name] = started[name].finish()
+                out[name]["duration_s"] = cases[name][3]
         out["nan"] = out["drop"]
     finally:
         for run in started.values():
             run.kill()  # idempotent; also stops the proxy
-        for _, proxy, _ in cases.values():
+        for _, proxy, _, _ in cases.values():
             proxy.stop()
     yield out
     assert not any(t.name == "impair-proxy" and t.is_alive() for t in threading.enumerate())
@@ -126,7 +129,7 @@ def _ok(r) -> None:
     assert r["rc"] == (0, 0), r["stderr"]
     assert r["proxy_error"] is None
     a = r["autopilot"]
-    assert len(a["t"]) == round(DURATION_S / TS)
+    assert len(a["t"]) == round(r["duration_s"] / TS)
     # no NaN ever commanded: every row's normalised command is finite
     assert np.isfinite(a["thrust_n"]).all() and np.isfinite(a["steer_n"]).all()
     assert (np.abs(a["thrust_n"]) <= 1).all() and (np.abs(a["steer_n"]) <= 1).all()
@@ -221,7 +224,9 @@ def test_nan_field_rejected(runs):
     r = runs["nan"]
     _ok(r)
     assert _count(r, "asm_rejected") >= len(NAN_AT)
-    _after_ok(r["autopilot"], NAN_AT[-1] + 0.1, DROP[0])  # up to the drop of the same run
+    # up to the drop of the same run (its failsafe at DROP[0] + STALE_S on the proxy's clock, the
+    # autopilot's clock up to LAG_S behind it): 60 steps
+    _after_ok(r["autopilot"], NAN_AT[-1] + 0.1, DROP[0] + STALE_S - LAG_S - TS)
 
 
 def test_single_nan_frame_needs_no_failsafe(runs):

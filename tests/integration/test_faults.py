@@ -83,19 +83,69 @@ def _stop_all(procs) -> None:
             p.wait()
 
 
-def test_emulator_killed_autopilot_goes_neutral_within_stale_s_and_runs_on(tmp_path):
-    sc = load_scenario(scenario_path(SCENARIO))
-    stale_s, Ts = sc.hil.stale_s, sc.control_period_s
-    duration = 5.0
-    ap, emu = _start_pair(tmp_path, duration)
+KILL_AT_S = 1.0  # mission time of the kill: the pair has been controlling for 50 steps
+REALTIME_S = 3.0  # and 2 s after it: the survivor's neutral (stale_s 0.5 s, watchdog 1 s), then its end
+LOCKSTEP_TIMEOUT_S = 1.0  # the default 5 s, shortened (the rule is the same; the suite waits less)
+
+
+def _realtime_kill(tmp_path, victim: str) -> tuple:
+    """A realtime pair; ``victim`` killed -9 at KILL_AT_S; the survivor's exit code and stderr."""
+    ap, emu = _start_pair(tmp_path, REALTIME_S)
+    killed, survivor = (emu, ap) if victim == "emulator" else (ap, emu)
     try:
-        _wait_mission_time(tmp_path, 1.5, (ap, emu))
-        os.kill(emu.pid, signal.SIGKILL)
-        _, err = ap.communicate(timeout=60)
+        _wait_mission_time(tmp_path, KILL_AT_S, (ap, emu))
+        os.kill(killed.pid, signal.SIGKILL)
+        _, err = survivor.communicate(timeout=60)
     finally:
         _stop_all((ap, emu))
+    return survivor.returncode, err
+
+
+def _lockstep_kill(tmp_path, victim: str) -> tuple:
+    """A lockstep pair (hil.lockstep_timeout_s = LOCKSTEP_TIMEOUT_S); ``victim`` killed -9 at
+    mission time 1 s; the survivor's exit code, stderr, and how long it took to exit."""
+    cfg = scenario_copy(tmp_path, SCENARIO, f"[hil]\nlockstep_timeout_s = {LOCKSTEP_TIMEOUT_S!r}\n")
+    assert load_scenario(cfg).hil.lockstep_timeout_s == LOCKSTEP_TIMEOUT_S
+    port = free_udp_port()
+    common = ["--config", str(cfg), "--mode", "lockstep", "--duration", "150"]
+    ap = stopping.spawn([PY, "-m", "shiphil.autopilot_app", *common, "--connect", f"udpin:127.0.0.1:{port}",
+                         "--progress-file", str(tmp_path / "progress")],
+                        stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=ENV)
+    emu = stopping.spawn([PY, "-m", "shiphil.emulator_app", *common, "--connect", f"udpout:127.0.0.1:{port}"],
+                         stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=ENV)
+    killed, survivor = (emu, ap) if victim == "emulator" else (ap, emu)
+    try:
+        _wait_mission_time(tmp_path, 1.0, (ap, emu))
+        os.kill(killed.pid, signal.SIGKILL)
+        t_kill = time.monotonic()
+        _, err = survivor.communicate(timeout=60)
+        waited = time.monotonic() - t_kill
+    finally:
+        _stop_all((ap, emu))
+    return survivor.returncode, err, waited
+
+
+@pytest.fixture(scope="module")
+def kills(tmp_path_factory):
+    """The four kill -9 runs (realtime and lockstep, each side), independent pairs, run
+    concurrently (their waits overlap: the wall of one, not four)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    cases = {("realtime", v): _realtime_kill for v in ("emulator", "autopilot")}
+    cases.update({("lockstep", v): _lockstep_kill for v in ("emulator", "autopilot")})
+    dirs = {k: tmp_path_factory.mktemp(f"{k[0]}-{k[1]}-killed") for k in cases}
+    with ThreadPoolExecutor(len(cases)) as pool:
+        futs = {k: pool.submit(fn, dirs[k], k[1]) for k, fn in cases.items()}
+        return {k: (dirs[k], f.result()) for k, f in futs.items()}
+
+
+def test_emulator_killed_autopilot_goes_neutral_within_stale_s_and_runs_on(kills):
+    sc = load_scenario(scenario_path(SCENARIO))
+    stale_s, Ts = sc.hil.stale_s, sc.control_period_s
+    duration = REALTIME_S
+    tmp_path, (rc, err) = kills[("realtime", "emulator")]
     # the autopilot keeps to its mission without a vessel (neutral, alarmed), then exits 0
-    assert ap.returncode == 0 and "Traceback" not in err, err
+    assert rc == 0 and "Traceback" not in err, err
     assert "failsafe at t = " in err and "neutral command" in err, err
     # the vessel's silence alarmed when it starts and every 5 s while it lasts, not 10 times a second
     assert err.count("no vessel HEARTBEAT for") <= 2, err
@@ -116,19 +166,12 @@ def test_emulator_killed_autopilot_goes_neutral_within_stale_s_and_runs_on(tmp_p
     assert np.all(np.isfinite(tx[0])) and np.all(np.isfinite(tx[1]))
 
 
-def test_autopilot_killed_vessel_watchdog_applies_neutral_within_1_s_and_runs_on(tmp_path):
+def test_autopilot_killed_vessel_watchdog_applies_neutral_within_1_s_and_runs_on(kills):
     sc = load_scenario(scenario_path(SCENARIO))
     wd = sc.hil.watchdog_s
     dt = 1.0 / sc.hil.ins_rate_hz
-    duration = 5.0
-    ap, emu = _start_pair(tmp_path, duration)
-    try:
-        _wait_mission_time(tmp_path, 1.5, (ap, emu))
-        os.kill(ap.pid, signal.SIGKILL)
-        _, err = emu.communicate(timeout=60)
-    finally:
-        _stop_all((ap, emu))
-    assert emu.returncode == 0 and "Traceback" not in err, err  # runs its duration, then exits 0
+    tmp_path, (rc, err) = kills[("realtime", "autopilot")]
+    assert rc == 0 and "Traceback" not in err, err  # runs its duration, then exits 0
     h = np.load(tmp_path / "emu.npz")
     assert int(h["watchdog_events"]) == 1
     t = h["stamp_us"] / 1e6
@@ -139,6 +182,7 @@ def test_autopilot_killed_vessel_watchdog_applies_neutral_within_1_s_and_runs_on
     assert len(engaged) > 20  # the autopilot drove the vessel before the kill
     k = int(np.flatnonzero(wdog & (np.arange(len(t)) > engaged[0]))[0])  # the watchdog's first tick
     assert np.all(wdog[k:]) and np.all(cmd[k:] == 0.0)  # neutral to the end: thrust zero, rudder amidships
+    assert t[-1] - t[k] > 0.5  # ... and the emulator ran on with it
     # the last command that arrived took effect at the first tick after it: the last change of
     # the applied command before the watchdog; it arrived at most one tick before that
     changed = np.flatnonzero(np.any(np.diff(cmd[:k], axis=0) != 0.0, axis=1)) + 1
@@ -147,30 +191,12 @@ def test_autopilot_killed_vessel_watchdog_applies_neutral_within_1_s_and_runs_on
 
 
 @pytest.mark.parametrize("killed", ["emulator", "autopilot"])
-def test_lockstep_peer_killed_survivor_exits_with_one_line_after_the_lockstep_timeout(tmp_path, killed):
+def test_lockstep_peer_killed_survivor_exits_with_one_line_after_the_lockstep_timeout(kills, killed):
     """Lockstep: each side waits for the other's next message; a killed peer leaves the
     survivor waiting hil.lockstep_timeout_s, then exiting 1 with one line."""
-    # the default 5 s timeout, shortened to 2 s (the rule is the same; the suite waits less)
-    cfg = scenario_copy(tmp_path, SCENARIO, "[hil]\nlockstep_timeout_s = 2.0\n")
-    limit = load_scenario(cfg).hil.lockstep_timeout_s
-    assert limit == 2.0
-    port = free_udp_port()
-    common = ["--config", str(cfg), "--mode", "lockstep", "--duration", "150"]
-    ap = stopping.spawn([PY, "-m", "shiphil.autopilot_app", *common, "--connect", f"udpin:127.0.0.1:{port}",
-                         "--progress-file", str(tmp_path / "progress")],
-                        stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=ENV)
-    emu = stopping.spawn([PY, "-m", "shiphil.emulator_app", *common, "--connect", f"udpout:127.0.0.1:{port}"],
-                         stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=ENV)
-    victim, survivor = (emu, ap) if killed == "emulator" else (ap, emu)
-    try:
-        _wait_mission_time(tmp_path, 1.0, (ap, emu))
-        os.kill(victim.pid, signal.SIGKILL)
-        t_kill = time.monotonic()
-        _, err = survivor.communicate(timeout=60)
-        waited = time.monotonic() - t_kill
-    finally:
-        _stop_all((ap, emu))
-    assert survivor.returncode == 1 and "Traceback" not in err, err
+    limit = LOCKSTEP_TIMEOUT_S
+    _, (rc, err, waited) = kills[("lockstep", killed)]
+    assert rc == 1 and "Traceback" not in err, err
     last = err.strip().splitlines()[-1]
     if killed == "emulator":
         assert last.startswith(f"autopilot: lockstep: vessel silent for {limit:g} s after "), err

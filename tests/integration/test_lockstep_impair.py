@@ -1,7 +1,7 @@
 """Lockstep through the impairment proxy on real sockets (127.0.0.1): the run is
 the clean run, bit for bit, only slower (README "Impairment").
 
-paper_line, 6 s (300 steps), clean and through loss 10 %, duplication 2 %,
+paper_line, 10 s (500 steps), clean and through loss 10 %, duplication 2 %,
 reordering 2 %, corruption 1 % (both directions; the proxy runs on the wall
 clock): the vessel's whole history (truth, commands applied, sensor samples
 sent) is equal to the clean run's to the last bit, and so is every column of
@@ -22,7 +22,7 @@ from shiphil.bridge import run_bridge, summarise
 
 from conftest import scenario_path
 
-DURATION_S = 6.0  # 300 steps: ~130 datagrams lost or corrupted of ~600 each way (the test needs > 50)
+DURATION_S = 10.0
 SPEC = "loss=10%,dup=2%,reorder=2%,corrupt=1%,seed=3"
 AP_VARYING = {"n_rx_frames", "n_bad_frames", "compute_us", "age_heartbeat_ms"}
 
