@@ -5,7 +5,8 @@ Both processes run in realtime on 127.0.0.1 with the impairment proxy of
 cases run concurrently from one module-scoped fixture, four runs: the NaN frames
 and the stream drop are independent in time and share one run (the NaNs at 1.5,
 2.0, 2.5 s, control checked from 2.6 s to 0.5 s before the drop at 4.0 s, the drop
-to 5.5 s, control checked after its recovery); the SIGSTOP (at 2.5 s for 2 s), the
+to 5.5 s, control checked after its recovery); the SIGSTOP (1 s after the vessel's
+commands engaged, for 2 s), the
 reordering and the baseline have a run each.
 
 Scenario: ``paper_line`` (7.5 s), except the "control unaffected" cases (9 s)
@@ -52,7 +53,7 @@ TS = 0.02  # control period of paper_line (50 Hz)
 STALE_S = 0.5  # HilConfig.stale_s
 SLACK_S = 0.05  # scheduling slack on a loaded 2-CPU machine (all runs are concurrent)
 DROP = (4.0, 5.5)
-STOP_AT, STOP_FOR = 2.5, 2.0  # SIGSTOP of the autopilot, s after the emulator's process started
+STOP_AFTER_S, STOP_FOR = 1.0, 2.0  # SIGSTOP of the autopilot, s after the vessel's commands engaged
 NAN_AT = (1.5, 2.0, 2.5)  # one NaN LOCAL_POSITION_NED at each (vessel stamps), before the drop
 LAG_S = 0.7  # the autopilot's mission time behind the proxy's clock, at most (0.54 s seen under load)
 
@@ -85,11 +86,21 @@ def _proxy(**impairments) -> ImpairProxy:
     return p
 
 
-def _sigstop(run):
+def _sigstop_once_engaged(run):
+    """SIGSTOP of the autopilot STOP_AFTER_S after the vessel says its commands are engaged
+    (on a loaded machine the pair's start-up takes seconds: a stop timed from the start
+    can come before the first command), SIGCONT STOP_FOR later."""
+    import time
+
+    err = run.tmp / "emulator.err"
+    end = time.monotonic() + 30.0
+    while "commands engaged" not in (err.read_text() if err.exists() else ""):
+        if time.monotonic() > end or run.emu.poll() is not None:
+            return
+        time.sleep(0.02)
+    time.sleep(STOP_AFTER_S)
     os.kill(run.ap.pid, signal.SIGSTOP)
-
-
-def _sigcont(run):
+    time.sleep(STOP_FOR)
     os.kill(run.ap.pid, signal.SIGCONT)
 
 
@@ -101,7 +112,7 @@ def runs(tmp_path_factory):
         "baseline": (on_line, _proxy(), (), LONG_S),
         # the NaN frames, then the drop: one run ("nan" below is the same run)
         "drop": (line, _proxy(drop=[DROP], mutate=impair.nan_local_x_once_at(NAN_AT)), (), DURATION_S),
-        "sigstop": (line, _proxy(), ((STOP_AT, _sigstop), (STOP_AT + STOP_FOR, _sigcont)), DURATION_S),
+        "sigstop": (line, _proxy(), ((0.0, _sigstop_once_engaged),), DURATION_S),
         "reorder": (on_line, _proxy(reorder=True), (), LONG_S),
     }
     started: dict[str, Run] = {}
@@ -217,7 +228,9 @@ def test_autopilot_stopped_emulator_watchdog(runs):
     # commands resume afterwards: no watchdog to the end, non-zero commands applied
     assert not wd[ends[k]:].any()
     assert (np.abs(e["cmd_thrust"][ends[k]:]) > 0).any()
-    assert int(e["commands_ok"]) > 0.8 * (DURATION_S - STOP_FOR) / TS
+    # 80 % of the steps from the first command to the end, but for the stop, had a command
+    t_first = e["stamp_us"][first_cmd] / 1e6
+    assert int(e["commands_ok"]) > 0.8 * (DURATION_S - t_first - STOP_FOR) / TS
 
 
 def test_nan_field_rejected(runs):

@@ -11,8 +11,9 @@ runs the controller.
 
 Asserted: no exception escapes; every command the autopilot sends decodes to
 finite values in [-1, 1]; every command the emulator accepts maps to finite
-physical values within the vessel's limits; memory flat (tracemalloc, growth
-between a snapshot after a 10,000-frame warm-up and the end < 1 MB).
+physical values within the vessel's limits; memory flat (after a warm-up of a
+tenth of the frames: the allocated blocks, and tracemalloc's bytes over the last
+fifth of the frames against 1 MB over nine tenths, see MEM_BOUND_B).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import gc
 import math
 import random
 import struct
+import sys
 import time
 import tracemalloc
 
@@ -36,7 +38,14 @@ from conftest import fuzz_frames, scenario_path
 
 N_FRAMES = fuzz_frames(50_000)  # 10,000 in the suite; SHIPHIL_FUZZ_SCALE=20 for a million
 WARMUP = N_FRAMES // 10
-MEM_BOUND_B = 1_000_000  # 1 MB: a leak of 40 B a frame after the warm-up shows
+# Memory: the allocated blocks (sys.getallocatedblocks, free to read) from the warm-up to the
+# end: an object kept a frame shows as N_FRAMES - WARMUP blocks; and the bytes (tracemalloc,
+# which makes every allocation a few times slower: 7x here) over the last TRACED frames only,
+# against the bound per frame of the whole span (1 MB over 90 % of the frames: 111 B a frame
+# in the suite), so a leak of bytes in place (a growing buffer) shows as before.
+TRACED = N_FRAMES // 5
+MEM_BOUND_B = 1_000_000 * TRACED // (N_FRAMES - WARMUP)
+BLOCKS_BOUND = (N_FRAMES - WARMUP) // 4  # a block kept every 4th frame (measured: 0.15 a frame, the autopilot)
 
 SPECIAL_F = (math.nan, -math.nan, math.inf, -math.inf, 3.4e38, -3.4e38, 1e30, -1e30, 1e-45, 0.0, -0.0)
 
@@ -222,6 +231,12 @@ def test_fuzz_autopilot_receive_path():
             del ap.rows[:-1]  # the per-step history grows by design (it is the run's record)
             ap.alarms.clear()  # likewise the alarm log
         if i == WARMUP - 1:
+            check_sent()
+            del ap.rows[:-1]
+            ap.alarms.clear()
+            gc.collect()
+            blocks0 = sys.getallocatedblocks()
+        if i == N_FRAMES - TRACED - 1:
             gc.collect()
             tracemalloc.start()
             snap0 = tracemalloc.take_snapshot()
@@ -231,14 +246,17 @@ def test_fuzz_autopilot_receive_path():
     gc.collect()
     snap1 = tracemalloc.take_snapshot()
     tracemalloc.stop()
+    growth = sum(d.size_diff for d in snap1.compare_to(snap0, "filename"))
+    del snap0, snap1  # the snapshots' own blocks are not the loop's
+    gc.collect()
+    blocks = sys.getallocatedblocks() - blocks0
     elapsed = time.perf_counter() - t_start
-    growth = sum(s.size_diff for s in snap1.compare_to(snap0, "filename"))
     print(f"autopilot fuzz: {N_FRAMES} frames, {n_est} estimates, {n_steps} steps, {n_cmds} commands, "
-          f"growth {growth} B, {elapsed:.1f} s, counters {ap.counters()}")  # fmt: skip
+          f"growth {growth} B, {blocks} blocks, {elapsed:.1f} s, counters {ap.counters()}")  # fmt: skip
     assert n_steps > N_FRAMES // 5 and n_cmds == n_steps
     assert n_est > N_FRAMES // 200  # the assembler completed samples: the controller path ran
     assert ap.failsafe_events > 0 and ap.source.asm.rejected > 0 and ap.source.asm.ignored > 0
-    assert growth < MEM_BOUND_B
+    assert growth < MEM_BOUND_B and blocks < BLOCKS_BOUND, (growth, blocks)
 
 
 # ---------------------------------------------------------------- autopilot -> vessel
@@ -290,14 +308,21 @@ def test_fuzz_emulator_receive_path():
                 accepted += 1
         if i == WARMUP - 1:
             gc.collect()
+            blocks0 = sys.getallocatedblocks()
+        if i == N_FRAMES - TRACED - 1:
+            gc.collect()
             tracemalloc.start()
             snap0 = tracemalloc.take_snapshot()
     gc.collect()
     snap1 = tracemalloc.take_snapshot()
     tracemalloc.stop()
+    growth = sum(d.size_diff for d in snap1.compare_to(snap0, "filename"))
+    del snap0, snap1  # the snapshots' own blocks are not the loop's
+    gc.collect()
+    blocks = sys.getallocatedblocks() - blocks0
     elapsed = time.perf_counter() - t_start
-    growth = sum(s.size_diff for s in snap1.compare_to(snap0, "filename"))
     bad = sum(e.commands_bad for e in emus)
-    print(f"emulator fuzz: {N_FRAMES} frames, {accepted} accepted, {bad} rejected, growth {growth} B, {elapsed:.1f} s")
+    print(f"emulator fuzz: {N_FRAMES} frames, {accepted} accepted, {bad} rejected, growth {growth} B, {blocks} blocks, "
+          f"{elapsed:.1f} s")
     assert accepted > N_FRAMES // 10 and bad > N_FRAMES // 100
-    assert growth < MEM_BOUND_B
+    assert growth < MEM_BOUND_B and blocks < BLOCKS_BOUND, (growth, blocks)
