@@ -234,9 +234,10 @@ def test_fuzz_into_real_processes(tmp_path):
     import threading
 
     n = fuzz_frames(40_000)
-    # start-up, then the frames at up to 8,000/s: the window allows 2,000/s, what one sender
-    # thread on a loaded 2-core machine keeps up with (at 1.5x slack it fell 3% short)
-    duration = 4.0 + n / 2000
+    # start-up, then the frames at up to 8,000/s: the window allows 1,000/s, what one sender
+    # thread on a loaded 2-core machine keeps up with (at 2,000/s it fell 24 % short under
+    # the load of several suites)
+    duration = 4.0 + n / 1000
     s = load_scenario(CAN_LINE, duration_s=duration)
     ch = _channel("fuzz")
     result = {}
@@ -308,7 +309,7 @@ def test_autopilot_reports_node_faults_in_a_real_run(tmp_path):
 
     from shiphil.inspect import load_series  # noqa: F401  (the recording must read back)
 
-    d = 4.0  # the frames at about 1 s, then 2 s or more of control to show it goes on
+    d = 5.0  # the frames 1 s into the control, then 3 s or more of control to show it goes on
     s = load_scenario(CAN_LINE, duration_s=d)
     ch = _channel("ap")
     result = {}
@@ -330,7 +331,7 @@ def test_autopilot_reports_node_faults_in_a_real_run(tmp_path):
         while len(os.listdir(bus.directory)) < 3 and time.monotonic() < end:
             time.sleep(0.05)
         _wait_commanding(bus)
-        time.sleep(0.3)
+        time.sleep(1.0)
         bus.send(can.Message(arbitration_id=0x210, is_extended_id=False,
                              data=codec.encode_node_fault(3, FaultCode.WRONG_LENGTH, 0x100, 1)[1]))
         fid, data = codec.encode_rudder_status(0.1, 0, 1)
@@ -346,7 +347,7 @@ def test_autopilot_reports_node_faults_in_a_real_run(tmp_path):
     assert int(a["can_node_fault_wrong_length"]) == 1
     assert int(a["can_reject_bad_checksum"]) == 1 and int(a["can_unknown_ids"]) >= 5
     assert "ALARM: CAN: propulsion node fault: wrong_length" in run["stderr"]["autopilot"]
-    assert int(a["failsafe_events"]) == 0
+    assert int(a["failsafe_events"]) == 0, run["stderr"]["autopilot"][-2000:]
     from shiphil.inspect import inspect_text
 
     assert "propulsion node fault: wrong_length" in inspect_text(rrd)

@@ -31,6 +31,7 @@ from shipbase.config import load_scenario
 from shiphil import stopping
 from shiphil.bridge import free_udp_port
 from tests.conftest import scenario_copy, scenario_path
+from tests.impair import _udp_bound
 from tests.integration.test_recording import read_scalars, verify
 
 ENV = dict(os.environ)
@@ -56,6 +57,11 @@ def _start_pair(tmp_path, duration_s: float):
     ap = stopping.spawn([PY, "-m", "shiphil.autopilot_app", *common, "--connect", f"udpin:127.0.0.1:{port}",
                          "--history", str(tmp_path / "ap.npz"), "--progress-file", str(tmp_path / "progress")],
                         stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=ENV)
+    # the vessel once the autopilot listens: the emulator's mission clock runs from its own start,
+    # and on a loaded machine the autopilot's start-up can take seconds of it
+    end = time.monotonic() + 30.0
+    while not _udp_bound(port) and ap.poll() is None and time.monotonic() < end:
+        time.sleep(0.02)
     emu = stopping.spawn([PY, "-m", "shiphil.emulator_app", *common, "--connect", f"udpout:127.0.0.1:{port}",
                           "--history", str(tmp_path / "emu.npz")],
                          stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=ENV)
@@ -222,12 +228,27 @@ def _wait_progress(proc, seen: list) -> None:
 
 
 def _children(proc) -> dict:
-    out = {}
-    for name in ("autopilot_app", "emulator_app"):
-        r = subprocess.run(["pgrep", "-g", str(proc.pid), "-f", f"shiphil.{name}"], capture_output=True, text=True)
-        pids = [int(x) for x in r.stdout.split()]
-        out[name] = min(pids) if pids else None  # the app itself (its recorder has a larger pid)
-    return out
+    """The bridge's two apps (pids) in its process group, from /proc (as ``pgrep -g PGID -f``
+    does, without a pgrep process per look: the start-up case looks every 10 ms)."""
+    found: dict[str, list[int]] = {"autopilot_app": [], "emulator_app": []}
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/stat", "rb") as f:
+                stat = f.read()
+            pgid = int(stat[stat.rindex(b")") + 2:].split()[2])  # after "pid (comm)": state, ppid, pgrp
+            if pgid != proc.pid:
+                continue
+            with open(f"/proc/{d}/cmdline", "rb") as f:
+                cmd = f.read().replace(b"\0", b" ")
+        except (OSError, ValueError):
+            continue  # gone meanwhile
+        for name in found:
+            if f"shiphil.{name}".encode() in cmd:
+                found[name].append(int(d))
+    # the app itself (its recorder has a larger pid)
+    return {name: (min(pids) if pids else None) for name, pids in found.items()}
 
 
 def test_bridge_reports_a_child_killed_by_sigkill_as_such(tmp_path):
