@@ -28,23 +28,26 @@ def _channel(tag: str) -> str:
     return f"t-{tag}-{os.getpid()}-{random.randrange(1 << 30)}"
 
 
+# the clean run: offline, the ship converges at 24.0 s (into the 1 m band), and the metrics
+# compared (convergence time, the largest error after it) are the same over 40 s as over 60 s
+CLEAN_S = 40.0
 REPEAT_S = 4.0  # the repeat run: 200 steps, each a function of every step before it (see below)
 IMPAIR_S = 10.0  # the impaired run: enough datagrams and frames lost to count the re-sends
 
 
 @pytest.fixture(scope="module")
 def equivalence_runs(tmp_path_factory):
-    """can_line, 60 s, noise off, lockstep, over CAN; again over CAN for the first
+    """can_line, CLEAN_S, noise off, lockstep, over CAN; again over CAN for the first
     REPEAT_S, recorded (the frame log and the recording are read by
     test_can_run_logs_every_frame_and_records_feedback, and the bits compared by
     test_lockstep_over_can_repeats_bit_for_bit); and the offline run. The commands over
     MAVLink are compared through the offline run
     (test_lockstep_over_mavlink_with_a_rudder_reproduces_offline, and test_bridge.py with
-    ideal actuators), instead of a third run of 60 s. The first 60 s run is also the
+    ideal actuators), instead of a third long run. The first run is also the
     clean run the SecOC run and the impaired run are compared with: its first 10 s are a
     10 s run's, bit for bit (the repeat test shows it for its first REPEAT_S)."""
-    s = load_scenario(CAN_LINE, duration_s=60.0)
-    can1 = run_bridge(CAN_LINE, s, "lockstep", "nftsmc", sensors="none", duration_s=60.0, link="can")
+    s = load_scenario(CAN_LINE, duration_s=CLEAN_S)
+    can1 = run_bridge(CAN_LINE, s, "lockstep", "nftsmc", sensors="none", duration_s=CLEAN_S, link="can")
     rrd = tmp_path_factory.mktemp("can_rec") / "can.rrd"
     s4 = load_scenario(CAN_LINE, duration_s=REPEAT_S)
     rec = run_bridge(CAN_LINE, s4, "lockstep", "nftsmc", sensors="none", duration_s=REPEAT_S, link="can", rrd=rrd)
@@ -79,7 +82,7 @@ def test_lockstep_over_can_reproduces_offline(equivalence_runs):
     """
     s, can1, _, off = equivalence_runs
     a = can1["emulator"]
-    assert len(a["stamp_us"]) == len(off["t"]) == 3000
+    assert len(a["stamp_us"]) == len(off["t"]) == round(CLEAN_S * 50)
     np.testing.assert_array_equal(a["stamp_us"], np.round(off["t"] * 1e6).astype(np.int64))
     d = np.hypot(a["x"] - off["x"], a["y"] - off["y"])
     assert d.max() < 2e-2
@@ -97,7 +100,7 @@ def test_dbc_profile_closes_the_loop(equivalence_runs):
     m, c = summ["metrics"], summ["can"]
     assert m["convergence_time_s"] is not None and m["convergence_time_s"] < 30.0
     assert m["max_error_after_convergence_m"] < 1.0
-    n = int(60.0 * s.control_rate_hz)
+    n = int(CLEAN_S * s.control_rate_hz)
     # one command per step (and three neutral ones at the end), every one accepted by both nodes;
     # plus the answers sent again to states the vessel re-sent (an answer later than its
     # retransmit timeout on a loaded machine: README "Impairment")
@@ -165,7 +168,7 @@ def test_lockstep_with_secoc_is_the_plain_can_run(tmp_path, equivalence_runs):
     """SecOC adds a frame per command and changes no value: the trajectory is
     the plain CAN run's (bound: the CAN equivalence tolerance, 2e-2 m; measured:
     identical, so bit for bit), every command authenticated. The plain run is the
-    60 s one's first 10 s (moved here from test_can_secoc_live.py, which ran a plain
+    clean run's first 10 s (moved here from test_can_secoc_live.py, which ran a plain
     10 s run of its own)."""
     path = secoc_scenario(tmp_path)
     d = 10.0
@@ -193,7 +196,7 @@ def test_impaired_can_lockstep_is_the_clean_run_but_for_corruption(equivalence_r
     the autopilot's CAN stage and the state by the proxy: the same re-answers recover them, the
     vessel's history is the clean run's but for its nodes' frame count. (A corrupted CAN frame is
     another matter: the nodes' checksum check takes it as a fault and holds their safe state, as a
-    real node does, so corruption changes the run.) The clean run is the 60 s one's first
+    real node does, so corruption changes the run.) The clean run is the long one's first
     IMPAIR_S (moved here from test_lockstep_impair.py, which ran a clean one of its own)."""
     from shipbase.rows import EMULATOR_ROW
 
