@@ -4,15 +4,15 @@ Both processes run in realtime on 127.0.0.1 with the impairment proxy of
 ``tests/impair.py`` between them (vessel -> autopilot traffic impaired). The
 cases run concurrently from one module-scoped fixture, four runs: the NaN frames
 and the stream drop are independent in time and share one run (the NaNs at 1.5,
-2.0, 2.5 s, control checked from 2.6 s to 0.5 s before the drop at 4.0 s, the drop
-to 5.5 s, control checked after its recovery); the SIGSTOP (1 s after the vessel's
-commands engaged, for 2 s), the
-reordering and the baseline have a run each.
+2.0, 2.5 s, control checked from 2.6 s to just before the drop's failsafe, the
+drop from 4.0 to 5.5 s, control checked after its recovery); the SIGSTOP (1 s
+after the vessel's commands engaged, for 2 s), the reordering and the baseline
+have a run each.
 
-Scenario: ``paper_line`` (7.5 s), except the "control unaffected" cases (9 s)
-(reordering, the baseline) which use paper_line with the ship starting on the
-line at the line's speed, so that "final error within 1 m" is meaningful in a
-short run (from the paper's start at (40, 20) m the error is still ~10 m).
+Scenario: ``paper_line`` (7.5 s), except the "control unaffected" cases
+(reordering, the baseline: 9 s) which use paper_line with the ship starting on
+the line at the line's speed, so that "final error within 1 m" is meaningful in
+a short run (from the paper's start at (40, 20) m the error is still ~10 m).
 
 The supervisor's rules alone (position jump and re-acquisition, time going
 backwards, duplicated stamps, hold until the stale limit) are unit tests on a
