@@ -353,9 +353,12 @@ FINISHING = textwrap.dedent(
     class Slow:  # torn down with the modules, after CPython has put the signals back to SIG_DFL
         def __del__(self):
             sys.stderr.write("finishing\\n"); sys.stderr.flush()
+            # 1.5 s asleep, not busy (a second and a half of CPU): a signal whose disposition
+            # is SIG_DFL kills the process whatever it is doing; an ignored one does nothing
+            # (and a sleep a handled one interrupts is resumed: PEP 475)
             end = time.monotonic() + 1.5
             while time.monotonic() < end:
-                pass
+                time.sleep(max(0.0, end - time.monotonic()))
 
     slow = Slow()
     sys.exit(stopping.run_main("finisher", lambda argv: 3, []))
