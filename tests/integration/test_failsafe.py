@@ -1,14 +1,18 @@
 """Failsafe and robustness of the two processes against an impaired link.
 
 Both processes run in realtime on 127.0.0.1 with the impairment proxy of
-``tests/impair.py`` between them (vessel -> autopilot traffic impaired). All
-cases are independent, so one module-scoped fixture runs them concurrently
-(~12 s wall for the module) and each test asserts on its own run.
+``tests/impair.py`` between them (vessel -> autopilot traffic impaired). The
+cases run concurrently from one module-scoped fixture, four runs: the NaN frames
+and the stream drop are independent in time and share one run (the NaNs at 1.5,
+2.0, 2.5 s, control checked from 2.6 s to just before the drop's failsafe, the
+drop from 4.0 to 5.5 s, control checked after its recovery); the SIGSTOP (1 s
+after the vessel's commands engaged, for 2 s), the reordering and the baseline
+have a run each.
 
-Scenario: ``paper_line`` (9 s), except the "control unaffected" cases
-(duplicates, reordering) which use paper_line with the ship starting on the
-line at the line's speed, so that "final error within 1 m" is meaningful in a
-9 s run (from the paper's start at (40, 20) m the error is still ~10 m).
+Scenario: ``paper_line`` (7.5 s), except the "control unaffected" cases
+(reordering, the baseline: 9 s) which use paper_line with the ship starting on
+the line at the line's speed, so that "final error within 1 m" is meaningful in
+a short run (from the paper's start at (40, 20) m the error is still ~10 m).
 
 The supervisor's rules alone (position jump and re-acquisition, time going
 backwards, duplicated stamps, hold until the stale limit) are unit tests on a
@@ -43,16 +47,18 @@ from conftest import scenario_path
 # one xdist worker runs this module: its tests share a module-scoped fixture
 pytestmark = pytest.mark.xdist_group("failsafe")
 
-DURATION_S = 9.0
+DURATION_S = 7.5  # the drop (and NaN) run and the SIGSTOP run: 2 s after the fault ends
+LONG_S = 9.0  # the baseline and the reordering: the final error within 1 m; > 200 pairs reordered
 TS = 0.02  # control period of paper_line (50 Hz)
 STALE_S = 0.5  # HilConfig.stale_s
 SLACK_S = 0.05  # scheduling slack on a loaded 2-CPU machine (all runs are concurrent)
 DROP = (4.0, 5.5)
-STOP_AT, STOP_FOR = 3.5, 2.0  # SIGSTOP of the autopilot, s after the emulator started
-NAN_AT = (3.5, 5.0, 6.5)  # one NaN LOCAL_POSITION_NED at each (vessel stamps)
+STOP_AFTER_S, STOP_FOR = 1.0, 2.0  # SIGSTOP of the autopilot, s after the vessel's commands engaged
+NAN_AT = (1.5, 2.0, 2.5)  # one NaN LOCAL_POSITION_NED at each (vessel stamps), before the drop
+LAG_S = 0.7  # the autopilot's mission time behind the proxy's clock, at most (0.54 s seen under load)
 
-# concurrent runs per batch: all five at once (ten processes at 50 Hz, a few per cent of a core each)
-BATCHES = (("drop", "sigstop", "nan", "baseline", "reorder"),)
+# concurrent runs per batch: all four at once (eight processes at 50 Hz, a few per cent of a core each)
+BATCHES = (("drop", "sigstop", "baseline", "reorder"),)
 
 
 
@@ -80,11 +86,21 @@ def _proxy(**impairments) -> ImpairProxy:
     return p
 
 
-def _sigstop(run):
+def _sigstop_once_engaged(run):
+    """SIGSTOP of the autopilot STOP_AFTER_S after the vessel says its commands are engaged
+    (on a loaded machine the pair's start-up takes seconds: a stop timed from the start
+    can come before the first command), SIGCONT STOP_FOR later."""
+    import time
+
+    err = run.tmp / "emulator.err"
+    end = time.monotonic() + 30.0
+    while "commands engaged" not in (err.read_text() if err.exists() else ""):
+        if time.monotonic() > end or run.emu.poll() is not None:
+            return
+        time.sleep(0.02)
+    time.sleep(STOP_AFTER_S)
     os.kill(run.ap.pid, signal.SIGSTOP)
-
-
-def _sigcont(run):
+    time.sleep(STOP_FOR)
     os.kill(run.ap.pid, signal.SIGCONT)
 
 
@@ -93,25 +109,27 @@ def runs(tmp_path_factory):
     line = str(scenario_path("paper_line"))
     on_line = _on_line_scenario(tmp_path_factory)
     cases = {
-        "baseline": (on_line, _proxy(), ()),
-        "drop": (line, _proxy(drop=[DROP]), ()),
-        "sigstop": (line, _proxy(), ((STOP_AT, _sigstop), (STOP_AT + STOP_FOR, _sigcont))),
-        "nan": (line, _proxy(mutate=impair.nan_local_x_once_at(NAN_AT)), ()),
-        "reorder": (on_line, _proxy(reorder=True), ()),
+        "baseline": (on_line, _proxy(), (), LONG_S),
+        # the NaN frames, then the drop: one run ("nan" below is the same run)
+        "drop": (line, _proxy(drop=[DROP], mutate=impair.nan_local_x_once_at(NAN_AT)), (), DURATION_S),
+        "sigstop": (line, _proxy(), ((0.0, _sigstop_once_engaged),), DURATION_S),
+        "reorder": (on_line, _proxy(reorder=True), (), LONG_S),
     }
     started: dict[str, Run] = {}
     out = {}
     try:
         for batch in BATCHES:
             for name in batch:
-                sc, proxy, actions = cases[name]
-                started[name] = Run(sc, DURATION_S, proxy, actions).start()
+                sc, proxy, actions, duration = cases[name]
+                started[name] = Run(sc, duration, proxy, actions).start()
             for name in batch:
                 out[name] = started[name].finish()
+                out[name]["duration_s"] = cases[name][3]
+        out["nan"] = out["drop"]
     finally:
         for run in started.values():
             run.kill()  # idempotent; also stops the proxy
-        for _, proxy, _ in cases.values():
+        for _, proxy, _, _ in cases.values():
             proxy.stop()
     yield out
     assert not any(t.name == "impair-proxy" and t.is_alive() for t in threading.enumerate())
@@ -122,7 +140,7 @@ def _ok(r) -> None:
     assert r["rc"] == (0, 0), r["stderr"]
     assert r["proxy_error"] is None
     a = r["autopilot"]
-    assert len(a["t"]) == round(DURATION_S / TS)
+    assert len(a["t"]) == round(r["duration_s"] / TS)
     # no NaN ever commanded: every row's normalised command is finite
     assert np.isfinite(a["thrust_n"]).all() and np.isfinite(a["steer_n"]).all()
     assert (np.abs(a["thrust_n"]) <= 1).all() and (np.abs(a["steer_n"]) <= 1).all()
@@ -132,10 +150,10 @@ def _count(r, key) -> int:
     return int(r["autopilot"][key])
 
 
-def _after_ok(a, t_from: float) -> None:
-    """Control from ``t_from`` on: no failsafe at all (a late or missing sample
-    is held until stale_s; it does not fail safe)."""
-    sel = a["t"] >= t_from
+def _after_ok(a, t_from: float, t_to: float = np.inf) -> None:
+    """Control from ``t_from`` on (to ``t_to``): no failsafe at all (a late or missing
+    sample is held until stale_s; it does not fail safe)."""
+    sel = (a["t"] >= t_from) & (a["t"] < t_to)
     fs = a["failsafe"][sel] > 0.5
     assert sel.sum() > 50
     assert not fs.any(), f"failsafe at t = {a['t'][sel][fs][:5]} after t = {t_from}"
@@ -210,14 +228,18 @@ def test_autopilot_stopped_emulator_watchdog(runs):
     # commands resume afterwards: no watchdog to the end, non-zero commands applied
     assert not wd[ends[k]:].any()
     assert (np.abs(e["cmd_thrust"][ends[k]:]) > 0).any()
-    assert int(e["commands_ok"]) > 0.8 * (DURATION_S - STOP_FOR) / TS
+    # 80 % of the steps from the first command to the end, but for the stop, had a command
+    t_first = e["stamp_us"][first_cmd] / 1e6
+    assert int(e["commands_ok"]) > 0.8 * (DURATION_S - t_first - STOP_FOR) / TS
 
 
 def test_nan_field_rejected(runs):
     r = runs["nan"]
     _ok(r)
     assert _count(r, "asm_rejected") >= len(NAN_AT)
-    _after_ok(r["autopilot"], NAN_AT[-1] + 0.1)
+    # up to the drop of the same run (its failsafe at DROP[0] + STALE_S on the proxy's clock, the
+    # autopilot's clock up to LAG_S behind it): 60 steps
+    _after_ok(r["autopilot"], NAN_AT[-1] + 0.1, DROP[0] + STALE_S - LAG_S - TS)
 
 
 def test_single_nan_frame_needs_no_failsafe(runs):

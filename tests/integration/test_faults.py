@@ -31,6 +31,7 @@ from shipbase.config import load_scenario
 from shiphil import stopping
 from shiphil.bridge import free_udp_port
 from tests.conftest import scenario_copy, scenario_path
+from tests.impair import _udp_bound
 from tests.integration.test_recording import read_scalars, verify
 
 ENV = dict(os.environ)
@@ -56,6 +57,11 @@ def _start_pair(tmp_path, duration_s: float):
     ap = stopping.spawn([PY, "-m", "shiphil.autopilot_app", *common, "--connect", f"udpin:127.0.0.1:{port}",
                          "--history", str(tmp_path / "ap.npz"), "--progress-file", str(tmp_path / "progress")],
                         stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=ENV)
+    # the vessel once the autopilot listens: the emulator's mission clock runs from its own start,
+    # and on a loaded machine the autopilot's start-up can take seconds of it
+    end = time.monotonic() + 30.0
+    while not _udp_bound(port) and ap.poll() is None and time.monotonic() < end:
+        time.sleep(0.02)
     emu = stopping.spawn([PY, "-m", "shiphil.emulator_app", *common, "--connect", f"udpout:127.0.0.1:{port}",
                           "--history", str(tmp_path / "emu.npz")],
                          stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=ENV)
@@ -83,19 +89,69 @@ def _stop_all(procs) -> None:
             p.wait()
 
 
-def test_emulator_killed_autopilot_goes_neutral_within_stale_s_and_runs_on(tmp_path):
-    sc = load_scenario(scenario_path(SCENARIO))
-    stale_s, Ts = sc.hil.stale_s, sc.control_period_s
-    duration = 5.0
-    ap, emu = _start_pair(tmp_path, duration)
+KILL_AT_S = 1.0  # mission time of the kill: the pair has been controlling for 50 steps
+REALTIME_S = 3.5  # and 2.5 s after it: the survivor's neutral (stale_s 0.5 s, watchdog 1 s), then its end
+LOCKSTEP_TIMEOUT_S = 1.0  # the default 5 s, shortened (the rule is the same; the suite waits less)
+
+
+def _realtime_kill(tmp_path, victim: str) -> tuple:
+    """A realtime pair; ``victim`` killed -9 at KILL_AT_S; the survivor's exit code and stderr."""
+    ap, emu = _start_pair(tmp_path, REALTIME_S)
+    killed, survivor = (emu, ap) if victim == "emulator" else (ap, emu)
     try:
-        _wait_mission_time(tmp_path, 1.5, (ap, emu))
-        os.kill(emu.pid, signal.SIGKILL)
-        _, err = ap.communicate(timeout=60)
+        _wait_mission_time(tmp_path, KILL_AT_S, (ap, emu))
+        os.kill(killed.pid, signal.SIGKILL)
+        _, err = survivor.communicate(timeout=60)
     finally:
         _stop_all((ap, emu))
+    return survivor.returncode, err
+
+
+def _lockstep_kill(tmp_path, victim: str) -> tuple:
+    """A lockstep pair (hil.lockstep_timeout_s = LOCKSTEP_TIMEOUT_S); ``victim`` killed -9 at
+    mission time 1 s; the survivor's exit code, stderr, and how long it took to exit."""
+    cfg = scenario_copy(tmp_path, SCENARIO, f"[hil]\nlockstep_timeout_s = {LOCKSTEP_TIMEOUT_S!r}\n")
+    assert load_scenario(cfg).hil.lockstep_timeout_s == LOCKSTEP_TIMEOUT_S
+    port = free_udp_port()
+    common = ["--config", str(cfg), "--mode", "lockstep", "--duration", "150"]
+    ap = stopping.spawn([PY, "-m", "shiphil.autopilot_app", *common, "--connect", f"udpin:127.0.0.1:{port}",
+                         "--progress-file", str(tmp_path / "progress")],
+                        stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=ENV)
+    emu = stopping.spawn([PY, "-m", "shiphil.emulator_app", *common, "--connect", f"udpout:127.0.0.1:{port}"],
+                         stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=ENV)
+    killed, survivor = (emu, ap) if victim == "emulator" else (ap, emu)
+    try:
+        _wait_mission_time(tmp_path, 1.0, (ap, emu))
+        os.kill(killed.pid, signal.SIGKILL)
+        t_kill = time.monotonic()
+        _, err = survivor.communicate(timeout=60)
+        waited = time.monotonic() - t_kill
+    finally:
+        _stop_all((ap, emu))
+    return survivor.returncode, err, waited
+
+
+@pytest.fixture(scope="module")
+def kills(tmp_path_factory):
+    """The four kill -9 runs (realtime and lockstep, each side), independent pairs, run
+    concurrently (their waits overlap: the wall of one, not four)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    cases = {("realtime", v): _realtime_kill for v in ("emulator", "autopilot")}
+    cases.update({("lockstep", v): _lockstep_kill for v in ("emulator", "autopilot")})
+    dirs = {k: tmp_path_factory.mktemp(f"{k[0]}-{k[1]}-killed") for k in cases}
+    with ThreadPoolExecutor(len(cases)) as pool:
+        futs = {k: pool.submit(fn, dirs[k], k[1]) for k, fn in cases.items()}
+        return {k: (dirs[k], f.result()) for k, f in futs.items()}
+
+
+def test_emulator_killed_autopilot_goes_neutral_within_stale_s_and_runs_on(kills):
+    sc = load_scenario(scenario_path(SCENARIO))
+    stale_s, Ts = sc.hil.stale_s, sc.control_period_s
+    duration = REALTIME_S
+    tmp_path, (rc, err) = kills[("realtime", "emulator")]
     # the autopilot keeps to its mission without a vessel (neutral, alarmed), then exits 0
-    assert ap.returncode == 0 and "Traceback" not in err, err
+    assert rc == 0 and "Traceback" not in err, err
     assert "failsafe at t = " in err and "neutral command" in err, err
     # the vessel's silence alarmed when it starts and every 5 s while it lasts, not 10 times a second
     assert err.count("no vessel HEARTBEAT for") <= 2, err
@@ -116,19 +172,12 @@ def test_emulator_killed_autopilot_goes_neutral_within_stale_s_and_runs_on(tmp_p
     assert np.all(np.isfinite(tx[0])) and np.all(np.isfinite(tx[1]))
 
 
-def test_autopilot_killed_vessel_watchdog_applies_neutral_within_1_s_and_runs_on(tmp_path):
+def test_autopilot_killed_vessel_watchdog_applies_neutral_within_1_s_and_runs_on(kills):
     sc = load_scenario(scenario_path(SCENARIO))
     wd = sc.hil.watchdog_s
     dt = 1.0 / sc.hil.ins_rate_hz
-    duration = 5.0
-    ap, emu = _start_pair(tmp_path, duration)
-    try:
-        _wait_mission_time(tmp_path, 1.5, (ap, emu))
-        os.kill(ap.pid, signal.SIGKILL)
-        _, err = emu.communicate(timeout=60)
-    finally:
-        _stop_all((ap, emu))
-    assert emu.returncode == 0 and "Traceback" not in err, err  # runs its duration, then exits 0
+    tmp_path, (rc, err) = kills[("realtime", "autopilot")]
+    assert rc == 0 and "Traceback" not in err, err  # runs its duration, then exits 0
     h = np.load(tmp_path / "emu.npz")
     assert int(h["watchdog_events"]) == 1
     t = h["stamp_us"] / 1e6
@@ -139,6 +188,7 @@ def test_autopilot_killed_vessel_watchdog_applies_neutral_within_1_s_and_runs_on
     assert len(engaged) > 20  # the autopilot drove the vessel before the kill
     k = int(np.flatnonzero(wdog & (np.arange(len(t)) > engaged[0]))[0])  # the watchdog's first tick
     assert np.all(wdog[k:]) and np.all(cmd[k:] == 0.0)  # neutral to the end: thrust zero, rudder amidships
+    assert t[-1] - t[k] > 0.3  # ... and the emulator ran on with it
     # the last command that arrived took effect at the first tick after it: the last change of
     # the applied command before the watchdog; it arrived at most one tick before that
     changed = np.flatnonzero(np.any(np.diff(cmd[:k], axis=0) != 0.0, axis=1)) + 1
@@ -147,30 +197,12 @@ def test_autopilot_killed_vessel_watchdog_applies_neutral_within_1_s_and_runs_on
 
 
 @pytest.mark.parametrize("killed", ["emulator", "autopilot"])
-def test_lockstep_peer_killed_survivor_exits_with_one_line_after_the_lockstep_timeout(tmp_path, killed):
+def test_lockstep_peer_killed_survivor_exits_with_one_line_after_the_lockstep_timeout(kills, killed):
     """Lockstep: each side waits for the other's next message; a killed peer leaves the
     survivor waiting hil.lockstep_timeout_s, then exiting 1 with one line."""
-    # the default 5 s timeout, shortened to 2 s (the rule is the same; the suite waits less)
-    cfg = scenario_copy(tmp_path, SCENARIO, "[hil]\nlockstep_timeout_s = 2.0\n")
-    limit = load_scenario(cfg).hil.lockstep_timeout_s
-    assert limit == 2.0
-    port = free_udp_port()
-    common = ["--config", str(cfg), "--mode", "lockstep", "--duration", "150"]
-    ap = stopping.spawn([PY, "-m", "shiphil.autopilot_app", *common, "--connect", f"udpin:127.0.0.1:{port}",
-                         "--progress-file", str(tmp_path / "progress")],
-                        stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=ENV)
-    emu = stopping.spawn([PY, "-m", "shiphil.emulator_app", *common, "--connect", f"udpout:127.0.0.1:{port}"],
-                         stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=ENV)
-    victim, survivor = (emu, ap) if killed == "emulator" else (ap, emu)
-    try:
-        _wait_mission_time(tmp_path, 1.0, (ap, emu))
-        os.kill(victim.pid, signal.SIGKILL)
-        t_kill = time.monotonic()
-        _, err = survivor.communicate(timeout=60)
-        waited = time.monotonic() - t_kill
-    finally:
-        _stop_all((ap, emu))
-    assert survivor.returncode == 1 and "Traceback" not in err, err
+    limit = LOCKSTEP_TIMEOUT_S
+    _, (rc, err, waited) = kills[("lockstep", killed)]
+    assert rc == 1 and "Traceback" not in err, err
     last = err.strip().splitlines()[-1]
     if killed == "emulator":
         assert last.startswith(f"autopilot: lockstep: vessel silent for {limit:g} s after "), err
@@ -196,12 +228,27 @@ def _wait_progress(proc, seen: list) -> None:
 
 
 def _children(proc) -> dict:
-    out = {}
-    for name in ("autopilot_app", "emulator_app"):
-        r = subprocess.run(["pgrep", "-g", str(proc.pid), "-f", f"shiphil.{name}"], capture_output=True, text=True)
-        pids = [int(x) for x in r.stdout.split()]
-        out[name] = min(pids) if pids else None  # the app itself (its recorder has a larger pid)
-    return out
+    """The bridge's two apps (pids) in its process group, from /proc (as ``pgrep -g PGID -f``
+    does, without a pgrep process per look: the start-up case looks every 10 ms)."""
+    found: dict[str, list[int]] = {"autopilot_app": [], "emulator_app": []}
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/stat", "rb") as f:
+                stat = f.read()
+            pgid = int(stat[stat.rindex(b")") + 2:].split()[2])  # after "pid (comm)": state, ppid, pgrp
+            if pgid != proc.pid:
+                continue
+            with open(f"/proc/{d}/cmdline", "rb") as f:
+                cmd = f.read().replace(b"\0", b" ")
+        except (OSError, ValueError):
+            continue  # gone meanwhile
+        for name in found:
+            if f"shiphil.{name}".encode() in cmd:
+                found[name].append(int(d))
+    # the app itself (its recorder has a larger pid)
+    return {name: (min(pids) if pids else None) for name, pids in found.items()}
 
 
 def test_bridge_reports_a_child_killed_by_sigkill_as_such(tmp_path):
@@ -306,9 +353,12 @@ FINISHING = textwrap.dedent(
     class Slow:  # torn down with the modules, after CPython has put the signals back to SIG_DFL
         def __del__(self):
             sys.stderr.write("finishing\\n"); sys.stderr.flush()
+            # 1.5 s asleep, not busy (a second and a half of CPU): a signal whose disposition
+            # is SIG_DFL kills the process whatever it is doing; an ignored one does nothing
+            # (and a sleep a handled one interrupts is resumed: PEP 475)
             end = time.monotonic() + 1.5
             while time.monotonic() < end:
-                pass
+                time.sleep(max(0.0, end - time.monotonic()))
 
     slow = Slow()
     sys.exit(stopping.run_main("finisher", lambda argv: 3, []))
