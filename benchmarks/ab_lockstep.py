@@ -2,7 +2,7 @@
 a machine shared with other work: a change's effect is read from runs made
 side by side in time instead of minutes apart, when the load has moved.
 
-    python benchmarks/ab_lockstep.py TREE_A TREE_B [--pairs 6] [--duration 60]
+    python benchmarks/ab_lockstep.py TREE_A TREE_B [--pairs 6] [--duration 60] [--cpu]
 
 Each tree is a checkout of the project (``git worktree add`` or ``git archive``
 of a commit); each run is one ``run_bridge`` of paper_line in lockstep (sensors
@@ -10,6 +10,13 @@ of the scenario, NFTSMC) with ``PYTHONPATH`` set to the tree, so both
 processes import that tree's code. Prints every run, then per tree the median
 us per step, the median of the B/A ratios of neighbouring runs, and the load
 average before and after.
+
+``--cpu``: each run is instead lockstep_profile.py's timeline run with the
+spin off (SHIPHIL_SPIN_S=0): per process the CPU per step, and the CPU of
+each critical path (autopilot: state read -> command sent; emulator: command
+read -> next state sent), medians per tree and of the B/A ratios. On a shared
+machine CPU moves with the load less than wall time does, but it moves too
+(caches, the other core's work): read the neighbouring-run ratios.
 """
 
 from __future__ import annotations
@@ -41,13 +48,47 @@ def one(tree: Path, duration: float) -> float:
     return float(r.stdout.strip().splitlines()[-1])
 
 
+CPU_KEYS = ("autopilot_cpu_us", "emulator_cpu_us", "autopilot_path_cpu_median_us", "emulator_path_cpu_median_us",
+            "step_median_us")
+
+
+def main_cpu(a) -> dict:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import lockstep_profile
+
+    load0 = os.getloadavg()
+    runs: dict[str, list[dict]] = {"A": [], "B": []}
+    for k in range(a.pairs):
+        order = (("A", a.a), ("B", a.b)) if k % 2 == 0 else (("B", a.b), ("A", a.a))
+        for name, tree in order:
+            r = lockstep_profile.cpu_per_step(tree.resolve(), duration_s=a.duration)
+            runs[name].append(r)
+            print(f"pair {k + 1}: {name} " + ", ".join(f"{key} {r[key]:.1f}" for key in CPU_KEYS if key in r),
+                  flush=True)
+    out = {"load_before": load0[0], "load_after": os.getloadavg()[0]}
+    for key in CPU_KEYS:
+        va = [r[key] for r in runs["A"] if key in r]
+        vb = [r[key] for r in runs["B"] if key in r]
+        if va and vb:
+            out[key] = {"A_median": statistics.median(va), "B_median": statistics.median(vb),
+                        "B_over_A_median": statistics.median([y / x for x, y in zip(va, vb)])}
+            o = out[key]
+            print(f"{key}: A {o['A_median']:.1f}, B {o['B_median']:.1f}, B / A (neighbouring runs) "
+                  f"{o['B_over_A_median']:.3f}")
+    print(f"load average {out['load_before']:.1f} -> {out['load_after']:.1f}")
+    return out
+
+
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("a", type=Path)
     p.add_argument("b", type=Path)
     p.add_argument("--pairs", type=int, default=6)
     p.add_argument("--duration", type=float, default=60.0, help="simulated s per run")
+    p.add_argument("--cpu", action="store_true", help="CPU per step and per critical path (spin off)")
     a = p.parse_args(argv)
+    if a.cpu:
+        return main_cpu(a)
     load0 = os.getloadavg()
     runs: dict[str, list[float]] = {"A": [], "B": []}
     for k in range(a.pairs):

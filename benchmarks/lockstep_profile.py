@@ -98,8 +98,11 @@ class Timers:
     def __init__(self) -> None:
         self.stats: dict[str, list[int]] = {}  # label -> [calls, inclusive ns, exclusive ns]
         self.stack: list[int] = []
-        self.events: list[tuple[int, int, int]] = []  # (t_ns, +1 sent / -1 read, first frame's msgid)
+        # (t_ns, +1 sent / -1 read, first frame's msgid, the thread's CPU clock ns)
+        self.events: list[tuple[int, int, int, int]] = []
         self.reset_ns: int | None = None
+        self.reset_cpu_ns: int | None = None
+        self.last_cpu_ns = 0  # the process's CPU clock as the last step began
         self.steps_at_reset = 0
         self.steps = 0
 
@@ -133,6 +136,7 @@ class Timers:
         for s in self.stats.values():
             s[0] = s[1] = s[2] = 0
         self.reset_ns = time.perf_counter_ns()
+        self.reset_cpu_ns = time.process_time_ns()
         self.steps_at_reset = self.steps
 
     def overhead_ns(self, n: int = 200_000) -> float:
@@ -192,6 +196,7 @@ def _install(timers: Timers, hooks: list, step_counter: str, timeline_only: bool
                 timers.steps += 1
                 if timers.steps == WARMUP_STEPS:
                     timers.reset()
+                timers.last_cpu_ns = time.process_time_ns()
                 return _inner(*a, **k)
 
             wrapped = counted
@@ -199,7 +204,7 @@ def _install(timers: Timers, hooks: list, step_counter: str, timeline_only: bool
             inner_send = wrapped
 
             def send(self, frame, _inner=inner_send):
-                timers.events.append((time.perf_counter_ns(), 1, _msgid(frame)))
+                timers.events.append((time.perf_counter_ns(), 1, _msgid(frame), time.thread_time_ns()))
                 return _inner(self, frame)
 
             wrapped = send
@@ -209,7 +214,7 @@ def _install(timers: Timers, hooks: list, step_counter: str, timeline_only: bool
             def read(self, _inner=inner_read):
                 data = _inner(self)
                 if data:
-                    timers.events.append((time.perf_counter_ns(), -1, _msgid(data)))
+                    timers.events.append((time.perf_counter_ns(), -1, _msgid(data), time.thread_time_ns()))
                 return data
 
             wrapped = read
@@ -239,8 +244,9 @@ def _install(timers: Timers, hooks: list, step_counter: str, timeline_only: bool
 
 
 def side(which: str, out: Path, argv: list[str], timeline_only: bool = False) -> int:
-    """One process of the bridge, instrumented; writes ``out`` (JSON) at exit."""
-    sys.path.insert(0, str(ROOT))
+    """One process of the bridge, instrumented; writes ``out`` (JSON) at exit.
+    SHIPHIL_PROFILE_TREE: the source tree to import (default: this file's)."""
+    sys.path.insert(0, os.environ.get("SHIPHIL_PROFILE_TREE") or str(ROOT))
     timers = Timers()
     overhead = timers.overhead_ns()  # before the run: the machine as the run finds it
     if which == "autopilot":
@@ -263,6 +269,8 @@ def side(which: str, out: Path, argv: list[str], timeline_only: bool = False) ->
             "steps": timers.steps - timers.steps_at_reset,
             "wall_ns": end_ns - (timers.reset_ns or end_ns),
             "reset_ns": timers.reset_ns,
+            # CPU from the warm-up's end to the last step's start (that many steps less one)
+            "cpu_ns": timers.last_cpu_ns - (timers.reset_cpu_ns or timers.last_cpu_ns),
             "overhead_ns_per_call": min(overhead, timers.overhead_ns()),
             "stats": {k: v for k, v in timers.stats.items() if v[0]},
             "categories": cats,
@@ -286,25 +294,29 @@ COMMAND_ID = 93  # HIL_ACTUATOR_CONTROLS
 
 
 def _timeline(ap: dict, emu: dict) -> dict:
-    """Per-step segments (us) from both processes' send/read stamps, after the warm-up."""
+    """Per-step segments (us) from both processes' send/read stamps, after the
+    warm-up; ``*_cpu``: the CPU the loop's thread spent on each process's
+    critical path (read -> send), steady on a loaded machine where the wall
+    segments are not."""
     t_from = max(ap["reset_ns"] or 0, emu["reset_ns"] or 0)
-    e_send = [t for t, d, m in emu["events"] if d == 1 and m in STATE_IDS and t >= t_from]
-    a_read = [t for t, d, m in ap["events"] if d == -1 and m in STATE_IDS and t >= t_from]
-    a_send = [t for t, d, m in ap["events"] if d == 1 and m == COMMAND_ID and t >= t_from]
-    e_read = [t for t, d, m in emu["events"] if d == -1 and m == COMMAND_ID and t >= t_from]
-    seg = {"handover_state": [], "autopilot_path": [], "handover_command": [], "emulator_path": [], "step": []}
+    e_send = [(t, c) for t, d, m, c in emu["events"] if d == 1 and m in STATE_IDS and t >= t_from]
+    a_read = [(t, c) for t, d, m, c in ap["events"] if d == -1 and m in STATE_IDS and t >= t_from]
+    a_send = [(t, c) for t, d, m, c in ap["events"] if d == 1 and m == COMMAND_ID and t >= t_from]
+    e_read = [(t, c) for t, d, m, c in emu["events"] if d == -1 and m == COMMAND_ID and t >= t_from]
+    seg = {"handover_state": [], "autopilot_path": [], "handover_command": [], "emulator_path": [], "step": [],
+           "autopilot_path_cpu": [], "emulator_path_cpu": []}
     ia = ja = je = 0
     for k in range(len(e_send) - 1):
-        s0, s1 = e_send[k], e_send[k + 1]
-        while ia < len(a_read) and a_read[ia] < s0:
+        (s0, _), (s1, sc1) = e_send[k], e_send[k + 1]
+        while ia < len(a_read) and a_read[ia][0] < s0:
             ia += 1
-        while ja < len(a_send) and a_send[ja] < s0:
+        while ja < len(a_send) and a_send[ja][0] < s0:
             ja += 1
-        while je < len(e_read) and e_read[je] < s0:
+        while je < len(e_read) and e_read[je][0] < s0:
             je += 1
         if ia >= len(a_read) or ja >= len(a_send) or je >= len(e_read):
             break
-        r, c, q = a_read[ia], a_send[ja], e_read[je]
+        (r, rc), (c, cc), (q, qc) = a_read[ia], a_send[ja], e_read[je]
         if not (s0 <= r <= c <= q <= s1):
             continue  # a resend or a heartbeat in between: not a clean step
         seg["handover_state"].append((r - s0) / 1e3)
@@ -312,6 +324,8 @@ def _timeline(ap: dict, emu: dict) -> dict:
         seg["handover_command"].append((q - c) / 1e3)
         seg["emulator_path"].append((s1 - q) / 1e3)
         seg["step"].append((s1 - s0) / 1e3)
+        seg["autopilot_path_cpu"].append((cc - rc) / 1e3)
+        seg["emulator_path_cpu"].append((sc1 - qc) / 1e3)
     return {k: {"median_us": round(statistics.median(v), 2), "mean_us": round(statistics.fmean(v), 2), "n": len(v)}
             for k, v in seg.items() if v}
 
@@ -331,8 +345,10 @@ def _per_step(prof: dict, overhead_ns: float) -> list[dict]:
     return rows
 
 
-def _pair(path: Path, duration: float, sensors: str | None, timeline_only: bool) -> tuple[dict, dict]:
-    """One lockstep run of both processes, instrumented; their profiles."""
+def _pair(path: Path, duration: float, sensors: str | None, timeline_only: bool,
+          tree: Path | None = None) -> tuple[dict, dict]:
+    """One lockstep run of both processes, instrumented; their profiles
+    (``tree``: the source tree both import, default this file's)."""
     port = _free_port()
     tmp = Path(tempfile.mkdtemp(prefix="shiphil-profile-"))
     common = ["--config", str(path), "--mode", "lockstep", "--duration", repr(duration), "--link", "mavlink"]
@@ -344,6 +360,9 @@ def _pair(path: Path, duration: float, sensors: str | None, timeline_only: bool)
     emu_cmd = [*me, "--side", "emulator", "--out", str(tmp / "emu.json"), "--", *common,
                "--connect", f"udpout:127.0.0.1:{port}"]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    if tree is not None:
+        env["SHIPHIL_PROFILE_TREE"] = str(tree)
+        env["PYTHONPATH"] = str(tree)
     procs = []
     try:
         procs.append(subprocess.Popen(ap_cmd, env=env, stdout=subprocess.DEVNULL))
@@ -370,6 +389,12 @@ def _us_per_step(prof: dict) -> float:
     return round(prof["wall_ns"] / max(1, prof["steps"]) / 1e3, 1)
 
 
+def _cpu_us_per_step(prof: dict) -> float:
+    """The process's CPU (user + system) per step after the warm-up; with the spin
+    off (SHIPHIL_SPIN_S=0) only the work, not the waiting, so steady under load."""
+    return round(prof.get("cpu_ns", 0) / max(1, prof["steps"] - 1) / 1e3, 1)
+
+
 def run(scenario: str = "configs/scenarios/paper_line.toml", duration_s: float | None = None,
         sensors: str | None = None, quiet: bool = False) -> dict:
     """Two lockstep runs of paper_line: one with only the timeline's stamps
@@ -391,6 +416,8 @@ def run(scenario: str = "configs/scenarios/paper_line.toml", duration_s: float |
         "warmup_steps": WARMUP_STEPS,
         "timeline_run_us_per_step": _us_per_step(emu0),
         "timeline": _timeline(ap0, emu0),
+        "timeline_run_cpu_us_per_step": {"autopilot": _cpu_us_per_step(ap0), "emulator": _cpu_us_per_step(emu0)},
+        "spin_s": os.environ.get("SHIPHIL_SPIN_S", "default"),
         "components_run_us_per_step": _us_per_step(emu),
         "components_run_timeline": _timeline(ap, emu),
         "wrapper_overhead_ns_per_call": round(overhead),
@@ -409,6 +436,29 @@ def run(scenario: str = "configs/scenarios/paper_line.toml", duration_s: float |
     return result
 
 
+def cpu_per_step(tree: Path | None = None, scenario: str = "configs/scenarios/paper_line.toml",
+                 duration_s: float | None = None) -> dict:
+    """One timeline-only lockstep run of ``tree`` (default this one) with the
+    spin off: CPU us per step of each process, and the timeline's medians."""
+    sys.path.insert(0, str(ROOT))
+    from shipbase.config import load_scenario
+
+    path = ROOT / scenario
+    duration = duration_s or load_scenario(path).duration_s
+    old = os.environ.get("SHIPHIL_SPIN_S")
+    os.environ["SHIPHIL_SPIN_S"] = "0"
+    try:
+        ap, emu = _pair(path, duration, None, True, tree)
+    finally:
+        if old is None:
+            del os.environ["SHIPHIL_SPIN_S"]
+        else:
+            os.environ["SHIPHIL_SPIN_S"] = old
+    tl = _timeline(ap, emu)
+    return {"autopilot_cpu_us": _cpu_us_per_step(ap), "emulator_cpu_us": _cpu_us_per_step(emu),
+            "steps": emu["steps"], **{f"{k}_median_us": v["median_us"] for k, v in tl.items()}}
+
+
 def report(r: dict) -> None:
     def line(tl):
         return ",  ".join(f"{k.replace('_', ' ')} {v['median_us']:.1f} ({v['mean_us']:.1f})" for k, v in tl.items())
@@ -416,6 +466,9 @@ def report(r: dict) -> None:
     print(f"lockstep profile, {r['scenario']} (sensors {r['sensors']}), {r['steps']} steps after {r['warmup_steps']}:")
     print(f"  timeline run (stamps only), {r['timeline_run_us_per_step']:.1f} us per step (mean); "
           f"median us (mean):  {line(r['timeline'])}")
+    cpu = r["timeline_run_cpu_us_per_step"]
+    print(f"  timeline run, CPU per step (SHIPHIL_SPIN_S={r['spin_s']}): autopilot {cpu['autopilot']:.1f} us, "
+          f"emulator {cpu['emulator']:.1f} us")
     calls = sum(x["calls_per_step"] for w in ("autopilot", "emulator") for x in r[w])
     print(f"  component run, {r['components_run_us_per_step']:.1f} us per step (mean; {calls:.0f} wrapped calls a step "
           f"at ~{r['wrapper_overhead_ns_per_call']:.0f} ns each); {line(r['components_run_timeline'])}")
@@ -442,7 +495,11 @@ if __name__ == "__main__":
     p.add_argument("--duration", type=float)
     p.add_argument("--sensors", choices=["none", "rtk-ins", "standalone-gnss"])
     p.add_argument("--json", metavar="PATH", help="also write the breakdown here")
+    p.add_argument("--cpu", action="store_true", help="only one run, spin off: CPU us per step of each process")
     a = p.parse_args()
+    if a.cpu:
+        print(json.dumps(cpu_per_step(None, a.scenario, a.duration)))
+        sys.exit(0)
     res = run(a.scenario, a.duration, a.sensors)
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=2) + "\n")
