@@ -141,6 +141,14 @@ class AutopilotCore:
         )  # fmt: skip
 
     def step(self, cs: CoreState, meas: Measured, t: float) -> tuple[CoreState, CoreStep]:
+        return self.finish(cs, self.command(cs, meas, t), t)
+
+    def command(self, cs: CoreState, meas: Measured, t: float) -> tuple:
+        """The first part of :meth:`step`: everything the actuator demands need
+        (filter, observer update, guidance, law, allocation). ``thrust, steer =
+        pre[0], pre[1]`` can be sent before :meth:`finish` (the actuator belief,
+        the observer's store, the monitor, the step's records) completes the
+        step: ``finish(cs, command(cs, meas, t), t)`` is :meth:`step`, to the bit."""
         Ts = self.Ts
         ref = self.traj.sample(t)
         alarms: list[str] = []
@@ -163,6 +171,7 @@ class AutopilotCore:
             est = filt
         u = est.u
         act = self.actuators
+        ost = None
         if self.observer is not None:
             ost = self.observer.update(cs.obs, est.psi, est.u, est.v, est.r, Ts)
             loads, rates = ost.loads, ost.rates
@@ -224,6 +233,16 @@ class AutopilotCore:
                 # per rad/s, more than a 6 deg/s gear can follow step to step
                 steer = cs.act.steer + (steer - cs.act.steer) * min(1.0, Ts / self.rudder_filter_s)
             steer = min(max(steer, lo_s), hi_s)
+        return (thrust, steer, tau_u_cmd, tau_r, lo_s, hi_s, est, ref, internals, loads, mode, ctrl_state, filt,
+                ost, alarms, nav)
+
+    def finish(self, cs: CoreState, pre: tuple, t: float) -> tuple[CoreState, CoreStep]:
+        """The rest of :meth:`step` after :meth:`command` gave ``pre``."""
+        (thrust, steer, tau_u_cmd, tau_r, lo_s, hi_s, est, ref, internals, loads, mode, ctrl_state, filt,
+         ost, alarms, nav) = pre
+        Ts = self.Ts
+        act = self.actuators
+        u = est.u
         # saturated: a demand at its limit (thrust, or the steering's angle, moment or rate)
         saturated = not (act.thrust_min_N < thrust < act.thrust_max_N and lo_s < steer < hi_s)
         belief = act.advance(cs.act, thrust, steer, Ts)

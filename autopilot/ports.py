@@ -404,6 +404,10 @@ class MavlinkCommandPort:
         sn = normalise(steer, *self.steer_lim)
         self.link.send(self._frame(self.link.mav, self.sysid, stamp_us, tn, sn, self.lockstep))
 
+    def send_normalised(self, stamp_us: int, tn: float, sn: float) -> None:
+        """:meth:`send` of values the caller normalised with this port's limits (the loop has them)."""
+        self.link.send(self._frame(self.link.mav, self.sysid, stamp_us, tn, sn, self.lockstep))
+
     def send_neutral(self, stamp_us: int, final: bool = False) -> None:
         self.link.send(self._frame(self.link.mav, self.sysid, stamp_us, 0.0, 0.0, self.lockstep))
 

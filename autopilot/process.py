@@ -140,6 +140,9 @@ class Autopilot:
         self.reanswers = 0
         self.stale_ignored = 0
         self._next_step_us = round(self.Ts * 1e6) + 1000  # lockstep: a stamp beyond the next step (+1 ms)
+        sn_ = getattr(commands, "send_normalised", None)
+        self._send_normalised = sn_ if sn_ is not None and (getattr(commands, "thrust_lim", None), getattr(
+            commands, "steer_lim", None)) == (self.thrust_lim, self.steer_lim) else None
         self.stamped = getattr(commands, "profile", "") in STAMPED_PROFILES and bool(
             getattr(getattr(commands, "codec", None), "has_stamp", True))  # a DBC may lack the stamp signal
 
@@ -218,7 +221,10 @@ class Autopilot:
         the normalised values for the row."""
         tn = normalise(thrust, *self.thrust_lim)  # raises on NaN: never sent
         sn = normalise(steer, *self.steer_lim)
-        self.commands.send(stamp_us, thrust, steer)
+        if self._send_normalised is not None:  # the port's limits are ours: not normalised twice
+            self._send_normalised(stamp_us, tn, sn)
+        else:
+            self.commands.send(stamp_us, thrust, steer)
         self.tx_commands += 1
         self._ans_stamp, self._ans_thrust, self._ans_steer = stamp_us, thrust, steer
         return tn, sn
@@ -313,32 +319,35 @@ class Autopilot:
         self._service(t)
         now = self.source.now()
         vessel = self._check_vessel(now, t)
-        self._ages = self._row_ages(est, now)
         had_origin = self.sup.offset is not None
         d = self.sup.decide(est, fresh, vessel)
         if not had_origin and self.sup.offset is not None:
             self.source.origin_known()
         self._transitions(t)
         if d.xy is None:
-            self._neutral_step(t, stamp, lateness_ms, c0)
+            self._neutral_step(t, stamp, lateness_ms, c0, est, now)
             return
         xy = d.xy
         meas = Measured(xy[0], xy[1], est.psi_rad, est.u_m_s, est.v_m_s, est.r_rad_s)
-        cs, out = self.core.step(self.cstate, meas, t)
-        if not (math.isfinite(out.thrust_N) and math.isfinite(out.steer)):
+        cs0 = self.cstate
+        pre = self.core.command(cs0, meas, t)
+        thrust, steer = pre[0], pre[1]
+        if not (math.isfinite(thrust) and math.isfinite(steer)):
             self.sup.fault("controller produced a non-finite command")
             self._transitions(t)
-            self._neutral_step(t, stamp, lateness_ms, c0)
+            self._neutral_step(t, stamp, lateness_ms, c0, est, now)
             return
-        self.cstate = cs
+        n = self._send(stamp, thrust, steer)  # the command out first; the step's bookkeeping after it
+        self.cstate, out = self.core.finish(cs0, pre, t)
+        self._ages = self._row_ages(est, now)
         for text in out.alarms:
             self._alarm(f"{text} at t = {t:.2f} s", t)
-        n = self._send(stamp, out.thrust_N, out.steer)
         self._row(t, stamp, out.est, out.ref, out.internals, (out.tau_u_N, out.tau_r_Nm), n, out.saturated,
                   lateness_ms, c0, (float(out.mode), *out.loads))
 
-    def _neutral_step(self, t: float, stamp: int, lateness_ms: float, c0: int) -> None:
+    def _neutral_step(self, t: float, stamp: int, lateness_ms: float, c0: int, est, now: float) -> None:
         self.send_neutral(stamp)
+        self._ages = self._row_ages(est, now)
         self._row(t, stamp, None, self.traj.sample(t), None, (0.0, 0.0), (0.0, 0.0), False, lateness_ms, c0)
 
     def _row(self, t, stamp, meas, ref, it, cmd, n, sat, lateness_ms, c0, core=_NO_CORE) -> None:

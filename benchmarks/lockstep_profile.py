@@ -83,7 +83,7 @@ EMULATOR_HOOKS = [
     ("plant_emulator.plant:Plant.transition", "Plant.transition (own code: loads closure)", "plant step"),
     ("plant_emulator.plant:rk4_step_loads", "rk4_step_loads (x2 per step at 100 Hz physics)", "plant step"),
     ("plant_emulator.environment:EnvironmentModel.gm_step", "Gauss-Markov forces step", "plant step"),
-    ("plant_emulator.emulator:Emulator._record", "Emulator._record (row append)", "row appends"),
+    ("plant_emulator.emulator:Emulator._row", "Emulator._row (the row, appended after the next state)", "row appends"),
     ("plant_emulator.emulator:Emulator._publish", "Emulator._publish (own code)", "sensor model"),
     ("plant_emulator.sensors:SensorModel.measure", "SensorModel.measure (noise, geodesy)", "sensor model"),
     ("plant_emulator.emulator:encode_state", "encode_state (4 frames)", "MAVLink pack"),

@@ -217,13 +217,15 @@ class Emulator:
             self.link.send(f)
 
     def _record(self, stamp_us, pst, info, cmd_n, watchdog) -> None:
+        self.rows.append(self._row(stamp_us, pst, info, cmd_n, watchdog))
+
+    def _row(self, stamp_us, pst, info, cmd_n, watchdog) -> tuple:
+        """The step's row, of the values as they are now (lockstep appends it later)."""
         s = pst.ship
         self.services.throttle_n = cmd_n[0]
         v = self.vessel
-        self.rows.append(
-            (stamp_us, *s, info.tau_u_N, info.tau_r_Nm, info.w_u, info.w_v, info.w_r, *cmd_n, float(watchdog),
-             *self._sent, *self.commands.record_fields(), float(v.armed), float(v.custom_mode))
-        )  # fmt: skip
+        return (stamp_us, *s, info.tau_u_N, info.tau_r_Nm, info.w_u, info.w_v, info.w_r, *cmd_n, float(watchdog),
+                *self._sent, *self.commands.record_fields(), float(v.armed), float(v.custom_mode))  # fmt: skip
 
     def _event(self, t: float, text: str, level: str = "INFO", wire: bool = True) -> None:
         """An event: on the console, in the recording and (``wire``) as a
@@ -266,31 +268,39 @@ class Emulator:
         pst = self.plant.initial(self.rng)
         prev = None
         last_hb = -1.0
-        for k in range(n_steps):
-            t = k * Ts
-            stamp = int(round(t * 1e6))
-            if t - last_hb >= 1.0:
-                self._heartbeat(t, bundle=True)
-                last_hb = t
-            self._publish(pst, t, k, prev)
-            src.after_publish(pst)
-            t_pub = self.clock.now()  # the state (and the CAN nodes' feedback) are out
-            self.plant.prepare(pst, Ts)  # what the step needs of time alone, while the autopilot computes
-            resent = self.retransmits
-            self._await_answer(t, k, lambda timeout: src.answer(t, stamp, timeout), src.what)
-            d = src.lockstep_demand(t)
-            now = self.clock.now()
-            self._latency((now - t_pub) * 1e3)
-            if resent == self.retransmits:  # Karn: a re-sent state's answer times nothing
-                self._rtt_sample(now - t_pub)
-            if self.first_answer_wall is None:
-                self.first_answer_wall = now
-            prev = pst.ship
-            pst2, info = self.plant.transition(pst, d.act, Ts, self.rng)
-            self._record(stamp, pst, info, d.applied_n, d.watchdog)
-            pst = pst2
-        if n_steps > 0:  # the state after the last step: tells the autopilot its last answer came
-            self._publish(pst, n_steps * Ts, n_steps, prev)
+        row = None  # the last step's row: appended once the next state is out, off the critical path
+        try:
+            for k in range(n_steps):
+                t = k * Ts
+                stamp = int(round(t * 1e6))
+                if t - last_hb >= 1.0:
+                    self._heartbeat(t, bundle=True)
+                    last_hb = t
+                self._publish(pst, t, k, prev)
+                src.after_publish(pst)
+                t_pub = self.clock.now()  # the state (and the CAN nodes' feedback) are out
+                if row is not None:  # while the autopilot computes: the append (and a chunk's hand-over)
+                    self.rows.append(row)
+                    row = None
+                self.plant.prepare(pst, Ts)  # what the step needs of time alone, while the autopilot computes
+                resent = self.retransmits
+                self._await_answer(t, k, lambda timeout: src.answer(t, stamp, timeout), src.what)
+                d = src.lockstep_demand(t)
+                now = self.clock.now()
+                self._latency((now - t_pub) * 1e3)
+                if resent == self.retransmits:  # Karn: a re-sent state's answer times nothing
+                    self._rtt_sample(now - t_pub)
+                if self.first_answer_wall is None:
+                    self.first_answer_wall = now
+                prev = pst.ship
+                pst2, info = self.plant.transition(pst, d.act, Ts, self.rng)
+                row = self._row(stamp, pst, info, d.applied_n, d.watchdog)  # the values as they are now
+                pst = pst2
+            if n_steps > 0:  # the state after the last step: tells the autopilot its last answer came
+                self._publish(pst, n_steps * Ts, n_steps, prev)
+        finally:
+            if row is not None:  # whatever ended the loop, the last step's row is kept
+                self.rows.append(row)
 
     def _rtt_sample(self, lat_s: float) -> None:
         """One answer latency (s); every RTO_WINDOW of them the timeout follows their median."""
