@@ -564,7 +564,9 @@ class NavEkf:
                              math.log(10.0) * dt / tn.adapt_rise_s, 10.0 ** (-dt / tn.adapt_decay_s), tops,
                              math.sqrt(self._gate[_YAW])))
         s(self, "_layout", {})  # cache: present groups -> measurement layout
-        s(self, "_ahead", [None])  # predict_ahead's prior: (state, tau_u, tau_r, mean, covariance)
+        # predict_ahead's prior: (state, tau_u, tau_r, mean, covariance, the update's measurement-free part)
+        s(self, "_ahead", [None])
+        s(self, "_last_key", [None])  # the groups present at the last step (what predict_ahead prepares for)
 
     # -- model --------------------------------------------------------------
     def _predict_mean(self, xs, tu, tr, c=None, sn=None):
@@ -755,7 +757,47 @@ class NavEkf:
         after sending its command, while the vessel computes)."""
         tu, tr = float(tau_u_N), float(tau_r_Nm)
         if tu - tu == 0.0 and tr - tr == 0.0:  # a non-finite input: step() raises on it
-            self._ahead[0] = (st, tu, tr, *self._predict(st, tu, tr))
+            xp, P = self._predict(st, tu, tr)
+            key = self._last_key[0]
+            self._ahead[0] = (st, tu, tr, xp, P, None if key is None else self._fuse_ahead(key, xp, P, st.k + 1))
+
+    def _innovation_cov(self, lay, present, xp, P):
+        """H P and S = H P H^T + R of the present groups (the layout ``lay``) at the prior ``xp, P``."""
+        rows, Rdiag, sel, H0 = lay
+        if H0 is None:
+            HP = P[sel]
+            return HP, HP[:, sel] + Rdiag
+        H = H0.copy()
+        for g in present:
+            if g >= _ACC:
+                rg = rows[g]
+                for j, entries in enumerate(self._dense_rows(g, xp)):
+                    for col, val in entries:
+                        H[rg[j], col] = val
+        HP = H @ P
+        return HP, HP @ H.T + Rdiag
+
+    def _posterior_cov(self, S, HP, P, k: int):
+        """K^T = S^-1 H P and P+ = P - (H P)^T K^T (symmetrised on every _SYM_EVERY-th step)."""
+        KT = _solve(S, HP)
+        P = P - HP.T @ KT
+        if not k % _SYM_EVERY:  # round-off asymmetry, removed every few steps (1.5 us)
+            P = P + P.T
+            P *= 0.5
+        return KT, P
+
+    def _fuse_ahead(self, key: tuple, xp, P, k: int) -> tuple:
+        """What a step's update needs that does not depend on the measurement's
+        values, for the groups ``key`` present and all accepted (the usual step):
+        H P, S, S as lists, K^T, P+ and its diagonal. Made by :meth:`predict_ahead`
+        with the prior; a step of other groups, or with some rejected or frozen,
+        computes its own. The same operations on the same arrays: the same bits."""
+        lay = self._layout.get(key)
+        if lay is None:
+            lay = self._make_layout(key)
+        HP, S = self._innovation_cov(lay, key, xp, P)
+        KT, Pn = self._posterior_cov(S, HP, P, k)
+        return key, HP, S, S.tolist(), KT, Pn
 
     def step(self, st: NavState, meas: NavMeasurement, tau_u_N: float, tau_r_Nm: float
              ) -> tuple[NavState, NavOutput]:
@@ -792,8 +834,9 @@ class NavEkf:
         tn = self.tuning
         x0 = st.xs
         ahead = self._ahead[0]
+        fused = None
         if ahead is not None and ahead[0] is st and ahead[1] == tu and ahead[2] == tr:
-            xp, P = ahead[3], ahead[4]  # predicted while the vessel computed (predict_ahead)
+            xp, P, fused = ahead[3], ahead[4], ahead[5]  # predicted while the vessel computed (predict_ahead)
         else:
             xp, P = self._predict(st, tu, tr)
         self._ahead[0] = None
@@ -845,24 +888,17 @@ class NavEkf:
         if present:
             # ---- innovations and their covariance S = H P H^T + R for everything present
             key = tuple(present)
+            self._last_key[0] = key
             lay = self._layout.get(key)
             if lay is None:
                 lay = self._make_layout(key)
-            rows, Rdiag, sel, H0 = lay
-            if H0 is None:
-                HP = P[sel]
-                S = HP[:, sel] + Rdiag
+            rows = lay[0]
+            if fused is not None and fused[0] == key:  # made ahead, with the prior
+                HP, S, Sl = fused[1], fused[2], fused[3]
             else:
-                H = H0.copy()
-                for g in present:
-                    if g >= _ACC:
-                        rg = rows[g]
-                        for j, entries in enumerate(self._dense_rows(g, xp)):
-                            for col, val in entries:
-                                H[rg[j], col] = val
-                HP = H @ P
-                S = HP @ H.T + Rdiag
-            Sl = S.tolist()
+                fused = None
+                HP, S = self._innovation_cov(lay, present, xp, P)
+                Sl = S.tolist()
             y: list[float] = []
             for g in present:
                 z = vals[g]
@@ -917,18 +953,16 @@ class NavEkf:
             # ---- update: joint over the accepted groups, K^T = S^-1 H P
             if use:
                 if len(use) == len(present):
-                    Su, HPu, yu = S, HP, y
+                    if fused is not None:
+                        KT, P = fused[4], fused[5]
+                    else:
+                        KT, P = self._posterior_cov(S, HP, P, k)
+                    yu = y
                 else:
                     ix = [i for g in use for i in rows[g]]
-                    Su = S[np.ix_(ix, ix)]
-                    HPu = HP[ix]
                     yu = [y[i] for i in ix]
-                KT = _solve(Su, HPu)
+                    KT, P = self._posterior_cov(S[np.ix_(ix, ix)], HP[ix], P, k)
                 dx = (np.array(yu) @ KT).tolist()
-                P = P - HPu.T @ KT
-                if not k % _SYM_EVERY:  # round-off asymmetry, removed every few steps (1.5 us)
-                    P = P + P.T
-                    P *= 0.5
                 xs = (xs[0] + dx[0], xs[1] + dx[1], ssa(xs[2] + dx[2]), xs[3] + dx[3], xs[4] + dx[4],
                       xs[5] + dx[5], xs[6] + dx[6], xs[7] + dx[7], xs[8] + dx[8], xs[9] + dx[9])
             # ---- re-acquire the groups rejected for too long

@@ -56,7 +56,7 @@ from drivers.mavlink_link import MavLink, trust_hint
 from plant_emulator.command_sources import CanCommandSource, MavlinkCommandSource, RoverCommandSource
 from plant_emulator.gnss_report import gnss_report
 from plant_emulator.plant import Plant
-from plant_emulator.sensors import Origin, SensorModel, get_profile
+from plant_emulator.sensors import NoiseBlocks, Origin, SensorModel, get_profile
 from plant_emulator.services import VehicleServices
 from plant_emulator.vessel_profiles import check_vessel_profile, make_vessel
 from shipbase.clock import WALL, Clock
@@ -170,7 +170,7 @@ class Emulator:
         else:  # body accelerations u' - r v, v' + r u by a backward difference
             ax = (ship.u - prev_ship.u) / dt - ship.r * ship.v
             ay = (ship.v - prev_ship.v) / dt + ship.r * ship.u
-        vs = self.sensors.measure(self.sensor_state, ship, (ax, ay), t_s, self.sensor_rng)
+        vs = self.sensors.measure(self.sensor_state, ship, (ax, ay), t_s, None, self._noise.take())
         self._sent = (vs.x_m, vs.y_m, vs.psi_rad, vs.u_m_s, vs.v_m_s, vs.r_rad_s)
         services = self.services
         services.latest = vs
@@ -239,6 +239,7 @@ class Emulator:
     # ---------------------------------------------------------------- loops
     def run(self, duration_s: float) -> None:
         self.sensor_state = self.sensors.initial(self.sensor_rng)
+        self._noise = NoiseBlocks(self.sensor_rng)  # after the bias: the per-sample noise, drawn in blocks
         self._gnss_every = max(1, round(self.hil.ins_rate_hz / self.hil.gnss_rate_hz))
         self._gps_quality = self.gnss.fields()
         # the loop allocates only short-lived tuples and the per-step rows:
@@ -269,6 +270,7 @@ class Emulator:
         prev = None
         last_hb = -1.0
         row = None  # the last step's row: appended once the next state is out, off the critical path
+        lat = timed = None  # the last answer's latency (s), and whether it times the round trip
         try:
             for k in range(n_steps):
                 t = k * Ts
@@ -279,17 +281,23 @@ class Emulator:
                 self._publish(pst, t, k, prev)
                 src.after_publish(pst)
                 t_pub = self.clock.now()  # the state (and the CAN nodes' feedback) are out
-                if row is not None:  # while the autopilot computes: the append (and a chunk's hand-over)
+                # while the autopilot computes: the last step's row (and a chunk's hand-over), its
+                # answer's latency, what the next step needs of time alone, the next sample's noise
+                if row is not None:
                     self.rows.append(row)
                     row = None
-                self.plant.prepare(pst, Ts)  # what the step needs of time alone, while the autopilot computes
+                if lat is not None:
+                    self._latency(lat * 1e3)
+                    if timed:  # Karn: a re-sent state's answer times nothing
+                        self._rtt_sample(lat)
+                    lat = None
+                self.plant.prepare(pst, Ts)
+                self._noise.refill()
                 resent = self.retransmits
                 self._await_answer(t, k, lambda timeout: src.answer(t, stamp, timeout), src.what)
                 d = src.lockstep_demand(t)
                 now = self.clock.now()
-                self._latency((now - t_pub) * 1e3)
-                if resent == self.retransmits:  # Karn: a re-sent state's answer times nothing
-                    self._rtt_sample(now - t_pub)
+                lat, timed = now - t_pub, resent == self.retransmits
                 if self.first_answer_wall is None:
                     self.first_answer_wall = now
                 prev = pst.ship
@@ -301,6 +309,8 @@ class Emulator:
         finally:
             if row is not None:  # whatever ended the loop, the last step's row is kept
                 self.rows.append(row)
+            if lat is not None:
+                self._latency(lat * 1e3)
 
     def _rtt_sample(self, lat_s: float) -> None:
         """One answer latency (s); every RTO_WINDOW of them the timeout follows their median."""

@@ -73,6 +73,40 @@ class SensorState:
     bias_e_m: float
 
 
+NOISE_PER_SAMPLE = 8  # standard normals per INS sample (SensorModel.measure)
+
+
+class NoiseBlocks:
+    """The standard normals of ``rng`` drawn ``samples`` INS samples at a time
+    and handed out one sample's worth (8) at a time: the numbers, in their
+    order, of one ``rng.standard_normal(8)`` per sample (a Generator fills an
+    array value by value, from one stream: tested), for a tenth of the cost.
+    The emulator owns its sensor generator and draws from it nothing else, so
+    drawing ahead changes nothing; :meth:`refill` (while the autopilot
+    computes) keeps the draws off the critical path."""
+
+    def __init__(self, rng: np.random.Generator, samples: int = 256) -> None:
+        self.rng = rng
+        self.n = NOISE_PER_SAMPLE * samples
+        self._buf: list[float] = []
+        self._i = 0
+
+    def refill(self) -> None:
+        """Draw the next block when the current one cannot give another sample."""
+        if self._i + NOISE_PER_SAMPLE > len(self._buf):
+            self._buf = self._buf[self._i:] + self.rng.standard_normal(self.n).tolist()
+            self._i = 0
+
+    def take(self) -> list[float]:
+        """The next sample's 8 standard normals."""
+        i = self._i
+        if i + NOISE_PER_SAMPLE > len(self._buf):
+            self.refill()
+            i = 0
+        self._i = i + NOISE_PER_SAMPLE
+        return self._buf[i:i + NOISE_PER_SAMPLE]
+
+
 class SensorModel:
     """Turns the true ship state into one noisy :class:`VesselState` sample."""
 
@@ -109,12 +143,15 @@ class SensorModel:
         ship: ShipState,
         accel_body: tuple[float, float],
         t_s: float,
-        rng: np.random.Generator,
+        rng: np.random.Generator | None,
+        noise=None,
     ) -> VesselState:
+        """``noise``: this sample's 8 standard normals drawn already (a :class:`NoiseBlocks`'
+        ``take()``), else drawn from ``rng`` here."""
         s0, s1, s2, s3, s4, s5, s6, s7 = self._sigmas
         # Always draw (fixed consumption per sample); zero sigma -> zero noise. The
         # scaling in Python floats: the same IEEE products as numpy's, without an array op
-        w0, w1, w2, w3, w4, w5, w6, w7 = rng.standard_normal(8).tolist()
+        w0, w1, w2, w3, w4, w5, w6, w7 = rng.standard_normal(NOISE_PER_SAMPLE).tolist() if noise is None else noise
         n = ship.x + sensor_state.bias_n_m + w0 * s0
         e = ship.y + sensor_state.bias_e_m + w1 * s1
         lat, lon, alt = self._plane.ned_to_geodetic(n, e)
