@@ -54,6 +54,9 @@ AUTOPILOT_HOOKS = [
     ("autopilot.supervisor:VesselSupervisor.decide", "supervisor (frame, jump gate, failsafe)", "controller/core"),
     ("shipbase.trajectory:Line.sample", "trajectory sample (x2: step and core)", "controller/core"),
     ("autopilot.core:AutopilotCore.step", "AutopilotCore.step (own code)", "controller/core"),
+    ("autopilot.core:AutopilotCore.command", "AutopilotCore.command (own code: before the send)", "controller/core"),
+    ("autopilot.core:AutopilotCore.finish", "AutopilotCore.finish (own code: after the send)", "after the send"),
+    ("autopilot.navfilter:NavEkf.predict_ahead", "EKF predict_ahead (prior and update made ahead)", "after the send"),
     ("autopilot.navfilter:NavEkf.step", "navigation EKF step", "controller/core"),
     ("autopilot.observer:DisturbanceObserver.update", "disturbance observer update", "controller/core"),
     ("autopilot.observer:DisturbanceObserver.store", "disturbance observer store", "controller/core"),
@@ -62,9 +65,10 @@ AUTOPILOT_HOOKS = [
     ("autopilot.monitor:ErrorGrowthMonitor.step", "error-growth monitor", "controller/core"),
     ("autopilot.process:Autopilot._send", "Autopilot._send (own code: normalise)", "MAVLink pack"),
     ("autopilot.ports:MavlinkCommandPort.send", "command port send (normalise, frame)", "MAVLink pack"),
+    ("autopilot.ports:MavlinkCommandPort.send_normalised", "command port send (frame)", "MAVLink pack"),
     ("autopilot.ports:encode_hil_actuator_controls", "encode_hil_actuator_controls", "MAVLink pack"),
     ("drivers.mavlink_link:MavLink.send", "socket send (sendto)", "socket send"),
-    ("autopilot.process:Autopilot._row", "Autopilot._row (row append)", "row appends"),
+    ("autopilot.process:Autopilot._row", "Autopilot._row (row append)", "after the send"),
 ]
 
 EMULATOR_HOOKS = [
@@ -84,6 +88,7 @@ EMULATOR_HOOKS = [
     ("plant_emulator.plant:rk4_step_loads", "rk4_step_loads (x2 per step at 100 Hz physics)", "plant step"),
     ("plant_emulator.environment:EnvironmentModel.gm_step", "Gauss-Markov forces step", "plant step"),
     ("plant_emulator.emulator:Emulator._row", "Emulator._row (the row, appended after the next state)", "row appends"),
+    ("plant_emulator.plant:Plant.prepare", "Plant.prepare (the environment ahead)", "before the command"),
     ("plant_emulator.emulator:Emulator._publish", "Emulator._publish (own code)", "sensor model"),
     ("plant_emulator.sensors:SensorModel.measure", "SensorModel.measure (noise, geodesy)", "sensor model"),
     ("plant_emulator.emulator:encode_state", "encode_state (4 frames)", "MAVLink pack"),
