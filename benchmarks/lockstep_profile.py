@@ -304,10 +304,15 @@ def _timeline(ap: dict, emu: dict) -> dict:
     critical path (read -> send), steady on a loaded machine where the wall
     segments are not."""
     t_from = max(ap["reset_ns"] or 0, emu["reset_ns"] or 0)
-    e_send = [(t, c) for t, d, m, c in emu["events"] if d == 1 and m in STATE_IDS and t >= t_from]
-    a_read = [(t, c) for t, d, m, c in ap["events"] if d == -1 and m in STATE_IDS and t >= t_from]
-    a_send = [(t, c) for t, d, m, c in ap["events"] if d == 1 and m == COMMAND_ID and t >= t_from]
-    e_read = [(t, c) for t, d, m, c in emu["events"] if d == -1 and m == COMMAND_ID and t >= t_from]
+
+    def pick(events, direction, ids):  # (t, cpu) of the events; cpu None in a profile without it
+        return [(e[0], e[3] if len(e) > 3 else None) for e in events
+                if e[1] == direction and e[2] in ids and e[0] >= t_from]
+
+    e_send = pick(emu["events"], 1, STATE_IDS)
+    a_read = pick(ap["events"], -1, STATE_IDS)
+    a_send = pick(ap["events"], 1, (COMMAND_ID,))
+    e_read = pick(emu["events"], -1, (COMMAND_ID,))
     seg = {"handover_state": [], "autopilot_path": [], "handover_command": [], "emulator_path": [], "step": [],
            "autopilot_path_cpu": [], "emulator_path_cpu": []}
     ia = ja = je = 0
@@ -329,8 +334,9 @@ def _timeline(ap: dict, emu: dict) -> dict:
         seg["handover_command"].append((q - c) / 1e3)
         seg["emulator_path"].append((s1 - q) / 1e3)
         seg["step"].append((s1 - s0) / 1e3)
-        seg["autopilot_path_cpu"].append((cc - rc) / 1e3)
-        seg["emulator_path_cpu"].append((sc1 - qc) / 1e3)
+        if None not in (rc, cc, qc, sc1):
+            seg["autopilot_path_cpu"].append((cc - rc) / 1e3)
+            seg["emulator_path_cpu"].append((sc1 - qc) / 1e3)
     return {k: {"median_us": round(statistics.median(v), 2), "mean_us": round(statistics.fmean(v), 2), "n": len(v)}
             for k, v in seg.items() if v}
 
