@@ -28,7 +28,7 @@ No I/O, no clocks: state in, state out.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 from autopilot.allocation import ActuatorBelief, ActuatorEstimate, Allocation
@@ -94,6 +94,8 @@ class AutopilotCore:
     rate_cap: float = 0.8
     rudder_filter_s: float = 0.0
     loads_from_filter: bool = False
+    # the reference of a coming step, sampled ahead (prepare): (t, sample); used by a step at that t
+    _ref_ahead: list = field(default_factory=lambda: [None], init=False, compare=False, repr=False)
 
     @classmethod
     def from_scenario(cls, sc, controller: str | None = None, state_filter: str | None = None,
@@ -150,7 +152,8 @@ class AutopilotCore:
         the observer's store, the monitor, the step's records) completes the
         step: ``finish(cs, command(cs, meas, t), t)`` is :meth:`step`, to the bit."""
         Ts = self.Ts
-        ref = self.traj.sample(t)
+        ra = self._ref_ahead[0]
+        ref = ra[1] if ra is not None and ra[0] == t else self.traj.sample(t)
         alarms: list[str] = []
         nav = NO_NAV
         nout = None
@@ -235,6 +238,12 @@ class AutopilotCore:
             steer = min(max(steer, lo_s), hi_s)
         return (thrust, steer, tau_u_cmd, tau_r, lo_s, hi_s, est, ref, internals, loads, mode, ctrl_state, filt,
                 ost, alarms, nav)
+
+    def prepare(self, t: float) -> None:
+        """Sample the reference of the step at mission time ``t`` now (lockstep:
+        while the vessel computes); a step at exactly that ``t`` takes it (the
+        trajectory is a function of time: the same sample)."""
+        self._ref_ahead[0] = (t, self.traj.sample(t))
 
     def finish(self, cs: CoreState, pre: tuple, t: float) -> tuple[CoreState, CoreStep]:
         """The rest of :meth:`step` after :meth:`command` gave ``pre``."""

@@ -797,7 +797,7 @@ class NavEkf:
             lay = self._make_layout(key)
         HP, S = self._innovation_cov(lay, key, xp, P)
         KT, Pn = self._posterior_cov(S, HP, P, k)
-        return key, HP, S, S.tolist(), KT, Pn
+        return key, HP, S, S.tolist(), KT, Pn, Pn.diagonal().tolist()
 
     def step(self, st: NavState, meas: NavMeasurement, tau_u_N: float, tau_r_Nm: float
              ) -> tuple[NavState, NavOutput]:
@@ -982,7 +982,8 @@ class NavEkf:
             raise FloatingPointError(f"navfilter: the state became non-finite at t = {t:.2f} s")
         P.flags.writeable = False
         new = NavState(xs, P, k, tuple(lasts), tuple(mons), drift, adapt)
-        return new, self._output(new, nis, innov, rejected, frozen_out, alarms, t)
+        pdiag = fused[6] if fused is not None and P is fused[5] else None  # P+ made ahead: its diagonal too
+        return new, self._output(new, nis, innov, rejected, frozen_out, alarms, t, pdiag)
 
     def _adapt_step(self, adapt, innov, Sl, rows, mons):
         """One step of the load-noise adaptation (Bar-Shalom's adjustable process
@@ -1166,7 +1167,7 @@ class NavEkf:
         xl[2] = ssa(xl[2])
         return tuple(xl), P
 
-    def _output(self, st: NavState, nis, innov, rejected, frozen, alarms, t) -> NavOutput:
+    def _output(self, st: NavState, nis, innov, rejected, frozen, alarms, t, pdiag=None) -> NavOutput:
         # the named tuples built with tuple.__new__: their generated __new__ is a Python call each
         x, y, q, u, v, r, au, ar, cn, ce = xs = st.xs
         m11, m33 = self.m11_kg, self.m33_kg_m2
@@ -1178,7 +1179,7 @@ class NavEkf:
             new(Disturbance, (du + self.d11_kg_s * (cn * c + ce * sn), self.d22_kg_s * (ce * c - cn * sn), dr)),
             new(LumpedLoad, (du, dr)),
             new(EarthCurrent, (cn, ce)),
-            (st.P.diagonal().tolist(), self._bias_var, m11, m33),
+            (st.P.diagonal().tolist() if pdiag is None else pdiag, self._bias_var, m11, m33),
             new(NoiseScale, st.adapt[:3]),
             new(GroupValues, nis),
             new(GroupValues, innov),

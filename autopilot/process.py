@@ -140,6 +140,8 @@ class Autopilot:
         self.reanswers = 0
         self.stale_ignored = 0
         self._next_step_us = round(self.Ts * 1e6) + 1000  # lockstep: a stamp beyond the next step (+1 ms)
+        self._Ts_us = self.Ts * 1e6
+        self._fix_every = max(1, round(self.hil.ins_rate_hz / self.hil.gnss_rate_hz))  # steps between fixes
         sn_ = getattr(commands, "send_normalised", None)
         self._send_normalised = sn_ if sn_ is not None and (getattr(commands, "thrust_lim", None), getattr(
             commands, "steer_lim", None)) == (self.thrust_lim, self.steer_lim) else None
@@ -475,14 +477,17 @@ class Autopilot:
         ahead = getattr(self.core.filter, "predict_ahead", None)
         asm = getattr(self.source, "asm", None)
         seen = 0 if asm is None else asm.stale  # the assembler's repeats taken into account
+        step_us = round(self.Ts * 1e6)  # the next state's stamp is this one's plus a period
         k = 0
         while k < n_steps:
             if est is not None:
                 if asm is not None:
                     seen = asm.stale  # a repeat in the batch of a new state answers itself
                 self.step((est.time_usec - self.first_stamp) / 1e6, est, True, 0.0)
+                # while the vessel computes: the filter's next prior and the next step's reference
                 if ahead is not None and self.cstate.filt is not None:
                     ahead(self.cstate.filt, *self.cstate.applied)
+                self.core.prepare((est.time_usec + step_us - self.first_stamp) / 1e6)
                 k += 1
                 est = None
                 idle_since = clock.now()
@@ -510,8 +515,7 @@ class Autopilot:
         """Lockstep: the sample of a step the vessel sends its fix with (GPS_RAW_INT leads
         every ``ins_rate / gnss_rate``-th step's datagram) taken without that fix (its
         frame lost): stepped on, the filter would miss a fix the clean run fuses."""
-        every = max(1, round(self.hil.ins_rate_hz / self.hil.gnss_rate_hz))
-        if round(est.time_usec / (self.Ts * 1e6)) % every or not math.isfinite(est.fix_rx_s):
+        if round(est.time_usec / self._Ts_us) % self._fix_every or not math.isfinite(est.fix_rx_s):
             return False  # no fix due at this step (or none ever: nothing to wait for)
         return round(est.fix_rx_s * 1e3) * 1000 != est.time_usec
 
