@@ -46,7 +46,6 @@ import gc
 import math
 import sys
 import time
-from dataclasses import replace
 
 import numpy as np
 
@@ -175,7 +174,7 @@ class Emulator:
         services = self.services
         services.latest = vs
         if step % self._gnss_every == 0:
-            services.latest_fix = vs if self._fix_h_acc is None else replace(vs, h_acc_m=self._fix_h_acc)
+            services.latest_fix = vs if self._fix_h_acc is None else vs._replace(h_acc_m=self._fix_h_acc)
         return vs
 
     def _send_state(self, vs, step: int) -> None:

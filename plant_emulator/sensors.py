@@ -74,6 +74,7 @@ class SensorState:
 
 
 NOISE_PER_SAMPLE = 8  # standard normals per INS sample (SensorModel.measure)
+_new = tuple.__new__  # a NamedTuple built without its generated __new__ (a Python call)
 
 
 class NoiseBlocks:
@@ -160,6 +161,6 @@ class SensorModel:
             psi -= 2.0 * math.pi
         # positional, in VesselState's field order: time_usec, lat, lon, alt, x, y, psi, u, v, r,
         # ax, ay, fix_type, h_acc (keywords cost 1.5 us more per sample)
-        return VesselState(round(t_s * 1e6), lat, lon, alt, n, e, psi, ship.u + w3 * s3, ship.v + w4 * s4,
-                           ship.r + w5 * s5, accel_body[0] + w6 * s6, accel_body[1] + w7 * s7, self._fix_type,
-                           self._h_acc)  # fmt: skip
+        return _new(VesselState, (round(t_s * 1e6), lat, lon, alt, n, e, psi, ship.u + w3 * s3, ship.v + w4 * s4,
+                                  ship.r + w5 * s5, accel_body[0] + w6 * s6, accel_body[1] + w7 * s7, self._fix_type,
+                                  self._h_acc))  # fmt: skip

@@ -10,7 +10,6 @@ it does not live in one).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import NamedTuple
 
 
@@ -26,9 +25,11 @@ class ShipState(NamedTuple):
     r: float
 
 
-@dataclass(frozen=True, slots=True)
-class VesselState:
-    """What a vessel's INS publishes (one sample)."""
+class VesselState(NamedTuple):
+    """What a vessel's INS publishes (one sample). A NamedTuple (it was a
+    frozen dataclass): the emulator makes one every step on lockstep's
+    critical path, and a tuple is built in a tenth of the time (changed with
+    ``_replace``)."""
 
     time_usec: int  # simulation time stamp of the sample
     lat_deg: float
