@@ -117,10 +117,15 @@ _IMU_FIELDS = (
 
 
 # ---------------------------------------------------------------- types
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True, unsafe_hash=True)
 class StateEstimate:
     """One state sample: the latest position, velocity, attitude and fix the
     vessel sent (:class:`StateAssembler`), each with its own stamp and arrival.
+
+    Treated as immutable (``dataclasses.replace`` for a changed copy) but not
+    frozen: the autopilot builds one per state on lockstep's critical path,
+    and a frozen dataclass's ``__init__`` (an ``object.__setattr__`` per
+    field) took 3 us of the 0.4 us a plain one takes.
 
     ``time_usec`` is the sample's stamp, the newer of ``pos_time_usec`` and
     ``att_time_usec`` (vessel boot clock, 1 ms resolution); the ``*_rx_s`` are
