@@ -25,13 +25,12 @@ from autopilot.supervisor import CommandQueue, StreamMonitor, VesselWatch
 from drivers.mav import mavlink2
 from drivers.mavlink_codec import (
     STREAM_OF_MESSAGE,
-    HilCommand,
     StateAssembler,
     decode_command_ack,
     decode_heartbeat,
     decode_param_value,
     encode_arm,
-    encode_hil_actuator_controls,
+    encode_hil_actuator_values,
     encode_manual_control,
     encode_param_request_read,
     encode_request_data_stream,
@@ -375,7 +374,7 @@ _LOCKSTEP_FLAG = mavlink2.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP
 
 def _hil_frame(mav, sysid: int, stamp_us: int, tn: float, sn: float, lockstep: bool = False) -> bytes:
     # the spec's flag: this command answers the state stamped stamp_us, in lockstep
-    return encode_hil_actuator_controls(mav, HilCommand(stamp_us, tn, sn), _LOCKSTEP_FLAG if lockstep else 0)
+    return encode_hil_actuator_values(mav, stamp_us, tn, sn, _LOCKSTEP_FLAG if lockstep else 0)
 
 
 def _manual_frame(mav, sysid: int, stamp_us: int, tn: float, sn: float, lockstep: bool = False) -> bytes:

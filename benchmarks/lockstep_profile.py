@@ -66,7 +66,7 @@ AUTOPILOT_HOOKS = [
     ("autopilot.process:Autopilot._send", "Autopilot._send (own code: normalise)", "MAVLink pack"),
     ("autopilot.ports:MavlinkCommandPort.send", "command port send (normalise, frame)", "MAVLink pack"),
     ("autopilot.ports:MavlinkCommandPort.send_normalised", "command port send (frame)", "MAVLink pack"),
-    ("autopilot.ports:encode_hil_actuator_controls", "encode_hil_actuator_controls", "MAVLink pack"),
+    ("autopilot.ports:encode_hil_actuator_values", "encode_hil_actuator_values", "MAVLink pack"),
     ("drivers.mavlink_link:MavLink.send", "socket send (sendto)", "socket send"),
     ("autopilot.process:Autopilot._row", "Autopilot._row (row append)", "after the send"),
 ]

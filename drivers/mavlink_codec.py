@@ -62,11 +62,13 @@ __all__ = [
     "StateEstimate",
     "VesselState",
     "decode_hil_actuator_controls",
+    "hil_actuator_values",
     "decode_manual_control",
     "denormalise",
     "encode_gps",
     "encode_heartbeat",
     "encode_hil_actuator_controls",
+    "encode_hil_actuator_values",
     "encode_manual_control",
     "encode_state",
     "encode_system_time",
@@ -734,7 +736,13 @@ def encode_hil_actuator_controls(mav: MAVLink, cmd: HilCommand, flags: int = 0) 
     ``flags``: HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP (1) in lockstep, else 0.
     Raises ValueError on a thrust or steer not finite in [-1, 1] (never sent).
     """
-    thrust, steer, t = cmd.thrust, cmd.steer, cmd.time_usec
+    return encode_hil_actuator_values(mav, cmd.time_usec, cmd.thrust, cmd.steer, flags, cmd.armed)
+
+
+def encode_hil_actuator_values(mav: MAVLink, t: int, thrust: float, steer: float, flags: int = 0,
+                               armed: bool = True) -> bytes:
+    """:func:`encode_hil_actuator_controls` of ``HilCommand(t, thrust, steer, armed)``
+    without making the HilCommand (the autopilot's every step); the same checks, the same bytes."""
     if not (type(thrust) is float and type(steer) is float and -1.0 <= thrust <= 1.0 and -1.0 <= steer <= 1.0):
         thrust = _command_value("thrust", thrust)
         steer = _command_value("steer", steer)
@@ -742,7 +750,7 @@ def encode_hil_actuator_controls(mav: MAVLink, cmd: HilCommand, flags: int = 0) 
         t = _uint("time_usec", t, 64)
     if type(flags) is not int or not 0 <= flags <= _UINT64_MAX:
         flags = _uint("flags", flags, 64)
-    mode = ARMED_MODE if cmd.armed else _HIL_DISARMED
+    mode = ARMED_MODE if armed else _HIL_DISARMED
     # the payload's order: time_usec, flags, controls[16], mode
     return _PACK_HIL_ACT.pack_wire(mav, t, flags, thrust, steer, *_HIL_ZEROS, mode)
 
@@ -752,6 +760,21 @@ def _is_type(msg: Any, mtype: str) -> bool:
         return msg.get_type() == mtype
     except Exception:
         return False
+
+
+def hil_actuator_values(msg: Any) -> tuple[int, float, float] | None:
+    """:func:`decode_hil_actuator_controls` as ``(time_usec, thrust, steer)`` (the
+    vessel's every lockstep step): the same checks and values, no HilCommand made."""
+    if type(msg) is _HIL_RECORD:
+        c = msg.controls
+        thrust, steer = c[0], c[1]
+        if not (-1.0 <= thrust <= 1.0 and -1.0 <= steer <= 1.0):
+            return None
+        if msg.mode & _SAFETY_ARMED:
+            return msg.time_usec, thrust, steer
+        return msg.time_usec, 0.0, 0.0
+    c = decode_hil_actuator_controls(msg)
+    return None if c is None else (c.time_usec, c.thrust, c.steer)
 
 
 def decode_hil_actuator_controls(msg: Any) -> HilCommand | None:

@@ -31,7 +31,7 @@ import os
 import time
 from typing import Callable, NamedTuple
 
-from drivers.mavlink_codec import decode_hil_actuator_controls, decode_manual_control
+from drivers.mavlink_codec import decode_manual_control, hil_actuator_values
 from plant_emulator.actuators import ActuatorCommand
 from shipbase.numeric import denormalise, normalise
 
@@ -51,8 +51,7 @@ class Demand(NamedTuple):
 
 
 def _hil(msg, sysid: int):
-    c = decode_hil_actuator_controls(msg)
-    return None if c is None else (c.time_usec, c.thrust, c.steer)
+    return hil_actuator_values(msg)
 
 
 def _manual(msg, sysid: int):

@@ -174,3 +174,30 @@ def test_emulator_row_appended_late_holds_its_steps_values():
     assert (xs[1:] != xs[:-1]).all()  # every step's differs from the next's: a row one step off would show
     steer = np.float32([0.05 * (k % 7 - 3) / 3 for k in range(n)])
     assert np.array_equal(h["cmd_steer"].astype(np.float32), steer)
+
+
+def test_command_values_are_the_command_messages():
+    """The hot path's HIL_ACTUATOR_CONTROLS pack and unpack without a HilCommand:
+    the same bytes as ``encode_hil_actuator_controls`` (pymavlink's, tested there),
+    the same values back as ``decode_hil_actuator_controls``, NaN refused."""
+    import pytest
+
+    from drivers.frames import decode_datagram
+    from drivers.mavlink_codec import decode_hil_actuator_controls, encode_hil_actuator_values, hil_actuator_values
+
+    rng = np.random.default_rng(4)
+    tx_a, tx_b, rx = new_mav(245, 190), new_mav(245, 190), new_mav(1, 1)
+    for k in range(200):
+        t, th, st = int(rng.integers(0, 2**40)), float(rng.uniform(-1, 1)), float(rng.uniform(-1, 1))
+        armed, flags = bool(k % 3), int(k % 2)
+        a = encode_hil_actuator_controls(tx_a, HilCommand(t, th, st, armed), flags)
+        b = encode_hil_actuator_values(tx_b, t, th, st, flags, armed)
+        assert a == b
+        (rec,), bad, _ = decode_datagram(rx, b)
+        c = decode_hil_actuator_controls(rec)
+        assert hil_actuator_values(rec) == (c.time_usec, c.thrust, c.steer) == (
+            (t, np.float32(th), np.float32(st)) if armed else (t, 0.0, 0.0))
+        slow = parse_stream(new_mav(1, 1), b)[0][0]  # pymavlink's message object: the other path
+        assert hil_actuator_values(slow) == hil_actuator_values(rec)
+    with pytest.raises(ValueError):
+        encode_hil_actuator_values(tx_b, 0, math.nan, 0.0)
