@@ -60,6 +60,7 @@ class CoreState(NamedTuple):
 
 
 NO_NAV = (math.nan, math.nan, math.nan)
+_new = tuple.__new__  # NamedTuples of every step built without their generated __new__ (a Python call each)
 
 
 class CoreStep(NamedTuple):
@@ -160,7 +161,7 @@ class AutopilotCore:
         if self.filter is None:
             est, filt = meas, None
         elif isinstance(self.filter, NavEkf):
-            z = NavMeasurement(*meas)
+            z = _new(NavMeasurement, (*meas, None, None, None, None)) if len(meas) == 6 else NavMeasurement(*meas)
             if cs.filt is None:
                 filt = self.filter.initial(z)
                 est = meas
@@ -186,10 +187,10 @@ class AutopilotCore:
                 c, sn = math.cos(est.psi), math.sin(est.psi)
                 u_c, v_c = cn * c + ce * sn, -cn * sn + ce * c
                 dd = nout.disturbance
-                loads = Loads(dd[0], dd[1], dd[2])
-                rates = Loads(self.observer.d11 * est.r * v_c, -self.observer.d22 * est.r * u_c, 0.0)
+                loads = _new(Loads, (dd[0], dd[1], dd[2]))
+                rates = _new(Loads, (self.observer.d11 * est.r * v_c, -self.observer.d22 * est.r * u_c, 0.0))
             lo, hi = act.yaw_range(cs.act, u, Ts)
-            ctx = StepContext(
+            ctx = _new(StepContext, (
                 loads,
                 rates,
                 cs.act.thrust_N if act.lagged else None,
@@ -197,7 +198,7 @@ class AutopilotCore:
                 lo,
                 hi,
                 self.rate_cap * act.yaw_rate_hold(u, self.d33),
-            )
+            ))
         else:
             loads, ctx = ZERO_LOADS, StepContext()
 

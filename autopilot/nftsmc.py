@@ -166,11 +166,12 @@ class Nftsmc(ShipCoefficients):
         dtau_u = m11 * (-zeta_u * sgn(S1) - mu * S1 - dr * (m22 * v / m11 - vt.alpha_v) - Q1) - ctx.load_rates.d_u_N
         tau_u_raw, tau_u_cmd, tau_u_next = surge_force(self, tau_u, dtau_u, dt, ctx)
 
-        return StepResult(
-            Command(tau_u_cmd, tau_r),
-            NftsmcState(tau_u_next),
-            Internals(
+        new = tuple.__new__  # the NamedTuples without their generated __new__ (a Python call each)
+        return new(StepResult, (
+            new(Command, (tau_u_cmd, tau_r)),
+            new(NftsmcState, (tau_u_next,)),
+            new(Internals, (
                 vt.ex, vt.ey, u_e, v_e, vt.alpha_u, vt.alpha_v, S1, S2,
                 br_u, br_v, guard, F, tau_u_raw, tau_r_raw,
-            ),
-        )  # fmt: skip
+            )),
+        ))  # fmt: skip

@@ -138,8 +138,9 @@ class DisturbanceObserver(ShipCoefficients):
         u_c = vn * c + ve * s
         a = min(1.0, dt / self.rate_tc_s)
         ru, _, rr = st.rates
-        rates = Loads(ru + a * ((du - d0u) / dt - ru), -self.d22 * r * u_c, rr + a * ((dr - d0r) / dt - rr))
-        return ObserverState(Loads(du, dv, dr), rates, p, (vn, ve))
+        new = tuple.__new__  # the NamedTuples without their generated __new__ (a Python call each)
+        rates = new(Loads, (ru + a * ((du - d0u) / dt - ru), -self.d22 * r * u_c, rr + a * ((dr - d0r) / dt - rr)))
+        return new(ObserverState, (new(Loads, (du, dv, dr)), rates, p, (vn, ve)))
 
     def store(self, st: ObserverState, u: float, v: float, r: float, tau_u: float, tau_r: float) -> ObserverState:
         """The state after this step, with the force and moment applied over it."""

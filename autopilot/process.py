@@ -72,6 +72,7 @@ LINGER_S = 1.0
 STAMPED_PROFILES = frozenset({"hil", "dbc"})
 
 _NO_CORE = (math.nan, math.nan, math.nan, math.nan)
+_new = tuple.__new__  # a NamedTuple on the critical path built without its generated __new__ (a Python call)
 
 
 class VesselTimeout(UsageError):
@@ -330,7 +331,7 @@ class Autopilot:
             self._neutral_step(t, stamp, lateness_ms, c0, est, now)
             return
         xy = d.xy
-        meas = Measured(xy[0], xy[1], est.psi_rad, est.u_m_s, est.v_m_s, est.r_rad_s)
+        meas = _new(Measured, (xy[0], xy[1], est.psi_rad, est.u_m_s, est.v_m_s, est.r_rad_s))
         cs0 = self.cstate
         pre = self.core.command(cs0, meas, t)
         thrust, steer = pre[0], pre[1]

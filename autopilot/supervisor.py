@@ -277,8 +277,9 @@ class VesselSupervisor:
             recovered = self.engaged_once
             self.recoveries += recovered
             self.engaged_once = True
-        self.last_transitions = Transitions(None, left, recovered, reacquired)
-        return Decision(xy, None)
+        # the usual step's two NamedTuples without their generated __new__ (a Python call each)
+        self.last_transitions = tuple.__new__(Transitions, (None, left, recovered, reacquired, None))
+        return tuple.__new__(Decision, (xy, None))
 
     def fault(self, why: str) -> Decision:
         """Something downstream (a non-finite command) forces the neutral command."""
