@@ -29,6 +29,9 @@ class ActuatorCommand(NamedTuple):
     steer: float
 
 
+_new = tuple.__new__  # the plant's NamedTuples of every step built without their generated __new__
+
+
 class ActuatorState(NamedTuple):
     """Actual (not demanded) actuator outputs."""
 
@@ -50,10 +53,10 @@ class IdealActuators:
         return ActuatorState()
 
     def step(self, st: ActuatorState, cmd: ActuatorCommand, dt: float) -> ActuatorState:
-        return ActuatorState(
+        return _new(ActuatorState, (
             clip(cmd.thrust_N, self.tau_u_min_N, self.tau_u_max_N),
             clip(cmd.steer, -self.tau_r_max_Nm, self.tau_r_max_Nm),
-        )
+        ))
 
     def loads(self, st: ActuatorState) -> tuple[float, float, float]:
         """(tau_u, tau_r, rudder_gain) for :class:`plant_emulator.model.Loads`."""
@@ -93,7 +96,7 @@ class PropellerRudder:
         d_dem = clip(cmd.steer, -self.rudder_max_rad, self.rudder_max_rad)
         max_move = self.rudder_rate_max_rad_s * dt
         delta = st.steer + clip(d_dem - st.steer, -max_move, max_move)
-        return ActuatorState(thrust, delta)
+        return _new(ActuatorState, (thrust, delta))
 
     def loads(self, st: ActuatorState) -> tuple[float, float, float]:
         return st.thrust_N, 0.0, self.n_delta * st.steer

@@ -122,7 +122,7 @@ class MavlinkCommandSource:
 
     def actuator_command(self, n) -> ActuatorCommand:
         """Normalised (thrust, steer) -> the actuator command (N; rad or N m)."""
-        return ActuatorCommand(denormalise(n[0], *self.thrust_lim), denormalise(n[1], *self.steer_lim))
+        return tuple.__new__(ActuatorCommand, (denormalise(n[0], *self.thrust_lim), denormalise(n[1], *self.steer_lim)))
 
     def stamp_key(self, stamp_us: int) -> int:
         return stamp_us
@@ -162,7 +162,8 @@ class MavlinkCommandSource:
         return answered
 
     def lockstep_demand(self, t: float) -> Demand:
-        return Demand(self._answer, self.actuator_command(self._answer), False)
+        # the step's NamedTuple without its generated __new__ (a Python call)
+        return tuple.__new__(Demand, (self._answer, self.actuator_command(self._answer), False))
 
     # ---------------------------------------------------------------- realtime
     def tick(self, t: float) -> Demand:

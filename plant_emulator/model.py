@@ -165,14 +165,14 @@ def rk4_step_loads(p: ShipParams, s: tuple, h: float, l0: tuple, lm: tuple, l1: 
     f4 = (-m11 * u * r - d22 * (v - (-cx * sn + cy * c)) + wv) / m22
     g4 = (dm * u * v - d33 * r + (tr + rg * u * abs(u)) + wr) / m33
     h6 = h / 6.0
-    return ShipState(
+    return tuple.__new__(ShipState, (  # without ShipState's generated __new__ (a Python call)
         x0 + h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4),
         y0 + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4),
         ssa(q0 + h6 * (r0 + 2.0 * q2 + 2.0 * q3 + r)),
         u0 + h6 * (e1 + 2.0 * e2 + 2.0 * e3 + e4),
         v0 + h6 * (f1 + 2.0 * f2 + 2.0 * f3 + f4),
         r0 + h6 * (g1 + 2.0 * g2 + 2.0 * g3 + g4),
-    )
+    ))
 
 
 def kinetic_energy(p: ShipParams, s: tuple) -> float:

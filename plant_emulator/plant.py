@@ -23,6 +23,9 @@ from plant_emulator.environment import EnvironmentModel, GaussMarkovState
 from plant_emulator.model import ShipParams, ShipState, rk4_step_loads
 
 
+_new = tuple.__new__  # the step's NamedTuples built without their generated __new__ (a Python call each)
+
+
 class PlantState(NamedTuple):
     steps: int  # physics steps taken; time is steps * physics_step_s (no drift)
     ship: ShipState
@@ -107,7 +110,7 @@ class Plant:
             ast = act.step(ast, cmd, h)
             (a0, a1, a2, a3, a4), (m0, m1, m2, m3, m4), (b0, b1, b2, b3, b4) = table[j]
             if info is None:  # the loads at the start of the transition
-                info = StepInfo(ast.thrust_N, act.yaw_moment(ast, ship.u), a0 + gm.wu, a1 + gm.wv, a2 + gm.wr)
+                info = _new(StepInfo, (ast.thrust_N, act.yaw_moment(ast, ship.u), a0 + gm.wu, a1 + gm.wv, a2 + gm.wr))
             tu, tr, rg = act.loads(ast)
             gmu, gmv, gmr = gm
             # the loads (Loads' fields) at 0, h/2 and h: rk4_step over derivatives, written out
@@ -116,4 +119,4 @@ class Plant:
                                   (tu, tr, rg, b0 + gmu, b1 + gmv, b2 + gmr, b3, b4))
             if gm_on:
                 gm = env.gm_step(gm, h, rng)
-        return PlantState(st.steps + n, ship, ast, gm), info
+        return _new(PlantState, (st.steps + n, ship, ast, gm)), info
