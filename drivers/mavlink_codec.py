@@ -226,6 +226,8 @@ def _ned_to_body(vn: float, ve: float, psi: float) -> tuple[float, float]:
 
 def _ok(x: Any, limit: float) -> bool:
     """finite and |x| <= limit, for decoded values (never raises)."""
+    if type(x) is float:  # a decoded field (every state frame's): NaN and inf fail the comparison
+        return -limit <= x <= limit
     try:
         f = float(x)
     except (TypeError, ValueError, OverflowError):

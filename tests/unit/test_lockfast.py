@@ -201,3 +201,18 @@ def test_command_values_are_the_command_messages():
         assert hil_actuator_values(slow) == hil_actuator_values(rec)
     with pytest.raises(ValueError):
         encode_hil_actuator_values(tx_b, 0, math.nan, 0.0)
+
+
+def test_decoded_value_check_fast_path_is_the_general_one():
+    """The assembler's check of a decoded float (finite, within its limit) answers
+    as the general check does, at the edges, for NaN and the infinities."""
+    from drivers.mavlink_codec import _ok
+
+    for limit in (1.0, 50.0, math.pi + 1e-5, 1.0e7):
+        for x in (0.0, -0.0, limit, -limit, math.nextafter(limit, math.inf), -math.nextafter(limit, math.inf),
+                  0.5 * limit, math.nan, math.inf, -math.inf, 1e308):
+            assert _ok(x, limit) == (math.isfinite(x) and abs(x) <= limit), (x, limit)
+            with np.errstate(over="ignore"):  # 1e308 as float32: inf
+                x32 = np.float32(x)
+            assert _ok(x32, limit) == (math.isfinite(x32) and abs(float(x32)) <= limit)
+    assert not _ok("1.0e400", 1.0) and _ok(1, 1.0) and not _ok(None, 1.0)
