@@ -61,17 +61,23 @@ def main_cpu(a) -> dict:
     for k in range(a.pairs):
         order = (("A", a.a), ("B", a.b)) if k % 2 == 0 else (("B", a.b), ("A", a.a))
         for name, tree in order:
-            r = lockstep_profile.cpu_per_step(tree.resolve(), duration_s=a.duration)
+            try:
+                r = lockstep_profile.cpu_per_step(tree.resolve(), duration_s=a.duration)
+            except RuntimeError as exc:  # a run that failed (a stall on a loaded machine): said, not counted
+                print(f"pair {k + 1}: {name} failed: {exc}", flush=True)
+                continue
             runs[name].append(r)
             print(f"pair {k + 1}: {name} " + ", ".join(f"{key} {r[key]:.1f}" for key in CPU_KEYS if key in r),
                   flush=True)
     out = {"load_before": load0[0], "load_after": os.getloadavg()[0]}
     for key in CPU_KEYS:
-        va = [r[key] for r in runs["A"] if key in r]
-        vb = [r[key] for r in runs["B"] if key in r]
-        if va and vb:
+        va = [r.get(key) for r in runs["A"]]
+        vb = [r.get(key) for r in runs["B"]]
+        pairs = [(x, y) for x, y in zip(va, vb) if x and y]
+        va, vb = [x for x in va if x], [y for y in vb if y]
+        if va and vb and pairs:
             out[key] = {"A_median": statistics.median(va), "B_median": statistics.median(vb),
-                        "B_over_A_median": statistics.median([y / x for x, y in zip(va, vb)])}
+                        "B_over_A_median": statistics.median([y / x for x, y in pairs])}
             o = out[key]
             print(f"{key}: A {o['A_median']:.1f}, B {o['B_median']:.1f}, B / A (neighbouring runs) "
                   f"{o['B_over_A_median']:.3f}")
