@@ -65,6 +65,7 @@ def main_cpu(a) -> dict:
                 r = lockstep_profile.cpu_per_step(tree.resolve(), duration_s=a.duration)
             except RuntimeError as exc:  # a run that failed (a stall on a loaded machine): said, not counted
                 print(f"pair {k + 1}: {name} failed: {exc}", flush=True)
+                runs[name].append({})  # keeps the pairs aligned
                 continue
             runs[name].append(r)
             print(f"pair {k + 1}: {name} " + ", ".join(f"{key} {r[key]:.1f}" for key in CPU_KEYS if key in r),
