@@ -499,6 +499,9 @@ class Autopilot:
                 self._send_heartbeat()
                 last_hb = now
             est = self.source.poll(0.05, spin_s=SPIN_S)
+            if est is not None and est.time_usec == self._ans_stamp:
+                self._refixed()  # the state answered, completed again: a repeat, not a step
+                est = None
             if est is not None and (est.pos_time_usec != est.att_time_usec
                                     or (asm is not None and self._fix_missing(est))):
                 est = None  # half a state (a frame of its datagram corrupted): the rest comes re-sent
@@ -511,6 +514,15 @@ class Autopilot:
                     )
         if k > 0 and asm is not None and self.stamped:
             self._linger(asm, seen)
+
+    def _refixed(self) -> None:
+        """Lockstep: a sample of the stamp just answered. A vessel paused for a second
+        sends its heartbeat and its last fix packed again (a new frame) before the state
+        it re-sends; when that state is the one answered and a fix step, the fix
+        completes its sample once more. It is a repeat: answered again, never a second
+        step on one stamp (which ended the run a step early, the vessel left waiting)."""
+        if self.stamped:
+            self._reanswer()
 
     def _fix_missing(self, est) -> bool:
         """Lockstep: the sample of a step the vessel sends its fix with (GPS_RAW_INT leads
@@ -550,8 +562,13 @@ class Autopilot:
             now = clock.now()
             if now >= quiet_end:
                 return
-            if self.source.poll(min(0.05, quiet_end - now)) is not None:
-                return
+            est = self.source.poll(min(0.05, quiet_end - now))
+            if est is not None:
+                if est.time_usec != self._ans_stamp:
+                    return  # the vessel's next state: it got the last answer
+                self._refixed()
+                quiet_end = clock.now() + LINGER_S
+                continue
             if asm.stale != seen or asm.ahead != self._ahead_seen:
                 seen = self._lockstep_repeat(asm, seen)
                 quiet_end = clock.now() + LINGER_S

@@ -216,3 +216,30 @@ def test_decoded_value_check_fast_path_is_the_general_one():
                 x32 = np.float32(x)
             assert _ok(x32, limit) == (math.isfinite(x32) and abs(float(x32)) <= limit)
     assert not _ok("1.0e400", 1.0) and _ok(1, 1.0) and not _ok(None, 1.0)
+
+
+def test_a_fix_re_sent_after_its_state_was_answered_is_no_new_step():
+    """A vessel paused for a second re-sends, before the state, its heartbeat and its
+    last fix packed again (a new sequence number). When the state it re-sends is the
+    one already answered and a fix step, that fix completes the sample once more: the
+    autopilot must answer it again, not step a second time on the same stamp (it did,
+    on a loaded machine: one step early at the end, the vessel then stalled waiting
+    for the last answer). The run is the clean run, row for row."""
+    from test_lockstep_retransmit import N, _datagrams, _first_answers, _pilot, _same_rows
+
+    dg = _datagrams()
+    vessel = new_mav(SC.hil.vessel_system_id, SC.hil.vessel_component_id)
+
+    def refix(k):  # the fix of step k again, a new frame; then the state of step k again
+        gps = [m for m in parse_stream(new_mav(255, 0), dg[k])[0] if m.get_type() == "GPS_RAW_INT"][0]
+        vessel.seq = (gps.get_seq() + 100) % 256
+        again = vessel.gps_raw_int_encode(gps.time_usec, gps.fix_type, gps.lat, gps.lon, gps.alt, gps.eph,
+                                          gps.epv, gps.vel, gps.cog, gps.satellites_visible).pack(vessel)
+        return again, dg[k]
+
+    clean, clink = _pilot()
+    ap, link = _pilot(after=lambda k: refix(k) if k % 10 == 5 else ())
+    _same_rows(clean, ap)
+    assert ap.tx_commands == clean.tx_commands == N  # no second step on a stamp
+    assert ap.reanswers >= len([k for k in range(N) if k % 10 == 5])
+    assert _first_answers(link) == _first_answers(clink)
