@@ -28,7 +28,7 @@ No I/O, no clocks: state in, state out.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 from autopilot.allocation import ActuatorBelief, ActuatorEstimate, Allocation
@@ -60,6 +60,7 @@ class CoreState(NamedTuple):
 
 
 NO_NAV = (math.nan, math.nan, math.nan)
+_new = tuple.__new__  # NamedTuples of every step built without their generated __new__ (a Python call each)
 
 
 class CoreStep(NamedTuple):
@@ -94,6 +95,8 @@ class AutopilotCore:
     rate_cap: float = 0.8
     rudder_filter_s: float = 0.0
     loads_from_filter: bool = False
+    # the reference of a coming step, sampled ahead (prepare): (t, sample); used by a step at that t
+    _ref_ahead: list = field(default_factory=lambda: [None], init=False, compare=False, repr=False)
 
     @classmethod
     def from_scenario(cls, sc, controller: str | None = None, state_filter: str | None = None,
@@ -141,15 +144,24 @@ class AutopilotCore:
         )  # fmt: skip
 
     def step(self, cs: CoreState, meas: Measured, t: float) -> tuple[CoreState, CoreStep]:
+        return self.finish(cs, self.command(cs, meas, t), t)
+
+    def command(self, cs: CoreState, meas: Measured, t: float) -> tuple:
+        """The first part of :meth:`step`: everything the actuator demands need
+        (filter, observer update, guidance, law, allocation). ``thrust, steer =
+        pre[0], pre[1]`` can be sent before :meth:`finish` (the actuator belief,
+        the observer's store, the monitor, the step's records) completes the
+        step: ``finish(cs, command(cs, meas, t), t)`` is :meth:`step`, to the bit."""
         Ts = self.Ts
-        ref = self.traj.sample(t)
+        ra = self._ref_ahead[0]
+        ref = ra[1] if ra is not None and ra[0] == t else self.traj.sample(t)
         alarms: list[str] = []
         nav = NO_NAV
         nout = None
         if self.filter is None:
             est, filt = meas, None
         elif isinstance(self.filter, NavEkf):
-            z = NavMeasurement(*meas)
+            z = _new(NavMeasurement, (*meas, None, None, None, None)) if len(meas) == 6 else NavMeasurement(*meas)
             if cs.filt is None:
                 filt = self.filter.initial(z)
                 est = meas
@@ -163,6 +175,7 @@ class AutopilotCore:
             est = filt
         u = est.u
         act = self.actuators
+        ost = None
         if self.observer is not None:
             ost = self.observer.update(cs.obs, est.psi, est.u, est.v, est.r, Ts)
             loads, rates = ost.loads, ost.rates
@@ -174,10 +187,10 @@ class AutopilotCore:
                 c, sn = math.cos(est.psi), math.sin(est.psi)
                 u_c, v_c = cn * c + ce * sn, -cn * sn + ce * c
                 dd = nout.disturbance
-                loads = Loads(dd[0], dd[1], dd[2])
-                rates = Loads(self.observer.d11 * est.r * v_c, -self.observer.d22 * est.r * u_c, 0.0)
+                loads = _new(Loads, (dd[0], dd[1], dd[2]))
+                rates = _new(Loads, (self.observer.d11 * est.r * v_c, -self.observer.d22 * est.r * u_c, 0.0))
             lo, hi = act.yaw_range(cs.act, u, Ts)
-            ctx = StepContext(
+            ctx = _new(StepContext, (
                 loads,
                 rates,
                 cs.act.thrust_N if act.lagged else None,
@@ -185,7 +198,7 @@ class AutopilotCore:
                 lo,
                 hi,
                 self.rate_cap * act.yaw_rate_hold(u, self.d33),
-            )
+            ))
         else:
             loads, ctx = ZERO_LOADS, StepContext()
 
@@ -224,6 +237,22 @@ class AutopilotCore:
                 # per rad/s, more than a 6 deg/s gear can follow step to step
                 steer = cs.act.steer + (steer - cs.act.steer) * min(1.0, Ts / self.rudder_filter_s)
             steer = min(max(steer, lo_s), hi_s)
+        return (thrust, steer, tau_u_cmd, tau_r, lo_s, hi_s, est, ref, internals, loads, mode, ctrl_state, filt,
+                ost, alarms, nav)
+
+    def prepare(self, t: float) -> None:
+        """Sample the reference of the step at mission time ``t`` now (lockstep:
+        while the vessel computes); a step at exactly that ``t`` takes it (the
+        trajectory is a function of time: the same sample)."""
+        self._ref_ahead[0] = (t, self.traj.sample(t))
+
+    def finish(self, cs: CoreState, pre: tuple, t: float) -> tuple[CoreState, CoreStep]:
+        """The rest of :meth:`step` after :meth:`command` gave ``pre``."""
+        (thrust, steer, tau_u_cmd, tau_r, lo_s, hi_s, est, ref, internals, loads, mode, ctrl_state, filt,
+         ost, alarms, nav) = pre
+        Ts = self.Ts
+        act = self.actuators
+        u = est.u
         # saturated: a demand at its limit (thrust, or the steering's angle, moment or rate)
         saturated = not (act.thrust_min_N < thrust < act.thrust_max_N and lo_s < steer < hi_s)
         belief = act.advance(cs.act, thrust, steer, Ts)

@@ -72,6 +72,7 @@ LINGER_S = 1.0
 STAMPED_PROFILES = frozenset({"hil", "dbc"})
 
 _NO_CORE = (math.nan, math.nan, math.nan, math.nan)
+_new = tuple.__new__  # a NamedTuple on the critical path built without its generated __new__ (a Python call)
 
 
 class VesselTimeout(UsageError):
@@ -140,6 +141,11 @@ class Autopilot:
         self.reanswers = 0
         self.stale_ignored = 0
         self._next_step_us = round(self.Ts * 1e6) + 1000  # lockstep: a stamp beyond the next step (+1 ms)
+        self._Ts_us = self.Ts * 1e6
+        self._fix_every = max(1, round(self.hil.ins_rate_hz / self.hil.gnss_rate_hz))  # steps between fixes
+        sn_ = getattr(commands, "send_normalised", None)
+        self._send_normalised = sn_ if sn_ is not None and (getattr(commands, "thrust_lim", None), getattr(
+            commands, "steer_lim", None)) == (self.thrust_lim, self.steer_lim) else None
         self.stamped = getattr(commands, "profile", "") in STAMPED_PROFILES and bool(
             getattr(getattr(commands, "codec", None), "has_stamp", True))  # a DBC may lack the stamp signal
 
@@ -218,7 +224,10 @@ class Autopilot:
         the normalised values for the row."""
         tn = normalise(thrust, *self.thrust_lim)  # raises on NaN: never sent
         sn = normalise(steer, *self.steer_lim)
-        self.commands.send(stamp_us, thrust, steer)
+        if self._send_normalised is not None:  # the port's limits are ours: not normalised twice
+            self._send_normalised(stamp_us, tn, sn)
+        else:
+            self.commands.send(stamp_us, thrust, steer)
         self.tx_commands += 1
         self._ans_stamp, self._ans_thrust, self._ans_steer = stamp_us, thrust, steer
         return tn, sn
@@ -313,32 +322,35 @@ class Autopilot:
         self._service(t)
         now = self.source.now()
         vessel = self._check_vessel(now, t)
-        self._ages = self._row_ages(est, now)
         had_origin = self.sup.offset is not None
         d = self.sup.decide(est, fresh, vessel)
         if not had_origin and self.sup.offset is not None:
             self.source.origin_known()
         self._transitions(t)
         if d.xy is None:
-            self._neutral_step(t, stamp, lateness_ms, c0)
+            self._neutral_step(t, stamp, lateness_ms, c0, est, now)
             return
         xy = d.xy
-        meas = Measured(xy[0], xy[1], est.psi_rad, est.u_m_s, est.v_m_s, est.r_rad_s)
-        cs, out = self.core.step(self.cstate, meas, t)
-        if not (math.isfinite(out.thrust_N) and math.isfinite(out.steer)):
+        meas = _new(Measured, (xy[0], xy[1], est.psi_rad, est.u_m_s, est.v_m_s, est.r_rad_s))
+        cs0 = self.cstate
+        pre = self.core.command(cs0, meas, t)
+        thrust, steer = pre[0], pre[1]
+        if not (math.isfinite(thrust) and math.isfinite(steer)):
             self.sup.fault("controller produced a non-finite command")
             self._transitions(t)
-            self._neutral_step(t, stamp, lateness_ms, c0)
+            self._neutral_step(t, stamp, lateness_ms, c0, est, now)
             return
-        self.cstate = cs
+        n = self._send(stamp, thrust, steer)  # the command out first; the step's bookkeeping after it
+        self.cstate, out = self.core.finish(cs0, pre, t)
+        self._ages = self._row_ages(est, now)
         for text in out.alarms:
             self._alarm(f"{text} at t = {t:.2f} s", t)
-        n = self._send(stamp, out.thrust_N, out.steer)
         self._row(t, stamp, out.est, out.ref, out.internals, (out.tau_u_N, out.tau_r_Nm), n, out.saturated,
                   lateness_ms, c0, (float(out.mode), *out.loads))
 
-    def _neutral_step(self, t: float, stamp: int, lateness_ms: float, c0: int) -> None:
+    def _neutral_step(self, t: float, stamp: int, lateness_ms: float, c0: int, est, now: float) -> None:
         self.send_neutral(stamp)
+        self._ages = self._row_ages(est, now)
         self._row(t, stamp, None, self.traj.sample(t), None, (0.0, 0.0), (0.0, 0.0), False, lateness_ms, c0)
 
     def _row(self, t, stamp, meas, ref, it, cmd, n, sat, lateness_ms, c0, core=_NO_CORE) -> None:
@@ -466,14 +478,17 @@ class Autopilot:
         ahead = getattr(self.core.filter, "predict_ahead", None)
         asm = getattr(self.source, "asm", None)
         seen = 0 if asm is None else asm.stale  # the assembler's repeats taken into account
+        step_us = round(self.Ts * 1e6)  # the next state's stamp is this one's plus a period
         k = 0
         while k < n_steps:
             if est is not None:
                 if asm is not None:
                     seen = asm.stale  # a repeat in the batch of a new state answers itself
                 self.step((est.time_usec - self.first_stamp) / 1e6, est, True, 0.0)
+                # while the vessel computes: the filter's next prior and the next step's reference
                 if ahead is not None and self.cstate.filt is not None:
                     ahead(self.cstate.filt, *self.cstate.applied)
+                self.core.prepare((est.time_usec + step_us - self.first_stamp) / 1e6)
                 k += 1
                 est = None
                 idle_since = clock.now()
@@ -484,6 +499,9 @@ class Autopilot:
                 self._send_heartbeat()
                 last_hb = now
             est = self.source.poll(0.05, spin_s=SPIN_S)
+            if est is not None and est.time_usec == self._ans_stamp:
+                self._refixed()  # the state answered, completed again: a repeat, not a step
+                est = None
             if est is not None and (est.pos_time_usec != est.att_time_usec
                                     or (asm is not None and self._fix_missing(est))):
                 est = None  # half a state (a frame of its datagram corrupted): the rest comes re-sent
@@ -497,12 +515,20 @@ class Autopilot:
         if k > 0 and asm is not None and self.stamped:
             self._linger(asm, seen)
 
+    def _refixed(self) -> None:
+        """Lockstep: a sample of the stamp just answered. A vessel paused for a second
+        sends its heartbeat and its last fix packed again (a new frame) before the state
+        it re-sends; when that state is the one answered and a fix step, the fix
+        completes its sample once more. It is a repeat: answered again, never a second
+        step on one stamp (which ended the run a step early, the vessel left waiting)."""
+        if self.stamped:
+            self._reanswer()
+
     def _fix_missing(self, est) -> bool:
         """Lockstep: the sample of a step the vessel sends its fix with (GPS_RAW_INT leads
         every ``ins_rate / gnss_rate``-th step's datagram) taken without that fix (its
         frame lost): stepped on, the filter would miss a fix the clean run fuses."""
-        every = max(1, round(self.hil.ins_rate_hz / self.hil.gnss_rate_hz))
-        if round(est.time_usec / (self.Ts * 1e6)) % every or not math.isfinite(est.fix_rx_s):
+        if round(est.time_usec / self._Ts_us) % self._fix_every or not math.isfinite(est.fix_rx_s):
             return False  # no fix due at this step (or none ever: nothing to wait for)
         return round(est.fix_rx_s * 1e3) * 1000 != est.time_usec
 
@@ -536,8 +562,13 @@ class Autopilot:
             now = clock.now()
             if now >= quiet_end:
                 return
-            if self.source.poll(min(0.05, quiet_end - now)) is not None:
-                return
+            est = self.source.poll(min(0.05, quiet_end - now))
+            if est is not None:
+                if est.time_usec != self._ans_stamp:
+                    return  # the vessel's next state: it got the last answer
+                self._refixed()
+                quiet_end = clock.now() + LINGER_S
+                continue
             if asm.stale != seen or asm.ahead != self._ahead_seen:
                 seen = self._lockstep_repeat(asm, seen)
                 quiet_end = clock.now() + LINGER_S

@@ -31,7 +31,7 @@ import os
 import time
 from typing import Callable, NamedTuple
 
-from drivers.mavlink_codec import decode_hil_actuator_controls, decode_manual_control
+from drivers.mavlink_codec import decode_manual_control, hil_actuator_values
 from plant_emulator.actuators import ActuatorCommand
 from shipbase.numeric import denormalise, normalise
 
@@ -51,8 +51,7 @@ class Demand(NamedTuple):
 
 
 def _hil(msg, sysid: int):
-    c = decode_hil_actuator_controls(msg)
-    return None if c is None else (c.time_usec, c.thrust, c.steer)
+    return hil_actuator_values(msg)
 
 
 def _manual(msg, sysid: int):
@@ -123,7 +122,7 @@ class MavlinkCommandSource:
 
     def actuator_command(self, n) -> ActuatorCommand:
         """Normalised (thrust, steer) -> the actuator command (N; rad or N m)."""
-        return ActuatorCommand(denormalise(n[0], *self.thrust_lim), denormalise(n[1], *self.steer_lim))
+        return tuple.__new__(ActuatorCommand, (denormalise(n[0], *self.thrust_lim), denormalise(n[1], *self.steer_lim)))
 
     def stamp_key(self, stamp_us: int) -> int:
         return stamp_us
@@ -163,7 +162,8 @@ class MavlinkCommandSource:
         return answered
 
     def lockstep_demand(self, t: float) -> Demand:
-        return Demand(self._answer, self.actuator_command(self._answer), False)
+        # the step's NamedTuple without its generated __new__ (a Python call)
+        return tuple.__new__(Demand, (self._answer, self.actuator_command(self._answer), False))
 
     # ---------------------------------------------------------------- realtime
     def tick(self, t: float) -> Demand:

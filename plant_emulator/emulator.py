@@ -46,7 +46,6 @@ import gc
 import math
 import sys
 import time
-from dataclasses import replace
 
 import numpy as np
 
@@ -56,7 +55,7 @@ from drivers.mavlink_link import MavLink, trust_hint
 from plant_emulator.command_sources import CanCommandSource, MavlinkCommandSource, RoverCommandSource
 from plant_emulator.gnss_report import gnss_report
 from plant_emulator.plant import Plant
-from plant_emulator.sensors import Origin, SensorModel, get_profile
+from plant_emulator.sensors import NoiseBlocks, Origin, SensorModel, get_profile
 from plant_emulator.services import VehicleServices
 from plant_emulator.vessel_profiles import check_vessel_profile, make_vessel
 from shipbase.clock import WALL, Clock
@@ -170,12 +169,12 @@ class Emulator:
         else:  # body accelerations u' - r v, v' + r u by a backward difference
             ax = (ship.u - prev_ship.u) / dt - ship.r * ship.v
             ay = (ship.v - prev_ship.v) / dt + ship.r * ship.u
-        vs = self.sensors.measure(self.sensor_state, ship, (ax, ay), t_s, self.sensor_rng)
+        vs = self.sensors.measure(self.sensor_state, ship, (ax, ay), t_s, None, self._noise.take())
         self._sent = (vs.x_m, vs.y_m, vs.psi_rad, vs.u_m_s, vs.v_m_s, vs.r_rad_s)
         services = self.services
         services.latest = vs
         if step % self._gnss_every == 0:
-            services.latest_fix = vs if self._fix_h_acc is None else replace(vs, h_acc_m=self._fix_h_acc)
+            services.latest_fix = vs if self._fix_h_acc is None else vs._replace(h_acc_m=self._fix_h_acc)
         return vs
 
     def _send_state(self, vs, step: int) -> None:
@@ -217,13 +216,15 @@ class Emulator:
             self.link.send(f)
 
     def _record(self, stamp_us, pst, info, cmd_n, watchdog) -> None:
+        self.rows.append(self._row(stamp_us, pst, info, cmd_n, watchdog))
+
+    def _row(self, stamp_us, pst, info, cmd_n, watchdog) -> tuple:
+        """The step's row, of the values as they are now (lockstep appends it later)."""
         s = pst.ship
         self.services.throttle_n = cmd_n[0]
         v = self.vessel
-        self.rows.append(
-            (stamp_us, *s, info.tau_u_N, info.tau_r_Nm, info.w_u, info.w_v, info.w_r, *cmd_n, float(watchdog),
-             *self._sent, *self.commands.record_fields(), float(v.armed), float(v.custom_mode))
-        )  # fmt: skip
+        return (stamp_us, *s, info.tau_u_N, info.tau_r_Nm, info.w_u, info.w_v, info.w_r, *cmd_n, float(watchdog),
+                *self._sent, *self.commands.record_fields(), float(v.armed), float(v.custom_mode))  # fmt: skip
 
     def _event(self, t: float, text: str, level: str = "INFO", wire: bool = True) -> None:
         """An event: on the console, in the recording and (``wire``) as a
@@ -237,6 +238,7 @@ class Emulator:
     # ---------------------------------------------------------------- loops
     def run(self, duration_s: float) -> None:
         self.sensor_state = self.sensors.initial(self.sensor_rng)
+        self._noise = NoiseBlocks(self.sensor_rng)  # after the bias: the per-sample noise, drawn in blocks
         self._gnss_every = max(1, round(self.hil.ins_rate_hz / self.hil.gnss_rate_hz))
         self._gps_quality = self.gnss.fields()
         # the loop allocates only short-lived tuples and the per-step rows:
@@ -266,31 +268,48 @@ class Emulator:
         pst = self.plant.initial(self.rng)
         prev = None
         last_hb = -1.0
-        for k in range(n_steps):
-            t = k * Ts
-            stamp = int(round(t * 1e6))
-            if t - last_hb >= 1.0:
-                self._heartbeat(t, bundle=True)
-                last_hb = t
-            self._publish(pst, t, k, prev)
-            src.after_publish(pst)
-            t_pub = self.clock.now()  # the state (and the CAN nodes' feedback) are out
-            self.plant.prepare(pst, Ts)  # what the step needs of time alone, while the autopilot computes
-            resent = self.retransmits
-            self._await_answer(t, k, lambda timeout: src.answer(t, stamp, timeout), src.what)
-            d = src.lockstep_demand(t)
-            now = self.clock.now()
-            self._latency((now - t_pub) * 1e3)
-            if resent == self.retransmits:  # Karn: a re-sent state's answer times nothing
-                self._rtt_sample(now - t_pub)
-            if self.first_answer_wall is None:
-                self.first_answer_wall = now
-            prev = pst.ship
-            pst2, info = self.plant.transition(pst, d.act, Ts, self.rng)
-            self._record(stamp, pst, info, d.applied_n, d.watchdog)
-            pst = pst2
-        if n_steps > 0:  # the state after the last step: tells the autopilot its last answer came
-            self._publish(pst, n_steps * Ts, n_steps, prev)
+        row = None  # the last step's row: appended once the next state is out, off the critical path
+        lat = timed = None  # the last answer's latency (s), and whether it times the round trip
+        try:
+            for k in range(n_steps):
+                t = k * Ts
+                stamp = int(round(t * 1e6))
+                if t - last_hb >= 1.0:
+                    self._heartbeat(t, bundle=True)
+                    last_hb = t
+                self._publish(pst, t, k, prev)
+                src.after_publish(pst)
+                t_pub = self.clock.now()  # the state (and the CAN nodes' feedback) are out
+                # while the autopilot computes: the last step's row (and a chunk's hand-over), its
+                # answer's latency, what the next step needs of time alone, the next sample's noise
+                if row is not None:
+                    self.rows.append(row)
+                    row = None
+                if lat is not None:
+                    self._latency(lat * 1e3)
+                    if timed:  # Karn: a re-sent state's answer times nothing
+                        self._rtt_sample(lat)
+                    lat = None
+                self.plant.prepare(pst, Ts)
+                self._noise.refill()
+                resent = self.retransmits
+                self._await_answer(t, k, lambda timeout: src.answer(t, stamp, timeout), src.what)
+                d = src.lockstep_demand(t)
+                now = self.clock.now()
+                lat, timed = now - t_pub, resent == self.retransmits
+                if self.first_answer_wall is None:
+                    self.first_answer_wall = now
+                prev = pst.ship
+                pst2, info = self.plant.transition(pst, d.act, Ts, self.rng)
+                row = self._row(stamp, pst, info, d.applied_n, d.watchdog)  # the values as they are now
+                pst = pst2
+            if n_steps > 0:  # the state after the last step: tells the autopilot its last answer came
+                self._publish(pst, n_steps * Ts, n_steps, prev)
+        finally:
+            if row is not None:  # whatever ended the loop, the last step's row is kept
+                self.rows.append(row)
+            if lat is not None:
+                self._latency(lat * 1e3)
 
     def _rtt_sample(self, lat_s: float) -> None:
         """One answer latency (s); every RTO_WINDOW of them the timeout follows their median."""
