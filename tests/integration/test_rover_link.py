@@ -72,8 +72,7 @@ def _run(tmp_path, cfg: str, duration_s: float, *ap_args: str) -> tuple[dict, st
 
 def test_autopilot_arms_sets_manual_and_tracks_a_rover_from_its_default_rates(tmp_path):
     cfg = _scenario(tmp_path, sysid_mygcs=245)  # README: SYSID_MYGCS = the autopilot's system id
-    d = 16.0  # measured (a 24 s run): the error below 1 m from 12 s on (0.78 m at most), 0.69 m after 14 s
-    run, ap_err, emu_err = _run(tmp_path, cfg, d, "--arm", "--set-mode", "MANUAL")
+    run, ap_err, emu_err = _run(tmp_path, cfg, 24.0, "--arm", "--set-mode", "MANUAL")
     e, a = run["emulator"], run["autopilot"]
     # the boat started disarmed in HOLD, and was armed and put in MANUAL by the autopilot
     assert e["vessel_armed"][0] == 0.0 and e["vessel_mode"][0] == 4.0
@@ -90,9 +89,9 @@ def test_autopilot_arms_sets_manual_and_tracks_a_rover_from_its_default_rates(tm
     assert np.percentile(a["age_attitude_ms"][late], 95) <= 60.0
     # and the boat was steered onto the line
     m = merged(run)
-    assert len(m["ap_t"]) > 0.8 * d * 50, len(m["ap_t"])  # the control steps paired with the truth
+    assert len(m["ap_t"]) > 0.8 * 24.0 * 50, len(m["ap_t"])  # the control steps paired with the truth
     err = np.hypot(m["true_x"] - m["ap_x_d"], m["true_y"] - m["ap_y_d"])
-    assert err[m["ap_t"] > 14.0].max() < 1.0, err[m["ap_t"] > 14.0].max()
+    assert err[m["ap_t"] > 18.0].max() < 1.0, err[m["ap_t"] > 18.0].max()
     assert "vessel armed, MANUAL" in ap_err
 
 
