@@ -191,7 +191,7 @@ def test_rudder_hold_by_config(tmp_path):
     to zero. The scenario's key through to the nodes the emulator builds from it (DbcNodes),
     on a simulated clock: the rule is the nodes' logic (tests/unit/test_can_nodes.py), and
     the emulator process's nodes on a real bus are test_every_safety_rule_with_a_real_emulator's
-    (it ran a 5 s emulator of its own for this)."""
+    (this test ran a 5 s emulator process of its own before)."""
     from plant_emulator.can_nodes import DbcNodes
 
     cfg = scenario_copy(tmp_path, "can_line")
