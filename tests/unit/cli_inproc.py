@@ -16,6 +16,6 @@ def run_cli(argv: list[str], capsys, monkeypatch) -> tuple[int, str, str]:
     try:
         rc = cli.main([str(a) for a in argv])
     except SystemExit as exc:  # argparse: usage and exit 2
-        rc = exc.code if isinstance(exc.code, int) else 1
+        rc = 0 if exc.code is None else exc.code if isinstance(exc.code, int) else 1
     out, err = capsys.readouterr()
     return rc, out, err

@@ -527,7 +527,14 @@ def test_nis_and_nees_consistent_over_monte_carlo(profile):
     NEES 3.5 (psi 0.83, u 0.92-1.0, v 0.66-0.77, r 0.98-1.03 each; the
     filter is conservative on v), current NEES 1.26 (standalone) and 1.79
     (rtk-ins); the adaptation's factor 1.0 on 99 % of the steps (max 5.7
-    standalone, 16 rtk-ins: false detections under the filter's own model)."""
+    standalone, 16 rtk-ins: false detections under the filter's own model).
+
+    Not fewer runs (measured for issue 11, the intervals recomputed for N): 20
+    runs on seeds 0-19 fail the consistent standalone filter (NEES below its
+    bound on 0.89 of the steps, grand mean 4.22; seeds 20-39: 2.84). And the
+    test fails a mistuned filter (``noise_scale``: every sensor sigma it is
+    told x3, x1/3 or x1.5): every NIS criterion of every group, both
+    profiles (x1.5: NIS grand means 0.44-0.92 of m)."""
     assert _mc_failures(_monte_carlo(profile, range(40))) == []
 
 
