@@ -534,7 +534,7 @@ def test_nis_and_nees_consistent_over_monte_carlo(profile):
     bound on 0.89 of the steps, grand mean 4.22; seeds 20-39: 2.84). And the
     test fails a mistuned filter (``noise_scale``: every sensor sigma it is
     told x3, x1/3 or x1.5): every NIS criterion of every group, both
-    profiles (x1.5: NIS grand means 0.44-0.92 of m)."""
+    profiles (x1.5: NIS grand means 0.44-0.46 of m)."""
     assert _mc_failures(_monte_carlo(profile, range(40))) == []
 
 
