@@ -19,7 +19,7 @@ from liveruns import RECORDED_S, RECORDED_SENSORS, recorded_lockstep
 def lockstep_runs(tmp_path_factory):
     """The file's lockstep runs, side by side (a lockstep pair mostly waits for its peer's
     datagram: on a loaded machine its wall time is the scheduler's latency, which runs
-    side by side share): {(scenario, what): (run, summary)}."""
+    side by side share): {(scenario, what): () -> (run, summary)}."""
     import concurrent.futures as cf
 
     def one(sc, duration, kw):
@@ -32,14 +32,16 @@ def lockstep_runs(tmp_path_factory):
             ("paper_line", "ardupilot"): ("paper_line", 60.0, dict(profile="ardupilot")),
             ("paper_curve", "hil"): ("paper_curve", 60.0, dict(profile="hil")),
             ("paper_line", "standalone-gnss"): ("paper_line", 100.0, dict(sensors="standalone-gnss"))}
-    with cf.ThreadPoolExecutor(3) as ex:
-        shared = ex.submit(recorded_lockstep, tmp_path_factory)
-        futs = {k: ex.submit(one, *v) for k, v in jobs.items()}
-        out = {k: f.result() for k, f in futs.items()}
-        rec = shared.result()
-    out[("paper_line", "none")] = (rec, rec["summary"])  # the recorded run test_recording reads (liveruns.py)
-    assert (RECORDED_S, RECORDED_SENSORS) == (60.0, "none") and rec["summary"]["sensors"] == "none"
-    return out
+    def shared():  # the recorded run test_recording reads (liveruns.py)
+        rec = recorded_lockstep(tmp_path_factory)
+        assert (RECORDED_S, RECORDED_SENSORS) == (60.0, "none") and rec["summary"]["sensors"] == "none"
+        return rec, rec["summary"]
+
+    with cf.ThreadPoolExecutor(2) as ex:
+        futs = {("paper_line", "none"): ex.submit(shared)}
+        futs.update({k: ex.submit(one, *v) for k, v in jobs.items()})
+        cf.wait(futs.values())
+    return {k: f.result for k, f in futs.items()}  # a failed run fails (raises in) its own test only
 
 
 @pytest.mark.parametrize("sc", ["paper_line", "paper_curve"])
@@ -59,7 +61,7 @@ def test_lockstep_reproduces_offline(sc, lockstep_runs):
     p = scenario_path(sc)
     s = load_scenario(p, duration_s=60.0)
     off = run_offline(s, "nftsmc")
-    run, summ = lockstep_runs[(sc, "none")]
+    run, summ = lockstep_runs[(sc, "none")]()
     mb = summ["metrics"]
     m = merged(run)
     assert len(m["ap_t"]) == len(off["t"]) == 3000
@@ -80,7 +82,7 @@ def test_lockstep_reproduces_offline(sc, lockstep_runs):
 @pytest.mark.parametrize(("sc", "profile"), [("paper_line", "ardupilot"), ("paper_curve", "hil")])
 def test_both_profiles_close_the_loop_with_rtk_ins_noise(sc, profile, lockstep_runs):
     s = load_scenario(scenario_path(sc), duration_s=60.0)  # converged by ~22 s (rtk-ins): 38 s within 1 m after
-    _, summ = lockstep_runs[(sc, profile)]
+    _, summ = lockstep_runs[(sc, profile)]()
     m = summ["metrics"]
     assert summ["sensors"] == "rtk-ins" and summ["command_profile"] == profile
     assert m["convergence_time_s"] is not None and m["convergence_time_s"] < 60.0
@@ -166,7 +168,7 @@ def test_standalone_gnss_needs_the_state_filter(lockstep_runs):
     from plant_emulator.sensors import Origin, SensorModel, get_profile
 
     s = load_scenario(scenario_path("paper_line"), duration_s=100.0)
-    run, summ = lockstep_runs[("paper_line", "standalone-gnss")]
+    run, summ = lockstep_runs[("paper_line", "standalone-gnss")]()
     m = merged(run)
     err = np.hypot(m["true_x"] - m["ap_x_d"], m["true_y"] - m["ap_y_d"])
     late = m["ap_t"] > 60.0
