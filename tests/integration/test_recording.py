@@ -282,16 +282,18 @@ def _second_signal_run(d):
     return {"rc": {n: p.returncode for n, p in procs.items()}, "err": errs, "parts": [d / "a.rrd", d / "e.rrd"]}
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="module", autouse=True)
 def stopped(tmp_path_factory):
-    """The three realtime runs stopped by a signal, at the same time (each waits for its
-    run to get going, mostly sleeping): {"sigterm", "sigkill", "second"}."""
+    """The three realtime runs stopped by a signal, at the same time and from the module's
+    start, in threads (each waits for its run to get going, mostly sleeping), while the
+    tests before them run: {"sigterm", "sigkill", "second"} -> () -> the run's outcome."""
     import concurrent.futures as cf
 
     runs = {"sigterm": _sigterm_run, "sigkill": _sigkill_emulator_run, "second": _second_signal_run}
-    with cf.ThreadPoolExecutor(len(runs)) as ex:
-        futs = {k: ex.submit(f, tmp_path_factory.mktemp(k)) for k, f in runs.items()}
-        return {k: f.result() for k, f in futs.items()}
+    ex = cf.ThreadPoolExecutor(len(runs))
+    futs = {k: ex.submit(f, tmp_path_factory.mktemp(k)) for k, f in runs.items()}
+    yield {k: f.result for k, f in futs.items()}
+    ex.shutdown(wait=True)
 
 
 def test_sigterm_half_way_leaves_a_complete_readable_recording(stopped):
@@ -299,7 +301,7 @@ def test_sigterm_half_way_leaves_a_complete_readable_recording(stopped):
     left in the run's process group, and the recording is whole up to the stop. (A
     Ctrl-C to the whole group followed by SIGTERM still ends with a child killed by
     SIGTERM now and then: issue 13's signal work.)"""
-    r = stopped["sigterm"]
+    r = stopped["sigterm"]()
     err, out = r["err"], r["rrd"]
     assert r["rc"] != 0 and "Traceback" not in err and "did not stop cleanly" not in err, err
     assert err.strip().splitlines()[-1] == "shiphil: interrupted", err
@@ -351,7 +353,7 @@ def test_a_child_killed_hard_still_leaves_its_recording(stopped):
     """SIGKILL of the emulator mid-run: the run fails naming it (no traceback) and stops
     the autopilot, nobody is left in its process group; the emulator's recorder process
     sees the pipe close and writes what it had and its footer; the merged file verifies."""
-    r = stopped["sigkill"]
+    r = stopped["sigkill"]()
     err, out = r["err"], r["rrd"]
     assert r["found"], "emulator process not found"
     assert r["rc"] == 1 and "plant-emulator failed" in err and "Traceback" not in err, err
@@ -369,7 +371,7 @@ def test_a_second_signal_during_cleanup_does_not_crash_either_process(stopped):
     """SIGINT, then SIGTERM 20 ms later while the process cleans up (its neutral command,
     its recording's footer): a clean stop, exit 0, the recording whole. It used to be a
     traceback out of the cleanup and exit 1 in both processes."""
-    r = stopped["second"]
+    r = stopped["second"]()
     for name, rc in r["rc"].items():
         assert rc == 0 and "Traceback" not in r["err"][name], (name, r["err"][name])
         assert "stopped by signal" in r["err"][name]
