@@ -62,7 +62,7 @@ def main_cpu(a) -> dict:
         order = (("A", a.a), ("B", a.b)) if k % 2 == 0 else (("B", a.b), ("A", a.a))
         for name, tree in order:
             try:
-                r = lockstep_profile.cpu_per_step(tree.resolve(), duration_s=a.duration)
+                r = lockstep_profile.cpu_per_step(tree.resolve(), duration_s=a.duration, spin_s="" if a.spin else "0")
             except RuntimeError as exc:  # a run that failed (a stall on a loaded machine): said, not counted
                 print(f"pair {k + 1}: {name} failed: {exc}", flush=True)
                 runs[name].append({})  # keeps the pairs aligned
@@ -93,6 +93,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--pairs", type=int, default=6)
     p.add_argument("--duration", type=float, default=60.0, help="simulated s per run")
     p.add_argument("--cpu", action="store_true", help="CPU per step and per critical path (spin off)")
+    p.add_argument("--spin", action="store_true", help="with --cpu: the processes' own spin (the bench's)")
     a = p.parse_args(argv)
     if a.cpu:
         return main_cpu(a)

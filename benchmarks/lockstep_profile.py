@@ -448,16 +448,20 @@ def run(scenario: str = "configs/scenarios/paper_line.toml", duration_s: float |
 
 
 def cpu_per_step(tree: Path | None = None, scenario: str = "configs/scenarios/paper_line.toml",
-                 duration_s: float | None = None) -> dict:
+                 duration_s: float | None = None, spin_s: str = "0") -> dict:
     """One timeline-only lockstep run of ``tree`` (default this one) with the
-    spin off: CPU us per step of each process, and the timeline's medians."""
+    spin off (``spin_s``: SHIPHIL_SPIN_S, "" for the processes' default):
+    CPU us per step of each process, and the timeline's medians."""
     sys.path.insert(0, str(ROOT))
     from shipbase.config import load_scenario
 
     path = ROOT / scenario
     duration = duration_s or load_scenario(path).duration_s
     old = os.environ.get("SHIPHIL_SPIN_S")
-    os.environ["SHIPHIL_SPIN_S"] = "0"
+    if spin_s:
+        os.environ["SHIPHIL_SPIN_S"] = spin_s
+    else:
+        os.environ.pop("SHIPHIL_SPIN_S", None)
     try:
         ap, emu = _pair(path, duration, None, True, tree)
     finally:
