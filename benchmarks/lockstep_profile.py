@@ -466,7 +466,7 @@ def cpu_per_step(tree: Path | None = None, scenario: str = "configs/scenarios/pa
         ap, emu = _pair(path, duration, None, True, tree)
     finally:
         if old is None:
-            del os.environ["SHIPHIL_SPIN_S"]
+            os.environ.pop("SHIPHIL_SPIN_S", None)
         else:
             os.environ["SHIPHIL_SPIN_S"] = old
     tl = _timeline(ap, emu)
