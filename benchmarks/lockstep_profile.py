@@ -19,6 +19,13 @@ with a warning). Two measurements per process:
 
 Wrapping costs about half a microsecond a call, so the instrumented run is a
 little slower than `benchmarks/run.py --lockstep`; the overhead is printed.
+
+Each stamp also carries the loop thread's CPU clock, so each critical path has
+its CPU too (``*_path_cpu``), and each process its CPU per step after the
+warm-up: on a shared machine these move with the load far less than the wall
+segments. ``--cpu``: only one timeline run with the spin off
+(SHIPHIL_SPIN_S=0), its CPU figures as JSON (what ``ab_lockstep.py --cpu``
+compares, tree against tree).
 """
 
 from __future__ import annotations
