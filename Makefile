@@ -17,10 +17,13 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet --no-deps MAVProxy==1.8.75
 	touch $(STAMP)
 
-# three workers on two cores: the realtime tests wait more than they compute, so a
-# third worker fills the gaps; a file (and its module fixtures) stays on one worker
+# four workers on two cores: the live tests wait more than they compute (realtime
+# runs, a vessel's stale limit, Ray's start), so the extra workers fill the gaps
+# (measured here: -n 3 2:41, -n 4 1:53-2:03, -n 5 2:20); a file (and its module
+# fixtures) stays on one worker, and the files go out longest first
+# (tests/conftest.py FILE_SECONDS; --no-loadscope-reorder keeps that order)
 test: $(STAMP)
-	$(PY) -m pytest -q -n 3 --dist loadfile
+	$(PY) -m pytest -q -n 4 --dist loadfile --no-loadscope-reorder
 
 demo: $(STAMP)
 	$(VENV)/bin/shiphil demo

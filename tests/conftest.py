@@ -63,3 +63,58 @@ def fuzz_frames(n: int) -> int:
     the suite, to keep it fast; 1 or 10 for a long run), at least 1000."""
     return max(1000, int(n * float(os.environ.get("SHIPHIL_FUZZ_SCALE", "0.2"))))
 
+
+
+# --------------------------------------------------------------- scheduling ----
+# `make test` runs the files on four xdist workers, a file on one worker
+# (--dist loadfile, module fixtures shared). xdist hands the files out in collection
+# order (with --no-loadscope-reorder; by default it orders them by their number of
+# tests, which put the many quick unit files first and the few long live files last,
+# on one worker, at the end). The files are ordered here longest first (the classic
+# longest-processing-time rule, within 4/3 of the best makespan): the wall seconds
+# of each file in a `make test` run (`--junitxml`, its tests summed); a file not listed
+# counts 1 s. A hint only: a stale number costs time, never a result.
+FILE_SECONDS: dict[str, float] = {  # measured 2026-12-20, `make test` on this 2-core machine
+    "test_campaign.py": 62,
+    "test_navfilter.py": 42,
+    "test_faults.py": 42,
+    "test_can_nodes_live.py": 31,
+    "test_bridge.py": 23,
+    "test_can_bridge.py": 19,
+    "test_rover_link.py": 19,
+    "test_recording.py": 17,
+    "test_tracking.py": 15,
+    "test_failsafe.py": 15,
+    "test_dronecan_bridge.py": 12,
+    "test_honest_metrics_live.py": 11,
+    "test_mission_restart.py": 10,
+    "test_paper.py": 10,
+    "test_impair_live.py": 9,
+    "test_packaging.py": 9,
+    "test_offline.py": 8,
+    "test_signing_mismatch.py": 7,
+    "test_vessel_check_signing.py": 6,
+    "test_inspect.py": 6,
+    "test_tracking_hil.py": 5,
+    "test_dronecan_codec.py": 5,
+    "test_lockstep_impair.py": 5,
+    "test_signing.py": 4,
+    "test_ground_stations.py": 4,
+    "test_mavlink_codec.py": 4,
+    "test_vessel_check_live.py": 4,
+    "test_cli_early_signal.py": 4,
+    "test_fuzz_bridge.py": 3,
+    "test_trust_live.py": 3,
+    "test_controller.py": 3,
+    "test_impair_stage.py": 2,
+    "test_foreign_drop.py": 2,
+    "test_can_tools.py": 2,
+    "test_can_secoc_bus.py": 2,
+}
+
+
+def pytest_collection_modifyitems(session, config, items) -> None:
+    rank = {}
+    for it in items:
+        rank.setdefault(it.path.name, -FILE_SECONDS.get(it.path.name, 1.0))
+    items.sort(key=lambda it: rank[it.path.name])  # stable: a file's tests keep their order
