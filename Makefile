@@ -15,6 +15,9 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test]'
 	# a real ground station for the tests, headless: its GUI dependencies (vtk, opencv) not installed
 	$(PY) -m pip install --quiet --no-deps MAVProxy==1.8.75
+	# the project's bytecode now, as pip does for a non-editable install: else the suite's
+	# first processes each compile every module they import (~0.1 s of CPU a process)
+	$(PY) -m compileall -q autopilot plant_emulator drivers shipbase shiphil tests benchmarks
 	touch $(STAMP)
 
 # four workers on two cores: the live tests wait more than they compute (realtime
