@@ -16,6 +16,7 @@ takes seconds, not the paper's minute; the run goes at twice real time.
 from __future__ import annotations
 
 import math
+import signal
 import subprocess
 import sys
 
@@ -51,8 +52,12 @@ def _run(tmp_path, cfg: str, duration_s: float, *ap_args: str) -> tuple[dict, st
     port = free_udp_port()
     emu_npz, ap_npz = tmp_path / "emu.npz", tmp_path / "ap.npz"
     wall = duration_s / SPEED
+    # the vessel runs until the autopilot is done, then is stopped (as shiphil run does): a
+    # fixed vessel duration ended before the autopilot's when the autopilot, which starts
+    # after it, started more than that margin late (a loaded machine), and its last steps
+    # then saw a vessel gone quiet (the fix age's p95 over 1 s, the error growing)
     emu = subprocess.Popen([PYTHON, "-m", "shiphil.emulator_app", "--config", cfg, "--connect",
-                            f"udpout:127.0.0.1:{port}", "--mode", "realtime", "--duration", str(duration_s + 2.0),
+                            f"udpout:127.0.0.1:{port}", "--mode", "realtime", "--duration", str(duration_s + 120.0),
                             "--history", str(emu_npz)],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -60,7 +65,8 @@ def _run(tmp_path, cfg: str, duration_s: float, *ap_args: str) -> tuple[dict, st
                              f"udpin:127.0.0.1:{port}", "--mode", "realtime", "--duration", str(duration_s),
                              "--history", str(ap_npz), *ap_args],
                             capture_output=True, text=True, timeout=wall + 40)
-        emu_out, emu_err = emu.communicate(timeout=wall + 40)
+        emu.send_signal(signal.SIGTERM)  # it writes its history and exits 0
+        emu_out, emu_err = emu.communicate(timeout=40)
     finally:
         if emu.poll() is None:
             emu.kill()
