@@ -202,48 +202,46 @@ def _until_first_progress(proc) -> list[str]:
     return seen
 
 
-def _sigterm_run(d):
-    """SIGTERM to shiphil run once it is going."""
-    out = d / "stopped.rrd"
+def _stopped_run(out, duration_s: str, stop) -> dict:
+    """``shiphil run paper_line`` in realtime, recorded to ``out``, in a session of its own;
+    ``stop(proc)`` once its first progress line is out (it returns what the test needs to
+    know of it); then the run's end: {"rc", "err", "rrd", "group_gone", "stop"}."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "shiphil.cli", "run", str(scenario_path("paper_line")), "--mode", "realtime",
-         "--duration", "30", "--rrd", str(out)],
+         "--duration", duration_s, "--rrd", str(out)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, start_new_session=True,
     )
     try:
         seen = _until_first_progress(proc)
-        proc.send_signal(signal.SIGTERM)
+        stopped = stop(proc)
         _, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-    return {"rc": proc.returncode, "err": "".join(seen) + err, "rrd": out, "group_gone": _group_gone(proc.pid)}
+    return {"rc": proc.returncode, "err": "".join(seen) + err, "rrd": out, "group_gone": _group_gone(proc.pid),
+            "stop": stopped}
+
+
+def _sigterm_run(d):
+    """SIGTERM to shiphil run once it is going."""
+    return _stopped_run(d / "stopped.rrd", "30", lambda proc: proc.send_signal(signal.SIGTERM))
 
 
 def _sigkill_emulator_run(d):
     """SIGKILL of the emulator 1 s after shiphil run's first progress line."""
-    out = d / "killed.rrd"
-    p = subprocess.Popen(
-        [sys.executable, "-m", "shiphil.cli", "run", str(scenario_path("paper_line")), "--mode", "realtime",
-         "--duration", "60", "--rrd", str(out)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, start_new_session=True,
-    )
-    try:
-        seen = _until_first_progress(p)
+    def kill_emulator(proc) -> bool:
         time.sleep(1.0)
-        kids = subprocess.run(["pgrep", "-g", str(p.pid), "-f", "shiphil.emulator_app"], capture_output=True,
+        kids = subprocess.run(["pgrep", "-g", str(proc.pid), "-f", "shiphil.emulator_app"], capture_output=True,
                               text=True)
         pids = [int(x) for x in kids.stdout.split()]
         if pids:
-            os.kill(min(pids), signal.SIGKILL)  # the emulator itself (its recorder has a larger pid)
-        _, err = p.communicate(timeout=60)
-    finally:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
-    return {"rc": p.returncode, "err": "".join(seen) + err, "rrd": out, "found": bool(pids),
-            "group_gone": _group_gone(p.pid)}
+            os.kill(min(pids), signal.SIGKILL)  # the emulator (python -m shiphil.emulator_app) itself
+        return bool(pids)
+
+    r = _stopped_run(d / "killed.rrd", "60", kill_emulator)
+    r["found"] = r.pop("stop")
+    return r
 
 
 def _second_signal_run(d):
