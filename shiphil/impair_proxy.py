@@ -48,18 +48,11 @@ ROW = ("t", *(f"{d}_{k}" for d in ("down", "up") for k in (*COUNTERS, "delay_mea
 ROW_SCHEMA = RowSchema("impair", [Field(n, "") for n in ROW])
 
 
-def command(listen_port: int, autopilot_port: int, spec_text: str, speed_factor: float, stats: str | Path,
-            recording_id: str | None = None, rrd: str | Path | None = None, viewer: str | None = None) -> list[str]:  # fmt: skip
-    """The proxy's command line (the bridge's way to start it)."""
-    cmd = [sys.executable, "-m", "shiphil.impair_proxy", "--listen", str(listen_port), "--autopilot-port",
-           str(autopilot_port), "--spec", spec_text, "--speed-factor", repr(speed_factor), "--stats", str(stats)]  # fmt: skip
-    if recording_id is not None:
-        cmd += ["--recording-id", recording_id]
-    if viewer is not None:
-        cmd += ["--viewer", viewer]
-    elif rrd is not None:
-        cmd += ["--rrd", str(rrd)]
-    return cmd
+def command(listen_port: int, autopilot_port: int, spec_text: str, speed_factor: float, stats: str | Path) -> list[str]:
+    """The proxy's command line (the bridge's way to start it; the bridge adds the
+    recording options, with the recorder it started for the proxy)."""
+    return [sys.executable, "-m", "shiphil.impair_proxy", "--listen", str(listen_port), "--autopilot-port",
+            str(autopilot_port), "--spec", spec_text, "--speed-factor", repr(speed_factor), "--stats", str(stats)]  # fmt: skip
 
 
 def wait_ready(proc, stats: str | Path, timeout_s: float = 15.0) -> bool:
