@@ -323,19 +323,18 @@ def run_bridge(
             prog.done()
             for f in (progress_file, Path(f"{progress_file}.tmp")):
                 f.unlink(missing_ok=True)
-        for rec in served.values():  # every child has stopped: its recorder writes its footer and ends
+        # every child has stopped (a child killed hard too): its recorder writes what it
+        # received and its footer, and ends
+        for rec in served.values():
             rec.join()
         if parts:  # merged even when the run failed or was stopped: the evidence
-            from shiphil.recording import merge, wait_complete
+            from shiphil.recording import merge
 
-            # a child killed hard leaves its recorder finishing the part: wait for it
-            wait_complete(parts)
             present = [pt for pt in parts if pt.exists()]
             if present:
                 merge(present, rrd)
             for pt in parts:
                 pt.unlink(missing_ok=True)
-                Path(str(pt) + ".done").unlink(missing_ok=True)
         stopping.release(held)
     errs = {}
     for name, f in zip(("autopilot", "plant-emulator"), err_files):

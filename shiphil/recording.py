@@ -640,17 +640,6 @@ def _recorder_main(conn, application_id, recording_id, path, connect_url, with_b
         write_pending()
         rec.flush()
         rec.disconnect()
-        if path is not None:  # tells whoever merges the parts that this one is complete
-            Path(path + ".done").touch()
-
-
-def wait_complete(parts: Iterable[Path], timeout_s: float = 30.0) -> None:
-    """Wait for each existing part's recorder to have written its footer."""
-    end = time.monotonic() + timeout_s
-    for p in parts:
-        p = Path(p)
-        while p.exists() and not Path(str(p) + ".done").exists() and time.monotonic() < end:
-            time.sleep(0.05)
 
 
 def _send_rows(rec, src: dict, arr: np.ndarray, wall: np.ndarray) -> None:
