@@ -516,11 +516,10 @@ class Autopilot:
             self._linger(asm, seen)
 
     def _refixed(self) -> None:
-        """Lockstep: a sample of the stamp just answered. A vessel paused for a second
-        sends its heartbeat and its last fix packed again (a new frame) before the state
-        it re-sends; when that state is the one answered and a fix step, the fix
-        completes its sample once more. It is a repeat: answered again, never a second
-        step on one stamp (which ended the run a step early, the vessel left waiting)."""
+        """Lockstep: a sample of the stamp just answered (a fix of that stamp come late,
+        completing it once more; the assembler already holds a paused vessel's last fix
+        sent again as the same fix). It is a repeat: answered again, never a second step
+        on one stamp (which ended the run a step early, the vessel left waiting)."""
         if self.stamped:
             self._reanswer()
 

@@ -656,15 +656,17 @@ class StateAssembler:
         if not 0 <= fix <= _GPS_FIX_MAX or abs(lat) > 900_000_000 or abs(lon) > 1_800_000_000:
             self.rejected += 1
             return False
-        t_us, seq = int(msg.time_usec), msg.get_seq()
+        t_us = int(msg.time_usec)
         gps = self._gps
-        if rx_s is None and gps is not None and (
-                (t_us == gps[4] and seq == gps[5]) or 0 < gps[4] - t_us <= self.time_reset_ms * 1000):
-            return False  # on the vessel's clock, a repeated (same frame) or older fix is not a fresh one
+        if rx_s is None and gps is not None and 0 <= gps[4] - t_us <= self.time_reset_ms * 1000:
+            # on the vessel's clock, the fix held again (a duplicated or re-sent datagram, or a new
+            # frame of it: a vessel paused for a second sends its last fix before the state it
+            # re-sends) or an older one is no fresh fix: its arrival stays the first one's
+            return False
         late = rx_s is None and self._boot_ms is not None and t_us == self._boot_ms * 1000
         # on the vessel's clock, the fix of the sample already taken (its own frame lost, come re-sent
         # after the sample's): it arrived with that sample, and completes it (lockstep waits for it)
-        self._gps = (t_us / 1e6 if late else self._arrival(rx_s), fix, lat / 1e7, lon / 1e7, t_us, seq)
+        self._gps = (t_us / 1e6 if late else self._arrival(rx_s), fix, lat / 1e7, lon / 1e7, t_us)
         return late
 
     def _on_unused(self, msg: Any, rx_s: float | None) -> bool:

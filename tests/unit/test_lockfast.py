@@ -225,17 +225,10 @@ def test_a_fix_re_sent_after_its_state_was_answered_is_no_new_step():
     autopilot must answer it again, not step a second time on the same stamp (it did,
     on a loaded machine: one step early at the end, the vessel then stalled waiting
     for the last answer). The run is the clean run, row for row."""
-    from test_lockstep_retransmit import N, _datagrams, _first_answers, _pilot, _same_rows
-
-    dg = _datagrams()
-    vessel = new_mav(SC.hil.vessel_system_id, SC.hil.vessel_component_id)
+    from test_lockstep_retransmit import N, _datagrams, _first_answers, _fix_packed_again, _pilot, _same_rows
 
     def refix(k):  # the fix of step k again, a new frame; then the state of step k again
-        gps = [m for m in parse_stream(new_mav(255, 0), dg[k])[0] if m.get_type() == "GPS_RAW_INT"][0]
-        vessel.seq = (gps.get_seq() + 100) % 256
-        again = vessel.gps_raw_int_encode(gps.time_usec, gps.fix_type, gps.lat, gps.lon, gps.alt, gps.eph,
-                                          gps.epv, gps.vel, gps.cog, gps.satellites_visible).pack(vessel)
-        return again, dg[k]
+        return _fix_packed_again(k), _datagrams()[k]
 
     clean, clink = _pilot()
     ap, link = _pilot(after=lambda k: refix(k) if k % 10 == 5 else ())

@@ -236,13 +236,14 @@ class VesselScript:
     ``drop(k)``: step k's first answer is lost (the vessel re-sends the state)."""
 
     def __init__(self, clock, after=lambda k: (), drop=lambda k: False, half=lambda k: False, first=None,
-                 half_type="LOCAL_POSITION_NED"):
+                 half_type="LOCAL_POSITION_NED", paused=lambda k: ()):
         self.clock = clock
         self.mav = _ap_mav()
         self.wanted = None
         self.rx_frames = self.bad_frames = 0
         self.dg = _datagrams()
         self.after, self.drop, self.half, self.half_type = after, drop, half, half_type
+        self.paused = paused  # paused(k): what a vessel paused for a second sends before re-sending step k
         self.queue: list[bytes] = list(first) if first is not None else [self.dg[0]]
         self.answers: list[tuple[int, float, float]] = []  # (stamp, thrust, steer) of every command
         self.k = 0
@@ -260,6 +261,7 @@ class VesselScript:
                 continue  # an answer to another state: the vessel ignores it
             if self.drop(k) and k not in self.dropped:
                 self.dropped.add(k)
+                self.queue += list(self.paused(k))
                 self.queue.append(self.dg[k])  # lost: the vessel re-sends the state
                 continue
             self.queue += list(self.after(k))
@@ -407,7 +409,8 @@ def test_a_state_without_its_fix_is_never_stepped_on():
 def test_a_repeated_fix_does_not_refresh_it_on_the_vessel_s_clock():
     """Lockstep's assembler (no clock: the vessel's stamps): GPS_RAW_INT again, the same frame
     (a duplicated or re-sent datagram) or an older one, leaves the fix's arrival where it was;
-    a new frame of the same time (another sequence number) is a new fix."""
+    and so does a new frame of the same time (another sequence number: a paused vessel's last
+    fix sent again), which is the same fix."""
     est0 = _datagrams()
     asm = StateAssembler(source_system=SC.hil.vessel_system_id)
     parser = new_mav(255, 0)
@@ -427,7 +430,28 @@ def test_a_repeated_fix_does_not_refresh_it_on_the_vessel_s_clock():
                                       gps.vel, gps.cog, gps.satellites_visible).pack(vessel)
     for m in parse_stream(parser, again)[0] + parse_stream(parser, est0[7])[0]:
         asm.update(m)
-    assert asm.estimate().fix_rx_s == pytest.approx(7 * TS)  # a new frame: a fix taken at the next stamp
+    assert asm.estimate().fix_rx_s == pytest.approx(fix_rx)  # a new frame of the same fix: step 5's arrival
+
+
+def _fix_packed_again(k: int) -> bytes:
+    """The fix of step k in a new frame (another sequence number), as a paused vessel re-sends it."""
+    gps = [m for m in parse_stream(new_mav(255, 0), _datagrams()[k])[0] if m.get_type() == "GPS_RAW_INT"][0]
+    vessel = new_mav(SC.hil.vessel_system_id, SC.hil.vessel_component_id)
+    vessel.seq = (gps.get_seq() + 77) % 256
+    return vessel.gps_raw_int_encode(gps.time_usec, gps.fix_type, gps.lat, gps.lon, gps.alt, gps.eph, gps.epv,
+                                     gps.vel, gps.cog, gps.satellites_visible).pack(vessel)
+
+
+def test_a_paused_vessel_s_last_fix_sent_again_is_no_new_fix():
+    """A vessel that waited a second for an answer sends its heartbeat and its last fix (a new
+    frame of the same fix) before the state it re-sends. When that state was answered and is no
+    fix step, the fix must not take the next state's arrival: a CI run under load had the fix
+    of step 290 aged 0 at step 293 (its arrival taken as 293's), where the clean run had 60 ms."""
+    clean, clink = _pilot()
+    ap, link = _pilot(drop=lambda k: k % 5 == 2, paused=lambda k: (_fix_packed_again(k - k % 5),))
+    _same_rows(clean, ap)
+    assert _first_answers(link) == _first_answers(clink)
+    assert ap.reanswers == len(link.dropped) == len(range(2, N, 5))
 
 
 def test_a_fix_after_the_state_it_belongs_to_still_starts_the_autopilot():
