@@ -41,6 +41,13 @@ from shipbase.rows import AUTOPILOT_ROW
 from shiphil import can_setup, mission_file, recording
 from shiphil.history import HistoryOutput
 
+#: what a run imports on first use, imported before stop signals are taken (shiphil.stopping.preload):
+#: the scenario's trajectory and sensor profile, the impairment spec, the recorder's pipe (shiphil
+#: run's fd) and the version list the recording starts with (importlib.metadata parses with email).
+#: The CAN link's modules stay lazy (50-100 ms a process that does not use them).
+RUN_IMPORTS = ("shipbase.trajectory", "shipbase.sensor_profiles", "shipbase.impair_spec",
+               "multiprocessing.connection", "email.parser")
+
 
 #: Rover modes that drive from MANUAL_CONTROL (what --set-mode offers)
 PILOT_MODES = ("MANUAL", "ACRO", "STEERING")
@@ -128,7 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     if stopping.entry_script("autopilot"):  # the console script: this process is ours
-        stopping.imports_done()
+        stopping.imports_done(RUN_IMPORTS)
     return stopping.run_main("autopilot", _main, argv)
 
 

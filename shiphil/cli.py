@@ -374,10 +374,11 @@ def _cmd_vessel_check(args) -> int:
 
 #: what each command imports when it starts (its own lazy imports): imported before
 #: the stop signals go to shiphil.stopping, so a signal during them is "before the run
-#: started" (one line), never a KeyboardInterrupt out of an import
+#: started" (one line), never a KeyboardInterrupt out of an import (or lost inside one:
+#: shiphil.stopping.preload)
 _COMMAND_MODULES = {
-    "run": ("numpy", "shipbase.config", "shiphil.metrics", "shiphil.offline", "autopilot.feasibility",
-            "shiphil.recording"),
+    "run": ("numpy", "numpy.random", "shipbase.config", "shipbase.trajectory", "shiphil.metrics", "shiphil.offline",
+            "autopilot.feasibility", "shiphil.recording"),
     "paper": ("shiphil.paper",),
     "inspect": ("shiphil.inspect",),
     "compare": ("shiphil.inspect",),
@@ -390,14 +391,19 @@ _COMMAND_MODULES = {
 }
 
 
-def _import_command(args) -> None:
-    import importlib
+#: ``shiphil run`` in a bridge mode (its impairment proxy is resolved, and started, from here)
+_BRIDGE_MODULES = ("shiphil.bridge", "shiphil.impair_proxy")
+#: a recorded run: the recorders are forked from a forkserver (shiphil/recording.py)
+_RECORDER_MODULES = ("multiprocessing.forkserver", "multiprocessing.popen_forkserver", "multiprocessing.connection")
 
+
+def _import_command(args) -> None:
     mods = _COMMAND_MODULES.get(args.cmd, ())
     if args.cmd == "run" and getattr(args, "mode", "offline") != "offline":
-        mods += ("shiphil.bridge",)
-    for m in mods:
-        importlib.import_module(m)
+        mods += _BRIDGE_MODULES
+    if args.cmd == "run" and not getattr(args, "no_record", True):
+        mods += _RECORDER_MODULES
+    stopping.preload(mods)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -405,9 +411,10 @@ def main(argv: list[str] | None = None) -> int:
     _import_command(args)  # run as the command: a stop signal until here is one line, exit 130
     if stopping.entry_script("shiphil", "shiphil.exe") or __name__ == "__main__":
         stopping.imports_done()
-    # SIGTERM stops a run like Ctrl-C, once: the bridge then stops both children
-    stopping.stop_once()
     try:
+        # SIGTERM stops a run like Ctrl-C, once: the bridge then stops both children. Inside the
+        # try: a signal taken between its two handlers being set is already the run's interrupt
+        stopping.stop_once()
         return args.func(args)
     except ShiphilError as exc:  # a user mistake (2) or a failed run (1): one line
         print(f"shiphil: error: {exc}", file=sys.stderr)

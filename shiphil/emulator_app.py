@@ -36,6 +36,14 @@ from shipbase.rows import EMULATOR_ROW
 from shiphil import can_setup, recording
 from shiphil.history import HistoryOutput
 
+#: what a run imports on first use, imported before stop signals are taken (shiphil.stopping.preload):
+#: numpy.random (numpy imports it on the first ``np.random``; its compiled modules swallowed a
+#: stop signal taken inside them), the scenario's trajectory, the recorder's pipe, the version
+#: the heartbeat's AUTOPILOT_VERSION names (importlib.metadata parses with email) and the idna
+#: codec the link's host name is encoded with. The CAN nodes' modules stay lazy.
+RUN_IMPORTS = ("numpy.random", "shipbase.trajectory", "multiprocessing.connection", "email.parser",
+               "encodings.idna")
+
 
 def open_can_nodes(sc, config_path: str, args):
     """(CanPort, nodes) of the scenario's [can] section; ConfigError or
@@ -90,7 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     if stopping.entry_script("plant-emulator"):  # the console script: this process is ours
-        stopping.imports_done()
+        stopping.imports_done(RUN_IMPORTS)
     return stopping.run_main("plant-emulator", _main, argv)
 
 

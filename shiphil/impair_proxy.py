@@ -200,7 +200,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+#: what a run imports on first use, imported before stop signals are taken (shiphil.stopping.preload):
+#: numpy.random (the stages' generators), the recorder, and shutil (argparse's help formatter)
+RUN_IMPORTS = ("numpy.random", "shiphil.recording", "multiprocessing.connection", "shutil")
+
+
 def main(argv: list[str] | None = None) -> int:
+    stopping.preload(RUN_IMPORTS)  # started by shiphil run with stop signals blocked until stop_once
     return stopping.run_main("impair-proxy", _main, argv)
 
 

@@ -55,12 +55,12 @@ def stop_once() -> None:
     Signals blocked by the parent (:func:`spawn`) are unblocked here, once the handler is in
     place (one sent meanwhile is taken now). At exit both are ignored (:func:`quiet`)."""
     global _atexit
-    if not _signalled:  # never re-armed after a stop
-        for s in SIGNALS:
-            signal.signal(s, _stop)
-    if not _atexit:
+    if not _atexit:  # first: a signal taken while the handlers are set still finds it registered
         atexit.register(quiet)
         _atexit = True
+    if not _signalled:  # never re-armed after a stop
+        for s in SIGNALS:
+            signal.signal(s, _stop)  # a signal from here on raises KeyboardInterrupt (the caller's try)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, SIGNALS)
 
 
@@ -78,6 +78,22 @@ def quiet() -> None:
                 break
             except KeyboardInterrupt:
                 continue
+    _forget_handled_interrupt()
+
+
+def _forget_handled_interrupt() -> None:
+    """A KeyboardInterrupt that a string ``exec`` let out, and that our code then handled,
+    must not end the process by SIGINT. CPython marks an exec'd string's evaluation that
+    ends in KeyboardInterrupt as an unhandled Ctrl-C (``run_eval_code_obj``,
+    Python/pythonrun.c), and at the very end of ``Py_RunMain`` a process so marked kills
+    itself with SIGINT (bpo-1054041). dataclasses build their methods by ``exec``: a stop
+    signal taken in one (a module imported during a run) gave "shiphil: interrupted", then
+    exit -2 instead of 130. Every evaluation of an exec'd string clears the mark first, so
+    an empty one clears it; unless the interrupt really went unhandled (the interpreter
+    printed it: ``sys.last_type``), which keeps CPython's exit by the signal. Runs at exit,
+    after the run's own exit code is settled."""
+    if getattr(sys, "last_type", None) is not KeyboardInterrupt:
+        exec("")
 
 
 def hold() -> dict | None:
@@ -185,8 +201,9 @@ def single_threaded_blas() -> None:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 
-def imports_done() -> None:
-    """A process of ours has imported what it runs with: those objects (modules,
+def imports_done(modules=()) -> None:
+    """A process of ours has imported what it runs with (and now ``modules``, the ones
+    its runs would import later: :func:`preload`): those objects (modules,
     pymavlink's dialect, the configuration schema, numpy) live as long as the process,
     so the cyclic collector stops walking them (``gc.freeze``). Its full collections in
     the loop then walk only the run's own objects, and the interpreter's finish no
@@ -194,7 +211,22 @@ def imports_done() -> None:
     (autopilot: 0.66 s start to exit against 0.45 s). Only for a process's own entry
     point (``python -m``, the console scripts): a test that calls ``main`` in its own
     process keeps its collector as it was."""
+    preload(modules)
     gc.freeze()
+
+
+def preload(modules) -> None:
+    """Import ``modules`` now, while a stop signal still ends the process at once, before
+    :func:`stop_once` makes it a KeyboardInterrupt. A module first imported in the middle
+    of a run takes the interrupt inside its import, and some do not let it out:
+    numpy.random's compiled modules (which numpy imports on the first ``np.random``)
+    swallowed it, and the run went on to its end with exit 0, the signal lost. Each
+    process's entry lists what its runs import (tests/integration/test_cli_early_signal.py
+    checks that nothing is left for the run)."""
+    import importlib
+
+    for m in modules:
+        importlib.import_module(m)
 
 
 def entry_script(*names: str) -> bool:
@@ -222,5 +254,5 @@ def run_module(prog: str, module: str, argv=None) -> int:
         signal.pthread_sigmask(signal.SIG_UNBLOCK, SIGNALS)
     single_threaded_blas()
     mod = importlib.import_module(module)
-    imports_done()
+    imports_done(getattr(mod, "RUN_IMPORTS", ()))
     return run_main(prog, mod._main, argv)

@@ -91,3 +91,53 @@ def test_imported_as_a_module_it_leaves_the_signals_alone():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
                        env=dict(os.environ))
     assert r.stdout.split() == ["True", "True"], r.stdout + r.stderr
+
+
+# Imported first in every process of the runs below (Python's sitecustomize, on PYTHONPATH): notes
+# the modules loaded when the process hands its stop signals to shiphil.stopping.stop_once, and
+# writes those loaded after it, at exit (atexit's last handler).
+_LATE_IMPORTS = '''
+import atexit, json, os, sys
+from shiphil import stopping
+_stop_once, _seen = stopping.stop_once, {}
+def _noted():
+    _seen.setdefault("modules", set(sys.modules))
+    _stop_once()
+stopping.stop_once = _noted
+def _report():
+    if "modules" in _seen:
+        with open(os.path.join(os.environ["LATE_IMPORTS_DIR"], f"{os.getpid()}.json"), "w") as f:
+            json.dump({"argv": sys.argv[:2], "late": sorted(set(sys.modules) - _seen["modules"])}, f)
+atexit.register(_report)
+'''
+
+
+def test_a_run_imports_nothing_after_its_stop_signals_are_taken(tmp_path):
+    """Every process of a run imports what its run needs before a stop signal becomes a
+    KeyboardInterrupt (shiphil.stopping.preload). Taken inside a module's import, it went wrong
+    in three ways, each seen with signals sent 0-30 ms after the handover: numpy.random's
+    compiled modules swallowed it (the run went on to its end, exit 0); a dataclass being built
+    turned it into a RuntimeError traceback (exit 1); or the process killed itself by SIGINT at
+    exit (-2) after "shiphil: interrupted". An offline run, and a recorded lockstep run through
+    the impairment proxy (shiphil, autopilot, plant emulator, proxy), side by side."""
+    site, out = tmp_path / "site", tmp_path / "late"
+    site.mkdir()
+    out.mkdir()
+    (site / "sitecustomize.py").write_text(_LATE_IMPORTS)
+    env = dict(os.environ, LATE_IMPORTS_DIR=str(out),
+               PYTHONPATH=os.pathsep.join([str(site), *filter(None, [os.environ.get("PYTHONPATH")])]))
+    runs = (["--mode", "offline", "--no-record"],
+            ["--mode", "lockstep", "--impair", "loss=5%,seed=1", "--rrd", str(tmp_path / "run.rrd")])
+    procs = [subprocess.Popen([sys.executable, "-m", "shiphil.cli", "run", str(scenario_path("paper_line")),
+                               "--duration", "1", "--quiet", *extra], cwd=tmp_path, env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) for extra in runs]
+    for p in procs:
+        _, err = p.communicate(timeout=120)
+        assert p.returncode == 0, err
+    import json
+
+    reports = [json.loads(f.read_text()) for f in out.glob("*.json")]
+    names = sorted(Path(r["argv"][0]).stem for r in reports)
+    assert names == ["autopilot_app", "cli", "cli", "emulator_app", "impair_proxy"], names
+    late = {f"{Path(r['argv'][0]).stem} {r['argv'][1]}": r["late"] for r in reports if r["late"]}
+    assert late == {}, late
