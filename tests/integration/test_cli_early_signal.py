@@ -139,5 +139,5 @@ def test_a_run_imports_nothing_after_its_stop_signals_are_taken(tmp_path):
     reports = [json.loads(f.read_text()) for f in out.glob("*.json")]
     names = sorted(Path(r["argv"][0]).stem for r in reports)
     assert names == ["autopilot_app", "cli", "cli", "emulator_app", "impair_proxy"], names
-    late = {f"{Path(r['argv'][0]).stem} {r['argv'][1]}": r["late"] for r in reports if r["late"]}
-    assert late == {}, late
+    late = [(Path(r["argv"][0]).stem, r["late"]) for r in reports if r["late"]]
+    assert late == [], late
