@@ -106,31 +106,42 @@ def _node_info(v, node_ids) -> dict[int, str]:
 
 
 def _one_node_info(v, nid) -> dict[int, str]:
-    # the host-local bus holds 10 frames a receiver (net.unix.max_dgram_qlen) and an
-    # answer is 10: what queued while the test was not reading goes first
-    while v.bus.recv(0.0) is not None:
-        pass
+    """GetNodeInfo of node ``nid``, asked again (a new transfer id) after each second without
+    a whole answer, as a DroneCAN client does on its service timeout: the host-local bus holds
+    10 frames a receiver (net.unix.max_dgram_qlen) and the answer is 10, so a test process
+    descheduled under load loses some, as a CAN controller with a full receive queue would
+    (a CI run lost one; the transfer then never ended and the one request waited out 10 s)."""
     from dronecan import transport
 
-    node_ids = (nid,)
-    for nid in node_ids:
-        q = transport.Transfer(transfer_id=nid & 31, source_node_id=10, dest_node_id=nid, transfer_priority=30,
-                               payload=dc.DT_GET_NODE_INFO.Request(), request_not_response=True,
-                               service_not_message=True)
-        for f in q.to_frames():
-            v.bus.send(can.Message(arbitration_id=f.message_id, data=bytes(f.bytes), is_extended_id=True))
-    frames: dict[int, list] = {}
     names: dict[int, str] = {}
+    got: list = []
+    tid, ask_at = nid & 31, 0.0
     end = time.monotonic() + 10.0  # at once on a quiet machine; a loaded one took over 3 s (CI)
-    while len(names) < len(node_ids) and time.monotonic() < end:
+    while nid not in names and time.monotonic() < end:
+        if time.monotonic() >= ask_at:
+            while v.bus.recv(0.0) is not None:  # what queued while the test was not reading goes first
+                pass
+            q = transport.Transfer(transfer_id=tid, source_node_id=10, dest_node_id=nid, transfer_priority=30,
+                                   payload=dc.DT_GET_NODE_INFO.Request(), request_not_response=True,
+                                   service_not_message=True)
+            for f in q.to_frames():
+                v.bus.send(can.Message(arbitration_id=f.message_id, data=bytes(f.bytes), is_extended_id=True))
+            tid, ask_at, got = (tid + 1) & 31, time.monotonic() + 1.0, []
         m = v.bus.recv(0.01)
         arb = m.arbitration_id if m is not None else 0
-        if arb & 0x80 and not arb & 0x8000 and (arb >> 16) & 0xFF == dc.STID_GET_NODE_INFO and (arb >> 8) & 0x7F == 10:
-            got = frames.setdefault(arb & 0x7F, [])
+        if (arb & 0x80 and not arb & 0x8000 and (arb >> 16) & 0xFF == dc.STID_GET_NODE_INFO
+                and (arb >> 8) & 0x7F == 10 and arb & 0x7F == nid):
+            tail = m.data[-1]
+            if tail & 0x80:  # start of a transfer: an answer (again) from its first frame
+                got = []
             got.append(transport.Frame(arb, bytes(m.data)))
-            if m.data[-1] & 0x40:  # end of transfer
+            if tail & 0x40:  # end of transfer
                 t = transport.Transfer()
-                t.from_frames(got)
+                try:
+                    t.from_frames(got)
+                except transport.TransferError:
+                    got = []  # a frame of it lost: the next answer
+                    continue
                 names[t.source_node_id] = t.payload.name.decode()
         try:
             while True:
