@@ -44,9 +44,16 @@ from shiphil.history import HistoryOutput
 #: what a run imports on first use, imported before stop signals are taken (shiphil.stopping.preload):
 #: the scenario's trajectory and sensor profile, the impairment spec, the recorder's pipe (shiphil
 #: run's fd) and the version list the recording starts with (importlib.metadata parses with email).
-#: The CAN link's modules stay lazy (50-100 ms a process that does not use them).
+#: The CAN link's modules only for a CAN run (:func:`run_imports`: 50-100 ms a process).
 RUN_IMPORTS = ("shipbase.trajectory", "shipbase.sensor_profiles", "shipbase.impair_spec",
                "multiprocessing.connection", "email.parser")
+
+
+def run_imports(argv) -> tuple[str, ...]:
+    """:data:`RUN_IMPORTS`, and the CAN modules when this run's link is CAN (``--link``, or the
+    scenario's ``hil.command_link``)."""
+    can = can_setup.run_imports(argv)
+    return RUN_IMPORTS + can + ("autopilot.can_output",) if can else RUN_IMPORTS
 
 
 #: Rover modes that drive from MANUAL_CONTROL (what --set-mode offers)
@@ -135,7 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     if stopping.entry_script("autopilot"):  # the console script: this process is ours
-        stopping.imports_done(RUN_IMPORTS)
+        stopping.imports_done(run_imports(sys.argv[1:] if argv is None else argv))
     return stopping.run_main("autopilot", _main, argv)
 
 

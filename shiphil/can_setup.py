@@ -12,6 +12,47 @@ if TYPE_CHECKING:  # cantools and python-can load only when CAN is used
     from drivers.can_codec import CommandCodec
 
 
+#: what a run over CAN imports on first use, for shiphil.stopping.preload (python-can, cantools, the DBC
+#: codec and our CAN modules: 50-100 ms of CPU, so only for a run whose link is CAN: :func:`run_imports`)
+CAN_IMPORTS = ("drivers.can_codec", "drivers.can_local", "drivers.can_link", "encodings.cp1252")  # the DBC's encoding
+DRONECAN_IMPORTS = ("drivers.dronecan_codec",)  # pydronecan and its DSDL, the DroneCAN profile's
+
+
+def run_imports(argv, config_path: str | None = None) -> tuple[str, ...]:
+    """What a run over CAN imports on first use (:data:`CAN_IMPORTS`, and
+    :data:`DRONECAN_IMPORTS` for that profile); () for a MAVLink run. The link is ``--link`` in
+    ``argv``, else the scenario file's ``[hil] command_link`` (``--config`` in ``argv``, or
+    ``config_path``), the profile its ``[can] profile``. Read before anything is validated,
+    only to choose what to import early: an unreadable file or a bad value is the run's own
+    one-line error later, not this one's."""
+    argv = list(argv or ())
+    link = None
+    for i, a in enumerate(argv):
+        flag, _, value = a.partition("=")
+        if flag in ("--link", "--config") and not value and i + 1 < len(argv):
+            value = argv[i + 1]
+        if flag == "--link" and value:
+            link = value
+        elif flag == "--config" and value:
+            config_path = value
+    data = {}
+    if config_path is not None:
+        import tomllib
+
+        try:
+            with open(config_path, "rb") as f:
+                data = tomllib.load(f)
+        except (OSError, ValueError):
+            pass
+    hil, can = data.get("hil"), data.get("can")
+    if link is None:
+        link = hil.get("command_link", "mavlink") if isinstance(hil, dict) else "mavlink"
+    if link != "can":
+        return ()
+    profile = can.get("profile", "dbc") if isinstance(can, dict) else "dbc"
+    return CAN_IMPORTS + (DRONECAN_IMPORTS if profile == "dronecan" else ())
+
+
 def software_version() -> tuple[int, int]:
     """(major, minor) of shiphil, what its DroneCAN nodes answer GetNodeInfo with."""
     from shiphil import __version__

@@ -401,6 +401,13 @@ def _import_command(args) -> None:
     mods = _COMMAND_MODULES.get(args.cmd, ())
     if args.cmd == "run" and getattr(args, "mode", "offline") != "offline":
         mods += _BRIDGE_MODULES
+        from shiphil import can_setup
+
+        try:
+            path = str(scenario_path(args.scenario))
+        except ConfigError:
+            path = None  # the run says so, one line
+        mods += can_setup.run_imports(["--link", args.link] if args.link else (), path)
     if args.cmd == "run" and not getattr(args, "no_record", True):
         mods += _RECORDER_MODULES
     stopping.preload(mods)

@@ -40,9 +40,16 @@ from shiphil.history import HistoryOutput
 #: numpy.random (numpy imports it on the first ``np.random``; its compiled modules swallowed a
 #: stop signal taken inside them), the scenario's trajectory, the recorder's pipe, the version
 #: the heartbeat's AUTOPILOT_VERSION names (importlib.metadata parses with email) and the idna
-#: codec the link's host name is encoded with. The CAN nodes' modules stay lazy.
+#: codec the link's host name is encoded with. The CAN nodes' modules only for a CAN run (:func:`run_imports`).
 RUN_IMPORTS = ("numpy.random", "shipbase.trajectory", "multiprocessing.connection", "email.parser",
                "encodings.idna")
+
+
+def run_imports(argv) -> tuple[str, ...]:
+    """:data:`RUN_IMPORTS`, and the CAN modules when this run's link is CAN (``--link``, or the
+    scenario's ``hil.command_link``)."""
+    can = can_setup.run_imports(argv)
+    return RUN_IMPORTS + can + ("plant_emulator.can_nodes",) if can else RUN_IMPORTS
 
 
 def open_can_nodes(sc, config_path: str, args):
@@ -98,7 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     if stopping.entry_script("plant-emulator"):  # the console script: this process is ours
-        stopping.imports_done(RUN_IMPORTS)
+        stopping.imports_done(run_imports(sys.argv[1:] if argv is None else argv))
     return stopping.run_main("plant-emulator", _main, argv)
 
 

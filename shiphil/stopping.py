@@ -254,5 +254,5 @@ def run_module(prog: str, module: str, argv=None) -> int:
         signal.pthread_sigmask(signal.SIG_UNBLOCK, SIGNALS)
     single_threaded_blas()
     mod = importlib.import_module(module)
-    imports_done(getattr(mod, "RUN_IMPORTS", ()))
+    imports_done(mod.run_imports(sys.argv[1:] if argv is None else argv) if hasattr(mod, "run_imports") else ())
     return run_main(prog, mod._main, argv)

@@ -93,7 +93,7 @@ FILE_SECONDS: dict[str, float] = {  # measured 2026-12-20, `make test` on this 2
     "test_packaging.py": 9,
     "test_offline.py": 8,
     "test_signing_mismatch.py": 7,
-    "test_cli_early_signal.py": 7,
+    "test_cli_early_signal.py": 9,
     "test_vessel_check_signing.py": 6,
     "test_inspect.py": 6,
     "test_tracking_hil.py": 5,

@@ -118,19 +118,22 @@ def test_a_run_imports_nothing_after_its_stop_signals_are_taken(tmp_path):
     in three ways, each seen with signals sent 0-30 ms after the handover: numpy.random's
     compiled modules swallowed it (the run went on to its end, exit 0); a dataclass being built
     turned it into a RuntimeError traceback (exit 1); or the process killed itself by SIGINT at
-    exit (-2) after "shiphil: interrupted". An offline run, and a recorded lockstep run through
-    the impairment proxy (shiphil, autopilot, plant emulator, proxy), side by side."""
+    exit (-2) after "shiphil: interrupted". An offline run, a recorded lockstep run through the
+    impairment proxy (shiphil, autopilot, plant emulator, proxy) and a lockstep run over CAN
+    (the DBC profile: python-can and cantools only then), side by side."""
     site, out = tmp_path / "site", tmp_path / "late"
     site.mkdir()
     out.mkdir()
     (site / "sitecustomize.py").write_text(_LATE_IMPORTS)
     env = dict(os.environ, LATE_IMPORTS_DIR=str(out),
                PYTHONPATH=os.pathsep.join([str(site), *filter(None, [os.environ.get("PYTHONPATH")])]))
-    runs = (["--mode", "offline", "--no-record"],
-            ["--mode", "lockstep", "--impair", "loss=5%,seed=1", "--rrd", str(tmp_path / "run.rrd")])
-    procs = [subprocess.Popen([sys.executable, "-m", "shiphil.cli", "run", str(scenario_path("paper_line")),
+    runs = (("paper_line", "--mode", "offline", "--no-record"),
+            ("paper_line", "--mode", "lockstep", "--impair", "loss=5%,seed=1", "--rrd", str(tmp_path / "run.rrd")),
+            ("can_line", "--mode", "lockstep", "--no-record"))
+    procs = [subprocess.Popen([sys.executable, "-m", "shiphil.cli", "run", str(scenario_path(name)),
                                "--duration", "1", "--quiet", *extra], cwd=tmp_path, env=env,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) for extra in runs]
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+             for name, *extra in runs]
     for p in procs:
         _, err = p.communicate(timeout=120)
         assert p.returncode == 0, err
@@ -138,6 +141,7 @@ def test_a_run_imports_nothing_after_its_stop_signals_are_taken(tmp_path):
 
     reports = [json.loads(f.read_text()) for f in out.glob("*.json")]
     names = sorted(Path(r["argv"][0]).stem for r in reports)
-    assert names == ["autopilot_app", "cli", "cli", "emulator_app", "impair_proxy"], names
+    assert names == ["autopilot_app", "autopilot_app", "cli", "cli", "cli", "emulator_app", "emulator_app",
+                     "impair_proxy"], names
     late = [(Path(r["argv"][0]).stem, r["late"]) for r in reports if r["late"]]
     assert late == [], late
