@@ -51,6 +51,7 @@ DURATION_S = 7.5  # the drop (and NaN) run and the SIGSTOP run: 2 s after the fa
 LONG_S = 9.0  # the baseline and the reordering: the final error within 1 m; > 200 pairs reordered
 TS = 0.02  # control period of paper_line (50 Hz)
 STALE_S = 0.5  # HilConfig.stale_s
+HEARTBEAT_TIMEOUT_S = 3.0  # HilConfig.heartbeat_timeout_s
 SLACK_S = 0.05  # scheduling slack on a loaded 2-CPU machine (all runs are concurrent)
 DROP = (4.0, 5.5)
 STOP_AFTER_S, STOP_FOR = 1.0, 2.0  # SIGSTOP of the autopilot, s after the vessel's commands engaged
@@ -151,12 +152,21 @@ def _count(r, key) -> int:
 
 
 def _after_ok(a, t_from: float, t_to: float = np.inf) -> None:
-    """Control from ``t_from`` on (to ``t_to``): no failsafe at all (a late or missing
-    sample is held until stale_s; it does not fail safe)."""
+    """Control from ``t_from`` on (to ``t_to``): no failsafe (a late or missing sample is
+    held until stale_s; it does not fail safe), but one the row's own ages call for: its
+    sample older than stale_s, or the vessel's HEARTBEAT older than its 3 s limit. The drop
+    (1.5 s) takes one or two of the 1 Hz heartbeats; with two, the gap from the last before
+    it to the first after is 3.0 s to the millisecond, and a heartbeat late by a few ms
+    under the whole suite's load was "no vessel HEARTBEAT for 3.0 s" at t = 6.00 s, failing
+    safe as it must (its sample was 21 ms old). Any other failsafe is the fault this checks for."""
     sel = (a["t"] >= t_from) & (a["t"] < t_to)
     fs = a["failsafe"][sel] > 0.5
     assert sel.sum() > 50
-    assert not fs.any(), f"failsafe at t = {a['t'][sel][fs][:5]} after t = {t_from}"
+    age = np.maximum(a["age_position_ms"][sel], a["age_attitude_ms"][sel])
+    hb = a["age_heartbeat_ms"][sel]
+    unjust = fs & ~((age > STALE_S * 1e3) | (hb > HEARTBEAT_TIMEOUT_S * 1e3))
+    assert not unjust.any(), (f"failsafe at t = {a['t'][sel][unjust][:5]} after t = {t_from}: samples "
+                              f"{age[unjust][:5]} ms old, heartbeat {hb[unjust][:5]} ms")
     ok = ~(a["failsafe"] > 0.5) & sel
     assert np.isfinite(a["tau_u_cmd"][ok]).all() and np.isfinite(a["tau_r_cmd"][ok]).all()
     assert (np.abs(a["tau_u_cmd"][ok]) > 0).any()  # the controller acts
