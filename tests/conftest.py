@@ -58,6 +58,25 @@ def scenario_copy(tmp_path: Path, name: str, extra_toml: str = "") -> Path:
     return out
 
 
+def terminal_popen(cmd, **kwargs) -> subprocess.Popen:
+    """``subprocess.Popen`` with SIGINT at its default in the child, as a terminal starts a
+    command, even when this process inherited it ignored (a background job of a script
+    without job control: bash sets SIGINT and SIGQUIT to SIG_IGN there, the exec keeps it,
+    and python-can's tools, which install no handler of their own, then never stopped on
+    the tests' Ctrl-C). A handled signal goes back to its default across exec, so the
+    parent takes Python's default handler for the moment of the fork."""
+    import signal
+
+    held = signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+    if held:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        return subprocess.Popen(cmd, **kwargs)
+    finally:
+        if held:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def fuzz_frames(n: int) -> int:
     """How many frames a fuzz test sends: ``n`` times SHIPHIL_FUZZ_SCALE (0.2 in
     the suite, to keep it fast; 1 or 10 for a long run), at least 1000."""

@@ -29,7 +29,7 @@ from drivers.can_link import CanPort
 from drivers.can_local import INTERFACE, LocalCanBus
 from shipbase.config import load_scenario
 from shiphil.bridge import run_bridge, summarise
-from tests.conftest import scenario_path
+from tests.conftest import scenario_path, terminal_popen
 
 ROOT = Path(__file__).resolve().parents[2]
 DECLARED = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["entry-points"]["can.interface"]
@@ -82,8 +82,8 @@ def _monotone(ts: list[float]) -> bool:
 def test_can_logger_records_a_bus_our_process_sends_on(tool_env, tmp_path):
     ch, out = _channel("logger"), tmp_path / "logger.asc"
     bus = LocalCanBus(ch)
-    proc = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", INTERFACE, "-c", ch, "-f", str(out)],
-                            env=tool_env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = terminal_popen([sys.executable, "-m", "can.logger", "-i", INTERFACE, "-c", ch, "-f", str(out)],
+                          env=tool_env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         _wait_for_peer(bus, proc)
         sent = [can.Message(arbitration_id=(0x1ABC0000 + k) if k % 3 else 0x100 + k, is_extended_id=bool(k % 3),

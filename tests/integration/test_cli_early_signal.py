@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import scenario_path
+from conftest import scenario_path, terminal_popen
 
 BEFORE = "shiphil: stopped by signal before the run started"
 DURING = "shiphil: interrupted"
@@ -88,9 +88,10 @@ def test_imported_as_a_module_it_leaves_the_signals_alone():
     code = ("import signal, shiphil.cli; "
             "print(signal.getsignal(signal.SIGINT) is signal.default_int_handler, "
             "signal.getsignal(signal.SIGTERM) == signal.SIG_DFL)")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+    p = terminal_popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                        env=dict(os.environ))
-    assert r.stdout.split() == ["True", "True"], r.stdout + r.stderr
+    out, err = p.communicate(timeout=60)
+    assert out.split() == ["True", "True"], out + err
 
 
 # Imported first in every process of the runs below (Python's sitecustomize, on PYTHONPATH): notes
