@@ -25,24 +25,25 @@ def run_imports(argv, config_path: str | None = None) -> tuple[str, ...]:
     ``config_path``), the profile its ``[can] profile``. Read before anything is validated,
     only to choose what to import early: an unreadable file or a bad value is the run's own
     one-line error later, not this one's."""
-    argv = list(argv or ())
-    link = None
-    for i, a in enumerate(argv):
-        flag, _, value = a.partition("=")
-        if flag in ("--link", "--config") and not value and i + 1 < len(argv):
-            value = argv[i + 1]
-        if flag == "--link" and value:
-            link = value
-        elif flag == "--config" and value:
-            config_path = value
+    import argparse
+    from pathlib import Path
+
+    from shipbase.config import _read_toml
+
+    # the two options alone, abbreviated as argparse takes them; a mistake is the process's parser's to say
+    p = argparse.ArgumentParser(add_help=False, exit_on_error=False)
+    p.add_argument("--link")
+    p.add_argument("--config")
+    try:
+        known, _ = p.parse_known_args(list(argv or ()))
+    except argparse.ArgumentError:
+        return ()
+    link, config_path = known.link, known.config or config_path
     data = {}
     if config_path is not None:
-        import tomllib
-
         try:
-            with open(config_path, "rb") as f:
-                data = tomllib.load(f)
-        except (OSError, ValueError):
+            data = _read_toml(Path(config_path))
+        except (ConfigError, OSError):
             pass
     hil, can = data.get("hil"), data.get("can")
     if link is None:

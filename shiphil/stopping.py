@@ -238,7 +238,8 @@ def run_module(prog: str, module: str, argv=None) -> int:
     """``python -m MODULE`` (how ``shiphil run`` starts its children): :func:`run_main` around
     the module's imports too (numpy, pymavlink, the configuration: seconds on a loaded
     machine) and its ``_main``, so a stop signal then is taken at once, with one line, and
-    not left waiting, blocked, until the imports are done (the bridge's grace is 5 s)."""
+    not left waiting, blocked, until the imports are done (the bridge's grace is 5 s). The
+    module's ``run_imports(argv)`` names what its run would import later (:func:`preload`)."""
     import importlib
 
     def before_run(signum, frame) -> None:  # nothing is open yet: say so and go at once
@@ -254,5 +255,5 @@ def run_module(prog: str, module: str, argv=None) -> int:
         signal.pthread_sigmask(signal.SIG_UNBLOCK, SIGNALS)
     single_threaded_blas()
     mod = importlib.import_module(module)
-    imports_done(mod.run_imports(sys.argv[1:] if argv is None else argv) if hasattr(mod, "run_imports") else ())
+    imports_done(mod.run_imports(sys.argv[1:] if argv is None else argv))
     return run_main(prog, mod._main, argv)

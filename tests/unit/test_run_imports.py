@@ -19,6 +19,7 @@ def test_the_link_is_the_flag_then_the_scenario_s():
     assert run_imports(["--config", DRONECAN_LINE]) == CAN_IMPORTS + DRONECAN_IMPORTS
     assert run_imports(["--config", CAN_LINE, "--link", "mavlink"]) == ()  # the flag wins (shiphil run passes it)
     assert run_imports(["--link=can", f"--config={PAPER_LINE}"]) == CAN_IMPORTS
+    assert run_imports(["--conf", CAN_LINE]) == CAN_IMPORTS  # abbreviated, as the process's parser takes it
     assert run_imports(["--link", "can"], PAPER_LINE) == CAN_IMPORTS  # the cli: its scenario given apart
     assert run_imports([], DRONECAN_LINE) == CAN_IMPORTS + DRONECAN_IMPORTS
 
