@@ -5,7 +5,7 @@ Both processes run in realtime on 127.0.0.1 with the impairment proxy of
 cases run concurrently from one module-scoped fixture, four runs: the NaN frames
 and the stream drop are independent in time and share one run (the NaNs at 1.5,
 2.0, 2.5 s, control checked from 2.6 s to just before the drop's failsafe, the
-drop from 4.0 to 5.5 s, control checked after its recovery); the SIGSTOP (1 s
+drop from 4.2 to 5.7 s, control checked after its recovery); the SIGSTOP (1 s
 after the vessel's commands engaged, for 2 s), the reordering and the baseline
 have a run each.
 
@@ -51,9 +51,12 @@ DURATION_S = 7.5  # the drop (and NaN) run and the SIGSTOP run: 2 s after the fa
 LONG_S = 9.0  # the baseline and the reordering: the final error within 1 m; > 200 pairs reordered
 TS = 0.02  # control period of paper_line (50 Hz)
 STALE_S = 0.5  # HilConfig.stale_s
-HEARTBEAT_TIMEOUT_S = 3.0  # HilConfig.heartbeat_timeout_s
 SLACK_S = 0.05  # scheduling slack on a loaded 2-CPU machine (all runs are concurrent)
-DROP = (4.0, 5.5)
+# 1.5 s, between the emulator's 1 Hz heartbeats (at whole seconds of its clock) so that it takes
+# one: from 4.0 to 5.5 it took two, the gap from the 3 s one to the 6 s one was the 3.0 s limit
+# of hil.heartbeat_timeout_s to the millisecond, and under the suite's load "no vessel HEARTBEAT
+# for 3.0 s" failed safe at t = 6.00 s, after the recovery (3 of 18 loaded runs here)
+DROP = (4.2, 5.7)
 STOP_AFTER_S, STOP_FOR = 1.0, 2.0  # SIGSTOP of the autopilot, s after the vessel's commands engaged
 NAN_AT = (1.5, 2.0, 2.5)  # one NaN LOCAL_POSITION_NED at each (vessel stamps), before the drop
 LAG_S = 0.7  # the autopilot's mission time behind the proxy's clock, at most (0.54 s seen under load)
@@ -152,21 +155,12 @@ def _count(r, key) -> int:
 
 
 def _after_ok(a, t_from: float, t_to: float = np.inf) -> None:
-    """Control from ``t_from`` on (to ``t_to``): no failsafe (a late or missing sample is
-    held until stale_s; it does not fail safe), but one the row's own ages call for: its
-    sample older than stale_s, or the vessel's HEARTBEAT older than its 3 s limit. The drop
-    (1.5 s) takes one or two of the 1 Hz heartbeats; with two, the gap from the last before
-    it to the first after is 3.0 s to the millisecond, and a heartbeat late by a few ms
-    under the whole suite's load was "no vessel HEARTBEAT for 3.0 s" at t = 6.00 s, failing
-    safe as it must (its sample was 21 ms old). Any other failsafe is the fault this checks for."""
+    """Control from ``t_from`` on (to ``t_to``): no failsafe at all (a late or missing
+    sample is held until stale_s; it does not fail safe)."""
     sel = (a["t"] >= t_from) & (a["t"] < t_to)
     fs = a["failsafe"][sel] > 0.5
     assert sel.sum() > 50
-    age = np.maximum(a["age_position_ms"][sel], a["age_attitude_ms"][sel])
-    hb = a["age_heartbeat_ms"][sel]
-    unjust = fs & ~((age > STALE_S * 1e3) | (hb > HEARTBEAT_TIMEOUT_S * 1e3))
-    assert not unjust.any(), (f"failsafe at t = {a['t'][sel][unjust][:5]} after t = {t_from}: samples "
-                              f"{age[unjust][:5]} ms old, heartbeat {hb[unjust][:5]} ms")
+    assert not fs.any(), f"failsafe at t = {a['t'][sel][fs][:5]} after t = {t_from}"
     ok = ~(a["failsafe"] > 0.5) & sel
     assert np.isfinite(a["tau_u_cmd"][ok]).all() and np.isfinite(a["tau_r_cmd"][ok]).all()
     assert (np.abs(a["tau_u_cmd"][ok]) > 0).any()  # the controller acts
