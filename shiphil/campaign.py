@@ -381,17 +381,29 @@ def ray_init(workers: int | None = None, address: str | None = None) -> tuple[An
 
     if ray.is_initialized():
         return ray, False
-    runtime_env = {"env_vars": dict(WORKER_ENV)}
-    common = dict(runtime_env=runtime_env, log_to_driver=False, logging_level="warning", configure_logging=True)
-    if address is not None:
+    common = dict(log_to_driver=False, logging_level="warning", configure_logging=True)
+    if address is not None:  # the cluster's workers get WORKER_ENV from the job's runtime environment
         try:
-            ray.init(address=address, **common)
+            ray.init(address=address, runtime_env={"env_vars": dict(WORKER_ENV)}, **common)
         except Exception as exc:  # a wrong address is the user's mistake
             raise CampaignError(f"--address {address}: cannot join the Ray cluster: {_one_line(exc)}") from None
         return ray, True
-    ray.init(address="local", num_cpus=workers or os.cpu_count() or 1, include_dashboard=False,
-             _node_ip_address="127.0.0.1",
-             object_store_memory=256 * 1024 * 1024, **common)
+    # a local cluster's workers inherit the environment its raylet is started with: WORKER_ENV
+    # there, and no runtime environment. With one, the workers Ray starts with the cluster (one
+    # a CPU) could not take the job's tasks and sat idle while as many again were started for
+    # them (measured: 9.4 s of CPU for a 2-worker start, 4 tasks and stop, 7.2 s without)
+    saved = {k: os.environ.get(k) for k in WORKER_ENV}
+    os.environ.update(WORKER_ENV)
+    try:
+        ray.init(address="local", num_cpus=workers or os.cpu_count() or 1, include_dashboard=False,
+                 _node_ip_address="127.0.0.1",
+                 object_store_memory=256 * 1024 * 1024, **common)
+    finally:  # this process's own environment as it was
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
     ip = ray.util.get_node_ip_address()
     if ip != "127.0.0.1":  # ray was imported before the switch was set
         ray.shutdown()

@@ -4,6 +4,7 @@ case, recordings, timeouts, Ctrl-C and --resume, lockstep, the report.
 Ray is started once for the module (2 workers, bound to 127.0.0.1)."""
 
 import json
+import os
 import re
 import signal
 import subprocess
@@ -13,7 +14,7 @@ import time
 import pytest
 
 from shiphil import cli
-from shiphil.campaign import METRIC_COLUMNS, RTF_COLUMN, read_rows, run_campaign
+from shiphil.campaign import METRIC_COLUMNS, RTF_COLUMN, WORKER_ENV, read_rows, run_campaign
 from shiphil.campaign_spec import STATUSES, load_campaign, tally
 from shiphil.offline import run_offline
 from tests.conftest import SCENARIOS
@@ -58,8 +59,25 @@ def without_wall(rows):
 def ray_local():
     from shiphil.campaign import ray_init
 
-    ray, started = ray_init(2)
+    # a user's OMP_NUM_THREADS=3: the workers still get 1 (WORKER_ENV), this process keeps its 3
+    before = os.environ.get("OMP_NUM_THREADS")
+    os.environ["OMP_NUM_THREADS"] = "3"
+    try:
+        ray, started = ray_init(2)
+        seen_here = os.environ.get("OMP_NUM_THREADS")
+    finally:
+        if before is None:
+            os.environ.pop("OMP_NUM_THREADS", None)
+        else:
+            os.environ["OMP_NUM_THREADS"] = before
     assert started and ray.util.get_node_ip_address() == "127.0.0.1"
+    assert seen_here == "3"
+
+    @ray.remote
+    def worker_env():
+        return {k: os.environ.get(k) for k in WORKER_ENV}
+
+    assert ray.get(worker_env.remote()) == WORKER_ENV
     yield ray
     ray.shutdown()
 
