@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from liveruns import RECORDED_S, recorded_lockstep
-from tests.conftest import scenario_path
+from tests.conftest import scenario_path, terminal_popen
 
 ENV = dict(os.environ)  # conftest points XDG at a private dir with rerun analytics disabled
 
@@ -375,3 +375,67 @@ def test_a_second_signal_during_cleanup_does_not_crash_either_process(stopped):
         assert "stopped by signal" in r["err"][name]
     for part in r["parts"]:
         verify(part)
+
+
+def test_a_run_streamed_to_a_viewer_reaches_it_whole(tmp_path):
+    """``--viewer URL``: both processes' recorders stream to a running Rerun server instead of
+    files, as one recording. The server here is Rerun's own CLI as a headless receiver
+    (``rerun --save``, bound to 127.0.0.1, as a viewer's would be), and what it saved is read
+    back: every step of the emulator's truth and of the autopilot's estimate and command,
+    equal to the run's own histories, under the one recording id, with the run's blueprint."""
+    import socket
+    import warnings
+
+    import rerun.chunk as rc
+
+    from shipbase.config import load_scenario
+    from shiphil.bridge import run_bridge
+
+    with socket.socket() as s_:
+        s_.bind(("127.0.0.1", 0))
+        port = s_.getsockname()[1]
+    got = tmp_path / "got.rrd"
+    # its own process group: the CLI's Python wrapper and the rerun binary it runs take the
+    # Ctrl-C together, as from a terminal (SIGINT at its default even under a script's job)
+    server = terminal_popen([sys.executable, "-m", "rerun_cli", "--bind", "127.0.0.1", "--port", str(port),
+                             "--save", str(got)], env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            start_new_session=True)
+    try:
+        end = time.monotonic() + 60.0
+        while True:  # listening before the run connects
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=1.0).close()
+                break
+            except OSError:
+                assert server.poll() is None and time.monotonic() < end, server.stderr.read().decode()
+                time.sleep(0.05)
+        p = scenario_path("paper_line")
+        s = load_scenario(p, duration_s=3.0)
+        run = run_bridge(p, s, "lockstep", "nftsmc", sensors="none", duration_s=3.0,
+                         viewer=f"rerun+http://127.0.0.1:{port}/proxy")
+    finally:
+        os.killpg(server.pid, signal.SIGINT)  # it writes what it has and ends
+        _, err = server.communicate(timeout=60)
+        gone = _group_gone(server.pid, within_s=30.0)
+        if not gone:
+            os.killpg(server.pid, signal.SIGKILL)
+    assert gone, "the rerun server did not stop on Ctrl-C"
+    assert run["rrd"] is None
+    with warnings.catch_warnings():  # a receiver stopped by Ctrl-C writes no footer: read as a stream
+        warnings.filterwarnings("ignore", "RRD file has no footer")
+        reader = rc.RrdReader(str(got))
+        stores = reader.recordings()
+        assert len(stores) == 1 and stores[0].application_id == "shiphil", stores
+        assert reader.blueprints()
+        rec = read_scalars(got)
+    e, a = run["emulator"], run["autopilot"]
+    n = 150
+    t, x = rec["/truth/x"]
+    assert len(t) == len(e["stamp_us"]) == n
+    np.testing.assert_array_equal(np.round(t * 1e6), e["stamp_us"])
+    np.testing.assert_array_equal(x, e["x"])
+    for ent, col in (("/estimate/y", "y"), ("/control/command/tau_u", "tau_u_cmd")):
+        t, v = rec[ent]
+        assert len(t) == len(a["t"]) == n, ent
+        np.testing.assert_array_equal(np.round(t * 1e6), a["stamp_us"])
+        np.testing.assert_array_equal(v, a[col])
