@@ -89,10 +89,18 @@ def test_autopilot_arms_sets_manual_and_tracks_a_rover_from_its_default_rates(tm
     before = e["stamp_us"] * 1e-6 < armed_at
     assert np.all(e["cmd_thrust"][before] == 0.0) and np.all(e["cmd_steer"][before] == 0.0)
     assert np.abs(e["cmd_thrust"][~before]).max() > 0.05  # and then it was
-    # the streams came at Rover's default 1 Hz first, and at the control rate once asked for
+    # the streams came at Rover's default 1 Hz first, and at the control rate once asked for: over
+    # 80 frames a second of mission time (measured here 111; at the 1 Hz defaults about 10), and
+    # the latest position and attitude typically a step old at most (median age, measured 4 ms;
+    # at 1 Hz it would be 500). Not a tail: its 95th percentile, 7 ms here, was 110 ms once in a
+    # suite that took 4:38 on this 2-core host, the loop's catch-up after the machine stalled
+    # (ages 100, 111, 118, 126 ms on steps 20 ms apart), which is load, not the link's rate
     late = a["t"] > 5.0
-    assert np.percentile(a["age_position_ms"][late], 95) <= 60.0, np.percentile(a["age_position_ms"][late], 95)
-    assert np.percentile(a["age_attitude_ms"][late], 95) <= 60.0
+    i0 = np.argmax(late)
+    rate = (a["n_rx_frames"][-1] - a["n_rx_frames"][i0]) / (a["t"][-1] - a["t"][i0])
+    assert rate > 80.0, rate
+    for k in ("age_position_ms", "age_attitude_ms"):
+        assert np.median(a[k][late]) <= 20.0, (k, np.median(a[k][late]))
     # and the boat was steered onto the line
     m = merged(run)
     assert len(m["ap_t"]) > 0.8 * 24.0 * 50, len(m["ap_t"])  # the control steps paired with the truth
