@@ -67,6 +67,33 @@ def _terminate(procs, grace_s: float = 5.0) -> None:
             p.wait()
 
 
+def _merge_parts(parts: list[Path], rrd) -> str | None:
+    """The processes' recordings merged into ``rrd`` and removed; None. When the merge
+    fails (``rrd`` not writable, a full disk) the parts are kept beside ``rrd``
+    (RUN.autopilot.rrd, RUN.emulator.rrd, ...: each readable on its own), and the failure
+    and where they are is returned, one line. They used to be deleted with nothing said."""
+    from shiphil.recording import merge
+
+    present = [pt for pt in parts if pt.exists()]
+    try:
+        if present:
+            merge(present, rrd)
+    except (RuntimeError, OSError) as exc:
+        stem = Path(rrd).with_suffix("")
+        kept = []
+        for pt in present:
+            dest = Path(f"{stem}.{pt.stem}.rrd")
+            try:
+                shutil.move(str(pt), dest)
+                kept.append(str(dest))
+            except OSError as move_exc:
+                kept.append(f"{pt} (not moved: {move_exc.strerror or move_exc})")
+        return f"{exc}; the processes' recordings are kept as {', '.join(kept)}"
+    for pt in parts:
+        pt.unlink(missing_ok=True)
+    return None
+
+
 def _last_line(text: str, default: str) -> str:
     lines = [ln for ln in text.strip().splitlines() if ln.strip()]
     return lines[-1] if lines else default
@@ -253,6 +280,8 @@ def run_bridge(
     env = dict(os.environ, PYTHONUNBUFFERED="1", **(extra_env or {}))
     procs: list[subprocess.Popen] = []
     held = None  # the signal handlers set aside while a stopped run cleans up
+    raised = False  # the run is ending by an exception (a stop, its time limit): the cleanup says the rest
+    merge_failed = None  # the recording's merge failed: why, and where its parts are
     first_failed = None
     err_files = [tempfile.TemporaryFile(), tempfile.TemporaryFile()]
     limit = timeout_s if timeout_s is not None else (
@@ -304,6 +333,7 @@ def run_bridge(
         # recordings; a second signal (a terminal's Ctrl-C reaches the whole group, then
         # SIGTERM follows) must not cut it short and lose the recording
         held = stopping.hold()
+        raised = True
         _terminate(procs)
         _report_unclean_stops(procs, err_files)
         raise
@@ -328,13 +358,9 @@ def run_bridge(
         for rec in served.values():
             rec.join()
         if parts:  # merged even when the run failed or was stopped: the evidence
-            from shiphil.recording import merge
-
-            present = [pt for pt in parts if pt.exists()]
-            if present:
-                merge(present, rrd)
-            for pt in parts:
-                pt.unlink(missing_ok=True)
+            merge_failed = _merge_parts(parts, rrd)
+            if merge_failed is not None and raised:  # the stop (or the limit) is the news, this beside it
+                print(f"shiphil: {merge_failed}", file=sys.stderr)
         stopping.release(held)
     errs = {}
     for name, f in zip(("autopilot", "plant-emulator"), err_files):
@@ -356,7 +382,10 @@ def run_bridge(
                     end = _child_end(other, q, errs[other])
                     others.append(end if end is not None else f"{other} stopped cleanly")
             shutil.rmtree(tmp, ignore_errors=True)  # the histories of a failed run
-            raise BridgeError("; ".join([msg, *others]))
+            raise BridgeError("; ".join([msg, *others, *([merge_failed] if merge_failed else [])]))
+    if merge_failed is not None:  # the run went well, its recording could not be written as asked
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise BridgeError(merge_failed)
     keep = _TempDir(tmp)
     out = {"autopilot": History(ap_hist, keep), "emulator": History(emu_hist, keep), "wall_s": wall,
            "stderr": errs, "duration_s": duration,

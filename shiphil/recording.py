@@ -59,6 +59,7 @@ from __future__ import annotations
 import argparse
 import os
 import queue
+import re
 import threading
 import time
 import uuid
@@ -747,20 +748,55 @@ def reference_path(traj, duration_s: float, n: int = 600) -> np.ndarray:
     return np.array([[traj.sample(float(t)).x, traj.sample(float(t)).y] for t in ts])
 
 
-def merge(parts: Iterable[str | Path], out: str | Path) -> None:
-    """Merge per-process .rrd files into one with the rerun CLI shipped in the wheel."""
+#: the rerun CLI shipped in the wheel, found by its own launcher (rerun_cli.__main__.main, which
+#: honours RERUN_CLI_PATH), with the binary's exit code: ``python -m rerun_cli`` exits 0 whatever
+#: the binary returned (its ``__main__`` calls ``main()`` without ``sys.exit``), so a merge that
+#: failed looked done, and a recording's ``rrd verify`` could not fail
+RERUN_CLI = ("-c", "import sys; from rerun_cli.__main__ import main; sys.exit(main())")
+
+
+def rerun_cli(args: Sequence[str], timeout_s: float = 120.0):
+    """``rerun ARGS`` (a ``subprocess.CompletedProcess``, text), in a session of its own: a
+    stopped run's merge is its cleanup, and a terminal's Ctrl-C (the whole process group)
+    again during it killed the merge (exit -2) and lost the recording. On the timeout both
+    the launcher and the binary it started are killed (the launcher alone left the binary
+    running), and ``subprocess.TimeoutExpired`` is raised."""
+    import signal as _signal
     import subprocess
     import sys
 
+    cmd = [sys.executable, *RERUN_CLI, *args]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        out, err = p.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        try:
+            os.killpg(p.pid, _signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        p.communicate()
+        raise
+    return subprocess.CompletedProcess(cmd, p.returncode, out, err)
+
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+
+
+def merge(parts: Iterable[str | Path], out: str | Path) -> None:
+    """Merge per-process .rrd files into one with the rerun CLI shipped in the wheel;
+    RuntimeError with the CLI's last line when it fails (``out`` not writable, a full
+    disk): the caller still has the parts."""
+    import subprocess
+
     parts = [str(p) for p in parts]
     Path(out).parent.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, "-m", "rerun_cli", "rrd", "merge", *parts, "-o", str(out)]
-    # a session of its own: the merge is a stopped run's cleanup, and a terminal's Ctrl-C (the
-    # whole process group) again during it killed the merge (exit -2) and lost the recording
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=120, start_new_session=True)
+    try:
+        r = rerun_cli(["rrd", "merge", *parts, "-o", str(out)])
+    except subprocess.TimeoutExpired:
+        raise RuntimeError("rerun rrd merge failed: no answer within 120 s") from None
     if r.returncode != 0:
-        last = r.stderr.strip().splitlines()[-1] if r.stderr.strip() else f"exit {r.returncode}"
-        raise RuntimeError(f"rerun rrd merge failed: {last}")
+        lines = [ln for ln in _ANSI.sub("", r.stderr).strip().splitlines() if ln.strip()]
+        raise RuntimeError(f"rerun rrd merge failed: {lines[-1] if lines else f'exit {r.returncode}'}")
 
 
 def columns_for(names: Sequence[str], mapping: dict[str, str | tuple[str, ...]]) -> list[tuple[int, str]]:

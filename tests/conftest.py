@@ -77,6 +77,16 @@ def terminal_popen(cmd, **kwargs) -> subprocess.Popen:
             signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
+def verify_rrd(path) -> None:
+    """``rerun rrd verify PATH`` passes: the file is one whole recording, its footer and
+    manifest there (the CLI through shiphil.recording.rerun_cli, which keeps the binary's
+    exit code; it also says so: "0 files verified" for a file that is no recording)."""
+    from shiphil.recording import rerun_cli
+
+    r = rerun_cli(["rrd", "verify", str(path)])
+    assert r.returncode == 0 and "1 file verified without error" in r.stdout + r.stderr, r.stdout + r.stderr
+
+
 def fuzz_frames(n: int) -> int:
     """How many frames a fuzz test sends: ``n`` times SHIPHIL_FUZZ_SCALE (0.2 in
     the suite, to keep it fast; 1 or 10 for a long run), at least 1000."""

@@ -12,10 +12,7 @@ The stage's rates, order and windows are unit tests (tests/unit/test_impair_stag
 
 from __future__ import annotations
 
-import os
 import socket
-import subprocess
-import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -27,7 +24,7 @@ from shipbase.impair_spec import parse_spec
 from shiphil.bridge import free_udp_port, run_bridge, summarise
 from shiphil.impair_proxy import Proxy
 
-from conftest import scenario_path
+from conftest import scenario_path, verify_rrd
 
 DURATION_S = 6.0
 OUTAGE = (2.0, 2.0)
@@ -139,9 +136,7 @@ def test_recording_has_the_impairment_counters(runs):
     t, n = series["/link/impair/down/outage_dropped"]
     assert n[-1] == summ["impair"]["down"]["outage_dropped"] and np.all(np.diff(n) >= 0)
     assert "/control/mission_time" in series  # one recording with the processes' own parts
-    r = subprocess.run([sys.executable, "-m", "rerun_cli", "rrd", "verify", str(run["rrd"])], capture_output=True,
-                       text=True, env=dict(os.environ), timeout=120)  # fmt: skip
-    assert r.returncode == 0, r.stderr
+    verify_rrd(run["rrd"])
 
 
 def test_loss_5_percent_does_not_fire_failsafe(runs):

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from liveruns import RECORDED_S, recorded_lockstep
-from tests.conftest import scenario_path, terminal_popen
+from tests.conftest import scenario_path, terminal_popen, verify_rrd
 
 ENV = dict(os.environ)  # conftest points XDG at a private dir with rerun analytics disabled
 
@@ -61,10 +61,7 @@ def read_map(path):
     return out
 
 
-def verify(path):
-    r = subprocess.run([sys.executable, "-m", "rerun_cli", "rrd", "verify", str(path)], capture_output=True,
-                       text=True, env=ENV, timeout=120)
-    assert r.returncode == 0, r.stderr
+verify = verify_rrd
 
 
 def test_map_draws_north_up_and_east_right(tmp_path):
@@ -439,3 +436,27 @@ def test_a_run_streamed_to_a_viewer_reaches_it_whole(tmp_path):
         assert len(t) == len(a["t"]) == n, ent
         np.testing.assert_array_equal(np.round(t * 1e6), a["stamp_us"])
         np.testing.assert_array_equal(v, a[col])
+
+
+def test_a_recording_that_cannot_be_written_keeps_its_parts_and_says_so(tmp_path):
+    """The run's --rrd cannot be written (here a directory of that name): the merge fails, and
+    the run fails with one line naming the CLI's reason and where the processes' recordings
+    are; they are kept beside it, each a whole recording with every step. They used to be
+    deleted with nothing said: ``python -m rerun_cli`` exits 0 whatever its binary returned."""
+    from shipbase.config import load_scenario
+    from shiphil.bridge import BridgeError, run_bridge
+
+    out = tmp_path / "run.rrd"
+    out.mkdir()
+    p = scenario_path("paper_line")
+    s = load_scenario(p, duration_s=1.0)
+    with pytest.raises(BridgeError) as ei:
+        run_bridge(p, s, "lockstep", "nftsmc", sensors="none", duration_s=1.0, rrd=out)
+    msg = str(ei.value)
+    kept = [tmp_path / "run.autopilot.rrd", tmp_path / "run.emulator.rrd"]
+    assert "\n" not in msg and "rerun rrd merge failed" in msg and "Is a directory" in msg, msg
+    assert f"kept as {kept[0]}, {kept[1]}" in msg, msg
+    for part in kept:
+        verify(part)
+    assert len(read_scalars(kept[1])["/truth/x"][0]) == 50
+    assert len(read_scalars(kept[0])["/estimate/y"][0]) == 50
