@@ -67,31 +67,39 @@ def _terminate(procs, grace_s: float = 5.0) -> None:
             p.wait()
 
 
-def _merge_parts(parts: list[Path], rrd) -> str | None:
-    """The processes' recordings merged into ``rrd`` and removed; None. When the merge
-    fails (``rrd`` not writable, a full disk) the parts are kept beside ``rrd``
-    (RUN.autopilot.rrd, RUN.emulator.rrd, ...: each readable on its own), and the failure
-    and where they are is returned, one line. They used to be deleted with nothing said."""
+def _merge_parts(parts: list[Path], rrd) -> tuple[str | None, bool]:
+    """The processes' recordings merged into ``rrd`` and removed: (None, False). When the
+    merge fails (``rrd`` not writable, a full disk) a partial ``rrd`` it made is removed,
+    the parts are kept beside ``rrd`` (RUN.autopilot.rrd, RUN.emulator.rrd, ...: each
+    readable on its own), and (the failure and where they are, one line; whether a part
+    could not be moved and is still in the run's temporary directory, which must then stay)
+    is returned. They used to be deleted with nothing said."""
     from shiphil.recording import merge
 
     present = [pt for pt in parts if pt.exists()]
+    existed = Path(rrd).is_file()
     try:
         if present:
             merge(present, rrd)
-    except (RuntimeError, OSError) as exc:
+    except (RuntimeError, OSError, ValueError) as exc:
+        if not existed and Path(rrd).is_file():  # what a failed merge wrote is no recording
+            Path(rrd).unlink(missing_ok=True)
         stem = Path(rrd).with_suffix("")
-        kept = []
+        kept, stayed = [], False
         for pt in present:
             dest = Path(f"{stem}.{pt.stem}.rrd")
             try:
                 shutil.move(str(pt), dest)
                 kept.append(str(dest))
-            except OSError as move_exc:
-                kept.append(f"{pt} (not moved: {move_exc.strerror or move_exc})")
-        return f"{exc}; the processes' recordings are kept as {', '.join(kept)}"
+            except OSError as move_exc:  # a copy across file systems may have begun
+                if pt.exists():
+                    dest.unlink(missing_ok=True)
+                kept.append(f"{pt} (not moved there: {move_exc.strerror or move_exc})")
+                stayed = True
+        return f"{exc}; the processes' recordings are kept as {', '.join(kept)}", stayed
     for pt in parts:
         pt.unlink(missing_ok=True)
-    return None
+    return None, False
 
 
 def _last_line(text: str, default: str) -> str:
@@ -282,6 +290,7 @@ def run_bridge(
     held = None  # the signal handlers set aside while a stopped run cleans up
     raised = False  # the run is ending by an exception (a stop, its time limit): the cleanup says the rest
     merge_failed = None  # the recording's merge failed: why, and where its parts are
+    parts_in_tmp = False  # and some could only stay in tmp: it is then not removed
     first_failed = None
     err_files = [tempfile.TemporaryFile(), tempfile.TemporaryFile()]
     limit = timeout_s if timeout_s is not None else (
@@ -346,7 +355,7 @@ def run_bridge(
                 p.wait()
         if prog is not None:
             sim = read_progress(progress_file)
-            if all(p.returncode == 0 for p in procs) and len(procs) == 2 and held is None:
+            if all(p.returncode == 0 for p in procs) and len(procs) == 2 and not raised:
                 sim = duration  # the last step ran from duration - Ts to the end (not when stopped)
             if sim is not None:
                 prog.update(sim)
@@ -358,7 +367,7 @@ def run_bridge(
         for rec in served.values():
             rec.join()
         if parts:  # merged even when the run failed or was stopped: the evidence
-            merge_failed = _merge_parts(parts, rrd)
+            merge_failed, parts_in_tmp = _merge_parts(parts, rrd)
             if merge_failed is not None and raised:  # the stop (or the limit) is the news, this beside it
                 print(f"shiphil: {merge_failed}", file=sys.stderr)
         stopping.release(held)
@@ -381,10 +390,12 @@ def run_bridge(
                 if q is not p:
                     end = _child_end(other, q, errs[other])
                     others.append(end if end is not None else f"{other} stopped cleanly")
-            shutil.rmtree(tmp, ignore_errors=True)  # the histories of a failed run
+            if not parts_in_tmp:
+                shutil.rmtree(tmp, ignore_errors=True)  # the histories of a failed run
             raise BridgeError("; ".join([msg, *others, *([merge_failed] if merge_failed else [])]))
     if merge_failed is not None:  # the run went well, its recording could not be written as asked
-        shutil.rmtree(tmp, ignore_errors=True)
+        if not parts_in_tmp:
+            shutil.rmtree(tmp, ignore_errors=True)
         raise BridgeError(merge_failed)
     keep = _TempDir(tmp)
     out = {"autopilot": History(ap_hist, keep), "emulator": History(emu_hist, keep), "wall_s": wall,

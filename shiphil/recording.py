@@ -760,16 +760,17 @@ def rerun_cli(args: Sequence[str], timeout_s: float = 120.0):
     stopped run's merge is its cleanup, and a terminal's Ctrl-C (the whole process group)
     again during it killed the merge (exit -2) and lost the recording. On the timeout both
     the launcher and the binary it started are killed (the launcher alone left the binary
-    running), and ``subprocess.TimeoutExpired`` is raised."""
+    running), and ``subprocess.TimeoutExpired`` is raised; so on any exception here."""
     import signal as _signal
     import subprocess
     import sys
 
     cmd = [sys.executable, *RERUN_CLI, *args]
-    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, encoding="utf-8", errors="replace",
+                         start_new_session=True)
     try:
         out, err = p.communicate(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
+    except BaseException:  # its timeout, or this process stopped: not left running on its own
         try:
             os.killpg(p.pid, _signal.SIGKILL)
         except ProcessLookupError:

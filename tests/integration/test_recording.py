@@ -1,10 +1,12 @@
 """Rerun recordings of bridge runs, read back with rerun.chunk.RrdReader."""
 
 import os
+import re
 import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -394,9 +396,11 @@ def test_a_run_streamed_to_a_viewer_reaches_it_whole(tmp_path):
     got = tmp_path / "got.rrd"
     # its own process group: the CLI's Python wrapper and the rerun binary it runs take the
     # Ctrl-C together, as from a terminal (SIGINT at its default even under a script's job)
-    server = terminal_popen([sys.executable, "-m", "rerun_cli", "--bind", "127.0.0.1", "--port", str(port),
-                             "--save", str(got)], env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            start_new_session=True)
+    err_path = tmp_path / "server.err"
+    with open(err_path, "wb") as err_file:
+        server = terminal_popen([sys.executable, "-m", "rerun_cli", "--bind", "127.0.0.1", "--port", str(port),
+                                 "--save", str(got)], env=ENV, stdout=subprocess.DEVNULL, stderr=err_file,
+                                start_new_session=True)
     try:
         end = time.monotonic() + 60.0
         while True:  # listening before the run connects
@@ -404,19 +408,26 @@ def test_a_run_streamed_to_a_viewer_reaches_it_whole(tmp_path):
                 socket.create_connection(("127.0.0.1", port), timeout=1.0).close()
                 break
             except OSError:
-                assert server.poll() is None and time.monotonic() < end, server.stderr.read().decode()
+                assert server.poll() is None and time.monotonic() < end, err_path.read_text()
                 time.sleep(0.05)
         p = scenario_path("paper_line")
         s = load_scenario(p, duration_s=3.0)
         run = run_bridge(p, s, "lockstep", "nftsmc", sensors="none", duration_s=3.0,
                          viewer=f"rerun+http://127.0.0.1:{port}/proxy")
     finally:
-        os.killpg(server.pid, signal.SIGINT)  # it writes what it has and ends
-        _, err = server.communicate(timeout=60)
-        gone = _group_gone(server.pid, within_s=30.0)
+        try:
+            os.killpg(server.pid, signal.SIGINT)  # it writes what it has and ends
+            server.wait(timeout=60)
+            gone = _group_gone(server.pid, within_s=30.0)
+        except (ProcessLookupError, subprocess.TimeoutExpired):
+            gone = False
         if not gone:
-            os.killpg(server.pid, signal.SIGKILL)
-    assert gone, "the rerun server did not stop on Ctrl-C"
+            try:
+                os.killpg(server.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            server.wait(timeout=10)
+    assert gone, f"the rerun server did not stop on Ctrl-C: {err_path.read_text()}"
     assert run["rrd"] is None
     with warnings.catch_warnings():  # a receiver stopped by Ctrl-C writes no footer: read as a stream
         warnings.filterwarnings("ignore", "RRD file has no footer")
@@ -438,14 +449,26 @@ def test_a_run_streamed_to_a_viewer_reaches_it_whole(tmp_path):
         np.testing.assert_array_equal(v, a[col])
 
 
-def test_a_recording_that_cannot_be_written_keeps_its_parts_and_says_so(tmp_path):
+@pytest.mark.parametrize("movable", [True, False])
+def test_a_recording_that_cannot_be_written_keeps_its_parts_and_says_so(tmp_path, monkeypatch, movable):
     """The run's --rrd cannot be written (here a directory of that name): the merge fails, and
     the run fails with one line naming the CLI's reason and where the processes' recordings
     are; they are kept beside it, each a whole recording with every step. They used to be
-    deleted with nothing said: ``python -m rerun_cli`` exits 0 whatever its binary returned."""
+    deleted with nothing said: ``python -m rerun_cli`` exits 0 whatever its binary returned.
+    A part that cannot be moved there either (a full disk) stays where it was, named, and
+    that directory is not removed."""
+    import errno
+    import shutil
+
     from shipbase.config import load_scenario
+    from shiphil import bridge
     from shiphil.bridge import BridgeError, run_bridge
 
+    if not movable:
+        def no_space(src, dst):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+        monkeypatch.setattr(bridge.shutil, "move", no_space)
     out = tmp_path / "run.rrd"
     out.mkdir()
     p = scenario_path("paper_line")
@@ -453,10 +476,18 @@ def test_a_recording_that_cannot_be_written_keeps_its_parts_and_says_so(tmp_path
     with pytest.raises(BridgeError) as ei:
         run_bridge(p, s, "lockstep", "nftsmc", sensors="none", duration_s=1.0, rrd=out)
     msg = str(ei.value)
-    kept = [tmp_path / "run.autopilot.rrd", tmp_path / "run.emulator.rrd"]
     assert "\n" not in msg and "rerun rrd merge failed" in msg and "Is a directory" in msg, msg
-    assert f"kept as {kept[0]}, {kept[1]}" in msg, msg
+    if movable:
+        kept = [tmp_path / "run.autopilot.rrd", tmp_path / "run.emulator.rrd"]
+        assert f"kept as {kept[0]}, {kept[1]}" in msg, msg
+    else:
+        found = re.findall(r"(\S+/(?:autopilot|emulator)\.rrd) \(not moved there: No space left on device\)", msg)
+        kept = [Path(f) for f in found]
+        assert [k.name for k in kept] == ["autopilot.rrd", "emulator.rrd"], msg
+        assert not (tmp_path / "run.autopilot.rrd").exists()
     for part in kept:
         verify(part)
     assert len(read_scalars(kept[1])["/truth/x"][0]) == 50
     assert len(read_scalars(kept[0])["/estimate/y"][0]) == 50
+    if not movable:
+        shutil.rmtree(kept[0].parent)
