@@ -19,9 +19,6 @@ _XDG = Path(os.environ[_XDG_VAR])
 os.environ["XDG_CONFIG_HOME"] = str(_XDG / "config")
 os.environ["XDG_DATA_HOME"] = str(_XDG / "data")
 os.environ["XDG_CACHE_HOME"] = str(_XDG / "cache")
-if _XDG_NEW:
-    subprocess.run([sys.executable, "-m", "rerun_cli", "analytics", "disable"], capture_output=True, timeout=60)
-
 # The suite runs more processes than the machine has cores (three workers on two,
 # each starting lockstep pairs): a lockstep process that busy-waits for its peer
 # only takes CPU from another test's process, so the children sleep in select
@@ -33,6 +30,11 @@ os.environ.setdefault("SHIPHIL_SPIN_S", "0")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as shiphil's own processes (shiphil.stopping)
 os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
 sys.dont_write_bytecode = False
+if _XDG_NEW:  # through the launcher that keeps the CLI's exit code (python -m rerun_cli exits 0 always)
+    from shiphil.recording import rerun_cli as _rerun_cli
+
+    _r = _rerun_cli(["analytics", "disable"], timeout_s=60.0)
+    assert _r.returncode == 0 and "Analytics disabled" in _r.stdout + _r.stderr, _r.stdout + _r.stderr
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "configs" / "scenarios"

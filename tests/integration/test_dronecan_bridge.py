@@ -159,9 +159,12 @@ def test_dronecan_nodes_safety_rules_with_a_real_emulator(tmp_path):
         v.wait_started()
         # both nodes of the running emulator answer GetNodeInfo
         assert _node_info(v, (20, 21)) == {20: "shiphil.emulator.rudder", 21: "shiphil.emulator.esc"}
-        v.command(seconds=0.6)
-        ok = [f for _, f in _node_statuses(v, time.monotonic() - 0.6)]
-        assert all(f.health == dc.HEALTH_OK for f in ok)
+        # commanded in range: their NodeStatus (1 Hz) says OK (over 1.2 s: a 0.6 s window fell
+        # between two statuses every time, and checked nothing)
+        t_ok = time.monotonic()
+        v.command(seconds=1.2)
+        ok = [f for _, f in _node_statuses(v, t_ok)]
+        assert ok and all(f.health == dc.HEALTH_OK for f in ok), ok
         # a rudder angle beyond the gear (35 deg + 0.1 rad): the rudder node faults at once
         t0 = time.monotonic()
         for msg in (*v.dcc.encode_raw_command(0.3), *v.dcc.encode_rudder_command(1.2)):

@@ -183,4 +183,8 @@ def test_mavproxy_and_pymavlink_lose_nothing_and_read_the_parameters(mavproxy):
     dump = subprocess.run([sys.executable, "-m", "pymavlink.tools.mavlogdump", "--types",
                            "SYS_STATUS,HOME_POSITION,GPS_RAW_INT", str(tlog)],
                           capture_output=True, text=True, timeout=60)
-    assert dump.returncode == 0 and "SYS_STATUS" in dump.stdout and "GPS_RAW_INT" in dump.stdout
+    # mavlogdump exits 0 on any file (garbage gives BAD_DATA lines): the 1 Hz types are there, and
+    # nothing but the types asked for (HOME_POSITION, 0.2 Hz, may not come in a run this short)
+    kinds = {ln.split("{", 1)[0].split()[-1] for ln in dump.stdout.splitlines() if "{" in ln}
+    assert dump.returncode == 0 and {"SYS_STATUS", "GPS_RAW_INT"} <= kinds <= {
+        "SYS_STATUS", "HOME_POSITION", "GPS_RAW_INT"}, (kinds, dump.stdout[-500:])

@@ -116,3 +116,5 @@ def test_gcs_sysid_left_at_255_is_reported_and_nothing_moves(tmp_path):
     assert "255" in line and "245" in line, ap_err
     e = run["emulator"]
     assert np.all(e["cmd_thrust"] == 0.0) and np.all(e["cmd_steer"] == 0.0)
+    # because the boat ignored what the autopilot sent, as a Rover does, not because nothing came
+    assert "MANUAL_CONTROL from system 245 ignored" in emu_err, emu_err

@@ -230,11 +230,15 @@ def test_random_bytes_never_raise():
     rng = random.Random(14)
     mav = new_mav(255, 190)
     heads = [bytes([0xFD, n, 0, 0, 0, 1, 1, i, 0, 0]) for n, i in ((28, 30), (28, 32), (81, 93), (9, 0), (52, 24))]
+    split = 0
     for _ in range(5000):
         data = rng.choice(heads) + rng.randbytes(rng.randrange(0, 120))
         out = decode_datagram(mav, data)
-        if out is not None:
-            assert out[0] == [] or all(key(m) for m in out[0])
+        if out is not None:  # whole v2 frames by their headers: what pymavlink's parser gives
+            want, want_bad = reference(data)
+            assert (out[1], out[2], [key(m) for m in out[0]]) == (want_bad, 0, [key(m) for m in want]), data.hex()
+            split += 1
+    assert split > 20, split  # the comparison was made (35 times of 5000 here)
 
 
 def test_command_decoders_give_the_same_answer_on_records_and_messages():

@@ -143,5 +143,7 @@ def test_random_bytes_never_raise():
     rng = random.Random(7)
     mav = new_mav(255, 190)
     for _ in range(3000):
-        msgs, n_bad = parse_datagram(mav, rng.randbytes(rng.randint(0, 400)))
-        assert n_bad >= 0 and all(key(m) for m in msgs)
+        data = rng.randbytes(rng.randint(0, 400))
+        msgs, n_bad = parse_datagram(mav, data)
+        want, want_bad = reference(data)  # and gives what pymavlink's parser gives
+        assert (n_bad, [key(m) for m in msgs]) == (want_bad, [key(m) for m in want]), data.hex()

@@ -14,6 +14,7 @@ import socket
 import time
 
 import pytest
+from pydantic import ValidationError
 
 from drivers.mav import mavlink2, new_mav, pack
 from drivers.mavlink_codec import encode_heartbeat, encode_hil_actuator_controls, HilCommand
@@ -62,7 +63,7 @@ def test_our_signature_is_pymavlinks_both_ways():
     assert m.get_type() == "ATTITUDE" and m._signed and ours[-13] == 9
     rx2 = new_mav(245, 191)
     rx2.signing.secret_key = OTHER
-    with pytest.raises(Exception):
+    with pytest.raises(mavlink2.MAVError, match="Invalid signature"):
         rx2.decode(bytearray(ours))
 
 
@@ -105,9 +106,9 @@ def test_far_future_timestamp_is_refused_and_does_not_lock_the_sender_out():
     pm = new_mav(245, 191)
     pm.signing.secret_key = KEY
     pm.signing.timestamp = mavlink_time(T0)
-    with pytest.raises(Exception):
+    with pytest.raises(mavlink2.MAVError, match="Invalid signature"):
         pm.decode(bytearray(forged_key))
-    with pytest.raises(Exception):  # locked out
+    with pytest.raises(mavlink2.MAVError, match="Invalid signature"):  # locked out
         pm.decode(bytearray(Signing(KEY, clock=Clock(T0 + 1.0)).sign(attitude(mav))))
 
 
@@ -226,9 +227,9 @@ def test_config_signing_keys_are_checked():
     from shipbase.config import HilConfig
 
     assert HilConfig().signing.key_file == ""
-    with pytest.raises(Exception):
+    with pytest.raises(ValidationError, match="link_id"):
         HilConfig.model_validate({"signing": {"link_id": 300}})
-    with pytest.raises(Exception):
+    with pytest.raises(ValidationError, match="keyfile"):  # a misspelt key is refused, not ignored
         HilConfig.model_validate({"signing": {"keyfile": "x"}})
 
 
