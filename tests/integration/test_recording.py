@@ -262,8 +262,9 @@ def _second_signal_run(d):
     procs = {"autopilot": ap, "plant-emulator": emu}
     try:
         deadline = time.monotonic() + 60.0
-        while (read_progress(d / "progress") or 0.0) < 1.0 and time.monotonic() < deadline:
-            assert all(p.poll() is None for p in procs.values())
+        while (read_progress(d / "progress") or 0.0) < 1.0:  # the run is going
+            assert all(p.poll() is None for p in procs.values()) and time.monotonic() < deadline, \
+                "the run did not reach 1 s"
             time.sleep(0.05)
         for p in procs.values():
             p.send_signal(signal.SIGINT)
@@ -371,7 +372,8 @@ def test_a_second_signal_during_cleanup_does_not_crash_either_process(stopped):
     r = stopped["second"]()
     for name, rc in r["rc"].items():
         assert rc == 0 and "Traceback" not in r["err"][name], (name, r["err"][name])
-        assert "stopped by signal" in r["err"][name]
+        # stopped in the run (its own line), not before it started
+        assert "stopped by signal" in r["err"][name] and "before the run started" not in r["err"][name]
     for part in r["parts"]:
         verify(part)
 
