@@ -75,6 +75,7 @@ class Results:
         self.details: dict[str, Any] = {}
         self.started = time.time()
         self.loadavg_start = _loadavg()
+        self.cpu_start = cpu_times()
         # the code measured: taken at the start (the run itself rewrites tracked
         # files such as results/campaign.json, which must not count as changes)
         self.git = git_info()
@@ -122,6 +123,7 @@ class Results:
                 "wall_s": round(finished - self.started, 1),
                 "loadavg_start": self.loadavg_start,
                 "loadavg_end": _loadavg(),
+                "cpu": cpu_share(self.cpu_start, cpu_times()),
                 "git": self.git,
             },
             "results": self.entries,
@@ -146,6 +148,35 @@ def _portable(arg: str) -> str:
 
 def _iso(t: float) -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t))
+
+
+def cpu_times() -> tuple[float, float] | None:
+    """The whole machine's CPU seconds so far (Linux: /proc/stat): (busy, steal). Busy is
+    user, nice, system, irq and softirq; steal is the time a virtual machine's CPUs were
+    ready to run and the hypervisor ran something else. None elsewhere."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+        hz = os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError):
+        return None
+    if len(fields) < 9 or fields[0] != "cpu":
+        return None
+    user, nice, system, _idle, _iowait, irq, softirq, steal = (int(x) for x in fields[1:9])
+    return (user + nice + system + irq + softirq) / hz, steal / hz
+
+
+def cpu_share(start: tuple[float, float] | None, end: tuple[float, float] | None) -> dict | None:
+    """The machine's CPU over a run: busy and stolen seconds, and the stolen share of the
+    CPU the run's machine wanted (steal / (busy + steal)). On a shared virtual machine the
+    timing figures are only comparable between runs with a similar share: on 2026-12-21 a
+    35 s lockstep benchmark here had 18.7 s stolen against 28.2 s run (40 %)."""
+    if start is None or end is None:
+        return None
+    busy, steal = end[0] - start[0], end[1] - start[1]
+    want = busy + steal
+    return {"busy_s": round(busy, 1), "steal_s": round(steal, 1),
+            "steal_share": round(steal / want, 3) if want > 0 else 0.0}
 
 
 def _loadavg() -> list[float] | None:

@@ -84,9 +84,12 @@ def _provenance(data: dict) -> str:
     load = run.get("loadavg_start")
     load_text = f"; load average {load[0]:g} at the start, {run['loadavg_end'][0]:g} at the end" if (
         load and run.get("loadavg_end")) else ""
+    cpu = run.get("cpu")
+    steal_text = (f"; the hypervisor took {100 * cpu['steal_share']:.0f} % of the CPU the run wanted "
+                  f"({cpu['steal_s']:g} s stolen against {cpu['busy_s']:g} s run)") if cpu else ""
     return (f"Measured by `{run.get('command', 'benchmarks/run.py')}` on {date}: {m.get('cpu_model', 'unknown CPU')}, "
             f"{m.get('cores', '?')} cores, Python {m.get('python', '?')}, {m.get('os', '')}; commit {commit}"
-            f"{load_text}.")
+            f"{load_text}{steal_text}.")
 
 
 def render(data: dict) -> str:

@@ -6,6 +6,7 @@ asserts a speed."""
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -68,6 +69,26 @@ def test_written_json_has_machine_and_no_absolute_paths(tmp_path):
     assert list(data["results"]) == list(r.entries)  # the order they were recorded in
     assert data["details"]["profile"] == {"x": 1.235}
     assert str(ROOT) not in text and str(tmp_path) not in text
+
+
+def test_a_run_records_the_machines_cpu_and_what_the_hypervisor_took(monkeypatch):
+    """busy and steal seconds from /proc/stat over the run, and the stolen share: the timing
+    figures of a shared virtual machine are only comparable at a similar share."""
+    real = benchjson.cpu_times
+    ticks = iter([(100.0, 10.0), (130.0, 30.0)])
+    monkeypatch.setattr(benchjson, "cpu_times", lambda: next(ticks))
+    r = benchjson.Results()
+    assert r.to_dict()["run"]["cpu"] == {"busy_s": 30.0, "steal_s": 20.0, "steal_share": 0.4}
+    assert benchjson.cpu_share(None, (1.0, 1.0)) is None
+    now = real()
+    if os.path.exists("/proc/stat"):  # Linux: real counters, growing
+        busy, steal = now
+        assert busy > 0 and steal >= 0
+        later = real()
+        assert later[0] >= busy and later[1] >= steal
+    text = readme_table._provenance({"machine": {"cores": 2}, "run": {"cpu": {"busy_s": 30.0, "steal_s": 20.0,
+                                                                                  "steal_share": 0.4}}})
+    assert "the hypervisor took 40 % of the CPU the run wanted (20 s stolen against 30 s run)" in text
 
 
 def test_render_tables_from_json():
