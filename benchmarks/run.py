@@ -21,6 +21,7 @@ benchmarks/results/latest.json; a partial one only with --json).
 
 from __future__ import annotations
 
+import json
 import statistics
 import sys
 
@@ -326,6 +327,10 @@ def _finish(path: Path | None) -> None:
     n = len(bench.RESULTS.entries)
     missed = [k for k, e in bench.RESULTS.entries.items() if e["met"] is False]
     print(f"{n} results written to {shown}; targets not met: {', '.join(missed) if missed else 'none'}")
+    cpu = json.loads(out.read_text())["run"].get("cpu")
+    if cpu:  # a shared virtual machine's timing figures compare only at a similar share
+        print(f"the machine's CPU over the run: {cpu['busy_s']:g} s run, {cpu['steal_s']:g} s stolen by the "
+              f"hypervisor ({100 * cpu['steal_share']:.0f} % of what it wanted)")
 
 
 if __name__ == "__main__":
