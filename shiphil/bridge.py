@@ -81,7 +81,7 @@ def _merge_parts(parts: list[Path], rrd) -> tuple[str | None, bool]:
     try:
         if present:
             merge(present, rrd)
-    except (RuntimeError, OSError, ValueError) as exc:
+    except (RuntimeError, OSError) as exc:  # merge's own failure, or the output's directory
         if not existed and Path(rrd).is_file():  # what a failed merge wrote is no recording
             Path(rrd).unlink(missing_ok=True)
         stem = Path(rrd).with_suffix("")

@@ -781,6 +781,7 @@ def rerun_cli(args: Sequence[str], timeout_s: float = 120.0):
 
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
+MERGE_TIMEOUT_S = 120.0
 
 
 def merge(parts: Iterable[str | Path], out: str | Path) -> None:
@@ -792,9 +793,9 @@ def merge(parts: Iterable[str | Path], out: str | Path) -> None:
     parts = [str(p) for p in parts]
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     try:
-        r = rerun_cli(["rrd", "merge", *parts, "-o", str(out)])
+        r = rerun_cli(["rrd", "merge", *parts, "-o", str(out)], timeout_s=MERGE_TIMEOUT_S)
     except subprocess.TimeoutExpired:
-        raise RuntimeError("rerun rrd merge failed: no answer within 120 s") from None
+        raise RuntimeError(f"rerun rrd merge failed: no answer within {MERGE_TIMEOUT_S:g} s") from None
     if r.returncode != 0:
         lines = [ln for ln in _ANSI.sub("", r.stderr).strip().splitlines() if ln.strip()]
         raise RuntimeError(f"rerun rrd merge failed: {lines[-1] if lines else f'exit {r.returncode}'}")

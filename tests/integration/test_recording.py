@@ -439,7 +439,7 @@ def test_a_run_streamed_to_a_viewer_reaches_it_whole(tmp_path):
         assert reader.blueprints()
         rec = read_scalars(got)
     e, a = run["emulator"], run["autopilot"]
-    n = 150
+    n = int(round(3.0 * s.control_rate_hz))  # every step of the 3 s
     t, x = rec["/truth/x"]
     assert len(t) == len(e["stamp_us"]) == n
     np.testing.assert_array_equal(np.round(t * 1e6), e["stamp_us"])
@@ -489,7 +489,8 @@ def test_a_recording_that_cannot_be_written_keeps_its_parts_and_says_so(tmp_path
         assert not (tmp_path / "run.autopilot.rrd").exists()
     for part in kept:
         verify(part)
-    assert len(read_scalars(kept[1])["/truth/x"][0]) == 50
-    assert len(read_scalars(kept[0])["/estimate/y"][0]) == 50
+    n = int(round(1.0 * s.control_rate_hz))  # every step of the 1 s
+    assert len(read_scalars(kept[1])["/truth/x"][0]) == n
+    assert len(read_scalars(kept[0])["/estimate/y"][0]) == n
     if not movable:
         shutil.rmtree(kept[0].parent)
