@@ -60,6 +60,7 @@ class CoreState(NamedTuple):
 
 
 NO_NAV = (math.nan, math.nan, math.nan)
+NO_MEASUREMENT = NavMeasurement()  # a step of the filter with nothing measured: its prediction
 _new = tuple.__new__  # NamedTuples of every step built without their generated __new__ (a Python call each)
 
 
@@ -239,6 +240,35 @@ class AutopilotCore:
             steer = min(max(steer, lo_s), hi_s)
         return (thrust, steer, tau_u_cmd, tau_r, lo_s, hi_s, est, ref, internals, loads, mode, ctrl_state, filt,
                 ost, alarms, nav)
+
+    def coast(self, cs: CoreState, n: int, thrust_N: float, steer: float) -> tuple[CoreState, list[str]]:
+        """``n`` steps missed (the realtime loop was held up past them): no
+        sample, no command; what went on meanwhile, predicted. The vessel held
+        the last demand (``thrust_N``, ``steer``): the actuator belief advances
+        under it; the navigation filter predicts over each missed step, so the
+        next sample is compared with where the ship has got to (not taken for
+        a jump of the whole gap) and the filter's step count stays the
+        mission's; the observer restarts its difference (its next update
+        would otherwise take the gap's velocity change for one step's) and
+        holds its loads. The controller's state is kept. The complementary
+        filter has no prediction: its next sample closes the gap.
+        Returns the state and the filter's alarms over the gap."""
+        act, filt, applied = cs.act, cs.filt, cs.applied
+        ekf = filt is not None and isinstance(self.filter, NavEkf)
+        prev = cs.obs.prev if self.observer is not None else None
+        u = prev[0] if prev is not None else 0.0
+        alarms: list[str] = []
+        acts = self.actuators
+        for _ in range(n):
+            if ekf:
+                filt, nout = self.filter.step(filt, NO_MEASUREMENT, *applied)
+                u = nout.estimate.u
+                alarms.extend(f"navigation filter: {a}" for a in nout.alarms)
+            b1 = acts.advance(act, thrust_N, steer, self.Ts)
+            applied = acts.applied(act, b1, u)
+            act = b1
+        obs = cs.obs._replace(prev=None) if self.observer is not None else cs.obs
+        return cs._replace(act=act, filt=filt, obs=obs, applied=applied), alarms
 
     def prepare(self, t: float) -> None:
         """Sample the reference of the step at mission time ``t`` now (lockstep:

@@ -116,7 +116,8 @@ class Autopilot:
         self.alarms: list[str] = []
         self.cstate = self.core.initial()
         self.last_est_wall = -math.inf
-        self.overruns = 0
+        self.overruns = 0  # realtime: steps woken more than a period late, and hold-ups (steps skipped)
+        self.steps_skipped = 0
         self.tx_commands = 0
         self.first_stamp = None
         self.pending = None
@@ -594,7 +595,8 @@ class Autopilot:
         latest = self.pending
         k0 = 0 if not self.resumed else max(0, math.ceil(mc.mission_now(clock.now()) / Ts - 1e-6))
         last_hb = clock.now()
-        for k in range(k0, n_end):
+        k = k0
+        while k < n_end:
             t = k * Ts
             target = mc.start_usec + round(t * 1e6)
             while True:  # until the deadline (and, without this instant's sample, its grace), taking samples
@@ -608,21 +610,25 @@ class Autopilot:
                     break
                 e = self._wait(min(deadline - now, 0.005) if now < deadline else end - now, t)
                 if e is not None:
-                    arrival = clock.now()
-                    if mc.observe(e.time_usec, arrival) == "ahead":
-                        self._alarm(f"state stamped {(e.time_usec - mc.vessel_now_usec(arrival)) / 1e6:.3f} s ahead "
-                                    f"of the vessel's clock refused at t = {t:.2f} s", t, key="stamp_ahead")
-                    else:
-                        latest = e
-                        self.last_est_wall = arrival
-                    while mc.events:
-                        self._alarm(f"{mc.events.pop(0)} (t = {t:.2f} s)", t)
-                    if mc.start_usec != self.mission_start_usec:  # re-anchored: the mission file follows
-                        self.mission_start_usec = mc.start_usec
-                        if self.on_mission_start is not None:
-                            self.on_mission_start(mc.start_usec, True)
+                    latest = self._take(e, latest, t)
             self._check_refused(t)
             wake = clock.now()
+            if k + 1 < n_end and wake >= mc.deadline(t + Ts):
+                # woken past a later step's deadline: the loop was held up (a loaded machine, the
+                # process stopped). A fixed-rate loop does not replay the steps it missed: their
+                # commands would all be late, each on the newest sample (a stamp ahead of its step:
+                # the filter took the sample for a jump of the whole gap). What came meanwhile is
+                # taken, the missed steps coasted (core.coast) and the loop goes on at the step due now
+                for _ in range(1000):
+                    e = self._wait(0.0, t)
+                    if e is None:
+                        break
+                    latest = self._take(e, latest, t)
+                j = min(n_end - 1, math.floor(mc.mission_now(clock.now() - mc.lead) / Ts + 1e-6))
+                if j > k:
+                    self._skip(t, j - k, (wake - deadline) * 1e3)
+                    k = j
+                    continue
             lateness = (wake - deadline) * 1e3
             if lateness > period * 1e3:
                 self.overruns += 1
@@ -631,6 +637,38 @@ class Autopilot:
             else:
                 fresh = (wake - self.last_est_wall) * self.hil.speed_factor <= self.hil.stale_s
             self.step(t, latest, fresh, lateness)
+            k += 1
+
+    def _take(self, e, latest, t: float):
+        """A sample come in: onto the mission clock (refused if stamped ahead of the vessel's
+        clock); the newest sample now."""
+        mc = self.mclock
+        arrival = self.clock.now()
+        if mc.observe(e.time_usec, arrival) == "ahead":
+            self._alarm(f"state stamped {(e.time_usec - mc.vessel_now_usec(arrival)) / 1e6:.3f} s ahead "
+                        f"of the vessel's clock refused at t = {t:.2f} s", t, key="stamp_ahead")
+        else:
+            latest = e
+            self.last_est_wall = arrival
+        while mc.events:
+            self._alarm(f"{mc.events.pop(0)} (t = {t:.2f} s)", t)
+        if mc.start_usec != self.mission_start_usec:  # re-anchored: the mission file follows
+            self.mission_start_usec = mc.start_usec
+            if self.on_mission_start is not None:
+                self.on_mission_start(mc.start_usec, True)
+        return latest
+
+    def _skip(self, t: float, n: int, late_ms: float) -> None:
+        """``n`` steps from mission time ``t`` missed: counted, alarmed, coasted (the vessel
+        holds the last command sent)."""
+        self.overruns += 1
+        self.steps_skipped += n
+        held = (0.0, 0.0) if self._ans_thrust is None else (self._ans_thrust, self._ans_steer)
+        self.cstate, alarms = self.core.coast(self.cstate, n, *held)
+        for text in alarms:
+            self._alarm(f"{text} at t = {t:.2f} s", t)
+        self._alarm(f"control loop held up {late_ms:.0f} ms at t = {t:.2f} s: {n} step(s) skipped, not replayed; "
+                    f"on at t = {t + n * self.Ts:.2f} s with the newest sample", t, key="overrun")
 
     def _check_refused(self, t: float) -> None:
         """Alarm on the assembler's refusals of stamps ahead of the vessel's clock."""
@@ -653,6 +691,7 @@ class Autopilot:
             "recoveries": self.sup.recoveries,
             "tx_commands": self.tx_commands,
             "overruns": self.overruns,
+            "steps_skipped": self.steps_skipped,
             "jump_rejects": self.sup.jump_rejects,
             "jump_refusals": self.sup.jump_refusals,
             "time_rejects": self.sup.time_rejects,

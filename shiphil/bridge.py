@@ -610,6 +610,8 @@ def summarise(run: dict, scenario, controller: str, mode: str) -> dict:
             "lateness_ms": {"p50": late.percentile(50), "p99": late.percentile(99), "max": late.max},
             "compute_us": {"p50": comp.percentile(50), "p99": comp.percentile(99)},
             "overruns": int(a["overruns"]),
+            # realtime: the steps a held-up loop missed and did not replay (autopilot/process.py)
+            "steps_skipped": int(a.get("steps_skipped", 0)),
             # vessel side: a state sample sent -> the command answering it received
             "sensor_to_command_ms": _latency(run["emulator"]),
         },

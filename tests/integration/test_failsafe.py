@@ -144,7 +144,10 @@ def _ok(r) -> None:
     assert r["rc"] == (0, 0), r["stderr"]
     assert r["proxy_error"] is None
     a = r["autopilot"]
-    assert len(a["t"]) == round(r["duration_s"] / TS)
+    # a row per step, but for the steps a held-up loop missed and did not replay (counted): on
+    # this 2-core host in a loaded suite, up to 19 in 9 s; the SIGSTOP run's own 2 s
+    assert len(a["t"]) + int(a["steps_skipped"]) == round(r["duration_s"] / TS)
+    assert np.all(np.diff(a["t"]) > 0)
     # no NaN ever commanded: every row's normalised command is finite
     assert np.isfinite(a["thrust_n"]).all() and np.isfinite(a["steer_n"]).all()
     assert (np.abs(a["thrust_n"]) <= 1).all() and (np.abs(a["steer_n"]) <= 1).all()
@@ -215,6 +218,8 @@ def test_stream_drop_holds_control_until_stale_limit(runs):
 def test_autopilot_stopped_emulator_watchdog(runs):
     r = runs["sigstop"]
     _ok(r)
+    # the autopilot's own view of the stop: its steps in it skipped (not replayed back to back)
+    assert int(r["autopilot"]["steps_skipped"]) >= (STOP_FOR - 0.1) / TS
     e = r["emulator"]
     assert int(e["watchdog_events"]) >= 1
     wd = e["watchdog"] > 0.5

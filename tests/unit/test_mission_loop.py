@@ -109,3 +109,60 @@ def test_a_vessel_restart_mid_run_re_anchors_and_the_mission_start_follows():
     assert len(starts) == 2 and starts[1][1] and starts[1][0] == ap.mission_start_usec
     d = _drift(ap)
     assert np.abs(d[t > 3.2]).max() <= 0.1
+
+
+class _Stall:
+    """The autopilot process held up for ``hold_s`` of the clock once (a loaded machine, a
+    SIGSTOP): inside the ``n``-th command it sends, or inside a wait for the vessel."""
+
+    def __init__(self, clock, hold_s: float, n: int):
+        self.clock, self.hold_s, self.n, self.calls = clock, hold_s, n, 0
+
+    def wrap(self, fn):
+        def held(*a, **kw):
+            self.calls += 1
+            if self.calls == self.n:
+                self.clock.advance_to(self.clock.now() + self.hold_s)
+            return fn(*a, **kw)
+        return held
+
+
+@pytest.mark.parametrize("where", ["send", "wait"])
+def test_a_loop_held_up_skips_the_missed_steps_and_the_filter_coasts_over_them(where):
+    """Held up 0.3 s at 2 s (15 periods): the steps missed are not replayed (they were, back
+    to back, each on the newest sample or on the one before the hold-up: stamps up to 0.3 s
+    off their steps, and the navigation filter rejected a good sample as a jump), the filter
+    predicts over them, and the loop goes on at the step due with the sample of its instant."""
+    arr = _delayed(6.0, seed=8, delay=0.003, jitter=0.001)
+    base, _, _, _ = _autopilot(arr)
+    base.run(5.0)
+    ap, src, port, clock = _autopilot(arr)
+    stall = _Stall(clock, 0.3, 100)
+    if where == "send":
+        port.send = stall.wrap(port.send)
+    else:
+        src.poll = stall.wrap(src.poll)
+    ap.run(5.0)
+    h, hb = ap.history(), base.history()
+    t = h["t"]
+    # the slots missed are counted, not run: every row is a step of its own time, once
+    assert ap.overruns == 1 and 13 <= ap.steps_skipped <= 16, (ap.overruns, ap.steps_skipped)
+    assert ap.counters()["steps_skipped"] == ap.steps_skipped
+    assert len(t) + ap.steps_skipped == len(hb["t"]) == int(round(5.0 / TS))
+    assert np.all(np.diff(t) > 0) and np.isin(np.round(t / TS), np.round(hb["t"] / TS)).all()
+    assert np.diff(t).max() == pytest.approx((ap.steps_skipped + 1) * TS)
+    # each step on the sample of its instant, the one after the hold-up too
+    assert np.abs(_drift(ap)).max() <= TS + 1e-9
+    # a command per step, none for a missed one
+    assert ap.tx_commands == len(t) and len(port.sent) == len(t)
+    # said once, with what was skipped
+    held = [a for a in ap.alarms if a.startswith("control loop held up")]
+    assert len(held) == 1 and f"{ap.steps_skipped} step(s) skipped" in held[0], ap.alarms
+    # the filter coasted: no alarm the run without the hold-up did not have, and its estimate
+    # after the gap where the undisturbed run's was (the scripted ship is on the line)
+    nav = lambda alarms: {a.split(" at t = ")[0] for a in alarms if a.startswith("navigation filter")}  # noqa: E731
+    assert nav(ap.alarms) <= nav(base.alarms), (ap.alarms, base.alarms)
+    after = t > t[np.argmax(np.diff(t))]
+    common = np.isin(np.round(hb["t"] / TS), np.round(t[after] / TS))
+    assert np.abs(h["x"][after] - hb["x"][common]).max() < 0.05
+    assert np.abs(h["y"][after] - hb["y"][common]).max() < 0.05
