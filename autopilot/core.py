@@ -49,6 +49,20 @@ def resolve_filter(kind: str, sensors: str) -> str:
     return kind
 
 
+def at_step_time(meas: Measured, pos_age_s: float, att_age_s: float) -> Measured:
+    """The measured state carried from its stamps to the step's time: the
+    position moved on with its velocity over ``pos_age_s`` (the step's time
+    minus the position's stamp), the heading with its yaw rate over
+    ``att_age_s``; velocities as measured. In realtime a step can take a
+    sample a period older than itself (its message late past the deadline):
+    taken as the step's own it is a step's motion behind (0.2 m at 10 m/s),
+    which the navigation filter rejected as an outlier under RTK noise."""
+    x, y, psi, u, v, r = meas
+    c, s = math.cos(psi), math.sin(psi)
+    return _new(Measured, (x + (u * c - v * s) * pos_age_s, y + (u * s + v * c) * pos_age_s, psi + r * att_age_s,
+                           u, v, r))
+
+
 class CoreState(NamedTuple):
     ctrl: Any
     obs: ObserverState
@@ -147,12 +161,21 @@ class AutopilotCore:
     def step(self, cs: CoreState, meas: Measured, t: float) -> tuple[CoreState, CoreStep]:
         return self.finish(cs, self.command(cs, meas, t), t)
 
-    def command(self, cs: CoreState, meas: Measured, t: float) -> tuple:
+    def command(self, cs: CoreState, meas: Measured, t: float, held_pos: bool = False,
+                held_att: bool = False) -> tuple:
         """The first part of :meth:`step`: everything the actuator demands need
         (filter, observer update, guidance, law, allocation). ``thrust, steer =
         pre[0], pre[1]`` can be sent before :meth:`finish` (the actuator belief,
         the observer's store, the monitor, the step's records) completes the
-        step: ``finish(cs, command(cs, meas, t), t)`` is :meth:`step`, to the bit."""
+        step: ``finish(cs, command(cs, meas, t), t)`` is :meth:`step`, to the bit.
+
+        ``held_pos`` / ``held_att``: the position and velocity / the heading and
+        yaw rate in ``meas`` are the ones an earlier step had (no newer message
+        came in time: realtime): the navigation filter predicts them instead of
+        fusing a measurement one step old as this step's (a jump of a step's
+        motion, 0.2 m at 10 m/s: rejected as an outlier under RTK noise, fused
+        as a lag under noisier sensors). Not a frozen sensor: that is the same
+        value with new stamps, which the filter watches for itself."""
         Ts = self.Ts
         ra = self._ref_ahead[0]
         ref = ra[1] if ra is not None and ra[0] == t else self.traj.sample(t)
@@ -163,6 +186,10 @@ class AutopilotCore:
             est, filt = meas, None
         elif isinstance(self.filter, NavEkf):
             z = _new(NavMeasurement, (*meas, None, None, None, None)) if len(meas) == 6 else NavMeasurement(*meas)
+            if (held_pos or held_att) and cs.filt is not None:
+                z = z._replace(**({"x": None, "y": None, "u": None, "v": None, "vn": None, "ve": None}
+                                  if held_pos else {}),
+                               **({"psi": None, "r": None, "ax": None, "ay": None} if held_att else {}))
             if cs.filt is None:
                 filt = self.filter.initial(z)
                 est = meas

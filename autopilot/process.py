@@ -45,7 +45,7 @@ import time
 import numpy as np
 
 from autopilot.controller import Measured
-from autopilot.core import AutopilotCore
+from autopilot.core import AutopilotCore, at_step_time
 from autopilot.mission_clock import MissionClock
 from autopilot.ports import MavlinkCommandPort, MavlinkStateSource
 from autopilot.supervisor import VesselSupervisor
@@ -118,6 +118,11 @@ class Autopilot:
         self.last_est_wall = -math.inf
         self.overruns = 0  # realtime: steps woken more than a period late, and hold-ups (steps skipped)
         self.steps_skipped = 0
+        # the position and attitude stamps the last control step used; the control steps whose
+        # position / attitude was one of them again (predicted by the filter, not fused again)
+        self._used_stamps: tuple[int | None, int | None] = (None, None)
+        self.held_pos_steps = 0
+        self.held_att_steps = 0
         self.tx_commands = 0
         self.first_stamp = None
         self.pending = None
@@ -334,7 +339,16 @@ class Autopilot:
         xy = d.xy
         meas = _new(Measured, (xy[0], xy[1], est.psi_rad, est.u_m_s, est.v_m_s, est.r_rad_s))
         cs0 = self.cstate
-        pre = self.core.command(cs0, meas, t)
+        # a quantity no newer than the last control step's (its message late): predicted, not fused again
+        pos_s, att_s = est.pos_stamp_usec, est.att_stamp_usec
+        held_pos, held_att = pos_s == self._used_stamps[0], att_s == self._used_stamps[1]
+        if self.mode == "realtime" and self.mclock.start_usec is not None:
+            # the sample carried to the step's time (a late message's is a period older than the
+            # step); integer microseconds, so a sample of the step's own instant is taken as it is
+            t_us = self.mclock.start_usec + round(t * 1e6)
+            if t_us != pos_s or t_us != att_s:
+                meas = at_step_time(meas, (t_us - pos_s) / 1e6, (t_us - att_s) / 1e6)
+        pre = self.core.command(cs0, meas, t, held_pos, held_att)
         thrust, steer = pre[0], pre[1]
         if not (math.isfinite(thrust) and math.isfinite(steer)):
             self.sup.fault("controller produced a non-finite command")
@@ -343,6 +357,9 @@ class Autopilot:
             return
         n = self._send(stamp, thrust, steer)  # the command out first; the step's bookkeeping after it
         self.cstate, out = self.core.finish(cs0, pre, t)
+        self._used_stamps = (pos_s, att_s)
+        self.held_pos_steps += held_pos
+        self.held_att_steps += held_att
         self._ages = self._row_ages(est, now)
         for text in out.alarms:
             self._alarm(f"{text} at t = {t:.2f} s", t)
@@ -692,6 +709,8 @@ class Autopilot:
             "tx_commands": self.tx_commands,
             "overruns": self.overruns,
             "steps_skipped": self.steps_skipped,
+            "held_position_steps": self.held_pos_steps,
+            "held_attitude_steps": self.held_att_steps,
             "jump_rejects": self.sup.jump_rejects,
             "jump_refusals": self.sup.jump_refusals,
             "time_rejects": self.sup.time_rejects,

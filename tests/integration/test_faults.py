@@ -160,7 +160,9 @@ def test_emulator_killed_autopilot_goes_neutral_within_stale_s_and_runs_on(kills
     # mission time is not that clock: the phase lock moves the deadlines)
     late, age, fs = h["lateness_ms"] / 1e3, h["age_position_ms"] / 1e3, h["failsafe"] > 0.5
     stamp, tx = h["stamp_us"], (h["thrust_n"], h["steer_n"])
-    assert len(stamp) == round(duration / Ts)
+    # a row per step of the mission, but for steps a held-up loop skipped (a loaded host; counted)
+    assert len(stamp) + int(h["steps_skipped"]) == round(duration / Ts)
+    assert int(h["steps_skipped"]) <= 0.1 * round(duration / Ts)
     after = np.flatnonzero(stamp == stamp[-1])  # the steps on the last state before the kill
     assert h["t"][-1] - h["t"][after[0]] > 1.0  # ... and the run went on for seconds without one
     k = int(after[np.argmax(fs[after])])  # the first neutral step on it

@@ -166,3 +166,40 @@ def test_a_loop_held_up_skips_the_missed_steps_and_the_filter_coasts_over_them(w
     common = np.isin(np.round(hb["t"] / TS), np.round(t[after] / TS))
     assert np.abs(h["x"][after] - hb["x"][common]).max() < 0.05
     assert np.abs(h["y"][after] - hb["y"][common]).max() < 0.05
+
+
+def _late_pairs(t_end: float, every: int = 25, extra: float = 0.03, delay: float = 0.003):
+    """Samples every period, ``delay`` after their stamp; two in every ``every`` (from 1 s)
+    ``extra`` later still, in order: their steps find the sample before, and the next step a
+    sample a period or two older than itself."""
+    out, last = [], -1.0
+    for k in range(int(round(t_end / TS)) + 1):
+        t = k * TS
+        a = max(last + 1e-4, t + delay + (extra if k % every in (0, 1) and k > 50 else 0.0))
+        last = a
+        out.append((a, sample(t)))
+    return out
+
+
+def test_late_messages_are_neither_fused_twice_nor_taken_for_the_step_s_own():
+    """Found in realtime Rover runs on a loaded host (19 position outlier alarms in three 24 s
+    runs, 0.2 m each: a step's motion at 10 m/s): a step whose message was late used the
+    sample before it, and the filter fused it again as this step's; the next step took a
+    sample a period or two old for its own. Now a held quantity is predicted, not fused, and
+    a late one carried to the step's time with its own velocity."""
+    on_time, _, _, _ = _autopilot(_delayed(6.0, seed=9, delay=0.003, jitter=0.0))
+    on_time.run(5.0)
+    ap, _, _, _ = _autopilot(_late_pairs(6.0))
+    ap.run(5.0)
+    h = ap.history()
+    used = (h["stamp_us"] - ap.mission_start_usec) / 1e6
+    new = np.concatenate([[True], np.diff(h["stamp_us"]) != 0])
+    # the conditions happened: steps on a held sample, and steps on a new one a period or more old
+    assert ap.held_pos_steps >= 10 and ap.held_att_steps == ap.held_pos_steps, ap.held_pos_steps
+    assert np.count_nonzero(new & (h["t"] - used >= TS - 1e-9)) >= 5
+    assert len(h["t"]) == int(round(5.0 / TS)) and ap.steps_skipped == 0
+    nav = lambda alarms: {a.split(" at t = ")[0] for a in alarms if a.startswith("navigation filter")}  # noqa: E731
+    assert not [a for a in ap.alarms if "outlier" in a], ap.alarms
+    assert nav(ap.alarms) <= nav(on_time.alarms), (ap.alarms, on_time.alarms)
+    # and the estimate stayed on the scripted line (x = 10 t, y = t) to the centimetre
+    assert np.abs(h["x"] - 10.0 * h["t"]).max() < 0.01 and np.abs(h["y"] - h["t"]).max() < 0.01
