@@ -268,11 +268,14 @@ class AutopilotCore:
         return (thrust, steer, tau_u_cmd, tau_r, lo_s, hi_s, est, ref, internals, loads, mode, ctrl_state, filt,
                 ost, alarms, nav)
 
-    def coast(self, cs: CoreState, n: int, thrust_N: float, steer: float) -> tuple[CoreState, list[str]]:
+    def coast(self, cs: CoreState, n: int, thrust_N: float, steer: float,
+              hold_steps: int | None = None) -> tuple[CoreState, list[str]]:
         """``n`` steps missed (the realtime loop was held up past them): no
         sample, no command; what went on meanwhile, predicted. The vessel held
-        the last demand (``thrust_N``, ``steer``): the actuator belief advances
-        under it; the navigation filter predicts over each missed step, so the
+        the last demand (``thrust_N``, ``steer``) for ``hold_steps`` of them
+        (its command timeout; None: all), then its neutral (no thrust, rudder
+        amidships): the actuator belief advances under that; the navigation
+        filter predicts over each missed step, so the
         next sample is compared with where the ship has got to (not taken for
         a jump of the whole gap) and the filter's step count stays the
         mission's; the observer restarts its difference (its next update
@@ -286,7 +289,9 @@ class AutopilotCore:
         u = prev[0] if prev is not None else 0.0
         alarms: list[str] = []
         acts = self.actuators
-        for _ in range(n):
+        for i in range(n):
+            if hold_steps is not None and i == hold_steps:
+                thrust_N, steer = 0.0, 0.0
             if ekf:
                 filt, nout = self.filter.step(filt, NO_MEASUREMENT, *applied)
                 u = nout.estimate.u

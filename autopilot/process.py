@@ -118,6 +118,14 @@ class Autopilot:
         self.last_est_wall = -math.inf
         self.overruns = 0  # realtime: steps woken more than a period late, and hold-ups (steps skipped)
         self.steps_skipped = 0
+        # how long the vessel holds a command (a held-up loop's coast): hil.watchdog_s for the
+        # contract's vessel; an ArduPilot boat's RC_OVERRIDE_TIME, 3 s by default (ArduPilot's
+        # parameter reference), for MANUAL_CONTROL and RC overrides; CAN actuator nodes' supervision
+        profile = getattr(commands, "profile", "hil")
+        self.command_timeout_s = (3.0 if profile == "ardupilot" else scenario.can.command_timeout_s
+                                  if profile in ("dbc", "dronecan") else self.hil.watchdog_s)
+        self._sent_t = -math.inf  # mission time of the step whose command was sent last
+        self._step_t = 0.0
         # the position and attitude stamps the last control step used; the control steps whose
         # position / attitude was one of them again (predicted by the filter, not fused again)
         self._used_stamps: tuple[int | None, int | None] = (None, None)
@@ -236,6 +244,7 @@ class Autopilot:
             self.commands.send(stamp_us, thrust, steer)
         self.tx_commands += 1
         self._ans_stamp, self._ans_thrust, self._ans_steer = stamp_us, thrust, steer
+        self._sent_t = self._step_t
         return tn, sn
 
     def send_neutral(self, stamp_us: int, final: bool = False) -> None:
@@ -323,6 +332,7 @@ class Autopilot:
         """One control step at mission time ``t`` with the latest sample:
         supervise, control or neutral, publish, record."""
         c0 = time.perf_counter_ns()
+        self._step_t = t
         stamp = est.time_usec if est is not None else 0
         self._poll_commands(t)  # the actuator nodes' feedback, faults, silence (CAN)
         self._service(t)
@@ -681,7 +691,10 @@ class Autopilot:
         self.overruns += 1
         self.steps_skipped += n
         held = (0.0, 0.0) if self._ans_thrust is None else (self._ans_thrust, self._ans_steer)
-        self.cstate, alarms = self.core.coast(self.cstate, n, *held)
+        # the vessel holds it until its command timeout from the last command, then goes neutral
+        left = self._sent_t + self.command_timeout_s - t  # -inf before the first command: neutral held
+        hold = max(0, math.ceil(left / self.Ts - 1e-9)) if math.isfinite(left) else 0
+        self.cstate, alarms = self.core.coast(self.cstate, n, *held, hold_steps=hold)
         for text in alarms:
             self._alarm(f"{text} at t = {t:.2f} s", t)
         self._alarm(f"control loop held up {late_ms:.0f} ms at t = {t:.2f} s: {n} step(s) skipped, not replayed; "

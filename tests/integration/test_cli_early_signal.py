@@ -69,9 +69,11 @@ def test_sigint_during_the_imports_of_an_offline_run(tmp_path):
         seen.append(_one_clean_line(rc, err, delay))
     # the first delays land in the imports (they take a few hundred ms), the last ones in the run
     assert seen[:3] == [BEFORE] * 3, seen
-    if DURING not in seen:  # a machine so loaded that 0.9 s was still the imports: the run's case once more
-        rc, err, _ = _signal_at(3.0, args, cwd=tmp_path)
-        seen.append(_one_clean_line(rc, err, 3.0))
+    for late in (3.0, 6.0, 12.0):  # a machine so loaded that 0.9 s was still the imports (and 3 s, once)
+        if DURING in seen:
+            break
+        rc, err, _ = _signal_at(late, args, cwd=tmp_path)
+        seen.append(_one_clean_line(rc, err, late))
     assert seen[-1] == DURING, seen
     assert not list(tmp_path.iterdir())  # nothing written
 

@@ -220,6 +220,16 @@ def test_autopilot_stopped_emulator_watchdog(runs):
     _ok(r)
     # the autopilot's own view of the stop: its steps in it skipped (not replayed back to back)
     assert int(r["autopilot"]["steps_skipped"]) >= (STOP_FOR - 0.1) / TS
+    err = r["stderr"]["autopilot"]
+    assert err.count("control loop held up") == 1 and "step(s) skipped" in err, err
+    # and its filter predicted the vessel over the stop (the command held to the vessel's 1 s
+    # watchdog, then neutral): the samples after it fitted. Predicted with the command held
+    # throughout, the first was rejected as a yaw rate jump of 0.62 deg/s (each of 3 runs), and
+    # once as a velocity jump of 0.99 m/s; a loaded host's occasional sample outside the gate is
+    # a few hundredths of a m/s
+    jumps = [float(m.group(1)) for m in re.finditer(
+        r"(?:velocity|position|yaw_rate) innovation outlier \(jump of ([0-9.e+-]+) (?:m/s|m,|deg/s)", err)]
+    assert not [j for j in jumps if j > 0.3], err
     e = r["emulator"]
     assert int(e["watchdog_events"]) >= 1
     wd = e["watchdog"] > 0.5

@@ -83,3 +83,19 @@ def test_missed_steps_coasted_the_next_sample_fits():
     # not coasted, the same sample is a 3 m jump of the whole gap
     pre = core.command(cs, _on_line(t), t)
     assert any("position innovation outlier" in x for x in pre[14])
+
+
+def test_a_coast_past_the_vessel_s_command_timeout_goes_neutral():
+    """The vessel holds the last command for ``hold_steps`` of the missed steps, then applies
+    its neutral (its watchdog): the filter is then predicted without the thrust."""
+    core = _core()
+    cs = _run(core, 100)
+    thrust = 2.0e5
+    held, _ = core.coast(cs, 50, thrust, 0.0)
+    timed_out, _ = core.coast(cs, 50, thrust, 0.0, hold_steps=10)
+    never, _ = core.coast(cs, 50, thrust, 0.0, hold_steps=0)
+    assert held.act.thrust_N == pytest.approx(thrust)  # ideal actuators: the demand applied
+    assert timed_out.act.thrust_N == 0.0 and never.act.thrust_N == 0.0 and timed_out.applied == (0.0, 0.0)
+    # 10 steps of thrust went into the filter's prediction, not 50, nor none
+    u = lambda c: c.filt.xs[3]  # noqa: E731  the filter's surge speed
+    assert u(never) < u(timed_out) < u(held)

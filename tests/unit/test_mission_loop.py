@@ -203,3 +203,14 @@ def test_late_messages_are_neither_fused_twice_nor_taken_for_the_step_s_own():
     assert nav(ap.alarms) <= nav(on_time.alarms), (ap.alarms, on_time.alarms)
     # and the estimate stayed on the scripted line (x = 10 t, y = t) to the centimetre
     assert np.abs(h["x"] - 10.0 * h["t"]).max() < 0.01 and np.abs(h["y"] - h["t"]).max() < 0.01
+
+
+def test_a_loop_held_up_before_its_first_command_goes_on():
+    """Held up 0.3 s at the start, before any command was sent (the coast's hold time was
+    then -inf: an OverflowError ended a realtime Rover run in the suite)."""
+    ap, src, port, clock = _autopilot(_delayed(4.0, seed=10, delay=0.003, jitter=0.001))
+    src.poll = _Stall(clock, 0.3, 3).wrap(src.poll)
+    ap.run(3.0)
+    assert ap.tx_commands == 0 or port.sent[0][0] > 100.3  # nothing sent before the hold-up ended
+    assert ap.steps_skipped >= 10 and len(ap.history()["t"]) + ap.steps_skipped == int(round(3.0 / TS))
+    assert ap.tx_commands == len(ap.history()["t"]) and ap.failsafe_events == 0
