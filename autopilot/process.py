@@ -118,6 +118,7 @@ class Autopilot:
         self.last_est_wall = -math.inf
         self.overruns = 0  # realtime: steps woken more than a period late, and hold-ups (steps skipped)
         self.steps_skipped = 0
+        self.held_up_max_ms = 0.0  # the longest hold-up (from the first step missed); not in lateness_ms
         # how long the vessel holds a command (a held-up loop's coast): hil.watchdog_s for the
         # contract's vessel; an ArduPilot boat's RC_OVERRIDE_TIME, 3 s by default (ArduPilot's
         # parameter reference), for MANUAL_CONTROL and RC overrides; CAN actuator nodes' supervision
@@ -690,6 +691,7 @@ class Autopilot:
         holds the last command sent)."""
         self.overruns += 1
         self.steps_skipped += n
+        self.held_up_max_ms = max(self.held_up_max_ms, late_ms)
         held = (0.0, 0.0) if self._ans_thrust is None else (self._ans_thrust, self._ans_steer)
         # the vessel holds it until its command timeout from the last command, then goes neutral
         left = self._sent_t + self.command_timeout_s - t  # -inf before the first command: neutral held
@@ -722,6 +724,7 @@ class Autopilot:
             "tx_commands": self.tx_commands,
             "overruns": self.overruns,
             "steps_skipped": self.steps_skipped,
+            "held_up_max_ms": self.held_up_max_ms,
             "held_position_steps": self.held_pos_steps,
             "held_attitude_steps": self.held_att_steps,
             "jump_rejects": self.sup.jump_rejects,

@@ -295,7 +295,8 @@ def bridge() -> None:
         lat, s2c = tm["lateness_ms"], tm["sensor_to_command_ms"]
         tag = "recording on" if rec else "recording off"
         print(f"realtime 60 s at 50 Hz, {tag}: lateness p50 {lat['p50']:.3f} p99 {lat['p99']:.3f} max "
-              f"{lat['max']:.3f} ms (targets p99 < 1, max < 5); overruns {tm['overruns']}; "
+              f"{lat['max']:.3f} ms (targets p99 < 1, max < 5); overruns {tm['overruns']}, "
+              f"steps skipped {tm['steps_skipped']} (longest hold-up {tm['held_up_max_ms']:.1f} ms); "
               f"compute p99 {tm['compute_us']['p99']:.0f} us")
         print(f"  sensor-to-command (vessel side): p50 {s2c['p50']:.3f} p99 {s2c['p99']:.3f} max {s2c['max']:.3f} ms "
               f"(target p99 < 2)")
@@ -304,7 +305,8 @@ def bridge() -> None:
         record(f"bridge.realtime_{key}.lateness_p99", lat["p99"], "ms", f"{what}: lateness p99", target=("<", 1.0),
                p50=lat["p50"])
         record(f"bridge.realtime_{key}.lateness_max", lat["max"], "ms", f"{what}: lateness max", target=("<", 5.0))
-        record(f"bridge.realtime_{key}.overruns", tm["overruns"], "", f"{what}: overruns")
+        record(f"bridge.realtime_{key}.overruns", tm["overruns"], "", f"{what}: overruns",
+               steps_skipped=tm["steps_skipped"], held_up_max_ms=tm["held_up_max_ms"])
         record(f"bridge.realtime_{key}.compute_p99", tm["compute_us"]["p99"], "us", f"{what}: compute p99")
         record(f"bridge.realtime_{key}.state_to_command_p99", s2c["p99"], "ms",
                f"{what}: state-to-command p99 (vessel side)", target=("<", 2.0), p50=s2c["p50"], max=s2c["max"])

@@ -612,6 +612,9 @@ def summarise(run: dict, scenario, controller: str, mode: str) -> dict:
             "overruns": int(a["overruns"]),
             # realtime: the steps a held-up loop missed and did not replay (autopilot/process.py)
             "steps_skipped": int(a.get("steps_skipped", 0)),
+            # and the longest hold-up, from the first step it missed (the step run after it is
+            # on time: a hold-up is here, not in lateness_ms)
+            "held_up_max_ms": float(a.get("held_up_max_ms", 0.0)),
             # vessel side: a state sample sent -> the command answering it received
             "sensor_to_command_ms": _latency(run["emulator"]),
         },

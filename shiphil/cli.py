@@ -157,6 +157,8 @@ def _cmd_run(args) -> int:
                 f"{tm['lateness_ms']['p99']:.3f} ms, compute p99 {tm['compute_us']['p99']:.0f} us, "
                 f"rx {ln['rx_frames']} frames ({ln['bad_frames']} bad), {ln['tx_commands']} commands, "
                 f"{ln['failsafe_events']} failsafe events"
+                + (f", {tm['steps_skipped']} steps skipped by a held-up loop (the longest hold-up "
+                   f"{tm['held_up_max_ms']:.0f} ms)" if tm.get("steps_skipped") else "")
             )
     if args.summary:
         out = Path(args.summary)

@@ -148,6 +148,9 @@ def test_a_loop_held_up_skips_the_missed_steps_and_the_filter_coasts_over_them(w
     # the slots missed are counted, not run: every row is a step of its own time, once
     assert ap.overruns == 1 and 13 <= ap.steps_skipped <= 16, (ap.overruns, ap.steps_skipped)
     assert ap.counters()["steps_skipped"] == ap.steps_skipped
+    # the hold-up's length kept (from the first step missed), since the step after it is on time
+    assert 250.0 <= ap.counters()["held_up_max_ms"] <= 300.0 + 1e-6, ap.held_up_max_ms
+    assert ap.history()["lateness_ms"].max() < TS * 1e3
     assert len(t) + ap.steps_skipped == len(hb["t"]) == int(round(5.0 / TS))
     assert np.all(np.diff(t) > 0) and np.isin(np.round(t / TS), np.round(hb["t"] / TS)).all()
     assert np.diff(t).max() == pytest.approx((ap.steps_skipped + 1) * TS)
