@@ -162,7 +162,7 @@ class AutopilotCore:
         return self.finish(cs, self.command(cs, meas, t), t)
 
     def command(self, cs: CoreState, meas: Measured, t: float, held_pos: bool = False,
-                held_att: bool = False) -> tuple:
+                held_att: bool = False, ages: tuple[float, float] = (0.0, 0.0)) -> tuple:
         """The first part of :meth:`step`: everything the actuator demands need
         (filter, observer update, guidance, law, allocation). ``thrust, steer =
         pre[0], pre[1]`` can be sent before :meth:`finish` (the actuator belief,
@@ -175,31 +175,42 @@ class AutopilotCore:
         fusing a measurement one step old as this step's (a jump of a step's
         motion, 0.2 m at 10 m/s: rejected as an outlier under RTK noise, fused
         as a lag under noisier sensors). Not a frozen sensor: that is the same
-        value with new stamps, which the filter watches for itself."""
+        value with new stamps, which the filter watches for itself.
+
+        ``ages``: how much older than ``t`` the position and the attitude were
+        sampled (s; realtime: a message late past its step's deadline): the
+        navigation filter takes each innovation at its sample's time (the
+        measurement as sampled, so that a frozen sensor still repeats one
+        value); without it the state is carried to ``t`` (:func:`at_step_time`)."""
         Ts = self.Ts
         ra = self._ref_ahead[0]
         ref = ra[1] if ra is not None and ra[0] == t else self.traj.sample(t)
         alarms: list[str] = []
         nav = NO_NAV
         nout = None
+        aged = ages[0] != 0.0 or ages[1] != 0.0
         if self.filter is None:
-            est, filt = meas, None
+            est, filt = (at_step_time(meas, *ages) if aged else meas), None
         elif isinstance(self.filter, NavEkf):
-            z = _new(NavMeasurement, (*meas, None, None, None, None)) if len(meas) == 6 else NavMeasurement(*meas)
-            if (held_pos or held_att) and cs.filt is not None:
-                z = z._replace(**({"x": None, "y": None, "u": None, "v": None, "vn": None, "ve": None}
-                                  if held_pos else {}),
-                               **({"psi": None, "r": None, "ax": None, "ay": None} if held_att else {}))
             if cs.filt is None:
-                filt = self.filter.initial(z)
-                est = meas
+                m0 = at_step_time(meas, *ages) if aged else meas
+                filt = self.filter.initial(_new(NavMeasurement, (*m0, None, None, None, None)) if len(m0) == 6
+                                           else NavMeasurement(*m0))
+                est = m0
             else:
-                filt, nout = self.filter.step(cs.filt, z, *cs.applied)
+                z = _new(NavMeasurement, (*meas, None, None, None, None)) if len(meas) == 6 else NavMeasurement(*meas)
+                if held_pos or held_att:
+                    z = z._replace(**({"x": None, "y": None, "u": None, "v": None, "vn": None, "ve": None}
+                                      if held_pos else {}),
+                                   **({"psi": None, "r": None, "ax": None, "ay": None} if held_att else {}))
+                filt, nout = (self.filter.step(cs.filt, z, *cs.applied, ages) if aged
+                              else self.filter.step(cs.filt, z, *cs.applied))
                 est = nout.estimate
                 alarms.extend(f"navigation filter: {a}" for a in nout.alarms)
                 nav = (nout.current[0], nout.current[1], nout.nis[0])
         else:
-            filt = self.filter.initial(meas) if cs.filt is None else self.filter.step(cs.filt, meas, Ts)
+            m0 = at_step_time(meas, *ages) if aged else meas
+            filt = self.filter.initial(m0) if cs.filt is None else self.filter.step(cs.filt, m0, Ts)
             est = filt
         u = est.u
         act = self.actuators

@@ -799,9 +799,15 @@ class NavEkf:
         KT, Pn = self._posterior_cov(S, HP, P, k)
         return key, HP, S, S.tolist(), KT, Pn, Pn.diagonal().tolist()
 
-    def step(self, st: NavState, meas: NavMeasurement, tau_u_N: float, tau_r_Nm: float
-             ) -> tuple[NavState, NavOutput]:
+    def step(self, st: NavState, meas: NavMeasurement, tau_u_N: float, tau_r_Nm: float,
+             ages: tuple[float, float] = (0.0, 0.0)) -> tuple[NavState, NavOutput]:
         """Predict over dt with the inputs applied during the last period, then fuse ``meas``.
+
+        ``ages``: how much older than the step (s) the position (with its velocity) and the
+        heading (with its yaw rate) were sampled: their innovations are taken against the
+        prediction moved back by that much (``x - v age``, ``psi - r age``: first order, the
+        sample's stamp rather than the step's time). ``meas`` stays as sampled, so a frozen
+        sensor still repeats one value.
 
         Parameters
         ----------
@@ -903,10 +909,14 @@ class NavEkf:
             for g in present:
                 z = vals[g]
                 if g == _HDG:
-                    e = (ssa(z[0] - xp[2]),)
+                    e = (ssa(z[0] - xp[2] + xp[5] * ages[1]),)
                 elif g < _ACC:
                     i0 = _DIRECT[g][0]
                     e = (z[0] - xp[i0],) if g == _YAW else (z[0] - xp[i0], z[1] - xp[i0 + 1])
+                    if g == _POS and ages[0]:
+                        cq, sq = math.cos(xp[2]), math.sin(xp[2])
+                        a = ages[0]
+                        e = (e[0] + (xp[3] * cq - xp[4] * sq) * a, e[1] + (xp[3] * sq + xp[4] * cq) * a)
                 else:
                     hz = self._h(g, xp, tu)
                     e = (z[0] - hz[0], z[1] - hz[1])

@@ -45,7 +45,7 @@ import time
 import numpy as np
 
 from autopilot.controller import Measured
-from autopilot.core import AutopilotCore, at_step_time
+from autopilot.core import AutopilotCore
 from autopilot.mission_clock import MissionClock
 from autopilot.ports import MavlinkCommandPort, MavlinkStateSource
 from autopilot.supervisor import VesselSupervisor
@@ -353,13 +353,14 @@ class Autopilot:
         # a quantity no newer than the last control step's (its message late): predicted, not fused again
         pos_s, att_s = est.pos_stamp_usec, est.att_stamp_usec
         held_pos, held_att = pos_s == self._used_stamps[0], att_s == self._used_stamps[1]
+        ages = (0.0, 0.0)
         if self.mode == "realtime" and self.mclock.start_usec is not None:
-            # the sample carried to the step's time (a late message's is a period older than the
-            # step); integer microseconds, so a sample of the step's own instant is taken as it is
+            # how much older than the step each quantity was sampled (a late message's is a period
+            # or more); integer microseconds, so a sample of the step's own instant is as it is
             t_us = self.mclock.start_usec + round(t * 1e6)
             if t_us != pos_s or t_us != att_s:
-                meas = at_step_time(meas, (t_us - pos_s) / 1e6, (t_us - att_s) / 1e6)
-        pre = self.core.command(cs0, meas, t, held_pos, held_att)
+                ages = ((t_us - pos_s) / 1e6, (t_us - att_s) / 1e6)
+        pre = self.core.command(cs0, meas, t, held_pos, held_att, ages)
         thrust, steer = pre[0], pre[1]
         if not (math.isfinite(thrust) and math.isfinite(steer)):
             self.sup.fault("controller produced a non-finite command")
@@ -624,11 +625,16 @@ class Autopilot:
         k0 = 0 if not self.resumed else max(0, math.ceil(mc.mission_now(clock.now()) / Ts - 1e-6))
         last_hb = clock.now()
         k = k0
+        # hold-ups: the loop's time not asked for (beyond the waits it asked, in work or in a wait
+        # that overslept), the longest gap between two looks at the clock since the last step
+        look, asked, held_up = clock.now(), 0.0, 0.0
         while k < n_end:
             t = k * Ts
             target = mc.start_usec + round(t * 1e6)
             while True:  # until the deadline (and, without this instant's sample, its grace), taking samples
                 now = clock.now()
+                held_up = max(held_up, now - look - asked)
+                look, asked = now, 0.0
                 if now - last_hb >= 1.0:
                     self._send_heartbeat()
                     last_hb = now
@@ -636,17 +642,21 @@ class Autopilot:
                 end = deadline if latest is not None and latest.time_usec >= target - half_us else deadline + grace
                 if now >= end:
                     break
-                e = self._wait(min(deadline - now, 0.005) if now < deadline else end - now, t)
+                asked = min(deadline - now, 0.005) if now < deadline else end - now
+                e = self._wait(asked, t)
                 if e is not None:
                     latest = self._take(e, latest, t)
             self._check_refused(t)
             wake = clock.now()
-            if k + 1 < n_end and wake >= mc.deadline(t + Ts):
-                # woken past a later step's deadline: the loop was held up (a loaded machine, the
-                # process stopped). A fixed-rate loop does not replay the steps it missed: their
-                # commands would all be late, each on the newest sample (a stamp ahead of its step:
-                # the filter took the sample for a jump of the whole gap). What came meanwhile is
-                # taken, the missed steps coasted (core.coast) and the loop goes on at the step due now
+            held_up = max(held_up, wake - look - asked)
+            if k + 1 < n_end and held_up >= period and wake >= mc.deadline(t + Ts):
+                # held up by a period or more (a loaded machine, the process stopped) and woken past
+                # a later step's deadline. A fixed-rate loop does not replay the steps it missed:
+                # their commands would all be late, each on the newest sample (a stamp ahead of its
+                # step: the filter took the sample for a jump of the whole gap). What came meanwhile
+                # is taken, the missed steps coasted (core.coast) and the loop goes on at the step
+                # due now. A deadline that moved earlier (the delay's minimum fell) is no hold-up:
+                # its steps run, late, as they are
                 for _ in range(1000):
                     e = self._wait(0.0, t)
                     if e is None:
@@ -654,7 +664,8 @@ class Autopilot:
                     latest = self._take(e, latest, t)
                 j = min(n_end - 1, math.floor(mc.mission_now(clock.now() - mc.lead) / Ts + 1e-6))
                 if j > k:
-                    self._skip(t, j - k, (wake - deadline) * 1e3)
+                    self._skip(t, j - k, held_up * 1e3)
+                    look, asked, held_up = clock.now(), 0.0, 0.0
                     k = j
                     continue
             lateness = (wake - deadline) * 1e3
@@ -665,6 +676,7 @@ class Autopilot:
             else:
                 fresh = (wake - self.last_est_wall) * self.hil.speed_factor <= self.hil.stale_s
             self.step(t, latest, fresh, lateness)
+            look, asked, held_up = wake, 0.0, 0.0  # the step's own time counts toward the next one's
             k += 1
 
     def _take(self, e, latest, t: float):

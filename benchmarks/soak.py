@@ -227,11 +227,14 @@ def run_phase(mode: str, duration_s: float, scenario: str, every_s: float, extra
         fds = [s[f"{role}_fds"] for s in samples if s[f"{role}_fds"] >= 0]
         result[f"{role}_fds_first_max"] = (fds[0], max(fds)) if fds else None
     expected = int(round(duration_s * sc.control_rate_hz))
-    steps = None
+    steps = skipped = None
     if summary.exists():
         summ = json.loads(summary.read_text())
         steps = (summ.get("pairing") or {}).get("steps")
-    result.update(expected_steps=expected, recorded_steps=steps, all_steps=steps == expected if steps else None)
+        # realtime: steps a held-up loop missed are skipped, not replayed (counted, no row)
+        skipped = (summ.get("timing") or {}).get("steps_skipped", 0)
+    result.update(expected_steps=expected, recorded_steps=steps, steps_skipped=skipped,
+                  all_steps=steps + skipped == expected if steps else None)
     if p.returncode != 0:
         result["error"] = [ln for ln in err.strip().splitlines() if ln.strip()][-1:] or [f"exit {p.returncode}"]
     result["samples"] = samples
@@ -514,7 +517,9 @@ def table(res: dict) -> str:
 
     lines.append(f"RSS slope ({res['slope_axis']}, after warm-up): autopilot {f(res['autopilot_slope_mb_h'])}, "
                  f"emulator {f(res['emulator_slope_mb_h'])}, recorders {f(res['others_slope_mb_h'])}")
-    lines.append(f"steps recorded: {res['recorded_steps']} of {res['expected_steps']}; recording {res['rrd_mb']:.1f} MB; "
+    lines.append(f"steps recorded: {res['recorded_steps']} of {res['expected_steps']}"
+                 + (f" ({res['steps_skipped']} skipped by a held-up loop)" if res.get("steps_skipped") else "")
+                 + f"; recording {res['rrd_mb']:.1f} MB; "
                  f"wall {res['wall_s']:.0f} s; exit {res['exit']}" + (f" ({res['error'][0]})" if "error" in res else ""))
     return "\n".join(lines)
 

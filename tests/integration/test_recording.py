@@ -319,7 +319,13 @@ def test_sigterm_half_way_leaves_a_complete_readable_recording(stopped):
     # sample, so the steps are counted on the mission-time values themselves.
     _, mt = rec["/control/mission_time"]
     assert len(mt) > 50 and mt[-1] > 1.0
-    np.testing.assert_allclose(np.diff(np.sort(mt)), 0.02, atol=1e-9)
+    # on the 0.02 s grid, once each; a step missing only where the loop was held up (a loaded
+    # host: it skips the steps it missed, says so, and does not replay them)
+    d = np.diff(np.sort(mt)) / 0.02
+    np.testing.assert_allclose(d, np.round(d), atol=1e-6)
+    assert d.min() > 0.5
+    missing = int(np.round(d).sum() - len(d))
+    assert missing == 0 or ("step(s) skipped" in err and missing <= 0.05 * len(mt)), (missing, err)
     for ent in ("/estimate/x", "/control/command/tau_u", "/timing/lateness_ms"):
         assert len(rec[ent][0]) == len(mt), ent
     # the processes stopped at about the same moment: their last samples are close

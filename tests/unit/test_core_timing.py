@@ -99,3 +99,17 @@ def test_a_coast_past_the_vessel_s_command_timeout_goes_neutral():
     # 10 steps of thrust went into the filter's prediction, not 50, nor none
     u = lambda c: c.filt.xs[3]  # noqa: E731  the filter's surge speed
     assert u(never) < u(timed_out) < u(held)
+
+
+def test_the_filter_takes_an_old_sample_at_its_own_time():
+    """A sample a period older than its step (its message late): with its age the filter
+    compares it with where the ship was then; taken for the step's own, it is a period's
+    motion behind (0.2 m at 10 m/s), an outlier under RTK noise."""
+    core = _core()
+    cs = _run(core, 100)
+    t = 100 * TS
+    old = _on_line(99 * TS)
+    pre = core.command(cs, old, t, ages=(TS, TS))
+    assert pre[14] == [] and pre[15][2] < 9.21 and abs(pre[6].x - 10.0 * t) < 0.01
+    pre = core.command(cs, old, t)
+    assert any("position innovation outlier" in a for a in pre[14])

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from shipbase.errors import UsageError
-from test_supervisor import TS, _autopilot, sample
+from test_supervisor import SC, TS, _autopilot, sample
 
 
 def _delayed(t_end: float, seed: int, delay: float = 0.02, jitter: float = 0.01, t_from: float = 0.0,
@@ -217,3 +217,46 @@ def test_a_loop_held_up_before_its_first_command_goes_on():
     assert ap.tx_commands == 0 or port.sent[0][0] > 100.3  # nothing sent before the hold-up ended
     assert ap.steps_skipped >= 10 and len(ap.history()["t"]) + ap.steps_skipped == int(round(3.0 / TS))
     assert ap.tx_commands == len(ap.history()["t"]) and ap.failsafe_events == 0
+
+
+def _speed(sf: float):
+    return SC.model_copy(update={"hil": SC.hil.model_copy(update={"speed_factor": sf})})
+
+
+def test_deadlines_moved_earlier_or_a_grace_longer_than_the_period_are_no_hold_up():
+    """Found by review: the skip was taken whenever the loop woke past a later step's deadline.
+    (a) The delay falls from 80 to 10 ms at 3 s (reordered, a UDP link): the delay's minimum
+    falls with it, the deadlines move earlier at once, and 2 steps were skipped as 'held up
+    50 ms'. (b) At 25x real time a period is 0.8 ms, under the 1 ms grace for a lost sample:
+    each loss skipped the next step. Neither loop was held up: every step runs."""
+    out = [(t + (0.08 if t < 3.0 else 0.01), sample(t)) for t in (k * TS for k in range(int(round(6.0 / TS)) + 1))]
+    ap, _, _, _ = _autopilot(out)
+    ap.run(5.0)
+    assert ap.steps_skipped == 0 and len(ap.history()["t"]) == int(round(5.0 / TS))
+    assert ap.overruns >= 1 and not [a for a in ap.alarms if "held up" in a], ap.alarms  # late, not held up
+    for sf in (25.0, 50.0):
+        rng = random.Random(1)
+        out = [((k * TS) / sf + 0.0003 + rng.uniform(0, 0.0003), sample(k * TS))
+               for k in range(int(round(6.0 / TS)) + 1)]
+        out = [a for a in out if rng.random() >= 0.05]  # 5 % lost
+        ap, _, _, _ = _autopilot(out, sc=_speed(sf))
+        ap.run(5.0)
+        assert ap.steps_skipped == 0 and len(ap.history()["t"]) == int(round(5.0 / TS)), (sf, ap.steps_skipped)
+
+
+def test_a_frozen_position_is_still_seen_frozen_among_late_messages():
+    """Found by review: with late samples carried to their step's time, a frozen position (one
+    value, new stamps) no longer repeated one value, was never seen frozen, and 2 s later the
+    filter re-acquired onto the dead sensor (20 m back). The filter now takes the samples as
+    sampled, with their age beside them."""
+    import dataclasses
+
+    frozen = sample(2.0)
+    out = [(a, dataclasses.replace(s, x_m=frozen.x_m, y_m=frozen.y_m, lat_deg=frozen.lat_deg,
+                                   lon_deg=frozen.lon_deg) if s.time_usec >= 2_000_000 else s)
+           for a, s in _late_pairs(6.0)]
+    ap, _, _, _ = _autopilot(out)
+    ap.run(5.0)
+    pos = [a for a in ap.alarms if "navigation filter: position" in a]
+    assert any("position frozen" in a for a in pos), ap.alarms
+    assert not any("re-acquired" in a for a in pos), pos
