@@ -1,7 +1,9 @@
+import gc
 import os
 import subprocess
 import sys
 import tempfile
+import tracemalloc
 from pathlib import Path
 
 import pytest
@@ -87,6 +89,43 @@ def verify_rrd(path) -> None:
 
     r = rerun_cli(["rrd", "verify", str(path)])
     assert r.returncode == 0 and "1 file verified without error" in r.stdout + r.stderr, r.stdout + r.stderr
+
+
+class ProjectMemory:
+    """Bytes allocated between ``start()`` and ``stop()`` and still held, counting only what
+    the project's packages and the protocol libraries they call allocated (the innermost
+    Python frame's file). A whole-process count (tracemalloc.get_traced_memory) also counts
+    the other threads of an xdist worker (Ray's, a test's proxy): a DroneCAN fuzz test measured
+    205 kB against its 200 kB bound in CI, where alone it holds 7-45 kB. One frame a trace, as
+    before: a whole call path (all_frames) made the fuzz tests 15-30x slower."""
+
+    PACKAGES = ("autopilot", "drivers", "plant_emulator", "shipbase", "shiphil")
+    LIBRARIES = ("can", "cantools", "dronecan", "pymavlink")
+
+    def __init__(self) -> None:
+        import importlib.util
+
+        root = Path(__file__).resolve().parent.parent
+        dirs = [root / p for p in self.PACKAGES]
+        for lib in self.LIBRARIES:
+            spec = importlib.util.find_spec(lib)
+            if spec is not None and spec.submodule_search_locations:
+                dirs += [Path(d) for d in spec.submodule_search_locations]
+        self._filters = [tracemalloc.Filter(True, str(d / "*")) for d in dirs]
+        self._snap0 = None
+
+    def start(self) -> None:
+        gc.collect()
+        tracemalloc.start()
+        self._snap0 = tracemalloc.take_snapshot().filter_traces(self._filters)
+
+    def stop(self) -> int:
+        gc.collect()
+        snap1 = tracemalloc.take_snapshot().filter_traces(self._filters)
+        tracemalloc.stop()
+        growth = sum(d.size_diff for d in snap1.compare_to(self._snap0, "filename"))
+        self._snap0 = None
+        return growth
 
 
 def fuzz_frames(n: int) -> int:

@@ -18,7 +18,7 @@ from plant_emulator.can_nodes import FLAG_REJECTED
 from shiphil.bridge import merged, run_bridge, summarise
 from shipbase.config import load_scenario
 from shiphil.offline import run_offline
-from tests.conftest import fuzz_frames, scenario_path
+from tests.conftest import ProjectMemory, fuzz_frames, scenario_path
 from tests.integration.liveruns_b import main_in_process, one_line_exit_2, secoc_scenario
 
 CAN_LINE = scenario_path("can_line")
@@ -233,7 +233,6 @@ def test_fuzz_both_sides_in_process():
     """100,000 random frames into each side's receive path: nothing raises,
     nothing non-finite comes out, memory stays flat."""
     import math
-    import tracemalloc
 
     from autopilot.can_output import DbcCommandOutput
     from plant_emulator.can_nodes import DbcNodes
@@ -264,7 +263,8 @@ def test_fuzz_both_sides_in_process():
     rng = random.Random(20261213)
     # the memory is compared between the half-way frame and the last; tracing (a few times
     # slower) starts at the half-way frame: the same growth measured, at half the cost
-    mem = []
+    mem = ProjectMemory()
+    growth = None
     n = fuzz_frames(100_000)
     for k in range(n):
         t = k * 0.001
@@ -283,11 +283,10 @@ def test_fuzz_both_sides_in_process():
             for v in (out.fb_rudder, out.fb_thrust, out.fb_rpm):
                 assert math.isnan(v) or math.isfinite(v)
         if k == n // 2:
-            tracemalloc.start()
-        if k in (n // 2, n - 1):
-            mem.append(tracemalloc.get_traced_memory()[0])
-    tracemalloc.stop()
-    assert mem[1] - mem[0] < 200_000, mem  # flat: counters only
+            mem.start()
+        if k == n - 1:
+            growth = mem.stop()
+    assert growth is not None and growth < 200_000, growth  # flat: counters only
     c = nodes.counts()
     assert c["can_rx_frames"] == n
     assert c["can_unknown_ids"] > n // 10 and sum(v for k, v in c.items() if k.startswith("can_reject_")) > n // 10

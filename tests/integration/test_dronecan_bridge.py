@@ -16,7 +16,7 @@ from plant_emulator.can_nodes import DroneCanNodes
 from shiphil.bridge import merged, run_bridge, summarise
 from shiphil.offline import run_offline
 from shipbase.config import load_scenario
-from tests.conftest import fuzz_frames, scenario_path
+from tests.conftest import ProjectMemory, fuzz_frames, scenario_path
 from tests.integration.test_can_nodes_live import _Vessel
 
 DC_LINE = scenario_path("can_line_dronecan")
@@ -220,8 +220,6 @@ def test_dronecan_nodes_safety_rules_with_a_real_emulator(tmp_path):
 def test_dronecan_fuzz_both_sides():
     """100,000 random and mutated 29-bit frames into the vessel's nodes and the
     autopilot's receive path: nothing raises, outputs stay finite, memory flat."""
-    import tracemalloc
-
     from autopilot.can_output import DroneCanCommandOutput
 
     s = load_scenario(DC_LINE)
@@ -263,7 +261,8 @@ def test_dronecan_fuzz_both_sides():
         frames.append(can.Message(arbitration_id=fid, data=bytes(data), is_extended_id=rng.random() < 0.95))
     # the memory is compared between the half-way frame and the last; tracing (a few times
     # slower) starts at the half-way frame: the same growth measured, at half the cost
-    mem = []
+    mem = ProjectMemory()
+    growth = None
     for k, msg in enumerate(frames):
         t = k * 0.001
         nodes.handle(msg, t)
@@ -278,10 +277,9 @@ def test_dronecan_fuzz_both_sides():
             out.poll(t)
             assert math.isnan(out.fb_rudder) or math.isfinite(out.fb_rudder)
         if k == n // 2:
-            tracemalloc.start()
-        if k in (n // 2, n - 1):
-            mem.append(tracemalloc.get_traced_memory()[0])
-    tracemalloc.stop()
-    assert mem[1] - mem[0] < 200_000, mem
+            mem.start()
+        if k == n - 1:
+            growth = mem.stop()
+    assert growth is not None and growth < 200_000, growth
     assert nodes.rx_frames == n and nodes.unknown_ids > n // 100
     assert out.unknown_ids + sum(out.rejects.values()) > n // 100
