@@ -71,6 +71,7 @@ class _DcVessel(_Vessel):
     def __init__(self, tmp_path, duration_s):
         super().__init__(tmp_path, duration_s, config=DC_LINE)
         self.dcc = dc.DroneCanCodec(10)
+        self.sent_at: list[float] = []  # when each valid command pair went out (the nodes' sign of life)
 
     def pump(self, seconds):
         end = time.monotonic() + seconds
@@ -91,6 +92,7 @@ class _DcVessel(_Vessel):
         while True:
             for msg in (*self.dcc.encode_raw_command(thrust), *self.dcc.encode_rudder_command(rudder)):
                 self.bus.send(msg)
+            self.sent_at.append(time.monotonic())
             self.pump(0.02)
             if time.monotonic() >= end:
                 return
@@ -213,7 +215,14 @@ def test_dronecan_nodes_safety_rules_with_a_real_emulator(tmp_path):
     h = np.load(v.hist)
     safe = h["can_safe_rudder"] > 0.5
     assert safe.any() and np.all(h["can_rudder_demand"][safe] == 0.0)
-    assert int(h["can_fault_signal_out_of_range"]) == 1 and int(h["can_fault_command_timeout"]) == 2
+    # each node timed out once in the silence asked for; and once more for each gap of ours over
+    # its 0.25 s between valid commands (a loaded host held this test up once in CI: 4), counted
+    # from our side within 0.05 s of the timeout either way
+    gaps = np.diff(v.sent_at)
+    n_sure, n_maybe = int(np.sum(gaps > 0.30)), int(np.sum(gaps > 0.20))
+    assert 2 + 2 * n_sure <= int(h["can_fault_command_timeout"]) <= 2 + 2 * n_maybe, (
+        int(h["can_fault_command_timeout"]), gaps[gaps > 0.2])
+    assert int(h["can_fault_signal_out_of_range"]) == 1
     assert int(h["can_fault_alive_counter_frozen"]) == 1 and int(h["can_fault_wrong_length"]) == 1
 
 
