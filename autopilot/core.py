@@ -75,6 +75,9 @@ class CoreState(NamedTuple):
 
 NO_NAV = (math.nan, math.nan, math.nan)
 NO_MEASUREMENT = NavMeasurement()  # a step of the filter with nothing measured: its prediction
+# the groups of a quantity held from the last step (not measured again): position and velocity, attitude
+_HELD_POS = {"x": None, "y": None, "u": None, "v": None, "vn": None, "ve": None}
+_HELD_ATT = {"psi": None, "r": None, "ax": None, "ay": None}
 _new = tuple.__new__  # NamedTuples of every step built without their generated __new__ (a Python call each)
 
 
@@ -188,28 +191,25 @@ class AutopilotCore:
         alarms: list[str] = []
         nav = NO_NAV
         nout = None
-        aged = ages[0] != 0.0 or ages[1] != 0.0
+        ekf_step = cs.filt is not None and isinstance(self.filter, NavEkf)
+        # the state at the step's time, for all but the EKF's own step (which takes the ages itself)
+        m0 = at_step_time(meas, *ages) if (ages[0] != 0.0 or ages[1] != 0.0) and not ekf_step else meas
         if self.filter is None:
-            est, filt = (at_step_time(meas, *ages) if aged else meas), None
+            est, filt = m0, None
         elif isinstance(self.filter, NavEkf):
-            if cs.filt is None:
-                m0 = at_step_time(meas, *ages) if aged else meas
+            if not ekf_step:
                 filt = self.filter.initial(_new(NavMeasurement, (*m0, None, None, None, None)) if len(m0) == 6
                                            else NavMeasurement(*m0))
                 est = m0
             else:
                 z = _new(NavMeasurement, (*meas, None, None, None, None)) if len(meas) == 6 else NavMeasurement(*meas)
                 if held_pos or held_att:
-                    z = z._replace(**({"x": None, "y": None, "u": None, "v": None, "vn": None, "ve": None}
-                                      if held_pos else {}),
-                                   **({"psi": None, "r": None, "ax": None, "ay": None} if held_att else {}))
-                filt, nout = (self.filter.step(cs.filt, z, *cs.applied, ages) if aged
-                              else self.filter.step(cs.filt, z, *cs.applied))
+                    z = z._replace(**(_HELD_POS if held_pos else {}), **(_HELD_ATT if held_att else {}))
+                filt, nout = self.filter.step(cs.filt, z, *cs.applied, ages)
                 est = nout.estimate
                 alarms.extend(f"navigation filter: {a}" for a in nout.alarms)
                 nav = (nout.current[0], nout.current[1], nout.nis[0])
         else:
-            m0 = at_step_time(meas, *ages) if aged else meas
             filt = self.filter.initial(m0) if cs.filt is None else self.filter.step(cs.filt, m0, Ts)
             est = filt
         u = est.u

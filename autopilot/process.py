@@ -126,7 +126,6 @@ class Autopilot:
         self.command_timeout_s = (3.0 if profile == "ardupilot" else scenario.can.command_timeout_s
                                   if profile in ("dbc", "dronecan") else self.hil.watchdog_s)
         self._sent_t = -math.inf  # mission time of the step whose command was sent last
-        self._step_t = 0.0
         # the position and attitude stamps the last control step used; the control steps whose
         # position / attitude was one of them again (predicted by the filter, not fused again)
         self._used_stamps: tuple[int | None, int | None] = (None, None)
@@ -245,7 +244,6 @@ class Autopilot:
             self.commands.send(stamp_us, thrust, steer)
         self.tx_commands += 1
         self._ans_stamp, self._ans_thrust, self._ans_steer = stamp_us, thrust, steer
-        self._sent_t = self._step_t
         return tn, sn
 
     def send_neutral(self, stamp_us: int, final: bool = False) -> None:
@@ -333,7 +331,6 @@ class Autopilot:
         """One control step at mission time ``t`` with the latest sample:
         supervise, control or neutral, publish, record."""
         c0 = time.perf_counter_ns()
-        self._step_t = t
         stamp = est.time_usec if est is not None else 0
         self._poll_commands(t)  # the actuator nodes' feedback, faults, silence (CAN)
         self._service(t)
@@ -350,16 +347,18 @@ class Autopilot:
         xy = d.xy
         meas = _new(Measured, (xy[0], xy[1], est.psi_rad, est.u_m_s, est.v_m_s, est.r_rad_s))
         cs0 = self.cstate
-        # a quantity no newer than the last control step's (its message late): predicted, not fused again
-        pos_s, att_s = est.pos_stamp_usec, est.att_stamp_usec
-        held_pos, held_att = pos_s == self._used_stamps[0], att_s == self._used_stamps[1]
+        held_pos = held_att = False
         ages = (0.0, 0.0)
-        if self.mode == "realtime" and self.mclock.start_usec is not None:
-            # how much older than the step each quantity was sampled (a late message's is a period
-            # or more); integer microseconds, so a sample of the step's own instant is as it is
-            t_us = self.mclock.start_usec + round(t * 1e6)
-            if t_us != pos_s or t_us != att_s:
-                ages = ((t_us - pos_s) / 1e6, (t_us - att_s) / 1e6)
+        if self.mode == "realtime":  # lockstep answers each state once, on its own stamp
+            # a quantity no newer than the last control step's (its message late): predicted, not fused again
+            pos_s, att_s = est.pos_stamp_usec, est.att_stamp_usec
+            held_pos, held_att = pos_s == self._used_stamps[0], att_s == self._used_stamps[1]
+            if self.mclock.start_usec is not None:
+                # how much older than the step each quantity was sampled (a late message's is a period
+                # or more); integer microseconds, so a sample of the step's own instant is as it is
+                t_us = self.mclock.start_usec + round(t * 1e6)
+                if t_us != pos_s or t_us != att_s:
+                    ages = ((t_us - pos_s) / 1e6, (t_us - att_s) / 1e6)
         pre = self.core.command(cs0, meas, t, held_pos, held_att, ages)
         thrust, steer = pre[0], pre[1]
         if not (math.isfinite(thrust) and math.isfinite(steer)):
@@ -368,10 +367,12 @@ class Autopilot:
             self._neutral_step(t, stamp, lateness_ms, c0, est, now)
             return
         n = self._send(stamp, thrust, steer)  # the command out first; the step's bookkeeping after it
+        self._sent_t = t
         self.cstate, out = self.core.finish(cs0, pre, t)
-        self._used_stamps = (pos_s, att_s)
-        self.held_pos_steps += held_pos
-        self.held_att_steps += held_att
+        if self.mode == "realtime":
+            self._used_stamps = (pos_s, att_s)
+            self.held_pos_steps += held_pos
+            self.held_att_steps += held_att
         self._ages = self._row_ages(est, now)
         for text in out.alarms:
             self._alarm(f"{text} at t = {t:.2f} s", t)
@@ -700,7 +701,7 @@ class Autopilot:
 
     def _skip(self, t: float, n: int, late_ms: float) -> None:
         """``n`` steps from mission time ``t`` missed: counted, alarmed, coasted (the vessel
-        holds the last command sent)."""
+        holds the last command sent until its command timeout, then its neutral)."""
         self.overruns += 1
         self.steps_skipped += n
         self.held_up_max_ms = max(self.held_up_max_ms, late_ms)

@@ -1,4 +1,5 @@
 import gc
+import importlib.util
 import os
 import subprocess
 import sys
@@ -103,8 +104,6 @@ class ProjectMemory:
     LIBRARIES = ("can", "cantools", "dronecan", "pymavlink")
 
     def __init__(self) -> None:
-        import importlib.util
-
         root = Path(__file__).resolve().parent.parent
         dirs = [root / p for p in self.PACKAGES]
         for lib in self.LIBRARIES:
