@@ -221,7 +221,10 @@ def test_autopilot_stopped_emulator_watchdog(runs):
     # the autopilot's own view of the stop: its steps in it skipped (not replayed back to back)
     assert int(r["autopilot"]["steps_skipped"]) >= (STOP_FOR - 0.1) / TS
     err = r["stderr"]["autopilot"]
-    assert err.count("control loop held up") == 1 and "step(s) skipped" in err, err
+    # the stop said once, with its steps (a loaded host may hold the loop up for a step or two
+    # besides: 24 ms once, its own alarm)
+    stops = [int(n) for n in re.findall(r"control loop held up \d+ ms at t = [0-9.]+ s: (\d+) step\(s\) skipped", err)]
+    assert len([n for n in stops if n >= (STOP_FOR - 0.1) / TS]) == 1, err
     # and its filter predicted the vessel over the stop (the command held to the vessel's 1 s
     # watchdog, then neutral): the samples after it fitted. Predicted with the command held
     # throughout, the first was rejected as a yaw rate jump of 0.62 deg/s (each of 3 runs), and
