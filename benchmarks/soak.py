@@ -459,19 +459,29 @@ def _secs(v) -> str:
     return "never" if v is None else f"{v:.1f} s"
 
 
-def fault_table(res: dict) -> str:
-    lines = [f"{'wall s':>8} {'sim s':>8} {'ap MB':>7} {'emu MB':>7} {'proxy MB':>8} {'ap fd':>5} {'emu fd':>6} "
+def _slope(v) -> str:
+    return "n/a" if v is None else f"{v:+.1f}"
+
+
+def _sample_lines(res: dict, third: str, third_key: str) -> list[str]:
+    """The samples' table, about 20 rows and the last: time, memory and files of each process;
+    ``third``/``third_key``: the heading and the sample's key of the third process's RSS."""
+    w = max(7, len(third))
+    lines = [f"{'wall s':>8} {'sim s':>8} {'ap MB':>7} {'emu MB':>7} {third:>{w}} {'ap fd':>5} {'emu fd':>6} "
              f"{'ap rrd':>7} {'emu rrd':>7} {'ap hist':>7} {'emu hist':>8}"]
     ss = res["samples"]
     step = max(1, len(ss) // 20)
     for s in ss[::step] + ([ss[-1]] if ss and (len(ss) - 1) % step else []):
         lines.append(f"{s['wall_s']:8.0f} {s['sim_s']:8.0f} {s['autopilot_rss_mb']:7.1f} {s['emulator_rss_mb']:7.1f} "
-                     f"{s['proxy_rss_mb']:8.1f} {s['autopilot_fds']:5d} {s['emulator_fds']:6d} "
+                     f"{s[third_key]:{w}.1f} {s['autopilot_fds']:5d} {s['emulator_fds']:6d} "
                      f"{s['autopilot_rrd_mb']:7.1f} {s['emulator_rrd_mb']:7.1f} {s['autopilot_hist_mb']:7.1f} "
                      f"{s['emulator_hist_mb']:8.1f}")
+    return lines
 
-    def f(v):
-        return "n/a" if v is None else f"{v:+.1f}"
+
+def fault_table(res: dict) -> str:
+    lines = _sample_lines(res, "proxy MB", "proxy_rss_mb")
+    f = _slope
 
     lines.append(f"RSS slope ({res['slope_axis']}, after warm-up): autopilot {f(res['autopilot_slope_mb_h'])} "
                  f"(each life its own offset), emulator {f(res['emulator_slope_mb_h'])}, proxy {f(res['proxy_slope_mb_h'])}")
@@ -501,19 +511,8 @@ def fault_table(res: dict) -> str:
 
 
 def table(res: dict) -> str:
-    head = (f"{'wall s':>8} {'sim s':>8} {'ap MB':>7} {'emu MB':>7} {'rec MB':>7} {'ap fd':>5} {'emu fd':>6} "
-            f"{'ap rrd':>7} {'emu rrd':>7} {'ap hist':>7} {'emu hist':>8}")
-    lines = [head]
-    ss = res["samples"]
-    step = max(1, len(ss) // 20)
-    for s in ss[::step] + ([ss[-1]] if ss and (len(ss) - 1) % step else []):
-        lines.append(f"{s['wall_s']:8.0f} {s['sim_s']:8.0f} {s['autopilot_rss_mb']:7.1f} {s['emulator_rss_mb']:7.1f} "
-                     f"{s['others_rss_mb']:7.1f} {s['autopilot_fds']:5d} {s['emulator_fds']:6d} "
-                     f"{s['autopilot_rrd_mb']:7.1f} {s['emulator_rrd_mb']:7.1f} {s['autopilot_hist_mb']:7.1f} "
-                     f"{s['emulator_hist_mb']:8.1f}")
-
-    def f(v):
-        return "n/a" if v is None else f"{v:+.1f}"
+    lines = _sample_lines(res, "rec MB", "others_rss_mb")
+    f = _slope
 
     lines.append(f"RSS slope ({res['slope_axis']}, after warm-up): autopilot {f(res['autopilot_slope_mb_h'])}, "
                  f"emulator {f(res['emulator_slope_mb_h'])}, recorders {f(res['others_slope_mb_h'])}")

@@ -74,7 +74,19 @@ class Trajectory(Protocol):
     """Anything that yields a :class:`RefSample` for a time in s."""
 
     def sample(self, t: float) -> RefSample:
-        """Return the reference at time ``t`` (s)."""
+        """Return the reference at time ``t``.
+
+        Parameters
+        ----------
+        t : float
+            Time, s.
+
+        Returns
+        -------
+        RefSample
+            Position (m) and its first three time derivatives
+            (m/s, m/s^2, m/s^3).
+        """
         ...
 
 
@@ -228,32 +240,11 @@ class Sinusoid:
     phase_rad: float = 0.0
 
     def __post_init__(self) -> None:
-        _set_floats(
-            self,
-            {
-                "x0_m": _finite,
-                "vx_m_s": _finite,
-                "y0_m": _finite,
-                "amplitude_m": _non_negative,
-                "omega_rad_s": _finite,
-                "phase_rad": _finite,
-            },
-        )
+        _set_floats(self, {"x0_m": _finite, "vx_m_s": _finite, "y0_m": _finite,
+                           "amplitude_m": _non_negative, "omega_rad_s": _finite, "phase_rad": _finite})
 
     def sample(self, t: float) -> RefSample:
-        """Return the reference at time ``t``.
-
-        Parameters
-        ----------
-        t : float
-            Time, s.
-
-        Returns
-        -------
-        RefSample
-            Position (m) and its first three time derivatives
-            (m/s, m/s^2, m/s^3).
-        """
+        """The reference at time ``t`` (s): :meth:`Trajectory.sample`."""
         a = self.amplitude_m
         w = self.omega_rad_s
         th = w * t + self.phase_rad
@@ -308,31 +299,11 @@ class Circle:
     phase_rad: float = 0.0
 
     def __post_init__(self) -> None:
-        _set_floats(
-            self,
-            {
-                "cx_m": _finite,
-                "cy_m": _finite,
-                "radius_m": _positive,
-                "omega_rad_s": _finite,
-                "phase_rad": _finite,
-            },
-        )
+        _set_floats(self, {"cx_m": _finite, "cy_m": _finite, "radius_m": _positive,
+                           "omega_rad_s": _finite, "phase_rad": _finite})
 
     def sample(self, t: float) -> RefSample:
-        """Return the reference at time ``t``.
-
-        Parameters
-        ----------
-        t : float
-            Time, s.
-
-        Returns
-        -------
-        RefSample
-            Position (m) and its first three time derivatives
-            (m/s, m/s^2, m/s^3).
-        """
+        """The reference at time ``t`` (s): :meth:`Trajectory.sample`."""
         r = self.radius_m
         w = self.omega_rad_s
         th = w * t + self.phase_rad
