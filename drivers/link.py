@@ -2,7 +2,8 @@
 
 Accepted (pymavlink's forms, so users type what they already know)::
 
-    udpin:0.0.0.0:14550     listen for UDP on an address and port
+    udpin:0.0.0.0:14550     listen for UDP on an address and port (port 0: any free one,
+                            which the link reports: ``shiphil run`` takes its port so)
     udpout:127.0.0.1:14550  send UDP to an address and port
     udp:...                 pymavlink's alias of udpin
     tcp:127.0.0.1:5760      connect to a TCP server
@@ -18,6 +19,8 @@ module (``drivers.mav``), which owns pymavlink's global state.
 from __future__ import annotations
 
 import ipaddress
+import os
+import time
 from dataclasses import dataclass
 
 from shipbase.errors import UsageError
@@ -54,7 +57,7 @@ class Connection:
             return self.host == "localhost"
 
 
-def _host_port(text: str, spec: str) -> tuple[str, int]:
+def _host_port(text: str, spec: str, any_port: bool = False) -> tuple[str, int]:
     host, sep, port = text.rpartition(":")
     if not sep or not host:
         raise LinkError(f"connection {spec!r}: expected HOST:PORT after the scheme")
@@ -63,8 +66,9 @@ def _host_port(text: str, spec: str) -> tuple[str, int]:
             ipaddress.ip_address(host)
         except ValueError:
             raise LinkError(f"connection {spec!r}: {host!r} is not an IP address or localhost") from None
-    if not port.isdigit() or not 0 < int(port) < 65536:
-        raise LinkError(f"connection {spec!r}: port {port!r} is not in 1..65535")
+    if not port.isdigit() or not (0 if any_port else 1) <= int(port) < 65536:
+        span = "0..65535 (0: any free port)" if any_port else "1..65535"
+        raise LinkError(f"connection {spec!r}: port {port!r} is not in {span}")
     return host, int(port)
 
 
@@ -88,7 +92,7 @@ def parse_connection(spec: str) -> Connection:
     if scheme == "udp":
         scheme = "udpin"
     if scheme in ("udpin", "udpout", "tcp", "tcpin"):
-        host, port = _host_port(rest, spec)
+        host, port = _host_port(rest, spec, any_port=scheme in ("udpin", "tcpin"))
         return Connection(scheme, host=host, port=port)
     if scheme == "serial":
         dev, sep2, baud = rest.rpartition(":")
@@ -98,3 +102,35 @@ def parse_connection(spec: str) -> Connection:
             raise LinkError(f"connection {spec!r}: no serial device")
         return Connection("serial", device=dev, baud=_baud(baud, spec) if baud else DEFAULT_BAUD)
     raise LinkError(f"connection {spec!r}: unknown scheme {scheme!r} (udpin, udpout, tcp, tcpin, serial)")
+
+
+# -------------------------------------------------------------- port files
+def write_port_file(path: str | os.PathLike, port: int) -> None:
+    """Write ``port`` (a link's bound port) to ``path`` whole: a reader never sees half a
+    number (how ``shiphil run`` learns the free port its autopilot was given). OSError as open."""
+    tmp = f"{os.fspath(path)}.tmp"
+    with open(tmp, "w", encoding="utf-8") as f:
+        f.write(f"{port}\n")
+    os.replace(tmp, path)
+
+
+def read_port_file(path: str | os.PathLike) -> int | None:
+    """The port in a file :func:`write_port_file` wrote, or None while there is none."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            return int(f.read())
+    except (OSError, ValueError):
+        return None
+
+
+def await_port_file(path: str | os.PathLike, timeout_s: float, what: str) -> int:
+    """Wait up to ``timeout_s`` for the port in ``path``; LinkError (one line naming ``what``
+    and the path) if none comes."""
+    end = time.monotonic() + timeout_s
+    while True:
+        port = read_port_file(path)
+        if port is not None:
+            return port
+        if time.monotonic() > end:
+            raise LinkError(f"{what} {os.fspath(path)}: no port written within {timeout_s:g} s")
+        time.sleep(0.005)

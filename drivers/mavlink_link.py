@@ -325,6 +325,14 @@ class MavLink:
     def tlog(self) -> TlogWriter | None:
         return self._tlog
 
+    @property
+    def local_port(self) -> int | None:
+        """The UDP port this link's socket is bound to (a ``udpin:HOST:0`` link: the free
+        port the system chose); None for other kinds of link."""
+        if self._sock is None or self.connection.kind != "udpin":
+            return None
+        return self._sock.getsockname()[1]
+
     def fileno(self) -> int | None:
         return self._fd
 

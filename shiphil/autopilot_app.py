@@ -31,7 +31,7 @@ import argparse
 import sys
 
 from autopilot.process import Autopilot
-from drivers.link import LinkError
+from drivers.link import LinkError, write_port_file
 from drivers.mavlink_codec import rover_mode_number
 from drivers.mavlink_link import MavLink
 from drivers.signing import open_signing
@@ -103,10 +103,27 @@ def record_to(ap: Autopilot, recorder) -> None:
     recorder.attach(ap.rows, 1, recording.columns_for(ap.COLUMNS, AUTOPILOT_ROW.entity_map(can)), time_scale=1e-6)
 
 
+def _report_port(path: str, link) -> None:
+    """``--port-file``: the link's bound UDP port, written whole (a reader never sees half a
+    number). UsageError (one line) for a link that is not udpin or a path that cannot be written."""
+    port = link.local_port
+    if port is None:
+        link.close()
+        raise UsageError(f"--port-file {path}: needs a udpin connection (--connect {link.connection.url()})")
+    try:
+        write_port_file(path, port)
+    except OSError as exc:
+        link.close()
+        raise UsageError(f"--port-file {path}: cannot write: {exc.strerror}") from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="autopilot", description="NFTSMC trajectory-tracking autopilot over MAVLink")
     p.add_argument("--config", required=True, help="scenario or autopilot TOML")
     p.add_argument("--connect", required=True, help="MAVLink connection string, e.g. udpin:127.0.0.1:14550")
+    p.add_argument("--port-file", metavar="PATH",
+                   help="write the UDP port the link is bound to here once it is (with udpin:HOST:0, the free "
+                        "port the system chose: how shiphil run starts it, so no other process can take it first)")
     p.add_argument("--mode", choices=["lockstep", "realtime"], default="realtime")
     p.add_argument("--controller", choices=["nftsmc", "smc"])
     p.add_argument("--profile", choices=["hil", "ardupilot"], help="command profile")
@@ -169,6 +186,8 @@ def _main(argv: list[str] | None) -> int:
         # the vessel is the endpoint of its first valid HEARTBEAT (README "Signing and source lock")
         pin = parse_endpoint(sc.hil.vessel_endpoint) if sc.hil.vessel_endpoint else None  # or the first one
         link.lock_source(sc.hil.vessel_system_id, heartbeat=True, peer="vessel", pinned=pin)
+        if args.port_file:
+            _report_port(args.port_file, link)
     except UsageError as exc:  # config, link, bus: the user's mistake, one line
         print(f"autopilot: error: {exc}", file=sys.stderr)
         return EXIT_USAGE

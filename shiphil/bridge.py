@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers.link import read_port_file
 from shipbase.errors import RunError
 from shipbase.stats import LogHistogram
 from shiphil.history import History
@@ -145,6 +146,20 @@ def _fds(served: dict, name: str) -> tuple[int, ...]:
     return (served[name].fd,) if name in served else ()
 
 
+def _await_port(ap, port_file: Path, end: float) -> int | None:
+    """The UDP port the autopilot ``ap`` has bound (its ``--port-file``), once it has; None
+    if it stopped first. BridgeError if it has neither by the run's time limit (``end``)."""
+    while True:
+        port = read_port_file(port_file)
+        if port is not None:
+            return port
+        if ap.poll() is not None:
+            return None
+        if time.monotonic() > end:
+            raise BridgeError("the autopilot did not bind its port within the run's time limit")
+        time.sleep(0.005)
+
+
 def _handed_over(served: dict, name: str) -> None:
     if name in served:
         served[name].handed_over()
@@ -201,13 +216,14 @@ def run_bridge(
         from shiphil.can_setup import check_can
 
         check_can(scenario, str(scenario_path))
-    port = free_udp_port()
     from shiphil.impair_proxy import resolve as resolve_impair  # the ImpairSpec asked for, or None
 
     imp = resolve_impair(scenario, impair, mode, str(scenario_path), profile, link)
-    emu_port = free_udp_port() if imp is not None else port
     duration = duration_s or scenario.duration_s
     tmp = Path(tempfile.mkdtemp(prefix="shiphil-"))
+    # the autopilot binds a free port and says which (--port-file); the vessel (or the proxy)
+    # is started once it has: a port picked here and bound there could be another's by then
+    port_file = tmp / "autopilot.port"
     ap_hist, emu_hist = tmp / "autopilot.hist", tmp / "emulator.hist"
     prog = make_progress(progress, duration, f"{scenario.name} {controller} {mode}")
     progress_file = tmp / "progress"
@@ -220,9 +236,10 @@ def run_bridge(
     # not see a vessel that has already gone quiet
     emu_duration = duration + REALTIME_TAIL_S if mode == "realtime" else duration
     ap_cmd = [sys.executable, "-m", "shiphil.autopilot_app", *common, "--duration", repr(duration),
-              "--connect", f"udpin:127.0.0.1:{port}", "--controller", controller, "--history", str(ap_hist)]  # fmt: skip
+              "--connect", "udpin:127.0.0.1:0", "--port-file", str(port_file), "--controller", controller,
+              "--history", str(ap_hist)]  # fmt: skip
     emu_cmd = [sys.executable, "-m", "shiphil.emulator_app", *common, "--duration", repr(emu_duration),
-               "--connect", f"udpout:127.0.0.1:{emu_port}", "--history", str(emu_hist)]  # fmt: skip
+               "--history", str(emu_hist)]  # fmt: skip (its --connect: the port, once the autopilot has it)
     if sensors:  # the emulator draws the noise, the autopilot's filter knows the profile
         emu_cmd += ["--sensors", sensors]
         ap_cmd += ["--sensors", sensors]
@@ -238,7 +255,7 @@ def run_bridge(
         if can_channel is not None:
             can_args += ["--can-channel", can_channel]
         elif scenario.can.interface in ("local", "shiphil-local"):  # a bus of this run's own
-            can_args += ["--can-channel", f"run-{os.getpid()}-{port}"]
+            can_args += ["--can-channel", f"run-{tmp.name}"]
         ap_cmd += can_args
         emu_cmd += can_args
         if can_log is None and rrd is not None:
@@ -267,7 +284,7 @@ def run_bridge(
 
         if link == "can":  # the CAN commands through the same stage, in the autopilot
             ap_cmd += ["--impair", imp.text()]
-        proxy_cmd = proxy_command(emu_port, port, imp.text(), scenario.hil.speed_factor, tmp / "impair.json")
+        proxy_cmd = proxy_command(0, None, imp.text(), scenario.hil.speed_factor, tmp / "impair.json")
     # the recorders: this process's forkserver forks one per child (recording.serve), so
     # a run pays for one `import rerun` (none after this process's first run), not one a child
     served: dict[str, object] = {}
@@ -304,18 +321,30 @@ def run_bridge(
         ap = stopping.spawn(ap_cmd, stderr=err_files[0], stdout=subprocess.DEVNULL, env=env, pass_fds=_fds(served, "autopilot"))
         procs.append(ap)
         _handed_over(served, "autopilot")
-        time.sleep(0.05)
-        if proxy_cmd is not None:
+        end = time.monotonic() + limit
+        emu = None
+        if proxy_cmd is None:  # the vessel starts meanwhile and takes the port from the file
+            emu_cmd += ["--connect", "udpout:127.0.0.1:0", "--connect-port-file", str(port_file)]
+        else:  # the proxy once the autopilot has its port; the vessel once the proxy has its own
             from shiphil.impair_proxy import wait_ready
 
-            proxy = subprocess.Popen(proxy_cmd, stderr=open(tmp / "impair.err", "wb"), stdout=subprocess.DEVNULL, env=env,
-                                     pass_fds=_fds(served, "impair"))  # fmt: skip
-            _handed_over(served, "impair")
-            wait_ready(proxy, tmp / "impair.json")  # bound before the vessel sends
-        emu = stopping.spawn(emu_cmd, stderr=err_files[1], stdout=subprocess.DEVNULL, env=env, pass_fds=_fds(served, "emulator"))
-        procs.append(emu)
-        _handed_over(served, "emulator")
-        end = time.monotonic() + limit
+            port = _await_port(ap, port_file, end)
+            if port is not None:  # else the autopilot has failed: said below
+                proxy_cmd += ["--autopilot-port", str(port)]
+                proxy = subprocess.Popen(proxy_cmd, stderr=open(tmp / "impair.err", "wb"), stdout=subprocess.DEVNULL,
+                                         env=env, pass_fds=_fds(served, "impair"))  # fmt: skip
+                _handed_over(served, "impair")
+                emu_port = wait_ready(proxy, tmp / "impair.json")  # bound before the vessel sends: its port
+                if emu_port is None:
+                    raise BridgeError(f"the impairment proxy did not start (exit {proxy.poll()}): "
+                                      f"{_last_file_line(tmp / 'impair.err')}")
+                emu_cmd += ["--connect", f"udpout:127.0.0.1:{emu_port}"]
+        if "--connect" in emu_cmd:  # (not when the autopilot failed before the proxy could start)
+            time.sleep(0.05)
+            emu = stopping.spawn(emu_cmd, stderr=err_files[1], stdout=subprocess.DEVNULL, env=env,
+                                 pass_fds=_fds(served, "emulator"))
+            procs.append(emu)
+            _handed_over(served, "emulator")
         stopped_vessel = False
         next_progress = 0.0
         while any(p.poll() is None for p in procs):
@@ -332,7 +361,7 @@ def run_bridge(
                 if p.poll() not in (None, 0):
                     first_failed = first_failed or p  # the cause, not the child we then stop
                     _terminate(procs)
-            if mode == "realtime" and ap.poll() == 0 and emu.poll() is None and not stopped_vessel:
+            if mode == "realtime" and emu is not None and ap.poll() == 0 and emu.poll() is None and not stopped_vessel:
                 emu.send_signal(signal.SIGTERM)  # the autopilot is done: the vessel may stop
                 stopped_vessel = True
             time.sleep(0.02)

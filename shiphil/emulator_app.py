@@ -25,7 +25,7 @@ if stopping.entry_script("plant-emulator"):
 import argparse
 import sys
 
-from drivers.link import LinkError
+from drivers.link import LinkError, await_port_file
 from drivers.mavlink_link import MavLink
 from drivers.signing import open_signing
 from plant_emulator.emulator import Emulator
@@ -86,6 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
                                 "actuators and a GNSS-aided INS, speaking MAVLink 2 as a boat does")
     p.add_argument("--config", required=True, help="scenario TOML")
     p.add_argument("--connect", required=True, help="MAVLink connection string, e.g. udpout:127.0.0.1:14550")
+    p.add_argument("--connect-port-file", metavar="PATH",
+                   help="the port of --connect (given as HOST:0) is the one written to PATH (an autopilot's "
+                        "--port-file), waited for up to hil.connect_timeout_s: how shiphil run starts both at once")
     p.add_argument("--mode", choices=["lockstep", "realtime"], default="realtime")
     p.add_argument("--duration", type=float, metavar="S")
     p.add_argument("--sensors", choices=["none", "rtk-ins", "standalone-gnss"])
@@ -122,7 +125,13 @@ def _main(argv: list[str] | None) -> int:
         signing = open_signing(sc.hil.signing, args.config, args.signing_key, "vessel")
         can = open_can_nodes(sc, args.config, args) if sc.hil.command_link == "can" else None
         try:
-            link = MavLink.open(args.connect, sc.hil.vessel_system_id, sc.hil.vessel_component_id, tlog=args.tlog)
+            connect = args.connect
+            if args.connect_port_file:
+                if not connect.endswith(":0"):
+                    raise LinkError(f"--connect-port-file: --connect {connect!r} must end in :0 (the port is the file's)")
+                port = await_port_file(args.connect_port_file, sc.hil.connect_timeout_s, "--connect-port-file")
+                connect = f"{connect[:-2]}:{port}"
+            link = MavLink.open(connect, sc.hil.vessel_system_id, sc.hil.vessel_component_id, tlog=args.tlog)
         except LinkError:
             if can is not None:
                 can[0].close()

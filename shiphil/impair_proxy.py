@@ -48,21 +48,28 @@ ROW = ("t", *(f"{d}_{k}" for d in ("down", "up") for k in (*COUNTERS, "delay_mea
 ROW_SCHEMA = RowSchema("impair", [Field(n, "") for n in ROW])
 
 
-def command(listen_port: int, autopilot_port: int, spec_text: str, speed_factor: float, stats: str | Path) -> list[str]:
+def command(listen_port: int, autopilot_port: int | None, spec_text: str, speed_factor: float,
+            stats: str | Path) -> list[str]:
     """The proxy's command line (the bridge's way to start it; the bridge adds the
-    recording options, with the recorder it started for the proxy)."""
-    return [sys.executable, "-m", "shiphil.impair_proxy", "--listen", str(listen_port), "--autopilot-port",
-            str(autopilot_port), "--spec", spec_text, "--speed-factor", repr(speed_factor), "--stats", str(stats)]  # fmt: skip
+    recording options, with the recorder it started for the proxy, and ``--autopilot-port``
+    when ``autopilot_port`` is None: once the autopilot has bound its port)."""
+    port = [] if autopilot_port is None else ["--autopilot-port", str(autopilot_port)]
+    return [sys.executable, "-m", "shiphil.impair_proxy", "--listen", str(listen_port), *port,
+            "--spec", spec_text, "--speed-factor", repr(speed_factor), "--stats", str(stats)]  # fmt: skip
 
 
-def wait_ready(proc, stats: str | Path, timeout_s: float = 15.0) -> bool:
+def wait_ready(proc, stats: str | Path, timeout_s: float = 15.0) -> int | None:
     """Wait until the proxy started with ``--stats stats`` has bound its sockets
-    (it writes ``stats.ready`` then), it exited, or the timeout."""
+    (it writes the port it listens on to ``stats.ready`` then: with ``--listen 0``, the
+    free port the system chose), it exited, or the timeout. Returns that port, or None."""
     ready = Path(f"{stats}.ready")
     end = time.monotonic() + timeout_s
     while not ready.exists() and proc.poll() is None and time.monotonic() < end:
         time.sleep(0.01)
-    return ready.exists()
+    try:
+        return int(ready.read_text())
+    except (OSError, ValueError):
+        return None
 
 
 def read_stats(path: str | Path) -> dict | None:
@@ -188,7 +195,8 @@ def _recorder(args):
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="impair-proxy", description="a seeded UDP impairment proxy on 127.0.0.1 "
                                 "between the plant emulator and the autopilot")  # fmt: skip
-    p.add_argument("--listen", type=int, required=True, metavar="PORT", help="the port the emulator sends to")
+    p.add_argument("--listen", type=int, required=True, metavar="PORT",
+                   help="the port the emulator sends to (0: a free one, written to --stats PATH.ready)")
     p.add_argument("--autopilot-port", type=int, required=True, metavar="PORT", help="the autopilot's udpin port")
     p.add_argument("--spec", required=True, help="the impairment, e.g. 'loss=5%%,delay=20ms,outage=35s+2s'")
     p.add_argument("--speed-factor", type=float, default=1.0, help="mission time per wall second (hil.speed_factor)")
@@ -225,8 +233,10 @@ def _main(argv: list[str] | None) -> int:
         print(f"impair-proxy: error: 127.0.0.1:{args.listen}: cannot bind: {exc.strerror}", file=sys.stderr)
         return EXIT_USAGE
     recorder = _recorder(args)
-    if args.stats:  # bound and recording: the bridge may start the vessel (wait_ready)
-        Path(f"{args.stats}.ready").touch()
+    if args.stats:  # bound and recording: the bridge may start the vessel (wait_ready), on this port
+        ready = Path(f"{args.stats}.ready")
+        ready.with_name(ready.name + ".tmp").write_text(f"{proxy.vessel_sock.getsockname()[1]}\n")
+        ready.with_name(ready.name + ".tmp").replace(ready)
     if recorder is not None:
         from shiphil.recording import columns_for
 

@@ -250,38 +250,19 @@ def duplicate(msg):
 
 
 # ---------------------------------------------------------------- launcher
-def _udp_bound(port: int) -> bool:
-    """Is some socket bound to 127.0.0.1:port / 0.0.0.0:port (Linux /proc)?"""
-    want = {f"0100007F:{port:04X}", f"00000000:{port:04X}"}
-    try:
-        with open("/proc/net/udp") as f:
-            return any(line.split()[1] in want for line in f.readlines()[1:])
-    except OSError:
-        return True  # cannot tell: do not wait
-
-
-def _udp_bound_by(pid: int, port: int) -> bool:
-    """Is 127.0.0.1:port / 0.0.0.0:port bound by a socket of process ``pid`` (Linux /proc)?"""
-    want = {f"0100007F:{port:04X}", f"00000000:{port:04X}"}
-    try:
-        with open("/proc/net/udp") as f:
-            inodes = {ln.split()[9] for ln in f.readlines()[1:] if ln.split()[1] in want}
-    except OSError:
-        return _udp_bound(port)  # cannot tell whose: anyone's
-    if not inodes:
-        return False
-    try:
-        fds = list(Path(f"/proc/{pid}/fd").iterdir())
-    except OSError:  # no /proc, or the process is gone
-        return False
-    for fd in fds:
-        try:
-            link = os.readlink(fd)
-        except OSError:  # closed meanwhile (a starting interpreter opens and closes many)
-            continue
-        if link.startswith("socket:[") and link[8:-1] in inodes:
-            return True
-    return False
+def await_port_file(path: str | Path, proc: subprocess.Popen, timeout_s: float = 30.0) -> int:
+    """The port an autopilot started with ``--connect udpin:127.0.0.1:0 --port-file path`` has
+    bound (how shiphil run starts it: no port chosen beforehand that another process could take
+    first); AssertionError if it exits or has not bound within ``timeout_s``."""
+    path = Path(path)
+    end = time.monotonic() + timeout_s
+    while not path.exists():
+        if proc.poll() is not None:
+            raise AssertionError(f"the autopilot exited ({proc.returncode}) before binding its port")
+        if time.monotonic() > end:
+            raise AssertionError(f"the autopilot bound no port within {timeout_s} s")
+        time.sleep(0.01)
+    return int(path.read_text())
 
 
 def free_udp_port() -> int:
@@ -324,23 +305,18 @@ class Run:
         try:
             if not self.proxy.running:
                 self.proxy.start()
-            for attempt in range(3):
-                self.ap = subprocess.Popen(
-                    [sys.executable, "-m", "shiphil.autopilot_app", *common, *ap_d, "--connect",
-                     f"udpin:{HOST}:{self.ap_port}", "--history", str(self.tmp / "autopilot.npz")],
-                    stdout=subprocess.DEVNULL, stderr=open(self.tmp / "autopilot.err", "w"), env=env, cwd=ROOT,
-                )  # fmt: skip
-                self.procs.append(self.ap)
-                end = time.monotonic() + 15.0
-                while not _udp_bound_by(self.ap.pid, self.ap_port) and time.monotonic() < end and self.ap.poll() is None:
-                    time.sleep(0.02)
-                # the port chosen free was taken meanwhile by another process (a socket's ephemeral
-                # port: seen once in a suite of four concurrent runs): another one, and again
-                if self.ap.poll() is None or "already in use" not in (self.tmp / "autopilot.err").read_text():
-                    break
-                self.procs.remove(self.ap)
-                self.ap_port = free_udp_port()
-                self.proxy.ap_addr = (HOST, self.ap_port)
+            # the autopilot binds a free port and names it (--port-file), as shiphil run starts it: a
+            # port chosen free here was once taken meanwhile by another process (a socket's ephemeral
+            # port, in a suite of four concurrent runs); the proxy forwards to the port it bound
+            pf = self.tmp / "autopilot.port"
+            self.ap = subprocess.Popen(
+                [sys.executable, "-m", "shiphil.autopilot_app", *common, *ap_d, "--connect", f"udpin:{HOST}:0",
+                 "--port-file", str(pf), "--history", str(self.tmp / "autopilot.npz")],
+                stdout=subprocess.DEVNULL, stderr=open(self.tmp / "autopilot.err", "w"), env=env, cwd=ROOT,
+            )  # fmt: skip
+            self.procs.append(self.ap)
+            self.ap_port = await_port_file(pf, self.ap)
+            self.proxy.ap_addr = (HOST, self.ap_port)
             self.emu = subprocess.Popen(
                 [sys.executable, "-m", "shiphil.emulator_app", *common, *emu_d, "--connect",
                  f"udpout:{HOST}:{self.proxy.vessel_port}", "--history", str(self.tmp / "emulator.npz"),

@@ -29,9 +29,8 @@ import pytest
 
 from shipbase.config import load_scenario
 from shiphil import stopping
-from shiphil.bridge import free_udp_port
 from tests.conftest import scenario_copy, scenario_path
-from tests.impair import _udp_bound
+from tests.impair import await_port_file
 from tests.integration.test_recording import read_scalars, verify
 
 ENV = dict(os.environ)
@@ -52,16 +51,14 @@ def _wait_for(path, what: str, timeout_s: float = 30.0, proc=None) -> None:
 
 def _start_pair(tmp_path, duration_s: float):
     """The two apps over loopback, realtime, with histories and recordings (like the bridge)."""
-    port = free_udp_port()
     common = ["--config", str(scenario_path(SCENARIO)), "--mode", "realtime", "--duration", repr(duration_s)]
-    ap = stopping.spawn([PY, "-m", "shiphil.autopilot_app", *common, "--connect", f"udpin:127.0.0.1:{port}",
+    ap = stopping.spawn([PY, "-m", "shiphil.autopilot_app", *common, "--connect", "udpin:127.0.0.1:0",
+                         "--port-file", str(tmp_path / "ap.port"),
                          "--history", str(tmp_path / "ap.npz"), "--progress-file", str(tmp_path / "progress")],
                         stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=ENV)
     # the vessel once the autopilot listens: the emulator's mission clock runs from its own start,
     # and on a loaded machine the autopilot's start-up can take seconds of it
-    end = time.monotonic() + 30.0
-    while not _udp_bound(port) and ap.poll() is None and time.monotonic() < end:
-        time.sleep(0.02)
+    port = await_port_file(tmp_path / "ap.port", ap)
     emu = stopping.spawn([PY, "-m", "shiphil.emulator_app", *common, "--connect", f"udpout:127.0.0.1:{port}",
                           "--history", str(tmp_path / "emu.npz")],
                          stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=ENV)
@@ -112,11 +109,11 @@ def _lockstep_kill(tmp_path, victim: str) -> tuple:
     mission time 1 s; the survivor's exit code, stderr, and how long it took to exit."""
     cfg = scenario_copy(tmp_path, SCENARIO, f"[hil]\nlockstep_timeout_s = {LOCKSTEP_TIMEOUT_S!r}\n")
     assert load_scenario(cfg).hil.lockstep_timeout_s == LOCKSTEP_TIMEOUT_S
-    port = free_udp_port()
     common = ["--config", str(cfg), "--mode", "lockstep", "--duration", "150"]
-    ap = stopping.spawn([PY, "-m", "shiphil.autopilot_app", *common, "--connect", f"udpin:127.0.0.1:{port}",
-                         "--progress-file", str(tmp_path / "progress")],
+    ap = stopping.spawn([PY, "-m", "shiphil.autopilot_app", *common, "--connect", "udpin:127.0.0.1:0",
+                         "--port-file", str(tmp_path / "ap.port"), "--progress-file", str(tmp_path / "progress")],
                         stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=ENV)
+    port = await_port_file(tmp_path / "ap.port", ap)
     emu = stopping.spawn([PY, "-m", "shiphil.emulator_app", *common, "--connect", f"udpout:127.0.0.1:{port}"],
                          stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=ENV)
     killed, survivor = (emu, ap) if victim == "emulator" else (ap, emu)
@@ -335,9 +332,8 @@ def test_a_signal_during_a_childs_interpreter_start_is_one_line(tmp_path, sig):
     """Sent 50 ms after the start (the interpreter and its imports): it waits, blocked, until
     the handler is in place, and then stops the child with one line, exit 0 (it was exit -15
     for SIGTERM, a KeyboardInterrupt traceback out of an import for SIGINT)."""
-    port = free_udp_port()
     p = stopping.spawn([PY, "-m", "shiphil.autopilot_app", "--config", str(scenario_path(SCENARIO)), "--mode",
-                        "realtime", "--connect", f"udpin:127.0.0.1:{port}"],
+                        "realtime", "--connect", "udpin:127.0.0.1:0"],
                        stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=ENV)
     time.sleep(0.05)
     p.send_signal(sig)

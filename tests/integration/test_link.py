@@ -9,6 +9,8 @@ from drivers.link import Connection, LinkError, parse_connection
     "spec,expected",
     [
         ("udpin:0.0.0.0:14550", Connection("udpin", "0.0.0.0", 14550)),
+        ("udpin:127.0.0.1:0", Connection("udpin", "127.0.0.1", 0)),  # any free port (the link says which)
+        ("tcpin:127.0.0.1:0", Connection("tcpin", "127.0.0.1", 0)),
         ("udp:127.0.0.1:14550", Connection("udpin", "127.0.0.1", 14550)),
         ("udpout:127.0.0.1:14551", Connection("udpout", "127.0.0.1", 14551)),
         ("tcp:127.0.0.1:5760", Connection("tcp", "127.0.0.1", 5760)),
@@ -31,7 +33,9 @@ def test_accepted(spec, expected):
         ("", "empty"),
         ("udpin:", "HOST:PORT"),
         ("udpin:0.0.0.0", "HOST:PORT"),
-        ("udpin:0.0.0.0:0", "port"),
+        ("udpout:127.0.0.1:0", "1..65535"),  # a peer's port: 0 names no one
+        ("tcp:127.0.0.1:0", "1..65535"),
+        ("udpin:0.0.0.0:70000", "0..65535 (0: any free port)"),
         ("udpin:0.0.0.0:70000", "port"),
         ("udpin:0.0.0.0:14a", "port"),
         ("tcp:boat.example:5760", "not an IP"),
@@ -179,3 +183,77 @@ def test_tlog_of_an_exchange_as_mavlogdump_lists_it(tmp_path):
         assert frames == seen
         assert stamps == sorted(stamps) and t0 - 1e-3 <= stamps[0] and stamps[-1] <= t1 + 1e-3
 
+
+
+def test_udpin_port_0_binds_a_free_port_and_says_which(tmp_path):
+    """``udpin:HOST:0``: the system picks a free port; ``local_port`` names it, a sender to
+    it is heard, and the autopilot's ``--port-file`` writes it whole (shiphil run's way to
+    start the autopilot without a port picked beforehand, which another process could take)."""
+    import subprocess
+    import sys
+    import time
+
+    from drivers.mav import new_mav
+    from drivers.mavlink_codec import encode_heartbeat
+    from drivers.mavlink_link import MavLink
+    from tests.conftest import scenario_path
+
+    with MavLink.open("udpin:127.0.0.1:0", 255, 190) as rx:
+        port = rx.local_port
+        assert 1024 <= port <= 65535
+        with MavLink.open(f"udpout:127.0.0.1:{port}", 1, 1) as tx:
+            assert tx.local_port is None  # a sender's port is nobody's to know
+            tx.send(encode_heartbeat(new_mav(1, 1), 11, 0))
+            assert [m.get_type() for m in rx.poll(1.0)] == ["HEARTBEAT"]
+    # the autopilot process: the port file appears with the bound port while it waits for a vessel
+    pf = tmp_path / "ap.port"
+    p = subprocess.Popen([sys.executable, "-m", "shiphil.autopilot_app", "--config", str(scenario_path("paper_line")),
+                          "--connect", "udpin:127.0.0.1:0", "--port-file", str(pf)],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        end = time.monotonic() + 30
+        while not pf.exists() and p.poll() is None and time.monotonic() < end:
+            time.sleep(0.01)
+        text = pf.read_text()
+        assert text.endswith("\n") and int(text) > 0
+        import socket
+
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:  # the port is the autopilot's: bound, so not free
+            with pytest.raises(OSError):
+                s.bind(("127.0.0.1", int(text)))
+        finally:
+            s.close()
+    finally:
+        p.terminate()
+        p.communicate(timeout=30)
+    # a port file needs a udpin link: one line, exit 2
+    r = subprocess.run([sys.executable, "-m", "shiphil.autopilot_app", "--config", str(scenario_path("paper_line")),
+                        "--connect", "udpout:127.0.0.1:9", "--port-file", str(tmp_path / "x.port")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "--port-file" in r.stderr and "udpin" in r.stderr
+    assert not (tmp_path / "x.port").exists()
+
+
+def test_port_files_are_whole_and_a_missing_one_is_one_line(tmp_path):
+    """drivers.link's port files: written whole (os.replace), read back as the port, None
+    while there is none; waited for with a one-line LinkError naming the file. The emulator's
+    ``--connect-port-file`` needs a ``--connect`` ending in :0 (one line, exit 2)."""
+    import subprocess
+    import sys
+
+    from drivers.link import await_port_file, read_port_file, write_port_file
+    from tests.conftest import scenario_path
+
+    pf = tmp_path / "p.port"
+    assert read_port_file(pf) is None
+    write_port_file(pf, 40123)
+    assert pf.read_text() == "40123\n" and read_port_file(pf) == 40123 and await_port_file(pf, 0.0, "x") == 40123
+    assert not (tmp_path / "p.port.tmp").exists()
+    with pytest.raises(LinkError) as ei:
+        await_port_file(tmp_path / "none.port", 0.05, "--connect-port-file")
+    assert str(ei.value) == f"--connect-port-file {tmp_path / 'none.port'}: no port written within 0.05 s"
+    r = subprocess.run([sys.executable, "-m", "shiphil.emulator_app", "--config", str(scenario_path("paper_line")),
+                        "--connect", "udpout:127.0.0.1:9", "--connect-port-file", str(pf)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "must end in :0" in r.stderr, r.stderr

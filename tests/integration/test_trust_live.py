@@ -23,9 +23,10 @@ import pytest
 from drivers.mav import mavlink2, new_mav, pack
 from drivers.mavlink_codec import HilCommand, encode_heartbeat, encode_hil_actuator_controls
 from drivers.signing import Signing
-from shiphil.bridge import free_udp_port, merged
+from shiphil.bridge import merged
 
 from conftest import scenario_path
+from impair import await_port_file
 
 KEY = bytes(range(100, 132))
 LOOP = "127.0.0.1"
@@ -68,7 +69,6 @@ def _spoofed_run(tmp_path):
     key = tmp_path / "hil.key"
     key.write_bytes(KEY)
     os.chmod(key, 0o600)
-    port = free_udp_port()
     ap_hist, emu_hist = tmp_path / "ap.npz", tmp_path / "emu.npz"
     common = ["--config", str(scenario_path("paper_line")), "--mode", "lockstep", "--duration", "10",
               "--sensors", "none", "--signing-key", str(key), "--link", "mavlink"]
@@ -76,9 +76,10 @@ def _spoofed_run(tmp_path):
     ap_log, emu_log = tmp_path / "ap.err", tmp_path / "emu.err"
     with open(ap_log, "w") as f:
         ap = subprocess.Popen([sys.executable, "-m", "shiphil.autopilot_app", *common, "--filter", "none",
-                               "--connect", f"udpin:{LOOP}:{port}", "--history", str(ap_hist)],
+                               "--connect", f"udpin:{LOOP}:0", "--port-file", str(tmp_path / "ap.port"),
+                               "--history", str(ap_hist)],
                               stderr=f, stdout=subprocess.DEVNULL, env=env)
-    time.sleep(0.05)
+    port = await_port_file(tmp_path / "ap.port", ap)
     with open(emu_log, "w") as f:
         emu = subprocess.Popen([sys.executable, "-m", "shiphil.emulator_app", *common,
                                 "--connect", f"udpout:{LOOP}:{port}", "--history", str(emu_hist)],
