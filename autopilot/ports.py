@@ -110,7 +110,9 @@ class MavlinkStateSource:
       alarms on each stream slower than 70 % of what is needed. Never in lockstep;
     * command profile ``ardupilot``: read SYSID_MYGCS (and MAV_GCS_SYSID, its
       4.7+ name) and say so when the vessel obeys MANUAL_CONTROL from another
-      system id than ours;
+      system id than ours; read RC_OVERRIDE_TIME, how long the vessel holds the
+      last MANUAL_CONTROL (``override_time_s``; -1 for ever, 0: it ignores them,
+      alarmed; unanswered: its default, 3 s, said so);
     * ``arm`` / ``set_mode``: MAV_CMD_COMPONENT_ARM_DISARM, MAV_CMD_DO_SET_MODE,
       only when asked (a human arms a boat), results reported in words.
 
@@ -122,6 +124,8 @@ class MavlinkStateSource:
     """
 
     PARAM_NAMES = ("SYSID_MYGCS", "MAV_GCS_SYSID")
+    OVERRIDE_PARAM = "RC_OVERRIDE_TIME"
+    OVERRIDE_DEFAULT_S = 3.0  # ArduPilot's default (its parameter reference)
 
     def __init__(self, link, hil, clock=None, command_profile: str | None = None) -> None:
         self.link = link
@@ -148,6 +152,8 @@ class MavlinkStateSource:
         self._param_tries = 0
         self._param_next = 0.0
         self._param_done = self.profile != "ardupilot"
+        self._sysid_said = False
+        self.override_time_s: float | None = None  # the vessel's RC_OVERRIDE_TIME, once read
         self._next_check = 0.0
         self.acks: list[tuple[str, int | None]] = []  # (what, result) of every command sent
         # the link's trust events (signing rejects, the source lock), when it has them
@@ -255,8 +261,17 @@ class MavlinkStateSource:
 
     def _on_param(self, msg) -> None:
         pv = decode_param_value(msg)
-        if pv is not None and pv.system == self.vessel_system_id and pv.name in self.PARAM_NAMES:
+        if pv is None or pv.system != self.vessel_system_id:
+            return
+        if pv.name in self.PARAM_NAMES:
             self._params[pv.name] = pv.value
+        elif pv.name == self.OVERRIDE_PARAM and self.override_time_s is None:
+            v = float(pv.value)
+            self.override_time_s = v if v - v == 0.0 else None
+            if v == 0.0:
+                self._events.append(("override", f"the vessel ignores MANUAL_CONTROL ({self.OVERRIDE_PARAM} = 0 "
+                                     "disables RC overrides): set it to the seconds it should hold a command "
+                                     f"({self.OVERRIDE_DEFAULT_S:g} by default)", True))
 
     def arm(self) -> None:
         """Ask the vessel to arm (MAV_CMD_COMPONENT_ARM_DISARM)."""
@@ -342,26 +357,34 @@ class MavlinkStateSource:
         if self._param_done:
             return
         ours = self.link.mav.srcSystem
-        if self._params:
-            self._param_done = True
+        if not self._sysid_said and self._params:
+            self._sysid_said = True
             name, value = next((n, self._params[n]) for n in self.PARAM_NAMES if n in self._params)
             gcs = int(round(value))
             if gcs != ours:
                 self._events.append(("sysid", f"the vessel obeys MANUAL_CONTROL only from system {gcs} ({name} = "
                                      f"{gcs}) but the autopilot is system {ours}: set {name} = {ours} on the "
                                      f"vessel, or run the autopilot with hil.autopilot_system_id = {gcs}", True))
+        if self._sysid_said and self.override_time_s is not None:
+            self._param_done = True
             return
         if t < self._param_next:
             return
         if self._param_tries >= 3:
             self._param_done = True
-            self._events.append(("sysid", f"vessel {self.vessel_system_id} did not answer PARAM_REQUEST_READ "
-                                 f"{' / '.join(self.PARAM_NAMES)}: make sure it is {ours} (our system id), or "
-                                 f"MANUAL_CONTROL is ignored", False))
+            if not self._sysid_said:
+                self._events.append(("sysid", f"vessel {self.vessel_system_id} did not answer PARAM_REQUEST_READ "
+                                     f"{' / '.join(self.PARAM_NAMES)}: make sure it is {ours} (our system id), or "
+                                     f"MANUAL_CONTROL is ignored", False))
+            if self.override_time_s is None:
+                self._events.append(("override", f"vessel {self.vessel_system_id} did not answer PARAM_REQUEST_READ "
+                                     f"{self.OVERRIDE_PARAM}: taken as {self.OVERRIDE_DEFAULT_S:g} s (ArduPilot's "
+                                     "default), how long it holds a command", False))
             return
         self._param_tries += 1
         self._param_next = t + 1.0
-        for name in self.PARAM_NAMES:
+        names = () if self._sysid_said else self.PARAM_NAMES
+        for name in (*names, *(() if self.override_time_s is not None else (self.OVERRIDE_PARAM,))):
             self._send(encode_param_request_read(self.link.mav, *self._target(), name))
 
     def _flush(self) -> list[tuple[str, str, bool]]:

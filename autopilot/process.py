@@ -120,11 +120,11 @@ class Autopilot:
         self.steps_skipped = 0
         self.held_up_max_ms = 0.0  # the longest hold-up (from the first step missed); not in lateness_ms
         # how long the vessel holds a command (a held-up loop's coast): hil.watchdog_s for the
-        # contract's vessel; an ArduPilot boat's RC_OVERRIDE_TIME, 3 s by default (ArduPilot's
-        # parameter reference), for MANUAL_CONTROL and RC overrides; CAN actuator nodes' supervision
+        # contract's vessel; CAN actuator nodes' supervision; an ArduPilot boat's RC_OVERRIDE_TIME
+        # (command_timeout_s, as the vessel answers it)
         profile = getattr(commands, "profile", "hil")
-        self.command_timeout_s = (3.0 if profile == "ardupilot" else scenario.can.command_timeout_s
-                                  if profile in ("dbc", "dronecan") else self.hil.watchdog_s)
+        self._command_timeout_s = (None if profile == "ardupilot" else scenario.can.command_timeout_s
+                                   if profile in ("dbc", "dronecan") else self.hil.watchdog_s)
         self._sent_t = -math.inf  # mission time of the step whose command was sent last
         # the position and attitude stamps the last control step used; the control steps whose
         # position / attitude was one of them again (predicted by the filter, not fused again)
@@ -699,6 +699,28 @@ class Autopilot:
                 self.on_mission_start(mc.start_usec, True)
         return latest
 
+    @property
+    def command_timeout_s(self) -> float:
+        """How long the vessel holds the last command (s; inf: for ever): ``hil.watchdog_s`` for
+        the contract's vessel, ``can.command_timeout_s`` for CAN actuator nodes, an ArduPilot
+        boat's RC_OVERRIDE_TIME once it has answered (-1: for ever; until then, and if it never
+        does, ArduPilot's default 3 s)."""
+        if self._command_timeout_s is not None:
+            return self._command_timeout_s
+        v = getattr(self.source, "override_time_s", None)
+        default = getattr(self.source, "OVERRIDE_DEFAULT_S", 3.0)
+        return default if v is None else math.inf if v < 0.0 else v
+
+    def _hold_steps(self, t: float) -> int | None:
+        """Of the steps missed from mission time ``t``, how many the vessel still holds the last
+        command for (its command timeout from that command; then its neutral); None: all."""
+        timeout = self.command_timeout_s
+        if self._sent_t == -math.inf:  # before the first command: neutral held
+            return 0
+        if timeout == math.inf:  # an ArduPilot boat with RC_OVERRIDE_TIME -1: held for ever
+            return None
+        return max(0, math.ceil((self._sent_t + timeout - t) / self.Ts - 1e-9))
+
     def _skip(self, t: float, n: int, late_ms: float) -> None:
         """``n`` steps from mission time ``t`` missed: counted, alarmed, coasted (the vessel
         holds the last command sent until its command timeout, then its neutral)."""
@@ -706,10 +728,7 @@ class Autopilot:
         self.steps_skipped += n
         self.held_up_max_ms = max(self.held_up_max_ms, late_ms)
         held = (0.0, 0.0) if self._ans_thrust is None else (self._ans_thrust, self._ans_steer)
-        # the vessel holds it until its command timeout from the last command, then goes neutral
-        left = self._sent_t + self.command_timeout_s - t  # -inf before the first command: neutral held
-        hold = max(0, math.ceil(left / self.Ts - 1e-9)) if math.isfinite(left) else 0
-        self.cstate, alarms = self.core.coast(self.cstate, n, *held, hold_steps=hold)
+        self.cstate, alarms = self.core.coast(self.cstate, n, *held, hold_steps=self._hold_steps(t))
         for text in alarms:
             self._alarm(f"{text} at t = {t:.2f} s", t)
         self._alarm(f"control loop held up {late_ms:.0f} ms at t = {t:.2f} s: {n} step(s) skipped, not replayed; "

@@ -42,7 +42,7 @@ class FakeBoat:
     def __init__(self, clock, hil, *, rates=None, offsets=None, armed=True, mode=0, sysid_mygcs=255,
                  answers=True, params=True, interval_result=None, mav_type=mavlink2.MAV_TYPE_SURFACE_BOAT,
                  autopilot=mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, packed=False, fix_type=3,
-                 local_offset=(0.0, 0.0), ours=None, obey_streams=True, actions=()) -> None:
+                 local_offset=(0.0, 0.0), ours=None, obey_streams=True, actions=(), rc_override_time=3.0) -> None:
         self.clock = clock
         self.t_boot = clock.now() - 100.0  # booted 100 s ago
         self.vessel = new_mav(hil.vessel_system_id, hil.vessel_component_id)
@@ -56,6 +56,7 @@ class FakeBoat:
         self.sysid_mygcs, self.answers, self.params, self.interval_result = sysid_mygcs, answers, params, interval_result
         self.packed, self.fix_type, self.local_offset = packed, fix_type, local_offset
         self.obey_streams = obey_streams
+        self.rc_override_time = rc_override_time  # RC_OVERRIDE_TIME, s (None: not answered)
         self.actions = sorted(actions, key=lambda a: a[0])  # (clock time, fn(boat)) run as time passes
         self._next = {m: clock.now() + self.offsets.get(m, 0.0) for m in self.rates}
         self._replies: list[bytes] = []
@@ -180,6 +181,9 @@ class FakeBoat:
             if self.params and name == "SYSID_MYGCS":
                 self._replies.append(pack(self.vessel, mavlink2.MAVLink_param_value_message(
                     b"SYSID_MYGCS", float(self.sysid_mygcs), mavlink2.MAV_PARAM_TYPE_INT16, 900, 17)))
+            if self.params and name == "RC_OVERRIDE_TIME" and self.rc_override_time is not None:
+                self._replies.append(pack(self.vessel, mavlink2.MAVLink_param_value_message(
+                    b"RC_OVERRIDE_TIME", float(self.rc_override_time), mavlink2.MAV_PARAM_TYPE_REAL32, 900, 18)))
         elif kind == "MANUAL_CONTROL":
             obeyed = self.armed and self.mode in PILOT_MODES and m.get_srcSystem() == self.sysid_mygcs
             self.manual.append((self.clock.now(), m.z, m.y, obeyed))

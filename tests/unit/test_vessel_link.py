@@ -186,8 +186,57 @@ def test_sysid_mygcs_other_than_ours_is_one_clear_line():
     assert lines == ["the vessel obeys MANUAL_CONTROL only from system 255 (SYSID_MYGCS = 255) but the autopilot "
                      "is system 245: set SYSID_MYGCS = 245 on the vessel, or run the autopilot with "
                      "hil.autopilot_system_id = 255"]
-    assert set(b.param_requests) == {"SYSID_MYGCS", "MAV_GCS_SYSID"}
+    assert set(b.param_requests) == {"SYSID_MYGCS", "MAV_GCS_SYSID", "RC_OVERRIDE_TIME"}
     assert b.manual and not any(m[3] for m in b.manual)  # the boat ignored every command, as a Rover would
+
+
+@pytest.mark.parametrize(("answer", "timeout_s", "said"), [
+    (3.0, 3.0, None),
+    (1.5, 1.5, None),
+    (-1.0, math.inf, None),  # never times out: the coast holds the command for the whole gap
+    (0.0, 0.0, "the vessel ignores MANUAL_CONTROL (RC_OVERRIDE_TIME = 0 disables RC overrides)"),
+    (None, 3.0, "did not answer PARAM_REQUEST_READ RC_OVERRIDE_TIME: taken as 3 s (ArduPilot's default)"),
+])
+def test_rc_override_time_is_how_long_the_coast_holds_a_command(answer, timeout_s, said, capsys):
+    """ArduPilot holds the last MANUAL_CONTROL for RC_OVERRIDE_TIME: read from the boat, it is the
+    autopilot's command timeout (a held-up loop's coast holds the command that long); 0 (overrides
+    off: every command ignored) is an alarm, no answer after three tries is said and the default used."""
+    ap, b = _run(duration_s=4.5, rc_override_time=answer, sysid_mygcs=245)
+    assert ap.command_timeout_s == timeout_s
+    assert b.param_requests.count("RC_OVERRIDE_TIME") == (1 if answer is not None else 3)
+    assert b.param_requests.count("SYSID_MYGCS") == 1  # answered at once: not asked again
+    # 0 is an alarm; no answer is said (a line on stderr, not an alarm)
+    hits = [a for a in ap.alarms if "RC_OVERRIDE_TIME" in a]
+    if answer is None:
+        hits = [ln for ln in capsys.readouterr().err.splitlines() if "RC_OVERRIDE_TIME" in ln]
+    if said is None:
+        assert hits == []
+    else:
+        assert len(hits) == 1 and said in hits[0], hits
+
+
+def test_a_held_up_loop_coasts_the_command_for_the_vessels_timeout():
+    """The coast's hold (autopilot/process.py _hold_steps): the steps of the vessel's command
+    timeout left after the last command sent; all of them for RC_OVERRIDE_TIME -1; none before
+    the first command (the vessel is at its neutral)."""
+    ap, _ = _run(duration_s=2.0, rc_override_time=-1.0, sysid_mygcs=245)
+    t = ap._sent_t + 0.5
+    assert ap._hold_steps(t) is None
+    ap.source.override_time_s = 1.0
+    assert ap._hold_steps(t) == round(0.5 / ap.Ts)  # 1 s from the last command, 0.5 s of it gone
+    assert ap._hold_steps(ap._sent_t + 2.0) == 0  # timed out: neutral for the whole gap
+    ap._sent_t = -math.inf
+    assert ap._hold_steps(t) == 0
+
+
+def test_rc_override_time_unknown_until_answered_is_the_default():
+    sc = _scenario(command_profile="ardupilot")
+    clock = SimClock(1000.0)
+    ap = Autopilot.over_mavlink(sc, FakeBoat(clock, sc.hil, rc_override_time=7.0), "realtime", clock=clock)
+    assert ap.command_timeout_s == 3.0  # nothing heard yet
+    hil = Autopilot.over_mavlink(_scenario(command_profile="hil", watchdog_s=0.8), FakeBoat(clock, sc.hil), "realtime",
+                                 clock=clock)
+    assert hil.command_timeout_s == 0.8  # the contract's vessel: hil.watchdog_s
 
 
 def test_sysid_not_read_with_the_hil_profile():
