@@ -53,6 +53,31 @@ def _signal_at(delay_s: float, args: list[str], sig=signal.SIGINT, cwd=None) -> 
     return p.returncode, err, t_handler
 
 
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` so far (/proc/PID/stat)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _signal_after_cpu(cpu_s: float, args: list[str], cwd=None) -> tuple[int, str]:
+    """SIGINT once the process has used ``cpu_s`` of CPU: a point in its work whatever the
+    machine's load (a wall-clock delay lands in the imports on a machine loaded enough)."""
+    p = subprocess.Popen([sys.executable, "-m", "shiphil.cli", *args], cwd=cwd,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    t0 = time.monotonic()
+    try:
+        while _cpu_s(p.pid) < cpu_s:
+            assert p.poll() is None and time.monotonic() - t0 < 120, "shiphil ended before the CPU mark"
+            time.sleep(0.005)
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    return p.returncode, err
+
+
 def _one_clean_line(rc: int, err: str, delay: float) -> str:
     lines = err.strip().splitlines()
     assert "Traceback" not in err and "Fatal Python error" not in err and "KeyboardInterrupt" not in err, (delay, err)
@@ -69,11 +94,10 @@ def test_sigint_during_the_imports_of_an_offline_run(tmp_path):
         seen.append(_one_clean_line(rc, err, delay))
     # the first delays land in the imports (they take a few hundred ms), the last ones in the run
     assert seen[:3] == [BEFORE] * 3, seen
-    for late in (3.0, 6.0, 12.0):  # a machine so loaded that 0.9 s was still the imports (and 3 s, once)
-        if DURING in seen:
-            break
-        rc, err, _ = _signal_at(late, args, cwd=tmp_path)
-        seen.append(_one_clean_line(rc, err, late))
+    if DURING not in seen:  # a machine so loaded that 0.9 s was still the imports (12 s, once, in a full suite)
+        # by CPU instead: the imports take about 0.5 s of it, the 600 s run 2.4 s (measured here)
+        rc, err = _signal_after_cpu(1.3, args, cwd=tmp_path)
+        seen.append(_one_clean_line(rc, err, -1.0))
     assert seen[-1] == DURING, seen
     assert not list(tmp_path.iterdir())  # nothing written
 
