@@ -74,10 +74,14 @@ def _merge_parts(parts: list[Path], rrd) -> tuple[str | None, bool]:
     the parts are kept beside ``rrd`` (RUN.autopilot.rrd, RUN.emulator.rrd, ...: each
     readable on its own), and (the failure and where they are, one line; whether a part
     could not be moved and is still in the run's temporary directory, which must then stay)
-    is returned. They used to be deleted with nothing said."""
+    is returned. They used to be deleted with nothing said. A process that recorded nothing
+    (it failed or was stopped before its recorder opened) is said the same way: no ``rrd``
+    at all, or one without that process."""
     from shiphil.recording import merge
 
     present = [pt for pt in parts if pt.exists()]
+    if not present:
+        return f"no recording written to {rrd}: no process recorded anything (each stopped before recording)", False
     existed = Path(rrd).is_file()
     try:
         if present:
@@ -100,6 +104,9 @@ def _merge_parts(parts: list[Path], rrd) -> tuple[str | None, bool]:
         return f"{exc}; the processes' recordings are kept as {', '.join(kept)}", stayed
     for pt in parts:
         pt.unlink(missing_ok=True)
+    if len(present) < len(parts):
+        missing = ", ".join(pt.stem for pt in parts if pt not in present)
+        return f"{rrd} holds {', '.join(pt.stem for pt in present)} only: {missing} recorded nothing", False
     return None, False
 
 
