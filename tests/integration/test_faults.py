@@ -320,6 +320,7 @@ def test_group_ctrl_c_then_sigterm_stops_every_child_cleanly(tmp_path, i):
     assert "Traceback" not in err and "did not stop cleanly" not in err and "killed by" not in err, err
     assert err.strip().splitlines()[-1] == "shiphil: interrupted", err
     if delay is not None:  # the run was going: both recordings merged, whole up to the stop
+        assert out.exists(), err  # (what the run said of its recording: shiphil/bridge.py _merge_parts)
         verify(out)
         rec = read_scalars(out)
         assert rec["/truth/x"][0][-1] > 1.0 and rec["/control/mission_time"][0][-1] > 1.0
