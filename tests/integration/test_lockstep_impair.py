@@ -58,7 +58,24 @@ def test_impaired_lockstep_is_the_clean_run_bit_for_bit():
     # every loss of a state or an answer costs one re-send at least; a re-answer for each re-sent
     # state that reached the autopilot after it had answered
     assert link["lockstep_retransmits"] >= 0.5 * lost and link["lockstep_reanswers"] > 0
-    assert cs["link"]["lockstep_retransmits"] <= 0.02 * n  # clean: only a late answer (a loaded machine)
+    # clean: a re-send only for an answer late past the retransmit timeout (a loaded machine: 13 of 500
+    # steps once, in a full suite), never more than the latencies the vessel measured allow
+    assert cs["link"]["lockstep_retransmits"] <= _resends_allowed(clean["emulator"]["latency_hist"])
+    assert cs["link"]["lockstep_retransmits"] <= 0.1 * n
+
+
+def _resends_allowed(hist: dict) -> int:
+    """The most re-sends the answer latencies in ``hist`` (the vessel's LogHistogram, ms, from a
+    state's first send to its answer) can account for: a state re-sent k times waited past
+    RTO_MIN_S (1 + 2 + ... + 2^(k-1)), so k <= log2(1 + latency / RTO_MIN_S), taken at each bin's
+    upper edge (an upper bound: the timeout is 4x the median latency when that is longer)."""
+    from plant_emulator.emulator import RTO_MIN_S
+    from shipbase.stats import LogHistogram
+
+    h = LogHistogram.from_dict(hist)
+    upper_ms = h.lo * 10.0 ** ((np.arange(h.nbins) + 1) / h.per_decade)
+    k = np.floor(np.log2(1.0 + upper_ms / (RTO_MIN_S * 1e3)))
+    return int(np.sum(h.pos * k))
 
 
 # The commands over CAN through the same impairment: test_can_bridge.py's
