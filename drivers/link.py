@@ -92,7 +92,7 @@ def parse_connection(spec: str) -> Connection:
     if scheme == "udp":
         scheme = "udpin"
     if scheme in ("udpin", "udpout", "tcp", "tcpin"):
-        host, port = _host_port(rest, spec, any_port=scheme in ("udpin", "tcpin"))
+        host, port = _host_port(rest, spec, any_port=scheme == "udpin")
         return Connection(scheme, host=host, port=port)
     if scheme == "serial":
         dev, sep2, baud = rest.rpartition(":")

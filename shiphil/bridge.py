@@ -81,7 +81,7 @@ def _merge_parts(parts: list[Path], rrd) -> tuple[str | None, bool]:
 
     present = [pt for pt in parts if pt.exists()]
     if not present:
-        return f"no recording written to {rrd}: no process recorded anything (each stopped before recording)", False
+        return f"no recording written to {rrd}: no process recorded anything (each stopped, or was never started, before it recorded)", False
     existed = Path(rrd).is_file()
     try:
         if present:
@@ -108,6 +108,15 @@ def _merge_parts(parts: list[Path], rrd) -> tuple[str | None, bool]:
         missing = ", ".join(pt.stem for pt in parts if pt not in present)
         return f"{rrd} holds {', '.join(pt.stem for pt in present)} only: {missing} recorded nothing", False
     return None, False
+
+
+def _file_text(f) -> str:
+    """What a child wrote so far to its stderr file ``f`` (a TemporaryFile), read from the start."""
+    pos = f.tell()
+    f.seek(0)
+    text = f.read().decode("utf-8", "replace")
+    f.seek(pos)
+    return text
 
 
 def _last_line(text: str, default: str) -> str:
@@ -329,29 +338,28 @@ def run_bridge(
         procs.append(ap)
         _handed_over(served, "autopilot")
         end = time.monotonic() + limit
-        emu = None
-        if proxy_cmd is None:  # the vessel starts meanwhile and takes the port from the file
-            emu_cmd += ["--connect", "udpout:127.0.0.1:0", "--connect-port-file", str(port_file)]
-        else:  # the proxy once the autopilot has its port; the vessel once the proxy has its own
+        # the vessel starts meanwhile and takes its port from a file: the autopilot's, or the proxy's
+        # (which starts once the autopilot has its port, and writes its own to its ready file)
+        ready = tmp / "impair.json.ready"
+        emu_cmd += ["--connect", "udpout:127.0.0.1:0", "--connect-port-file",
+                    str(port_file if proxy_cmd is None else ready)]
+        time.sleep(0.05)
+        emu = stopping.spawn(emu_cmd, stderr=err_files[1], stdout=subprocess.DEVNULL, env=env,
+                             pass_fds=_fds(served, "emulator"))
+        procs.append(emu)
+        _handed_over(served, "emulator")
+        if proxy_cmd is not None:
             from shiphil.impair_proxy import wait_ready
 
             port = _await_port(ap, port_file, end)
-            if port is not None:  # else the autopilot has failed: said below
+            if port is not None:  # else the autopilot has failed: said below (the vessel is stopped then)
                 proxy_cmd += ["--autopilot-port", str(port)]
                 proxy = subprocess.Popen(proxy_cmd, stderr=open(tmp / "impair.err", "wb"), stdout=subprocess.DEVNULL,
                                          env=env, pass_fds=_fds(served, "impair"))  # fmt: skip
                 _handed_over(served, "impair")
-                emu_port = wait_ready(proxy, tmp / "impair.json")  # bound before the vessel sends: its port
-                if emu_port is None:
+                if wait_ready(proxy, tmp / "impair.json") is None:  # bound before the vessel sends
                     raise BridgeError(f"the impairment proxy did not start (exit {proxy.poll()}): "
                                       f"{_last_file_line(tmp / 'impair.err')}")
-                emu_cmd += ["--connect", f"udpout:127.0.0.1:{emu_port}"]
-        if "--connect" in emu_cmd:  # (not when the autopilot failed before the proxy could start)
-            time.sleep(0.05)
-            emu = stopping.spawn(emu_cmd, stderr=err_files[1], stdout=subprocess.DEVNULL, env=env,
-                                 pass_fds=_fds(served, "emulator"))
-            procs.append(emu)
-            _handed_over(served, "emulator")
         stopped_vessel = False
         next_progress = 0.0
         while any(p.poll() is None for p in procs):
@@ -368,7 +376,10 @@ def run_bridge(
                 if p.poll() not in (None, 0):
                     first_failed = first_failed or p  # the cause, not the child we then stop
                     _terminate(procs)
-            if mode == "realtime" and emu is not None and ap.poll() == 0 and emu.poll() is None and not stopped_vessel:
+            if ap.poll() == 0 and read_port_file(port_file) is None:  # a clean end before it even bound
+                raise BridgeError("the autopilot stopped before it bound its port (exit 0): "
+                                  f"{_last_line(_file_text(err_files[0]), 'no message')}")
+            if mode == "realtime" and ap.poll() == 0 and emu.poll() is None and not stopped_vessel:
                 emu.send_signal(signal.SIGTERM)  # the autopilot is done: the vessel may stop
                 stopped_vessel = True
             time.sleep(0.02)

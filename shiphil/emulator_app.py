@@ -45,6 +45,11 @@ RUN_IMPORTS = ("numpy.random", "shipbase.trajectory", "multiprocessing.connectio
                "encodings.idna")
 
 
+#: ``--connect-port-file``: how long the vessel waits for the port (its autopilot's start-up, seconds
+#: on a loaded machine; whoever started both stops it sooner if that autopilot fails)
+PORT_FILE_WAIT_S = 120.0
+
+
 def run_imports(argv) -> tuple[str, ...]:
     """:data:`RUN_IMPORTS`, and the CAN modules when this run's link is CAN (``--link``, or the
     scenario's ``hil.command_link``)."""
@@ -88,7 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", required=True, help="MAVLink connection string, e.g. udpout:127.0.0.1:14550")
     p.add_argument("--connect-port-file", metavar="PATH",
                    help="the port of --connect (given as HOST:0) is the one written to PATH (an autopilot's "
-                        "--port-file), waited for up to hil.connect_timeout_s: how shiphil run starts both at once")
+                        "--port-file), waited for up to 120 s: how shiphil run starts both at once")
     p.add_argument("--mode", choices=["lockstep", "realtime"], default="realtime")
     p.add_argument("--duration", type=float, metavar="S")
     p.add_argument("--sensors", choices=["none", "rtk-ins", "standalone-gnss"])
@@ -129,10 +134,10 @@ def _main(argv: list[str] | None) -> int:
             if args.connect_port_file:
                 if not connect.endswith(":0"):
                     raise LinkError(f"--connect-port-file: --connect {connect!r} must end in :0 (the port is the file's)")
-                port = await_port_file(args.connect_port_file, sc.hil.connect_timeout_s, "--connect-port-file")
+                port = await_port_file(args.connect_port_file, PORT_FILE_WAIT_S, "--connect-port-file")
                 connect = f"{connect[:-2]}:{port}"
             link = MavLink.open(connect, sc.hil.vessel_system_id, sc.hil.vessel_component_id, tlog=args.tlog)
-        except LinkError:
+        except BaseException:  # a link mistake, or a stop while it waited for the port
             if can is not None:
                 can[0].close()
             raise

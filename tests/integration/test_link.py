@@ -10,7 +10,6 @@ from drivers.link import Connection, LinkError, parse_connection
     [
         ("udpin:0.0.0.0:14550", Connection("udpin", "0.0.0.0", 14550)),
         ("udpin:127.0.0.1:0", Connection("udpin", "127.0.0.1", 0)),  # any free port (the link says which)
-        ("tcpin:127.0.0.1:0", Connection("tcpin", "127.0.0.1", 0)),
         ("udp:127.0.0.1:14550", Connection("udpin", "127.0.0.1", 14550)),
         ("udpout:127.0.0.1:14551", Connection("udpout", "127.0.0.1", 14551)),
         ("tcp:127.0.0.1:5760", Connection("tcp", "127.0.0.1", 5760)),
@@ -35,8 +34,8 @@ def test_accepted(spec, expected):
         ("udpin:0.0.0.0", "HOST:PORT"),
         ("udpout:127.0.0.1:0", "1..65535"),  # a peer's port: 0 names no one
         ("tcp:127.0.0.1:0", "1..65535"),
+        ("tcpin:127.0.0.1:0", "1..65535"),  # its port could not be learnt: only udpin reports one
         ("udpin:0.0.0.0:70000", "0..65535 (0: any free port)"),
-        ("udpin:0.0.0.0:70000", "port"),
         ("udpin:0.0.0.0:14a", "port"),
         ("tcp:boat.example:5760", "not an IP"),
         ("ftp:127.0.0.1:21", "unknown scheme"),

@@ -66,16 +66,18 @@ def test_impaired_lockstep_is_the_clean_run_bit_for_bit():
 
 def _resends_allowed(hist: dict) -> int:
     """The most re-sends the answer latencies in ``hist`` (the vessel's LogHistogram, ms, from a
-    state's first send to its answer) can account for: a state re-sent k times waited past
-    RTO_MIN_S (1 + 2 + ... + 2^(k-1)), so k <= log2(1 + latency / RTO_MIN_S), taken at each bin's
-    upper edge (an upper bound: the timeout is 4x the median latency when that is longer)."""
-    from plant_emulator.emulator import RTO_MIN_S
+    state's first send to its answer) can account for: the k-th re-send of a state goes out once
+    its wait passes RTO_MIN_S (1 + 2 + ... + 2^(k-1)), each step of the schedule capped at
+    RTO_MAX_S (plant_emulator/emulator.py _await_answer); counted at each bin's upper edge (an
+    upper bound: the timeout starts at 4x the median latency when that is longer)."""
+    from plant_emulator.emulator import RTO_MAX_S, RTO_MIN_S
     from shipbase.stats import LogHistogram
 
     h = LogHistogram.from_dict(hist)
     upper_ms = h.lo * 10.0 ** ((np.arange(h.nbins) + 1) / h.per_decade)
-    k = np.floor(np.log2(1.0 + upper_ms / (RTO_MIN_S * 1e3)))
-    return int(np.sum(h.pos * k))
+    gaps_ms = np.minimum(RTO_MAX_S, RTO_MIN_S * 2.0 ** np.minimum(np.arange(2000), 60)) * 1e3  # > 6 min
+    at_ms = np.cumsum(gaps_ms)  # when each re-send goes out, from the first send
+    return int(np.sum(h.pos * np.searchsorted(at_ms, upper_ms)))
 
 
 # The commands over CAN through the same impairment: test_can_bridge.py's

@@ -325,7 +325,12 @@ def test_sigterm_half_way_leaves_a_complete_readable_recording(stopped):
     np.testing.assert_allclose(d, np.round(d), atol=1e-6)
     assert d.min() > 0.5
     missing = int(np.round(d).sum() - len(d))
-    assert missing == 0 or ("step(s) skipped" in err and missing <= 0.05 * len(mt)), (missing, err)
+    if missing:  # said where it happened: the autopilot's alarm, in the recording's events (shiphil run's
+        # own lines do not repeat its children's)
+        from shiphil.inspect import load_events
+
+        skips = [e for e in load_events(out) if "step(s) skipped" in e]
+        assert skips and missing <= 0.05 * len(mt), (missing, skips)
     for ent in ("/estimate/x", "/control/command/tau_u", "/timing/lateness_ms"):
         assert len(rec[ent][0]) == len(mt), ent
     # the processes stopped at about the same moment: their last samples are close

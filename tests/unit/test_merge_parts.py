@@ -23,8 +23,8 @@ def _part(path, name: str) -> None:
 def test_no_part_is_said_and_writes_nothing(tmp_path):
     parts = [tmp_path / "autopilot.rrd", tmp_path / "emulator.rrd"]
     msg, stayed = _merge_parts(parts, tmp_path / "run.rrd")
-    assert msg == f"no recording written to {tmp_path / 'run.rrd'}: no process recorded anything (each stopped " \
-                  "before recording)"
+    assert msg == f"no recording written to {tmp_path / 'run.rrd'}: no process recorded anything (each stopped, " \
+                  "or was never started, before it recorded)"
     assert not stayed and not (tmp_path / "run.rrd").exists()
 
 
