@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from impair import free_udp_port
+from impair import await_port_file
 from test_failsafe import _on_line_scenario
 
 DURATION_S = 10.0
@@ -34,16 +34,18 @@ def _cmd(app, scenario, *extra):
 
 def test_killed_autopilot_resumes_its_mission_or_refuses_to_start_it_over(tmp_path_factory, tmp_path):
     scenario = _on_line_scenario(tmp_path_factory)
-    port = free_udp_port()
     mission = tmp_path / "run.mission.json"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    ap_args = ("--duration", repr(DURATION_S), "--connect", f"udpin:127.0.0.1:{port}", "--mission-file", str(mission))
-    ap1 = subprocess.Popen(_cmd("autopilot_app", scenario, *ap_args, "--history", str(tmp_path / "ap1.npz")),
-                           env=env, stderr=subprocess.DEVNULL)
+    pf = tmp_path / "ap.port"  # the first autopilot binds a free port (as shiphil run starts it)
+    common = ("--duration", repr(DURATION_S), "--mission-file", str(mission))
+    ap1 = subprocess.Popen(_cmd("autopilot_app", scenario, *common, "--connect", "udpin:127.0.0.1:0", "--port-file",
+                                str(pf), "--history", str(tmp_path / "ap1.npz")), env=env, stderr=subprocess.DEVNULL)
     emu = subprocess.Popen(_cmd("emulator_app", scenario, "--duration", repr(DURATION_S + 2.0),
-                                "--connect", f"udpout:127.0.0.1:{port}"), env=env,
+                                "--connect", "udpout:127.0.0.1:0", "--connect-port-file", str(pf)), env=env,
                            stderr=subprocess.DEVNULL)
     try:
+        # the later autopilots on that port: where the vessel sends (a boat's fixed ground-station port)
+        ap_args = (*common, "--connect", f"udpin:127.0.0.1:{await_port_file(pf, ap1, 40.0)}")
         deadline = time.monotonic() + 40.0  # process start-up on a loaded machine
         while not mission.exists() and time.monotonic() < deadline:
             time.sleep(0.05)

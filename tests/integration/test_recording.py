@@ -246,17 +246,16 @@ def _sigkill_emulator_run(d):
 def _second_signal_run(d):
     """The two apps by hand: SIGINT once both run (the autopilot's progress file past
     1 s of sim time), SIGTERM 20 ms later, while each process cleans up."""
-    from shiphil.bridge import free_udp_port
     from shiphil.recording import read_progress
 
-    port = free_udp_port()
+    pf = d / "ap.port"  # the autopilot binds a free port and names it; the vessel waits for it
     cfg = str(scenario_path("paper_line"))
     common = ["--config", cfg, "--mode", "realtime", "--duration", "30"]
     emu = subprocess.Popen([sys.executable, "-m", "shiphil.emulator_app", *common, "--connect",
-                            f"udpout:127.0.0.1:{port}", "--rrd", str(d / "e.rrd")],
+                            "udpout:127.0.0.1:0", "--connect-port-file", str(pf), "--rrd", str(d / "e.rrd")],
                            stderr=subprocess.PIPE, text=True, env=ENV)
     ap = subprocess.Popen([sys.executable, "-m", "shiphil.autopilot_app", *common, "--connect",
-                           f"udpin:127.0.0.1:{port}", "--rrd", str(d / "a.rrd"),
+                           "udpin:127.0.0.1:0", "--port-file", str(pf), "--rrd", str(d / "a.rrd"),
                            "--progress-file", str(d / "progress")],
                           stderr=subprocess.PIPE, text=True, env=ENV)
     procs = {"autopilot": ap, "plant-emulator": emu}

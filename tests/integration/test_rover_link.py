@@ -23,7 +23,7 @@ import sys
 import numpy as np
 import pytest
 
-from shiphil.bridge import free_udp_port, merged
+from shiphil.bridge import merged
 
 from conftest import SCENARIOS
 
@@ -49,7 +49,7 @@ def _scenario(tmp_path, **rover) -> str:
 
 
 def _run(tmp_path, cfg: str, duration_s: float, *ap_args: str) -> tuple[dict, str, str]:
-    port = free_udp_port()
+    pf = tmp_path / "ap.port"  # the autopilot binds a free port and names it; the boat waits for it
     emu_npz, ap_npz = tmp_path / "emu.npz", tmp_path / "ap.npz"
     wall = duration_s / SPEED
     # the vessel runs until the autopilot is done, then is stopped (as shiphil run does): a
@@ -57,12 +57,12 @@ def _run(tmp_path, cfg: str, duration_s: float, *ap_args: str) -> tuple[dict, st
     # after it, started more than that margin late (a loaded machine), and its last steps
     # then saw a vessel gone quiet (the fix age's p95 over 1 s, the error growing)
     emu = subprocess.Popen([PYTHON, "-m", "shiphil.emulator_app", "--config", cfg, "--connect",
-                            f"udpout:127.0.0.1:{port}", "--mode", "realtime", "--duration", str(duration_s + 120.0),
-                            "--history", str(emu_npz)],
+                            "udpout:127.0.0.1:0", "--connect-port-file", str(pf), "--mode", "realtime", "--duration",
+                            str(duration_s + 120.0), "--history", str(emu_npz)],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         ap = subprocess.run([PYTHON, "-m", "shiphil.autopilot_app", "--config", cfg, "--connect",
-                             f"udpin:127.0.0.1:{port}", "--mode", "realtime", "--duration", str(duration_s),
+                             "udpin:127.0.0.1:0", "--port-file", str(pf), "--mode", "realtime", "--duration", str(duration_s),
                              "--history", str(ap_npz), *ap_args],
                             capture_output=True, text=True, timeout=wall + 40)
         emu.send_signal(signal.SIGTERM)  # it writes its history and exits 0

@@ -5,10 +5,11 @@ HEARTBEAT". Real processes on 127.0.0.1, a 2 s connect timeout; the pairs run co
 import os
 import subprocess
 import sys
+import tempfile
+from pathlib import Path
 
 import pytest
 
-from shiphil.bridge import free_udp_port
 from tests.conftest import scenario_copy
 
 PY = sys.executable
@@ -23,14 +24,15 @@ def _key(tmp_path, name: str) -> str:
 
 
 def _pair(cfg, mode: str, ap_s: float, emu_s: float, ap_extra=(), emu_extra=(), foreground: str = "autopilot"):
-    """Both processes on one port: ``foreground`` runs to its end, the other in the
-    background (killed after). Returns the foreground's CompletedProcess."""
-    port = free_udp_port()
+    """Both processes on one port (the autopilot binds a free one and names it in a port file,
+    which the vessel waits for): ``foreground`` runs to its end, the other in the background
+    (killed after). Returns the foreground's CompletedProcess."""
+    pf = Path(tempfile.mkdtemp(prefix="shiphil-pair-")) / "ap.port"
     common = ["--config", str(cfg), "--mode", mode]
     ap = [PY, "-m", "shiphil.autopilot_app", *common, "--duration", repr(ap_s),
-          "--connect", f"udpin:127.0.0.1:{port}", *ap_extra]
+          "--connect", "udpin:127.0.0.1:0", "--port-file", str(pf), *ap_extra]
     emu = [PY, "-m", "shiphil.emulator_app", *common, "--duration", repr(emu_s),
-           "--connect", f"udpout:127.0.0.1:{port}", *emu_extra]
+           "--connect", "udpout:127.0.0.1:0", "--connect-port-file", str(pf), *emu_extra]
     fg, bg = (ap, emu) if foreground == "autopilot" else (emu, ap)
     other = subprocess.Popen(bg, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
