@@ -187,18 +187,7 @@ class Line:
         )
 
     def sample(self, t: float) -> RefSample:
-        """Return the reference at time ``t``.
-
-        Parameters
-        ----------
-        t : float
-            Time, s.
-
-        Returns
-        -------
-        RefSample
-            Position (m), velocity (m/s); acceleration and jerk are zero.
-        """
+        """The reference at time ``t`` (s): :meth:`Trajectory.sample`; acceleration and jerk zero."""
         vx = self.vx_m_s
         vy = self.vy_m_s
         return RefSample(t, self.x0_m + vx * t, self.y0_m + vy * t, vx, vy, 0.0, 0.0, 0.0, 0.0)
