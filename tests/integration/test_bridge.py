@@ -30,8 +30,7 @@ def lockstep_runs(tmp_path_factory):
 
     jobs = {("paper_curve", "none"): ("paper_curve", 60.0, dict(sensors="none")),
             ("paper_line", "ardupilot"): ("paper_line", 60.0, dict(profile="ardupilot")),
-            ("paper_curve", "hil"): ("paper_curve", 60.0, dict(profile="hil")),
-            ("paper_line", "standalone-gnss"): ("paper_line", 100.0, dict(sensors="standalone-gnss"))}
+            ("paper_curve", "hil"): ("paper_curve", 60.0, dict(profile="hil"))}
     def shared():  # the recorded run test_recording reads (liveruns.py)
         rec = recorded_lockstep(tmp_path_factory)
         assert (RECORDED_S, RECORDED_SENSORS) == (60.0, "none") and rec["summary"]["sensors"] == "none"
@@ -155,29 +154,3 @@ def test_unknown_profile_controller_or_mode(bad, capsys):
 # SIGTERM to shiphil run (both children stop, nobody left in its process group) and a
 # child killed mid-run (the run fails naming it, the other stopped, nobody left): the
 # realtime runs of test_recording.py, which also read their recordings back
-
-
-def test_standalone_gnss_needs_the_state_filter(lockstep_runs):
-    """Standalone GNSS (1.5 m white noise, a constant bias drawn with 1 m per
-    axis): with the navigation EKF (the default "auto" for noisy sensors) the
-    error settles at the bias, which no filter can see, plus a few cm of
-    filtered noise, and the yaw moment is rarely saturated (unfiltered: 43%).
-    100 s: 40 s after the filter has settled (t > 60 s); measured over 100 s, saturated
-    3.3% of the steps (over the scenario's 150 s: 2.2%), rms at the bias - 0.01 m,
-    max at the bias + 0.10 m."""
-    from plant_emulator.sensors import Origin, SensorModel, get_profile
-
-    s = load_scenario(scenario_path("paper_line"), duration_s=100.0)
-    run, summ = lockstep_runs[("paper_line", "standalone-gnss")]()
-    m = merged(run)
-    err = np.hypot(m["true_x"] - m["ap_x_d"], m["true_y"] - m["ap_y_d"])
-    late = m["ap_t"] > 60.0
-    # the emulator's bias, drawn as it draws it
-    sm = SensorModel(get_profile("standalone-gnss"), Origin(s.hil.origin_lat_deg, s.hil.origin_lon_deg))
-    bias = sm.initial(np.random.default_rng([s.seed, 1]))
-    b = float(np.hypot(bias.bias_n_m, bias.bias_e_m))
-    assert summ["state_filter"] == "auto"
-    assert summ["metrics"]["saturation_fraction"] <= 0.05
-    rms = float(np.sqrt(np.mean(err[late] ** 2)))
-    assert rms <= b + 0.15, (rms, b)  # the bias plus the filtered noise (measured about 0.08 m)
-    assert err[late].max() <= b + 0.5

@@ -91,3 +91,32 @@ def test_run_cli_writes_summary(tmp_path):
             "max_error_after_convergence_m", "final_error_m", "tv_tau_u_N", "tv_tau_r_Nm", "saturation_fraction"}
     assert keys <= set(summ["metrics"])
     assert summ["metrics"]["convergence_band_m"] == 1.0
+
+
+def test_standalone_gnss_needs_the_state_filter():
+    """Standalone GNSS (1.5 m white noise, a constant bias drawn with 1 m per axis),
+    offline (the lockstep run's sensor noise, drawn with the emulator's seeding: the same
+    stream): with the navigation EKF (the default "auto" for noisy sensors) the error
+    settles at the bias, which no filter can see, plus a few cm of filtered noise, and the
+    yaw moment is rarely saturated; without a filter it is saturated on a third of the
+    steps. 100 s: 40 s after the filter has settled (t > 60 s); measured: saturated 3.3 %
+    of the steps (no filter: 34.7 %), rms at the bias - 0.01 m, max at the bias + 0.10 m.
+    (A lockstep run of it, 100 s in tests/integration/test_bridge.py, was this check over
+    the wire; the wire with sensor noise is that file's rtk-ins runs.)"""
+    from plant_emulator.sensors import Origin, SensorModel, get_profile
+
+    s = load_scenario(scenario_path("paper_line"), duration_s=100.0)
+    assert s.hil.state_filter == "auto"
+    h = run_offline(s, "nftsmc", sensors="standalone-gnss")
+    err = h.position_error()
+    late = h["t"] > 60.0
+    # the bias, drawn as the emulator draws it
+    sm = SensorModel(get_profile("standalone-gnss"), Origin(s.hil.origin_lat_deg, s.hil.origin_lon_deg))
+    bias = sm.initial(np.random.default_rng([s.seed, 1]))
+    b = float(np.hypot(bias.bias_n_m, bias.bias_e_m))
+    assert h.metrics()["saturation_fraction"] <= 0.05
+    rms = float(np.sqrt(np.mean(err[late] ** 2)))
+    assert rms <= b + 0.15, (rms, b)  # the bias plus the filtered noise (measured about 0.08 m)
+    assert err[late].max() <= b + 0.5
+    raw = run_offline(s, "nftsmc", sensors="standalone-gnss", state_filter="none")
+    assert raw.metrics()["saturation_fraction"] >= 0.2  # the filter is what does it
