@@ -22,7 +22,8 @@ $(STAMP): pyproject.toml
 
 # four workers on two cores: the live tests wait more than they compute (realtime
 # runs, a vessel's stale limit, Ray's start), so the extra workers fill the gaps
-# (measured here: -n 3 2:41, -n 4 1:53-2:03, -n 5 2:20); a file (and its module
+# (measured here: -n 3 2:41, -n 4 1:53-2:03, -n 5 2:20; on 2026-12-21, a slower host and
+# more live tests: -n 2 3:29, -n 3 2:51-3:40, -n 4 2:36-3:55); a file (and its module
 # fixtures) stays on one worker, and the files go out longest first
 # (tests/conftest.py FILE_SECONDS; --no-loadscope-reorder keeps that order)
 test: $(STAMP)
