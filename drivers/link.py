@@ -123,14 +123,17 @@ def read_port_file(path: str | os.PathLike) -> int | None:
         return None
 
 
-def await_port_file(path: str | os.PathLike, timeout_s: float, what: str) -> int:
-    """Wait up to ``timeout_s`` for the port in ``path``; LinkError (one line naming ``what``
-    and the path) if none comes."""
+def await_port_file(path: str | os.PathLike, timeout_s: float, what: str, alive=None) -> int | None:
+    """Wait up to ``timeout_s`` for the port in ``path``; None as soon as ``alive()`` (the
+    writer still running, when given) is false; LinkError (one line naming ``what`` and the
+    path) if no port comes in time."""
     end = time.monotonic() + timeout_s
     while True:
         port = read_port_file(path)
         if port is not None:
             return port
+        if alive is not None and not alive():
+            return None
         if time.monotonic() > end:
             raise LinkError(f"{what} {os.fspath(path)}: no port written within {timeout_s:g} s")
         time.sleep(0.005)

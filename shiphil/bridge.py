@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.link import read_port_file
+from drivers.link import LinkError, await_port_file, read_port_file
 from shipbase.errors import RunError
 from shipbase.stats import LogHistogram
 from shiphil.history import History
@@ -84,8 +84,7 @@ def _merge_parts(parts: list[Path], rrd) -> tuple[str | None, bool]:
         return f"no recording written to {rrd}: no process recorded anything (each stopped, or was never started, before it recorded)", False
     existed = Path(rrd).is_file()
     try:
-        if present:
-            merge(present, rrd)
+        merge(present, rrd)
     except (RuntimeError, OSError) as exc:  # merge's own failure, or the output's directory
         if not existed and Path(rrd).is_file():  # what a failed merge wrote is no recording
             Path(rrd).unlink(missing_ok=True)
@@ -162,20 +161,6 @@ def _fds(served: dict, name: str) -> tuple[int, ...]:
     return (served[name].fd,) if name in served else ()
 
 
-def _await_port(ap, port_file: Path, end: float) -> int | None:
-    """The UDP port the autopilot ``ap`` has bound (its ``--port-file``), once it has; None
-    if it stopped first. BridgeError if it has neither by the run's time limit (``end``)."""
-    while True:
-        port = read_port_file(port_file)
-        if port is not None:
-            return port
-        if ap.poll() is not None:
-            return None
-        if time.monotonic() > end:
-            raise BridgeError("the autopilot did not bind its port within the run's time limit")
-        time.sleep(0.005)
-
-
 def _handed_over(served: dict, name: str) -> None:
     if name in served:
         served[name].handed_over()
@@ -237,8 +222,8 @@ def run_bridge(
     imp = resolve_impair(scenario, impair, mode, str(scenario_path), profile, link)
     duration = duration_s or scenario.duration_s
     tmp = Path(tempfile.mkdtemp(prefix="shiphil-"))
-    # the autopilot binds a free port and says which (--port-file); the vessel (or the proxy)
-    # is started once it has: a port picked here and bound there could be another's by then
+    # the autopilot binds a free port and says which (--port-file), and the vessel takes it from
+    # there: a port picked here and bound there could be another's by then
     port_file = tmp / "autopilot.port"
     ap_hist, emu_hist = tmp / "autopilot.hist", tmp / "emulator.hist"
     prog = make_progress(progress, duration, f"{scenario.name} {controller} {mode}")
@@ -340,18 +325,21 @@ def run_bridge(
         end = time.monotonic() + limit
         # the vessel starts meanwhile and takes its port from a file: the autopilot's, or the proxy's
         # (which starts once the autopilot has its port, and writes its own to its ready file)
-        ready = tmp / "impair.json.ready"
+        if proxy_cmd is not None:
+            from shiphil.impair_proxy import ready_path, wait_ready
         emu_cmd += ["--connect", "udpout:127.0.0.1:0", "--connect-port-file",
-                    str(port_file if proxy_cmd is None else ready)]
+                    str(port_file if proxy_cmd is None else ready_path(tmp / "impair.json"))]
         time.sleep(0.05)
         emu = stopping.spawn(emu_cmd, stderr=err_files[1], stdout=subprocess.DEVNULL, env=env,
                              pass_fds=_fds(served, "emulator"))
         procs.append(emu)
         _handed_over(served, "emulator")
         if proxy_cmd is not None:
-            from shiphil.impair_proxy import wait_ready
-
-            port = _await_port(ap, port_file, end)
+            try:  # the autopilot's port once it has bound it; None if it stopped first
+                port = await_port_file(port_file, end - time.monotonic(), "--port-file",
+                                       alive=lambda: ap.poll() is None)
+            except LinkError:
+                raise BridgeError("the autopilot did not bind its port within the run's time limit") from None
             if port is not None:  # else the autopilot has failed: said below (the vessel is stopped then)
                 proxy_cmd += ["--autopilot-port", str(port)]
                 proxy = subprocess.Popen(proxy_cmd, stderr=open(tmp / "impair.err", "wb"), stdout=subprocess.DEVNULL,

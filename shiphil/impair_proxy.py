@@ -34,6 +34,7 @@ import time
 from pathlib import Path
 
 from drivers.impair import DOWN, UP, ImpairStage
+from drivers.link import LinkError, await_port_file, write_port_file
 from shipbase.errors import EXIT_USAGE
 from shipbase.impair_spec import ImpairSpecError, parse_spec
 from shipbase.rows import Field, RowLog, RowSchema
@@ -58,17 +59,18 @@ def command(listen_port: int, autopilot_port: int | None, spec_text: str, speed_
             "--spec", spec_text, "--speed-factor", repr(speed_factor), "--stats", str(stats)]  # fmt: skip
 
 
+def ready_path(stats: str | Path) -> Path:
+    """The port file the proxy started with ``--stats stats`` writes once its sockets are bound:
+    the port it listens on (with ``--listen 0``, the free port the system chose)."""
+    return Path(f"{stats}.ready")
+
+
 def wait_ready(proc, stats: str | Path, timeout_s: float = 15.0) -> int | None:
-    """Wait until the proxy started with ``--stats stats`` has bound its sockets
-    (it writes the port it listens on to ``stats.ready`` then: with ``--listen 0``, the
-    free port the system chose), it exited, or the timeout. Returns that port, or None."""
-    ready = Path(f"{stats}.ready")
-    end = time.monotonic() + timeout_s
-    while not ready.exists() and proc.poll() is None and time.monotonic() < end:
-        time.sleep(0.01)
+    """Wait until the proxy started with ``--stats stats`` has bound its sockets (its
+    :func:`ready_path`), it exited, or the timeout. Returns the port it listens on, or None."""
     try:
-        return int(ready.read_text())
-    except (OSError, ValueError):
+        return await_port_file(ready_path(stats), timeout_s, "--stats", alive=lambda: proc.poll() is None)
+    except LinkError:
         return None
 
 
@@ -234,9 +236,7 @@ def _main(argv: list[str] | None) -> int:
         return EXIT_USAGE
     recorder = _recorder(args)
     if args.stats:  # bound and recording: the bridge may start the vessel (wait_ready), on this port
-        ready = Path(f"{args.stats}.ready")
-        ready.with_name(ready.name + ".tmp").write_text(f"{proxy.vessel_sock.getsockname()[1]}\n")
-        ready.with_name(ready.name + ".tmp").replace(ready)
+        write_port_file(ready_path(args.stats), proxy.vessel_sock.getsockname()[1])
     if recorder is not None:
         from shiphil.recording import columns_for
 

@@ -254,15 +254,15 @@ def await_port_file(path: str | Path, proc: subprocess.Popen, timeout_s: float =
     """The port an autopilot started with ``--connect udpin:127.0.0.1:0 --port-file path`` has
     bound (how shiphil run starts it: no port chosen beforehand that another process could take
     first); AssertionError if it exits or has not bound within ``timeout_s``."""
-    path = Path(path)
-    end = time.monotonic() + timeout_s
-    while not path.exists():
-        if proc.poll() is not None:
-            raise AssertionError(f"the autopilot exited ({proc.returncode}) before binding its port")
-        if time.monotonic() > end:
-            raise AssertionError(f"the autopilot bound no port within {timeout_s} s")
-        time.sleep(0.01)
-    return int(path.read_text())
+    from drivers.link import LinkError, await_port_file as wait
+
+    try:
+        port = wait(path, timeout_s, "--port-file", alive=lambda: proc.poll() is None)
+    except LinkError:
+        raise AssertionError(f"the autopilot bound no port within {timeout_s} s") from None
+    if port is None:
+        raise AssertionError(f"the autopilot exited ({proc.returncode}) before binding its port")
+    return port
 
 
 def free_udp_port() -> int:
