@@ -154,7 +154,6 @@ class MavlinkStateSource:
         self._param_done = self.profile != "ardupilot"
         self._sysid_said = False
         self.override_time_s: float | None = None  # the vessel's RC_OVERRIDE_TIME, once read
-        self._override_heard = False
         self._next_check = 0.0
         self.acks: list[tuple[str, int | None]] = []  # (what, result) of every command sent
         # the link's trust events (signing rejects, the source lock), when it has them
@@ -268,8 +267,7 @@ class MavlinkStateSource:
             return
         if pv.name in self.PARAM_NAMES:
             self._params[pv.name] = pv.value
-        elif pv.name == self.OVERRIDE_PARAM and not self._override_heard:
-            self._override_heard = True
+        elif pv.name == self.OVERRIDE_PARAM and self.override_time_s is None:
             v = self.override_time_s = float(pv.value)  # finite (decode_param_value drops the rest)
             if v == 0.0:
                 self._events.append(("override", f"the vessel ignores MANUAL_CONTROL ({self.OVERRIDE_PARAM} = 0 "
@@ -368,7 +366,7 @@ class MavlinkStateSource:
                 self._events.append(("sysid", f"the vessel obeys MANUAL_CONTROL only from system {gcs} ({name} = "
                                      f"{gcs}) but the autopilot is system {ours}: set {name} = {ours} on the "
                                      f"vessel, or run the autopilot with hil.autopilot_system_id = {gcs}", True))
-        if self._sysid_said and self._override_heard:
+        if self._sysid_said and self.override_time_s is not None:
             self._param_done = True
             return
         if t < self._param_next:
@@ -379,7 +377,7 @@ class MavlinkStateSource:
                 self._events.append(("sysid", f"vessel {self.vessel_system_id} did not answer PARAM_REQUEST_READ "
                                      f"{' / '.join(self.PARAM_NAMES)}: make sure it is {ours} (our system id), or "
                                      f"MANUAL_CONTROL is ignored", False))
-            if not self._override_heard:
+            if self.override_time_s is None:
                 self._events.append(("override", f"vessel {self.vessel_system_id} did not answer PARAM_REQUEST_READ "
                                      f"{self.OVERRIDE_PARAM}: taken as {self.OVERRIDE_DEFAULT_S:g} s (ArduPilot's "
                                      "default), how long it holds a command", False))
@@ -387,7 +385,7 @@ class MavlinkStateSource:
         self._param_tries += 1
         self._param_next = t + 1.0
         names = () if self._sysid_said else self.PARAM_NAMES
-        for name in (*names, *(() if self._override_heard else (self.OVERRIDE_PARAM,))):
+        for name in (*names, *(() if self.override_time_s is not None else (self.OVERRIDE_PARAM,))):
             self._send(encode_param_request_read(self.link.mav, *self._target(), name))
 
     def _flush(self) -> list[tuple[str, str, bool]]:

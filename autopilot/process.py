@@ -708,8 +708,7 @@ class Autopilot:
         if self._command_timeout_s is not None:
             return self._command_timeout_s
         v = getattr(self.source, "override_time_s", None)
-        default = getattr(self.source, "OVERRIDE_DEFAULT_S", 3.0)
-        return default if v is None else math.inf if v < 0.0 else v
+        return MavlinkStateSource.OVERRIDE_DEFAULT_S if v is None else math.inf if v < 0.0 else v
 
     def _hold_steps(self, t: float) -> int | None:
         """Of the steps missed from mission time ``t``, how many the vessel still holds the last
