@@ -213,6 +213,9 @@ def run_bridge(
     once a second); a Progress is reported into; False (default) is silent.
     """
     link = link or scenario.hil.command_link
+    from shipbase.config import check_mode
+
+    check_mode(scenario, mode, str(scenario_path))  # a rate the mode cannot run: exit 2 before anything starts
     if link == "can":  # a mistake in [can] is the user's: exit 2 before anything starts
         from shiphil.can_setup import check_can
 

@@ -108,6 +108,20 @@ def test_malformed_connection_string(mod):
     assert "udpin:nowhere" in _one_line_exit_2(r)
 
 
+def test_a_rate_lockstep_cannot_run_is_exit_2_before_anything_starts():
+    """lockstep needs the INS rate equal to the control rate: shiphil run says so in one line,
+    exit 2, before a child starts (it was the emulator's exit 2, reported as "plant-emulator
+    failed", exit 1, after both had started)."""
+    from shipbase.config import OverrideError, load_scenario_dotted
+
+    s = load_scenario_dotted(scenario_path("paper_line"), {"control_rate_hz": 20.0})
+    t0 = time.monotonic()
+    with pytest.raises(OverrideError) as ei:
+        run_bridge(scenario_path("paper_line"), s, "lockstep", "nftsmc", duration_s=1.0)
+    assert time.monotonic() - t0 < 1.0 and ei.value.exit_code == 2
+    assert str(ei.value).endswith("hil.ins_rate_hz: 50.0: must equal control_rate_hz in lockstep")
+
+
 def test_port_in_use():
     import socket
 
