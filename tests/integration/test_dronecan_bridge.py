@@ -65,6 +65,21 @@ def _node_statuses(v, t0):
     return [(t, f) for t, f in v.frames if t >= t0 and isinstance(f, dc.NodeStatus)]
 
 
+def _errors_after(v, t0, timeout_s=2.0, settle_s=0.1):
+    """The ERROR NodeStatus frames since ``t0``, pumping until the first one is in (at most
+    ``timeout_s``: a loaded host can hold either process up for a tick or five; a full
+    suite once saw none within a fixed 0.1 s) and then ``settle_s`` more, so that a fault
+    report from another node would be seen too."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        bad = [(t, f) for t, f in _node_statuses(v, t0) if f.health == dc.HEALTH_ERROR]
+        if bad:
+            v.pump(settle_s)
+            break
+        v.pump(0.01)
+    return [(t, f) for t, f in _node_statuses(v, t0) if f.health == dc.HEALTH_ERROR]
+
+
 class _DcVessel(_Vessel):
     """The emulator with DroneCAN nodes; the test is the autopilot node (id 10)."""
 
@@ -171,9 +186,9 @@ def test_dronecan_nodes_safety_rules_with_a_real_emulator(tmp_path):
         t0 = time.monotonic()
         for msg in (*v.dcc.encode_raw_command(0.3), *v.dcc.encode_rudder_command(1.2)):
             v.bus.send(msg)
-        v.pump(0.1)
-        bad = [(t, f) for t, f in _node_statuses(v, t0) if f.health == dc.HEALTH_ERROR]
-        assert [(f.source_node_id, f.vendor_specific_status_code) for _, f in bad] == [(20, 4)]
+        bad = _errors_after(v, t0)
+        # (the rudder's fault report first; its 1 Hz status, still ERROR, may follow)
+        assert {(f.source_node_id, f.vendor_specific_status_code) for _, f in bad} == {(20, 4)}, bad
         assert bad[0][0] - t0 < 0.1
         # a frozen sender: the same transfer (same transfer id) again and again
         v.command(seconds=0.5)
@@ -182,8 +197,7 @@ def test_dronecan_nodes_safety_rules_with_a_real_emulator(tmp_path):
         for _ in range(4):
             v.bus.send(frame)
             v.pump(0.02)
-        v.pump(0.05)
-        fr = [f for _, f in _node_statuses(v, t2) if f.health == dc.HEALTH_ERROR]
+        fr = [f for _, f in _errors_after(v, t2)]
         assert [(f.source_node_id, f.vendor_specific_status_code) for f in fr][:1] == [(21, 1)], fr
         # a malformed transfer (toggle set on a single frame): wrong length / transfer error
         v.command(seconds=0.5)
@@ -191,8 +205,7 @@ def test_dronecan_nodes_safety_rules_with_a_real_emulator(tmp_path):
         m = v.dcc.encode_rudder_command(0.1)[0]
         v.bus.send(can.Message(arbitration_id=m.arbitration_id, data=m.data[:-1] + bytes([m.data[-1] ^ 0x20]),
                                is_extended_id=True))
-        v.pump(0.1)
-        fr = [f for _, f in _node_statuses(v, t3) if f.health == dc.HEALTH_ERROR]
+        fr = [f for _, f in _errors_after(v, t3)]
         # the fault report, then (1 Hz) the node's ongoing status saying the same
         assert {(f.source_node_id, f.vendor_specific_status_code) for f in fr} == {(20, 3)}, fr
         # recovery, then silence: both nodes time out after 0.25 s
