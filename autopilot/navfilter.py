@@ -71,6 +71,7 @@ import numpy as np
 
 from autopilot.controller import Measured
 from shipbase.angles import ssa
+from shipbase.errors import DivergedError
 from shipbase.navtuning import (  # noqa: F401  (part of this module's interface)
     SIGMA_FLOORS,
     NavNoise,
@@ -989,7 +990,7 @@ class NavEkf:
                     if g == _POS:
                         drift = (0.0, 0.0, 0.0, drift[3], t)
         if not math.isfinite(xs[0] + xs[1] + xs[2] + xs[3] + xs[4] + xs[5] + xs[6] + xs[7] + xs[8] + xs[9]):
-            raise FloatingPointError(f"navfilter: the state became non-finite at t = {t:.2f} s")
+            raise DivergedError(f"navfilter: the state became non-finite at t = {t:.2f} s")
         P.flags.writeable = False
         new = NavState(xs, P, k, tuple(lasts), tuple(mons), drift, adapt)
         pdiag = fused[6] if fused is not None and P is fused[5] else None  # P+ made ahead: its diagonal too

@@ -60,7 +60,7 @@ from plant_emulator.services import VehicleServices
 from plant_emulator.vessel_profiles import check_vessel_profile, make_vessel
 from shipbase.clock import WALL, Clock
 from shipbase.config import command_limits
-from shipbase.errors import RunError
+from shipbase.errors import DivergedError, RunError
 from shipbase.rows import EMULATOR_ROW, RowLog
 from shipbase.stats import LogHistogram
 
@@ -181,8 +181,13 @@ class Emulator:
         mav = self.link.mav
         # GPS_RAW_INT leads the datagram (the fix state before the sample it qualifies), so it
         # is packed first too: the sequence numbers then run in the order the frames go out
-        gps = encode_gps(mav, self.services.latest_fix, **self._gps_quality) if step % self._gnss_every == 0 else None
-        frames = encode_state(mav, vs)
+        try:
+            gps = encode_gps(mav, self.services.latest_fix, **self._gps_quality) if step % self._gnss_every == 0 else None
+            frames = encode_state(mav, vs)
+        except ValueError as exc:  # nothing non-finite or out of the messages' range is ever sent
+            raise DivergedError(
+                f"the vessel's sample {step} cannot be sent: {exc}: the plant diverged (an initial state, "
+                "load or current beyond what the model holds?)") from None
         if gps is not None:
             frames.insert(0, gps)
         hb = self._hb_frames

@@ -18,6 +18,9 @@ EXIT_OK = 0
 EXIT_FAILED = 1
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
+#: how the autopilot's alarm lines start on its stderr (autopilot/process.py); a bridge run
+#: reads them back from there into its summary and its console lines (shiphil/bridge.py)
+ALARM_PREFIX = "autopilot: ALARM: "
 
 
 class ShiphilError(Exception):
@@ -36,6 +39,12 @@ class RunError(ShiphilError, RuntimeError):
     """A run that started and failed: exit 1."""
 
     exit_code = EXIT_FAILED
+
+
+class DivergedError(RunError, FloatingPointError):
+    """A run whose plant or filter state became non-finite, or left what the
+    vessel's messages can carry (values the schema lets through but the model
+    cannot hold: an absurd initial state, load or current): exit 1."""
 
 
 class ConfigError(UsageError):

@@ -20,6 +20,7 @@ from autopilot.core import AutopilotCore
 from plant_emulator.actuators import ActuatorCommand
 from plant_emulator.plant import Plant
 from plant_emulator.sensors import Origin, SensorModel, get_profile
+from shipbase.errors import DivergedError
 from shipbase.rows import OFFLINE_ROW
 from shiphil.metrics import tracking_metrics
 from shiphil.progress import make as make_progress
@@ -47,7 +48,11 @@ class RunHistory:
     @property
     def duration_s(self) -> float:
         t = self.data["t"]
-        return float(t[-1] - t[0]) + 1.0 / self.control_rate_hz if len(t) else 0.0
+        if not len(t):
+            return 0.0
+        # the span and the last step's period, to the nanosecond (3000 steps at 50 Hz: 60.0, not
+        # 60.00000000000001); a span, not a count: a recording's realtime run can skip steps
+        return round(float(t[-1] - t[0]) + 1.0 / self.control_rate_hz, 9)
 
     def position_error(self) -> np.ndarray:
         """True position error norm |p - p_d|, m."""
@@ -166,7 +171,7 @@ def _loop(plant, core, sm, rng, seed, Ts, n_steps, append, events, recorder, pro
             if recorder is not None:
                 recorder.event(t, f"ALARM: {text}", "WARN")
         if not all(math.isfinite(x) for x in pst.ship):
-            raise FloatingPointError(f"plant state became non-finite at t = {t:.2f} s")
+            raise DivergedError(f"plant state became non-finite at t = {t:.2f} s")
         if prog is not None and k % PROGRESS_EVERY == 0:
             prog.update(t + Ts)
     if prog is not None:

@@ -151,7 +151,7 @@ def test_rows_columns_and_statuses(small):
     assert len(div) == PLANNED // 2 and counts["error"] == len(div)
     for r in div:
         assert r["status"] == "error"
-        assert r["error"] == "FloatingPointError: plant state became non-finite at t = 0.00 s"
+        assert r["error"] == "DivergedError: plant state became non-finite at t = 0.00 s"
         assert all(r[c] is None for c in METRIC_COLUMNS)
     # both controllers of a case share its id, overrides and seed; seeds differ between cases
     for i in range(0, PLANNED, 2):
@@ -335,7 +335,7 @@ def test_report_and_campaign_report_command(small, capsys):
     assert f"ok {c['ok']}, failed {c['failed']}, errors {c['error']}." in md
     worst = md.split("## Worst cases")[1].splitlines()
     first = next(ln for ln in worst if re.match(r"\| c\d{4} \|", ln))
-    assert "| error |" in first and "FloatingPointError" in first and "diverges" in first
+    assert "| error |" in first and "DivergedError" in first and "diverges" in first
     assert cli.main(["campaign-report", str(small["dir"])]) == 2  # not a campaign directory
 
 

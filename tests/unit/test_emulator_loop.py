@@ -123,3 +123,24 @@ def test_sequence_numbers_run_in_the_order_the_frames_go_out():
         seqs += [m.get_seq() for m in msgs]
     assert len(seqs) > 400
     assert all((b - a) % 256 == 1 for a, b in zip(seqs, seqs[1:]))
+
+
+@pytest.mark.parametrize(("field", "value"), [("r_rad_s", 1e6), ("x_m", 1e200)])
+def test_a_diverging_plant_ends_the_run_in_one_line_and_sends_nothing_of_it(field, value):
+    """Values the schema lets through but the model cannot hold (a spin of 1e6 rad/s, a start
+    1e200 m north) leave the plant beyond what the vessel's messages can carry: the run ends
+    with a DivergedError naming the sample and the field (the emulator's one line, exit 1),
+    and no datagram of the diverged state goes out (the encoders refuse it whole)."""
+    from shipbase.errors import DivergedError
+
+    sc = SC.model_copy(update={"initial_state": SC.initial_state.model_copy(update={field: value})})
+    clock = SimClock()
+    link = ScriptLink(clock, lambda now, sent: [])
+    emu = Emulator(sc, link, "realtime", clock=clock)
+    with pytest.raises(DivergedError, match=r"the vessel's sample \d+ cannot be sent: \w+ (out of range|must be finite)"):
+        emu.run(2.0)
+    assert DivergedError.exit_code == 1
+    sent = [m for d in link.sent for m in parse_stream(new_mav(255, 0), d)[0]]
+    states = [m for m in sent if m.get_type() in ("LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "ATTITUDE")]
+    assert len(states) <= 3 * 2 and all(np.isfinite(m.x) and abs(m.x) < 1e7 for m in states
+                                        if m.get_type() == "LOCAL_POSITION_NED")
