@@ -54,7 +54,7 @@ from drivers.mavlink_codec import encode_heartbeat
 from drivers.mavlink_link import trust_hint
 from shipbase.clock import WALL, Clock
 from shipbase.config import command_limits
-from shipbase.errors import RunError, UsageError
+from shipbase.errors import ALARM_PREFIX, RunError, UsageError
 from shipbase.numeric import normalise
 from shipbase.rows import AUTOPILOT_ROW, RowLog
 
@@ -205,7 +205,7 @@ class Autopilot:
                 return
             self._alarm_last[key] = now
         self.alarms.append(text)
-        print(f"autopilot: ALARM: {text}", file=sys.stderr, flush=True)
+        print(f"{ALARM_PREFIX}{text}", file=sys.stderr, flush=True)
         if self.recorder is not None:
             self.recorder.event(self._sim_time(t), f"ALARM: {text}", "WARN")
 

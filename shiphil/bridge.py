@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers.link import LinkError, await_port_file, read_port_file
-from shipbase.errors import RunError
+from shipbase.errors import ALARM_PREFIX, RunError
 from shipbase.stats import LogHistogram
 from shiphil.history import History
 from shiphil.metrics import ErrorStats, TrackingAccumulator
@@ -683,7 +683,15 @@ def summarise(run: dict, scenario, controller: str, mode: str) -> dict:
         },
         **({"can": _can_summary(run)} if run.get("command_link") == "can" else {}),
         **({"impair": run["impair"]} if run.get("impair") else {}),
+        # the autopilot's alarms, in order (each key at most once a second: autopilot/process.py)
+        "alarms": alarm_lines(run["stderr"]["autopilot"]),
     }
+
+
+def alarm_lines(stderr: str) -> list[str]:
+    """The alarms in a child autopilot's stderr, without their prefix."""
+    n = len(ALARM_PREFIX)
+    return [ln[n:] for ln in stderr.splitlines() if ln.startswith(ALARM_PREFIX)]
 
 
 def _latency(e) -> dict | None:

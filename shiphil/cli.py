@@ -53,7 +53,7 @@ import time
 from pathlib import Path
 
 from shipbase.config import ConfigError
-from shipbase.errors import EXIT_INTERRUPTED, EXIT_USAGE, ShiphilError
+from shipbase.errors import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE, RunError, ShiphilError
 from shipbase.resources import campaign_path, scenario_path
 from shiphil import stopping
 
@@ -114,23 +114,37 @@ def _cmd_run(args) -> int:
         from drivers.signing import load_key
 
         load_key(args.signing_key)
-    if args.impair and args.mode == "offline":  # README "Impairment"; a profile lockstep cannot: the bridge says
-        raise ConfigError("--impair: realtime or lockstep only (mode 'offline' has no link to impair)")
+    if args.mode == "offline":  # the link's options: never silently ignored (README "Impairment" for --impair)
+        for flag, given in (("--impair", args.impair), ("--profile", args.profile), ("--link", args.link),
+                            ("--signing-key", args.signing_key),
+                            ("--resume-mission" if args.mission == "resume" else "--new-mission", args.mission)):
+            if given is not None:
+                what = "to impair" if flag == "--impair" else "nor processes"
+                raise ConfigError(f"{flag}: realtime or lockstep only (mode 'offline' has no link {what})")
     controllers = [args.controller] if args.controller else [scenario.controller.kind]
     from autopilot.feasibility import check_reference
 
     finding = check_reference(scenario.make_trajectory(), scenario.duration_s, scenario.vessel, scenario.actuators)
     if finding is not None:  # a warning, not an error: the user may want to see it fail
         print(f"shiphil: warning: {scenario.name}: {finding.message(scenario.actuators)}", file=sys.stderr)
+    rrds = {kind: _rrd_path(args, scenario, kind) for kind in controllers}
+    # the outputs checked before the run: a path that cannot be written is one line, exit 2,
+    # not a traceback once the run is done and its results are lost
+    for rrd in rrds.values():
+        if rrd is not None:
+            check_writable(rrd, "--rrd" if args.rrd else "the recording")
+    if args.summary:
+        check_writable(args.summary, "--summary")
     rows, summaries = [], []
     for kind in controllers:
         t0 = time.perf_counter()
-        rrd = _rrd_path(args, scenario, kind)
+        rrd = rrds[kind]
         if args.mode == "offline":
             hist = run_offline(scenario, kind, rrd=rrd, viewer=args.viewer, sensors=args.sensors,
                                state_filter=args.filter, progress=not args.quiet)
             summ = _summary(hist, scenario)
             summ["sensors"] = hist.sensors
+            summ["alarms"] = [text for _, text in hist.events]
             for t, text in hist.events:
                 print(f"alarm at t = {t:.1f} s: {text}", file=sys.stderr)
         else:
@@ -141,13 +155,21 @@ def _cmd_run(args) -> int:
                              progress=not args.quiet, signing_key=args.signing_key, mission=args.mission,
                              impair=args.impair)
             summ = summarise(run, scenario, kind, args.mode)
+            # the children's stderr is read only at the end: their alarms are said here
+            for text in summ["alarms"][:MAX_ALARMS_SAID]:
+                print(f"alarm: {text}", file=sys.stderr)
+            if len(summ["alarms"]) > MAX_ALARMS_SAID:
+                print(f"alarm: ... and {len(summ['alarms']) - MAX_ALARMS_SAID} more (all in the summary's "
+                      "\"alarms\" and the recording's /log/events)", file=sys.stderr)
         if rrd is not None:
             summ["recording"] = str(rrd)
             print(f"recording: {rrd}")
         summ["wall_time_s"] = time.perf_counter() - t0
         summaries.append(summ)
         rows.append((kind.upper(), summ["metrics"]))
-    print(f"{scenario.name}: {scenario.description} ({args.mode}, {scenario.control_rate_hz:g} Hz)")
+    # (the description is the file's: an --actuators that replaces its actuators is said beside it)
+    print(f"{scenario.name}: {scenario.description} ({args.mode}, {scenario.control_rate_hz:g} Hz"
+          + (f", {scenario.actuators} actuators by --actuators)" if args.actuators else ")"))
     print(format_metrics_table(rows))
     for summ in summaries:
         if "timing" in summ:
@@ -156,15 +178,45 @@ def _cmd_run(args) -> int:
                 f"{summ['controller']}: {tm['realtime_factor']:.0f}x real time, lateness p99 "
                 f"{tm['lateness_ms']['p99']:.3f} ms, compute p99 {tm['compute_us']['p99']:.0f} us, "
                 f"rx {ln['rx_frames']} frames ({ln['bad_frames']} bad), {ln['tx_commands']} commands, "
-                f"{ln['failsafe_events']} failsafe events"
+                f"{ln['failsafe_events']} failsafe events, {len(summ['alarms'])} alarm"
+                + ("" if len(summ["alarms"]) == 1 else "s")
                 + (f", {tm['steps_skipped']} steps skipped by a held-up loop (the longest hold-up "
                    f"{tm['held_up_max_ms']:.0f} ms)" if tm.get("steps_skipped") else "")
             )
     if args.summary:
-        out = Path(args.summary)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(summaries[0] if len(summaries) == 1 else summaries, indent=2) + "\n")
+        text = json.dumps(summaries[0] if len(summaries) == 1 else summaries, indent=2) + "\n"
+        try:
+            Path(args.summary).write_text(text)
+        except OSError as exc:  # writable a moment ago (a full disk?): the table above stays the result
+            raise RunError(f"--summary {args.summary}: cannot be written: {exc.strerror or exc}") from None
     return 0
+
+
+MAX_ALARMS_SAID = 20  # a bridge run's alarms on the console; the summary has them all
+
+
+def check_writable(path, what: str) -> None:
+    """``path`` can be created or written (its directory made if need be), or a
+    ConfigError naming it: probed by opening it for appending (a file made by the
+    probe is removed again), which also catches what a permission test cannot
+    (a read-only file system, /proc, a file where a directory must be)."""
+    p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"{what} {path}: is a directory")
+    for d in (p.parent, *p.parent.parents):
+        if d.exists():
+            if not d.is_dir():
+                raise ConfigError(f"{what} {path}: {d} is not a directory")
+            break
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        existed = p.exists()
+        with open(p, "ab"):
+            pass
+        if not existed:
+            p.unlink()
+    except OSError as exc:
+        raise ConfigError(f"{what} {path}: cannot be written: {exc.strerror or exc}") from None
 
 
 def _cmd_paper(args) -> int:
@@ -431,6 +483,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("shiphil: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except BrokenPipeError:  # `shiphil inspect RUN.rrd | head`: the reader has what it wanted
+        # (stdout to /dev/null, so that the interpreter's own flush at exit does not fail again)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_FAILED
 
 
 if __name__ == "__main__":

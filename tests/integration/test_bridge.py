@@ -74,6 +74,8 @@ def test_lockstep_reproduces_offline(sc, lockstep_runs):
     assert mb["iae_m_s"] == pytest.approx(mo["iae_m_s"], rel=1e-5)
     assert mb["tv_tau_u_N"] == pytest.approx(mo["tv_tau_u_N"], rel=1e-4)
     assert mb["tv_tau_r_Nm"] == pytest.approx(mo["tv_tau_r_Nm"], rel=1e-3)
+    # the same core raises the same alarms: the summary has the autopilot's, from its stderr
+    assert summ["alarms"] == [text for _, text in off.events]
 
 
 # each profile on one scenario and each scenario with one profile (the profiles' wire

@@ -214,8 +214,12 @@ def test_signed_lockstep_run_with_spoofers_uses_nothing_of_theirs(spoofed):
     from shiphil.bridge import summarise
 
     run = {"autopilot": a, "emulator": e, "duration_s": 10.0, "wall_s": 1.0, "command_profile": "hil",
-           "sensors": "none", "state_filter": "none"}
-    link = summarise(run, load_scenario(scenario_path("paper_line")), "nftsmc", "lockstep")["link"]
+           "sensors": "none", "state_filter": "none", "stderr": {"autopilot": ap_err, "plant-emulator": emu_err}}
+    summ = summarise(run, load_scenario(scenario_path("paper_line")), "nftsmc", "lockstep")
+    link = summ["link"]
+    # and its "alarms" every one the autopilot raised, the spoofers' among them
+    assert len(summ["alarms"]) == ap_err.count("autopilot: ALARM: ") > 0
+    assert any(t.startswith("unsigned frames") for t in summ["alarms"]), summ["alarms"]
     assert link["rejected_unsigned"] == int(a["link_rejected_unsigned"]) > 0
     assert link["vessel_rejected_source"] == int(e["link_rejected_source"]) > 0
     assert link["vessel_commands_foreign"] == int(e["commands_foreign"]) > 0
