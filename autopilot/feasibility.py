@@ -38,6 +38,11 @@ class Finding:
     available: float
     speed_m_s: float
     radius_m: float
+    margin: float = 0.8  # the share of ``available`` the reference may ask for
+
+    def _over(self, unit: str, source: str) -> str:
+        return (f"more than the {self.margin:.0%} of the {self.available:.3g} {unit} {source} that leaves "
+                "the controller room to correct errors and reject disturbances")
 
     def message(self, actuators: str) -> str:
         if self.what == "yaw":
@@ -45,13 +50,13 @@ class Finding:
             return (
                 f"reference not followable with {actuators} actuators: at t = {self.t_s:.1f} s "
                 f"(x = {self.x_m:.0f} m, y = {self.y_m:.0f} m) it turns with {r} at {self.speed_m_s:.1f} m/s, "
-                f"needing a yaw moment of {self.required:.3g} N m; the steering gives at most "
-                f"{self.available:.3g} N m at that speed"
+                f"needing a yaw moment of {self.required:.3g} N m, "
+                + self._over("N m", "the steering gives at that speed")
             )
         return (
             f"reference not followable with {actuators} actuators: at t = {self.t_s:.1f} s "
             f"(x = {self.x_m:.0f} m, y = {self.y_m:.0f} m) it asks for {self.speed_m_s:.1f} m/s and a surge "
-            f"force of {self.required:.3g} N; the propeller gives at most {self.available:.3g} N"
+            f"force of {self.required:.3g} N, " + self._over("N", "the propeller gives")
         )
 
 
@@ -83,7 +88,7 @@ def check_reference(traj, duration_s: float, vessel, actuators: str, margin: flo
         else:
             avail_r = lim.tau_r_max_Nm
         if abs(tau_r) > margin * avail_r and abs(tau_r) > 0.0:
-            return Finding(t, s.x, s.y, "yaw", abs(tau_r), avail_r, U, radius)
+            return Finding(t, s.x, s.y, "yaw", abs(tau_r), avail_r, U, radius, margin)
         if tau_u > margin * lim.tau_u_max_N:
-            return Finding(t, s.x, s.y, "surge", tau_u, lim.tau_u_max_N, U, radius)
+            return Finding(t, s.x, s.y, "surge", tau_u, lim.tau_u_max_N, U, radius, margin)
     return None

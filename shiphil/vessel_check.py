@@ -193,11 +193,12 @@ def judge(source, hil, est, lines, seconds: float) -> Report:
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("vessel-check", help="preflight: what a vessel sends and what to set before the autopilot drives it")
     p.add_argument("--connect", required=True, help="MAVLink connection string, e.g. udpin:127.0.0.1:14550")
-    p.add_argument("--profile", default="ardupilot", help="command profile: ardupilot (default) or hil")
+    p.add_argument("--profile", help="command profile: ardupilot or hil (default: the --config scenario's "
+                                     "hil.command_profile; ardupilot without --config)")
     p.add_argument("--seconds", default="5", help=f"how long to listen (>= {MIN_SECONDS:g}, default 5)")
-    p.add_argument("--config", default="paper_line",
-                   help="scenario whose [hil] settings (system ids, rates, position source, signing) apply "
-                        "(default paper_line)")
+    p.add_argument("--config",
+                   help="scenario whose [hil] settings (system ids, rates, position source, signing, command "
+                        "profile) apply (default paper_line, with the ardupilot profile)")
     p.add_argument("--signing-key", metavar="PATH",
                    help="MAVLink 2 signing with the 32-byte key in PATH (as shiphil run; replaces hil.signing.key_file): "
                         "sign what is sent, drop and count what is not signed with it")
@@ -205,8 +206,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 def parse(args) -> tuple[str, float]:
-    """The profile and seconds of the arguments, or UsageError (one line)."""
-    if args.profile not in PROFILES:
+    """The profile (None: the scenario's) and seconds of the arguments, or UsageError (one line)."""
+    if args.profile is not None and args.profile not in PROFILES:
         raise UsageError(f"--profile: {args.profile!r}: unknown profile (ardupilot, hil)")
     try:
         seconds = float(args.seconds)
@@ -218,19 +219,30 @@ def parse(args) -> tuple[str, float]:
     return args.profile, seconds
 
 
+def checked_scenario(config: str | None, profile: str | None):
+    """(the scenario's path, the scenario) the check speaks for: ``config`` (a file or a
+    shipped name) with its own ``hil.command_profile`` unless ``profile`` replaces it;
+    without ``config``, paper_line's settings with the ardupilot profile (a boat checked
+    without a scenario is an ArduPilot's)."""
+    from shipbase.config import apply_cli_overrides, load_scenario
+    from shipbase.resources import scenario_path
+
+    if config is None and profile is None:
+        profile = "ardupilot"
+    path = scenario_path(config or "paper_line")
+    return path, apply_cli_overrides(load_scenario(path), command_profile=profile)
+
+
 def main(args) -> int:
     """The subcommand (shiphil/cli.py): 0 usable, 1 not, UsageError on bad input."""
     from autopilot.ports import MavlinkStateSource
     from drivers.link import parse_connection
     from drivers.mavlink_link import MavLink
     from drivers.signing import open_signing
-    from shipbase.config import apply_cli_overrides, load_scenario
-    from shipbase.resources import scenario_path
-
     profile, seconds = parse(args)
     parse_connection(args.connect)  # a bad string is one line before anything is loaded
-    config = scenario_path(args.config)
-    sc = apply_cli_overrides(load_scenario(config), command_profile=profile)
+    config, sc = checked_scenario(args.config, profile)
+    profile = sc.hil.command_profile
     hil = sc.hil
     # the autopilot's signing: its key, link id and timestamps (the check speaks for it)
     signing = open_signing(hil.signing, config, getattr(args, "signing_key", None), "autopilot")

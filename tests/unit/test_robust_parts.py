@@ -228,6 +228,9 @@ def test_feasibility_finds_the_curve_beyond_a_rudder(sc):
     assert f is not None and f.what == "yaw" and f.required > 0.8 * f.available
     msg = f.message("propeller_rudder")
     assert "radius" in msg and f"t = {f.t_s:.1f} s" in msg and "\n" not in msg
+    # the need may be below the limit itself (paper_curve: 1.39e5 of 1.74e5 N m): the message says
+    # which share of it a reference may take, or it reads as its own contradiction
+    assert f.required < f.available and f"more than the 80% of the {f.available:.3g} N m" in msg
     assert check_reference(curve.make_trajectory(), curve.duration_s, curve.vessel, "ideal") is None
     assert check_reference(sc.make_trajectory(), sc.duration_s, sc.vessel, "propeller_rudder") is None
 
@@ -245,6 +248,7 @@ def test_feasibility_radius_limits_scale_with_speed(sc):
     # too fast for the thrust: a surge finding
     f = check_reference(Line(vx_m_s=30.0, vy_m_s=0.0), 10.0, sc.vessel, "ideal")
     assert f is not None and f.what == "surge"
+    assert f"more than the 80% of the {f.available:.3g} N the propeller gives" in f.message("ideal")
 
 
 def test_rudder_turning_problem_only_for_a_useless_rudder(sc):

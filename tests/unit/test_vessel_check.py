@@ -81,3 +81,21 @@ def test_bad_url_is_one_line_and_exit_2(capsys):
     assert cli.main(["vessel-check", "--connect", "udpin:nowhere"]) == 2
     (line,) = capsys.readouterr().err.strip().splitlines()
     assert "udpin:nowhere" in line
+
+
+def test_the_profile_checked_is_the_scenarios_unless_replaced(tmp_path):
+    """vessel-check --config SCENARIO checked the ardupilot profile whatever the scenario
+    said, so an hil scenario's vessel came out "usable: NO" (SYSID_MYGCS). Now: the
+    scenario's hil.command_profile; --profile replaces it; no --config, ardupilot."""
+    from shiphil.vessel_check import checked_scenario
+    from tests.conftest import scenario_copy
+
+    hil = scenario_copy(tmp_path, "paper_line")  # hil.command_profile = "hil" (the default)
+    (tmp_path / "ap").mkdir()
+    ap = scenario_copy(tmp_path / "ap", "paper_line", '[hil]\ncommand_profile = "ardupilot"\n')
+    assert checked_scenario(str(hil), None)[1].hil.command_profile == "hil"
+    assert checked_scenario(str(ap), None)[1].hil.command_profile == "ardupilot"
+    assert checked_scenario(str(hil), "ardupilot")[1].hil.command_profile == "ardupilot"
+    assert checked_scenario(str(ap), "hil")[1].hil.command_profile == "hil"
+    assert checked_scenario(None, None)[1].hil.command_profile == "ardupilot"
+    assert checked_scenario(None, "hil")[1].hil.command_profile == "hil"
