@@ -290,14 +290,16 @@ def summarise_rows(spec_name: str, controllers: Sequence[str], rows: Sequence[di
     rates = {c: success_rate([r["status"] for r in rows if r["controller"] == c]) for c in controllers}
     return {
         "name": spec_name,
-        "cases": len(rows),
+        # a run is a row (a case under one controller): "cases" counts the cases among them
+        "runs": len(rows),
+        "cases": len({r["case_id"] for r in rows}),
         "ok": counts["ok"],
         "failed": counts["failed"],
         "errors": counts["error"],
         "infeasible": counts["infeasible"],
         "success_rate": rates,
         "wall_s": wall_s,
-        "throughput_cases_per_s": ran / wall_s if wall_s > 0 else None,
+        "throughput_runs_per_s": ran / wall_s if wall_s > 0 else None,
         "workers": workers,
         "planned": planned,
         "complete": len(rows) == planned,
@@ -350,7 +352,7 @@ class Progress:
             eta = (self.total - self.done) / rate if rate > 0 else float("nan")
             inf = f" infeasible {c['infeasible']}" if c.get("infeasible") else ""
             print(f"{self.name}: {self.done}/{self.total} ({pct:.0f}%), ok {c['ok']} failed {c['failed']} "
-                  f"errors {c['error']}{inf}, {rate:.2f} cases/s, ETA {eta:.0f} s", file=self.stream, flush=True)
+                  f"errors {c['error']}{inf}, {rate:.2f} runs/s, ETA {eta:.0f} s", file=self.stream, flush=True)
             while self.next_pct <= pct + 1e-9:
                 self.next_pct += 10
 

@@ -297,10 +297,10 @@ def _cmd_campaign(args) -> int:
                            record=args.record)
     s = outcome.summary
     rates = ", ".join(f"{c} {100 * r:.1f}%" if r is not None else f"{c} -" for c, r in s["success_rate"].items())
-    print(f"{s['name']}: {s['cases']}/{s['planned']} runs, ok {s['ok']}, failed {s['failed']}, errors {s['errors']}; "
+    print(f"{s['name']}: {s['runs']}/{s['planned']} runs, ok {s['ok']}, failed {s['failed']}, errors {s['errors']}; "
           f"success rate {rates}; {s['ran_this_time']} run in {s['wall_s']:.1f} s")
     if outcome.interrupted:
-        print(f"shiphil: interrupted: {s['cases']} of {s['planned']} runs kept in {out}; continue with: "
+        print(f"shiphil: interrupted: {s['runs']} of {s['planned']} runs kept in {out}; continue with: "
               f"shiphil campaign {file} --out {out} --resume", file=sys.stderr)
         return 130
     print(f"table: {out / 'results.parquet'} (and .csv); report: {out / 'report.md'}")

@@ -186,12 +186,13 @@ def test_summary(small):
     s = json.loads((small["a"].out / "summary.json").read_text())
     rows = read_rows(small["a"].out)
     counts = tally([r["status"] for r in rows])
-    assert (s["cases"], s["ok"], s["failed"], s["errors"]) == (PLANNED, counts["ok"], counts["failed"], counts["error"])
+    assert (s["runs"], s["ok"], s["failed"], s["errors"]) == (PLANNED, counts["ok"], counts["failed"], counts["error"])
+    assert s["cases"] == PLANNED // 2  # each case under both controllers
     for c in ("nftsmc", "smc"):
         mine = [r for r in rows if r["controller"] == c]
         assert s["success_rate"][c] == pytest.approx(sum(r["status"] == "ok" for r in mine) / len(mine), abs=1e-12)
     assert s["name"] == "small" and s["workers"] == 2 and s["complete"] and not s["interrupted"]
-    assert s["throughput_cases_per_s"] == pytest.approx(PLANNED / s["wall_s"], rel=1e-9)
+    assert s["throughput_runs_per_s"] == pytest.approx(PLANNED / s["wall_s"], rel=1e-9)
     meta = json.loads((small["a"].out / "campaign.json").read_text())
     assert meta["digest"] == small["spec"].digest and meta["planned_rows"] == PLANNED
 
@@ -237,7 +238,7 @@ def test_ctrl_c_keeps_finished_rows_and_resume_gives_the_same_table(small):
     full = {(r["case_id"], r["controller"]): r for r in without_wall(read_rows(small["a"].out))}
     assert all(full[(r["case_id"], r["controller"])] == r for r in without_wall(part))  # finished rows are whole
     s = st["summary"]
-    assert s["interrupted"] and not s["complete"] and s["cases"] == len(part)
+    assert s["interrupted"] and not s["complete"] and s["runs"] == len(part)
     # --resume runs the rest only, and the table equals the uninterrupted one
     res = st["resumed"]
     assert res.out == out
