@@ -24,7 +24,8 @@ if __name__ == "__main__":  # python -m shiphil.autopilot_app (shiphil run): sto
 
 from shiphil import stopping  # noqa: E402 (stdlib only: before numpy, for the console script)
 
-if stopping.entry_script("autopilot"):
+if stopping.entry_script("autopilot"):  # the console script: stop signals taken before the imports
+    stopping.stop_before_run("autopilot")
     stopping.single_threaded_blas()
 
 import argparse

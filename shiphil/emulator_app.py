@@ -19,7 +19,8 @@ if __name__ == "__main__":  # python -m shiphil.emulator_app (shiphil run): stop
 
 from shiphil import stopping  # noqa: E402 (stdlib only: before numpy, for the console script)
 
-if stopping.entry_script("plant-emulator"):
+if stopping.entry_script("plant-emulator"):  # the console script: stop signals taken before the imports
+    stopping.stop_before_run("plant-emulator")
     stopping.single_threaded_blas()
 
 import argparse

@@ -234,6 +234,24 @@ def entry_script(*names: str) -> bool:
     return os.path.basename(sys.argv[0] if sys.argv else "") in names
 
 
+def stop_before_run(prog: str) -> None:
+    """Until :func:`run_main`'s :func:`stop_once`: a stop signal ends the process from its
+    handler, with one line and exit 0 (nothing is open yet). Raised as KeyboardInterrupt
+    during the imports instead, it came out of one as a traceback, or was swallowed by
+    numpy's (the run then went on to its end: a by-hand ``autopilot`` stopped at 0.3 s
+    drove its whole mission); left blocked, a loaded machine's slow imports outlived the
+    bridge's grace. For the process's own entry only (``python -m``, the console scripts)."""
+
+    def before_run(signum, frame) -> None:
+        os.write(2, f"{prog}: stopped by signal before the run started\n".encode())
+        os._exit(0)
+
+    if threading.current_thread() is threading.main_thread():
+        for s in SIGNALS:
+            signal.signal(s, before_run)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, SIGNALS)
+
+
 def run_module(prog: str, module: str, argv=None) -> int:
     """``python -m MODULE`` (how ``shiphil run`` starts its children): :func:`run_main` around
     the module's imports too (numpy, pymavlink, the configuration: seconds on a loaded
@@ -242,17 +260,7 @@ def run_module(prog: str, module: str, argv=None) -> int:
     module's ``run_imports(argv)`` names what its run would import later (:func:`preload`)."""
     import importlib
 
-    def before_run(signum, frame) -> None:  # nothing is open yet: say so and go at once
-        os.write(2, f"{prog}: stopped by signal before the run started\n".encode())
-        os._exit(0)
-
-    # during the imports a stop signal ends the process from its handler: raised as
-    # KeyboardInterrupt there, it came out of numpy's import as an ImportError traceback
-    # (exit 1); left blocked, a loaded machine's slow imports outlived the bridge's grace
-    if threading.current_thread() is threading.main_thread():
-        for s in SIGNALS:
-            signal.signal(s, before_run)
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, SIGNALS)
+    stop_before_run(prog)
     single_threaded_blas()
     mod = importlib.import_module(module)
     imports_done(mod.run_imports(sys.argv[1:] if argv is None else argv))

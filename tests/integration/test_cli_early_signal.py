@@ -176,3 +176,40 @@ def test_a_run_imports_nothing_after_its_stop_signals_are_taken(tmp_path):
                      "impair_proxy"], names
     late = [(Path(r["argv"][0]).stem, r["late"]) for r in reports if r["late"]]
     assert late == [], late
+
+
+@pytest.mark.parametrize(("script", "args", "marks"), [
+    ("autopilot", ["--connect", "udpin:127.0.0.1:0"], (0.12, 0.2, 0.3)),
+    ("plant-emulator", ["--connect", "udpout:127.0.0.1:9"], (0.12, 0.3)),
+])
+def test_a_by_hand_process_stopped_during_its_imports_says_so_and_ends(script, args, marks, tmp_path):
+    """The two processes started by hand (their console scripts, as the README runs them
+    against each other): SIGINT during their imports gave a KeyboardInterrupt traceback
+    from inside one, or was swallowed by numpy's, and the autopilot then drove its whole
+    mission (a 4 s run signalled at 0.3 s ended with exit 0 after 5.3 s). Now, from the
+    script's first lines on, one line and exit 0 at once. Signalled at points of its CPU
+    time, so the signal lands in the imports whatever the machine's load: the handler is in
+    place at 0.04-0.05 s of it (before, the interpreter is still starting: site, .pth
+    files) and the imports last to about 0.45 s."""
+    exe = Path(sys.executable).with_name(script)
+    if not exe.exists():
+        pytest.skip(f"no {script} console script beside {sys.executable}")
+    cmd = [str(exe), "--config", str(scenario_path("paper_line")), "--mode", "realtime", "--duration", "30", *args]
+    for mark in marks:
+        p = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        t0 = time.monotonic()
+        try:
+            while _cpu_s(p.pid) < mark:
+                assert p.poll() is None and time.monotonic() - t0 < 60, (mark, p.stderr.read())
+                time.sleep(0.001)
+            p.send_signal(signal.SIGINT)
+            t_sig = time.monotonic()
+            _, err = p.communicate(timeout=30)
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+        assert "Traceback" not in err and "KeyboardInterrupt" not in err, (mark, err)
+        assert p.returncode == 0 and err.strip().splitlines() == [f"{script}: stopped by signal before the run started"], (
+            mark, p.returncode, err)
+        assert time.monotonic() - t_sig < 10.0, mark  # at once: not at the end of a run it went on with
