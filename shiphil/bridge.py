@@ -360,7 +360,7 @@ def run_bridge(
                 if sim is not None:
                     prog.update(sim)
             if time.monotonic() > end:
-                raise BridgeError(f"run did not finish within {limit:.0f} s")
+                raise BridgeError(f"run did not finish within {limit:g} s")
             if proxy is not None and proxy.poll() is not None:
                 raise BridgeError(f"the impairment proxy stopped (exit {proxy.returncode}): {_last_file_line(tmp / 'impair.err')}")
             for p in procs:  # a failed child stops the other

@@ -186,13 +186,14 @@ def _ecdf_figure(d: _Data, out: Path, metric: str, title: str, xlabel: str, log:
         if len(finite):
             ax.step(np.concatenate([[finite[0]], finite]), np.concatenate([[0.0], y]), where="post",
                     color=_color(c, d.controllers), linewidth=1.6, label=f"{c.upper()} (n = {n}{note})")
-    if not ax.lines:
+    stepped = bool(ax.lines)  # a distribution drawn (the bound's line below is not one)
+    if not stepped:
         ax.text(0.5, 0.5, f"no run has a value of {metric}", transform=ax.transAxes, ha="center", va="center")
     bound = d.success.get(metric, {})
     for side in ("max", "min"):
         if side in bound:
             ax.axvline(bound[side], color="black", linestyle="--", linewidth=1.1, label=f"success bound ({side} {bound[side]:g})")
-    if log and any(ln.get_xdata().size for ln in ax.lines):
+    if log and stepped:  # (a bound's axvline alone has list data: .size raised on it)
         ax.set_xscale("log")
     ax.set_xlabel(xlabel)
     ax.set_ylabel("fraction of cases at or below")

@@ -266,7 +266,8 @@ def test_existing_results_need_resume_and_the_same_campaign(small, tmp_path):
 def test_case_over_its_time_limit_is_an_error_row(tmp_path, ray_local):
     f = tmp_path / "slow.toml"
     f.write_text(f'name = "slow"\nscenario = "{BASE}"\nduration_s = 3000.0\ncontrollers = ["nftsmc"]\n'
-                 'timeout_s = 0.5\n[grid]\n"environment.current.speed_m_s" = [0.0, 0.1]\n')
+                 'timeout_s = 0.5\n[grid]\n"environment.current.speed_m_s" = [0.0, 0.1]\n'
+                 '[success]\nfinal_error_m = { max = 0.5 }\n')
     t0 = time.perf_counter()
     o = run_campaign(load_campaign(f), tmp_path / "out", workers=2, record="none", report=False, tty=False)
     wall = time.perf_counter() - t0
@@ -275,6 +276,12 @@ def test_case_over_its_time_limit_is_an_error_row(tmp_path, ray_local):
     assert all(r["error"] == "timed out after 0.5 s" for r in rows)
     assert all(0.5 <= r["wall_s"] < 3.0 for r in rows)
     assert wall < 20.0  # a 3000 s case takes about 5 s: it was stopped, not waited for
+    # the report of a campaign none of whose runs finished: every figure drawn, none with a
+    # distribution (the log-scaled ones with only a success bound's line raised AttributeError)
+    from shiphil.campaign_report import write_report
+
+    write_report(o.out)
+    assert (o.out / "report.md").exists() and (o.out / "figures" / "final_error_m.png").stat().st_size > 0
 
 
 def test_lockstep_campaign(tmp_path, ray_local):
