@@ -195,6 +195,29 @@ def _cmd_run(args) -> int:
 MAX_ALARMS_SAID = 20  # a bridge run's alarms on the console; the summary has them all
 
 
+def _not_a_directory(p: Path, what: str, path) -> None:
+    for d in (p, *p.parents):
+        if d.exists():
+            if not d.is_dir():
+                raise ConfigError(f"{what} {path}: {d} is not a directory")
+            return
+
+
+def check_dir_writable(path, what: str) -> None:
+    """The output directory ``path`` exists or can be made, and takes a file (probed with
+    a temporary one), or a ConfigError naming it: before the work, not a traceback after."""
+    import tempfile
+
+    p = Path(path)
+    _not_a_directory(p, what, path)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=p):
+            pass
+    except OSError as exc:
+        raise ConfigError(f"{what} {path}: cannot be written: {exc.strerror or exc}") from None
+
+
 def check_writable(path, what: str) -> None:
     """``path`` can be created or written (its directory made if need be), or a
     ConfigError naming it: probed by opening it for appending (a file made by the
@@ -203,11 +226,7 @@ def check_writable(path, what: str) -> None:
     p = Path(path)
     if p.is_dir():
         raise ConfigError(f"{what} {path}: is a directory")
-    for d in (p.parent, *p.parent.parents):
-        if d.exists():
-            if not d.is_dir():
-                raise ConfigError(f"{what} {path}: {d} is not a directory")
-            break
+    _not_a_directory(p.parent, what, path)
     try:
         p.parent.mkdir(parents=True, exist_ok=True)
         existed = p.exists()
@@ -223,6 +242,8 @@ def _cmd_paper(args) -> int:
     from shiphil.paper import make_paper
 
     out = Path(args.out)
+    check_dir_writable(out, "--out")
+    check_dir_writable(args.runs, "--runs")
     results = make_paper(out, actuators=args.actuators, runs_dir=args.runs, progress=not args.quiet)
     print((out / "results.md").read_text())
     print(f"figures and tables written to {out}/ ({len(results)} scenarios)")
@@ -232,6 +253,8 @@ def _cmd_paper(args) -> int:
 def _cmd_inspect(args) -> int:
     from shiphil.inspect import inspect_text, metrics_from_recording
 
+    if args.json:
+        check_writable(args.json, "--json")
     print(inspect_text(args.rrd, args.band))
     if args.json:
         Path(args.json).write_text(json.dumps(metrics_from_recording(args.rrd, args.band), indent=2) + "\n")
@@ -248,6 +271,7 @@ def _cmd_compare(args) -> int:
 def _cmd_report(args) -> int:
     from shiphil.paper import report
 
+    check_dir_writable(args.out, "--out")
     for p in report(args.rrd, args.out):
         print(p)
     return 0

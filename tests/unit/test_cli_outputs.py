@@ -92,3 +92,21 @@ def test_a_bridge_runs_alarms_are_said_and_summarised(tmp_path, capsys, monkeypa
     assert said[-1].startswith("alarm: ... and 3 more")
     assert f"0 failsafe events, {len(texts)} alarms" in out
     assert json.loads(out_json.read_text())["alarms"] == texts
+
+
+@pytest.mark.parametrize("argv", [["report", "RUN.rrd", "--out", "{file}"], ["report", "RUN.rrd", "--out", "/proc/shiphil-x"],
+                                  ["inspect", "RUN.rrd", "--json", "{file}/x.json"],
+                                  ["inspect", "RUN.rrd", "--json", "/proc/shiphil-x/x.json"],
+                                  ["paper", "--out", "{file}/paper"], ["paper", "--runs", "/proc/shiphil-x"]])
+def test_the_other_commands_outputs_are_checked_first(argv, tmp_path, capsys, monkeypatch):
+    """report --out, inspect --json, paper --out/--runs: a path that cannot be written was a
+    FileExistsError or FileNotFoundError traceback (exit 1) after the work; now one line
+    naming the option, exit 2, before the recording is even read (RUN.rrd does not exist)."""
+    f = tmp_path / "a_file"
+    f.write_text("")
+    argv = [a.replace("{file}", str(f)) for a in argv]
+    option = next(a for a in argv if a.startswith("--"))
+    rc, out, err = run_cli(argv, capsys, monkeypatch)
+    line = _one_line(err)
+    assert rc == 2 and line.startswith(f"shiphil: error: {option} "), (rc, err)
+    assert "is not a directory" in line or "cannot be written" in line
