@@ -408,6 +408,8 @@ def run_bridge(
             merge_failed, parts_in_tmp = _merge_parts(parts, rrd)
             if merge_failed is not None and raised:  # the stop (or the limit) is the news, this beside it
                 print(f"shiphil: {merge_failed}", file=sys.stderr)
+        if raised and not parts_in_tmp:  # stopped, or over its limit: the histories go too
+            shutil.rmtree(tmp, ignore_errors=True)
         stopping.release(held)
     errs = {}
     for name, f in zip(("autopilot", "plant-emulator"), err_files):

@@ -210,11 +210,14 @@ def test_lockstep_peer_killed_survivor_exits_with_one_line_after_the_lockstep_ti
     assert limit <= waited < limit + 10.0  # the timeout, then the cleanup (a loaded machine)
 
 
-def _bridge(out, duration_s: float = 30.0, mode: str = "realtime"):
+def _bridge(out, duration_s: float = 30.0, mode: str = "realtime", tmpdir=None):
+    """``shiphil run`` in a session of its own; with ``tmpdir``, its TMPDIR (where its run's
+    temporary directory goes: the test sees what is left there)."""
+    env = ENV if tmpdir is None else {**ENV, "TMPDIR": str(tmpdir)}
     return subprocess.Popen(
         [PY, "-m", "shiphil.cli", "run", str(scenario_path(SCENARIO)), "--mode", mode, "--duration",
          repr(duration_s), "--rrd", str(out)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, start_new_session=True,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, start_new_session=True,
     )
 
 
@@ -293,7 +296,9 @@ def test_group_ctrl_c_then_sigterm_stops_every_child_cleanly(tmp_path, i):
     (killed by a signal, a traceback, a non-zero exit), the recording verifies."""
     delay, sigs = STOPS[i]
     out = tmp_path / "stopped.rrd"
-    proc = _bridge(out)
+    tmpdir = tmp_path / "tmp"
+    tmpdir.mkdir()
+    proc = _bridge(out, tmpdir=tmpdir)
     seen: list = []
     try:
         if delay is None:  # the children still starting (interpreter, imports): once both exist
@@ -319,6 +324,9 @@ def test_group_ctrl_c_then_sigterm_stops_every_child_cleanly(tmp_path, i):
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "did not stop cleanly" not in err and "killed by" not in err, err
     assert err.strip().splitlines()[-1] == "shiphil: interrupted", err
+    # the run's temporary directory (its histories, port file) is gone with it: every stopped
+    # run used to leave one (3.5 MB for a lockstep run stopped at 110 s)
+    assert not list(tmpdir.glob("shiphil-*")), list(tmpdir.rglob("*"))
     if delay is not None:  # the run was going: both recordings merged, whole up to the stop
         assert out.exists(), err  # (what the run said of its recording: shiphil/bridge.py _merge_parts)
         verify(out)
