@@ -425,6 +425,9 @@ class Autopilot:
             wrong = src.watch.wrong_type()
             if wrong is not None:
                 raise VesselTimeout(wrong)
+            mismatch = src.watch.profile_mismatch()
+            if mismatch is not None and mismatch not in self.alarms:  # said once: the run may be a test
+                self._alarm(mismatch)
             est = self.pending
             if est is not None and not est.fix_ok and self.mode == "lockstep" and hasattr(src, "asm"):
                 # a paused lockstep vessel re-sends one state: its fix may come after it (lost,

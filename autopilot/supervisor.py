@@ -351,6 +351,17 @@ class VesselWatch:
         return (f"vessel system {self.system} is a {hb.type_name} ({hb.autopilot_name}), not a boat "
                 f"(SURFACE_BOAT or GROUND_ROVER): check --connect and hil.vessel_system_id")
 
+    def profile_mismatch(self) -> str | None:
+        """Why the vessel will not act on this command profile's messages, or None: an
+        ArduPilot vessel (its HEARTBEAT's autopilot) with the hil profile. ArduPilot drives
+        from MANUAL_CONTROL only and ignores HIL_ACTUATOR_CONTROLS: a mission moves nothing."""
+        hb = self.last
+        if hb is None or self.profile != "hil" or hb.autopilot != mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA:
+            return None
+        return (f"vessel system {self.system} is ArduPilot, which drives from MANUAL_CONTROL and ignores the "
+                "hil command profile's HIL_ACTUATOR_CONTROLS: use the ardupilot profile "
+                "(hil.command_profile, --profile ardupilot)")
+
     def why_not(self, t: float) -> str | None:
         """Why thrust must not be sent now (None: the vessel takes it)."""
         hb = self.last

@@ -154,6 +154,9 @@ def judge(source, hil, est, lines, seconds: float) -> Report:
         return r
     wrong = w.wrong_type()
     r.add("vessel", f"system {hb.system}: {hb.type_name}, autopilot {hb.autopilot_name}", wrong is None)
+    mismatch = w.profile_mismatch()
+    if mismatch is not None:
+        r.add("command profile", mismatch, False)
     if profile == "ardupilot" and hb.autopilot != mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA:
         r.notes.append(f"the autopilot is {hb.autopilot_name}, not ArduPilot: the ardupilot profile's mode "
                        "numbers are Rover's")

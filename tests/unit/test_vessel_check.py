@@ -61,7 +61,8 @@ def test_a_quadrotor_is_not_usable():
 
 
 def test_hil_profile_needs_no_sysid_or_mode():
-    r, b = _check(profile="hil", mode=4)
+    # (a vessel of its own kind: an ArduPilot one ignores the hil profile, below)
+    r, b = _check(profile="hil", mode=4, autopilot=mavlink2.MAV_AUTOPILOT_GENERIC)
     assert r.usable, r.text()
     assert b.param_requests == [] and not any(f.what == "SYSID_MYGCS" for f in r.findings)
 
@@ -99,3 +100,13 @@ def test_the_profile_checked_is_the_scenarios_unless_replaced(tmp_path):
     assert checked_scenario(str(ap), "hil")[1].hil.command_profile == "hil"
     assert checked_scenario(None, None)[1].hil.command_profile == "ardupilot"
     assert checked_scenario(None, "hil")[1].hil.command_profile == "hil"
+
+
+def test_the_hil_profile_against_an_ardupilot_boat_is_not_usable():
+    """ArduPilot drives from MANUAL_CONTROL only (vessel-notes: handle_manual_control) and
+    ignores HIL_ACTUATOR_CONTROLS: checked with --profile hil, a Rover was "usable: yes" and
+    a run then moved nothing. The HEARTBEAT's autopilot says which it is."""
+    r, _ = _check(profile="hil", mode=0)  # FakeBoat: an ArduPilot Rover, armed, MANUAL
+    assert not r.usable and "ignores the hil command profile's HIL_ACTUATOR_CONTROLS" in _row(r, "command profile").found
+    g, _ = _check(profile="hil", mode=4, autopilot=mavlink2.MAV_AUTOPILOT_GENERIC)
+    assert g.usable and not any(f.what == "command profile" for f in g.findings), g.text()

@@ -240,8 +240,12 @@ def test_rc_override_time_unknown_until_answered_is_the_default():
 
 
 def test_sysid_not_read_with_the_hil_profile():
-    _, b = _run(duration_s=1.5, profile="hil")
+    ap, b = _run(duration_s=1.5, profile="hil")
     assert b.param_requests == []
+    # and the boat is an ArduPilot one (FakeBoat's HEARTBEAT), which ignores HIL_ACTUATOR_CONTROLS:
+    # said once, at the connect (vessel-check calls it BAD)
+    said = [a for a in ap.alarms if "ignores the hil command profile's HIL_ACTUATOR_CONTROLS" in a]
+    assert len(said) == 1 and said[0].startswith("vessel system 1 is ArduPilot"), ap.alarms
 
 
 def test_arm_and_set_mode_are_sent_only_when_asked_and_reported():
