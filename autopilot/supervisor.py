@@ -406,6 +406,9 @@ class StreamMonitor:
     text, is_alarm).
     """
 
+    OUTAGE_S = 0.3  # a silence this long in a faster stream is an outage, not its rate
+    STOPPED_S = 1.0  # a stream that came at its rate and is silent this long has stopped
+
     def __init__(self, needed: dict[str, float], window_s: float = 2.0, slow_fraction: float = 0.7,
                  settle_s: float = 1.0) -> None:
         self.needed = dict(needed)
@@ -414,6 +417,8 @@ class StreamMonitor:
         self.slow_fraction = slow_fraction
         self._times: dict[str, deque] = {n: deque() for n in needed}
         self._last: dict[str, float] = {}
+        self._popped: dict[str, float] = {}
+        self._came: dict[str, bool] = {}
         self._bad: dict[str, bool] = {}
         self.t_start: float | None = None
 
@@ -426,7 +431,7 @@ class StreamMonitor:
             q.append(t)
             self._last[name] = t
             while q and q[0] <= t - self.window_s:
-                q.popleft()
+                self._popped[name] = q.popleft()
 
     def rate(self, name: str, t: float) -> float:
         """Arrivals per second over the last window (Hz)."""
@@ -434,6 +439,26 @@ class StreamMonitor:
         if not q:
             return 0.0
         return sum(1 for a in q if a > t - self.window_s) / self.window_s
+
+    def judged_rate(self, name: str, t: float) -> float:
+        """The rate the stream is set to, as :meth:`rate` but without the window's longest
+        silence when that is an outage rather than the stream's spacing (at least
+        ``OUTAGE_S`` and five times the median spacing of its arrivals in the window): a
+        1 s outage of a 50 Hz stream is not a 25 Hz setting (its advice, SRn_*, was wrong);
+        a stream set to 1 Hz is still 1 Hz."""
+        lo = t - self.window_s
+        q = [a for a in self._times.get(name, ()) if lo < a <= t]
+        if not q:
+            return 0.0
+        # the silence before the window's first arrival counts from the window's start, or from
+        # an arrival inside it already let go (arrivals are kept a window behind the newest)
+        lead = q[0] - max(lo, self._popped.get(name, -math.inf))
+        spacing = sorted(b - a for a, b in zip(q, q[1:]))
+        gap = max(spacing[-1] if spacing else 0.0, t - q[-1], lead)
+        if (len(spacing) >= 2 and gap >= max(self.OUTAGE_S, 5.0 * spacing[len(spacing) // 2])
+                and self.window_s - gap > self.OUTAGE_S):
+            return len(q) / (self.window_s - gap)
+        return len(q) / self.window_s
 
     def age(self, name: str, t: float) -> float:
         """Seconds since the last arrival (inf: never)."""
@@ -445,13 +470,20 @@ class StreamMonitor:
             return []
         out = []
         for name, need in self.needed.items():
-            got = self.rate(name, t)
+            came = self._came.get(name, False)  # judged at its rate when it last came: not set slow
+            # a stream that came at its rate and has been silent STOPPED_S: stopped, not slow
+            got = 0.0 if came and self.age(name, t) >= self.STOPPED_S else self.judged_rate(name, t)
             bad = got < self.slow_fraction * need
+            if not bad or got > 0.0:
+                self._came[name] = not bad
             if bad == self._bad.get(name, False):
                 continue
             self._bad[name] = bad
             if not bad:
                 out.append((f"stream:{name}", f"{name} at {got:.1f} Hz again (needs {need:g} Hz)", False))
+            elif got == 0.0 and came:
+                out.append((f"stream:{name}", f"no {name} for {self.age(name, t):.1f} s, after it came at its "
+                            "rate: the vessel or the link stopped", True))
             elif got == 0.0:
                 out.append((f"stream:{name}", f"no {name} for {min(self.age(name, t), t - self.t_start):.1f} s "
                             f"(needs {need:g} Hz): set {stream_hint(name)}", True))

@@ -291,7 +291,7 @@ def test_vessel_watch_rules():
 def test_stream_monitor_judges_after_a_window_and_reports_changes_once():
     m = StreamMonitor({"ATTITUDE": 50.0}, window_s=2.0, settle_s=1.0)
     m.start(0.0)
-    for k in range(100):
+    for k in range(88):  # (arrivals before the checks that see them, as in the loop)
         m.arrival("ATTITUDE", k * 0.04)  # 25 Hz
     assert m.check(2.9) == []
     (change,) = m.check(3.5)
@@ -347,3 +347,40 @@ def test_lockstep_source_takes_our_emulators_datagrams_exactly_and_asks_for_noth
         src.service()
         assert src.watch.why_not(src.now()) is None
     assert all(parse_stream(new_mav(1, 1), f)[0][0].get_type() == "PARAM_REQUEST_READ" for f in link.sent)
+
+
+def test_stream_monitor_tells_an_outage_from_a_slow_stream():
+    """A 1-2 s silence of streams that came at their rates (a link outage, the vessel
+    stopped) was advised as a rate setting: "LOCAL_POSITION_NED at 23.0 Hz, needs 50 Hz: set
+    SRn_POSITION". The window's outage is left out of the rate; a stream that stops after
+    coming at its rate is said to have stopped; one set slow (1 Hz, ArduPilot's default) is
+    still advised, and one that never came too."""
+    m = StreamMonitor({"ATTITUDE": 50.0, "LOCAL_POSITION_NED": 50.0, "GPS_RAW_INT": 10.0}, window_s=2.0, settle_s=1.0)
+    m.start(0.0)
+    said = []
+    t = 0.0
+    while t < 12.0:
+        in_outage = 5.0 <= t < 6.5  # every stream silent 1.5 s
+        stopped = t >= 9.0  # then the vessel stops for good
+        if not in_outage and not stopped:
+            m.arrival("ATTITUDE", t)
+            m.arrival("LOCAL_POSITION_NED", t)
+            if round(t / 0.02) % 5 == 0:
+                m.arrival("GPS_RAW_INT", t)
+        if round(t / 0.02) % 5 == 0:
+            said += [(round(t, 2), text) for _, text, alarm in m.check(t) if alarm]
+        t = round(t + 0.02, 6)
+    assert not any("set SRn" in text or "MAV_CMD_SET_MESSAGE_INTERVAL" in text for _, text in said), said
+    # what is said instead: each stream stopped, once in the outage (over STOPPED_S) and once at the end
+    assert all("after it came at its rate: the vessel or the link stopped" in text for _, text in said), said
+    for when in ((5.0, 6.5), (9.0, 12.0)):
+        assert sorted(text.split(" for ")[0] for t_, text in said if when[0] <= t_ < when[1]) == [
+            "no ATTITUDE", "no GPS_RAW_INT", "no LOCAL_POSITION_NED"], said
+    # a stream set to 1 Hz, and one never sent: the advice as before
+    s = StreamMonitor({"ATTITUDE": 50.0, "GPS_RAW_INT": 10.0}, window_s=2.0, settle_s=1.0)
+    s.start(0.0)
+    for k in range(6):
+        s.arrival("ATTITUDE", float(k))
+    out = {k: text for k, text, alarm in s.check(5.5) if alarm}
+    assert out["stream:ATTITUDE"].startswith("ATTITUDE at ") and "set SRn_EXTRA1" in out["stream:ATTITUDE"]
+    assert out["stream:GPS_RAW_INT"].startswith("no GPS_RAW_INT for 5.5 s (needs 10 Hz): set SRn_")
