@@ -225,7 +225,7 @@ def history_from_recording(path: str | Path) -> RunHistory:
     p = Path(path)
     series, texts, events = _read(p)
     if "/truth/x" not in series or len(series["/truth/x"][0]) == 0:
-        raise RecordingError(f"{p}: no /truth/x samples (not a shiphil run?)")
+        raise RecordingError(f"{p}: no /truth/x samples: the vessel recorded no step (a run stopped before its first, or not a shiphil recording)")
     if BASE_ENTITY not in series or len(series[BASE_ENTITY][0]) == 0:
         raise RecordingError(f"{p}: no {BASE_ENTITY} samples (no control steps recorded)")
     base = series[BASE_ENTITY][0]
@@ -499,7 +499,7 @@ def scan_recording(path: str | Path, band_m: float = 1.0) -> dict:
     except Exception as e:  # noqa: BLE001 - rerun raises RuntimeError/ValueError/OSError
         raise RecordingError(f"{p}: not a readable Rerun recording: {_one_line(e)}") from None
     if not readers["x"].seen:
-        raise RecordingError(f"{p}: no /truth/x samples (not a shiphil run?)")
+        raise RecordingError(f"{p}: no /truth/x samples: the vessel recorded no step (a run stopped before its first, or not a shiphil recording)")
     if steps == 0 and not base.seen:
         raise RecordingError(f"{p}: no {BASE_ENTITY} samples (no control steps recorded)")
     if steps == 0:
