@@ -551,11 +551,42 @@ def _start_forkserver_deaf() -> None:
     # the forkserver starts the resource tracker first, which unblocks both signals after
     # its own start (SIG_UNBLOCK, not the mask it found): started before, it is not again
     resource_tracker.ensure_running()
+    _short_socket_dir()
     old = _signal.pthread_sigmask(_signal.SIG_BLOCK, (_signal.SIGINT, _signal.SIGTERM))
     try:
         forkserver.ensure_running()
+    except OSError as exc:  # one line (shiphil.errors), not a traceback out of multiprocessing
+        from shipbase.errors import RunError
+
+        raise RunError(f"the recorders' forkserver did not start: {exc}") from None
     finally:
         _signal.pthread_sigmask(_signal.SIG_SETMASK, old)
+
+
+#: the forkserver's socket: multiprocessing's directory in TMPDIR, then the listener's name
+_SOCKET_TAIL = len("/pymp-abcdefgh/listener-abcdefgh")
+_SUN_PATH_MAX = 107  # AF_UNIX: sockaddr_un.sun_path is 108 bytes with its NUL
+
+
+def _short_socket_dir() -> None:
+    """The forkserver listens on an AF_UNIX socket in multiprocessing's temporary directory
+    (TMPDIR/pymp-XXXXXXXX/listener-XXXXXXXX); with a TMPDIR longer than 75 bytes (a CI's, a
+    test's) that path does not fit in sun_path and every recorded run ended in "AF_UNIX path
+    too long". That directory (made once a process, and only for such sockets) is then made
+    in /tmp instead; the run's own files stay in TMPDIR."""
+    import tempfile
+    from multiprocessing import util
+
+    if len(os.fsencode(tempfile.gettempdir())) + _SOCKET_TAIL <= _SUN_PATH_MAX:
+        return
+    if not (os.path.isdir("/tmp") and os.access("/tmp", os.W_OK | os.X_OK)):
+        return  # nowhere shorter: the forkserver's error says so
+    saved = tempfile.tempdir
+    tempfile.tempdir = "/tmp"
+    try:
+        util.get_temp_dir()  # made now, and kept for this process (removed at its exit)
+    finally:
+        tempfile.tempdir = saved
 
 
 def _recorder_main(conn, application_id, recording_id, path, connect_url, with_blueprint, wait_open=False) -> None:

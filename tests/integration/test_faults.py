@@ -296,8 +296,12 @@ def test_group_ctrl_c_then_sigterm_stops_every_child_cleanly(tmp_path, i):
     (killed by a signal, a traceback, a non-zero exit), the recording verifies."""
     delay, sigs = STOPS[i]
     out = tmp_path / "stopped.rrd"
-    tmpdir = tmp_path / "tmp"
+    # a TMPDIR as long as a CI's: over 75 bytes the forkserver's socket path (TMPDIR/pymp-*/
+    # listener-*) overflows sun_path, and every recorded run was an "AF_UNIX path too long"
+    # traceback (shiphil/recording.py _short_socket_dir)
+    tmpdir = tmp_path / ("a-long-temporary-directory-" * 3)
     tmpdir.mkdir()
+    assert len(str(tmpdir)) > 75
     proc = _bridge(out, tmpdir=tmpdir)
     seen: list = []
     try:
