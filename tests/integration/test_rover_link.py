@@ -103,10 +103,13 @@ def test_autopilot_arms_sets_manual_and_tracks_a_rover_from_its_default_rates(tm
         assert np.median(a[k][late]) <= 20.0, (k, np.median(a[k][late]))
     # and the boat was steered onto the line
     m = merged(run)
-    # the control steps paired with the truth, and those a held-up loop skipped (said, not replayed;
-    # 948 rows and 2 % skipped once, in a clean-clone CI run beside other work)
+    # the control steps paired with the truth, and those a held-up loop skipped (said, not replayed).
+    # How many are skipped is the host's load, not the link's: 948 rows and 2 % skipped once in a
+    # clean-clone CI run, 6.5 % in another, 10 % beside two more realtime runs; the steering onto
+    # the line below held in each. Bounded at 15 %, and every skip said
     skipped = int(a["steps_skipped"])
-    assert len(m["ap_t"]) + skipped > 0.8 * 24.0 * 50 and skipped <= 0.05 * 24.0 * 50, (len(m["ap_t"]), skipped)
+    assert len(m["ap_t"]) + skipped > 0.8 * 24.0 * 50 and skipped <= 0.15 * 24.0 * 50, (len(m["ap_t"]), skipped)
+    assert (skipped > 0) == ("step(s) skipped, not replayed" in ap_err), skipped
     err = np.hypot(m["true_x"] - m["ap_x_d"], m["true_y"] - m["ap_y_d"])
     assert err[m["ap_t"] > 18.0].max() < 1.0, err[m["ap_t"] > 18.0].max()
     assert "vessel armed, MANUAL" in ap_err
