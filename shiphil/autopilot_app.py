@@ -98,6 +98,9 @@ def record_to(ap: Autopilot, recorder) -> None:
     ap.recorder = recorder
     for ent, text in recording.scenario_texts(ap.sc).items():
         recorder.static_text(ent.replace("/static/", "/static/autopilot_"), text)
+    hil = ap.sc.hil  # the clock and the link (shiphil inspect names the mode from it)
+    recorder.static_text("/static/autopilot_run", f"# Run\n\nmode {ap.mode}, command profile "
+                         f"{hil.command_profile}, command link {hil.command_link}")
     can = ap.sc.hil.command_link == "can"
     if can:
         recorder.static_text("/static/can", ap.commands.describe())

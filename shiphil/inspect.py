@@ -208,7 +208,10 @@ def _meta(path: Path, texts: dict[str, str], events: list[str]) -> tuple[str, st
             except (ValueError, KeyError, TypeError):
                 pass
     if mode is None:
-        if "/static/autopilot_scenario" in texts:
+        m = re.search(r"\bmode (\w+)", texts.get("/static/autopilot_run", ""))
+        if m:  # lockstep or realtime, as the autopilot ran
+            mode = m.group(1)
+        elif "/static/autopilot_scenario" in texts:  # a recording from before /static/autopilot_run
             mode = "bridge"
         elif "/static/scenario" in texts:
             mode = "offline"

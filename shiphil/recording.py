@@ -36,7 +36,8 @@ Timelines: ``sim_time`` (a duration, s: the vessel's state stamp) and
     /map/ship                         Transform3D per step; /map/ship/hull LineStrips2D (static)
     /map/grid, /map/grid/labels       LineStrips2D, Points2D (static): a grid in metres, labelled
     /map/north                        Arrows2D (static): a north arrow
-    /static/*                         TextDocument (static): vessel, gains, scenario, versions
+    /static/*                         TextDocument (static): vessel, gains, scenario, versions; a bridge run
+                                      the autopilot's (/static/autopilot_*), its clock mode and link too
 
 The map is drawn north up and east right. Positions are NED (x north, y east)
 and Rerun's 2D view draws +x right and +y down, so every /map entity is in the

@@ -40,7 +40,9 @@ def test_streaming_inspect_text_is_the_whole_file_one(recordings, kind, band, mo
 
 
 def test_bridge_recording_reads_back_every_step(recordings):
-    assert scan_recording(recordings["bridge"])["steps"] == int(round(RECORDED_S * 50.0))
+    s = scan_recording(recordings["bridge"])
+    assert s["steps"] == int(round(RECORDED_S * 50.0))
+    assert s["mode"] == "lockstep"  # from the autopilot's /static/autopilot_run (was "bridge" for both clocks)
 
 
 def _synthetic(path, cut_base, cut_truth):
