@@ -309,11 +309,11 @@ def _plot_controls(runs, order, styles, title, out_dir, stem) -> Path:
         if pmin < lo or pmax > hi:
             ax.set_ylim(lo, hi)
             how = "±1.3 × 99.5th pct of |τ|" if sym else "0.5-99.5th pct range × 1.3"
-            ax.set_title(f"y clipped to {how}; peaks {pmin:.3g} .. {pmax:.3g} not shown",
-                         fontsize=8)
+            cut = [f"{name} {v:.3g}" for name, v, out in (("min", pmin, pmin < lo), ("max", pmax, pmax > hi)) if out]
+            ax.set_title(f"y clipped to {how}; {' and '.join(cut)} not shown", fontsize=8)  # (only what is cut)
         else:
             ax.set_title(f"full range {pmin:.3g} .. {pmax:.3g}", fontsize=8)
-        axz.set_title(f"zoom {w0:.0f}-{w1:.0f} s" + (" (after convergence)" if steady else ""),
+        axz.set_title(f"zoom {w0:.4g}-{w1:.4g} s" + (" (after convergence)" if steady else ""),
                       fontsize=8)
         axz.ticklabel_format(axis="y", style="sci", scilimits=(-3, 4))
     grid[-1][0].set_xlabel("time (s)")
