@@ -417,7 +417,6 @@ class StreamMonitor:
         self.slow_fraction = slow_fraction
         self._times: dict[str, deque] = {n: deque() for n in needed}
         self._last: dict[str, float] = {}
-        self._popped: dict[str, float] = {}
         self._came: dict[str, bool] = {}
         self._bad: dict[str, bool] = {}
         self.t_start: float | None = None
@@ -431,7 +430,7 @@ class StreamMonitor:
             q.append(t)
             self._last[name] = t
             while q and q[0] <= t - self.window_s:
-                self._popped[name] = q.popleft()
+                q.popleft()
 
     def rate(self, name: str, t: float) -> float:
         """Arrivals per second over the last window (Hz)."""
@@ -450,9 +449,9 @@ class StreamMonitor:
         q = [a for a in self._times.get(name, ()) if lo < a <= t]
         if not q:
             return 0.0
-        # the silence before the window's first arrival counts from the window's start, or from
-        # an arrival inside it already let go (arrivals are kept a window behind the newest)
-        lead = q[0] - max(lo, self._popped.get(name, -math.inf))
+        # (the arrivals kept are the newest's window, and the newest is never after t: q is
+        # every arrival in (lo, t], and the silence before its first counts from lo)
+        lead = q[0] - lo
         spacing = sorted(b - a for a, b in zip(q, q[1:]))
         gap = max(spacing[-1] if spacing else 0.0, t - q[-1], lead)
         if (len(spacing) >= 2 and gap >= max(self.OUTAGE_S, 5.0 * spacing[len(spacing) // 2])
