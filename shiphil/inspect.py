@@ -182,6 +182,9 @@ def _lookup(base_ns: np.ndarray, series: tuple[np.ndarray, np.ndarray] | None) -
     return out, ok
 
 
+NO_TRUTH = "no /truth/x samples: the vessel recorded no step (a run stopped before its first, or not a shiphil recording)"
+
+
 def _meta(path: Path, texts: dict[str, str], events: list[str]) -> tuple[str, str, str]:
     scenario = controller = mode = None
     for key in ("/static/scenario", "/static/autopilot_scenario"):
@@ -228,7 +231,7 @@ def history_from_recording(path: str | Path) -> RunHistory:
     p = Path(path)
     series, texts, events = _read(p)
     if "/truth/x" not in series or len(series["/truth/x"][0]) == 0:
-        raise RecordingError(f"{p}: no /truth/x samples: the vessel recorded no step (a run stopped before its first, or not a shiphil recording)")
+        raise RecordingError(f"{p}: {NO_TRUTH}")
     if BASE_ENTITY not in series or len(series[BASE_ENTITY][0]) == 0:
         raise RecordingError(f"{p}: no {BASE_ENTITY} samples (no control steps recorded)")
     base = series[BASE_ENTITY][0]
@@ -502,7 +505,7 @@ def scan_recording(path: str | Path, band_m: float = 1.0) -> dict:
     except Exception as e:  # noqa: BLE001 - rerun raises RuntimeError/ValueError/OSError
         raise RecordingError(f"{p}: not a readable Rerun recording: {_one_line(e)}") from None
     if not readers["x"].seen:
-        raise RecordingError(f"{p}: no /truth/x samples: the vessel recorded no step (a run stopped before its first, or not a shiphil recording)")
+        raise RecordingError(f"{p}: {NO_TRUTH}")
     if steps == 0 and not base.seen:
         raise RecordingError(f"{p}: no {BASE_ENTITY} samples (no control steps recorded)")
     if steps == 0:
