@@ -85,32 +85,91 @@ def _one_clean_line(rc: int, err: str, delay: float) -> str:
     return lines[0]
 
 
+# Imported first in a process (Python's sitecustomize, on PYTHONPATH): sends the process a stop
+# signal at a named point of its start, whatever the machine's speed or load (a delay or a CPU
+# mark landed in the imports on one machine and after them on a faster one). SIGNAL_AT is
+# "import:MODULE:SIG" (as MODULE's import begins: a meta path finder, asked before the others)
+# or "run:SECONDS:SIG" (that long after the process handed its stop signals to
+# shiphil.stopping.stop_once: its run has begun).
+_SIGNAL_AT = '''
+import os, signal, sys, threading
+_where, _arg, _sig = os.environ["SIGNAL_AT"].split(":")
+_signum = getattr(signal, _sig)
+if _where == "import":
+    class _SignalAtImport:
+        fired = False
+        @classmethod
+        def find_spec(cls, name, path=None, target=None):
+            if name == _arg and not cls.fired:
+                cls.fired = True
+                os.kill(os.getpid(), _signum)
+            return None
+    sys.meta_path.insert(0, _SignalAtImport)
+else:
+    from shiphil import stopping
+    _stop_once, _delay = stopping.stop_once, float(_arg)
+    def _then_signal():
+        _stop_once()
+        if _delay == 0:
+            os.kill(os.getpid(), _signum)
+        else:
+            threading.Timer(_delay, os.kill, (os.getpid(), _signum)).start()
+    stopping.stop_once = _then_signal
+'''
+
+
+def _signal_at_point(site: Path, point: str, cmd: list[str], cwd) -> tuple[int, str]:
+    """(exit code, stderr) of ``cmd`` sent a stop signal at ``point`` (see :data:`_SIGNAL_AT`)."""
+    if not (site / "sitecustomize.py").exists():
+        site.mkdir(exist_ok=True)
+        (site / "sitecustomize.py").write_text(_SIGNAL_AT)
+    env = dict(os.environ, SIGNAL_AT=point,
+               PYTHONPATH=os.pathsep.join([str(site), *filter(None, [os.environ.get("PYTHONPATH")])]))
+    p = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        _, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    return p.returncode, err
+
+
+#: modules ``shiphil run`` imports after its handler is in place: the interpreter's first
+#: heavy one, the configuration's schema, the dialect, and numpy.random (its compiled
+#: modules swallowed a KeyboardInterrupt: the run went on to its end with exit 0)
+_RUN_IMPORTS = ("numpy", "pydantic", "pymavlink.dialects.v20.common", "shipbase.config", "numpy.random",
+                "shiphil.offline")
+
+
 def test_sigint_during_the_imports_of_an_offline_run(tmp_path):
-    args = ["run", str(scenario_path("paper_line")), "--mode", "offline", "--duration", "600", "--no-record",
-            "--quiet"]
-    seen = []
-    for delay in (0.0, 0.01, 0.03, 0.06, 0.1, 0.15, 0.25, 0.4, 0.6, 0.9):
-        rc, err, _ = _signal_at(delay, args, cwd=tmp_path)
-        seen.append(_one_clean_line(rc, err, delay))
-    # the first delays land in the imports (they take a few hundred ms), the last ones in the run
-    assert seen[:3] == [BEFORE] * 3, seen
-    if DURING not in seen:  # a machine so loaded that 0.9 s was still the imports (12 s, once, in a full suite)
-        # by CPU instead: the imports take about 0.5 s of it, the 600 s run 2.4 s (measured here)
-        rc, err = _signal_after_cpu(1.3, args, cwd=tmp_path)
-        seen.append(_one_clean_line(rc, err, -1.0))
-    assert seen[-1] == DURING, seen
-    assert not list(tmp_path.iterdir())  # nothing written
+    args = [sys.executable, "-m", "shiphil.cli", "run", str(scenario_path("paper_line")), "--mode", "offline",
+            "--duration", "600", "--no-record", "--quiet"]
+    # at named points: each import one line, "before the run"; once the run has begun, "interrupted"
+    for module in _RUN_IMPORTS:
+        rc, err = _signal_at_point(tmp_path / "site", f"import:{module}:SIGINT", args, tmp_path)
+        assert _one_clean_line(rc, err, module) == BEFORE, (module, err)
+    for delay in ("0", "0.2"):
+        rc, err = _signal_at_point(tmp_path / "site", f"run:{delay}:SIGINT", args, tmp_path)
+        assert _one_clean_line(rc, err, delay) == DURING, (delay, err)
+    # and at moments a user might press Ctrl-C (after shiphil's handler): one clean line each,
+    # whichever side of the run's start the machine's speed puts them
+    for delay in (0.0, 0.03, 0.1, 0.25, 0.6):
+        rc, err, _ = _signal_at(delay, args[3:], cwd=tmp_path)
+        _one_clean_line(rc, err, delay)
+    assert [f.name for f in tmp_path.iterdir()] == ["site"]  # nothing written
 
 
 def test_sigint_and_sigterm_during_the_imports_of_a_lockstep_run(tmp_path):
     """The bridge modes import more (the bridge, the recorder's reader); SIGTERM is a stop too."""
-    args = ["run", str(scenario_path("paper_line")), "--mode", "lockstep", "--duration", "600", "--no-record",
-            "--quiet"]
-    for delay, sig in ((0.0, signal.SIGINT), (0.05, signal.SIGTERM), (0.1, signal.SIGINT)):
-        rc, err, _ = _signal_at(delay, args, sig, cwd=tmp_path)
-        line = _one_clean_line(rc, err, delay)
-        if delay == 0.0:
-            assert line == BEFORE
+    args = [sys.executable, "-m", "shiphil.cli", "run", str(scenario_path("paper_line")), "--mode", "lockstep",
+            "--duration", "600", "--no-record", "--quiet"]
+    for point in ("import:numpy:SIGINT", "import:shiphil.bridge:SIGTERM", "import:shiphil.impair_proxy:SIGINT"):
+        rc, err = _signal_at_point(tmp_path / "site", point, args, tmp_path)
+        assert _one_clean_line(rc, err, point) == BEFORE, (point, err)
+    for delay, sig in ((0.05, signal.SIGTERM), (0.1, signal.SIGINT)):
+        rc, err, _ = _signal_at(delay, args[3:], sig, cwd=tmp_path)
+        _one_clean_line(rc, err, delay)
 
 
 def test_imported_as_a_module_it_leaves_the_signals_alone():
@@ -178,38 +237,27 @@ def test_a_run_imports_nothing_after_its_stop_signals_are_taken(tmp_path):
     assert late == [], late
 
 
-@pytest.mark.parametrize(("script", "args", "marks"), [
-    ("autopilot", ["--connect", "udpin:127.0.0.1:0"], (0.12, 0.2, 0.3)),
-    ("plant-emulator", ["--connect", "udpout:127.0.0.1:9"], (0.12, 0.3)),
+@pytest.mark.parametrize(("script", "args", "modules"), [
+    ("autopilot", ["--connect", "udpin:127.0.0.1:0"], ("numpy", "pymavlink.dialects.v20.common", "autopilot.process",
+                                                         "shipbase.trajectory")),
+    ("plant-emulator", ["--connect", "udpout:127.0.0.1:9"], ("numpy", "plant_emulator.emulator", "numpy.random")),
 ])
-def test_a_by_hand_process_stopped_during_its_imports_says_so_and_ends(script, args, marks, tmp_path):
+def test_a_by_hand_process_stopped_during_its_imports_says_so_and_ends(script, args, modules, tmp_path):
     """The two processes started by hand (their console scripts, as the README runs them
     against each other): SIGINT during their imports gave a KeyboardInterrupt traceback
     from inside one, or was swallowed by numpy's, and the autopilot then drove its whole
     mission (a 4 s run signalled at 0.3 s ended with exit 0 after 5.3 s). Now, from the
-    script's first lines on, one line and exit 0 at once. Signalled at points of its CPU
-    time, so the signal lands in the imports whatever the machine's load: the handler is in
-    place at 0.04-0.05 s of it (before, the interpreter is still starting: site, .pth
-    files) and the imports last to about 0.45 s."""
+    script's first lines on, one line and exit 0 at once. Signalled as named imports begin
+    (the last of each: imported before the run, shiphil.stopping.preload), so the signal lands
+    in the imports on any machine (CPU marks landed after them on a faster one)."""
     exe = Path(sys.executable).with_name(script)
     if not exe.exists():
         pytest.skip(f"no {script} console script beside {sys.executable}")
     cmd = [str(exe), "--config", str(scenario_path("paper_line")), "--mode", "realtime", "--duration", "30", *args]
-    for mark in marks:
-        p = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    for module in modules:
         t0 = time.monotonic()
-        try:
-            while _cpu_s(p.pid) < mark:
-                assert p.poll() is None and time.monotonic() - t0 < 60, (mark, p.stderr.read())
-                time.sleep(0.001)
-            p.send_signal(signal.SIGINT)
-            t_sig = time.monotonic()
-            _, err = p.communicate(timeout=30)
-        finally:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
-        assert "Traceback" not in err and "KeyboardInterrupt" not in err, (mark, err)
-        assert p.returncode == 0 and err.strip().splitlines() == [f"{script}: stopped by signal before the run started"], (
-            mark, p.returncode, err)
-        assert time.monotonic() - t_sig < 10.0, mark  # at once: not at the end of a run it went on with
+        rc, err = _signal_at_point(tmp_path / "site", f"import:{module}:SIGINT", cmd, tmp_path)
+        assert "Traceback" not in err and "KeyboardInterrupt" not in err, (module, err)
+        assert rc == 0 and err.strip().splitlines() == [f"{script}: stopped by signal before the run started"], (
+            module, rc, err)
+        assert time.monotonic() - t0 < 20.0, module  # at once: not at the end of a 30 s run it went on with
