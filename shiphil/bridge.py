@@ -34,7 +34,7 @@ from shipbase.stats import LogHistogram
 from shiphil.history import History
 from shiphil.metrics import ErrorStats, TrackingAccumulator
 from shiphil.progress import make as make_progress
-from shiphil import stopping
+from shiphil import launcher, stopping
 from shiphil.recording import read_progress
 
 
@@ -322,7 +322,7 @@ def run_bridge(
         # stderr to files, not pipes: a child reporting a flood of alarms must
         # never block on a full pipe that is only read at the end
         # (stopping.spawn: SIGINT/SIGTERM wait in the child until its handler is in place)
-        ap = stopping.spawn(ap_cmd, stderr=err_files[0], stdout=subprocess.DEVNULL, env=env, pass_fds=_fds(served, "autopilot"))
+        ap = launcher.spawn(ap_cmd, stderr=err_files[0], stdout=subprocess.DEVNULL, env=env, pass_fds=_fds(served, "autopilot"))
         procs.append(ap)
         _handed_over(served, "autopilot")
         end = time.monotonic() + limit
@@ -333,7 +333,7 @@ def run_bridge(
         emu_cmd += ["--connect", "udpout:127.0.0.1:0", "--connect-port-file",
                     str(port_file if proxy_cmd is None else ready_path(tmp / "impair.json"))]
         time.sleep(0.05)
-        emu = stopping.spawn(emu_cmd, stderr=err_files[1], stdout=subprocess.DEVNULL, env=env,
+        emu = launcher.spawn(emu_cmd, stderr=err_files[1], stdout=subprocess.DEVNULL, env=env,
                              pass_fds=_fds(served, "emulator"))
         procs.append(emu)
         _handed_over(served, "emulator")

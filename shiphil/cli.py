@@ -470,7 +470,7 @@ _COMMAND_MODULES = {
 
 
 #: ``shiphil run`` in a bridge mode (its impairment proxy is resolved, and started, from here)
-_BRIDGE_MODULES = ("shiphil.bridge", "shiphil.impair_proxy")
+_BRIDGE_MODULES = ("shiphil.bridge", "shiphil.impair_proxy", "shiphil.launcher")
 #: a recorded run: the recorders are forked from a forkserver (shiphil/recording.py)
 _RECORDER_MODULES = ("multiprocessing.forkserver", "multiprocessing.popen_forkserver", "multiprocessing.connection")
 
