@@ -56,6 +56,10 @@ class StateSource(Protocol):
         """The local frame is set: the source may stop decoding global positions."""
         ...
 
+    def origin_unknown(self) -> None:
+        """The local frame is to be placed again (a vessel restart): decode them again."""
+        ...
+
     def fileno(self) -> int | None: ...
 
     def counts(self) -> dict[str, int]: ...
@@ -131,6 +135,8 @@ class MavlinkStateSource:
         self.link = link
         self.hil = hil
         self.vessel_system_id = hil.vessel_system_id
+        self.vessel_component_id = hil.vessel_component_id
+        self.other_components = 0  # messages of the vessel's system from its other components, ignored
         self.clock = clock
         self.scale = hil.speed_factor
         origin = (hil.origin_lat_deg, hil.origin_lon_deg, hil.origin_alt_m)
@@ -185,7 +191,13 @@ class MavlinkStateSource:
         changed = False
         asm = self.asm
         monitor = self.monitor
+        sysid, compid = self.vessel_system_id, self.vessel_component_id
         for msg in msgs:
+            if msg.get_srcSystem() == sysid and msg.get_srcComponent() != compid:
+                # a companion computer, a camera: its ATTITUDE or PARAM_VALUE on its own clock is
+                # not the vessel's (taken, it looked like the vessel's clock going back: a reset)
+                self.other_components += 1
+                continue
             mtype = msg.get_type()
             if mtype == "HEARTBEAT":
                 hb = decode_heartbeat(msg)
@@ -202,7 +214,7 @@ class MavlinkStateSource:
                 continue
             if asm.update(msg, rx):
                 changed = True
-            if rx is not None and msg.get_srcSystem() == self.vessel_system_id:
+            if rx is not None and msg.get_srcSystem() == sysid:
                 monitor.arrival(mtype, rx)
         return asm.estimate() if changed else None
 
@@ -214,6 +226,11 @@ class MavlinkStateSource:
         # the fix state GPS_RAW_INT's: GLOBAL_POSITION_INT need not be decoded any more
         if self.link.wanted is not None and self.hil.position_source == "local":
             self.link.wanted = self.link.wanted - {mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT}
+
+    def origin_unknown(self) -> None:
+        """The local frame is to be placed again (a vessel restart): global positions again."""
+        if self.link.wanted is not None:
+            self.link.wanted = self.link.wanted | {mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT}
 
     def fileno(self) -> int | None:
         return self.link.fileno()
@@ -243,7 +260,8 @@ class MavlinkStateSource:
     def counts(self) -> dict[str, int]:
         a = self.asm
         return {"asm_rejected": a.rejected, "asm_stale": a.stale, "asm_ignored": a.ignored,
-                "asm_time_resets": a.time_resets, "vessel_heartbeats": self.watch.seen}
+                "asm_time_resets": a.time_resets, "vessel_heartbeats": self.watch.seen,
+                "vessel_other_components": self.other_components}
 
     # ---------------------------------------------------------------- sending
     def _send(self, frame: bytes) -> None:
@@ -432,7 +450,14 @@ class MavlinkCommandPort:
         self.link.send(self._frame(self.link.mav, self.sysid, stamp_us, tn, sn, self.lockstep))
 
     def send_neutral(self, stamp_us: int, final: bool = False) -> None:
-        self.link.send(self._frame(self.link.mav, self.sysid, stamp_us, 0.0, 0.0, self.lockstep))
+        """Neutral; ``final`` (the process's last words, outside lockstep): three times, as the
+        CAN ports do, so that one datagram lost does not leave a Rover holding the command
+        before it (full astern, say) for its RC_OVERRIDE_TIME."""
+        frame = self._frame(self.link.mav, self.sysid, stamp_us, 0.0, 0.0, self.lockstep)
+        self.link.send(frame)
+        if final and not self.lockstep:
+            for _ in range(2):
+                self.link.send(self._frame(self.link.mav, self.sysid, stamp_us, 0.0, 0.0, self.lockstep))
 
     def poll(self, t: float) -> list[tuple[str, str]]:
         return []

@@ -340,6 +340,8 @@ class Autopilot:
         d = self.sup.decide(est, fresh, vessel)
         if not had_origin and self.sup.offset is not None:
             self.source.origin_known()
+            while self.sup.notes:
+                self._alarm(f"{self.sup.notes.pop(0)} (t = {t:.2f} s)", t)
         self._transitions(t)
         if d.xy is None:
             self._neutral_step(t, stamp, lateness_ms, c0, est, now)
@@ -688,12 +690,19 @@ class Autopilot:
         clock); the newest sample now."""
         mc = self.mclock
         arrival = self.clock.now()
-        if mc.observe(e.time_usec, arrival) == "ahead":
+        verdict = mc.observe(e.time_usec, arrival)
+        if verdict == "ahead":
             self._alarm(f"state stamped {(e.time_usec - mc.vessel_now_usec(arrival)) / 1e6:.3f} s ahead "
                         f"of the vessel's clock refused at t = {t:.2f} s", t, key="stamp_ahead")
         else:
             latest = e
             self.last_est_wall = arrival
+            if verdict == "reset" and self.sup.vessel_restarted():  # its local origin may have moved
+                origin_unknown = getattr(self.source, "origin_unknown", None)
+                if origin_unknown is not None:
+                    origin_unknown()  # its global positions decoded again, to place the frame
+                self._alarm(f"vessel restarted: neutral until its local frame is placed again from its fix "
+                            f"(t = {t:.2f} s)", t)
         while mc.events:
             self._alarm(f"{mc.events.pop(0)} (t = {t:.2f} s)", t)
         if mc.start_usec != self.mission_start_usec:  # re-anchored: the mission file follows

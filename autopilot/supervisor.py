@@ -114,6 +114,8 @@ class VesselSupervisor:
         # called once the frame is known, with (offset, plane origin (lat, lon, alt)): the app
         # keeps them in the mission file, so a restarted autopilot resumes the same frame
         self.on_frame = None
+        self._replaced: tuple[float, float] | None = None  # the offset before a vessel restart
+        self.notes: list[str] = []  # what the frame's placing has to say (the loop reports them)
         self.last: tuple | None = None  # (last good sample, its xy)
         self._last_bad = None
         self._prev_stamp: int | None = None  # stamp of the previous new sample, valid or not
@@ -127,7 +129,9 @@ class VesselSupervisor:
             if not est.fix_ok or est.lat_deg is None:
                 return None
             h = self.hil
-            if h.origin == "config":
+            if self._replaced is not None:  # placed again after a vessel restart: in the mission's plane
+                n, e, _ = self.plane.geodetic_to_ned(est.lat_deg, est.lon_deg)
+            elif h.origin == "config":
                 self.plane = LocalTangentPlane(h.origin_lat_deg, h.origin_lon_deg, h.origin_alt_m)
                 n, e, _ = self.plane.geodetic_to_ned(est.lat_deg, est.lon_deg)
             else:
@@ -153,11 +157,32 @@ class VesselSupervisor:
             off = (n - (est.x_m + vn * dt), e - (est.y_m + ve * dt))
             if math.hypot(*off) < 0.05:
                 off = (0.0, 0.0)  # same origin to within the fix's quantisation (1e-7 deg ~ 1 cm)
+            old, self._replaced = self._replaced, None
+            if old is not None:
+                moved = math.hypot(off[0] - old[0], off[1] - old[1])
+                if moved < 0.5:  # the same origin, to within the pairing of its fix and local position
+                    off = old
+                self.notes.append(f"vessel's local frame placed again from its fix after its restart: its origin "
+                                  f"moved {moved:.1f} m" if moved >= 0.5 else
+                                  "vessel's local frame checked against its fix after its restart: the same origin")
             self.offset = off
             if self.on_frame is not None:
                 p = self.plane
                 self.on_frame(off, (p.lat0_deg, p.lon0_deg, p.alt0_m))
         return est.x_m + self.offset[0], est.y_m + self.offset[1]
+
+    def vessel_restarted(self) -> bool:
+        """The vessel restarted (its clock went back). ArduPilot sets its EKF origin at the
+        first fix after it boots, so the origin of the local positions it now sends may be
+        anywhere it rebooted: kept, the offset taken at the start put the ship where it is
+        not (90 m off for a boat rebooted 90 m away) and the loop steered on that, with no
+        alarm. The offset to our frame is derived again, from its next fix paired with its
+        local position, in the mission's plane; neutral until then. True if a frame was set."""
+        if self.offset is None or self.plane is None:
+            return False
+        self._replaced, self.offset, self._frame_since_us = self.offset, None, None
+        self.last = self._jump_track = None
+        return True
 
     def resume_frame(self, offset: tuple[float, float], origin: tuple[float, float, float]) -> None:
         """Take the frame of the mission resumed (its offset and plane origin), not one

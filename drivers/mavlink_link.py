@@ -180,7 +180,8 @@ class MavLink:
 
     def lock_source(self, system_id: int, heartbeat: bool = True, rebind_s: float = 3.0,
                     peer: str | None = None, live_s: float = 1.0, read_per_s: float = 50.0,
-                    read_burst: float = 100.0, pinned: tuple[str, int] | None = None) -> None:
+                    read_burst: float = 100.0, pinned: tuple[str, int] | None = None,
+                    component_id: int | None = None) -> None:
         """Bind to the endpoint of ``system_id``'s first valid HEARTBEAT (any
         frame with ``heartbeat=False``); see the module docstring. UDP only (a
         serial device or TCP connection is one endpoint already). ``live_s``:
@@ -188,11 +189,14 @@ class MavLink:
         datagrams to be dropped unread (0: never, every datagram is read);
         ``read_per_s`` / ``read_burst``: how many of those are read all the same
         (a token bucket; 0: none). ``pinned``: the endpoint (address, port) known
-        to be the peer's: bound from the start, never re-bound."""
+        to be the peer's: bound from the start, never re-bound. ``component_id``: the
+        peer is that component of ``system_id`` (a vessel's autopilot: its other components,
+        a companion computer among them, neither bind nor re-bind the lock)."""
         if peer is not None:
             self.peer = peer
         if self._sock is not None:
-            self._lock = _SourceLock(system_id, heartbeat, rebind_s, live_s, read_per_s, read_burst, pinned)
+            self._lock = _SourceLock(system_id, heartbeat, rebind_s, live_s, read_per_s, read_burst, pinned,
+                                     component_id)
             if pinned is not None:
                 self._event("source", f"pinned to {self.peer} system {system_id} at "
                             f"{_SourceLock._name(pinned)} (hil.vessel_endpoint)", False)
@@ -586,8 +590,10 @@ class _SourceLock:
     TALLY_MAX = 16  # endpoints named in one alarm's count; the others summed
 
     def __init__(self, system_id: int, heartbeat: bool, rebind_s: float, live_s: float = 1.0,
-                 read_per_s: float = 50.0, read_burst: float = 100.0, pinned: Any = None) -> None:
+                 read_per_s: float = 50.0, read_burst: float = 100.0, pinned: Any = None,
+                 component_id: int | None = None) -> None:
         self.system_id = system_id
+        self.component_id = component_id  # None: any component of the system is the peer
         self.heartbeat = heartbeat
         self.rebind_s = rebind_s
         self.pinned = pinned  # bound from the start and for good (a known endpoint)
@@ -653,10 +659,13 @@ class _SourceLock:
         if addr == self.bound:  # the bound endpoint: all of it (the hot path)
             self.bound_last = now
             return msgs
-        sysid = self.system_id
+        sysid, compid = self.system_id, self.component_id
         out = []
         for m in msgs:
-            if m.get_srcSystem() != sysid:
+            if m.get_srcSystem() != sysid or (compid is not None and m.get_srcComponent() != compid):
+                # another system, or another component of the peer's (a companion computer, a
+                # camera, a gimbal: on the boat's own endpoint or its own): not the peer, never
+                # bound to nor counted as claiming it; the readers take the peer's component only
                 out.append(m)
                 continue
             evidence = not self.heartbeat or m.get_msgId() == _HEARTBEAT
@@ -666,7 +675,8 @@ class _SourceLock:
                     continue
                 self.bound, self.bound_last = addr, now
                 self.heard = now
-                link._event("source", f"bound to {link.peer} system {sysid} at {self._name(addr)}", False)
+                comp = "" if compid is None else f" component {compid}"
+                link._event("source", f"bound to {link.peer} system {sysid}{comp} at {self._name(addr)}", False)
             if addr == self.bound:
                 self.bound_last = now
                 out.append(m)

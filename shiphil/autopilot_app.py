@@ -189,7 +189,8 @@ def _main(argv: list[str] | None) -> int:
             link.use_signing(signing)
         # the vessel is the endpoint of its first valid HEARTBEAT (README "Signing and source lock")
         pin = parse_endpoint(sc.hil.vessel_endpoint) if sc.hil.vessel_endpoint else None  # or the first one
-        link.lock_source(sc.hil.vessel_system_id, heartbeat=True, peer="vessel", pinned=pin)
+        link.lock_source(sc.hil.vessel_system_id, heartbeat=True, peer="vessel", pinned=pin,
+                         component_id=sc.hil.vessel_component_id)
         if args.port_file:
             _report_port(args.port_file, link)
     except UsageError as exc:  # config, link, bus: the user's mistake, one line

@@ -114,6 +114,17 @@ class MavlinkConformance:
         assert d.applied_n == (0.0, 0.0) and d.act.steer == 0.0
         assert d.act.thrust_N == pytest.approx(0.0, abs=1e-6 * port.thrust_lim[1])
 
+    def test_the_last_neutral_is_said_three_times_outside_lockstep(self, ends):
+        """One datagram lost must not leave a Rover on the command before it for its
+        RC_OVERRIDE_TIME (3 s): the final neutral goes three times, as over CAN; a step's
+        neutral once. (In lockstep a command answers one state: once.)"""
+        port, src, _, _ = ends
+        src.link.inbox.clear()
+        port.send_neutral(20_000)
+        assert len(src.link.inbox) == 1
+        port.send_neutral(40_000, final=True)
+        assert len(src.link.inbox) == (2 if port.lockstep else 4)
+
     def test_answer_is_matched_by_stamp_where_the_profile_has_one(self, ends):
         port, src, _, _ = ends
         port.send(20_000, 1e5, 0.0)

@@ -87,3 +87,36 @@ def test_vessel_endpoint_config():
             load_scenario_dotted(scenario_path("paper_line"), {"hil.vessel_endpoint": bad})
         line = str(e.value)
         assert "\n" not in line and "hil.vessel_endpoint" in line and why in line and repr(bad) in line, line
+
+
+def test_a_companion_computer_on_its_own_endpoint_neither_binds_nor_locks_out_the_vessel():
+    """A companion computer (system 1, component 191) heard before the boat, from its own
+    endpoint: bound to it, the lock dropped every frame of the boat's as "claiming the
+    vessel's system id" and the autopilot never saw its vessel. The lock binds on the
+    vessel component's HEARTBEAT only; the companion's frames pass to the readers (which
+    read the vessel's component), never rejected, never a re-bind."""
+    port = free_udp_port()
+    vessel, companion = _sock(), _sock()
+    ap = MavLink.open(f"udpin:{LOOP}:{port}", 245, 191)
+    clock = Clock()
+    ap._mono = clock
+    try:
+        ap.lock_source(1, heartbeat=True, peer="vessel", component_id=1)
+        cmav, vmav = new_mav(1, 191), new_mav(1, 1)
+        companion.sendto(_heartbeat(cmav) + _attitude(cmav, 0.9), (LOOP, port))
+        _drain(ap)
+        assert ap.bound is None and ap.rejected_source == 0
+        vessel.sendto(_heartbeat(vmav) + _attitude(vmav, 0.1), (LOOP, port))
+        got = _drain(ap)
+        assert ap.bound == vessel.getsockname()
+        assert any("bound to vessel system 1 component 1 at " in text for _, text, _ in ap.take_events())
+        assert [m.roll for m in got if m.get_type() == "ATTITUDE"] == [pytest.approx(0.1)]
+        for _ in range(10):  # the companion streams on while the vessel is silent for 20 s: no re-bind
+            clock.t += 2.0
+            companion.sendto(_heartbeat(cmav), (LOOP, port))
+            _drain(ap, 0.01)
+        assert ap.bound == vessel.getsockname() and ap._lock.rebinds == 0 and ap.rejected_source == 0
+    finally:
+        ap.close()
+        vessel.close()
+        companion.close()

@@ -384,3 +384,85 @@ def test_stream_monitor_tells_an_outage_from_a_slow_stream():
     out = {k: text for k, text, alarm in s.check(5.5) if alarm}
     assert out["stream:ATTITUDE"].startswith("ATTITUDE at ") and "set SRn_EXTRA1" in out["stream:ATTITUDE"]
     assert out["stream:GPS_RAW_INT"].startswith("no GPS_RAW_INT for 5.5 s (needs 10 Hz): set SRn_")
+
+
+def test_a_companion_computer_of_the_vessels_system_is_not_the_vessel():
+    """ArduPilot's system holds more than the autopilot: a companion computer (component
+    191) relayed on the boat's endpoint, with ATTITUDE on its own boot clock 90 s behind.
+    Taken as the vessel's, each of its frames looked like the vessel's clock going back (a
+    reset): the fix thrown away at 10 Hz, failsafe and resume in turns, then neutral to the
+    end. Only the vessel's component (hil.vessel_component_id) is read; the companion's
+    frames are counted, nothing else."""
+    from autopilot.ports import MavlinkStateSource
+    from drivers.mav import new_mav
+    from drivers.mavlink_codec import VesselState, encode_gps, encode_heartbeat, encode_state, parse_stream
+    from fakeboat import PSI
+
+    class Link:
+        wanted = None
+        mav = new_mav(245, 191)
+        sent: list = []
+
+        def send(self, f):
+            self.sent.append(f)
+
+    link, tx, companion = Link(), new_mav(1, 1), new_mav(1, 191)
+    src = MavlinkStateSource(link, SC.hil, None, "hil")
+    hb = mavlink2.MAV_MODE_FLAG_HIL_ENABLED | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED | 1
+    src.take(parse_stream(link.mav, encode_heartbeat(tx, 11, 8, hb))[0])
+    # the companion's own heartbeat says another vehicle type, disarmed: not the vessel's watch
+    src.take(parse_stream(link.mav, encode_heartbeat(companion, 18, 8, 0))[0])
+    assert src.watch.armed_value() == 1.0
+    ests = []
+    for k in range(100):
+        t_us = 100_000_000 + 20_000 * k
+        st = VesselState(t_us, 24.588, 118.097, 0.0, 0.2 * k, 0.02 * k, PSI, 10.05, 0.0, 0.0, 0.0, 0.0, 3, 0.02)
+        frames = ([encode_gps(tx, st)] if k % 5 == 0 else []) + encode_state(tx, st)
+        if k % 5 == 2:  # the companion's ATTITUDE, 90 s behind on its own clock, another heading
+            other = st._replace(time_usec=t_us - 90_000_000, psi_rad=PSI + 1.0)
+            frames += [f for f in encode_state(companion, other) if parse_stream(link.mav, f)[0][0].get_type() == "ATTITUDE"]
+        est = src.take(parse_stream(link.mav, b"".join(frames))[0])
+        assert est is not None and est.time_usec == t_us, k
+        assert est.psi_rad == pytest.approx(PSI, abs=1e-6)
+        ests.append(est)
+    counts = src.counts()
+    assert counts["asm_time_resets"] == 0 and counts["vessel_other_components"] == 20 + 1, counts
+
+
+@pytest.mark.parametrize("moved", [(50.0, 5.0), (0.0, 0.0)])
+def test_a_vessel_rebooted_elsewhere_has_its_local_frame_placed_again(moved):
+    """ArduPilot sets its EKF origin at its first fix after it boots: a boat rebooted 50 m
+    from where it started streams LOCAL_POSITION_NED about a new origin. Kept, the frame
+    offset taken at the start put the ship 50 m from where it was, and the autopilot
+    steered on it with no alarm. Its restart (boot clock gone back, 2 s of silence) places
+    the frame again from its next fix (neutral until then), and an alarm says what moved;
+    a boat rebooted with the same origin keeps its frame."""
+    sc = _scenario(command_profile="ardupilot")
+    clock = SimClock(1000.0)
+
+    def silent(b):
+        b.saved = dict(b.rates)
+        b.rates = {m: 0.0 for m in b.rates}
+
+    def reboot(b):  # the truth goes on along x = 10 s, y = s (s = clock - 1000); the boot clock restarts
+        b.state = lambda t: (10.0 * (t - 1000.0), t - 1000.0, 10.0, 1.0)
+        b.t_boot = clock.now()
+        b.local_offset = moved  # its new origin: where it rebooted (s = 5), or where it always was
+        b.rates = b.saved
+        for m in b.rates:
+            b._next[m] = clock.now()
+
+    b = FakeBoat(clock, sc.hil, actions=[(1003.0, silent), (1005.0, reboot)])
+    ap = Autopilot.over_mavlink(sc, b, "realtime", clock=clock)
+    ap.run(9.0)
+    after = [r for r in ap.rows if r[COL["failsafe"]] == 0.0 and r[COL["stamp_us"]] < 50e6]  # the new boot clock
+    assert len(after) > 100, len(after)
+    for r in after:  # the estimate is the truth (to 10 m/s over the position's age), not 50 m off
+        s = r[COL["stamp_us"]] / 1e6 + 5.0
+        assert math.hypot(r[COL["x"]] - 10.0 * s, r[COL["y"]] - s) <= 10.05 * 0.021 + 0.05, (r[COL["x"]], s)
+    said = [a for a in ap.alarms if "local frame" in a]
+    assert any(a.startswith("vessel restarted: neutral until its local frame is placed again") for a in said), said
+    if moved != (0.0, 0.0):
+        assert any("placed again from its fix after its restart: its origin moved 50." in a for a in said), said
+    else:
+        assert any("checked against its fix after its restart: the same origin" in a for a in said), said
