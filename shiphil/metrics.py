@@ -179,8 +179,10 @@ def tracking_metrics(
         ``final_error_m``
             ``err_m[-1]``.
         ``tv_tau_u_N``, ``tv_tau_r_Nm``
-            Total variation ``sum |tau[k+1] - tau[k]|`` of each command (the
-            chattering index).
+            Total variation ``sum |tau[k+1] - tau[k]|`` of ``tau_u`` and ``tau_r``
+            as given (the chattering index). The runs give the force and moment
+            applied to the hull, after the actuators: with a lagged propeller
+            that is smoother than the demand sent to it.
         ``energy_tau_u_N2s``, ``energy_tau_r_N2m2s``
             Integrals of ``tau_u**2`` and ``tau_r**2``.
         ``saturation_fraction``
