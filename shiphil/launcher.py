@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import json
 import os
+import select
 import signal
 import socket
 import subprocess
@@ -100,8 +101,6 @@ def _serve(fd: int) -> int:
     os.set_blocking(wake_w, False)
     signal.set_wakeup_fd(wake_w)
     signal.signal(signal.SIGCHLD, lambda *_: None)  # wakes the select below
-    import select
-
     while True:
         try:
             ready, _, _ = select.select([sock, wake_r], [], [])
@@ -125,6 +124,8 @@ def _serve(fd: int) -> int:
                 stopping.preload(mods[req["module"]].run_imports(req["argv"][1:]))  # a CAN run's, once
             except Exception as exc:  # noqa: BLE001 (the child would fail the same way: let it say so)
                 print(f"shiphil launcher: preload: {exc}", file=sys.stderr)
+            sys.stdout.flush()
+            sys.stderr.flush()  # nothing of the server's buffered into a child's streams
             old = signal.pthread_sigmask(signal.SIG_BLOCK, stopping.SIGNALS)
             try:
                 pid = os.fork()
@@ -132,7 +133,7 @@ def _serve(fd: int) -> int:
                 signal.pthread_sigmask(signal.SIG_SETMASK, old)
                 for f in fds:
                     os.close(f)
-                sock.send(json.dumps({"error": str(exc)}).encode())
+                _send(sock, {"id": req["id"], "error": str(exc)})
                 continue
             if pid == 0:
                 sock.detach()  # its descriptor is closed with the others
@@ -140,7 +141,25 @@ def _serve(fd: int) -> int:
             signal.pthread_sigmask(signal.SIG_SETMASK, old)
             for f in fds:
                 os.close(f)
-            sock.send(json.dumps({"pid": pid}).encode())
+            try:  # the child's pidfd, opened before it can be reaped: signals to it never reach another
+                pidfd = [os.pidfd_open(pid)]
+            except (AttributeError, OSError):
+                pidfd = []
+            try:
+                if not _send(sock, {"id": req["id"], "pid": pid}, pidfd):
+                    return 0  # the owner has gone
+            finally:
+                for f in pidfd:
+                    os.close(f)
+
+
+def _send(sock, msg: dict, fds=()) -> bool:
+    """One message to the owner; False when it has gone."""
+    try:
+        socket.send_fds(sock, [json.dumps(msg).encode()], list(fds)) if fds else sock.send(json.dumps(msg).encode())
+        return True
+    except OSError:
+        return False
 
 
 def _reap(sock) -> None:
@@ -151,10 +170,7 @@ def _reap(sock) -> None:
             return
         if pid == 0:
             return
-        try:
-            sock.send(json.dumps({"exit": pid, "rc": os.waitstatus_to_exitcode(status)}).encode())
-        except OSError:
-            pass
+        _send(sock, {"exit": pid, "rc": os.waitstatus_to_exitcode(status)})
 
 
 def _child(req: dict, fds: list[int], keep) -> int:
@@ -184,6 +200,15 @@ def _child(req: dict, fds: list[int], keep) -> int:
                 pass
     if _setproctitle is not None:  # before the environment changes: it finds argv's memory beside environ's
         _setproctitle(" ".join(req["cmdline"]))
+    os.umask(req["umask"])
+    try:
+        nice = os.getpriority(os.PRIO_PROCESS, 0)
+        if req["nice"] > nice:
+            os.nice(req["nice"] - nice)
+        if req.get("cpus"):
+            os.sched_setaffinity(0, req["cpus"])
+    except (AttributeError, OSError):
+        pass
     if req.get("cwd"):
         os.chdir(req["cwd"])
     os.environ.clear()
@@ -221,21 +246,36 @@ class _Server:
         self.lock = threading.Lock()
         self.exits: dict[int, int] = {}
         self.broken = False
+        self._ids = 0
+        self._abandoned: set[int] = set()  # requests whose caller stopped waiting (Ctrl-C)
 
     def usable_for(self, env: dict) -> bool:
         return (not self.broken and self.proc.poll() is None and os.getpid() == self.pid_of_owner
                 and _import_time_env(env) == _import_time_env(self.env))
 
-    def _take(self, msg: bytes):
+    def _take(self, msg: bytes, fds=()):
         m = json.loads(msg)
         if "exit" in m:
             self.exits[m["exit"]] = m["rc"]
             return None
+        if m.get("id") in self._abandoned:  # forked for a caller that stopped waiting: nobody's child
+            self._abandoned.discard(m["id"])
+            if "pid" in m:
+                try:
+                    os.kill(m["pid"], signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+            for f in fds:
+                os.close(f)
+            return None
         return m
 
     def drain(self) -> None:
-        """Every exit reported so far."""
-        with self.lock:
+        """Every exit reported so far. Never waits: while another thread holds the socket
+        (a start waiting for its reply) that thread takes the exits that come."""
+        if not self.lock.acquire(blocking=False):
+            return
+        try:
             while True:
                 try:
                     msg = self.sock.recv(_MAX_MSG, socket.MSG_DONTWAIT)
@@ -248,25 +288,62 @@ class _Server:
                     self.broken = True
                     return
                 self._take(msg)
+        finally:
+            self.lock.release()
 
-    def start(self, req: dict, fds: list[int]) -> int:
+    def start(self, req: dict, fds: list[int]) -> tuple[int, int | None]:
+        """(pid, its pidfd or None) of the child forked for ``req``."""
         with self.lock:
-            socket.send_fds(self.sock, [json.dumps(req).encode()], fds)
-            while True:
-                msg = self.sock.recv(_MAX_MSG)
-                if not msg:
-                    self.broken = True
-                    raise OSError("the launcher stopped")
-                m = self._take(msg)
-                if m is None:
-                    continue
-                if "error" in m:
-                    raise OSError(m["error"])
-                return int(m["pid"])
+            self._ids += 1
+            req = dict(req, id=self._ids)
+            try:
+                socket.send_fds(self.sock, [json.dumps(req).encode()], fds)
+                while True:
+                    ready = select.select([self.sock], [], [], START_TIMEOUT_S)[0]
+                    if not ready:
+                        self.broken = True  # a server that does not answer: no more requests to it
+                        raise OSError(f"the launcher did not answer within {START_TIMEOUT_S:g} s")
+                    msg, got, _, _ = socket.recv_fds(self.sock, _MAX_MSG, 1)
+                    if not msg:
+                        self.broken = True
+                        raise OSError("the launcher stopped")
+                    m = self._take(msg, got)
+                    if m is None:
+                        continue
+                    if m.get("id") != req["id"]:  # not ours (cannot be: one request at a time)
+                        for f in got:
+                            os.close(f)
+                        continue
+                    if "error" in m:
+                        raise OSError(m["error"])
+                    self.exits.pop(int(m["pid"]), None)  # an older process's of that pid, never polled
+                    return int(m["pid"]), (got[0] if got else None)
+            except BaseException:  # Ctrl-C while waiting: the child, if forked, is killed when its reply comes
+                if not self.broken:
+                    self._abandoned.add(req["id"])
+                raise
 
 
 _server: _Server | None = None
 _server_lock = threading.Lock()
+START_TIMEOUT_S = 120.0  # the server's first answer waits for its imports (seconds on a loaded machine)
+
+
+def _after_fork_in_child() -> None:
+    """A fork of the owner (multiprocessing, a worker pool) is not the owner: it drops the
+    server (its socket closed, so that the server goes with its owner and the two never
+    read each other's replies) and starts its own when it needs one."""
+    global _server, _server_lock
+    if _server is not None:
+        try:
+            _server.sock.close()
+        except OSError:
+            pass
+    _server, _server_lock = None, threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_after_fork_in_child)
 
 
 class ForkedChild:
@@ -274,7 +351,7 @@ class ForkedChild:
     (``pid``, ``returncode``, ``poll``, ``wait``, ``send_signal``, ``terminate``, ``kill``),
     with :class:`shiphil.stopping.Child`'s start and end times."""
 
-    def __init__(self, server: _Server, pid: int, args) -> None:
+    def __init__(self, server: _Server, pid: int, args, pidfd: int | None = None) -> None:
         self._server = server
         self.pid = pid
         self.args = args
@@ -283,10 +360,7 @@ class ForkedChild:
         self.started_at = time.monotonic()
         self.ended_at: float | None = None
         self.killed_after_grace = False
-        try:
-            self._pidfd = os.pidfd_open(pid)
-        except (AttributeError, OSError):
-            self._pidfd = None
+        self._pidfd = pidfd
 
     def poll(self):
         if self.returncode is None:
@@ -350,8 +424,12 @@ class ForkedChild:
 
 def forkable(cmd, kwargs) -> str | None:
     """The app module ``cmd`` runs when it may be forked (else None)."""
-    if os.environ.get(ENABLE_ENV, "1") == "0" or not hasattr(os, "fork") or not hasattr(socket, "send_fds"):
+    env = kwargs.get("env")
+    if (os.environ.get(ENABLE_ENV, "1") == "0" or (env is not None and env.get(ENABLE_ENV, "1") == "0")
+            or not hasattr(os, "fork") or not hasattr(socket, "send_fds")):
         return None
+    if kwargs.get("cwd") is not None and not os.path.isdir(kwargs["cwd"]):
+        return None  # Popen says so (FileNotFoundError), in the caller
     if len(cmd) < 3 or cmd[0] != sys.executable or cmd[1] != "-m" or cmd[2] not in APPS:
         return None
     allowed = {"stdout", "stderr", "env", "pass_fds", "cwd"}
@@ -362,6 +440,20 @@ def forkable(cmd, kwargs) -> str | None:
         if v is subprocess.PIPE or v is subprocess.STDOUT:
             return None
     return cmd[2]
+
+
+def _umask() -> int:
+    """This process's umask, read without changing it (another thread may be creating files)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    m = os.umask(0o022)
+    os.umask(m)
+    return m
 
 
 def _fd_of(v, default: int) -> tuple[int, bool]:
@@ -413,21 +505,28 @@ def _forked(cmd, kwargs):
             fds.append(fd)
             targets.append(num)
         for fd in kwargs.get("pass_fds", ()) or ():
-            fds.append(fd)
-            targets.append(fd)
+            if fd > 2 and fd not in targets:  # as Popen: the standard streams are stdin/stdout/stderr's
+                fds.append(fd)
+                targets.append(fd)
+        try:
+            cwd = os.fspath(kwargs["cwd"]) if kwargs.get("cwd") else os.getcwd()
+        except OSError:
+            return None  # the caller's directory is gone: Popen says so
+        umask = _umask()
         req = {"module": module, "argv": [module.replace(".", "/") + ".py", *cmd[3:]], "env": env,
-               "cwd": os.fspath(kwargs["cwd"]) if kwargs.get("cwd") else os.getcwd(), "fds": targets,
-               "cmdline": [sys.executable, "-m", *cmd[2:]]}
+               "cwd": cwd, "fds": targets, "cmdline": [sys.executable, "-m", *cmd[2:]], "umask": umask,
+               "nice": os.getpriority(os.PRIO_PROCESS, 0) if hasattr(os, "getpriority") else 0,
+               "cpus": sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None}
         import importlib.util
 
         spec = importlib.util.find_spec(module)
         if spec is not None and spec.origin:
             req["argv"][0] = spec.origin
         try:
-            pid = server.start(req, fds)
+            pid, pidfd = server.start(req, fds)
         except OSError:
             return None
-        return ForkedChild(server, pid, cmd)
+        return ForkedChild(server, pid, cmd, pidfd)
     finally:
         for fd in opened:
             os.close(fd)

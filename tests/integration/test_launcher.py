@@ -191,3 +191,114 @@ def test_forked_children_run_the_exec_run_to_the_bit(monkeypatch):
         assert a.n_rows == b.n_rows == 200
         for name in cols:
             np.testing.assert_array_equal(a[name], b[name], err_msg=f"{who}.{name}")
+
+
+def _script(code: str, tmp_path) -> list[str]:
+    out = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, timeout=90,
+                         cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    return out.stdout.split()
+
+
+def test_a_caller_stopped_while_it_waits_leaves_no_child_behind_and_no_reply_for_the_next(tmp_path):
+    """Ctrl-C while a spawn waits for the server's answer: the child forked for it (nobody's)
+    is killed when the answer comes, and the next spawn gets its own child, not that one."""
+    out = _script(f"""
+        import os, signal, subprocess, threading, time
+        from shiphil import launcher
+        def app(tag):
+            return {_app()!r} + ["--port-file", tag]
+        first = launcher.spawn(app("warm"), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        while not os.path.exists("warm"):
+            time.sleep(0.005)
+        first.kill(); first.wait(20)
+        server = launcher._server.proc.pid
+        os.kill(server, signal.SIGSTOP)  # a slow server: the request waits for its answer
+        def later():
+            time.sleep(0.3)
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.3)
+            os.kill(server, signal.SIGCONT)
+        threading.Thread(target=later).start()
+        try:
+            launcher.spawn(app("A"), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            print("not-interrupted")
+        except KeyboardInterrupt:
+            pass
+        time.sleep(0.5)
+        b = launcher.spawn(app("B"), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        while not os.path.exists("B"):
+            time.sleep(0.005)
+        cmd = open(f"/proc/{{b.pid}}/cmdline").read()
+        print("B-is-B" if "--port-file B" in cmd else "B-is-" + cmd)
+        time.sleep(0.5)
+        alive = []  # A's child, if forked, killed when its answer came: no process of it left
+        for d in os.listdir("/proc"):
+            try:
+                cmd = open(f"/proc/{{d}}/cmdline").read().replace(chr(0), " ") if d.isdigit() else ""
+                if cmd.startswith(launcher.sys.executable + " -m shiphil.autopilot_app") and cmd.endswith("--port-file A"):
+                    alive.append(d)
+            except OSError:
+                pass
+        print("A-alive" if alive else "A-gone")
+        b.kill(); print(b.wait(20))
+    """, tmp_path)
+    assert out == ["B-is-B", "A-gone", str(-signal.SIGKILL)], out
+
+
+def test_poll_never_waits_for_a_server_busy_with_another_start(tmp_path):
+    out = _script(f"""
+        import os, signal, subprocess, threading, time
+        from shiphil import launcher
+        c = launcher.spawn({_app("--port-file", "p")!r}, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        while not os.path.exists("p"):
+            time.sleep(0.005)
+        server = launcher._server.proc.pid
+        os.kill(server, signal.SIGSTOP)
+        t = threading.Thread(target=lambda: launcher.spawn({_app()!r}, stdout=subprocess.DEVNULL,
+                                                           stderr=subprocess.DEVNULL))
+        t.start()
+        time.sleep(0.2)
+        t0 = time.monotonic()
+        r = c.poll()
+        took = time.monotonic() - t0
+        os.kill(server, signal.SIGCONT)
+        t.join(30)
+        c.kill()
+        print(r, took < 0.1, c.wait(20))
+    """, tmp_path)
+    assert out == ["None", "True", str(-signal.SIGKILL)], out
+
+
+def test_the_child_has_the_callers_umask_streams_and_errors_as_popen_gives_them(tmp_path):
+    """The umask (its files' modes), pass_fds naming a standard stream (left to stdout=, as
+    Popen does), a working directory that does not exist (Popen's FileNotFoundError, here)."""
+    old = os.umask(0o077)
+    try:
+        c = launcher.spawn(_app("--port-file", str(tmp_path / "p")), stdout=subprocess.DEVNULL,
+                           stderr=subprocess.DEVNULL, pass_fds=[1])
+        assert isinstance(c, launcher.ForkedChild)
+        _wait_for(lambda: (tmp_path / "p").exists(), "the port file")
+        assert (tmp_path / "p").stat().st_mode & 0o777 == 0o600
+        assert os.readlink(f"/proc/{c.pid}/fd/1") == os.devnull
+        c.kill()
+        c.wait(20)
+    finally:
+        os.umask(old)
+    with pytest.raises(FileNotFoundError):
+        launcher.spawn(_app(), stdout=subprocess.DEVNULL, cwd=tmp_path / "no-such-dir")
+
+
+def test_a_fork_of_the_owner_drops_its_server(tmp_path):
+    out = _script(f"""
+        import os, subprocess, time
+        from shiphil import launcher
+        c = launcher.spawn({_app("--port-file", "p")!r}, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        pid = os.fork()
+        if pid == 0:
+            os._exit(0 if launcher._server is None else 1)
+        _, st = os.waitpid(pid, 0)
+        c.kill()
+        print(os.waitstatus_to_exitcode(st), c.wait(20))
+    """, tmp_path)
+    assert out == ["0", str(-signal.SIGKILL)], out
