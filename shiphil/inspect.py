@@ -182,7 +182,24 @@ def _lookup(base_ns: np.ndarray, series: tuple[np.ndarray, np.ndarray] | None) -
     return out, ok
 
 
-NO_TRUTH = "no /truth/x samples: the vessel recorded no step (a run stopped before its first, or not a shiphil recording)"
+NO_STEPS = ("no /truth/x or /estimate/x samples: no control step recorded (a run stopped before its first, "
+            "or not a shiphil recording)")
+#: a recording without the vessel's truth (the autopilot's own, as of a real vessel): the
+#: tracking is read from the autopilot's estimate, and the total variations from its commands
+ESTIMATE_ENTITY = {**{k: f"/estimate/{k}" for k in ("x", "y", "psi", "u", "v", "r")},
+                   "tau_u": "/control/command/tau_u", "tau_r": "/control/command/tau_r"}
+ESTIMATE_NOTE = ("no vessel truth (the autopilot's own recording, as of a real vessel): the errors are of "
+                 "its estimate, tv_* and energy of its commands")
+
+
+def _no_base(truth: bool) -> str:
+    why = ("the vessel's recording alone: the control steps are the autopilot's" if truth else
+           "a run stopped before its first, or not a shiphil recording")
+    return f"no {BASE_ENTITY} samples: no control step recorded ({why})"
+
+
+def _entity_map(has_truth: bool) -> dict[str, str]:
+    return ENTITY_OF if has_truth else {**ENTITY_OF, **ESTIMATE_ENTITY}
 
 
 def _meta(path: Path, texts: dict[str, str], events: list[str]) -> tuple[str, str, str]:
@@ -230,26 +247,30 @@ def history_from_recording(path: str | Path) -> RunHistory:
     """
     p = Path(path)
     series, texts, events = _read(p)
-    if "/truth/x" not in series or len(series["/truth/x"][0]) == 0:
-        raise RecordingError(f"{p}: {NO_TRUTH}")
+    truth = "/truth/x" in series and len(series["/truth/x"][0]) > 0
     if BASE_ENTITY not in series or len(series[BASE_ENTITY][0]) == 0:
-        raise RecordingError(f"{p}: no {BASE_ENTITY} samples (no control steps recorded)")
+        raise RecordingError(f"{p}: {_no_base(truth)}")
+    if not truth and ("/estimate/x" not in series or len(series["/estimate/x"][0]) == 0):
+        raise RecordingError(f"{p}: {NO_STEPS}")
+    entity_of = _entity_map(truth)
     base = series[BASE_ENTITY][0]
     data: dict[str, np.ndarray] = {}
     for name in COLUMNS:
-        ent = ENTITY_OF.get(name)
+        ent = entity_of.get(name)
         if ent == BASE_ENTITY:
             data[name] = series[ent][1].astype(np.float64, copy=True)
         else:
             data[name], _ = _lookup(base, series.get(ent) if ent else None)
     keep = np.ones(len(base), bool)
     for k in ("x", "y"):
-        keep &= _lookup(base, series.get(f"/truth/{k}"))[1]
+        keep &= _lookup(base, series.get(entity_of[k]))[1]
+        keep &= np.isfinite(data[k])  # the autopilot's estimate is NaN on its neutral steps
     if "/control/mission_time" not in series:
         data["t"] = base.astype(np.float64) / 1e9
     keep &= ~np.isnan(data["t"])
     if not keep.any():
-        raise RecordingError(f"{p}: no control step has a /truth sample at its sim_time")
+        raise RecordingError(f"{p}: no control step has a {'/truth' if truth else '/estimate'} sample "
+                             "at its sim_time")
     data = {k: v[keep] for k, v in data.items()}
     scenario, controller, mode = _meta(p, texts, events)
     dt = np.diff(data["t"])
@@ -257,6 +278,7 @@ def history_from_recording(path: str | Path) -> RunHistory:
     rate = float(1.0 / np.median(dt)) if len(dt) else float("nan")
     hist = RunHistory(scenario, controller, mode, rate)
     hist.data = data
+    hist.truth = truth
     return hist
 
 
@@ -304,6 +326,8 @@ def inspect_text(path: str | Path, band_m: float = 1.0) -> str:
         f"  duration   {sc['duration_s']:.2f} s",
         f"  control    {sc['steps']} steps at {sc['control_rate_hz']:.4g} Hz",
     ]
+    if not sc["truth"]:
+        lines.append(f"  truth      {ESTIMATE_NOTE}")
     alarms = sc["alarms"]
     lines.append(f"  alarms     {sc['n_alarms']}")
     lines += [f"    {a}" for a in alarms[:MAX_ALARMS_SHOWN]]
@@ -319,6 +343,8 @@ def _inspect_text_loaded(path: str | Path, band_m: float = 1.0) -> str:
     p = Path(path)
     h = history_from_recording(p)
     lines = _summary_lines(p.stem, p, h)
+    if not h.truth:
+        lines.append(f"  truth      {ESTIMATE_NOTE}")
     alarms = [e for e in load_events(p) if _is_alarm(e)]
     lines.append(f"  alarms     {len(alarms)}")
     lines += [f"    {a}" for a in alarms[:MAX_ALARMS_SHOWN]]
@@ -463,7 +489,9 @@ def scan_recording(path: str | Path, band_m: float = 1.0) -> dict:
                     meta_events = sorted(meta_events)[:2]
         alarms = [t for _, _, t in sorted(first_alarms, reverse=True)]
         scenario, controller, mode = _meta(p, texts, [e[2] for e in sorted(meta_events)])
-        readers = {n: _EntityReader(store, ENTITY_OF[n]) for n in _METRIC_COLUMNS}
+        truth = next(iter(store().filter(content="/truth/x", is_static=False)), None) is not None
+        entity_of = _entity_map(truth)
+        readers = {n: _EntityReader(store, entity_of[n]) for n in _METRIC_COLUMNS}
         base = _EntityReader(store, BASE_ENTITY)
         acc = TrackingAccumulator(band_m)
         steps, dts, t_first, t_last, prev_t = 0, Counter(), None, None, None
@@ -481,7 +509,7 @@ def scan_recording(path: str | Path, band_m: float = 1.0) -> dict:
                     cols[f"ok_{n}"] = ok
             if not readers["t"].seen:
                 cols["t"] = bt.astype(np.float64) / 1e9
-            keep = cols["ok_x"] & cols["ok_y"] & ~np.isnan(cols["t"])
+            keep = cols["ok_x"] & cols["ok_y"] & ~np.isnan(cols["t"]) & np.isfinite(cols["x"]) & np.isfinite(cols["y"])
             t = cols["t"][keep]
             if len(t):
                 e = np.hypot(cols["x"][keep] - cols["x_d"][keep], cols["y"][keep] - cols["y_d"][keep])
@@ -504,18 +532,19 @@ def scan_recording(path: str | Path, band_m: float = 1.0) -> dict:
         raise RecordingError(f"{p}: not a readable Rerun recording: {_one_line(e)}") from None
     except Exception as e:  # noqa: BLE001 - rerun raises RuntimeError/ValueError/OSError
         raise RecordingError(f"{p}: not a readable Rerun recording: {_one_line(e)}") from None
-    if not readers["x"].seen:
-        raise RecordingError(f"{p}: {NO_TRUTH}")
     if steps == 0 and not base.seen:
-        raise RecordingError(f"{p}: no {BASE_ENTITY} samples (no control steps recorded)")
+        raise RecordingError(f"{p}: {_no_base(truth)}")
+    if not readers["x"].seen:
+        raise RecordingError(f"{p}: {NO_STEPS}")
     if steps == 0:
-        raise RecordingError(f"{p}: no control step has a /truth sample at its sim_time")
+        raise RecordingError(f"{p}: no control step has a {'/truth' if truth else '/estimate'} sample "
+                             "at its sim_time")
     rate = 1.0 / _median_of_counts(dts) if dts else float("nan")
     if steps < 2:
         raise RecordingError(f"{p}: fewer than 2 control steps recorded")
     return {"scenario": scenario, "controller": controller, "mode": mode, "steps": steps,
             "control_rate_hz": rate, "duration_s": float(t_last - t_first) + 1.0 / rate,
-            "n_alarms": n_alarms, "alarms": alarms, "metrics": acc.result()}
+            "n_alarms": n_alarms, "alarms": alarms, "metrics": acc.result(), "truth": truth}
 
 
 def _median_of_counts(c) -> float:
@@ -535,7 +564,7 @@ def _scan_loaded(p: Path, band_m: float) -> dict:
     alarms = [e for e in load_events(p) if _is_alarm(e)]
     return {"scenario": h.scenario, "controller": h.controller, "mode": h.mode, "steps": len(h["t"]),
             "control_rate_hz": h.control_rate_hz, "duration_s": h.duration_s, "n_alarms": len(alarms),
-            "alarms": alarms[:MAX_ALARMS_SHOWN], "metrics": h.metrics(band_m)}
+            "alarms": alarms[:MAX_ALARMS_SHOWN], "metrics": h.metrics(band_m), "truth": h.truth}
 
 
 def _labels(paths: Sequence[Path]) -> list[str]:

@@ -41,6 +41,7 @@ class RunHistory:
     data: dict[str, np.ndarray] = field(default_factory=dict)
     events: list = field(default_factory=list)
     sensors: str = "none"
+    truth: bool = True  # x, y, ... are the vessel's truth (False: an autopilot's estimate, its recording alone)
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self.data[name]

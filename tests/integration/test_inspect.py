@@ -166,7 +166,8 @@ def test_empty_valid_recording(tmp_path):
     rec.disconnect()
     assert load_static_texts(p) == {"/static/note": "# nothing here"}
     assert load_series(p) == {}
-    _assert_one_line_error(p, "no /truth/x samples: the vessel recorded no step (a run stopped before its first, or not a shiphil recording)")
+    _assert_one_line_error(p, "no /reference/x_d samples: no control step recorded (a run stopped before its "
+                              "first, or not a shiphil recording)")
 
 
 def test_join_keeps_repeated_sim_times_in_order():
