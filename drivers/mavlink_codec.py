@@ -242,6 +242,8 @@ def _time_boot_ms(time_usec: int) -> int:
 
 
 _TB_LIMIT_USEC = (_UINT32_MAX + 1) * 1000  # time_usec from which time_boot_ms no longer fits uint32
+_WRAP_MS = _UINT32_MAX + 1  # time_boot_ms wraps here (49.7 days)
+_WRAP_WINDOW_MS = 60_000  # how close to the wrap a stamp is taken as crossing it
 _ALT_LIM_M = _INT32_LIM / 1000.0
 _IMU_ZEROS = (0.0,) * 7  # xmag .. temperature
 
@@ -486,6 +488,7 @@ class StateAssembler:
         self.ahead = 0
         self.ahead_of = None  # (stamp_usec, rx_s) -> bool: refuse a stamp ahead of the vessel's clock
         self.last_stale_ms = -1  # the stamp of the last message counted ``stale`` (lockstep re-answers)
+        self._boot_hi = 0  # the newest time_boot_ms seen, unwrapped (:meth:`_unwrap`)
         self._handlers = dict(self._HANDLERS)
         if position_source == "global":
             self._handlers["GLOBAL_POSITION_INT"] = StateAssembler._on_global_as_position
@@ -570,6 +573,25 @@ class StateAssembler:
             self._rx = rx_s
         return rx_s
 
+    def _unwrap(self, raw_ms: int) -> int:
+        """``time_boot_ms`` on a clock that does not wrap. The field is a uint32 and wraps
+        after 49.7 days of a vessel's uptime: taken as it is, the wrap looked like the
+        vessel's clock going back 4294967 s (a restart: everything forgotten, a failsafe).
+        A stamp within a minute past zero while the newest is within a minute of the wrap
+        is the next era (and one from just before it, come late, the era before); any other
+        stamp behind the newest is what it was, a restart or a late message."""
+        hi = self._boot_hi
+        era = hi - hi % _WRAP_MS
+        t = era + raw_ms
+        low, top = hi % _WRAP_MS, _WRAP_MS - _WRAP_WINDOW_MS
+        if raw_ms < _WRAP_WINDOW_MS and low > top:
+            t += _WRAP_MS
+        elif era and raw_ms > top and low < _WRAP_WINDOW_MS:
+            t -= _WRAP_MS
+        if t > hi or t < hi - self.time_reset_ms:  # newer, or a restart: the clock's era follows
+            self._boot_hi = t
+        return t
+
     def _newer(self, last: tuple | None, t_ms: int, count: bool = True, rx_s: float | None = None) -> bool:
         """Whether a quantity's message stamped ``t_ms`` is to be taken (a
         vessel restart forgets everything first; a stamp ahead of the vessel's
@@ -598,7 +620,7 @@ class StateAssembler:
         ):
             self.rejected += 1
             return False
-        t_ms = int(msg.time_boot_ms)
+        t_ms = self._unwrap(int(msg.time_boot_ms))
         if not self._newer(self._pos, t_ms, rx_s=rx_s):
             return False
         rx = self._arrival(rx_s, t_ms)
@@ -613,7 +635,7 @@ class StateAssembler:
         ):
             self.rejected += 1
             return False
-        t_ms = int(msg.time_boot_ms)
+        t_ms = self._unwrap(int(msg.time_boot_ms))
         if not self._newer(self._att, t_ms, rx_s=rx_s):
             return False
         rx = self._arrival(rx_s, t_ms)
@@ -625,7 +647,7 @@ class StateAssembler:
         if abs(lat) > 900_000_000 or abs(lon) > 1_800_000_000:
             self.rejected += 1
             return None
-        return int(msg.time_boot_ms), lat, lon
+        return self._unwrap(int(msg.time_boot_ms)), lat, lon
 
     def _on_global_position(self, msg: Any, rx_s: float | None) -> bool:
         g = self._global_fields(msg)

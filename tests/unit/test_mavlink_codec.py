@@ -350,6 +350,36 @@ def test_prefers_float_fields(tx, rx):
     assert (est.lat_deg, est.lon_deg) == (63.4, 10.3) and not est.fix_ok  # no GPS_RAW_INT
 
 
+@pytest.mark.parametrize("start_ms", [2**32 - 1_000, 2**32 - 59_000])
+def test_time_boot_ms_wrapping_after_49_7_days_is_no_restart(tx, rx, start_ms):
+    """time_boot_ms is a uint32: after 49.7 days of the vessel's uptime it wraps to 0.
+    Taken as it is, that was the vessel's clock going back 4294967 s: everything forgotten,
+    a failsafe ("fix lost"). The stamps go on, 20 ms apart, across the wrap; a message from
+    just before it, come late, is a late one (not taken), not a restart either."""
+    asm = StateAssembler()
+    stamps = []
+    for k in range(100):
+        t_ms = (start_ms + 20 * k) % 2**32
+        for m in crafted(tx, rx, mavlink2.MAVLink_attitude_message(t_ms, 0.0, 0.0, 0.5, 0.0, 0.0, 0.05),
+                         mavlink2.MAVLink_local_position_ned_message(t_ms, 10.0 + k, 20.0, 0.0, 1.0, 0.0, 0.0)):
+            est = asm.feed(m)
+        stamps.append(est.time_usec)
+        if k == 60:  # a late ATTITUDE from before the wrap
+            late = (start_ms + 20 * k - 40) % 2**32
+            assert asm.feed(crafted(tx, rx, mavlink2.MAVLink_attitude_message(late, 0.0, 0.0, 0.9, 0.0, 0.0, 0.0))[0]) is None
+    assert asm.time_resets == 0 and asm.stale == 1
+    assert stamps == [(start_ms + 20 * k) * 1000 for k in range(100)]
+
+
+def test_a_restart_after_30_days_of_uptime_is_still_a_restart(tx, rx):
+    asm = StateAssembler()
+    for t_ms in (2_600_000_000, 2_600_000_020, 150):  # 30 days up, then booted again
+        for m in crafted(tx, rx, mavlink2.MAVLink_attitude_message(t_ms, 0.0, 0.0, 0.5, 0.0, 0.0, 0.05),
+                         mavlink2.MAVLink_local_position_ned_message(t_ms, 10.0, 20.0, 0.0, 1.0, 0.0, 0.0)):
+            est = asm.feed(m)
+    assert asm.time_resets == 1 and est.time_usec == 150_000
+
+
 # ---------------------------------------------------------------- heading quantisation
 def test_hdg_cdeg_values():
     assert hdg_cdeg(-0.1) == 35427
