@@ -212,8 +212,12 @@ class MavlinkStateSource:
             if mtype == "PARAM_VALUE":
                 self._on_param(msg)
                 continue
+            rejected = asm.rejected
             if asm.update(msg, rx):
                 changed = True
+            elif asm.rejected != rejected:  # a value out of range, or not finite: never used, said
+                self._events.append(("state_rejected", f"vessel's {asm.last_rejected} refused "
+                                     f"({asm.rejected} message(s) refused so far)", True))
             if rx is not None and msg.get_srcSystem() == sysid:
                 monitor.arrival(mtype, rx)
         return asm.estimate() if changed else None

@@ -489,6 +489,7 @@ class StateAssembler:
         self.ahead_of = None  # (stamp_usec, rx_s) -> bool: refuse a stamp ahead of the vessel's clock
         self.last_stale_ms = -1  # the stamp of the last message counted ``stale`` (lockstep re-answers)
         self._boot_hi = 0  # the newest time_boot_ms seen, unwrapped (:meth:`_unwrap`)
+        self.last_rejected = ""  # what the last refused message had wrong (:meth:`_bad`)
         self._handlers = dict(self._HANDLERS)
         if position_source == "global":
             self._handlers["GLOBAL_POSITION_INT"] = StateAssembler._on_global_as_position
@@ -573,6 +574,17 @@ class StateAssembler:
             self._rx = rx_s
         return rx_s
 
+    def _bad(self, msg: Any, fields, otherwise: str) -> None:
+        """A message refused for a value out of range: counted, and named (``last_rejected``:
+        "ATTITUDE yaw nan", the first field found bad, or ``otherwise``) for the alarm."""
+        self.rejected += 1
+        what = otherwise
+        for name, limit in fields:
+            if not _ok(getattr(msg, name, None), limit):
+                what = f"{name} {getattr(msg, name, None)!r} (limit {limit:g})"
+                break
+        self.last_rejected = f"{msg.get_type()} {what}".rstrip()
+
     def _unwrap(self, raw_ms: int) -> int:
         """``time_boot_ms`` on a clock that does not wrap. The field is a uint32 and wraps
         after 49.7 days of a vessel's uptime: taken as it is, the wrap looked like the
@@ -618,7 +630,8 @@ class StateAssembler:
             and _ok(msg.vy, MAX_SPEED_M_S)
             and math.hypot(msg.vx, msg.vy) < MAX_SPEED_M_S
         ):
-            self.rejected += 1
+            self._bad(msg, (("x", MAX_LOCAL_M), ("y", MAX_LOCAL_M), ("vx", MAX_SPEED_M_S), ("vy", MAX_SPEED_M_S)),
+                      f"speed {math.hypot(msg.vx, msg.vy):.3g} m/s over {MAX_SPEED_M_S:g}")
             return False
         t_ms = self._unwrap(int(msg.time_boot_ms))
         if not self._newer(self._pos, t_ms, rx_s=rx_s):
@@ -633,7 +646,8 @@ class StateAssembler:
             and _ok(msg.yawspeed, MAX_YAW_RATE_RAD_S)
             and abs(msg.yawspeed) < MAX_YAW_RATE_RAD_S
         ):
-            self.rejected += 1
+            self._bad(msg, (("yaw", math.pi + _YAW_SLACK_RAD), ("yawspeed", MAX_YAW_RATE_RAD_S)),
+                      f"yawspeed {msg.yawspeed!r} at its limit {MAX_YAW_RATE_RAD_S:g}")
             return False
         t_ms = self._unwrap(int(msg.time_boot_ms))
         if not self._newer(self._att, t_ms, rx_s=rx_s):
@@ -645,7 +659,7 @@ class StateAssembler:
     def _global_fields(self, msg: Any) -> tuple[int, int, int] | None:
         lat, lon = int(msg.lat), int(msg.lon)
         if abs(lat) > 900_000_000 or abs(lon) > 1_800_000_000:
-            self.rejected += 1
+            self._bad(msg, (("lat", 900_000_000), ("lon", 1_800_000_000)), "")
             return None
         return self._unwrap(int(msg.time_boot_ms)), lat, lon
 
@@ -662,7 +676,7 @@ class StateAssembler:
             return False
         vn, ve = int(msg.vx) / 100.0, int(msg.vy) / 100.0
         if not math.hypot(vn, ve) < MAX_SPEED_M_S:
-            self.rejected += 1
+            self._bad(msg, (), f"speed {math.hypot(vn, ve):.3g} m/s over {MAX_SPEED_M_S:g}")
             return False
         t_ms, lat, lon = g[0], g[1] / 1e7, g[2] / 1e7
         if not self._newer(self._pos, t_ms, rx_s=rx_s):
@@ -676,7 +690,7 @@ class StateAssembler:
     def _on_gps_raw(self, msg: Any, rx_s: float | None) -> bool:
         fix, lat, lon = int(msg.fix_type), int(msg.lat), int(msg.lon)
         if not 0 <= fix <= _GPS_FIX_MAX or abs(lat) > 900_000_000 or abs(lon) > 1_800_000_000:
-            self.rejected += 1
+            self._bad(msg, (("lat", 900_000_000), ("lon", 1_800_000_000)), f"fix_type {fix}")
             return False
         t_us = int(msg.time_usec)
         gps = self._gps

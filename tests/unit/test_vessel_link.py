@@ -12,7 +12,7 @@ import pytest
 
 from autopilot.process import Autopilot, VesselTimeout
 from autopilot.supervisor import CommandQueue, StreamMonitor, VesselWatch
-from drivers.mav import mavlink2
+from drivers.mav import mavlink2, pack
 from drivers.mavlink_codec import VesselHeartbeat
 from shipbase.clock import SimClock
 from shipbase.config import load_scenario
@@ -466,3 +466,30 @@ def test_a_vessel_rebooted_elsewhere_has_its_local_frame_placed_again(moved):
         assert any("placed again from its fix after its restart: its origin moved 50." in a for a in said), said
     else:
         assert any("checked against its fix after its restart: the same origin" in a for a in said), said
+
+
+def test_a_refused_value_is_named():
+    """A NaN yaw, an absurd position: refused (never used), and the alarm said only
+    "no fresh ATTITUDE for 0.5 s" when the failsafe came, the refused frames left in a
+    counter. The refusal itself is said, naming the message, the field and its value."""
+    from autopilot.ports import MavlinkStateSource
+    from drivers.mav import new_mav
+    from drivers.mavlink_codec import parse_stream
+
+    class Link:
+        wanted = None
+        mav = new_mav(245, 191)
+
+        def send(self, f):
+            pass
+
+    link, tx = Link(), new_mav(1, 1)
+    src = MavlinkStateSource(link, SC.hil, None, "hil")
+    frames = [pack(tx, mavlink2.MAVLink_attitude_message(1000, 0.0, 0.0, math.nan, 0.0, 0.0, 0.0)),
+              pack(tx, mavlink2.MAVLink_local_position_ned_message(1000, 3e9, 0.0, 0.0, 1.0, 0.0, 0.0))]
+    assert src.take(parse_stream(link.mav, b"".join(frames))[0]) is None
+    said = [(key, text, alarm) for key, text, alarm in src.service() if key == "state_rejected"]
+    assert said[0] == ("state_rejected", "vessel's ATTITUDE yaw nan (limit 3.1416) refused (1 message(s) refused so far)",
+                       True), said
+    assert said[1][1].startswith("vessel's LOCAL_POSITION_NED x 3000000000.0 (limit "), said
+    assert src.counts()["asm_rejected"] == 2
