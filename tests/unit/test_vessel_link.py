@@ -317,6 +317,21 @@ def test_command_queue_one_at_a_time_with_timeouts():
     assert [(i.label, r) for i, r in q.finished(1.4)] == [("b", 0)] and q.idle
 
 
+class _MemoryLink:
+    """What a MavLink offers a state source, without a socket: the frames it is given kept."""
+
+    wanted = None
+
+    def __init__(self) -> None:
+        from drivers.mav import new_mav
+
+        self.mav = new_mav(245, 191)
+        self.sent: list = []
+
+    def send(self, f) -> None:
+        self.sent.append(f)
+
+
 def test_lockstep_source_takes_our_emulators_datagrams_exactly_and_asks_for_nothing():
     """Our emulator's traffic (all frames of a sample with one time_boot_ms, in one
     datagram): one sample a datagram, stamped with it, as the stamp-pairing assembler gave."""
@@ -325,15 +340,7 @@ def test_lockstep_source_takes_our_emulators_datagrams_exactly_and_asks_for_noth
     from drivers.mavlink_codec import VesselState, encode_gps, encode_heartbeat, encode_state, parse_stream
     from fakeboat import PSI
 
-    class Link:
-        wanted = None
-        mav = new_mav(245, 191)
-        sent: list = []
-
-        def send(self, f):
-            self.sent.append(f)
-
-    link, tx = Link(), new_mav(1, 1)
+    link, tx = _MemoryLink(), new_mav(1, 1)
     src = MavlinkStateSource(link, SC.hil, None, "ardupilot")
     hb = mavlink2.MAV_MODE_FLAG_HIL_ENABLED | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED | 1
     src.take(parse_stream(link.mav, encode_heartbeat(tx, 11, 8, hb))[0])
@@ -398,15 +405,7 @@ def test_a_companion_computer_of_the_vessels_system_is_not_the_vessel():
     from drivers.mavlink_codec import VesselState, encode_gps, encode_heartbeat, encode_state, parse_stream
     from fakeboat import PSI
 
-    class Link:
-        wanted = None
-        mav = new_mav(245, 191)
-        sent: list = []
-
-        def send(self, f):
-            self.sent.append(f)
-
-    link, tx, companion = Link(), new_mav(1, 1), new_mav(1, 191)
+    link, tx, companion = _MemoryLink(), new_mav(1, 1), new_mav(1, 191)
     src = MavlinkStateSource(link, SC.hil, None, "hil")
     hb = mavlink2.MAV_MODE_FLAG_HIL_ENABLED | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED | 1
     src.take(parse_stream(link.mav, encode_heartbeat(tx, 11, 8, hb))[0])
@@ -476,14 +475,7 @@ def test_a_refused_value_is_named():
     from drivers.mav import new_mav
     from drivers.mavlink_codec import parse_stream
 
-    class Link:
-        wanted = None
-        mav = new_mav(245, 191)
-
-        def send(self, f):
-            pass
-
-    link, tx = Link(), new_mav(1, 1)
+    link, tx = _MemoryLink(), new_mav(1, 1)
     src = MavlinkStateSource(link, SC.hil, None, "hil")
     frames = [pack(tx, mavlink2.MAVLink_attitude_message(1000, 0.0, 0.0, math.nan, 0.0, 0.0, 0.0)),
               pack(tx, mavlink2.MAVLink_local_position_ned_message(1000, 3e9, 0.0, 0.0, 1.0, 0.0, 0.0))]
