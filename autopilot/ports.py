@@ -248,7 +248,9 @@ class MavlinkStateSource:
         """What keeps a first usable sample from coming, in words (None: nothing)."""
         lacking = self.asm.missing()
         if lacking:
-            return "no " + " and no ".join(lacking)
+            refused = (f" ({self.asm.rejected} message(s) refused for a value out of range, the last: "
+                       f"{self.asm.last_rejected})") if self.asm.rejected else ""
+            return "no " + " and no ".join(lacking) + refused
         fix = self.asm.fix_type
         if fix is None:
             return "no GPS_RAW_INT (the fix)"

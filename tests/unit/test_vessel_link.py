@@ -485,3 +485,21 @@ def test_a_refused_value_is_named():
                        True), said
     assert said[1][1].startswith("vessel's LOCAL_POSITION_NED x 3000000000.0 (limit "), said
     assert src.counts()["asm_rejected"] == 2
+
+
+def test_a_first_sample_kept_away_by_refused_values_says_why():
+    """A start spinning at 1e6 rad/s passed the schema; its ATTITUDE was refused (yawspeed
+    beyond the limit), and the autopilot timed out saying only "no ATTITUDE ... within 10 s"
+    while the vessel was sending it at 50 Hz. The timeout now names the refusal."""
+    from autopilot.ports import MavlinkStateSource
+    from drivers.mav import new_mav
+    from drivers.mavlink_codec import parse_stream
+
+    link, tx = _MemoryLink(), new_mav(1, 1)
+    src = MavlinkStateSource(link, SC.hil, None, "hil")
+    for k in range(3):
+        frames = [pack(tx, mavlink2.MAVLink_attitude_message(20 * k, 0.0, 0.0, 0.1, 0.0, 0.0, 1e6)),
+                  pack(tx, mavlink2.MAVLink_local_position_ned_message(20 * k, 1.0, 2.0, 0.0, 1.0, 0.0, 0.0))]
+        assert src.take(parse_stream(link.mav, b"".join(frames))[0]) is None
+    assert src.missing() == ("no ATTITUDE (3 message(s) refused for a value out of range, the last: ATTITUDE "
+                             "yawspeed 1000000.0 (limit 5))")
