@@ -35,6 +35,7 @@ DEFAULT_SCENARIOS = ("paper_line", "paper_curve")  # the shipped ones (shipbase.
 
 DPI = 110
 FIGSIZE = (9.0, 6.0)
+START_MARKERS = ("s", "D", "o", "^", "v", "P")
 REF_STYLE = dict(color="black", linestyle="--", linewidth=1.2, label="reference", zorder=5)
 
 # Known controllers: colour, line width, alpha, z-order (NFTSMC on top).
@@ -79,7 +80,11 @@ def _fig_legend(fig: Figure, axes) -> None:
             if lab not in labels and not lab.startswith("_"):
                 handles.append(h)
                 labels.append(lab)
-    fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 6),
+    # as many columns as fit the figure's width (a 9-inch figure holds about 110 characters of
+    # 9-point text with the handles): long recording names went past its edges, cut off
+    width_chars = fig.get_figwidth() * 12.5
+    per = max(len(lab) for lab in labels) + 6 if labels else 1
+    fig.legend(handles, labels, loc="outside lower center", ncol=max(1, min(len(labels), 6, int(width_chars // per))),
                fontsize=9, frameon=False)
 
 
@@ -173,14 +178,16 @@ def _plot_trajectory(runs, order, styles, title, out_dir, stem) -> Path:
         ax.plot(yr[sel], xr[sel], **REF_STYLE)
         ax.plot(yr[0], xr[0], marker="o", mfc="white", mec="black", ms=6, ls="none", zorder=6,
                 label="reference start")
-        for k in order:
+        for i, k in enumerate(order):
             r = runs[k]
             s = r["t"] <= t_zoom if zoom else slice(None)
             st = styles[k]
             ax.plot(r["y"][s], r["x"][s], color=st["color"], lw=max(st["linewidth"], 1.1),
                     alpha=st["alpha"], zorder=st["zorder"], label=k)
-            ax.plot(r["y"][0], r["x"][0], marker="s", mfc="none", mec=st["color"], mew=1.5,
-                    ms=7 + 3 * (st["zorder"] < 4), ls="none", zorder=7, label=f"{k} start")
+            # runs from one start: each its own open marker, the earlier ones larger, so none hides another
+            ax.plot(r["y"][0], r["x"][0], marker=START_MARKERS[i % len(START_MARKERS)], mfc="none",
+                    mec=st["color"], mew=1.5, ms=7 + 3 * (len(order) - 1 - i), ls="none", zorder=7,
+                    label=f"{k} start")
         _map_axes(ax)
     if ax_zoom is not None:
         ax_full.set_title("whole run", fontsize=9)
@@ -285,8 +292,8 @@ def _plot_controls(runs, order, styles, title, out_dir, stem) -> Path:
     fig.suptitle(f"{title}: control inputs", fontsize=12)
     grid = fig.subplots(2, 2, width_ratios=[3, 1], sharex="col")
     w0, w1, steady = _zoom_window(runs, order)
-    cols = (("tau_u", 1e-3, "$τ_u$ (kN)", False), ("tau_r", 1e-3, "$τ_r$ (kN m)", True))
-    for (ax, axz), (col, scale, lab, sym) in zip(grid, cols):
+    cols = (("tau_u", 1e-3, "$τ_u$ (kN)", False, "kN"), ("tau_r", 1e-3, "$τ_r$ (kN m)", True, "kN m"))
+    for (ax, axz), (col, scale, lab, sym, unit) in zip(grid, cols):
         ax.grid(True, alpha=0.35)
         axz.grid(True, alpha=0.35)
         sig = []
@@ -309,10 +316,11 @@ def _plot_controls(runs, order, styles, title, out_dir, stem) -> Path:
         if pmin < lo or pmax > hi:
             ax.set_ylim(lo, hi)
             how = "±1.3 × 99.5th pct of |τ|" if sym else "0.5-99.5th pct range × 1.3"
-            cut = [f"{name} {v:.3g}" for name, v, out in (("min", pmin, pmin < lo), ("max", pmax, pmax > hi)) if out]
+            cut = [f"{name} {v:.3g} {unit}" for name, v, out in (("min", pmin, pmin < lo), ("max", pmax, pmax > hi))
+                   if out]
             ax.set_title(f"y clipped to {how}; {' and '.join(cut)} not shown", fontsize=8)  # (only what is cut)
         else:
-            ax.set_title(f"full range {pmin:.3g} .. {pmax:.3g}", fontsize=8)
+            ax.set_title(f"full range {pmin:.3g} .. {pmax:.3g} {unit}", fontsize=8)
         axz.set_title(f"zoom {w0:.4g}-{w1:.4g} s" + (" (after convergence)" if steady else ""),
                       fontsize=8)
         axz.ticklabel_format(axis="y", style="sci", scilimits=(-3, 4))
