@@ -83,14 +83,16 @@ def scenario_file(tmp: Path, speed_factor: float) -> Path:
 
 
 def clock_drift_s(t: np.ndarray, stamp_us: np.ndarray) -> tuple[float, float]:
-    """Mean and max of |t_step - (stamp_used - first_stamp)/1e6| over the steps
-    that used a state (stamp > 0)."""
+    """Mean and max of |(t_step - t_first) - (stamp_used - stamp_first)/1e6| over the steps
+    that used a state (stamp > 0), both from the first such step. (From t = 0 instead, every
+    step carried one control period of the measure's own: the emulator's first sample is
+    stamped 0, left out as "no state", so the first kept step was t = 0.02 s on its stamp.)"""
     t = np.asarray(t, dtype=np.float64)
     st = np.asarray(stamp_us, dtype=np.float64)
     ok = np.isfinite(st) & (st > 0)
     if not ok.any():
         return math.nan, math.nan
-    d = np.abs(t[ok] - (st[ok] - st[ok][0]) / 1e6)
+    d = np.abs((t[ok] - t[ok][0]) - (st[ok] - st[ok][0]) / 1e6)
     return float(d.mean()), float(d.max())
 
 

@@ -29,6 +29,11 @@ def test_clock_drift_against_the_first_stamp():
     assert mx == pytest.approx(0.2) and mean == pytest.approx(sum(0.02 * k for k in range(1, 11)) / 100)
     no = np.zeros(5)
     assert all(math.isnan(x) for x in impair_matrix.clock_drift_s(t[:5], no))  # no state used
+    # our emulator's first sample is stamped 0 (its boot clock starts with the run), a stamp the
+    # measure leaves out as "no state": the steps after it, each on its own instant's sample, drift 0
+    # (measured from t = 0, every one of them showed one control period: 20 ms in every row)
+    from_zero = np.arange(100) * 20_000
+    assert impair_matrix.clock_drift_s(t, from_zero) == pytest.approx((0.0, 0.0), abs=1e-12)
 
 
 def test_settled_error_window():
