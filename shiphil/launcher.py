@@ -54,6 +54,7 @@ IMPORT_TIME_ENV = ("PYTHON", "SHIPHIL_SPIN_S", "OPENBLAS_", "OMP_", "MKL_", "NUM
                    "LD_", "MALLOC")
 ENABLE_ENV = "SHIPHIL_FORK_CHILDREN"
 _MAX_MSG = 1 << 20
+_MAX_FDS = 64  # descriptors a request carries: the streams and pass_fds
 _setproctitle = None  # the server's, once set up
 #: a child's exit code when its server was killed (SIGKILL, the OOM killer) before reporting it
 LOST_STATUS = 255
@@ -92,8 +93,6 @@ def _serve(fd: int) -> int:
     mods = {m: importlib.import_module(m) for m in APPS}
     for m in mods.values():
         stopping.preload(m.run_imports(()))
-    import tempfile  # noqa: F401 (its cached directory is reset in each child)
-
     import gc
 
     gc.freeze()
@@ -114,7 +113,7 @@ def _serve(fd: int) -> int:
         _reap(sock)
         if sock in ready:
             try:
-                msg, fds, _, _ = socket.recv_fds(sock, _MAX_MSG, 64)
+                msg, fds, _, _ = socket.recv_fds(sock, _MAX_MSG, _MAX_FDS)
             except OSError:
                 return 0
             if not msg:  # the bridge's process has gone
@@ -137,7 +136,7 @@ def _serve(fd: int) -> int:
                 continue
             if pid == 0:
                 sock.detach()  # its descriptor is closed with the others
-                raise SystemExit(_child(req, fds, keep=()))
+                raise SystemExit(_child(req, fds))
             signal.pthread_sigmask(signal.SIG_SETMASK, old)
             for f in fds:
                 os.close(f)
@@ -173,7 +172,7 @@ def _reap(sock) -> None:
         _send(sock, {"exit": pid, "rc": os.waitstatus_to_exitcode(status)})
 
 
-def _child(req: dict, fds: list[int], keep) -> int:
+def _child(req: dict, fds: list[int]) -> int:
     """In the forked child: become the requested program and run it (its exit code)."""
     signal.set_wakeup_fd(-1)
     for s in (signal.SIGCHLD, signal.SIGTERM):
@@ -193,7 +192,7 @@ def _child(req: dict, fds: list[int], keep) -> int:
         os.close(f)
     for name in os.listdir("/proc/self/fd") if os.path.isdir("/proc/self/fd") else ():
         f = int(name)
-        if f not in wanted and f not in keep:
+        if f not in wanted:
             try:
                 os.close(f)
             except OSError:
@@ -237,7 +236,6 @@ class _Server:
     def __init__(self, env: dict) -> None:
         here, there = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         self.env = dict(env)
-        self.pid_of_owner = os.getpid()
         self.proc = subprocess.Popen([sys.executable, "-m", "shiphil.launcher", "--fd", str(there.fileno())],
                                      pass_fds=[there.fileno()], env=self.env, stdin=subprocess.DEVNULL,
                                      stdout=subprocess.DEVNULL)
@@ -250,7 +248,7 @@ class _Server:
         self._abandoned: set[int] = set()  # requests whose caller stopped waiting (Ctrl-C)
 
     def usable_for(self, env: dict) -> bool:
-        return (not self.broken and self.proc.poll() is None and os.getpid() == self.pid_of_owner
+        return (not self.broken and self.proc.poll() is None  # a fork of the owner has none (_after_fork_in_child)
                 and _import_time_env(env) == _import_time_env(self.env))
 
     def _take(self, msg: bytes, fds=()):
@@ -296,6 +294,7 @@ class _Server:
         with self.lock:
             self._ids += 1
             req = dict(req, id=self._ids)
+            answered = False
             try:
                 socket.send_fds(self.sock, [json.dumps(req).encode()], fds)
                 while True:
@@ -314,12 +313,13 @@ class _Server:
                         for f in got:
                             os.close(f)
                         continue
+                    answered = True
                     if "error" in m:
                         raise OSError(m["error"])
                     self.exits.pop(int(m["pid"]), None)  # an older process's of that pid, never polled
                     return int(m["pid"]), (got[0] if got else None)
             except BaseException:  # Ctrl-C while waiting: the child, if forked, is killed when its reply comes
-                if not self.broken:
+                if not self.broken and not answered:
                     self._abandoned.add(req["id"])
                 raise
 
@@ -380,8 +380,6 @@ class ForkedChild:
         """Whether the process still runs (its pidfd turns readable when it ends)."""
         if self._pidfd is None:
             return False
-        import select
-
         return not select.select([self._pidfd], [], [], 0)[0]
 
     def wait(self, timeout=None):
@@ -428,6 +426,8 @@ def forkable(cmd, kwargs) -> str | None:
     if (os.environ.get(ENABLE_ENV, "1") == "0" or (env is not None and env.get(ENABLE_ENV, "1") == "0")
             or not hasattr(os, "fork") or not hasattr(socket, "send_fds")):
         return None
+    if len(kwargs.get("pass_fds", ()) or ()) > _MAX_FDS - 3:
+        return None  # more than one request carries
     if kwargs.get("cwd") is not None and not os.path.isdir(kwargs["cwd"]):
         return None  # Popen says so (FileNotFoundError), in the caller
     if len(cmd) < 3 or cmd[0] != sys.executable or cmd[1] != "-m" or cmd[2] not in APPS:
@@ -484,16 +484,13 @@ def _forked(cmd, kwargs):
         return None
     env = dict(os.environ if kwargs.get("env") is None else kwargs["env"])
     with _server_lock:
-        if _server is None or not _server.usable_for(env):
-            if _server is not None and _server.proc.poll() is None and os.getpid() == _server.pid_of_owner:
-                pass  # another environment: that one's children keep their server; this request starts afresh
-            else:
-                try:
-                    _server = _Server(env)
-                except OSError:
-                    return None
-            if not _server.usable_for(env):
+        if _server is None or _server.proc.poll() is not None:  # none yet, or it was killed
+            try:
+                _server = _Server(env)
+            except OSError:
                 return None
+        if not _server.usable_for(env):  # another environment, or a server given up: Popen
+            return None
         server = _server
     opened = []
     fds, targets = [], []
