@@ -192,6 +192,7 @@ class MavlinkStateSource:
         asm = self.asm
         monitor = self.monitor
         sysid, compid = self.vessel_system_id, self.vessel_component_id
+        rejected = asm.rejected
         for msg in msgs:
             if msg.get_srcSystem() == sysid and msg.get_srcComponent() != compid:
                 # a companion computer, a camera: its ATTITUDE or PARAM_VALUE on its own clock is
@@ -212,14 +213,13 @@ class MavlinkStateSource:
             if mtype == "PARAM_VALUE":
                 self._on_param(msg)
                 continue
-            rejected = asm.rejected
             if asm.update(msg, rx):
                 changed = True
-            elif asm.rejected != rejected:  # a value out of range, or not finite: never used, said
-                self._events.append(("state_rejected", f"vessel's {asm.last_rejected} refused "
-                                     f"({asm.rejected} message(s) refused so far)", True))
             if rx is not None and msg.get_srcSystem() == sysid:
                 monitor.arrival(mtype, rx)
+        if asm.rejected != rejected:  # a value out of range, or not finite: never used, said (the batch's last)
+            self._events.append(("state_rejected", f"vessel's {asm.last_rejected} refused "
+                                 f"({asm.rejected} message(s) refused so far)", True))
         return asm.estimate() if changed else None
 
     def heartbeat_seen(self) -> bool:

@@ -477,9 +477,9 @@ def test_a_refused_value_is_named():
 
     link, tx = _MemoryLink(), new_mav(1, 1)
     src = MavlinkStateSource(link, SC.hil, None, "hil")
-    frames = [pack(tx, mavlink2.MAVLink_attitude_message(1000, 0.0, 0.0, math.nan, 0.0, 0.0, 0.0)),
-              pack(tx, mavlink2.MAVLink_local_position_ned_message(1000, 3e9, 0.0, 0.0, 1.0, 0.0, 0.0))]
-    assert src.take(parse_stream(link.mav, b"".join(frames))[0]) is None
+    for frame in (pack(tx, mavlink2.MAVLink_attitude_message(1000, 0.0, 0.0, math.nan, 0.0, 0.0, 0.0)),
+                  pack(tx, mavlink2.MAVLink_local_position_ned_message(1000, 3e9, 0.0, 0.0, 1.0, 0.0, 0.0))):
+        assert src.take(parse_stream(link.mav, frame)[0]) is None  # a datagram each: said for each
     said = [(key, text, alarm) for key, text, alarm in src.service() if key == "state_rejected"]
     assert said[0] == ("state_rejected", "vessel's ATTITUDE yaw nan (limit 3.1416) refused (1 message(s) refused so far)",
                        True), said
